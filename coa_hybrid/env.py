@@ -1,0 +1,317 @@
+"""The MuJoCo environment: `reset(seed)`, `step(action)`, observations on demand.
+
+Control runs at `control_dt`, a whole multiple of the physics step. An action is
+7 joint position targets [rad] and a gripper opening width [m]. Inside a control
+step the servo target moves linearly from the previous target to the new one,
+with the implied velocity fed forward through the servo's damping term, so a
+smooth commanded trajectory is tracked without lag. Commands outside the joint
+limits or not finite are rejected (`UnsafeCommandError`), never clamped.
+
+The environment also monitors execution: robot contacts with anything but the
+task's manipulands, protected-object contacts and displacement, MuJoCo warnings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM
+from coa_hybrid.errors import UnsafeCommandError, UserInputError
+from coa_hybrid.scene import TABLE, build_base_spec, object_of_geom
+from coa_hybrid.tasks.base import Task
+from robots.cameras import CAMERAS, intrinsics_matrix, mujoco_to_opencv
+from robots.description import TCP_FRAME
+from robots.limits import FINGER_JOINT_NAMES, FINGER_MAX, FRANKA_LIMITS, HOME_Q, JOINT_NAMES
+from robots.mujoco_panda import ARM_KP, ARM_KV, ROBOT_CONTYPE
+
+_WARNINGS = {int(v): k for k, v in mujoco.mjtWarning.__members__.items() if k != "mjNWARNING"}
+#: Warnings that make a rollout invalid (the physics diverged or was reset).
+FATAL_WARNINGS = ("mjWARN_BADQACC", "mjWARN_BADQPOS", "mjWARN_BADQVEL")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """control_dt, physics_dt [s] (control a whole multiple of physics); width/height: camera
+    image size [px]; settle_time: simulated time the scene settles at reset [s]."""
+
+    control_dt: float = CONTROL_DT
+    physics_dt: float = PHYSICS_DT
+    width: int = 128
+    height: int = 128
+    settle_time: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.physics_dt <= 0 or self.control_dt <= 0:
+            raise UserInputError("control_dt and physics_dt must be > 0 s")
+        ratio = self.control_dt / self.physics_dt
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise UserInputError(
+                f"control_dt ({self.control_dt} s) must be a whole multiple of physics_dt ({self.physics_dt} s)")
+        if self.width < 16 or self.height < 16:
+            raise UserInputError(f"camera images must be at least 16x16 px, got {self.width}x{self.height}")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.control_dt / self.physics_dt))
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One camera's images: rgb (H, W, 3) uint8, depth (H, W) float32 [m], seg (H, W) int32
+    (scene-object index into `Environment.object_names`, -1 for robot/background);
+    K (3, 3) intrinsics [px]; T_world_cam (4, 4), OpenCV axes."""
+
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    seg: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Observation:
+    """t [s]; proprio (16,) = q (7) [rad], fingers (2) [m], qd (7) [rad/s]; T_world_tcp (4, 4);
+    cameras: name -> CameraFrame (only those asked for)."""
+
+    t: float
+    proprio: np.ndarray
+    T_world_tcp: np.ndarray
+    cameras: dict[str, CameraFrame] = field(default_factory=dict)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.proprio[:7]
+
+    @property
+    def gripper_width(self) -> float:
+        return float(self.proprio[7] + self.proprio[8])
+
+
+@dataclass
+class ExecutionMonitor:
+    """What happened during execution, accumulated over the episode."""
+
+    steps: int = 0
+    contacts: dict[str, float] = field(default_factory=dict)  # object -> max penetration [m]
+    protected_contacts: set[str] = field(default_factory=set)
+    warnings: dict[str, int] = field(default_factory=dict)
+    commanded: list[np.ndarray] = field(default_factory=list)
+    max_qd_fraction: float = 0.0
+    max_qd_joint: str = ""
+    clamped_controls: int = 0
+
+
+class Environment:
+    """One task in MuJoCo. Build with a task and a config; `reset(seed)` builds the episode's scene."""
+
+    def __init__(self, task: Task, config: EnvConfig = EnvConfig()):
+        self.task = task
+        self.config = config
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self.layout = None
+        self.seed: int | None = None
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+
+    # ---- episode -----------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        self.close()
+        self.seed = int(seed)
+        rng = np.random.default_rng(self.seed)
+        self.layout = self.task.sample_layout(rng)
+        self.instruction = self.task.instructions(self.layout).choose(rng)
+        spec = build_base_spec(CAMERAS)
+        spec.option.timestep = self.config.physics_dt
+        self.task.build_scene(spec, self.layout)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        m, d = self.model, self.data
+        self._arm_qpos = np.array([m.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self._arm_dof = np.array([m.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._finger_qpos = np.array([m.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES])
+        self._arm_act = np.array([m.actuator(n).id for n in JOINT_NAMES])
+        self._grip_act = m.actuator("gripper").id
+        self._tcp_site = m.site(TCP_FRAME).id
+        self._robot_geom = m.geom_contype == ROBOT_CONTYPE
+        self._geom_object = [object_of_geom(m, g) for g in range(m.ngeom)]
+        self.object_names = sorted({o for o in self._geom_object if o is not None})
+        self._allowed = set(self.task.manipulands(self.layout))
+        self._protected = set(self.task.protected(self.layout))
+        d.qpos[self._arm_qpos] = HOME_Q
+        d.qpos[self._finger_qpos] = FINGER_MAX
+        d.ctrl[self._arm_act] = HOME_Q
+        d.ctrl[self._grip_act] = FINGER_MAX
+        mujoco.mj_forward(m, d)
+        self._target = HOME_Q.copy()
+        self._gripper = GRIPPER_WIDTH_MAX
+        for _ in range(int(round(self.config.settle_time / self.config.physics_dt))):
+            mujoco.mj_step(m, d)
+        d.time = 0.0
+        self._baseline = {o: self.object_position(o) for o in self._protected}
+        self.monitor = ExecutionMonitor()
+        self.monitor.commanded.append(HOME_Q.copy())
+        return self.observe()
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ---- stepping ----------------------------------------------------------------------------
+    def validate_action(self, action: np.ndarray) -> np.ndarray:
+        a = np.asarray(action, dtype=float)
+        if a.shape != (ACTION_DIM,):
+            raise UnsafeCommandError(f"action must have shape ({ACTION_DIM},) = 7 joint targets + gripper width, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise UnsafeCommandError(f"action has non-finite entries at {np.flatnonzero(~np.isfinite(a)).tolist()}")
+        q = a[:7]
+        bad = np.flatnonzero((q < FRANKA_LIMITS.q_min) | (q > FRANKA_LIMITS.q_max))
+        if bad.size:
+            j = int(bad[0])
+            raise UnsafeCommandError(
+                f"{JOINT_NAMES[j]} target {q[j]:.4f} rad outside [{FRANKA_LIMITS.q_min[j]}, {FRANKA_LIMITS.q_max[j]}]")
+        if not 0.0 <= a[7] <= GRIPPER_WIDTH_MAX:
+            raise UnsafeCommandError(f"gripper width {a[7]:.4f} m outside [0, {GRIPPER_WIDTH_MAX}]")
+        return a
+
+    def step(self, action: np.ndarray) -> Observation:
+        """Advance one control step towards `action` (8,); returns proprioception only."""
+        a = self.validate_action(action)
+        m, d, cfg = self.model, self.data, self.config
+        prev, target = self._target, a[:7]
+        qd_ref = (target - prev) / cfg.control_dt
+        lead = (ARM_KV / ARM_KP) * qd_ref
+        d.ctrl[self._grip_act] = a[7] / 2.0
+        lo, hi = m.actuator_ctrlrange[self._arm_act].T
+        n = cfg.substeps
+        for k in range(1, n + 1):
+            cmd = prev + (target - prev) * (k / n) + lead
+            clamped = np.clip(cmd, lo, hi)
+            self.monitor.clamped_controls += int(np.any(clamped != cmd))
+            d.ctrl[self._arm_act] = clamped
+            mujoco.mj_step(m, d)
+            self._watch()
+        self._target, self._gripper = target.copy(), float(a[7])
+        self.monitor.steps += 1
+        self.monitor.commanded.append(target.copy())
+        frac = np.abs(d.qvel[self._arm_dof]) / FRANKA_LIMITS.qd_max
+        j = int(np.argmax(frac))
+        if frac[j] > self.monitor.max_qd_fraction:
+            self.monitor.max_qd_fraction, self.monitor.max_qd_joint = float(frac[j]), JOINT_NAMES[j]
+        return self.observe()
+
+    def _watch(self) -> None:
+        m, d, mon = self.model, self.data, self.monitor
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            r1, r2 = self._robot_geom[g1], self._robot_geom[g2]
+            if r1 == r2:
+                continue
+            other = self._geom_object[g2 if r1 else g1]
+            if other is None or other in self._allowed:
+                continue
+            if other == TABLE and c.dist > 0:
+                continue
+            mon.contacts[other] = max(mon.contacts.get(other, 0.0), float(-c.dist))
+            if other in self._protected:
+                mon.protected_contacts.add(other)
+        for w, name in _WARNINGS.items():
+            count = int(d.warning[w].number)
+            if count:
+                mon.warnings[name] = count
+
+    # ---- state -------------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return float(self.data.time)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self._arm_qpos].copy()
+
+    @property
+    def commanded_q(self) -> np.ndarray:
+        return self._target.copy()
+
+    def object_position(self, obj: str) -> np.ndarray:
+        return self.data.xpos[self.model.body(obj).id].copy()
+
+    def displacements(self) -> dict[str, float]:
+        """Displacement [m] of each protected object since reset."""
+        return {o: float(np.linalg.norm(self.object_position(o) - p0)) for o, p0 in self._baseline.items()}
+
+    def disturbed(self) -> dict[str, str]:
+        """Protected objects that were touched or moved past the task's threshold, with why."""
+        out = {o: "touched by the robot" for o in self.monitor.protected_contacts}
+        for o, dist in self.displacements().items():
+            if dist > self.task.disturb_threshold and o not in out:
+                out[o] = f"moved {dist * 1000:.1f} mm"
+        return out
+
+    def success(self) -> bool:
+        return bool(self.task.success(self.model, self.data, self.layout))
+
+    def tcp_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[self._tcp_site].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[self._tcp_site]
+        return T
+
+    def proprio(self) -> np.ndarray:
+        d = self.data
+        out = np.empty(PROPRIO_DIM)
+        out[:7] = d.qpos[self._arm_qpos]
+        out[7:9] = d.qpos[self._finger_qpos]
+        out[9:16] = d.qvel[self._arm_dof]
+        return out
+
+    # ---- observation -------------------------------------------------------------------------
+    def camera_matrices(self, camera: str, width: int | None = None, height: int | None = None):
+        """(K (3, 3), T_world_cam (4, 4)) of a camera at the current state."""
+        m, d = self.model, self.data
+        w, h = width or self.config.width, height or self.config.height
+        cid = m.camera(camera).id
+        return intrinsics_matrix(float(m.cam_fovy[cid]), w, h), mujoco_to_opencv(d.cam_xpos[cid], d.cam_xmat[cid])
+
+    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
+        key = (width, height)
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+        return self._renderers[key]
+
+    def render(self, camera: str, *, rgb: bool = True, depth: bool = False, seg: bool = False,
+               width: int | None = None, height: int | None = None) -> CameraFrame:
+        names = [self.model.camera(i).name for i in range(self.model.ncam)]
+        if camera not in names:
+            raise UserInputError(f"unknown camera {camera!r}; valid cameras: {', '.join(names)}")
+        w, h = width or self.config.width, height or self.config.height
+        r = self._renderer(w, h)
+        K, T = self.camera_matrices(camera, w, h)
+        out = {}
+        if rgb:
+            r.update_scene(self.data, camera=camera)
+            out["rgb"] = r.render().copy()
+        if depth:
+            r.enable_depth_rendering()
+            r.update_scene(self.data, camera=camera)
+            out["depth"] = r.render().astype(np.float32)
+            r.disable_depth_rendering()
+        if seg:
+            r.enable_segmentation_rendering()
+            r.update_scene(self.data, camera=camera)
+            ids = r.render()
+            r.disable_segmentation_rendering()
+            lut = np.array([-1] + [self.object_names.index(o) if o is not None else -1 for o in self._geom_object])
+            geom_id = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
+            out["seg"] = lut[geom_id + 1].astype(np.int32)
+        return CameraFrame(K, T, **out)
+
+    def observe(self, cameras: tuple[str, ...] = (), *, rgb: bool = True, depth: bool = False,
+                seg: bool = False) -> Observation:
+        """Proprioception always; images only for the cameras asked for."""
+        frames = {c: self.render(c, rgb=rgb, depth=depth, seg=seg) for c in cameras}
+        return Observation(self.t, self.proprio(), self.tcp_pose(), frames)

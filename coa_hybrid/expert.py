@@ -1,0 +1,326 @@
+"""The planner-only path: a scripted pick-and-place expert on privileged object poses.
+
+For each object the task still wants moved: a top-down grasp pose from the object's
+pose, IK (QP) for pre-grasp, grasp and lift, an OMPL transit around the obstacles,
+a Ruckig straight-line approach and lift, close, OMPL transfer with the object
+attached to the hand, release over the target. Every planned segment is re-checked
+densely for collisions and against the Franka limits before it is executed, and
+every check goes into the rollout's safety report.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from coa_hybrid.env import Environment
+from coa_hybrid.report import Check, SafetyReport
+from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
+from coa_hybrid.tasks.base import PickPlace
+from planners.collision import CollisionQuery, CollisionWorld
+from planners.ik import IKProblem, IKResult, solve_ik_restarts
+from planners.ompl_planner import PlannerConfig, PlanResult, plan_joint_path
+from planners.path import CHECK_RESOLUTION, PathCheck, check_path
+from planners.timing import (
+    LIMIT_UNITS,
+    JointTrajectory,
+    TimingConfig,
+    check_limits,
+    jerk_limited_segment,
+    parameterize_path,
+)
+from robots.limits import FRANKA_LIMITS, HOME_Q
+from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
+
+GRIPPER_OPEN = 0.08  # [m]
+GRIPPER_CLOSED = 0.0
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Distances in [m], times in [s].
+
+    clearance: margin kept from every obstacle in transit; contact_margin: margin to the
+    table while the fingers are near it (approach, grasp, lift); approach_height, lift_height:
+    straight vertical moves above the grasp; min_finger_height: lowest TCP height above the
+    table (the finger tips reach ~9.5 mm below the TCP)."""
+
+    planner: PlannerConfig = PlannerConfig()
+    timing: TimingConfig = TimingConfig()
+    clearance: float = 0.01
+    contact_margin: float = 0.002
+    approach_height: float = 0.10
+    lift_height: float = 0.15
+    min_finger_height: float = 0.014
+    close_time: float = 0.6
+    release_time: float = 0.8
+    settle_tolerance: float = 0.003  # [rad]
+    max_attempts: int = 2
+    ik_solver: str = "daqp"
+
+
+@dataclass
+class PlanStats:
+    """Aggregated over an episode's executed segments."""
+
+    segments: int = 0
+    min_clearance: float = float("inf")
+    closest_pair: tuple[str, str] = ("", "")
+    states_checked: int = 0
+    planner_states_checked: int = 0
+    fractions: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in LIMIT_UNITS})
+    largest_step: float = 0.0
+    plan_calls: int = 0
+
+    def add(self, check: PathCheck, limits_fractions: dict[str, float], largest_step: float) -> None:
+        self.segments += 1
+        if check.min_clearance < self.min_clearance:
+            self.min_clearance, self.closest_pair = check.min_clearance, check.closest_pair
+        self.states_checked += check.states_checked
+        for k, v in limits_fractions.items():
+            self.fractions[k] = max(self.fractions[k], v)
+        self.largest_step = max(self.largest_step, largest_step)
+
+
+class EpisodeAborted(Exception):
+    """Raised inside the expert when a check fails; the episode ends with verdict `aborted`."""
+
+    def __init__(self, category: str):
+        super().__init__(category)
+        self.category = category
+
+
+def top_down_pose(position: np.ndarray, yaw: float) -> np.ndarray:
+    """T_world_tcp (4, 4): TCP at `position` (3,), fingers pointing down, closing along the
+    TCP y axis, rotated by `yaw` [rad] about the world z axis (yaw 0 = the home orientation)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, 0] = [c, s, 0.0]
+    T[:3, 2] = [0.0, 0.0, -1.0]
+    T[:3, 1] = np.cross(T[:3, 2], T[:3, 0])
+    T[:3, 3] = position
+    return T
+
+
+def tcp_yaw(T_world_tcp: np.ndarray) -> float:
+    return float(np.arctan2(T_world_tcp[1, 0], T_world_tcp[0, 0]))
+
+
+class PlannerExpert:
+    """Runs one episode of the planner-only path on an `Environment` that was just reset."""
+
+    def __init__(self, env: Environment, report: SafetyReport, config: ExpertConfig = ExpertConfig(),
+                 *, panda: PinocchioPanda | None = None, on_step: Callable[[], None] | None = None):
+        self.env = env
+        self.report = report
+        self.cfg = config
+        self.panda = panda or load_pinocchio_panda()
+        self.world = CollisionWorld(self.panda, support=TABLE)
+        self.stats = PlanStats()
+        self.on_step = on_step
+        self.rng = np.random.default_rng(env.seed)
+        self.preview_tcp: np.ndarray | None = None  # (N, 3) planned TCP path of the running segment
+        self.preview_points: dict[str, np.ndarray] = {}
+        self._n_plans = 0
+        self._limits = config.timing.limits()
+
+    # ---- queries -----------------------------------------------------------------------------
+    def _transit_query(self) -> CollisionQuery:
+        return CollisionQuery(margin=self.cfg.clearance)
+
+    def _near_query(self, target: str) -> CollisionQuery:
+        return CollisionQuery(margin=self.cfg.clearance, ignore=frozenset({target}),
+                              margins=((TABLE, self.cfg.contact_margin),))
+
+    def _sync_world(self) -> None:
+        """Mirror every scene object except the held one from the MuJoCo state."""
+        m, d = self.env.model, self.env.data
+        held = self.world.held_name
+        self.world.set_obstacles(s for s in mirror_shapes(m, d) if s.name != held)
+
+    # ---- the episode -------------------------------------------------------------------------
+    def run(self) -> str | None:
+        """Run until the task has nothing left, time runs out, or a check fails.
+        Returns the failure category, or None."""
+        env, task = self.env, self.env.task
+        attempts: dict[str, int] = {}
+        try:
+            while True:
+                goals = task.pick_place_goals(env.model, env.data, env.layout)
+                if not goals:
+                    break
+                goal = goals[0]
+                attempts[goal.obj] = attempts.get(goal.obj, 0) + 1
+                if attempts[goal.obj] > self.cfg.max_attempts:
+                    raise EpisodeAborted("grasp_failed")
+                if env.t > task.time_limit:
+                    raise EpisodeAborted("timeout")
+                self.pick_and_place(goal)
+            self.move_to(HOME_Q, "return_home", self._transit_query())
+        except EpisodeAborted as e:
+            return e.category
+        return None
+
+    def pick_and_place(self, goal: PickPlace) -> None:
+        env, cfg = self.env, self.cfg
+        self._sync_world()
+        p_obj = env.object_position(goal.obj)
+        z = max(p_obj[2], TABLE_TOP_Z + cfg.min_finger_height)
+        grasp_xyz = np.array([p_obj[0], p_obj[1], z])
+        pre_xyz = grasp_xyz + [0, 0, cfg.approach_height]
+        lift_xyz = grasp_xyz + [0, 0, cfg.lift_height]
+        self.preview_points = {"grasp": grasp_xyz, "release": np.array(goal.release_xyz)}
+        near = self._near_query(goal.obj)
+
+        q_pre, q_grasp = self.grasp_configurations(goal.obj, pre_xyz, grasp_xyz, near)
+        self.move_to(q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query())
+        self.straight(q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_OPEN)
+        self.hold(GRIPPER_CLOSED, cfg.close_time)
+        width = env.observe().gripper_width
+        grasped = width > 0.004
+        self.report.add(Check(
+            f"grasp[{goal.obj}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
+            f"finger opening after closing on {goal.obj}", value=width, threshold=0.004, unit="m",
+            margin=width - 0.004))
+        q_lift = self.ik(top_down_pose(lift_xyz, tcp_yaw(env.tcp_pose())), env.q, f"lift[{goal.obj}]", near)
+        self.straight(q_lift, f"lift[{goal.obj}]", near, gripper=GRIPPER_CLOSED)
+        if not grasped:
+            self.hold(GRIPPER_OPEN, cfg.release_time)
+            return
+        self._sync_world()
+        held = mirror_shapes(env.model, env.data, {goal.obj})
+        self.world.attach(held, env.q)
+        yaw = tcp_yaw(env.tcp_pose())
+        q_rel = self.ik(top_down_pose(np.array(goal.release_xyz), yaw), env.q, f"release[{goal.obj}]",
+                        self._transit_query())
+        self.move_to(q_rel, f"transfer[{goal.obj}]", self._transit_query(), gripper=GRIPPER_CLOSED)
+        self.hold(GRIPPER_OPEN, cfg.release_time)
+        self.world.detach()
+
+    # ---- building blocks ---------------------------------------------------------------------
+    def ik(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, name: str, query: CollisionQuery) -> np.ndarray:
+        """A collision-free IK solution (restarts from random seeds until one is also valid)."""
+        best: IKResult | None = None
+        for attempt in range(6):
+            seed_q = q_seed if attempt == 0 else self.rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+            res = solve_ik_restarts(self.panda, IKProblem(T_world_tcp, seed_q, q_posture=q_seed), rng=self.rng,
+                                    restarts=4, solver=self.cfg.ik_solver)
+            if best is None or res.position_error < best.position_error:
+                best = res
+            if res.ok and self.world.is_valid(res.q, query):
+                self.report.add(Check(f"ik[{name}]", "ik", "pass", "OK", "pose reachable, collision-free",
+                                      value=res.position_error, threshold=1e-4, unit="m",
+                                      margin=1e-4 - res.position_error))
+                return res.q
+        reason = "unreachable" if not best.ok else "every solution in collision"
+        self.report.add(Check(f"ik[{name}]", "ik", "fail", "E_IK_UNREACHABLE" if not best.ok else "E_IK_COLLISION",
+                              f"no valid IK solution: {reason}", value=best.position_error, threshold=1e-4,
+                              unit="m", margin=1e-4 - best.position_error))
+        raise EpisodeAborted("ik_failed")
+
+    def grasp_configurations(self, obj: str, pre_xyz: np.ndarray, grasp_xyz: np.ndarray,
+                             near: CollisionQuery) -> tuple[np.ndarray, np.ndarray]:
+        """Pre-grasp and grasp IK for the better of the two symmetric finger yaws."""
+        env = self.env
+        R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
+        base = float(np.arctan2(R[1, 0], R[0, 0]))
+        cur = tcp_yaw(env.tcp_pose())
+        yaws = sorted((base + k * np.pi / 2 for k in range(4)), key=lambda y: abs(_wrap(y - cur)))[:2]
+        for yaw in yaws:
+            yaw = cur + _wrap(yaw - cur)
+            try:
+                q_pre = self.ik(top_down_pose(pre_xyz, yaw), env.q, f"pregrasp[{obj}]", self._transit_query())
+                q_grasp = self.ik(top_down_pose(grasp_xyz, yaw), q_pre, f"grasp[{obj}]", near)
+                return q_pre, q_grasp
+            except EpisodeAborted:
+                continue
+        raise EpisodeAborted("ik_failed")
+
+    def _seed(self) -> int:
+        self._n_plans += 1
+        return zlib.crc32(f"{self.env.seed}:{self._n_plans}".encode())
+
+    def move_to(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, gripper: float = GRIPPER_OPEN) -> None:
+        """OMPL from the commanded state to q_goal, TOPP-RA timing, dense re-check, execute."""
+        self._sync_world()
+        q_start = self.env.commanded_q
+        res: PlanResult = plan_joint_path(q_start, q_goal, lambda q: self.world.is_valid(q, query),
+                                          config=self.cfg.planner, seed=self._seed())
+        self.stats.plan_calls += 1
+        self.stats.planner_states_checked += res.states_checked
+        if not res.ok:
+            code = {"invalid_start": "E_START_IN_COLLISION", "invalid_goal": "E_GOAL_IN_COLLISION"}.get(
+                res.status, "E_PLAN_FAILED")
+            pair = self.world.check(q_start if res.status == "invalid_start" else q_goal, query).pairs
+            self.report.add(Check(f"plan[{name}]", "plan", "fail", code, f"OMPL {res.status}; colliding: {pair}"))
+            raise EpisodeAborted("plan_failed")
+        self.report.add(Check(f"plan[{name}]", "plan", "pass", "OK",
+                              f"{self.cfg.planner.planner}: {len(res.path)} waypoints at {self.cfg.planner.resolution} rad",
+                              value=float(len(res.path)), unit="waypoints"))
+        traj = parameterize_path(res.path, dt=self.env.config.control_dt, limits=self._limits)
+        if traj is not None and not check_path(self.world, traj.q, query).ok:
+            traj = None  # the spline strayed off the checked path: fall back to exact straight segments
+        if traj is None:
+            parts = [jerk_limited_segment(a, b, dt=self.env.config.control_dt, limits=self._limits)
+                     for a, b in zip(res.path[:-1], res.path[1:])]
+            traj = JointTrajectory(np.vstack([parts[0].q] + [p.q[1:] for p in parts[1:]]), parts[0].dt, "ruckig")
+        self.execute(traj, name, query, gripper)
+
+    def straight(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, gripper: float) -> None:
+        """A jerk-limited straight joint-space move (Ruckig, phase-synchronized), checked, executed."""
+        traj = jerk_limited_segment(self.env.commanded_q, q_goal, dt=self.env.config.control_dt, limits=self._limits)
+        self.execute(traj, name, query, gripper)
+
+    def execute(self, traj: JointTrajectory, name: str, query: CollisionQuery, gripper: float) -> None:
+        """Re-check the trajectory densely and against the Franka limits; execute only if both pass."""
+        chk = check_path(self.world, traj.q, query, resolution=CHECK_RESOLUTION)
+        margin_needed = min(query.margin, query.margin_for(TABLE))
+        self.report.add(Check(
+            f"collision[{name}]", "pre_exec", "pass" if chk.ok else "fail", "OK" if chk.ok else "E_PATH_COLLISION",
+            f"{chk.states_checked} states at {chk.resolution} rad; closest {chk.closest_pair[0]}-{chk.closest_pair[1]}",
+            value=chk.min_clearance, threshold=margin_needed, unit="m", margin=chk.min_clearance - margin_needed,
+            worst_index=chk.first_invalid if not chk.ok else None))
+        lim = check_limits(traj.q, traj.dt, limits=FRANKA_LIMITS, q_prev=self.env.commanded_q)
+        self.report.add(Check(
+            f"limits[{name}]", "pre_exec", "pass" if lim.ok else "fail",
+            "OK" if lim.ok else f"E_LIMIT_{lim.worst_kind.upper()}",
+            f"max use of Franka limits: " + ", ".join(f"{k} {v:.0%}" for k, v in lim.fractions.items()),
+            value=lim.value, threshold=lim.threshold, unit=LIMIT_UNITS[lim.worst_kind],
+            margin=(lim.threshold - lim.value) if lim.worst_kind != "q" else None,
+            worst_joint=lim.worst_joint, worst_index=lim.worst_index))
+        if not chk.ok:
+            raise EpisodeAborted("unsafe_plan")
+        if not lim.ok:
+            raise EpisodeAborted("limit_violation")
+        self.stats.add(chk, lim.fractions, lim.largest_step)
+        self.preview_tcp = np.array([self.panda.fk(q).translation for q in traj.q[:: max(1, len(traj.q) // 30)]])
+        for q in traj.q[1:]:
+            self._step(q, gripper)
+        self._settle(gripper)
+        self.preview_tcp = None
+
+    def _step(self, q: np.ndarray, gripper: float) -> None:
+        self.env.step(np.concatenate([q, [gripper]]))
+        if self.on_step is not None:
+            self.on_step()
+
+    def _settle(self, gripper: float, max_time: float = 1.0) -> None:
+        """Hold the last target until the arm has caught up (or max_time [s] passed)."""
+        target = self.env.commanded_q
+        for _ in range(int(max_time / self.env.config.control_dt)):
+            if np.max(np.abs(self.env.q - target)) < self.cfg.settle_tolerance:
+                break
+            self._step(target, gripper)
+
+    def hold(self, gripper: float, duration: float) -> None:
+        """Keep the arm still and command the gripper for `duration` [s]."""
+        target = self.env.commanded_q
+        for _ in range(int(round(duration / self.env.config.control_dt))):
+            self._step(target, gripper)
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)

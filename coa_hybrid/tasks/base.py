@@ -1,0 +1,111 @@
+"""The task lifecycle (after dm_control's composer tasks) and the task registry.
+
+A task is configured once (`obstacles`, `variant`), then for every episode:
+
+1. `sample_layout(rng)`: a frozen, seed-determined description of the scene;
+2. `build_scene(spec, layout)`: adds the task's objects to the MuJoCo spec;
+3. the environment compiles, settles and steps the scene;
+4. `success(...)`, `disturbed(...)` judge the episode; `pick_place_goals(...)` tells the
+   planner-only expert what is left to do.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Callable, ClassVar
+
+import mujoco
+import numpy as np
+
+from coa_hybrid.errors import UnknownTaskError, UserInputError
+
+
+@dataclass(frozen=True)
+class Instructions:
+    """Plain instructions name the object; vague ones ("clean the table") must be resolved."""
+
+    plain: tuple[str, ...]
+    vague: tuple[str, ...]
+
+    def choose(self, rng: np.random.Generator) -> str:
+        pool = self.plain + self.vague
+        return pool[int(rng.integers(len(pool)))]
+
+
+@dataclass(frozen=True)
+class PickPlace:
+    """Move `obj` (a scene object) and release it with the TCP at `release_xyz` (3,) [m] (world)."""
+
+    obj: str
+    release_xyz: tuple[float, float, float]
+
+
+class Task(abc.ABC):
+    name: ClassVar[str]
+    description: ClassVar[str]
+    variants: ClassVar[tuple[str, ...]] = ("default",)
+    #: Episode time limit [s] of simulated time.
+    time_limit: ClassVar[float] = 60.0
+
+    def __init__(self, *, obstacles: bool = False, variant: str = "default"):
+        if variant not in self.variants:
+            raise UserInputError(f"unknown variant {variant!r} for {self.name}; valid variants: {', '.join(self.variants)}")
+        self.obstacles = bool(obstacles)
+        self.variant = variant
+
+    @abc.abstractmethod
+    def sample_layout(self, rng: np.random.Generator):
+        """A frozen dataclass describing this episode's scene."""
+
+    @abc.abstractmethod
+    def build_scene(self, spec: mujoco.MjSpec, layout) -> None:
+        """Add the task's objects to `spec` (geoms named "<object>/<part>")."""
+
+    @abc.abstractmethod
+    def instructions(self, layout) -> Instructions:
+        ...
+
+    @abc.abstractmethod
+    def manipulands(self, layout) -> tuple[str, ...]:
+        """Objects the robot is meant to touch."""
+
+    def protected(self, layout) -> tuple[str, ...]:
+        """Objects the robot must not disturb (touch, or move by more than `disturb_threshold`)."""
+        return ()
+
+    #: Displacement of a protected object that counts as disturbing it [m].
+    disturb_threshold: ClassVar[float] = 0.005
+
+    @abc.abstractmethod
+    def success(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> bool:
+        ...
+
+    @abc.abstractmethod
+    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace]:
+        """What is left to do, in the order the expert should do it."""
+
+
+TASKS: dict[str, type[Task]] = {}
+
+
+def register(cls: type[Task]) -> type[Task]:
+    """Class decorator: make a task available by its `name`."""
+    if cls.name in TASKS:
+        raise ValueError(f"task {cls.name!r} registered twice")
+    TASKS[cls.name] = cls
+    return cls
+
+
+def make_task(name: str, *, obstacles: bool = False, variant: str = "default") -> Task:
+    if name not in TASKS:
+        raise UnknownTaskError(name, sorted(TASKS))
+    return TASKS[name](obstacles=obstacles, variant=variant)
+
+
+def object_position(model: mujoco.MjModel, data: mujoco.MjData, obj: str) -> np.ndarray:
+    """World position of an object's body (the object is a body of the same name)."""
+    return data.xpos[model.body(obj).id].copy()
+
+
+TaskFactory = Callable[..., Task]

@@ -1,0 +1,1 @@
+"""The classical stack: collision world, IK, OMPL planning, time parameterization."""

@@ -1,0 +1,205 @@
+"""The collision world: the robot's Pinocchio GeometryModel plus the scene's obstacles, in coal.
+
+Build once per scene with `CollisionWorld(panda)`, mirror the obstacles with
+`set_obstacles`, then ask `is_valid(q, query)` (fast, stops at the first
+collision) or `check(q, query)` (names every colliding pair and the clearance).
+A `CollisionQuery` says which obstacles to ignore and what margin to keep.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from planners.shapes import Shape
+from robots.pinocchio_panda import PinocchioPanda
+
+#: Robot links whose capsules rest on the support surface (the table) by construction.
+BASE_LINKS = ("panda_link0", "panda_link1")
+#: Links a held object may touch (it is between the fingers).
+GRIPPER_LINKS = ("panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
+
+
+@dataclass(frozen=True)
+class CollisionQuery:
+    """What counts as a collision.
+
+    margin: obstacles nearer than this to the robot or the held object collide [m];
+    ignore: obstacle names not checked at all (e.g. the object about to be grasped);
+    margins: per-obstacle margin overrides, as (name, margin [m]) pairs;
+    self_collision: check the SRDF-filtered self-collision pairs.
+    """
+
+    margin: float = 0.01
+    ignore: frozenset[str] = frozenset()
+    margins: tuple[tuple[str, float], ...] = ()
+    self_collision: bool = True
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.margin) or self.margin < 0:
+            raise ValueError(f"margin must be a finite distance >= 0 [m], got {self.margin}")
+        object.__setattr__(self, "ignore", frozenset(self.ignore))
+        for name, m in self.margins:
+            if not np.isfinite(m) or m < 0:
+                raise ValueError(f"margin for {name!r} must be >= 0 [m], got {m}")
+
+    def margin_for(self, obstacle: str) -> float:
+        for name, m in self.margins:
+            if name == obstacle:
+                return m
+        return self.margin
+
+
+@dataclass(frozen=True)
+class CollisionResult:
+    """in_collision under the query; min_distance: smallest robot/held-to-obstacle distance [m]
+    (negative: penetration) with the pair that achieves it; pairs: every colliding pair."""
+
+    in_collision: bool
+    min_distance: float
+    closest_pair: tuple[str, str]
+    pairs: tuple[tuple[str, str], ...]
+
+
+@dataclass(frozen=True)
+class _PairInfo:
+    kind: str  # "self" | "obstacle"
+    a: str  # robot link or "held:<name>"
+    b: str  # obstacle name (or robot link for self pairs)
+
+
+class CollisionWorld:
+    """Robot + obstacles + an optional held object. The Pinocchio model is shared and immutable;
+    the GeometryModel is rebuilt when obstacles or the held object change (a few times an episode)."""
+
+    def __init__(self, panda: PinocchioPanda, *, support: str | None = "table"):
+        self.panda = panda
+        self.support = support
+        self._robot_geoms = list(panda.geom_model.geometryObjects)
+        self._self_pairs = [(p.first, p.second) for p in panda.geom_model.collisionPairs]
+        self._obstacles: list[Shape] = []
+        self._held: list[tuple[str, pin.SE3]] = []  # (name, T_joint7_shape)
+        self._held_shapes: list[Shape] = []
+        self._data = panda.model.createData()
+        self._rebuild()
+
+    # ---- scene -------------------------------------------------------------------------------
+    @property
+    def obstacle_names(self) -> list[str]:
+        return sorted({s.name for s in self._obstacles})
+
+    @property
+    def held_name(self) -> str | None:
+        return self._held[0][0] if self._held else None
+
+    def set_obstacles(self, shapes: Iterable[Shape]) -> None:
+        self._obstacles = list(shapes)
+        self._rebuild()
+
+    def attach(self, shapes: Sequence[Shape], q: np.ndarray) -> None:
+        """Attach an object (its world shapes at configuration q) to the hand; its own name is
+        removed from the obstacles."""
+        if not shapes:
+            raise ValueError("attach needs at least one shape")
+        names = {s.name for s in shapes}
+        if len(names) != 1:
+            raise ValueError(f"attach takes the shapes of one object, got {sorted(names)}")
+        model = self.panda.model
+        pin.forwardKinematics(model, self._data, np.asarray(q, float))
+        T_world_j7 = self._data.oMi[model.njoints - 1]
+        self._held = [(s.name, T_world_j7.actInv(pin.SE3(s.T_world_shape))) for s in shapes]
+        self._held_shapes = list(shapes)
+        self._obstacles = [s for s in self._obstacles if s.name not in names]
+        self._rebuild()
+
+    def detach(self) -> None:
+        self._held, self._held_shapes = [], []
+        self._rebuild()
+
+    def _rebuild(self) -> None:
+        gm = pin.GeometryModel()
+        for obj in self._robot_geoms:
+            gm.addGeometryObject(obj)
+        info: list[_PairInfo] = []
+        link_of = [self.panda.model.frames[o.parentFrame].name for o in self._robot_geoms]
+        for i, j in self._self_pairs:
+            gm.addCollisionPair(pin.CollisionPair(i, j))
+            info.append(_PairInfo("self", link_of[i], link_of[j]))
+        n_robot = len(self._robot_geoms)
+        obstacle_ids = []
+        for k, shape in enumerate(self._obstacles):
+            obj = pin.GeometryObject(f"{shape.name}#{k}", 0, 0, pin.SE3(shape.T_world_shape), shape.coal_geometry())
+            obstacle_ids.append((gm.addGeometryObject(obj), shape.name))
+        j7 = self.panda.model.njoints - 1
+        held_ids = []
+        for k, ((name, T_j7_s), shape) in enumerate(zip(self._held, self._held_shapes)):
+            obj = pin.GeometryObject(f"held:{name}#{k}", j7, 0, T_j7_s, shape.coal_geometry())
+            held_ids.append((gm.addGeometryObject(obj), f"held:{name}"))
+        for gid, oname in obstacle_ids:
+            for r in range(n_robot):
+                if self.support is not None and oname == self.support and link_of[r] in BASE_LINKS:
+                    continue
+                gm.addCollisionPair(pin.CollisionPair(r, gid))
+                info.append(_PairInfo("obstacle", link_of[r], oname))
+            for hid, hname in held_ids:
+                gm.addCollisionPair(pin.CollisionPair(hid, gid))
+                info.append(_PairInfo("obstacle", hname, oname))
+        for hid, hname in held_ids:
+            for r in range(n_robot):
+                if link_of[r] not in GRIPPER_LINKS:
+                    gm.addCollisionPair(pin.CollisionPair(r, hid))
+                    info.append(_PairInfo("obstacle", hname, link_of[r]))
+        self.geom_model = gm
+        self._pairs = info
+        self._gd_check = pin.GeometryData(gm)
+        self._gd_dist = pin.GeometryData(gm)
+        self._applied: dict[int, CollisionQuery | None] = {id(self._gd_check): None, id(self._gd_dist): None}
+
+    # ---- queries -----------------------------------------------------------------------------
+    def _apply(self, gd: pin.GeometryData, query: CollisionQuery, *, with_self: bool) -> None:
+        if self._applied[id(gd)] == query:
+            return
+        for k, p in enumerate(self._pairs):
+            if p.kind == "self":
+                active = with_self and query.self_collision
+                margin = 0.0
+            else:
+                active = p.b not in query.ignore
+                margin = query.margin_for(p.b)
+            if active:
+                gd.activateCollisionPair(k)
+                gd.collisionRequests[k].security_margin = margin
+            else:
+                gd.deactivateCollisionPair(k)
+        self._applied[id(gd)] = query
+
+    def is_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
+        """True when q (7,) is collision-free under the query (stops at the first collision)."""
+        self._apply(self._gd_check, query, with_self=True)
+        return not pin.computeCollisions(self.panda.model, self._data, self.geom_model, self._gd_check,
+                                         np.asarray(q, float), True)
+
+    def check(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> CollisionResult:
+        """Every colliding pair under the query, and the obstacle clearance at q (7,)."""
+        q = np.asarray(q, float)
+        self._apply(self._gd_check, query, with_self=True)
+        hit = pin.computeCollisions(self.panda.model, self._data, self.geom_model, self._gd_check, q, False)
+        pairs = []
+        if hit:
+            for k, p in enumerate(self._pairs):
+                if self._gd_check.activeCollisionPairs[k] and self._gd_check.collisionResults[k].isCollision():
+                    pairs.append((p.a, p.b))
+        d, pair = self.clearance(q, query)
+        return CollisionResult(bool(hit), d, pair, tuple(sorted(set(pairs))))
+
+    def clearance(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> tuple[float, tuple[str, str]]:
+        """Smallest distance [m] between the robot (or held object) and a checked obstacle, with the pair."""
+        self._apply(self._gd_dist, query, with_self=False)
+        if not any(self._gd_dist.activeCollisionPairs):
+            return float("inf"), ("", "")
+        k = pin.computeDistances(self.panda.model, self._data, self.geom_model, self._gd_dist, np.asarray(q, float))
+        p = self._pairs[k]
+        return float(self._gd_dist.distanceResults[k].min_distance), (p.a, p.b)

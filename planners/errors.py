@@ -1,0 +1,7 @@
+"""Planner errors (children of the project's CoaError)."""
+
+from robots.errors import CoaError
+
+
+class PlanningError(CoaError):
+    """A planning query is malformed (not: a query that has no solution; that is a status)."""

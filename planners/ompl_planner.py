@@ -1,0 +1,136 @@
+"""Joint-space motion planning with OMPL (RRTConnect by default).
+
+Motion checks step at most `resolution` [rad] per joint (OMPL's default, a
+fraction of the space extent, is ~0.13 rad for the Panda and cuts through thin
+walls). The solution is simplified, then re-checked densely by the caller
+(`planners.path.check_path`). Seeded: the same seed and query give the same path.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import ompl.base as ob
+import ompl.geometric as og
+import ompl.util as ou
+
+from planners.errors import PlanningError
+from robots.limits import FRANKA_LIMITS, JointLimits
+
+PLANNERS: dict[str, Callable] = {
+    "RRTConnect": og.RRTConnect,
+    "RRT": og.RRT,
+    "RRTstar": og.RRTstar,
+}
+for _name in ("PRM", "KPIECE1", "BKPIECE1", "LBKPIECE1", "EST", "BiEST", "SBL", "STRIDE", "BITstar"):
+    if hasattr(og, _name):
+        PLANNERS[_name] = getattr(og, _name)
+
+ou.setLogLevel(ou.LogLevel.LOG_WARN)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """planner: an OMPL geometric planner name (see PLANNERS); resolution: max joint step between
+    motion checks [rad]; timeout: wall-clock cap [s]; max_checks: deterministic budget of state
+    checks; simplify: shortcut and smooth the solution; limit_inset: kept from joint limits [rad]."""
+
+    planner: str = "RRTConnect"
+    resolution: float = 0.01
+    timeout: float = 10.0
+    max_checks: int = 400_000
+    simplify: bool = True
+    limit_inset: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner must be one of {sorted(PLANNERS)}, got {self.planner!r}")
+        if not 0 < self.resolution <= 0.01:
+            raise ValueError(f"resolution must be in (0, 0.01] rad, got {self.resolution}")
+        if self.timeout <= 0 or self.max_checks <= 0:
+            raise ValueError("timeout and max_checks must be positive")
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """path (k, 7) from start to goal (None unless status == "exact"); status: exact |
+    invalid_start | invalid_goal | no_solution; time_s: wall time; states_checked: validity calls."""
+
+    path: np.ndarray | None
+    status: str
+    time_s: float
+    states_checked: int
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "exact"
+
+
+def _seed_ompl(seed: int) -> None:
+    # OMPL complains (at error level) when reseeded after its first RNG; reseeding is what we want:
+    # every RNG built afterwards (planner, sampler, simplifier) derives from this seed.
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)
+    ou.RNG.setSeed(int(seed) % (2**31 - 2) + 1)
+    ou.setLogLevel(level)
+
+
+def plan_joint_path(
+    start: np.ndarray,
+    goal: np.ndarray,
+    is_valid: Callable[[np.ndarray], bool],
+    *,
+    config: PlannerConfig = PlannerConfig(),
+    seed: int = 0,
+    limits: JointLimits = FRANKA_LIMITS,
+) -> PlanResult:
+    """Plan a collision-free joint path from start (7,) to goal (7,) under `is_valid(q) -> bool`."""
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    if start.shape != (7,) or goal.shape != (7,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
+        raise PlanningError(f"start and goal must be finite (7,) arrays, got {start.shape} and {goal.shape}")
+    t0 = time.perf_counter()
+    n_checks = 0
+
+    def valid(q: np.ndarray) -> bool:
+        nonlocal n_checks
+        n_checks += 1
+        return bool(is_valid(q))
+
+    lo = limits.q_min + config.limit_inset
+    hi = limits.q_max - config.limit_inset
+    if np.any(start < lo - 1e-9) or np.any(start > hi + 1e-9) or not valid(start):
+        return PlanResult(None, "invalid_start", time.perf_counter() - t0, n_checks)
+    if np.any(goal < lo) or np.any(goal > hi) or not valid(goal):
+        return PlanResult(None, "invalid_goal", time.perf_counter() - t0, n_checks)
+    start = np.clip(start, lo, hi)
+
+    _seed_ompl(seed)
+    space = ob.RealVectorStateSpace(7)
+    bounds = ob.RealVectorBounds(7)
+    for i in range(7):
+        bounds.setLow(i, float(lo[i]))
+        bounds.setHigh(i, float(hi[i]))
+    space.setBounds(bounds)
+    ss = og.SimpleSetup(space)
+    ss.setStateValidityChecker(lambda st: valid(np.fromiter((st[i] for i in range(7)), float, 7)))
+    si = ss.getSpaceInformation()
+    si.setStateValidityCheckingResolution(config.resolution / space.getMaximumExtent())
+    s, g = space.allocState(), space.allocState()
+    s[0:7] = [float(x) for x in start]
+    g[0:7] = [float(x) for x in goal]
+    ss.setStartAndGoalStates(s, g)
+    ss.setPlanner(PLANNERS[config.planner](si))
+    deadline = t0 + config.timeout
+    ptc = ob.PlannerTerminationCondition(lambda: n_checks > config.max_checks or time.perf_counter() > deadline)
+    ss.solve(ptc)
+    if not ss.haveExactSolutionPath():
+        return PlanResult(None, "no_solution", time.perf_counter() - t0, n_checks)
+    if config.simplify:
+        ss.simplifySolution()
+    path = ss.getSolutionPath()
+    states = np.array([[st[i] for i in range(7)] for st in path.getStates()])
+    states[0], states[-1] = start, goal
+    return PlanResult(states, "exact", time.perf_counter() - t0, n_checks)

@@ -1,0 +1,73 @@
+"""Joint-space paths: dense interpolation and the dense re-check of a path against the world."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planners.collision import CollisionQuery, CollisionWorld
+
+#: The resolution every final path is re-checked at [rad], whatever the planner used.
+CHECK_RESOLUTION = 0.005
+
+
+def densify(path: np.ndarray, resolution: float) -> np.ndarray:
+    """Insert states so that no joint moves more than `resolution` [rad] between neighbours.
+
+    path: (k, n) -> (m, n), keeping every original waypoint."""
+    path = np.asarray(path, float)
+    if path.ndim != 2 or len(path) == 0:
+        raise ValueError(f"path must have shape (k, n) with k >= 1, got {path.shape}")
+    if resolution <= 0:
+        raise ValueError(f"resolution must be > 0 [rad], got {resolution}")
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
+@dataclass(frozen=True)
+class PathCheck:
+    """Result of re-checking a path densely.
+
+    ok: every interpolated state is valid; states_checked: how many; resolution [rad];
+    min_clearance [m] and the pair achieving it; first_invalid: index into the densified
+    path of the first invalid state (-1 if none); largest_step [rad] between checked states."""
+
+    ok: bool
+    states_checked: int
+    resolution: float
+    min_clearance: float
+    closest_pair: tuple[str, str]
+    first_invalid: int
+    largest_step: float
+
+
+def check_path(
+    world: CollisionWorld,
+    path: np.ndarray,
+    query: CollisionQuery = CollisionQuery(),
+    *,
+    resolution: float = CHECK_RESOLUTION,
+    clearance_every: int = 4,
+) -> PathCheck:
+    """Re-check `path` (k, 7) at `resolution`, computing clearance on every `clearance_every`-th
+    state (and on the first and last)."""
+    dense = densify(path, resolution)
+    first_invalid = -1
+    for i, q in enumerate(dense):
+        if not world.is_valid(q, query):
+            first_invalid = i
+            break
+    idx = sorted(set(range(0, len(dense), max(1, clearance_every))) | {len(dense) - 1})
+    best, pair = float("inf"), ("", "")
+    for i in idx:
+        d, p = world.clearance(dense[i], query)
+        if d < best:
+            best, pair = d, p
+    step = float(np.max(np.abs(np.diff(dense, axis=0)))) if len(dense) > 1 else 0.0
+    n_checked = len(dense) if first_invalid < 0 else first_invalid + 1
+    return PathCheck(first_invalid < 0, n_checked, resolution, best, pair, first_invalid, step)

@@ -1,0 +1,179 @@
+"""Time parameterization within the Franka limits, and the limit check of a trajectory.
+
+- `parameterize_path`: TOPP-RA (velocity + acceleration limits) along a cubic spline
+  through a densified joint path; time-optimal for the scaled limits.
+- `jerk_limited_segment`: Ruckig start-to-goal with phase synchronization, so the
+  motion stays on the straight joint-space line that was collision-checked.
+  (Only start and target states: Ruckig's intermediate waypoints are a cloud service.)
+- `check_limits`: finite differences of the commanded positions at the control
+  rate against q, qd, qdd, qddd limits; names the worst joint.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import ruckig
+import toppra
+import toppra.algorithm as ta_algo
+import toppra.constraint as ta_constraint
+
+from planners.path import densify
+from robots.limits import FRANKA_LIMITS, JOINT_NAMES, JointLimits
+
+logging.getLogger("toppra").setLevel(logging.WARNING)
+
+LIMIT_KINDS = ("q", "qd", "qdd", "qddd")
+LIMIT_UNITS = {"q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "qddd": "rad/s^3"}
+
+
+@dataclass(frozen=True)
+class JointTrajectory:
+    """Positions sampled every dt [s]: q (N, 7) at t = dt * (0..N-1); q[0] is the start state."""
+
+    q: np.ndarray
+    dt: float
+    method: str
+
+    @property
+    def duration(self) -> float:
+        return self.dt * (len(self.q) - 1)
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """Fractions of the Franka limits a planned motion may use, in (0, 1]."""
+
+    velocity_scale: float = 0.5
+    acceleration_scale: float = 0.3
+    jerk_scale: float = 0.02
+
+    def limits(self, base: JointLimits = FRANKA_LIMITS) -> JointLimits:
+        return base.scaled(self.velocity_scale, self.acceleration_scale, self.jerk_scale)
+
+
+def parameterize_path(
+    path: np.ndarray, *, dt: float, limits: JointLimits, waypoint_spacing: float = 0.05
+) -> JointTrajectory | None:
+    """TOPP-RA along a natural cubic spline through `path` (k, 7) densified to `waypoint_spacing`
+    [rad]; starts and ends at rest. None when TOPP-RA finds no parameterization."""
+    path = np.asarray(path, float)
+    if len(path) < 2 or np.max(np.abs(path[-1] - path[0])) < 1e-9 and len(path) == 2:
+        return JointTrajectory(path[:1].copy(), dt, "toppra")
+    dense = densify(path, waypoint_spacing)
+    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    dense = dense[keep]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    spline = toppra.SplineInterpolator(s, dense, bc_type="natural")
+    vlim = np.column_stack([-limits.qd_max, limits.qd_max])
+    alim = np.column_stack([-limits.qdd_max, limits.qdd_max])
+    grid = np.linspace(0.0, s[-1], max(200, 3 * len(dense)))
+    instance = ta_algo.TOPPRA(
+        [ta_constraint.JointVelocityConstraint(vlim), ta_constraint.JointAccelerationConstraint(alim)],
+        spline, gridpoints=grid, parametrizer="ParametrizeConstAccel",
+    )
+    traj = instance.compute_trajectory(0.0, 0.0)
+    if traj is None:
+        return None
+    n = int(np.ceil(traj.duration / dt))
+    t = np.minimum(np.arange(n + 1) * dt, traj.duration)
+    q = np.asarray(traj(t))
+    q[0], q[-1] = path[0], path[-1]
+    return JointTrajectory(q, dt, "toppra")
+
+
+def jerk_limited_segment(q0: np.ndarray, q1: np.ndarray, *, dt: float, limits: JointLimits) -> JointTrajectory:
+    """Ruckig rest-to-rest motion q0 -> q1 (7,), phase-synchronized (a straight joint line)."""
+    otg = ruckig.Ruckig(7)
+    inp = ruckig.InputParameter(7)
+    inp.current_position = list(map(float, q0))
+    inp.current_velocity = [0.0] * 7
+    inp.current_acceleration = [0.0] * 7
+    inp.target_position = list(map(float, q1))
+    inp.target_velocity = [0.0] * 7
+    inp.target_acceleration = [0.0] * 7
+    inp.max_velocity = list(map(float, limits.qd_max))
+    inp.max_acceleration = list(map(float, limits.qdd_max))
+    inp.max_jerk = list(map(float, limits.qddd_max))
+    inp.synchronization = ruckig.Synchronization.Phase
+    traj = ruckig.Trajectory(7)
+    result = otg.calculate(inp, traj)
+    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise ValueError(f"ruckig could not time the segment: {result}")
+    n = int(np.ceil(traj.duration / dt))
+    t = np.minimum(np.arange(n + 1) * dt, traj.duration)
+    q = np.array([traj.at_time(float(ti))[0] for ti in t])
+    q[0], q[-1] = q0, q1
+    return JointTrajectory(q, dt, "ruckig")
+
+
+@dataclass(frozen=True)
+class LimitCheck:
+    """Limit usage of a commanded trajectory.
+
+    fractions: largest |value| / limit per kind (q uses distance from the range's centre over
+    its half-width, so 1.0 is at a limit); ok: every fraction <= 1; worst_*: the largest
+    excess (or usage), with the joint name, index (sample) and value/threshold in units."""
+
+    ok: bool
+    fractions: dict[str, float]
+    worst_kind: str
+    worst_joint: str
+    worst_index: int
+    value: float
+    threshold: float
+    largest_step: float
+
+
+def derivatives(q: np.ndarray, dt: float, *, q_prev: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Finite-difference qd, qdd, qddd (each (N-1, 7), (N-2, 7), (N-3, 7)) of positions q (N, 7).
+
+    q_prev, if given, is prepended (with rest before it) so the first command's jump counts."""
+    q = np.asarray(q, float)
+    if q_prev is not None:
+        q = np.vstack([q_prev, q_prev, q_prev, q])
+    qd = np.diff(q, axis=0) / dt
+    qdd = np.diff(qd, axis=0) / dt
+    qddd = np.diff(qdd, axis=0) / dt
+    return {"qd": qd, "qdd": qdd, "qddd": qddd}
+
+
+def check_limits(
+    q: np.ndarray, dt: float, *, limits: JointLimits = FRANKA_LIMITS, q_prev: np.ndarray | None = None
+) -> LimitCheck:
+    """Check commanded positions q (N, 7) sent every dt [s] against `limits`."""
+    q = np.asarray(q, float)
+    if q.ndim != 2 or q.shape[1] != 7:
+        raise ValueError(f"q must have shape (N, 7), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        bad = np.argwhere(~np.isfinite(q))[0]
+        return LimitCheck(False, {k: float("inf") for k in LIMIT_KINDS}, "q", JOINT_NAMES[bad[1]], int(bad[0]),
+                          float("nan"), 0.0, float("inf"))
+    centre = 0.5 * (limits.q_max + limits.q_min)
+    half = 0.5 * (limits.q_max - limits.q_min)
+    series = {"q": (np.abs(q - centre), half)}
+    d = derivatives(q, dt, q_prev=q_prev)
+    series["qd"] = (np.abs(d["qd"]), limits.qd_max)
+    series["qdd"] = (np.abs(d["qdd"]), limits.qdd_max)
+    series["qddd"] = (np.abs(d["qddd"]), limits.qddd_max)
+    fractions, worst = {}, None
+    for kind, (vals, lim) in series.items():
+        if vals.size == 0:
+            fractions[kind] = 0.0
+            continue
+        ratio = vals / lim
+        i, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+        fractions[kind] = float(ratio[i, j])
+        if kind == "q":
+            value, threshold = float(q[i, j]), float(limits.q_max[j] if q[i, j] > centre[j] else limits.q_min[j])
+        else:
+            value, threshold = float(vals[i, j]), float(lim[j])
+        if worst is None or ratio[i, j] > worst[0]:
+            worst = (float(ratio[i, j]), kind, j, int(i), value, threshold)
+    _, kind, j, i, value, threshold = worst
+    step = float(np.max(np.abs(np.diff(q, axis=0)))) if len(q) > 1 else 0.0
+    ok = all(f <= 1.0 for f in fractions.values())
+    return LimitCheck(ok, fractions, kind, JOINT_NAMES[j], i, value, threshold, step)

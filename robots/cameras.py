@@ -1,0 +1,88 @@
+"""The camera rig: two fixed views (front, side) and a wrist camera.
+
+Conventions: `K` is the 3x3 pinhole intrinsics in pixels; `T_world_cam` is the
+4x4 pose of the camera in the world in the OpenCV convention (x right, y down,
+z forward). MuJoCo cameras look along their -z with y up; `mujoco_to_opencv`
+converts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: MuJoCo camera axes -> OpenCV camera axes (flip y and z).
+R_MJCAM_CVCAM = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A camera. Fixed cameras give `pos` and `lookat` in the world [m];
+    a mounted camera gives `body` and `pos`/`lookat` in that body's frame."""
+
+    name: str
+    fovy_deg: float
+    pos: tuple[float, float, float]
+    lookat: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    body: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 1.0 < self.fovy_deg < 179.0:
+            raise ValueError(f"camera {self.name}: fovy_deg must be in (1, 179), got {self.fovy_deg}")
+        if np.allclose(self.pos, self.lookat):
+            raise ValueError(f"camera {self.name}: pos and lookat coincide")
+
+    def mujoco_xyaxes(self) -> np.ndarray:
+        """The camera's x and y axes (6,) in its parent frame, MuJoCo convention."""
+        fwd = np.asarray(self.lookat, float) - np.asarray(self.pos, float)
+        fwd /= np.linalg.norm(fwd)
+        x = np.cross(fwd, np.asarray(self.up, float))
+        if np.linalg.norm(x) < 1e-9:
+            raise ValueError(f"camera {self.name}: up is parallel to the view direction")
+        x /= np.linalg.norm(x)
+        y = np.cross(x, fwd)
+        return np.concatenate([x, y])
+
+
+def intrinsics_matrix(fovy_deg: float, width: int, height: int) -> np.ndarray:
+    """Pinhole intrinsics (3, 3) of a MuJoCo camera with square pixels."""
+    f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def mujoco_to_opencv(cam_xpos: np.ndarray, cam_xmat: np.ndarray) -> np.ndarray:
+    """T_world_cam (4, 4), OpenCV axes, from MuJoCo's camera position (3,) and rotation (9,)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(cam_xmat, float).reshape(3, 3) @ R_MJCAM_CVCAM
+    T[:3, 3] = cam_xpos
+    return T
+
+
+def project(points_world: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and depths (N,) [m] of world points (N, 3)."""
+    pts = np.atleast_2d(np.asarray(points_world, float))
+    T_cam_world = np.linalg.inv(T_world_cam)
+    p_cam = pts @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = p_cam[:, 2]
+    uv = (p_cam @ K.T)[:, :2] / z[:, None]
+    return uv, z
+
+
+def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of pixels (N, 2) at depths (N,) [m] along the optical axis."""
+    uv = np.atleast_2d(np.asarray(uv, float))
+    z = np.asarray(depth, float).reshape(-1)
+    ones = np.ones((uv.shape[0], 1))
+    rays = np.hstack([uv, ones]) @ np.linalg.inv(K).T
+    p_cam = rays * z[:, None]
+    return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+#: The default rig. Front and side are like the paper's two ZED cameras; the
+#: wrist camera rides on the hand looking along the fingers.
+FRONT = CameraSpec("front", 50.0, pos=(1.35, 0.0, 0.80), lookat=(0.45, 0.05, 0.0))
+SIDE = CameraSpec("side", 50.0, pos=(0.55, -1.15, 0.70), lookat=(0.50, 0.05, 0.0))
+WRIST = CameraSpec("wrist", 70.0, pos=(0.06, 0.0, 0.03), lookat=(0.0, 0.0, 0.25), up=(1.0, 0.0, 0.0), body="panda_hand")
+CAMERAS: tuple[CameraSpec, ...] = (FRONT, SIDE, WRIST)
