@@ -27,6 +27,8 @@ from robots.description import TCP_FRAME
 from robots.limits import FINGER_JOINT_NAMES, FINGER_MAX, FRANKA_LIMITS, HOME_Q, JOINT_NAMES
 from robots.mujoco_panda import ARM_KP, ARM_KV, ROBOT_CONTYPE
 
+#: Finger speed of the Franka Hand [m/s]: the gripper moves its fingers at this rate towards the command.
+GRIPPER_SPEED = 0.05
 _WARNINGS = {int(v): k for k, v in mujoco.mjtWarning.__members__.items() if k != "mjNWARNING"}
 #: Warnings that make a rollout invalid (the physics diverged or was reset).
 FATAL_WARNINGS = ("mjWARN_BADQACC", "mjWARN_BADQPOS", "mjWARN_BADQVEL")
@@ -184,7 +186,8 @@ class Environment:
         prev, target = self._target, a[:7]
         qd_ref = (target - prev) / cfg.control_dt
         lead = (ARM_KV / ARM_KP) * qd_ref
-        d.ctrl[self._grip_act] = a[7] / 2.0
+        grip_from = float(d.ctrl[self._grip_act])
+        grip_step = np.clip(a[7] / 2.0 - grip_from, -GRIPPER_SPEED * cfg.control_dt, GRIPPER_SPEED * cfg.control_dt)
         lo, hi = m.actuator_ctrlrange[self._arm_act].T
         n = cfg.substeps
         for k in range(1, n + 1):
@@ -192,6 +195,7 @@ class Environment:
             clamped = np.clip(cmd, lo, hi)
             self.monitor.clamped_controls += int(np.any(clamped != cmd))
             d.ctrl[self._arm_act] = clamped
+            d.ctrl[self._grip_act] = grip_from + grip_step * (k / n)
             mujoco.mj_step(m, d)
             self._watch()
         self._target, self._gripper = target.copy(), float(a[7])

@@ -43,14 +43,18 @@ GRIPPER_CLOSED = 0.0
 class ExpertConfig:
     """Distances in [m], times in [s].
 
-    clearance: margin kept from every obstacle in transit; contact_margin: margin to the
+    clearance: margin kept from every obstacle in transit; near_clearance: from the other
+    obstacles during the short vertical approach and lift; contact_margin: margin to the
     table while the fingers are near it (approach, grasp, lift); approach_height, lift_height:
     straight vertical moves above the grasp; min_finger_height: lowest TCP height above the
-    table (the finger tips reach ~9.5 mm below the TCP)."""
+    table (the finger tips reach ~9.5 mm below the TCP); transfer_timing: the slower limits
+    used while an object is held (a fast swing shakes it out of the fingers)."""
 
     planner: PlannerConfig = PlannerConfig()
     timing: TimingConfig = TimingConfig()
+    transfer_timing: TimingConfig = TimingConfig(velocity_scale=0.3, acceleration_scale=0.15)
     clearance: float = 0.01
+    near_clearance: float = 0.005
     contact_margin: float = 0.002
     approach_height: float = 0.10
     lift_height: float = 0.15
@@ -125,14 +129,18 @@ class PlannerExpert:
         self.preview_tcp: np.ndarray | None = None  # (N, 3) planned TCP path of the running segment
         self.preview_points: dict[str, np.ndarray] = {}
         self._n_plans = 0
-        self._limits = config.timing.limits()
+
+    @property
+    def _limits(self):
+        cfg = self.cfg.transfer_timing if self.world.held_name else self.cfg.timing
+        return cfg.limits()
 
     # ---- queries -----------------------------------------------------------------------------
     def _transit_query(self) -> CollisionQuery:
         return CollisionQuery(margin=self.cfg.clearance)
 
     def _near_query(self, target: str) -> CollisionQuery:
-        return CollisionQuery(margin=self.cfg.clearance, ignore=frozenset({target}),
+        return CollisionQuery(margin=self.cfg.near_clearance, ignore=frozenset({target}),
                               margins=((TABLE, self.cfg.contact_margin),))
 
     def _sync_world(self) -> None:
@@ -201,9 +209,11 @@ class PlannerExpert:
         self.world.detach()
 
     # ---- building blocks ---------------------------------------------------------------------
-    def ik(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, name: str, query: CollisionQuery) -> np.ndarray:
-        """A collision-free IK solution (restarts from random seeds until one is also valid)."""
+    def solve_pose(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str, float]:
+        """A collision-free IK solution near q_seed (then from random seeds), or None with the reason.
+        Returns (q or None, reason, position error [m] of the best solution)."""
         best: IKResult | None = None
+        colliding: tuple = ()
         for attempt in range(6):
             seed_q = q_seed if attempt == 0 else self.rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
             res = solve_ik_restarts(self.panda, IKProblem(T_world_tcp, seed_q, q_posture=q_seed), rng=self.rng,
@@ -211,32 +221,49 @@ class PlannerExpert:
             if best is None or res.position_error < best.position_error:
                 best = res
             if res.ok and self.world.is_valid(res.q, query):
-                self.report.add(Check(f"ik[{name}]", "ik", "pass", "OK", "pose reachable, collision-free",
-                                      value=res.position_error, threshold=1e-4, unit="m",
-                                      margin=1e-4 - res.position_error))
-                return res.q
-        reason = "unreachable" if not best.ok else "every solution in collision"
-        self.report.add(Check(f"ik[{name}]", "ik", "fail", "E_IK_UNREACHABLE" if not best.ok else "E_IK_COLLISION",
-                              f"no valid IK solution: {reason}", value=best.position_error, threshold=1e-4,
-                              unit="m", margin=1e-4 - best.position_error))
-        raise EpisodeAborted("ik_failed")
+                return res.q, "reachable and collision-free", res.position_error
+            if res.ok:
+                colliding = self.world.check(res.q, query).pairs
+        reason = "unreachable" if not best.ok else f"every solution in collision, e.g. {list(colliding)}"
+        return None, reason, best.position_error
+
+    def _ik_check(self, name: str, T_world_tcp: np.ndarray, q: np.ndarray | None, reason: str, err: float) -> Check:
+        tol = IKProblem.position_tol
+        code = "OK" if q is not None else ("E_IK_UNREACHABLE" if reason == "unreachable" else "E_IK_COLLISION")
+        return self.report.add(Check(
+            f"ik[{name}]", "ik", "pass" if q is not None else "fail", code,
+            f"TCP at {np.round(T_world_tcp[:3, 3], 3).tolist()}: {reason}",
+            value=err, threshold=tol, unit="m", margin=tol - err))
+
+    def ik(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, name: str, query: CollisionQuery) -> np.ndarray:
+        """`solve_pose`, reported as a check; aborts the episode when there is no solution."""
+        q, reason, err = self.solve_pose(T_world_tcp, q_seed, query)
+        self._ik_check(name, T_world_tcp, q, reason, err)
+        if q is None:
+            raise EpisodeAborted("ik_failed")
+        return q
 
     def grasp_configurations(self, obj: str, pre_xyz: np.ndarray, grasp_xyz: np.ndarray,
                              near: CollisionQuery) -> tuple[np.ndarray, np.ndarray]:
-        """Pre-grasp and grasp IK for the better of the two symmetric finger yaws."""
+        """Pre-grasp and grasp IK for the first of the four top-down finger yaws (nearest the
+        current wrist yaw first) for which both exist; one check reports the outcome."""
         env = self.env
         R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
         base = float(np.arctan2(R[1, 0], R[0, 0]))
         cur = tcp_yaw(env.tcp_pose())
-        yaws = sorted((base + k * np.pi / 2 for k in range(4)), key=lambda y: abs(_wrap(y - cur)))[:2]
+        yaws = sorted((cur + _wrap(base + k * np.pi / 2 - cur) for k in range(4)), key=lambda y: abs(y - cur))
+        tried = []
         for yaw in yaws:
-            yaw = cur + _wrap(yaw - cur)
-            try:
-                q_pre = self.ik(top_down_pose(pre_xyz, yaw), env.q, f"pregrasp[{obj}]", self._transit_query())
-                q_grasp = self.ik(top_down_pose(grasp_xyz, yaw), q_pre, f"grasp[{obj}]", near)
-                return q_pre, q_grasp
-            except EpisodeAborted:
-                continue
+            T_pre, T_grasp = top_down_pose(pre_xyz, yaw), top_down_pose(grasp_xyz, yaw)
+            q_pre, reason, err = self.solve_pose(T_pre, env.q, self._transit_query())
+            if q_pre is not None:
+                q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near)
+                if q_grasp is not None:
+                    self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"yaw {np.degrees(yaw):.0f} deg, " + reason, 0.0)
+                    self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, reason, err)
+                    return q_pre, q_grasp
+            tried.append(f"yaw {np.degrees(yaw):.0f} deg: {reason}")
+        self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, cur), None, "; ".join(tried), err)
         raise EpisodeAborted("ik_failed")
 
     def _seed(self) -> int:

@@ -47,7 +47,7 @@ def build_base_spec(cameras: tuple[CameraSpec, ...] = CAMERAS) -> mujoco.MjSpec:
     wb = spec.worldbody
     floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
                         pos=[0, 0, TABLE_TOP_Z - 0.75], rgba=[0.55, 0.55, 0.6, 1])
-    floor.contype, floor.conaffinity = 0, 0
+    floor.contype, floor.conaffinity = WORLD_CONTYPE, WORLD_CONAFFINITY  # dropped objects land on it
     table = wb.add_body(name=TABLE, pos=[TABLE_CENTER_XY[0], TABLE_CENTER_XY[1], TABLE_TOP_Z - TABLE_HALF[2]])
     world_geom(table, TABLE, "top", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
                rgba=[0.78, 0.66, 0.50, 1], friction=[1.0, 0.01, 0.001])

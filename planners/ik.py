@@ -18,7 +18,7 @@ import qpsolvers
 import scipy.sparse
 
 from robots.description import TCP_FRAME
-from robots.limits import FRANKA_LIMITS, JointLimits
+from robots.limits import FRANKA_LIMITS, PLANNING_INSET, JointLimits
 from robots.pinocchio_panda import PinocchioPanda
 
 IK_SOLVERS = ("daqp", "osqp")
@@ -43,7 +43,7 @@ class IKProblem:
     damping: float = 1e-6
     posture: float = 1e-3
     q_posture: np.ndarray | None = field(default=None, repr=False)
-    limit_inset: float = 1e-3
+    limit_inset: float = PLANNING_INSET
     limits: JointLimits = field(default=FRANKA_LIMITS, repr=False)
 
     def __post_init__(self) -> None:

@@ -18,7 +18,7 @@ import ompl.geometric as og
 import ompl.util as ou
 
 from planners.errors import PlanningError
-from robots.limits import FRANKA_LIMITS, JointLimits
+from robots.limits import FRANKA_LIMITS, PLANNING_INSET, JointLimits
 
 PLANNERS: dict[str, Callable] = {
     "RRTConnect": og.RRTConnect,
@@ -43,7 +43,7 @@ class PlannerConfig:
     timeout: float = 10.0
     max_checks: int = 400_000
     simplify: bool = True
-    limit_inset: float = 1e-3
+    limit_inset: float = PLANNING_INSET
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:

@@ -65,5 +65,8 @@ FRANKA_LIMITS = JointLimits(
 HOME_Q = np.array([0.0, -0.785398, 0.0, -2.35619, 0.0, 1.5707, 0.785398])
 HOME_Q.setflags(write=False)
 
+#: Distance planners keep from each joint limit [rad]: a planned state never sits on a hard stop.
+PLANNING_INSET = 0.05
+
 #: Finger joint range [m] (each finger); the gripper opens to 2 * FINGER_MAX.
 FINGER_MAX = 0.04

@@ -22,8 +22,10 @@ ARM_KP = np.array([4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0])
 ARM_KV = np.array([450.0, 450.0, 350.0, 350.0, 200.0, 200.0, 200.0])
 #: Torque limits [N m] (Franka datasheet).
 ARM_TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
-GRIPPER_KP = 1500.0  # [N/m] per finger
+GRIPPER_KP = 3000.0  # [N/m] per finger
 GRIPPER_FORCE_MAX = 70.0  # [N] continuous gripper force
+#: Half extents of the rubber finger tip boxes in the URDF [m].
+FINGER_PAD_HALF = (17.5e-3 / 2, 15.2e-3 / 2, 18.5e-3 / 2)
 
 #: Collision bitmasks: the robot touches the world, not itself (Pinocchio checks self-collision).
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 1, 2
@@ -76,9 +78,11 @@ def build_panda_spec(
         geom.contype, geom.conaffinity = ROBOT_CONTYPE, ROBOT_CONAFFINITY
         geom.rgba = [0.92, 0.92, 0.95, 1.0]
         if geom.parent.name in ("panda_leftfinger", "panda_rightfinger"):
-            geom.friction = [1.5, 0.02, 0.001]
-            geom.condim = 4
             geom.rgba = [0.2, 0.2, 0.2, 1.0]
+            if np.allclose(geom.size, FINGER_PAD_HALF):
+                # only the rubber tips grip; the metal of the finger lets objects slide off
+                geom.friction = [2.0, 0.05, 0.001]
+                geom.condim = 4
 
     for i, name in enumerate(JOINT_NAMES):
         joint = spec.joint(name)

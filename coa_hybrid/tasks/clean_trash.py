@@ -1,6 +1,7 @@
 """CleanTrash: put every piece of trash on the table into the bin.
 
-1-3 crumpled-paper balls (a sphere with two smaller bumps) lie at random places;
+1-3 crumpled-paper wads (a squashed box with two smaller, twisted lumps on top)
+lie at random places and yaws;
 the bin is an open box. With `obstacles`, a flower pot (pot + stem + foliage,
 dynamic, top-heavy: it can topple) stands on the straight path between the trash
 and the bin; touching it or moving it more than 5 mm disturbs it.
@@ -23,8 +24,8 @@ BIN_WALL_HALF_THICKNESS = 0.004
 BIN_HEIGHT = 0.11
 POT_RADIUS = 0.055
 POT_HEIGHT = 0.12
-FOLIAGE_RADIUS = 0.06
-FOLIAGE_Z = 0.25  # centre above the table [m]
+FOLIAGE_RADIUS = 0.05
+FOLIAGE_Z = 0.23  # centre above the table [m]
 TRASH_REGION = ((0.38, 0.62), (-0.34, -0.04))  # x and y ranges [m]
 BIN_REGION = ((0.42, 0.58), (0.26, 0.36))
 TRASH_COLOURS = ((0.93, 0.93, 0.88, 1), (0.85, 0.80, 0.62, 1), (0.75, 0.85, 0.95, 1))
@@ -32,11 +33,20 @@ TRASH_COLOURS = ((0.93, 0.93, 0.88, 1), (0.85, 0.80, 0.62, 1), (0.75, 0.85, 0.95
 
 @dataclass(frozen=True)
 class TrashItem:
+    """A wad: a core box of half extents `half` [m] at `xy`, rotated `yaw` [rad], with lumps
+    (dx, dy, half, twist) on top: boxes of half extent `half` turned by `twist` [rad] about z."""
+
     name: str
     xy: tuple[float, float]
-    radius: float  # main sphere [m]
-    bumps: tuple[tuple[float, float, float, float], ...]  # (dx, dy, dz, r) in the body frame [m]
+    yaw: float
+    half: tuple[float, float, float]
+    lumps: tuple[tuple[float, float, float, float], ...]
     rgba: tuple[float, float, float, float]
+
+    @property
+    def radius(self) -> float:
+        """Half height of the core: the grasp height above the table [m]."""
+        return self.half[2]
 
 
 @dataclass(frozen=True)
@@ -44,6 +54,10 @@ class CleanTrashLayout:
     trash: tuple[TrashItem, ...]
     bin_xy: tuple[float, float]
     pot_xy: tuple[float, float] | None
+
+
+def _yaw_quat(yaw: float) -> list[float]:
+    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -73,18 +87,19 @@ class CleanTrash(Task):
         for i in range(n):
             for _ in range(100):
                 xy = np.array([rng.uniform(*TRASH_REGION[0]), rng.uniform(*TRASH_REGION[1])])
-                if all(np.linalg.norm(xy - np.array(t.xy)) > 0.09 for t in items):
+                if all(np.linalg.norm(xy - np.array(t.xy)) > 0.10 for t in items):
                     break
             else:
                 return None
-            r = float(rng.uniform(0.018, 0.023))
-            bumps = []
-            for k in range(2):
-                ang = float(rng.uniform(0, 2 * np.pi))
-                rb = float(r * rng.uniform(0.55, 0.7))
-                dist = 0.75 * r
-                bumps.append((dist * np.cos(ang), dist * np.sin(ang), rb - r, rb))
-            items.append(TrashItem(f"trash_{i}", (float(xy[0]), float(xy[1])), r, tuple(bumps), TRASH_COLOURS[i]))
+            half = (float(rng.uniform(0.016, 0.021)), float(rng.uniform(0.016, 0.021)), float(rng.uniform(0.014, 0.018)))
+            lumps = []
+            for sign in (-1.0, 1.0):
+                dx, dy = sign * 0.35 * half[0], float(rng.uniform(-0.15, 0.15)) * half[1]
+                # a lump never overhangs the core: the fingers close on the core's flat faces
+                hb = 0.9 * min(half[0] - abs(dx), half[1] - abs(dy)) / np.sqrt(2.0)
+                lumps.append((dx, dy, float(hb), float(rng.uniform(0.3, 1.2))))
+            items.append(TrashItem(f"trash_{i}", (float(xy[0]), float(xy[1])), float(rng.uniform(-np.pi, np.pi)),
+                                   half, tuple(lumps), TRASH_COLOURS[i]))
         pot_xy = None
         if self.obstacles:
             centroid = np.mean([t.xy for t in items], axis=0)
@@ -94,9 +109,11 @@ class CleanTrash(Task):
                 d = bin_xy - centroid
                 normal = np.array([-d[1], d[0]]) / (np.linalg.norm(d) + 1e-12)
                 p = centroid + f * d + lateral * normal
-                far_from_trash = all(np.linalg.norm(p - np.array(t.xy)) > POT_RADIUS + 0.07 for t in items)
+                far_from_trash = all(np.linalg.norm(p - np.array(t.xy)) > POT_RADIUS + 0.115 for t in items)
                 far_from_bin = np.max(np.abs(p - bin_xy)) > BIN_INNER_HALF + POT_RADIUS + 0.04
-                if far_from_trash and far_from_bin:
+                # the forearm reaches each item from the base: keep the pot out of that corridor
+                off_reach = all(_segment_distance(p, np.zeros(2), np.array(t.xy)) > POT_RADIUS + 0.10 for t in items)
+                if far_from_trash and far_from_bin and off_reach:
                     pot_xy = (float(p[0]), float(p[1]))
                     break
             else:
@@ -117,12 +134,14 @@ class CleanTrash(Task):
         for k, (px, py, sx, sy) in enumerate([(a, 0, t, a + t), (-a, 0, t, a + t), (0, a, a + t, t), (0, -a, a + t, t)]):
             world_geom(bin_body, BIN, f"wall{k}", type=box, size=[sx, sy, h], pos=[px, py, h], rgba=grey)
         for item in layout.trash:
-            body = wb.add_body(name=item.name, pos=[item.xy[0], item.xy[1], TABLE_TOP_Z + item.radius])
+            body = wb.add_body(name=item.name, pos=[item.xy[0], item.xy[1], TABLE_TOP_Z + item.half[2]],
+                               quat=_yaw_quat(item.yaw))
             body.add_freejoint(name=f"{item.name}_free")
             kw = dict(rgba=list(item.rgba), density=250.0, friction=[1.0, 0.02, 0.001], condim=4)
-            world_geom(body, item.name, "core", type=sphere, size=[item.radius, 0, 0], **kw)
-            for k, (dx, dy, dz, rb) in enumerate(item.bumps):
-                world_geom(body, item.name, f"bump{k}", type=sphere, size=[rb, 0, 0], pos=[dx, dy, dz], **kw)
+            world_geom(body, item.name, "core", type=box, size=list(item.half), **kw)
+            for k, (dx, dy, hb, twist) in enumerate(item.lumps):
+                world_geom(body, item.name, f"lump{k}", type=box, size=[hb, hb, 0.6 * hb],
+                           pos=[dx, dy, item.half[2]], quat=_yaw_quat(twist), **kw)
         if layout.pot_xy is not None:
             px, py = layout.pot_xy
             pot = wb.add_body(name=POT, pos=[px, py, TABLE_TOP_Z])

@@ -1,0 +1,233 @@
+"""`coa-hybrid run`: roll out episodes of a task in one mode and write the reports.
+
+Episode i uses seed S + i, so any episode can be replayed alone with
+`--seed S+i --episodes 1` and gives the same report.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import subprocess
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.expert import ExpertConfig, PlannerExpert
+from coa_hybrid.report import Check, SafetyReport, summarize, summary_markdown, write_json
+from coa_hybrid.tasks import make_task
+from coa_hybrid.video import RolloutRecorder
+from robots.limits import FRANKA_LIMITS
+from robots.pinocchio_panda import load_pinocchio_panda
+
+#: Modes available in this build. `learned` and `verified` arrive with the CoA policy.
+MODES = ("planner",)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    task: str
+    obstacles: bool = False
+    mode: str = "planner"
+    episodes: int = 1
+    seed: int = 0
+    out: Path | None = None
+    video: bool = False
+    quiet: bool = False
+    instruction: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise UserInputError(f"unknown mode {self.mode!r}; valid modes: {', '.join(MODES)}")
+        if self.episodes < 1:
+            raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.seed < 0:
+            raise UserInputError(f"--seed must be >= 0, got {self.seed}")
+        if self.instruction is not None and not self.instruction.strip():
+            raise UserInputError("--instruction must not be empty")
+
+
+def git_sha() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def environment_info() -> dict[str, Any]:
+    import importlib.metadata as md
+
+    versions = {}
+    for pkg in ("mujoco", "pin", "ompl", "toppra", "ruckig", "qpsolvers", "numpy", "torch"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    return {"python": platform.python_version(), "versions": versions, "MUJOCO_GL": os.environ.get("MUJOCO_GL")}
+
+
+def _default_out(cfg: RunConfig) -> Path:
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{cfg.task}-{cfg.mode}-{stamp}"
+
+
+def prepare_out(out: Path) -> Path:
+    """Create the run directory; refuse one that already holds a run (never overwrite data)."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.glob("episode_*.json")) or (out / "summary.json").exists()):
+        raise UserInputError(f"output directory {out} already holds a run; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str, env_info: dict,
+                video_path: Path | None = None) -> dict[str, Any]:
+    """One rollout in `cfg.mode`; returns its safety report (a JSON-ready dict)."""
+    env.reset(seed)
+    instruction = cfg.instruction if cfg.instruction is not None else env.instruction
+    report = SafetyReport(run={
+        "task": cfg.task, "variant": env.task.variant, "mode": cfg.mode, "obstacles": cfg.obstacles, "seed": seed,
+        "instruction": instruction, "git_sha": sha, "checkpoint_sha256": None,
+        "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
+        "physics_dt_s": env.config.physics_dt,
+    })
+    report.add(Check("instruction", "input", "pass", "OK", f"instruction: {instruction!r}"))
+    report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
+    report.add(Check("perception", "perception", "skipped", "OK",
+                     "planner mode reads privileged object poses from the simulator"))
+    recorder = RolloutRecorder(env, label=f"{cfg.task} {cfg.mode} seed {seed}") if video_path else None
+    expert = PlannerExpert(env, report, ExpertConfig(), panda=panda)
+    if recorder is not None:
+        expert.on_step = lambda: recorder.capture(expert.preview_tcp, expert.preview_points)
+    failure = expert.run()
+    if recorder is not None:
+        recorder.save(video_path)
+
+    mon = env.monitor
+    success = env.success()
+    disturbed = env.disturbed()
+    displacements = env.displacements()
+    collision_objects = {o: p for o, p in mon.contacts.items()}
+    fatal = sorted(w for w in mon.warnings if w in FATAL_WARNINGS)
+    limit_fail = [c for c in report.checks if c.id.startswith("limits[") and c.status == "fail"]
+    qd_ok = mon.max_qd_fraction <= 1.0
+
+    report.add(Check("exec_velocity", "exec", "pass" if qd_ok else "fail", "OK" if qd_ok else "E_EXEC_LIMIT_QD",
+                     "largest measured joint speed over its Franka limit", value=mon.max_qd_fraction, threshold=1.0,
+                     unit="fraction", margin=1.0 - mon.max_qd_fraction, worst_joint=mon.max_qd_joint or None))
+    report.add(Check("exec_contacts", "exec", "fail" if collision_objects else "pass",
+                     "E_CONTACT" if collision_objects else "OK",
+                     "robot contacts with anything but the manipulands: "
+                     + (", ".join(f"{o} ({p * 1000:.1f} mm)" for o, p in sorted(collision_objects.items())) or "none"),
+                     value=float(len(collision_objects)), threshold=0.0, unit="objects"))
+    report.add(Check("exec_physics", "exec", "fail" if fatal else "pass", "E_PHYSICS_INVALID" if fatal else "OK",
+                     f"MuJoCo warnings: {mon.warnings or 'none'}"))
+    report.add(Check("clamped_controls", "exec", "pass" if mon.clamped_controls == 0 else "fail",
+                     "OK" if mon.clamped_controls == 0 else "E_CONTROL_CLAMPED",
+                     "servo commands MuJoCo would have clamped to the control range",
+                     value=float(mon.clamped_controls), threshold=0.0, unit="substeps"))
+    for obj in env.task.protected(env.layout):
+        d = displacements[obj]
+        thr = env.task.disturb_threshold
+        ok = obj not in disturbed
+        report.add(Check(f"undisturbed[{obj}]", "post", "pass" if ok else "fail", "OK" if ok else "E_DISTURBED",
+                         f"{obj}: {disturbed.get(obj, 'not touched, not moved')}", value=d, threshold=thr, unit="m",
+                         margin=thr - d))
+    report.add(Check("task_success", "post", "pass" if success else "fail", "OK" if success else "E_TASK_FAILED",
+                     f"{cfg.task} success: {success}"))
+
+    st = expert.stats
+    report.plan = {
+        "segments": st.segments,
+        "plan_calls": st.plan_calls,
+        "min_clearance_m": st.min_clearance if st.segments else None,
+        "closest_pair": list(st.closest_pair),
+        "states_checked": st.states_checked,
+        "planner_states_checked": st.planner_states_checked,
+        "collision_check_resolution_rad": 0.005,
+        "planner_resolution_rad": expert.cfg.planner.resolution,
+        "planner": expert.cfg.planner.planner,
+        "limit_fraction": st.fractions,
+        "largest_step_rad": st.largest_step,
+    }
+    report.execution = {
+        "steps": mon.steps,
+        "duration_s": env.t,
+        "contacts": [{"body": o, "max_penetration_m": p} for o, p in sorted(collision_objects.items())],
+        "obstacle_displacement_m": displacements,
+        "clamped_controls": mon.clamped_controls,
+        "max_qd_fraction": mon.max_qd_fraction,
+        "mujoco_warnings": mon.warnings,
+        "invalid": bool(fatal),
+    }
+    violations = bool(limit_fail) or not qd_ok or mon.clamped_controls > 0
+    if fatal:
+        verdict, category = "error", "physics_invalid"
+    elif failure is not None:
+        verdict, category = ("rejected" if mon.steps == 0 else "aborted"), failure
+    else:
+        verdict, category = "executed", None
+    if category is None and disturbed:
+        category = "disturbed_obstacle"
+    if category is None and collision_objects:
+        category = "collision"
+    if category is None and not success:
+        category = "task_incomplete"
+    report.outcome = {
+        "success": success and not disturbed,
+        "task_success": success,
+        "collision": bool(collision_objects),
+        "disturbed": sorted(disturbed),
+        "violations": violations,
+        "intervened": 0,
+        "verdict": verdict,
+        "failure_category": category,
+    }
+    return report.to_dict()
+
+
+def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
+    """Run `cfg.episodes` rollouts; write episode reports, summary.json and summary.md. Returns (out, summary)."""
+    task = make_task(cfg.task, obstacles=cfg.obstacles)
+    out = prepare_out(cfg.out if cfg.out is not None else _default_out(cfg))
+    env = Environment(task, EnvConfig())
+    panda = load_pinocchio_panda()
+    sha, info = git_sha(), environment_info()
+    reports, steps, wall = [], 0, 0.0
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    bar = tqdm(seeds, desc=f"{cfg.task} {cfg.mode}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
+    for i, seed in enumerate(bar):
+        t0 = time.perf_counter()
+        video = out / f"episode_{i:04d}.mp4" if cfg.video else None
+        rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, video_path=video)
+        wall += time.perf_counter() - t0
+        steps += rep["execution"]["steps"]
+        write_json(out / f"episode_{i:04d}.json", rep)
+        reports.append(rep)
+        bar.set_postfix(success=f"{sum(r['outcome']['success'] for r in reports)}/{len(reports)}")
+    env.close()
+    summary = summarize(reports, task=cfg.task, mode=cfg.mode, obstacles=cfg.obstacles, seeds=seeds,
+                        mean_step_hz=steps / wall if wall > 0 else 0.0, env=info)
+    summary["wall_time_s"] = round(wall, 3)
+    summary["simulated_time_s"] = round(sum(r["execution"]["duration_s"] for r in reports), 3)
+    write_json(out / "summary.json", summary)
+    (out / "summary.md").write_text(summary_markdown(summary, reports))
+    return out, summary
+
+
+def checkpoint_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -1,0 +1,41 @@
+"""Rollout videos: the front camera every few control steps, with the overlays drawn in."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import imageio.v2 as imageio
+import numpy as np
+
+from coa_hybrid.env import Environment
+from coa_hybrid.overlay import caption, draw_world
+
+
+class RolloutRecorder:
+    """Call `capture()` after every control step; `save(path)` writes an mp4 (H.264)."""
+
+    def __init__(self, env: Environment, *, camera: str = "front", width: int = 512, height: int = 384,
+                 fps: int = 25, label: str = ""):
+        self.env, self.camera, self.width, self.height = env, camera, width, height
+        self.every = max(1, int(round(1.0 / (fps * env.config.control_dt))))
+        self.fps = fps
+        self.label = label
+        self.frames: list[np.ndarray] = []
+
+    def capture(self, movement: np.ndarray | None = None, points: dict[str, np.ndarray] | None = None) -> None:
+        """Render a frame (every `every`-th step) with the movement (N, 3) and points drawn in."""
+        if self.env.monitor.steps % self.every:
+            return
+        frame = self.env.render(self.camera, width=self.width, height=self.height)
+        img = frame.rgb.copy()
+        draw_world(img, frame.K, frame.T_world_cam, movement=movement, points=points)
+        caption(img, f"{self.label}  t={self.env.t:5.2f}s")
+        self.frames.append(img)
+
+    def save(self, path: Path) -> None:
+        if not self.frames:
+            return
+        with imageio.get_writer(str(path), fps=self.fps, codec="libx264", quality=7, macro_block_size=16,
+                                ffmpeg_log_level="error") as w:
+            for f in self.frames:
+                w.append_data(f)
