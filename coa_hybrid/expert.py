@@ -258,6 +258,8 @@ class PlannerExpert:
             q_pre, reason, err = self.solve_pose(T_pre, env.q, self._transit_query())
             if q_pre is not None:
                 q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near)
+                if q_grasp is not None and not check_path(self.world, np.stack([q_pre, q_grasp]), near).ok:
+                    q_grasp, reason = None, "the straight approach collides"
                 if q_grasp is not None:
                     self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"yaw {np.degrees(yaw):.0f} deg, " + reason, 0.0)
                     self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, reason, err)

@@ -10,6 +10,7 @@ where e is the 6D pose error of the frame (world-aligned), J its Jacobian.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,8 +79,10 @@ def _pose_error(T_world_frame: pin.SE3, T_world_target: pin.SE3) -> np.ndarray:
 
 def _solve_qp(P: np.ndarray, c: np.ndarray, lb: np.ndarray, ub: np.ndarray, solver: str) -> np.ndarray | None:
     if solver == "osqp":
-        return qpsolvers.solve_qp(scipy.sparse.csc_matrix(P), c, lb=lb, ub=ub, solver="osqp",
-                                  eps_abs=1e-9, eps_rel=1e-9, verbose=False)
+        with warnings.catch_warnings():  # osqp 1.x warns that a future default will change
+            warnings.simplefilter("ignore", PendingDeprecationWarning)
+            return qpsolvers.solve_qp(scipy.sparse.csc_matrix(P), c, lb=lb, ub=ub, solver="osqp",
+                                      eps_abs=1e-9, eps_rel=1e-9, verbose=False)
     return qpsolvers.solve_qp(P, c, lb=lb, ub=ub, solver=solver)
 
 

@@ -2,8 +2,8 @@
 
 - `parameterize_path`: TOPP-RA (velocity + acceleration limits) along a cubic spline
   through a densified joint path; time-optimal for the scaled limits.
-- `jerk_limited_segment`: Ruckig start-to-goal with phase synchronization, so the
-  motion stays on the straight joint-space line that was collision-checked.
+- `jerk_limited_segment`: Ruckig start-to-goal along the straight joint-space line
+  that was collision-checked (the path parameter is timed, so it cannot stray).
   (Only start and target states: Ruckig's intermediate waypoints are a cloud service.)
 - `check_limits`: finite differences of the commanded positions at the control
   rate against q, qd, qdd, qddd limits; names the worst joint.
@@ -86,28 +86,34 @@ def parameterize_path(
 
 
 def jerk_limited_segment(q0: np.ndarray, q1: np.ndarray, *, dt: float, limits: JointLimits) -> JointTrajectory:
-    """Ruckig rest-to-rest motion q0 -> q1 (7,), phase-synchronized (a straight joint line)."""
-    otg = ruckig.Ruckig(7)
-    inp = ruckig.InputParameter(7)
-    inp.current_position = list(map(float, q0))
-    inp.current_velocity = [0.0] * 7
-    inp.current_acceleration = [0.0] * 7
-    inp.target_position = list(map(float, q1))
-    inp.target_velocity = [0.0] * 7
-    inp.target_acceleration = [0.0] * 7
-    inp.max_velocity = list(map(float, limits.qd_max))
-    inp.max_acceleration = list(map(float, limits.qdd_max))
-    inp.max_jerk = list(map(float, limits.qddd_max))
-    inp.synchronization = ruckig.Synchronization.Phase
-    traj = ruckig.Trajectory(7)
+    """Ruckig rest-to-rest motion q0 -> q1 (7,) exactly on the straight joint-space line.
+
+    Ruckig times the path parameter s in [0, 1] with the tightest per-joint bounds
+    (v_s = min_i qd_max_i / |d_i|, likewise for acceleration and jerk), so q = q0 + s d never
+    leaves the checked line and no joint exceeds its limit. (Ruckig's own phase
+    synchronization falls back to time synchronization, off the line, on some inputs.)"""
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    d = q1 - q0
+    moving = np.abs(d) > 1e-12
+    if not np.any(moving):
+        return JointTrajectory(q0[None].copy(), dt, "ruckig")
+    inv = 1.0 / np.abs(d[moving])
+    otg = ruckig.Ruckig(1)
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [1.0], [0.0], [0.0]
+    inp.max_velocity = [float(np.min(limits.qd_max[moving] * inv))]
+    inp.max_acceleration = [float(np.min(limits.qdd_max[moving] * inv))]
+    inp.max_jerk = [float(np.min(limits.qddd_max[moving] * inv))]
+    traj = ruckig.Trajectory(1)
     result = otg.calculate(inp, traj)
     if result not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise ValueError(f"ruckig could not time the segment: {result}")
     n = int(np.ceil(traj.duration / dt))
     t = np.minimum(np.arange(n + 1) * dt, traj.duration)
-    q = np.array([traj.at_time(float(ti))[0] for ti in t])
-    q[0], q[-1] = q0, q1
-    return JointTrajectory(q, dt, "ruckig")
+    s_t = np.array([traj.at_time(float(ti))[0][0] for ti in t])
+    s_t[0], s_t[-1] = 0.0, 1.0
+    return JointTrajectory(q0 + np.outer(s_t, d), dt, "ruckig")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,27 @@
+# Quickstart: `make run` (sets up and runs the main job), `make test` (sets up and runs the tests).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: install run test bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+run: install
+	$(VENV)/bin/coa-hybrid run --task CleanTrash --obstacles
+
+test: install
+	$(PY) -m pytest -q
+
+bench: install
+	$(PY) benchmarks/bench_planners.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -1,0 +1,109 @@
+"""The `coa-hybrid` command line.
+
+Exit codes: 0 when the command completed (whatever the task outcome), 2 for bad
+input (one line naming the valid choices, no traceback), 1 for an internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from pathlib import Path
+
+from coa_hybrid.errors import UserInputError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line and exit code 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        raise UserInputError(message)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {v}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from coa_hybrid.runner import MODES
+    from coa_hybrid.tasks import TASKS
+
+    p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,tasks}")
+    sub.required = True
+
+    r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
+    r.add_argument("--task", required=True, choices=sorted(TASKS), help="task name (see `coa-hybrid tasks`)")
+    r.add_argument("--obstacles", action="store_true", help="add the task's obstacles (CleanTrash: a flower pot)")
+    r.add_argument("--mode", default="planner", choices=MODES, help="how movement is produced (default: planner)")
+    r.add_argument("--episodes", type=_positive_int, default=1, help="number of rollouts (default 1)")
+    r.add_argument("--seed", type=_seed, default=0, help="seed of the first episode; episode i uses seed+i")
+    r.add_argument("--out", type=Path, default=None, help="run directory (default runs/<task>-<mode>-<time>)")
+    r.add_argument("--video", action="store_true", help="write episode_XXXX.mp4 with the overlays drawn in")
+    r.add_argument("--instruction", default=None, help="instruction text (default: sampled from the task's)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    sub.add_parser("tasks", help="list the tasks and their variants")
+    return p
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from coa_hybrid.runner import RunConfig, run
+
+    cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode, episodes=args.episodes, seed=args.seed,
+                    out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction)
+    out, s = run(cfg)
+    print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
+          f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
+          f"collisions {s['collision_episodes']}, disturbed {s['disturbed_episodes']}, "
+          f"limit violations {s['violation_episodes']}; reports in {out}")
+    return 0
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from coa_hybrid.tasks import TASKS
+
+    for name in sorted(TASKS):
+        cls = TASKS[name]
+        print(f"{name:12s} variants: {', '.join(cls.variants):20s} {cls.description}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return {"run": _cmd_run, "tasks": _cmd_tasks}[args.command](args)
+    except UserInputError as e:
+        print(f"coa-hybrid: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("coa-hybrid: interrupted", file=sys.stderr)
+        return 130
+    except Exception:  # noqa: BLE001 - the one place that turns a bug into exit code 1
+        traceback.print_exc()
+        return 1
+
+
+def entry() -> None:
+    """Console-script entry point."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    sys.exit(code)

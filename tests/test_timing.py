@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planners.timing import TimingConfig, check_limits, jerk_limited_segment, parameterize_path
+from robots.limits import FRANKA_LIMITS, HOME_Q, JOINT_NAMES
+
+DT = 0.02
+
+
+def _ramp(joint: int, speed: float, n: int = 40) -> np.ndarray:
+    """Constant-velocity motion of one joint after a smooth start, sampled every DT."""
+    q = np.tile(HOME_Q, (n, 1))
+    q[:, joint] += speed * DT * np.arange(n)
+    return q
+
+
+@pytest.mark.parametrize("joint", [0, 3, 6])
+def test_velocity_limit_99_passes_101_fails_naming_the_joint(joint):
+    v = FRANKA_LIMITS.qd_max[joint]
+    assert check_limits(_ramp(joint, 0.99 * v), DT, limits=FRANKA_LIMITS.scaled(jerk=1.0)).fractions["qd"] < 1.0
+    bad = check_limits(_ramp(joint, 1.01 * v), DT)
+    assert not bad.ok and bad.worst_joint == JOINT_NAMES[joint]
+    assert bad.fractions["qd"] == pytest.approx(1.01, rel=1e-6)
+
+
+@pytest.mark.parametrize("kind,joint", [("qdd", 1), ("qddd", 4)])
+def test_acceleration_and_jerk_limits_99_pass_101_fail(kind, joint):
+    lim = getattr(FRANKA_LIMITS, f"{kind}_max")[joint]
+    t = np.arange(6) * DT
+    power = {"qdd": 2, "qddd": 3}[kind]
+    results = {}
+    for scale in (0.99, 1.01):
+        q = np.tile(HOME_Q, (len(t), 1))
+        # a constant second (third) derivative of exactly scale * limit, from rest
+        q[:, joint] += scale * lim * t ** power / (2.0 if power == 2 else 6.0)
+        q = q[: power + 2]
+        chk = check_limits(q, DT, limits=FRANKA_LIMITS.scaled(1.0, 1.0, 1.0) if kind == "qdd" else FRANKA_LIMITS)
+        results[scale] = chk
+    assert results[0.99].fractions[kind] <= 1.0
+    assert results[1.01].fractions[kind] > 1.0 and not results[1.01].ok
+
+
+def test_position_limit_is_checked():
+    q = np.tile(HOME_Q, (3, 1))
+    q[:, 3] = FRANKA_LIMITS.q_max[3] + 0.01
+    chk = check_limits(q, DT)
+    assert not chk.ok and chk.worst_kind == "q" and chk.worst_joint == "panda_joint4"
+
+
+def test_nan_fails_the_check():
+    q = np.tile(HOME_Q, (5, 1))
+    q[2, 5] = np.nan
+    chk = check_limits(q, DT)
+    assert not chk.ok and chk.worst_joint == "panda_joint6"
+
+
+def test_toppra_respects_the_scaled_limits(rng):
+    lim = TimingConfig().limits()
+    path = HOME_Q + rng.uniform(-0.6, 0.6, size=(5, 7))
+    traj = parameterize_path(path, dt=DT, limits=lim)
+    assert traj is not None
+    np.testing.assert_allclose(traj.q[0], path[0])
+    np.testing.assert_allclose(traj.q[-1], path[-1])
+    chk = check_limits(traj.q, DT, limits=lim)
+    # TOPP-RA enforces the bounds at its grid points; between them the samples may exceed slightly
+    assert chk.fractions["qd"] <= 1.02 and chk.fractions["qdd"] <= 1.25
+    assert check_limits(traj.q, DT).ok  # and well inside the real Franka limits
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_ruckig_segment_stays_on_the_straight_line_within_limits(seed):
+    rng = np.random.default_rng(seed)
+    q0 = HOME_Q + rng.uniform(-0.3, 0.3, 7)
+    q1 = q0 + rng.uniform(-0.8, 0.8, 7)
+    lim = TimingConfig().limits()
+    traj = jerk_limited_segment(q0, q1, dt=DT, limits=lim)
+    d = q1 - q0
+    s = (traj.q - q0) @ d / (d @ d)
+    off_line = traj.q - (q0 + np.outer(s, d))
+    assert np.abs(off_line).max() < 1e-6  # phase synchronization: on the checked line
+    assert np.all(np.diff(s) >= -1e-9)  # monotone
+    fr = check_limits(traj.q, DT, limits=lim).fractions
+    assert fr["qd"] <= 1.0 + 1e-6 and fr["qdd"] <= 1.0 + 1e-6
