@@ -107,3 +107,7 @@ def entry() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     sys.exit(code)
+
+
+if __name__ == "__main__":
+    entry()

@@ -21,7 +21,7 @@ from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.ik import IKProblem, IKResult, solve_ik_restarts
+from planners.ik import IKProblem, IKResult, solve_ik
 from planners.ompl_planner import PlannerConfig, PlanResult, plan_joint_path
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
 from planners.timing import (
@@ -64,6 +64,8 @@ class ExpertConfig:
     settle_tolerance: float = 0.003  # [rad]
     max_attempts: int = 2
     ik_solver: str = "daqp"
+    ik_attempts: int = 16
+    grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
 
 
 @dataclass
@@ -75,7 +77,7 @@ class PlanStats:
     closest_pair: tuple[str, str] = ("", "")
     states_checked: int = 0
     planner_states_checked: int = 0
-    fractions: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in LIMIT_UNITS})
+    fractions: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in (*LIMIT_UNITS, "cartesian_v")})
     largest_step: float = 0.0
     plan_calls: int = 0
 
@@ -89,6 +91,16 @@ class PlanStats:
         self.largest_step = max(self.largest_step, largest_step)
 
 
+@dataclass(frozen=True)
+class GraspPlan:
+    """Joint configurations (7,) of one grasp, and the grasp pose T_world_tcp (4, 4)."""
+
+    q_pre: np.ndarray
+    q_grasp: np.ndarray
+    q_lift: np.ndarray
+    T_world_grasp: np.ndarray
+
+
 class EpisodeAborted(Exception):
     """Raised inside the expert when a check fails; the episode ends with verdict `aborted`."""
 
@@ -97,14 +109,17 @@ class EpisodeAborted(Exception):
         self.category = category
 
 
-def top_down_pose(position: np.ndarray, yaw: float) -> np.ndarray:
+def top_down_pose(position: np.ndarray, yaw: float, tilt: float = 0.0) -> np.ndarray:
     """T_world_tcp (4, 4): TCP at `position` (3,), fingers pointing down, closing along the
-    TCP y axis, rotated by `yaw` [rad] about the world z axis (yaw 0 = the home orientation)."""
+    TCP y axis, rotated by `yaw` [rad] about the world z axis (yaw 0 = the home orientation),
+    then tilted by `tilt` [rad] about the closing axis (the pads still face the same faces)."""
     c, s = np.cos(yaw), np.sin(yaw)
     T = np.eye(4)
     T[:3, 0] = [c, s, 0.0]
     T[:3, 2] = [0.0, 0.0, -1.0]
     T[:3, 1] = np.cross(T[:3, 2], T[:3, 0])
+    ct, st = np.cos(tilt), np.sin(tilt)
+    T[:3, :3] = T[:3, :3] @ np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
     T[:3, 3] = position
     return T
 
@@ -178,14 +193,12 @@ class PlannerExpert:
         p_obj = env.object_position(goal.obj)
         z = max(p_obj[2], TABLE_TOP_Z + cfg.min_finger_height)
         grasp_xyz = np.array([p_obj[0], p_obj[1], z])
-        pre_xyz = grasp_xyz + [0, 0, cfg.approach_height]
-        lift_xyz = grasp_xyz + [0, 0, cfg.lift_height]
         self.preview_points = {"grasp": grasp_xyz, "release": np.array(goal.release_xyz)}
         near = self._near_query(goal.obj)
 
-        q_pre, q_grasp = self.grasp_configurations(goal.obj, pre_xyz, grasp_xyz, near)
-        self.move_to(q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query())
-        self.straight(q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_OPEN)
+        g = self.grasp_configurations(goal.obj, grasp_xyz, near)
+        self.move_to(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query())
+        self.straight(g.q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_OPEN)
         self.hold(GRIPPER_CLOSED, cfg.close_time)
         width = env.observe().gripper_width
         grasped = width > 0.004
@@ -193,37 +206,44 @@ class PlannerExpert:
             f"grasp[{goal.obj}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
             f"finger opening after closing on {goal.obj}", value=width, threshold=0.004, unit="m",
             margin=width - 0.004))
-        q_lift = self.ik(top_down_pose(lift_xyz, tcp_yaw(env.tcp_pose())), env.q, f"lift[{goal.obj}]", near)
-        self.straight(q_lift, f"lift[{goal.obj}]", near, gripper=GRIPPER_CLOSED)
+        self.straight(g.q_lift, f"lift[{goal.obj}]", near, gripper=GRIPPER_CLOSED)
         if not grasped:
             self.hold(GRIPPER_OPEN, cfg.release_time)
             return
         self._sync_world()
         held = mirror_shapes(env.model, env.data, {goal.obj})
         self.world.attach(held, env.q)
-        yaw = tcp_yaw(env.tcp_pose())
-        q_rel = self.ik(top_down_pose(np.array(goal.release_xyz), yaw), env.q, f"release[{goal.obj}]",
-                        self._transit_query())
+        q_rel = self.release_configuration(goal)
         self.move_to(q_rel, f"transfer[{goal.obj}]", self._transit_query(), gripper=GRIPPER_CLOSED)
         self.hold(GRIPPER_OPEN, cfg.release_time)
         self.world.detach()
 
     # ---- building blocks ---------------------------------------------------------------------
     def solve_pose(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str, float]:
-        """A collision-free IK solution near q_seed (then from random seeds), or None with the reason.
+        """A collision-free IK solution close to q_seed, or None with the reason.
+
+        Tries q_seed first; if that solution is missing or in collision, solves from random
+        seeds and keeps the valid solution nearest q_seed (a far branch means a wild swing).
         Returns (q or None, reason, position error [m] of the best solution)."""
         best: IKResult | None = None
         colliding: tuple = ()
-        for attempt in range(6):
+        valid: list[np.ndarray] = []
+        for attempt in range(self.cfg.ik_attempts):
             seed_q = q_seed if attempt == 0 else self.rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
-            res = solve_ik_restarts(self.panda, IKProblem(T_world_tcp, seed_q, q_posture=q_seed), rng=self.rng,
-                                    restarts=4, solver=self.cfg.ik_solver)
+            res = solve_ik(self.panda, IKProblem(T_world_tcp, seed_q, q_posture=q_seed), solver=self.cfg.ik_solver)
             if best is None or res.position_error < best.position_error:
                 best = res
             if res.ok and self.world.is_valid(res.q, query):
-                return res.q, "reachable and collision-free", res.position_error
-            if res.ok:
+                if attempt == 0:
+                    return res.q, "reachable and collision-free", res.position_error
+                valid.append(res.q)
+                if len(valid) >= 3:
+                    break
+            elif res.ok:
                 colliding = self.world.check(res.q, query).pairs
+        if valid:
+            q = min(valid, key=lambda v: float(np.max(np.abs(v - q_seed))))
+            return q, f"reachable and collision-free ({len(valid)} branches, nearest kept)", 0.0
         reason = "unreachable" if not best.ok else f"every solution in collision, e.g. {list(colliding)}"
         return None, reason, best.position_error
 
@@ -243,30 +263,61 @@ class PlannerExpert:
             raise EpisodeAborted("ik_failed")
         return q
 
-    def grasp_configurations(self, obj: str, pre_xyz: np.ndarray, grasp_xyz: np.ndarray,
-                             near: CollisionQuery) -> tuple[np.ndarray, np.ndarray]:
-        """Pre-grasp and grasp IK for the first of the four top-down finger yaws (nearest the
-        current wrist yaw first) for which both exist; one check reports the outcome."""
-        env = self.env
+    def grasp_configurations(self, obj: str, grasp_xyz: np.ndarray, near: CollisionQuery) -> "GraspPlan":
+        """Pre-grasp, grasp and lift IK for the first grasp that works: the four finger yaws that
+        close on the object's faces (nearest the wrist's yaw first), upright first, then tilted
+        about the closing axis (leaning away from what is in the way). The straight approach
+        and the straight lift must be free too. Every kept configuration is reported as a check."""
+        env, cfg = self.env, self.cfg
         R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
         base = float(np.arctan2(R[1, 0], R[0, 0]))
         cur = tcp_yaw(env.tcp_pose())
         yaws = sorted((cur + _wrap(base + k * np.pi / 2 - cur) for k in range(4)), key=lambda y: abs(y - cur))
         tried = []
-        for yaw in yaws:
-            T_pre, T_grasp = top_down_pose(pre_xyz, yaw), top_down_pose(grasp_xyz, yaw)
-            q_pre, reason, err = self.solve_pose(T_pre, env.q, self._transit_query())
-            if q_pre is not None:
-                q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near)
-                if q_grasp is not None and not check_path(self.world, np.stack([q_pre, q_grasp]), near).ok:
-                    q_grasp, reason = None, "the straight approach collides"
+        err = float("nan")
+        for tilt in cfg.grasp_tilts:
+            for yaw in yaws:
+                T_grasp = top_down_pose(grasp_xyz, yaw, tilt)
+                T_pre, T_lift = T_grasp.copy(), T_grasp.copy()
+                T_pre[:3, 3] -= cfg.approach_height * T_grasp[:3, 2]
+                T_lift[:3, 3] += [0.0, 0.0, cfg.lift_height]
+                label = f"yaw {np.degrees(yaw):.0f} deg, tilt {np.degrees(tilt):.0f} deg"
+                q_pre, reason, err = self.solve_pose(T_pre, env.q, self._transit_query())
+                q_grasp = q_lift = None
+                if q_pre is not None:
+                    q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near)
+                    if q_grasp is not None and not check_path(self.world, np.stack([q_pre, q_grasp]), near).ok:
+                        q_grasp, reason = None, "the straight approach collides"
                 if q_grasp is not None:
-                    self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"yaw {np.degrees(yaw):.0f} deg, " + reason, 0.0)
-                    self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, reason, err)
-                    return q_pre, q_grasp
-            tried.append(f"yaw {np.degrees(yaw):.0f} deg: {reason}")
-        self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, cur), None, "; ".join(tried), err)
+                    q_lift, reason, err = self.solve_pose(T_lift, q_grasp, near)
+                    if q_lift is not None and not check_path(self.world, np.stack([q_grasp, q_lift]), near).ok:
+                        q_lift, reason = None, "the straight lift collides"
+                if q_lift is not None:
+                    self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"{label}: reachable and collision-free", 0.0)
+                    self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, "reachable, straight approach free", 0.0)
+                    self._ik_check(f"lift[{obj}]", T_lift, q_lift, "reachable, straight lift free", 0.0)
+                    return GraspPlan(q_pre, q_grasp, q_lift, T_grasp)
+                tried.append(f"{label}: {reason}")
+        self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, cur), None, "; ".join(tried[:4]) +
+                       (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)
         raise EpisodeAborted("ik_failed")
+
+    def release_configuration(self, goal: PickPlace) -> np.ndarray:
+        """IK for the release pose, over the four wrist yaws; the one nearest the current state."""
+        env = self.env
+        cur = tcp_yaw(env.tcp_pose())
+        found = []
+        for k in (0, 1, -1, 2):
+            T = top_down_pose(np.array(goal.release_xyz), cur + k * np.pi / 2)
+            q, reason, err = self.solve_pose(T, env.q, self._transit_query())
+            if q is not None:
+                found.append((float(np.max(np.abs(q - env.q))), k, q, T, reason))
+        if not found:
+            self._ik_check(f"release[{goal.obj}]", top_down_pose(np.array(goal.release_xyz), cur), None, reason, err)
+            raise EpisodeAborted("ik_failed")
+        _, k, q, T, reason = min(found, key=lambda f: f[0])
+        self._ik_check(f"release[{goal.obj}]", T, q, f"wrist yaw {90 * k:+d} deg: {reason}", 0.0)
+        return q
 
     def _seed(self) -> int:
         self._n_plans += 1
@@ -289,7 +340,7 @@ class PlannerExpert:
         self.report.add(Check(f"plan[{name}]", "plan", "pass", "OK",
                               f"{self.cfg.planner.planner}: {len(res.path)} waypoints at {self.cfg.planner.resolution} rad",
                               value=float(len(res.path)), unit="waypoints"))
-        traj = parameterize_path(res.path, dt=self.env.config.control_dt, limits=self._limits)
+        traj = self._time_path(res.path)
         if traj is not None and not check_path(self.world, traj.q, query).ok:
             traj = None  # the spline strayed off the checked path: fall back to exact straight segments
         if traj is None:
@@ -297,6 +348,27 @@ class PlannerExpert:
                      for a, b in zip(res.path[:-1], res.path[1:])]
             traj = JointTrajectory(np.vstack([parts[0].q] + [p.q[1:] for p in parts[1:]]), parts[0].dt, "ruckig")
         self.execute(traj, name, query, gripper)
+
+    def _tcp_path(self, q: np.ndarray) -> np.ndarray:
+        """TCP positions (N, 3) [m] of joint positions q (N, 7)."""
+        return np.array([self.panda.fk(qi).translation for qi in q])
+
+    def _time_path(self, path: np.ndarray) -> JointTrajectory | None:
+        """TOPP-RA within the joint limits, slowed down (up to 4 times) until the TCP stays under
+        the configured Cartesian speed."""
+        dt, limits = self.env.config.control_dt, self._limits
+        v_cap = self.cfg.timing.cartesian_speed
+        traj = None
+        for _ in range(5):
+            traj = parameterize_path(path, dt=dt, limits=limits)
+            if traj is None:
+                return None
+            v = _max_speed(self._tcp_path(traj.q), dt)
+            if v <= v_cap:
+                return traj
+            f = 0.95 * v_cap / v
+            limits = limits.scaled(velocity=f, acceleration=f, jerk=1.0)
+        return traj
 
     def straight(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, gripper: float) -> None:
         """A jerk-limited straight joint-space move (Ruckig, phase-synchronized), checked, executed."""
@@ -306,7 +378,7 @@ class PlannerExpert:
     def execute(self, traj: JointTrajectory, name: str, query: CollisionQuery, gripper: float) -> None:
         """Re-check the trajectory densely and against the Franka limits; execute only if both pass."""
         chk = check_path(self.world, traj.q, query, resolution=CHECK_RESOLUTION)
-        margin_needed = min(query.margin, query.margin_for(TABLE))
+        margin_needed = query.margin_for(chk.closest_pair[1])
         self.report.add(Check(
             f"collision[{name}]", "pre_exec", "pass" if chk.ok else "fail", "OK" if chk.ok else "E_PATH_COLLISION",
             f"{chk.states_checked} states at {chk.resolution} rad; closest {chk.closest_pair[0]}-{chk.closest_pair[1]}",
@@ -320,12 +392,19 @@ class PlannerExpert:
             value=lim.value, threshold=lim.threshold, unit=LIMIT_UNITS[lim.worst_kind],
             margin=(lim.threshold - lim.value) if lim.worst_kind != "q" else None,
             worst_joint=lim.worst_joint, worst_index=lim.worst_index))
+        tcp = self._tcp_path(traj.q)
+        v_tcp = _max_speed(tcp, traj.dt)
+        v_max = FRANKA_LIMITS.cartesian_v_max
+        self.report.add(Check(
+            f"cartesian[{name}]", "pre_exec", "pass" if v_tcp <= v_max else "fail",
+            "OK" if v_tcp <= v_max else "E_LIMIT_CARTESIAN_V", "largest TCP speed", value=v_tcp, threshold=v_max,
+            unit="m/s", margin=v_max - v_tcp))
         if not chk.ok:
             raise EpisodeAborted("unsafe_plan")
-        if not lim.ok:
+        if not lim.ok or v_tcp > v_max:
             raise EpisodeAborted("limit_violation")
-        self.stats.add(chk, lim.fractions, lim.largest_step)
-        self.preview_tcp = np.array([self.panda.fk(q).translation for q in traj.q[:: max(1, len(traj.q) // 30)]])
+        self.stats.add(chk, {**lim.fractions, "cartesian_v": v_tcp / v_max}, lim.largest_step)
+        self.preview_tcp = tcp[:: max(1, len(tcp) // 60)]
         for q in traj.q[1:]:
             self._step(q, gripper)
         self._settle(gripper)
@@ -349,6 +428,13 @@ class PlannerExpert:
         target = self.env.commanded_q
         for _ in range(int(round(duration / self.env.config.control_dt))):
             self._step(target, gripper)
+
+
+def _max_speed(points: np.ndarray, dt: float) -> float:
+    """Largest speed [m/s] along points (N, 3) sampled every dt [s]."""
+    if len(points) < 2:
+        return 0.0
+    return float(np.max(np.linalg.norm(np.diff(points, axis=0), axis=1)) / dt)
 
 
 def _wrap(a: float) -> float:

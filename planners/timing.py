@@ -44,11 +44,19 @@ class JointTrajectory:
 
 @dataclass(frozen=True)
 class TimingConfig:
-    """Fractions of the Franka limits a planned motion may use, in (0, 1]."""
+    """Fractions of the Franka limits a planned motion may use, in (0, 1]; cartesian_speed: the
+    TCP speed planned motions keep under [m/s] (the Franka limit is 1.7 m/s)."""
 
     velocity_scale: float = 0.5
     acceleration_scale: float = 0.3
     jerk_scale: float = 0.02
+    cartesian_speed: float = 1.0
+
+    def __post_init__(self) -> None:
+        self.limits()  # validates the scales
+        if not 0.0 < self.cartesian_speed <= FRANKA_LIMITS.cartesian_v_max:
+            raise ValueError(f"cartesian_speed must be in (0, {FRANKA_LIMITS.cartesian_v_max}] m/s, "
+                             f"got {self.cartesian_speed}")
 
     def limits(self, base: JointLimits = FRANKA_LIMITS) -> JointLimits:
         return base.scaled(self.velocity_scale, self.acceleration_scale, self.jerk_scale)

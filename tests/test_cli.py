@@ -1,0 +1,60 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from coa_hybrid.cli import main
+
+
+def _run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "coa_hybrid.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["run", "--task", "NoSuchTask"], "choose from 'CleanTrash'"),
+    (["run", "--task", "CleanTrash", "--episodes", "0"], "positive integer"),
+    (["run", "--task", "CleanTrash", "--mode", "dreaming"], "choose from 'planner'"),
+    (["run", "--task", "CleanTrash", "--seed", "-1"], "integer >= 0"),
+    (["fly"], "invalid choice"),
+])
+def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0]
+
+
+def test_tasks_lists_clean_trash(capsys):
+    assert main(["tasks"]) == 0
+    assert "CleanTrash" in capsys.readouterr().out
+
+
+def test_run_writes_reports_summary_and_video_and_replays(tmp_path):
+    out = tmp_path / "run"
+    res = _run_cli("run", "--task", "CleanTrash", "--obstacles", "--episodes", "2", "--seed", "5", "--out", str(out),
+                   "--quiet", "--instruction", "clean the table")
+    assert res.returncode == 0, res.stderr
+    assert "leaked" not in res.stderr and "Traceback" not in res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("task", "mode", "obstacles", "episodes", "successes", "success_rate", "collision_episodes",
+                "violation_episodes", "interventions", "mean_step_hz", "seeds", "env"):
+        assert key in summary
+    assert summary["seeds"] == [5, 6] and summary["episodes"] == 2 and summary["mode"] == "planner"
+    ep = json.loads((out / "episode_0001.json").read_text())
+    assert set(ep) >= {"run", "checks", "affordances", "plan", "execution", "outcome"}
+    assert ep["run"]["seed"] == 6 and ep["run"]["instruction"] == "clean the table"
+    assert ep["plan"]["collision_check_resolution_rad"] <= 0.01
+    for c in ep["checks"]:
+        assert c["stage"] in ("input", "perception", "ik", "plan", "pre_exec", "exec", "post")
+        assert c["status"] != "skipped" or c["message"]
+    assert "| success rate |" in (out / "summary.md").read_text()
+    # an episode replays alone with its own seed and gives the same report
+    again = tmp_path / "again"
+    res = _run_cli("run", "--task", "CleanTrash", "--obstacles", "--seed", "6", "--out", str(again), "--quiet",
+                   "--instruction", "clean the table", "--video")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((again / "episode_0000.json").read_text()) == ep
+    assert (again / "episode_0000.mp4").stat().st_size > 10_000
+    # and an existing run is never overwritten
+    res = _run_cli("run", "--task", "CleanTrash", "--out", str(again), "--quiet")
+    assert res.returncode == 2 and "already holds a run" in res.stderr

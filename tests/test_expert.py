@@ -1,0 +1,86 @@
+"""Integration: real planner-only episodes of CleanTrash with the flower pot."""
+
+import numpy as np
+import pytest
+
+from coa_hybrid.env import Environment
+from coa_hybrid.expert import PlannerExpert, top_down_pose
+from coa_hybrid.report import SafetyReport
+from coa_hybrid.runner import RunConfig, run_episode, environment_info
+from coa_hybrid.tasks import make_task
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = Environment(make_task("CleanTrash", obstacles=True))
+    yield e
+    e.close()
+
+
+def test_top_down_pose_is_a_rotation_pointing_down():
+    for yaw in (0.0, 1.0, -2.5):
+        for tilt in (0.0, 0.4):
+            T = top_down_pose(np.array([0.5, 0.0, 0.1]), yaw, tilt)
+            R = T[:3, :3]
+            np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+            assert np.isclose(np.linalg.det(R), 1.0)
+            assert R[2, 2] == pytest.approx(-np.cos(tilt))
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_planner_episode_succeeds_safely(env, panda, seed):
+    rep = run_episode(env, seed, RunConfig(task="CleanTrash", obstacles=True), panda=panda, sha="test",
+                      env_info=environment_info())
+    out = rep["outcome"]
+    assert out["success"] and out["verdict"] == "executed"
+    assert not out["collision"] and not out["disturbed"] and not out["violations"]
+    assert rep["execution"]["obstacle_displacement_m"]["flower_pot"] < 0.005
+    assert rep["plan"]["min_clearance_m"] > 0.0
+    assert all(v <= 1.0 for v in rep["plan"]["limit_fraction"].values())
+    ids = {c["id"] for c in rep["checks"]}
+    assert "task_success" in ids and "undisturbed[flower_pot]" in ids
+    assert all(c["status"] != "fail" for c in rep["checks"])
+    # every executed segment was checked densely and against the limits first
+    segs = {c["id"].split("[", 1)[1] for c in rep["checks"] if c["id"].startswith("collision[")}
+    assert segs == {c["id"].split("[", 1)[1] for c in rep["checks"] if c["id"].startswith("limits[")}
+
+
+def test_same_seed_same_report(env, panda):
+    kw = dict(panda=panda, sha="test", env_info=environment_info())
+    cfg = RunConfig(task="CleanTrash", obstacles=True)
+    assert run_episode(env, 3, cfg, **kw) == run_episode(env, 3, cfg, **kw)
+
+
+def test_an_unreachable_goal_aborts_with_a_failed_check(env, panda):
+    env.reset(0)
+    rep = SafetyReport(run={})
+    ex = PlannerExpert(env, rep, panda=panda)
+    far = top_down_pose(np.array([1.5, 0.0, 0.1]), 0.0)
+    with pytest.raises(Exception) as info:
+        ex.ik(far, env.q, "far", ex._transit_query())
+    assert type(info.value).__name__ == "EpisodeAborted"
+    fails = rep.failed()
+    assert fails and fails[-1].code == "E_IK_UNREACHABLE" and fails[-1].unit == "m"
+    assert env.monitor.steps == 0  # nothing was executed
+
+
+def test_a_trajectory_through_an_obstacle_is_never_executed(env, panda):
+    from coa_hybrid.expert import EpisodeAborted
+    from planners.ik import IKProblem, solve_ik
+    from planners.shapes import box_shape
+    from planners.timing import JointTrajectory
+
+    env.reset(0)
+    rep = SafetyReport(run={})
+    ex = PlannerExpert(env, rep, panda=panda)
+    T = panda.fk(env.q).homogeneous.copy()
+    T[:3, 3] = [0.45, -0.2, 0.3]
+    qa = solve_ik(panda, IKProblem(T, env.q)).q
+    T[:3, 3] = [0.45, 0.2, 0.3]
+    qb = solve_ik(panda, IKProblem(T, qa)).q
+    ex.world.set_obstacles([box_shape("wall", [0.45, 0.0, 0.3], [0.2, 0.003, 0.2])])
+    traj = JointTrajectory(np.linspace(qa, qb, 50), env.config.control_dt, "test")
+    with pytest.raises(EpisodeAborted):
+        ex.execute(traj, "through_wall", ex._transit_query(), 0.08)
+    assert "E_PATH_COLLISION" in {c.code for c in rep.failed()}
+    assert env.monitor.steps == 0
