@@ -44,6 +44,8 @@ def build_base_spec(cameras: tuple[CameraSpec, ...] = CAMERAS) -> mujoco.MjSpec:
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 960
     spec.visual.quality.shadowsize = 2048
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=[0.55, 0.65, 0.78], rgb2=[0.12, 0.14, 0.18], width=256, height=256)
     wb = spec.worldbody
     floor = wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
                         pos=[0, 0, TABLE_TOP_Z - 0.75], rgba=[0.55, 0.55, 0.6, 1])

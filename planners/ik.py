@@ -81,6 +81,7 @@ def _solve_qp(P: np.ndarray, c: np.ndarray, lb: np.ndarray, ub: np.ndarray, solv
     if solver == "osqp":
         with warnings.catch_warnings():  # osqp 1.x warns that a future default will change
             warnings.simplefilter("ignore", PendingDeprecationWarning)
+            warnings.filterwarnings("ignore", message="OSQP exited with status")  # judged by our own tolerance
             return qpsolvers.solve_qp(scipy.sparse.csc_matrix(P), c, lb=lb, ub=ub, solver="osqp",
                                       eps_abs=1e-9, eps_rel=1e-9, verbose=False)
     return qpsolvers.solve_qp(P, c, lb=lb, ub=ub, solver=solver)

@@ -82,7 +82,7 @@ def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.
 
 #: The default rig. Front and side are like the paper's two ZED cameras; the
 #: wrist camera rides on the hand looking along the fingers.
-FRONT = CameraSpec("front", 55.0, pos=(1.45, 0.0, 0.85), lookat=(0.35, 0.02, 0.12))
-SIDE = CameraSpec("side", 55.0, pos=(0.45, -1.25, 0.75), lookat=(0.40, 0.05, 0.15))
+FRONT = CameraSpec("front", 50.0, pos=(1.75, 0.0, 1.05), lookat=(0.30, 0.02, 0.22))
+SIDE = CameraSpec("side", 55.0, pos=(0.45, -1.45, 0.85), lookat=(0.35, 0.05, 0.2))
 WRIST = CameraSpec("wrist", 70.0, pos=(0.06, 0.0, 0.03), lookat=(0.0, 0.0, 0.25), up=(1.0, 0.0, 0.0), body="panda_hand")
 CAMERAS: tuple[CameraSpec, ...] = (FRONT, SIDE, WRIST)
