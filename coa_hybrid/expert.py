@@ -36,6 +36,9 @@ from robots.limits import FRANKA_LIMITS, HOME_Q
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
 
 GRIPPER_OPEN = 0.08  # [m]
+UNREACHABLE = "unreachable"
+#: A held object's centre stays this close to the TCP [m]; farther means it was dropped.
+HOLD_TOLERANCE = 0.05
 GRIPPER_CLOSED = 0.0
 
 
@@ -65,6 +68,8 @@ class ExpertConfig:
     max_attempts: int = 2
     ik_solver: str = "daqp"
     ik_attempts: int = 16
+    replans: int = 4
+    detour_ratio: float = 1.5
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
 
 
@@ -215,6 +220,12 @@ class PlannerExpert:
         self.world.attach(held, env.q)
         q_rel = self.release_configuration(goal)
         self.move_to(q_rel, f"transfer[{goal.obj}]", self._transit_query(), gripper=GRIPPER_CLOSED)
+        gap = float(np.linalg.norm(env.object_position(goal.obj) - env.tcp_pose()[:3, 3]))
+        held_ok = gap < HOLD_TOLERANCE
+        self.report.add(Check(
+            f"holding[{goal.obj}]", "exec", "pass" if held_ok else "fail", "OK" if held_ok else "E_OBJECT_DROPPED",
+            f"{goal.obj} still in the hand at the release pose", value=gap, threshold=HOLD_TOLERANCE, unit="m",
+            margin=HOLD_TOLERANCE - gap))
         self.hold(GRIPPER_OPEN, cfg.release_time)
         self.world.detach()
 
@@ -244,12 +255,13 @@ class PlannerExpert:
         if valid:
             q = min(valid, key=lambda v: float(np.max(np.abs(v - q_seed))))
             return q, f"reachable and collision-free ({len(valid)} branches, nearest kept)", 0.0
-        reason = "unreachable" if not best.ok else f"every solution in collision, e.g. {list(colliding)}"
+        reason = UNREACHABLE if not best.ok else f"every solution in collision, e.g. {list(colliding)}"
         return None, reason, best.position_error
 
     def _ik_check(self, name: str, T_world_tcp: np.ndarray, q: np.ndarray | None, reason: str, err: float) -> Check:
         tol = IKProblem.position_tol
-        code = "OK" if q is not None else ("E_IK_UNREACHABLE" if reason == "unreachable" else "E_IK_COLLISION")
+        code = "OK" if q is not None else ("E_IK_COLLISION" if "collision" in reason or "collides" in reason
+                                           else "E_IK_UNREACHABLE")
         return self.report.add(Check(
             f"ik[{name}]", "ik", "pass" if q is not None else "fail", code,
             f"TCP at {np.round(T_world_tcp[:3, 3], 3).tolist()}: {reason}",
@@ -323,14 +335,30 @@ class PlannerExpert:
         self._n_plans += 1
         return zlib.crc32(f"{self.env.seed}:{self._n_plans}".encode())
 
+    def _plan(self, q_start: np.ndarray, q_goal: np.ndarray, query: CollisionQuery) -> PlanResult:
+        """OMPL, re-run with new seeds (up to `replans` times) while the path is a detour: longer
+        than `detour_ratio` times the straight joint distance; the shortest path is kept. Long
+        sweeps are slow, and a held object can be shaken loose on them."""
+        straight = float(np.linalg.norm(q_goal - q_start))
+        best: PlanResult | None = None
+        for _ in range(1 + self.cfg.replans):
+            res = plan_joint_path(q_start, q_goal, lambda q: self.world.is_valid(q, query),
+                                  config=self.cfg.planner, seed=self._seed())
+            self.stats.plan_calls += 1
+            self.stats.planner_states_checked += res.states_checked
+            if not res.ok:
+                return res if best is None else best
+            if best is None or _path_length(res.path) < _path_length(best.path):
+                best = res
+            if _path_length(best.path) <= self.cfg.detour_ratio * straight + 1e-9:
+                break
+        return best
+
     def move_to(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, gripper: float = GRIPPER_OPEN) -> None:
         """OMPL from the commanded state to q_goal, TOPP-RA timing, dense re-check, execute."""
         self._sync_world()
         q_start = self.env.commanded_q
-        res: PlanResult = plan_joint_path(q_start, q_goal, lambda q: self.world.is_valid(q, query),
-                                          config=self.cfg.planner, seed=self._seed())
-        self.stats.plan_calls += 1
-        self.stats.planner_states_checked += res.states_checked
+        res = self._plan(q_start, q_goal, query)
         if not res.ok:
             code = {"invalid_start": "E_START_IN_COLLISION", "invalid_goal": "E_GOAL_IN_COLLISION"}.get(
                 res.status, "E_PLAN_FAILED")
@@ -428,6 +456,11 @@ class PlannerExpert:
         target = self.env.commanded_q
         for _ in range(int(round(duration / self.env.config.control_dt))):
             self._step(target, gripper)
+
+
+def _path_length(path: np.ndarray) -> float:
+    """Joint-space length [rad] of a path (k, 7)."""
+    return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
 
 
 def _max_speed(points: np.ndarray, dt: float) -> float:

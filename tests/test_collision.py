@@ -87,3 +87,29 @@ def test_densify_keeps_waypoints_and_bounds_steps(rng):
     assert np.max(np.abs(np.diff(dense, axis=0))) <= 0.01 + 1e-12
     for p in path:
         assert np.min(np.abs(dense - p).max(axis=1)) < 1e-12
+
+
+def test_validity_agrees_with_clearance_and_margin(panda):
+    """Property: without self-collision, a state is valid under margin m exactly when the
+    obstacle clearance is at least m (up to the distance solver's tolerance)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from robots.limits import FRANKA_LIMITS
+
+    world = CollisionWorld(panda)
+    world.set_obstacles([TABLE, box_shape("pillar", [0.45, 0.1, 0.25], [0.05, 0.05, 0.25]),
+                         Shape("ball", "sphere", (0.08,), np.block([[np.eye(3), np.array([[0.3], [-0.3], [0.4]])],
+                                                                    [np.zeros((1, 3)), np.ones((1, 1))]]))])
+
+    @settings(max_examples=150, deadline=None)
+    @given(st.lists(st.floats(0.0, 1.0), min_size=7, max_size=7), st.sampled_from([0.0, 0.01, 0.05]))
+    def prop(u, margin):
+        q = FRANKA_LIMITS.q_min + np.array(u) * (FRANKA_LIMITS.q_max - FRANKA_LIMITS.q_min)
+        query = CollisionQuery(margin=margin, self_collision=False)
+        d, _ = world.clearance(q, query)
+        if abs(d - margin) < 1e-4:
+            return  # on the boundary: either answer is right
+        assert world.is_valid(q, query) == (d > margin)
+
+    prop()

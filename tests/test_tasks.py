@@ -67,3 +67,18 @@ def test_pushing_the_pot_counts_as_disturbing_it():
     d.qpos[adr] += 0.01  # 1 cm shove
     env.step(np.concatenate([env.commanded_q, [0.08]]))
     assert "moved" in env.disturbed()[POT]
+
+
+@pytest.mark.parametrize("obstacles", [False, True])
+def test_every_scene_compiles_rests_and_steps_without_warnings(obstacles):
+    env = Environment(make_task("CleanTrash", obstacles=obstacles))
+    for seed in range(6):
+        env.reset(seed)
+        start = {t.name: env.object_position(t.name) for t in env.layout.trash}
+        for _ in range(100):
+            env.step(np.concatenate([env.commanded_q, [0.08]]))
+        assert not env.monitor.warnings
+        for name, p0 in start.items():  # resting objects stay put
+            assert np.linalg.norm(env.object_position(name) - p0) < 1e-3
+        assert not env.disturbed()
+    env.close()
