@@ -208,7 +208,7 @@ class Environment:
         return self.observe()
 
     def _watch(self) -> None:
-        m, d, mon = self.model, self.data, self.monitor
+        d, mon = self.data, self.monitor
         for i in range(d.ncon):
             c = d.contact[i]
             g1, g2 = int(c.geom1), int(c.geom2)

@@ -21,7 +21,7 @@ from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.ik import IKProblem, IKResult, solve_ik
+from planners.ik import IK_SOLVERS, IKProblem, IKResult, solve_ik
 from planners.ompl_planner import PlannerConfig, PlanResult, plan_joint_path
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
 from planners.timing import (
@@ -36,10 +36,12 @@ from robots.limits import FRANKA_LIMITS, HOME_Q
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
 
 GRIPPER_OPEN = 0.08  # [m]
-UNREACHABLE = "unreachable"
+GRIPPER_CLOSED = 0.0
+#: Finger opening after closing above which something is between the fingers [m].
+GRASP_MIN_WIDTH = 0.004
 #: A held object's centre stays this close to the TCP [m]; farther means it was dropped.
 HOLD_TOLERANCE = 0.05
-GRIPPER_CLOSED = 0.0
+UNREACHABLE = "unreachable"
 
 
 @dataclass(frozen=True)
@@ -65,12 +67,23 @@ class ExpertConfig:
     close_time: float = 0.6
     release_time: float = 0.8
     settle_tolerance: float = 0.003  # [rad]
-    max_attempts: int = 2
+    max_attempts: int = 2  # picks of one object before the episode gives up
     ik_solver: str = "daqp"
     ik_attempts: int = 16
     replans: int = 4
     detour_ratio: float = 1.5
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
+
+    def __post_init__(self) -> None:
+        for name in ("clearance", "near_clearance", "contact_margin", "approach_height", "lift_height",
+                     "min_finger_height", "close_time", "release_time", "settle_tolerance"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
+        if self.max_attempts < 1 or self.ik_attempts < 1 or self.replans < 0 or self.detour_ratio < 1.0:
+            raise ValueError("max_attempts and ik_attempts must be >= 1, replans >= 0, detour_ratio >= 1")
+        if self.ik_solver not in IK_SOLVERS:
+            raise ValueError(f"ik_solver must be one of {IK_SOLVERS}, got {self.ik_solver!r}")
 
 
 @dataclass
@@ -183,7 +196,7 @@ class PlannerExpert:
                 goal = goals[0]
                 attempts[goal.obj] = attempts.get(goal.obj, 0) + 1
                 if attempts[goal.obj] > self.cfg.max_attempts:
-                    raise EpisodeAborted("grasp_failed")
+                    raise EpisodeAborted("pick_failed")
                 if env.t > task.time_limit:
                     raise EpisodeAborted("timeout")
                 self.pick_and_place(goal)
@@ -206,11 +219,11 @@ class PlannerExpert:
         self.straight(g.q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_OPEN)
         self.hold(GRIPPER_CLOSED, cfg.close_time)
         width = env.observe().gripper_width
-        grasped = width > 0.004
+        grasped = width > GRASP_MIN_WIDTH
         self.report.add(Check(
             f"grasp[{goal.obj}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
-            f"finger opening after closing on {goal.obj}", value=width, threshold=0.004, unit="m",
-            margin=width - 0.004))
+            f"finger opening after closing on {goal.obj}", value=width, threshold=GRASP_MIN_WIDTH, unit="m",
+            margin=width - GRASP_MIN_WIDTH))
         self.straight(g.q_lift, f"lift[{goal.obj}]", near, gripper=GRIPPER_CLOSED)
         if not grasped:
             self.hold(GRIPPER_OPEN, cfg.release_time)
@@ -416,9 +429,8 @@ class PlannerExpert:
         self.report.add(Check(
             f"limits[{name}]", "pre_exec", "pass" if lim.ok else "fail",
             "OK" if lim.ok else f"E_LIMIT_{lim.worst_kind.upper()}",
-            f"max use of Franka limits: " + ", ".join(f"{k} {v:.0%}" for k, v in lim.fractions.items()),
-            value=lim.value, threshold=lim.threshold, unit=LIMIT_UNITS[lim.worst_kind],
-            margin=(lim.threshold - lim.value) if lim.worst_kind != "q" else None,
+            "max use of Franka limits: " + ", ".join(f"{k} {v:.0%}" for k, v in lim.fractions.items()),
+            value=lim.value, threshold=lim.threshold, unit=LIMIT_UNITS[lim.worst_kind], margin=lim.margin,
             worst_joint=lim.worst_joint, worst_index=lim.worst_index))
         tcp = self._tcp_path(traj.q)
         v_tcp = _max_speed(tcp, traj.dt)

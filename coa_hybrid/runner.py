@@ -6,7 +6,6 @@ Episode i uses seed S + i, so any episode can be replayed alone with
 
 from __future__ import annotations
 
-import hashlib
 import os
 import platform
 import subprocess
@@ -16,7 +15,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
 from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
@@ -25,7 +23,7 @@ from coa_hybrid.expert import ExpertConfig, PlannerExpert
 from coa_hybrid.report import Check, SafetyReport, summarize, summary_markdown, write_json
 from coa_hybrid.tasks import make_task
 from coa_hybrid.video import RolloutRecorder
-from robots.limits import FRANKA_LIMITS
+from planners.path import CHECK_RESOLUTION
 from robots.pinocchio_panda import load_pinocchio_panda
 
 #: Modes available in this build. `learned` and `verified` arrive with the CoA policy.
@@ -154,7 +152,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "closest_pair": list(st.closest_pair),
         "states_checked": st.states_checked,
         "planner_states_checked": st.planner_states_checked,
-        "collision_check_resolution_rad": 0.005,
+        "collision_check_resolution_rad": CHECK_RESOLUTION,
         "planner_resolution_rad": expert.cfg.planner.resolution,
         "planner": expert.cfg.planner.planner,
         "limit_fraction": st.fractions,
@@ -224,10 +222,3 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     (out / "summary.md").write_text(summary_markdown(summary, reports))
     return out, summary
 
-
-def checkpoint_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()

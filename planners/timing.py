@@ -130,7 +130,8 @@ class LimitCheck:
 
     fractions: largest |value| / limit per kind (q uses distance from the range's centre over
     its half-width, so 1.0 is at a limit); ok: every fraction <= 1; worst_*: the largest
-    excess (or usage), with the joint name, index (sample) and value/threshold in units."""
+    excess (or usage), with the joint name, index (sample) and value/threshold in units;
+    margin: how far the worst value is inside its limit (negative: beyond it)."""
 
     ok: bool
     fractions: dict[str, float]
@@ -139,6 +140,7 @@ class LimitCheck:
     worst_index: int
     value: float
     threshold: float
+    margin: float
     largest_step: float
 
 
@@ -165,7 +167,7 @@ def check_limits(
     if not np.all(np.isfinite(q)):
         bad = np.argwhere(~np.isfinite(q))[0]
         return LimitCheck(False, {k: float("inf") for k in LIMIT_KINDS}, "q", JOINT_NAMES[bad[1]], int(bad[0]),
-                          float("nan"), 0.0, float("inf"))
+                          float("nan"), 0.0, float("-inf"), float("inf"))
     centre = 0.5 * (limits.q_max + limits.q_min)
     half = 0.5 * (limits.q_max - limits.q_min)
     series = {"q": (np.abs(q - centre), half)}
@@ -183,11 +185,13 @@ def check_limits(
         fractions[kind] = float(ratio[i, j])
         if kind == "q":
             value, threshold = float(q[i, j]), float(limits.q_max[j] if q[i, j] > centre[j] else limits.q_min[j])
+            margin = float(lim[j] - vals[i, j])
         else:
             value, threshold = float(vals[i, j]), float(lim[j])
+            margin = threshold - value
         if worst is None or ratio[i, j] > worst[0]:
-            worst = (float(ratio[i, j]), kind, j, int(i), value, threshold)
-    _, kind, j, i, value, threshold = worst
+            worst = (float(ratio[i, j]), kind, j, int(i), value, threshold, margin)
+    _, kind, j, i, value, threshold, margin = worst
     step = float(np.max(np.abs(np.diff(q, axis=0)))) if len(q) > 1 else 0.0
     ok = all(f <= 1.0 for f in fractions.values())
-    return LimitCheck(ok, fractions, kind, JOINT_NAMES[j], i, value, threshold, step)
+    return LimitCheck(ok, fractions, kind, JOINT_NAMES[j], i, value, threshold, margin, step)

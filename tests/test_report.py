@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from coa_hybrid.report import Check, SafetyReport, summarize, write_json
+from coa_hybrid.report import Check, SafetyReport, summarize
 
 
 def test_check_validates_stage_status_and_code():

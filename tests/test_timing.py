@@ -47,6 +47,7 @@ def test_position_limit_is_checked():
     q[:, 3] = FRANKA_LIMITS.q_max[3] + 0.01
     chk = check_limits(q, DT)
     assert not chk.ok and chk.worst_kind == "q" and chk.worst_joint == "panda_joint4"
+    assert chk.margin == pytest.approx(-0.01) and chk.threshold == FRANKA_LIMITS.q_max[3]
 
 
 def test_nan_fails_the_check():
