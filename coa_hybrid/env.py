@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM
-from coa_hybrid.errors import UnsafeCommandError, UserInputError
+from coa_hybrid.errors import CoaError, UnsafeCommandError, UserInputError
 from coa_hybrid.scene import TABLE, build_base_spec, object_of_geom
 from coa_hybrid.tasks.base import Task
 from robots.cameras import CAMERAS, intrinsics_matrix, mujoco_to_opencv
@@ -37,13 +37,15 @@ FATAL_WARNINGS = ("mjWARN_BADQACC", "mjWARN_BADQPOS", "mjWARN_BADQVEL")
 @dataclass(frozen=True)
 class EnvConfig:
     """control_dt, physics_dt [s] (control a whole multiple of physics); width/height: camera
-    image size [px]; settle_time: simulated time the scene settles at reset [s]."""
+    image size [px]; settle_time: simulated time the scene settles at reset [s]; shadows: cast
+    shadows in observation images (10x slower to render in software)."""
 
     control_dt: float = CONTROL_DT
     physics_dt: float = PHYSICS_DT
     width: int = 128
     height: int = 128
     settle_time: float = 0.3
+    shadows: bool = False
 
     def __post_init__(self) -> None:
         if self.physics_dt <= 0 or self.control_dt <= 0:
@@ -137,6 +139,7 @@ class Environment:
         self._arm_act = np.array([m.actuator(n).id for n in JOINT_NAMES])
         self._grip_act = m.actuator("gripper").id
         self._tcp_site = m.site(TCP_FRAME).id
+        self._light_shadows = m.light_castshadow.copy()
         self._robot_geom = m.geom_contype == ROBOT_CONTYPE
         self._geom_object = [object_of_geom(m, g) for g in range(m.ngeom)]
         self.object_names = sorted({o for o in self._geom_object if o is not None})
@@ -284,16 +287,24 @@ class Environment:
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (width, height)
         if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+            try:
+                self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+            except mujoco.FatalError as exc:
+                raise CoaError(
+                    "MuJoCo could not create an OpenGL context: set MUJOCO_GL=egl before mujoco is first "
+                    "imported (import coa_hybrid first, or export it in the shell)") from exc
         return self._renderers[key]
 
     def render(self, camera: str, *, rgb: bool = True, depth: bool = False, seg: bool = False,
-               width: int | None = None, height: int | None = None) -> CameraFrame:
+               width: int | None = None, height: int | None = None, shadows: bool | None = None) -> CameraFrame:
+        """Images of one camera at the current state. Shadows cost ~10x in software rendering:
+        off for observations (EnvConfig.shadows), on for videos and figures."""
         names = [self.model.camera(i).name for i in range(self.model.ncam)]
         if camera not in names:
             raise UserInputError(f"unknown camera {camera!r}; valid cameras: {', '.join(names)}")
         w, h = width or self.config.width, height or self.config.height
         r = self._renderer(w, h)
+        self.model.light_castshadow[:] = self._light_shadows & (self.config.shadows if shadows is None else shadows)
         K, T = self.camera_matrices(camera, w, h)
         out = {}
         if rgb:

@@ -26,7 +26,7 @@ class RolloutRecorder:
         """Render a frame (every `every`-th step) with the movement (N, 3) and points drawn in."""
         if self.env.monitor.steps % self.every:
             return
-        frame = self.env.render(self.camera, width=self.width, height=self.height)
+        frame = self.env.render(self.camera, width=self.width, height=self.height, shadows=True)
         img = frame.rgb.copy()
         draw_world(img, frame.K, frame.T_world_cam, movement=movement, points=points)
         caption(img, f"{self.label}  t={self.env.t:5.2f}s")
