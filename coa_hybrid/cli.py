@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     from coa_hybrid.tasks import TASKS
 
     p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
-    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,tasks}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,tasks}")
     sub.required = True
 
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
@@ -58,6 +58,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--video", action="store_true", help="write episode_XXXX.mp4 with the overlays drawn in")
     r.add_argument("--instruction", default=None, help="instruction text (default: sampled from the task's)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    c = sub.add_parser("collect", help="record planner-only demonstrations with affordance labels (HDF5)")
+    c.add_argument("--task", required=True, choices=sorted(TASKS))
+    c.add_argument("--obstacles", action="store_true")
+    c.add_argument("--episodes", type=_positive_int, required=True, help="demos to keep (failed episodes are rejected)")
+    c.add_argument("--seed", type=_seed, default=0, help="first seed (a resumed file continues where it stopped)")
+    c.add_argument("--out", type=Path, required=True, help="HDF5 file, e.g. data/cleantrash.h5 (resumed if it exists)")
+    c.add_argument("--quiet", action="store_true")
+
+    d = sub.add_parser("dataset", help="inspect a dataset")
+    dsub = d.add_subparsers(dest="dataset_command", parser_class=_Parser, metavar="{info}")
+    dsub.required = True
+    di = dsub.add_parser("info", help="demos, steps, mean length, label coverage")
+    di.add_argument("path", type=Path)
+
+    s = sub.add_parser("show", help="draw the affordance chain on the frames of a demo or a live rollout")
+    src = s.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", type=Path, help="a dataset written by `collect`")
+    src.add_argument("--task", choices=sorted(TASKS), help="roll out this task live instead")
+    s.add_argument("--demo", type=_seed, default=0, help="demo index in --data (default 0)")
+    s.add_argument("--obstacles", action="store_true", help="with --task")
+    s.add_argument("--seed", type=_seed, default=0, help="with --task")
+    s.add_argument("--out", type=Path, required=True, help="folder for step_XXXX.png (and overlay.mp4)")
+    s.add_argument("--every", type=_positive_int, default=10, help="write every N-th step as a PNG")
+    s.add_argument("--video", action="store_true", help="also write overlay.mp4 of every step")
 
     sub.add_parser("tasks", help="list the tasks and their variants")
     return p
@@ -76,6 +101,42 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from coa_hybrid.collect import CollectConfig, collect
+
+    cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
+                        seed=args.seed, quiet=args.quiet)
+    r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
+    print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
+          f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"
+          + ("" if r["complete"] else " -- stopped at the attempt cap before reaching --episodes"))
+    return 0
+
+
+def _cmd_dataset(args: argparse.Namespace) -> int:
+    from coa_hybrid.dataset import dataset_info
+
+    info = dataset_info(args.path)
+    cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
+    print(f"{info['path']}: {info['task']} (obstacles={info['obstacles']}), {info['demos']} demos, "
+          f"{info['steps']} steps, mean length {info['mean_length']:.1f}, cameras {', '.join(info['cameras'])} "
+          f"{'x'.join(map(str, info['image_hw']))}, {info['rejected']} of {info['attempted']} episodes rejected, "
+          f"label coverage: {cov}, {info['file_mb']} MB")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from coa_hybrid.show import load_demo, overlay_frames, record_live, write_overlays
+
+    if args.data is not None:
+        rgb, texts, camera = load_demo(args.data, args.demo)
+    else:
+        rgb, texts, camera = record_live(args.task, args.obstacles, args.seed)
+    written = write_overlays(overlay_frames(rgb, texts, camera=camera), args.out, every=args.every, video=args.video)
+    print(f"wrote {len(written)} files to {args.out}")
+    return 0
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from coa_hybrid.tasks import TASKS
 
@@ -88,7 +149,9 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return {"run": _cmd_run, "tasks": _cmd_tasks}[args.command](args)
+        commands = {"run": _cmd_run, "collect": _cmd_collect, "dataset": _cmd_dataset, "show": _cmd_show,
+                    "tasks": _cmd_tasks}
+        return commands[args.command](args)
     except UserInputError as e:
         print(f"coa-hybrid: error: {e}", file=sys.stderr)
         return 2

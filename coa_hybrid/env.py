@@ -22,10 +22,10 @@ from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYS
 from coa_hybrid.errors import CoaError, UnsafeCommandError, UserInputError
 from coa_hybrid.scene import TABLE, build_base_spec, object_of_geom
 from coa_hybrid.tasks.base import Task
-from robots.cameras import CAMERAS, intrinsics_matrix, mujoco_to_opencv
+from robots.cameras import CAMERAS, PinholeCamera, intrinsics_matrix, mujoco_to_opencv
 from robots.description import TCP_FRAME
 from robots.limits import FINGER_JOINT_NAMES, FINGER_MAX, FRANKA_LIMITS, HOME_Q, JOINT_NAMES
-from robots.mujoco_panda import ARM_KP, ARM_KV, ROBOT_CONTYPE
+from robots.mujoco_panda import ARM_KP, ARM_KV, FINGER_PAD_HALF, ROBOT_CONTYPE
 
 #: Finger speed of the Franka Hand [m/s]: the gripper moves its fingers at this rate towards the command.
 GRIPPER_SPEED = 0.05
@@ -73,6 +73,13 @@ class CameraFrame:
     rgb: np.ndarray | None = None
     depth: np.ndarray | None = None
     seg: np.ndarray | None = None
+    name: str = ""
+    width: int = 0
+    height: int = 0
+
+    @property
+    def camera(self) -> PinholeCamera:
+        return PinholeCamera(self.name, self.K, self.T_world_cam, self.width, self.height)
 
 
 @dataclass(frozen=True)
@@ -141,6 +148,8 @@ class Environment:
         self._tcp_site = m.site(TCP_FRAME).id
         self._light_shadows = m.light_castshadow.copy()
         self._robot_geom = m.geom_contype == ROBOT_CONTYPE
+        self._pad_geoms = np.array([g for g in range(m.ngeom) if self._robot_geom[g]
+                                    and np.allclose(m.geom_size[g], FINGER_PAD_HALF)])
         self._geom_object = [object_of_geom(m, g) for g in range(m.ngeom)]
         self.object_names = sorted({o for o in self._geom_object if o is not None})
         self._allowed = set(self.task.manipulands(self.layout))
@@ -244,6 +253,11 @@ class Environment:
     def commanded_q(self) -> np.ndarray:
         return self._target.copy()
 
+    @property
+    def commanded_gripper(self) -> float:
+        """The gripper opening width last commanded [m]."""
+        return self._gripper
+
     def object_position(self, obj: str) -> np.ndarray:
         return self.data.xpos[self.model.body(obj).id].copy()
 
@@ -261,6 +275,10 @@ class Environment:
 
     def success(self) -> bool:
         return bool(self.task.success(self.model, self.data, self.layout))
+
+    def finger_pad_positions(self) -> np.ndarray:
+        """World centres (2, 3) [m] of the left and right rubber finger tips."""
+        return self.data.geom_xpos[self._pad_geoms].copy()
 
     def tcp_pose(self) -> np.ndarray:
         T = np.eye(4)
@@ -283,6 +301,12 @@ class Environment:
         w, h = width or self.config.width, height or self.config.height
         cid = m.camera(camera).id
         return intrinsics_matrix(float(m.cam_fovy[cid]), w, h), mujoco_to_opencv(d.cam_xpos[cid], d.cam_xmat[cid])
+
+    def camera(self, name: str, width: int | None = None, height: int | None = None) -> PinholeCamera:
+        """The calibrated camera at the current state (images of the config's size by default)."""
+        w, h = width or self.config.width, height or self.config.height
+        K, T = self.camera_matrices(name, w, h)
+        return PinholeCamera(name, K, T, w, h)
 
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (width, height)
@@ -323,7 +347,7 @@ class Environment:
             lut = np.array([-1] + [self.object_names.index(o) if o is not None else -1 for o in self._geom_object])
             geom_id = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
             out["seg"] = lut[geom_id + 1].astype(np.int32)
-        return CameraFrame(K, T, **out)
+        return CameraFrame(K, T, **out, name=camera, width=w, height=h)
 
     def observe(self, cameras: tuple[str, ...] = (), *, rgb: bool = True, depth: bool = False,
                 seg: bool = False) -> Observation:

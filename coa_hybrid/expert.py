@@ -161,6 +161,11 @@ class PlannerExpert:
         self.rng = np.random.default_rng(env.seed)
         self.preview_tcp: np.ndarray | None = None  # (N, 3) planned TCP path of the running segment
         self.preview_points: dict[str, np.ndarray] = {}
+        # what the labeller reads: the object being worked on, whether it is held, and for each
+        # grasped object the world points of the grasp (TCP, left pad, right pad) when it closed
+        self.target: str | None = None
+        self.holding = False
+        self.grasp_points: dict[str, np.ndarray] = {}
         self._n_plans = 0
 
     @property
@@ -200,6 +205,7 @@ class PlannerExpert:
                 if env.t > task.time_limit:
                     raise EpisodeAborted("timeout")
                 self.pick_and_place(goal)
+            self.target = None
             self.move_to(HOME_Q, "return_home", self._transit_query())
         except EpisodeAborted as e:
             return e.category
@@ -212,6 +218,7 @@ class PlannerExpert:
         z = max(p_obj[2], TABLE_TOP_Z + cfg.min_finger_height)
         grasp_xyz = np.array([p_obj[0], p_obj[1], z])
         self.preview_points = {"grasp": grasp_xyz, "release": np.array(goal.release_xyz)}
+        self.target = goal.obj
         near = self._near_query(goal.obj)
 
         g = self.grasp_configurations(goal.obj, grasp_xyz, near)
@@ -220,6 +227,8 @@ class PlannerExpert:
         self.hold(GRIPPER_CLOSED, cfg.close_time)
         width = env.observe().gripper_width
         grasped = width > GRASP_MIN_WIDTH
+        if grasped:
+            self.grasp_points[goal.obj] = np.vstack([env.tcp_pose()[:3, 3], env.finger_pad_positions()])
         self.report.add(Check(
             f"grasp[{goal.obj}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
             f"finger opening after closing on {goal.obj}", value=width, threshold=GRASP_MIN_WIDTH, unit="m",
@@ -231,6 +240,7 @@ class PlannerExpert:
         self._sync_world()
         held = mirror_shapes(env.model, env.data, {goal.obj})
         self.world.attach(held, env.q)
+        self.holding = True
         q_rel = self.release_configuration(goal)
         self.move_to(q_rel, f"transfer[{goal.obj}]", self._transit_query(), gripper=GRIPPER_CLOSED)
         gap = float(np.linalg.norm(env.object_position(goal.obj) - env.tcp_pose()[:3, 3]))
@@ -241,6 +251,7 @@ class PlannerExpert:
             margin=HOLD_TOLERANCE - gap))
         self.hold(GRIPPER_OPEN, cfg.release_time)
         self.world.detach()
+        self.holding = False
 
     # ---- building blocks ---------------------------------------------------------------------
     def solve_pose(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str, float]:

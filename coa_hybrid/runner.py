@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from tqdm import tqdm
 
@@ -89,8 +89,12 @@ def prepare_out(out: Path) -> Path:
 
 
 def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str, env_info: dict,
-                video_path: Path | None = None) -> dict[str, Any]:
-    """One rollout in `cfg.mode`; returns its safety report (a JSON-ready dict)."""
+                observers: Sequence[Any] = ()) -> dict[str, Any]:
+    """One rollout in `cfg.mode`; returns its safety report (a JSON-ready dict).
+
+    observers: factories `make(env) -> observer`, called once the episode is reset; each
+    observer's `on_step(expert)` runs after every control step and `finish(report)` at the end
+    (videos, demonstration recording)."""
     env.reset(seed)
     instruction = cfg.instruction if cfg.instruction is not None else env.instruction
     report = SafetyReport(run={
@@ -103,13 +107,16 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
     report.add(Check("perception", "perception", "skipped", "OK",
                      "planner mode reads privileged object poses from the simulator"))
-    recorder = RolloutRecorder(env, label=f"{cfg.task} {cfg.mode} seed {seed}") if video_path else None
     expert = PlannerExpert(env, report, ExpertConfig(), panda=panda)
-    if recorder is not None:
-        expert.on_step = lambda: recorder.capture(expert.preview_tcp, expert.preview_points)
+    bound = [make(env) for make in observers]
+    if bound:
+        def on_step() -> None:
+            for o in bound:
+                o.on_step(expert)
+        expert.on_step = on_step
     failure = expert.run()
-    if recorder is not None:
-        recorder.save(video_path)
+    for o in bound:
+        o.finish(report)
 
     mon = env.monitor
     success = env.success()
@@ -206,8 +213,12 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     bar = tqdm(seeds, desc=f"{cfg.task} {cfg.mode}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
     for i, seed in enumerate(bar):
         t0 = time.perf_counter()
-        video = out / f"episode_{i:04d}.mp4" if cfg.video else None
-        rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, video_path=video)
+        observers = []
+        if cfg.video:
+            video = out / f"episode_{i:04d}.mp4"
+            observers.append(lambda e, video=video, seed=seed: RolloutRecorder(
+                e, label=f"{cfg.task} {cfg.mode} seed {seed}", path=video))
+        rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers)
         wall += time.perf_counter() - t0
         steps += rep["execution"]["steps"]
         write_json(out / f"episode_{i:04d}.json", rep)

@@ -1,4 +1,4 @@
-"""Rollout videos: the front camera every few control steps, with the overlays drawn in."""
+"""Rollout videos: the overview camera every few control steps, with the overlays drawn in."""
 
 from __future__ import annotations
 
@@ -12,10 +12,13 @@ from coa_hybrid.overlay import caption, draw_world
 
 
 class RolloutRecorder:
-    """Call `capture()` after every control step; `save(path)` writes an mp4 (H.264)."""
+    """An episode observer: `on_step(expert)` after every control step captures a frame (every
+    few steps) with the expert's planned movement and points; `finish()` writes the mp4 (H.264)
+    to `path` when one is given."""
 
-    def __init__(self, env: Environment, *, camera: str = "front", width: int = 512, height: int = 384,
-                 fps: int = 25, label: str = ""):
+    def __init__(self, env: Environment, *, camera: str = "overview", width: int = 512, height: int = 384,
+                 fps: int = 25, label: str = "", path: Path | None = None):
+        self.path = path
         self.env, self.camera, self.width, self.height = env, camera, width, height
         self.every = max(1, int(round(1.0 / (fps * env.config.control_dt))))
         self.fps = fps
@@ -31,6 +34,13 @@ class RolloutRecorder:
         draw_world(img, frame.K, frame.T_world_cam, movement=movement, points=points)
         caption(img, f"{self.label}  t={self.env.t:5.2f}s")
         self.frames.append(img)
+
+    def on_step(self, expert) -> None:
+        self.capture(expert.preview_tcp, expert.preview_points)
+
+    def finish(self, report=None) -> None:
+        if self.path is not None:
+            self.save(self.path)
 
     def save(self, path: Path) -> None:
         if not self.frames:

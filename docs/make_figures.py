@@ -29,7 +29,7 @@ def main(seed: int = 2) -> None:
     grid = np.vstack([np.hstack(picks[:2]), np.hstack(picks[2:])])
     imageio.imwrite(OUT / "rollout.png", grid)
     env.reset(seed)
-    views = [env.render(c, width=320, height=240, shadows=True).rgb for c in ("front", "side", "wrist")]
+    views = [env.render(c, width=320, height=240, shadows=True).rgb for c in ("front", "side", "wrist", "overview")]
     imageio.imwrite(OUT / "cameras.png", np.hstack(views))
     env.close()
     print(f"wrote {OUT / 'rollout.png'} and {OUT / 'cameras.png'}")

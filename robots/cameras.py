@@ -80,9 +80,36 @@ def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.
     return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
 
-#: The default rig. Front and side are like the paper's two ZED cameras; the
-#: wrist camera rides on the hand looking along the fingers.
-FRONT = CameraSpec("front", 50.0, pos=(1.75, 0.0, 1.05), lookat=(0.30, 0.02, 0.22))
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A calibrated camera: intrinsics K (3, 3) [px] for a width x height image, and its pose
+    T_world_cam (4, 4), OpenCV axes."""
+
+    name: str
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    width: int
+    height: int
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) and depths (N,) [m] of world points (N, 3)."""
+        return project(points_world, self.K, self.T_world_cam)
+
+    def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """World points (N, 3) of pixels (N, 2) at depths (N,) [m] along the optical axis."""
+        return unproject(uv, depth, self.K, self.T_world_cam)
+
+    def in_image(self, uv: np.ndarray) -> np.ndarray:
+        """(N,) bool: the pixel lies inside the image."""
+        uv = np.atleast_2d(uv)
+        return (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
+
+
+#: The default rig. Front and side are like the paper's two ZED cameras, framed on the
+#: workspace (what the policy sees); the wrist camera rides on the hand looking along the
+#: fingers; the overview camera frames the whole robot for videos and figures.
+FRONT = CameraSpec("front", 55.0, pos=(1.22, 0.0, 0.78), lookat=(0.47, 0.02, 0.03))
+OVERVIEW = CameraSpec("overview", 50.0, pos=(1.75, 0.0, 1.05), lookat=(0.30, 0.02, 0.22))
 SIDE = CameraSpec("side", 55.0, pos=(0.45, -1.45, 0.85), lookat=(0.35, 0.05, 0.2))
 WRIST = CameraSpec("wrist", 70.0, pos=(0.06, 0.0, 0.03), lookat=(0.0, 0.0, 0.25), up=(1.0, 0.0, 0.0), body="panda_hand")
-CAMERAS: tuple[CameraSpec, ...] = (FRONT, SIDE, WRIST)
+CAMERAS: tuple[CameraSpec, ...] = (FRONT, SIDE, WRIST, OVERVIEW)

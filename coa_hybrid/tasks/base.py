@@ -41,6 +41,17 @@ class PickPlace:
     release_xyz: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class PlacementRegion:
+    """Where a moved object may end up: a horizontal rectangle centred at `centre_xy` (2,) with
+    half extents `half_xy` (2,) [m]; a placed object's centre sits at height `z` [m]."""
+
+    name: str
+    centre_xy: tuple[float, float]
+    half_xy: tuple[float, float]
+    z: float
+
+
 class Task(abc.ABC):
     name: ClassVar[str]
     description: ClassVar[str]
@@ -76,6 +87,14 @@ class Task(abc.ABC):
 
     #: Displacement of a protected object that counts as disturbing it [m].
     disturb_threshold: ClassVar[float] = 0.005
+
+    def object_label(self, obj: str) -> str:
+        """The word the chain text uses for a scene object (e.g. every trash item is "trash")."""
+        return obj
+
+    @abc.abstractmethod
+    def placement_region(self, layout, obj: str) -> PlacementRegion:
+        """Where `obj` should go (the spatial affordance samples free points here)."""
 
     @abc.abstractmethod
     def success(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> bool:

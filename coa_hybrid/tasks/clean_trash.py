@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from coa_hybrid.scene import TABLE_TOP_Z, world_geom
-from coa_hybrid.tasks.base import Instructions, PickPlace, Task, object_position, register
+from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, object_position, register
 
 BIN = "bin"
 POT = "flower_pot"
@@ -168,6 +168,14 @@ class CleanTrash(Task):
 
     def protected(self, layout: CleanTrashLayout) -> tuple[str, ...]:
         return (POT,) if layout.pot_xy is not None else ()
+
+    def object_label(self, obj: str) -> str:
+        return "trash" if obj.startswith("trash_") else obj.replace("_", " ")
+
+    def placement_region(self, layout: CleanTrashLayout, obj: str) -> PlacementRegion:
+        item = next(t for t in layout.trash if t.name == obj)
+        floor_top = TABLE_TOP_Z + 2 * BIN_WALL_HALF_THICKNESS
+        return PlacementRegion(BIN, layout.bin_xy, (BIN_INNER_HALF, BIN_INNER_HALF), floor_top + item.half[2])
 
     def in_bin(self, model: mujoco.MjModel, data: mujoco.MjData, layout: CleanTrashLayout, obj: str) -> bool:
         p = object_position(model, data, obj)

@@ -1,0 +1,256 @@
+"""Demonstrations: record planner-only episodes with observations, actions and affordance labels.
+
+`DemoRecorder` is an episode observer. It records at the policy rate (every
+`record_every` control steps): the policy cameras' RGB and depth, proprioception,
+the commanded action, the target's box from the segmentation render, and what the
+expert is doing; at every control step it records the TCP position (the future
+path the movement affordance is drawn from). `finish()` turns that into labels.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+                                   SpatialAffordance)
+from coa_hybrid.chain_text import serialize
+from coa_hybrid.dataset import demo_names, open_for_collection, update_stats, write_demo
+from coa_hybrid.env import EnvConfig, Environment
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.labels import LabelConfig, mask_box, resample_polyline, spatial_points
+from coa_hybrid.scene import mirror_shapes
+from coa_hybrid.tasks import make_task
+
+#: Cameras the policy sees, and the one the affordances are drawn in.
+POLICY_CAMERAS = ("front", "wrist")
+LABEL_CAMERA = "front"
+N_GRASP = 3  # TCP, left pad, right pad
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """record_every: control steps per recorded step (5 at 50 Hz control = a 10 Hz policy)."""
+
+    record_every: int = 5
+    labels: LabelConfig = LabelConfig()
+
+    def __post_init__(self) -> None:
+        if self.record_every < 1:
+            raise ValueError(f"record_every must be >= 1, got {self.record_every}")
+
+
+class DemoRecorder:
+    def __init__(self, env: Environment, config: RecordConfig = RecordConfig()):
+        self.env, self.cfg = env, config
+        self.rng = np.random.default_rng(env.seed)
+        self.tcp: list[np.ndarray] = []  # every control step
+        self.steps: list[dict] = []  # every recorded step
+        self._spatial: dict[str, np.ndarray] = {}
+        self.arrays: dict[str, dict[str, np.ndarray] | np.ndarray] | None = None
+        self._expert = None
+        self._record(None)  # the state at reset
+
+    @property
+    def label_camera(self):
+        return self.env.camera(LABEL_CAMERA)
+
+    def on_step(self, expert) -> None:
+        self._expert = expert
+        self.tcp.append(self.env.tcp_pose()[:3, 3])
+        if self.env.monitor.steps % self.cfg.record_every == 0:
+            self._record(expert)
+
+    def _record(self, expert) -> None:
+        env = self.env
+        if not self.tcp:
+            self.tcp.append(env.tcp_pose()[:3, 3])
+        frames = {c: env.render(c, rgb=True, depth=True, seg=(c == LABEL_CAMERA)) for c in POLICY_CAMERAS}
+        target = expert.target if expert is not None else self._first_target()
+        holding = bool(expert.holding) if expert is not None else False
+        box = None
+        if target is not None:
+            box = mask_box(frames[LABEL_CAMERA].seg, env.object_names.index(target),
+                           min_pixels=self.cfg.labels.min_box_pixels)
+            if target not in self._spatial:
+                self._spatial[target] = self._spatial_points(target)
+        self.steps.append({
+            "control_index": len(self.tcp) - 1,
+            "frames": {c: (f.rgb, f.depth, f.T_world_cam) for c, f in frames.items()},
+            "proprio": env.proprio(),
+            "command": np.concatenate([env.commanded_q, [env.commanded_gripper]]),
+            "target": target,
+            "holding": holding,
+            "box": box,
+            "target_world": env.object_position(target) if target is not None else None,
+        })
+
+    def _first_target(self) -> str | None:
+        goals = self.env.task.pick_place_goals(self.env.model, self.env.data, self.env.layout)
+        return goals[0].obj if goals else None
+
+    def _spatial_points(self, target: str) -> np.ndarray:
+        env = self.env
+        shapes = mirror_shapes(env.model, env.data)
+        region = env.task.placement_region(env.layout, target)
+        obj = [s for s in shapes if s.name == target]
+        others = [s for s in shapes if s.name != target]
+        return spatial_points(region, obj, env.object_position(target), others, self.cfg.labels, self.rng)
+
+    def finish(self, report=None) -> None:
+        """Turn the recording into the demo's arrays (`self.arrays`)."""
+        grasps = self._expert.grasp_points if self._expert is not None else {}
+        self.arrays = {"obs": self.observations(), "actions": self.actions(), "affordance": self.labels(grasps)}
+
+    def labels(self, grasp_points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Affordance labels, one row per recorded step (NaN where an affordance is absent).
+
+        grasp_points: for each grasped object, the world points (3, 3) of its grasp."""
+        env, cfg = self.env, self.cfg.labels
+        cam = self.label_camera
+        tcp = np.array(self.tcp)
+        n = len(self.steps)
+        horizon = max(1, int(round(cfg.horizon / env.config.control_dt)))
+        k = cfg.n_spatial
+        out = {
+            "object_bbox": np.full((n, 4), np.nan, np.float32),
+            "grasp_points": np.full((n, N_GRASP, 2), np.nan, np.float32),
+            "spatial_points": np.full((n, k, 2), np.nan, np.float32),
+            "movement_points": np.full((n, cfg.n_movement, 2), np.nan, np.float32),
+            "select_mask": np.zeros((n, 4), bool),
+            "movement_world": np.full((n, cfg.n_movement, 3), np.nan, np.float32),
+        }
+        texts = []
+        for i, st in enumerate(self.steps):
+            c = st["control_index"]
+            future = tcp[c: c + horizon + 1]
+            move_w = resample_polyline(future, cfg.n_movement)
+            movement = MovementAffordance.from_world(cam, move_w)
+            target, obj, grasp, spatial = st["target"], None, None, None
+            if target is not None:
+                label = env.task.object_label(target)
+                if st["box"] is not None and not st["holding"]:
+                    obj = ObjectAffordance(label, st["box"], world=tuple(st["target_world"]))
+                if target in grasp_points and not st["holding"]:
+                    grasp = GraspAffordance.from_world(cam, grasp_points[target])
+                sp = self._spatial.get(target)
+                if sp is not None and len(sp):
+                    spatial = SpatialAffordance.from_world(cam, sp)
+            chain = AffordanceChain(LABEL_CAMERA, obj, grasp, spatial, movement)
+            texts.append(serialize(chain))
+            out["select_mask"][i] = chain.select_mask
+            if obj is not None:
+                out["object_bbox"][i] = obj.box
+            if grasp is not None:
+                out["grasp_points"][i] = grasp.uv
+            if spatial is not None:
+                out["spatial_points"][i, : len(spatial.points)] = spatial.uv
+            out["movement_points"][i] = movement.uv
+            out["movement_world"][i] = move_w
+        out["text"] = np.array(texts, dtype=object)
+        return out
+
+    def observations(self) -> dict[str, np.ndarray]:
+        obs = {}
+        for c in POLICY_CAMERAS:
+            obs[f"{c}_rgb"] = np.stack([s["frames"][c][0] for s in self.steps]).astype(np.uint8)
+            # depth to the millimetre: far smaller files, and finer than any use of it here
+            obs[f"{c}_depth"] = np.round(np.stack([s["frames"][c][1] for s in self.steps]), 3).astype(np.float32)
+            obs[f"{c}_T_world_cam"] = np.stack([s["frames"][c][2] for s in self.steps]).astype(np.float32)
+        obs["proprio"] = np.stack([s["proprio"] for s in self.steps]).astype(np.float32)
+        return obs
+
+    def actions(self) -> np.ndarray:
+        """(T, 8): the command in force at the next recorded step (where to be one policy step on)."""
+        cmd = np.stack([s["command"] for s in self.steps]).astype(np.float32)
+        return np.concatenate([cmd[1:], cmd[-1:]], axis=0)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """episodes: demos to keep (successful, collision-free, nothing disturbed, no violation);
+    at most 2 * episodes + 10 episodes are attempted."""
+
+    task: str
+    out: Path
+    episodes: int
+    obstacles: bool = False
+    seed: int = 0
+    quiet: bool = False
+    record: RecordConfig = RecordConfig()
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.seed < 0:
+            raise UserInputError(f"--seed must be >= 0, got {self.seed}")
+
+
+def keep_demo(report: dict) -> bool:
+    o = report["outcome"]
+    return bool(o["success"] and not o["collision"] and not o["disturbed"] and not o["violations"])
+
+
+def collect(cfg: CollectConfig, *, command: str = "") -> dict:
+    """Run the planner-only expert until `cfg.episodes` demos are kept; resumes an existing file."""
+    from coa_hybrid.runner import RunConfig, environment_info, git_sha, run_episode
+    from robots.pinocchio_panda import load_pinocchio_panda
+
+    task = make_task(cfg.task, obstacles=cfg.obstacles)
+    info, sha = environment_info(), git_sha()
+    f = open_for_collection(cfg.out, task=cfg.task, obstacles=cfg.obstacles, fingerprint={**info, "git_sha": sha},
+                            command=command)
+    t0 = time.perf_counter()
+    try:
+        meta = f["meta"].attrs
+        done = len(demo_names(f))
+        resumed = done
+        seed = int(meta["next_seed"]) if int(meta["next_seed"]) >= 0 else cfg.seed
+        attempted, rejected = int(meta["attempted"]), int(meta["rejected"])
+        cap = 2 * cfg.episodes + 10
+        env = Environment(task, EnvConfig())
+        panda = load_pinocchio_panda()
+        run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True)
+        bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
+                   dynamic_ncols=True)
+        while done < cfg.episodes and attempted < cap:
+            recorders: list[DemoRecorder] = []
+
+            def make(e, recorders=recorders):
+                recorders.append(DemoRecorder(e, cfg.record))
+                return recorders[-1]
+
+            report = run_episode(env, seed, run_cfg, panda=panda, sha=sha, env_info=info, observers=[make])
+            attempted += 1
+            if keep_demo(report):
+                rec = recorders[0]
+                cams = {f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}
+                write_demo(f, done, rec.arrays, {
+                    "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
+                    "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
+                    "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
+                    "report": json.dumps(report), **cams})
+                done += 1
+                bar.update(1)
+            else:
+                rejected += 1
+            seed += 1
+            meta.update({"next_seed": seed, "attempted": attempted, "rejected": rejected})
+            f.flush()
+            bar.set_postfix(kept=done, rejected=rejected)
+        bar.close()
+        env.close()
+        update_stats(f)
+    finally:
+        f.close()
+    wall = time.perf_counter() - t0
+    new = done - resumed
+    return {"path": str(cfg.out), "demos": done, "new_demos": new, "resumed_from": resumed, "rejected": rejected,
+            "attempted": attempted, "wall_time_s": round(wall, 1),
+            "demos_per_min": round(60.0 * new / wall, 2) if wall > 0 else 0.0,
+            "file_mb": round(Path(cfg.out).stat().st_size / 2**20, 2), "complete": done >= cfg.episodes}

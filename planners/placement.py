@@ -1,0 +1,41 @@
+"""Free placements: which candidate positions leave an object clear of the scene (coal)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import coal
+import numpy as np
+
+from planners.shapes import Shape
+
+
+def _transform(T: np.ndarray) -> coal.Transform3s:
+    return coal.Transform3s(T[:3, :3], T[:3, 3])
+
+
+def placement_clearance(candidates: np.ndarray, object_shapes: Sequence[Shape], reference: np.ndarray,
+                        obstacles: Sequence[Shape]) -> np.ndarray:
+    """Distance [m] from the object (its shapes, translated so that `reference` (3,) lands on each
+    candidate (N, 3)) to the nearest obstacle shape; negative: penetration; inf: no obstacles."""
+    pts = np.atleast_2d(np.asarray(candidates, float))
+    if not object_shapes:
+        raise ValueError("placement_clearance needs the object's shapes")
+    ref = np.asarray(reference, float)
+    obj = [(s.coal_geometry(), s.T_world_shape) for s in object_shapes]
+    obs = [(s.coal_geometry(), _transform(s.T_world_shape)) for s in obstacles]
+    req, out = coal.DistanceRequest(), np.full(len(pts), np.inf)
+    for i, p in enumerate(pts):
+        for g, T in obj:
+            T_moved = T.copy()
+            T_moved[:3, 3] += p - ref
+            tf = _transform(T_moved)
+            for h, T_h in obs:
+                out[i] = min(out[i], coal.distance(g, tf, h, T_h, req, coal.DistanceResult()))
+    return out
+
+
+def free_placements(candidates: np.ndarray, object_shapes: Sequence[Shape], reference: np.ndarray,
+                    obstacles: Sequence[Shape], *, margin: float = 0.0) -> np.ndarray:
+    """(N,) bool: the object placed at each candidate keeps more than `margin` [m] from every obstacle."""
+    return placement_clearance(candidates, object_shapes, reference, obstacles) > margin
