@@ -45,6 +45,16 @@ class RecordConfig:
             raise ValueError(f"record_every must be >= 1, got {self.record_every}")
 
 
+def object_box(env: Environment, camera: str, obj: str, cfg: LabelConfig) -> tuple[float, ...] | None:
+    """The box of `obj` in `camera`'s pixels (the config's image size), from a segmentation
+    render at `cfg.box_supersample` times the resolution (sub-pixel boxes for small objects);
+    None when the object is hidden or out of view."""
+    k = cfg.box_supersample
+    seg = env.render(camera, rgb=False, seg=True, width=k * env.config.width, height=k * env.config.height).seg
+    box = mask_box(seg, env.object_names.index(obj), min_pixels=cfg.min_box_pixels * k * k)
+    return None if box is None else tuple(v / k for v in box)
+
+
 class DemoRecorder:
     def __init__(self, env: Environment, config: RecordConfig = RecordConfig()):
         self.env, self.cfg = env, config
@@ -70,13 +80,12 @@ class DemoRecorder:
         env = self.env
         if not self.tcp:
             self.tcp.append(env.tcp_pose()[:3, 3])
-        frames = {c: env.render(c, rgb=True, depth=True, seg=(c == LABEL_CAMERA)) for c in POLICY_CAMERAS}
+        frames = {c: env.render(c, rgb=True, depth=True) for c in POLICY_CAMERAS}
         target = expert.target if expert is not None else self._first_target()
         holding = bool(expert.holding) if expert is not None else False
         box = None
         if target is not None:
-            box = mask_box(frames[LABEL_CAMERA].seg, env.object_names.index(target),
-                           min_pixels=self.cfg.labels.min_box_pixels)
+            box = object_box(env, LABEL_CAMERA, target, self.cfg.labels)
             if target not in self._spatial:
                 self._spatial[target] = self._spatial_points(target)
         self.steps.append({

@@ -52,11 +52,11 @@ def open_for_collection(path: Path, *, task: str, obstacles: bool, fingerprint: 
         raise UserInputError(f"cannot open {path} as an HDF5 dataset: {exc}") from None
     meta = f.require_group("meta")
     if "task" in meta.attrs:
-        if meta.attrs["task"] != task or bool(meta.attrs["obstacles"]) != obstacles:
+        have_task, have_obst = str(meta.attrs["task"]), bool(meta.attrs["obstacles"])
+        if have_task != task or have_obst != obstacles:
             f.close()
-            raise UserInputError(
-                f"{path} holds {meta.attrs['task']} (obstacles={bool(meta.attrs['obstacles'])}) demos; "
-                f"choose another --out to collect {task} (obstacles={obstacles})")
+            raise UserInputError(f"{path} holds {have_task} (obstacles={have_obst}) demos; "
+                                 f"choose another --out to collect {task} (obstacles={obstacles})")
     else:
         meta.attrs.update({"schema_version": SCHEMA_VERSION, "task": task, "obstacles": obstacles,
                            "fingerprint": json.dumps(fingerprint, sort_keys=True), "command": command,

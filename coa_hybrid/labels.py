@@ -30,7 +30,8 @@ class LabelConfig:
     """n_movement: points of the movement polyline; horizon: how far ahead it looks [s];
     n_spatial: clusters of placement points; spatial_samples: candidates drawn;
     outlier_share: clusters with fewer than this share of the free candidates are dropped;
-    min_box_pixels: smaller masks count as hidden."""
+    min_box_pixels: smaller masks count as hidden; box_supersample: the segmentation render for
+    object boxes is this many times the image resolution (sub-pixel boxes)."""
 
     n_movement: int = 8
     horizon: float = 2.0
@@ -38,12 +39,13 @@ class LabelConfig:
     spatial_samples: int = 150
     outlier_share: float = 0.1
     min_box_pixels: int = 4
+    box_supersample: int = 2
 
     def __post_init__(self) -> None:
         if self.n_movement < 2 or self.n_spatial < 1 or self.spatial_samples < self.n_spatial:
             raise ValueError("need n_movement >= 2, n_spatial >= 1, spatial_samples >= n_spatial")
-        if self.horizon <= 0 or not 0 <= self.outlier_share < 1:
-            raise ValueError("need horizon > 0 s and 0 <= outlier_share < 1")
+        if self.horizon <= 0 or not 0 <= self.outlier_share < 1 or self.box_supersample < 1:
+            raise ValueError("need horizon > 0 s, 0 <= outlier_share < 1 and box_supersample >= 1")
 
 
 def mask_box(seg: np.ndarray, index: int, *, min_pixels: int = 1) -> tuple[float, float, float, float] | None:

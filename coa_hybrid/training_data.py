@@ -1,0 +1,122 @@
+"""The training view of a demonstration dataset: a torch `Dataset` of windows.
+
+Each item is one decision step t of one demo:
+
+    rgb          (n_obs, n_cam, 3, H, W) float32 in [0, 1]   observation history (t-n_obs+1 .. t)
+    proprio      (n_obs, 16) float32, standardized with the dataset's statistics
+    actions      (horizon, 8) float32 in [-1, 1]              the action chunk (t .. t+horizon-1)
+    overlay      (3, H, W) float32 in [0, 1]                  the chain drawn on the label camera's frame t
+    select_mask  (4,) bool                                    object, grasp, spatial, movement present
+    text         str                                          the chain text at t
+
+Histories repeat the first frame before a demo starts; chunks repeat the last action
+after it ends (the robot holds still). Normalization statistics live in the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from coa_hybrid.chain_text import parse
+from coa_hybrid.dataset import demo_names, open_dataset, read_stats
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.overlay import draw_chain
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Actions to [-1, 1] by their min/max; proprioception standardized by mean/std."""
+
+    action_min: np.ndarray
+    action_max: np.ndarray
+    proprio_mean: np.ndarray
+    proprio_std: np.ndarray
+
+    @classmethod
+    def from_stats(cls, stats: dict) -> "Normalizer":
+        return cls(stats["actions"]["min"], stats["actions"]["max"], stats["obs/proprio"]["mean"],
+                   stats["obs/proprio"]["std"])
+
+    def _span(self) -> np.ndarray:
+        return np.maximum(self.action_max - self.action_min, 1e-6)
+
+    def normalize_actions(self, a: np.ndarray) -> np.ndarray:
+        return (2.0 * (a - self.action_min) / self._span() - 1.0).astype(np.float32)
+
+    def unnormalize_actions(self, a: np.ndarray) -> np.ndarray:
+        return ((np.asarray(a) + 1.0) * 0.5 * self._span() + self.action_min).astype(np.float32)
+
+    def normalize_proprio(self, p: np.ndarray) -> np.ndarray:
+        return ((p - self.proprio_mean) / np.maximum(self.proprio_std, 1e-6)).astype(np.float32)
+
+
+def _rows(dset: h5py.Dataset, idx: np.ndarray) -> np.ndarray:
+    """dset[idx] for sorted indices with repeats (h5py reads a slice; numpy repeats the rows)."""
+    lo, hi = int(idx.min()), int(idx.max())
+    return dset[lo: hi + 1][idx - lo]
+
+
+class DemoWindows(Dataset):
+    """Windows of observation history + action chunk + chain of a dataset written by `collect`."""
+
+    def __init__(self, path: Path, *, n_obs: int = 2, horizon: int = 8, cameras: Sequence[str] = ("front", "wrist"),
+                 demos: Sequence[int] | None = None, overlay: bool = True):
+        if n_obs < 1 or horizon < 1:
+            raise ValueError(f"n_obs and horizon must be >= 1, got {n_obs} and {horizon}")
+        self.path, self.n_obs, self.horizon, self.cameras, self.overlay = Path(path), n_obs, horizon, tuple(cameras), overlay
+        with open_dataset(self.path) as f:
+            names = demo_names(f)
+            if demos is not None:
+                bad = [d for d in demos if not 0 <= d < len(names)]
+                if bad:
+                    raise UserInputError(f"demo indices {bad} out of range [0, {len(names) - 1}]")
+                names = [names[d] for d in demos]
+            if not names:
+                raise UserInputError(f"{self.path} holds no demos")
+            have = {k[: -len("_rgb")] for k in f["data"][names[0]]["obs"] if k.endswith("_rgb")}
+            missing = [c for c in self.cameras if c not in have]
+            if missing:
+                raise UserInputError(f"cameras {missing} not in the dataset; it has {sorted(have)}")
+            self.normalizer = Normalizer.from_stats(read_stats(f))
+            self.label_camera = {n: str(f["data"][n].attrs["label_camera"]) for n in names}
+            self.lengths = {n: int(f["data"][n]["actions"].shape[0]) for n in names}
+        self.index = [(n, t) for n in names for t in range(self.lengths[n])]
+        self._file: h5py.File | None = None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _f(self) -> h5py.File:
+        if self._file is None:  # opened lazily: one handle per worker process
+            self._file = h5py.File(self.path, "r")
+        return self._file
+
+    def __getitem__(self, i: int) -> dict:
+        name, t = self.index[i]
+        g = self._f()["data"][name]
+        T = self.lengths[name]
+        obs_t = np.clip(np.arange(t - self.n_obs + 1, t + 1), 0, T - 1)
+        act_t = np.clip(np.arange(t, t + self.horizon), 0, T - 1)
+        rgb = np.stack([_rows(g["obs"][f"{c}_rgb"], obs_t) for c in self.cameras], axis=1)  # (n_obs, n_cam, H, W, 3)
+        text = g["affordance"]["text"][t]
+        text = text.decode() if isinstance(text, bytes) else str(text)
+        item = {
+            "rgb": torch.from_numpy(rgb).permute(0, 1, 4, 2, 3).float() / 255.0,
+            "proprio": torch.from_numpy(self.normalizer.normalize_proprio(_rows(g["obs"]["proprio"], obs_t))),
+            "actions": torch.from_numpy(self.normalizer.normalize_actions(_rows(g["actions"], act_t))),
+            "select_mask": torch.from_numpy(g["affordance"]["select_mask"][t].astype(bool)),
+            "text": text,
+        }
+        if self.overlay:
+            cam = self.label_camera[name]
+            frame = g["obs"][f"{cam}_rgb"][t].copy()
+            draw_chain(frame, parse(text, camera=cam).chain)
+            item["overlay"] = torch.from_numpy(frame).permute(2, 0, 1).float() / 255.0
+        return item

@@ -1,0 +1,103 @@
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from coa_hybrid.cli import main
+from coa_hybrid.collect import CollectConfig, collect
+from coa_hybrid.dataset import dataset_info, demo_names, open_dataset, open_for_collection, read_stats
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.training_data import DemoWindows
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "ct.h5"
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=2, obstacles=True, seed=3, quiet=True))
+    assert r["demos"] == 2 and r["complete"]
+    return path
+
+
+def test_layout_of_a_demo(data):
+    with open_dataset(data) as f:
+        g = f["data"]["demo_0"]
+        T = g["actions"].shape[0]
+        assert g["obs"]["front_rgb"].shape == (T, 128, 128, 3) and g["obs"]["front_rgb"].dtype == np.uint8
+        assert g["obs"]["wrist_depth"].shape == (T, 128, 128) and g["obs"]["wrist_depth"].dtype == np.float32
+        assert g["obs"]["proprio"].shape == (T, 16) and g["actions"].shape == (T, 8)
+        aff = g["affordance"]
+        assert aff["object_bbox"].shape == (T, 4) and aff["movement_points"].shape[0] == T
+        assert aff["select_mask"].dtype == bool and aff["text"].shape == (T,)
+        assert g.attrs["task"] == "CleanTrash" and g.attrs["seed"] == 3 and g.attrs["success"]
+        assert g.attrs["front_K"].shape == (3, 3) and "report" in g.attrs
+        # actions are where the commanded joints are one recorded step later
+        np.testing.assert_allclose(g["actions"][0, :7], g["obs"]["proprio"][1, :7], atol=0.05)
+        assert f["meta"].attrs["schema_version"] == 1 and f["meta"].attrs["next_seed"] == 5
+    stats = read_stats(h5py.File(data, "r"))
+    assert stats["actions"]["min"].shape == (8,)
+
+
+def test_info_reports_coverage(data, capsys):
+    info = dataset_info(data)
+    assert info["demos"] == 2 and info["steps"] > 50 and info["cameras"] == ["front", "wrist"]
+    assert info["label_coverage"]["movement"] == 1.0 and 0 < info["label_coverage"]["object"] < 1
+    assert main(["dataset", "info", str(data)]) == 0
+    assert "2 demos" in capsys.readouterr().out
+
+
+def test_interrupted_demo_is_dropped_and_collection_resumes(data, tmp_path):
+    path = tmp_path / "copy.h5"
+    path.write_bytes(data.read_bytes())
+    with h5py.File(path, "a") as f:  # what a crash in the middle of a demo leaves behind
+        g = f["data"].create_group("incomplete_demo_2")
+        g.create_dataset("actions", data=np.zeros((3, 8)))
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=3, obstacles=True, seed=0, quiet=True))
+    assert r["resumed_from"] == 2 and r["demos"] == 3 and r["new_demos"] == 1
+    with open_dataset(path) as f:
+        assert demo_names(f) == ["demo_0", "demo_1", "demo_2"]
+        assert f["data"]["demo_2"].attrs["seed"] == 5  # continues the seed sequence, not --seed
+        assert not [n for n in f["data"] if n.startswith("incomplete")]
+
+
+def test_a_file_of_another_task_is_refused(data):
+    with pytest.raises(UserInputError, match="choose another --out"):
+        open_for_collection(data, task="CleanTrash", obstacles=False, fingerprint={}, command="")
+
+
+def test_bad_files_are_one_line_errors(tmp_path, capsys):
+    junk = tmp_path / "junk.h5"
+    junk.write_text("not hdf5")
+    assert main(["dataset", "info", str(junk)]) == 2
+    assert "not an HDF5 dataset" in capsys.readouterr().err
+
+
+def test_windows_for_training(data):
+    ds = DemoWindows(data, n_obs=2, horizon=8)
+    item = ds[0]
+    assert item["rgb"].shape == (2, 2, 3, 128, 128) and item["rgb"].dtype == torch.float32
+    assert 0.0 <= float(item["rgb"].min()) and float(item["rgb"].max()) <= 1.0
+    assert torch.equal(item["rgb"][0], item["rgb"][1])  # history before the start repeats frame 0
+    assert item["proprio"].shape == (2, 16) and item["actions"].shape == (8, 8)
+    assert item["overlay"].shape == (3, 128, 128) and item["select_mask"].shape == (4,)
+    assert isinstance(item["text"], str) and item["text"].startswith("object:")
+    acts = torch.stack([ds[i]["actions"] for i in range(0, len(ds), 5)])
+    assert float(acts.min()) >= -1.0 - 1e-5 and float(acts.max()) <= 1.0 + 1e-5
+    # the overlay is the frame with the chain drawn on it
+    raw = item["rgb"][-1, 0]
+    assert float((item["overlay"] - raw).abs().sum()) > 1.0
+    # unnormalize(normalize(a)) == a
+    g = h5py.File(data, "r")["data"]["demo_0"]
+    a = g["actions"][:8]
+    np.testing.assert_allclose(ds.normalizer.unnormalize_actions(ds.normalizer.normalize_actions(a)), a, atol=1e-5)
+    last = ds[ds.lengths["demo_0"] - 1]["actions"]
+    assert torch.equal(last[0], last[-1])  # the chunk after the end repeats the last action
+    with pytest.raises(UserInputError, match="cameras"):
+        DemoWindows(data, cameras=("side",))
+
+
+def test_show_writes_overlay_pngs(data, tmp_path):
+    out = tmp_path / "show"
+    assert main(["show", "--data", str(data), "--demo", "1", "--out", str(out), "--every", "20", "--video"]) == 0
+    pngs = sorted(out.glob("step_*.png"))
+    assert len(pngs) >= 3 and (out / "overlay.mp4").stat().st_size > 1000
+    assert main(["show", "--data", str(data), "--demo", "9", "--out", str(out)]) == 2
