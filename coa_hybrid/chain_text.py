@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 from coa_hybrid.affordance import AFFORDANCE_TYPES, KINDS, AffordanceChain, ObjectAffordance
 
-_KEY = re.compile(r"\b(object|grasp|spatial|movement)\s*:", re.IGNORECASE)
+_KEY = re.compile(r"(object|grasp|spatial|movement)\s*:", re.IGNORECASE)
 _NUM = r"[-+]?\d+(?:\.\d+)?"
 _POINT = re.compile(rf"\[\s*({_NUM})\s*,\s*({_NUM})\s*\]")
-_OBJECT = re.compile(rf"^(?P<name>[^\[\]:.]*?)\s*\[(?P<nums>[^\]]*)\]\s*$")
+_OBJECT = re.compile(r"^(?P<name>[^\[\]:.]*?)\s*\[(?P<nums>[^\]]*)\](?P<rest>.*)$", re.S)
 _NAME_BAD = re.compile(r"[\[\]:.]")
 
 
@@ -96,6 +96,9 @@ def _parse_object(body: str, problems: list[str]) -> ObjectAffordance | None:
         problems.append(f"object: expected 'name [x0, y0, x1, y1]', got {body[:40]!r}")
         return None
     name = m.group("name").strip()
+    rest = m.group("rest").strip(" .\n\t")
+    if rest:
+        problems.append(f"object: ignored text {rest[:40]!r}")
     nums = re.fullmatch(rf"\s*({_NUM})\s*,\s*({_NUM})\s*,\s*({_NUM})\s*,\s*({_NUM})\s*", m.group("nums"))
     if not name:
         problems.append("object: the name is missing")
