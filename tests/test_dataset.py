@@ -101,3 +101,14 @@ def test_show_writes_overlay_pngs(data, tmp_path):
     pngs = sorted(out.glob("step_*.png"))
     assert len(pngs) >= 3 and (out / "overlay.mp4").stat().st_size > 1000
     assert main(["show", "--data", str(data), "--demo", "9", "--out", str(out)]) == 2
+
+
+def test_collect_command_and_its_errors(tmp_path, capsys):
+    out = tmp_path / "one.h5"
+    assert main(["collect", "--task", "CleanTrash", "--episodes", "1", "--seed", "8", "--out", str(out), "--quiet"]) == 0
+    assert "1 demos (1 new" in capsys.readouterr().out
+    assert main(["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(out), "--quiet"]) == 0
+    assert "1 demos (0 new" in capsys.readouterr().out  # already complete: nothing to do
+    assert main(["collect", "--task", "CleanTrash", "--obstacles", "--episodes", "1", "--out", str(out)]) == 2
+    assert "choose another --out" in capsys.readouterr().err
+    assert main(["collect", "--task", "CleanTrash", "--episodes", "0", "--out", str(out)]) == 2
