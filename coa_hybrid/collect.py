@@ -113,8 +113,12 @@ class DemoRecorder:
 
     def finish(self, report=None) -> None:
         """Turn the recording into the demo's arrays (`self.arrays`)."""
-        grasps = self._expert.grasp_points if self._expert is not None else {}
-        self.arrays = {"obs": self.observations(), "actions": self.actions(), "affordance": self.labels(grasps)}
+        self.grasp_points = dict(self._expert.grasp_points) if self._expert is not None else {}
+        self.arrays = {"obs": self.observations(), "actions": self.actions(),
+                       "affordance": self.labels(self.grasp_points)}
+        self._expert = None  # the expert holds this recorder in its step hook: break the cycle
+        for st in self.steps:
+            del st["frames"]  # the images now live in self.arrays
 
     def labels(self, grasp_points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Affordance labels, one row per recorded step (NaN where an affordance is absent).

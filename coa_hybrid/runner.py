@@ -115,6 +115,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
                 o.on_step(expert)
         expert.on_step = on_step
     failure = expert.run()
+    expert.on_step = None
     for o in bound:
         o.finish(report)
 

@@ -101,6 +101,9 @@ def test_show_writes_overlay_pngs(data, tmp_path):
     pngs = sorted(out.glob("step_*.png"))
     assert len(pngs) >= 3 and (out / "overlay.mp4").stat().st_size > 1000
     assert main(["show", "--data", str(data), "--demo", "9", "--out", str(out)]) == 2
+    live = tmp_path / "live"
+    assert main(["show", "--task", "CleanTrash", "--seed", "2", "--out", str(live), "--every", "40"]) == 0
+    assert len(list(live.glob("step_*.png"))) >= 2
 
 
 def test_collect_command_and_its_errors(tmp_path, capsys):

@@ -148,5 +148,5 @@ def test_grasp_label_projects_the_grasp_the_expert_made(demo):
     aff = demo.arrays["affordance"]
     cam = demo.label_camera
     first = demo.steps[0]["target"]
-    uv, _ = cam.project(demo._expert.grasp_points[first])
+    uv, _ = cam.project(demo.grasp_points[first])
     np.testing.assert_allclose(aff["grasp_points"][0], uv, atol=1e-3)
