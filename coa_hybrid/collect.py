@@ -138,7 +138,7 @@ class DemoRecorder:
             "select_mask": np.zeros((n, 4), bool),
             "movement_world": np.full((n, cfg.n_movement, 3), np.nan, np.float32),
         }
-        texts = []
+        texts, status = [], []
         for i, st in enumerate(self.steps):
             c = st["control_index"]
             future = tcp[c: c + horizon + 1]
@@ -156,6 +156,8 @@ class DemoRecorder:
                     spatial = SpatialAffordance.from_world(cam, sp)
             chain = AffordanceChain(LABEL_CAMERA, obj, grasp, spatial, movement)
             texts.append(serialize(chain))
+            status.append("none" if target is None else "held" if st["holding"] else
+                          "visible" if st["box"] is not None else "hidden")
             out["select_mask"][i] = chain.select_mask
             if obj is not None:
                 out["object_bbox"][i] = obj.box
@@ -166,6 +168,7 @@ class DemoRecorder:
             out["movement_points"][i] = movement.uv
             out["movement_world"][i] = move_w
         out["text"] = np.array(texts, dtype=object)
+        out["object_status"] = np.array(status, dtype=object)
         return out
 
     def observations(self) -> dict[str, np.ndarray]:

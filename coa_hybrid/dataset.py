@@ -7,7 +7,8 @@
     /data/demo_<i>/actions                 (T, 8) float32: joint targets (7) [rad], gripper width [m]
     /data/demo_<i>/affordance/{object_bbox (T, 4), grasp_points (T, 3, 2), spatial_points (T, k, 2),
                                movement_points (T, m, 2), movement_world (T, m, 3), select_mask (T, 4),
-                               text (T,) utf-8}   pixels of the label camera; NaN where absent
+                               text (T,) utf-8, object_status (T,) utf-8: visible | hidden | held | none}
+                               pixels of the label camera; NaN where absent
     /data/demo_<i> attrs: task, variant, seed, instruction, success, label_camera, <camera>_K, report (JSON)
     /meta attrs: schema_version, env fingerprint, creation command, task, obstacles, next_seed, ...
     /meta/stats/<key>_{mean,std,min,max}: normalization statistics over every demo

@@ -138,6 +138,11 @@ def test_selection_drops_object_and_grasp_while_holding(demo):
     assert aff["select_mask"][holding, 2].all() and aff["select_mask"][:, 3].all()
     # before the first grasp every affordance is there (the trash is visible at the start)
     assert aff["select_mask"][0].all()
+    status = aff["object_status"]
+    assert set(status[holding]) == {"held"} and status[0] == "visible"
+    # a step without a box says why: the object is hidden from the camera (or held, or done)
+    no_box = ~aff["select_mask"][:, 0]
+    assert set(status[no_box]) <= {"hidden", "held", "none"}
     # the text says the same as the arrays
     from coa_hybrid.chain_text import parse
     for i in range(0, len(aff["text"]), 9):
