@@ -45,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     from coa_hybrid.tasks import TASKS
 
     p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
-    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,tasks}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,train,tasks}")
     sub.required = True
 
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
@@ -83,6 +83,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, required=True, help="folder for step_XXXX.png (and overlay.mp4)")
     s.add_argument("--every", type=_positive_int, default=10, help="write every N-th step as a PNG")
     s.add_argument("--video", action="store_true", help="also write overlay.mp4 of every step")
+
+    from models.config import VARIANTS
+
+    t = sub.add_parser("train", help="train the CoA policy (or an ablation variant) on a dataset")
+    t.add_argument("--data", type=Path, required=True, help="a dataset written by `collect`")
+    t.add_argument("--out", type=Path, required=True, help="checkpoint folder (safetensors + JSON)")
+    t.add_argument("--variant", default="coa", choices=VARIANTS,
+                   help="coa (text + visual affordances), dp (no affordances), text, visual")
+    t.add_argument("--no-selection", action="store_true", help="turn dynamic affordance selection off")
+    t.add_argument("--steps", type=_positive_int, default=3000)
+    t.add_argument("--batch-size", type=_positive_int, default=16)
+    t.add_argument("--lr", type=float, default=3e-4)
+    t.add_argument("--val-every", type=_positive_int, default=250, help="validate and save every N steps")
+    t.add_argument("--seed", type=_seed, default=0)
+    t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    t.add_argument("--quiet", action="store_true")
 
     sub.add_parser("tasks", help="list the tasks and their variants")
     return p
@@ -137,6 +153,21 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from coa_hybrid.train import TrainConfig, train
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
+                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
+                          seed=args.seed, resume=args.resume, quiet=args.quiet))
+    val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
+    print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
+          f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")
+    return 0
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from coa_hybrid.tasks import TASKS
 
@@ -150,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         commands = {"run": _cmd_run, "collect": _cmd_collect, "dataset": _cmd_dataset, "show": _cmd_show,
-                    "tasks": _cmd_tasks}
+                    "train": _cmd_train, "tasks": _cmd_tasks}
         return commands[args.command](args)
     except UserInputError as e:
         print(f"coa-hybrid: error: {e}", file=sys.stderr)

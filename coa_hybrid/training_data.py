@@ -8,6 +8,9 @@ Each item is one decision step t of one demo:
     overlay      (3, H, W) float32 in [0, 1]                  the chain drawn on the label camera's frame t
     select_mask  (4,) bool                                    object, grasp, spatial, movement present
     text         str                                          the chain text at t
+    instruction  str                                          the demo's instruction
+    box (4,), grasp (k_g, 2), spatial (k_s, 2), movement (m, 2) float32 in [0, 1] of the label
+    camera's image (0 where absent), spatial_valid (k_s,) bool  the chain's geometry
 
 Histories repeat the first frame before a demo starts; chunks repeat the last action
 after it ends (the robot holds still). Normalization statistics live in the file.
@@ -86,6 +89,10 @@ class DemoWindows(Dataset):
                 raise UserInputError(f"cameras {missing} not in the dataset; it has {sorted(have)}")
             self.normalizer = Normalizer.from_stats(read_stats(f))
             self.label_camera = {n: str(f["data"][n].attrs["label_camera"]) for n in names}
+            self.instruction = {n: str(f["data"][n].attrs["instruction"]) for n in names}
+            cam = self.label_camera[names[0]]
+            h, w = f["data"][names[0]]["obs"][f"{cam}_rgb"].shape[1:3]
+            self.image_wh = np.array([w, h], dtype=np.float32)
             self.lengths = {n: int(f["data"][n]["actions"].shape[0]) for n in names}
         self.index = [(n, t) for n in names for t in range(self.lengths[n])]
         self._file: h5py.File | None = None
@@ -113,7 +120,16 @@ class DemoWindows(Dataset):
             "actions": torch.from_numpy(self.normalizer.normalize_actions(_rows(g["actions"], act_t))),
             "select_mask": torch.from_numpy(g["affordance"]["select_mask"][t].astype(bool)),
             "text": text,
+            "instruction": self.instruction[name],
         }
+        aff = g["affordance"]
+        wh = self.image_wh
+        box = aff["object_bbox"][t] / np.concatenate([wh, wh])
+        spatial = aff["spatial_points"][t] / wh
+        item["spatial_valid"] = torch.from_numpy(~np.isnan(spatial[:, 0]))
+        for key, value in (("box", box), ("grasp", aff["grasp_points"][t] / wh), ("spatial", spatial),
+                           ("movement", aff["movement_points"][t] / wh)):
+            item[key] = torch.from_numpy(np.nan_to_num(value.astype(np.float32), nan=0.0))
         if self.overlay:
             cam = self.label_camera[name]
             frame = g["obs"][f"{cam}_rgb"][t].copy()

@@ -115,3 +115,25 @@ def test_collect_command_and_its_errors(tmp_path, capsys):
     assert main(["collect", "--task", "CleanTrash", "--obstacles", "--episodes", "1", "--out", str(out)]) == 2
     assert "choose another --out" in capsys.readouterr().err
     assert main(["collect", "--task", "CleanTrash", "--episodes", "0", "--out", str(out)]) == 2
+
+
+def test_training_is_seeded_and_resumes_exactly(data, tmp_path):
+    from coa_hybrid.train import TrainConfig, train
+    from models.checkpoint import load_checkpoint
+
+    kw = dict(data=data, batch_size=4, val_every=3, seed=1, quiet=True, val_fraction=0.5)
+    straight = train(TrainConfig(out=tmp_path / "a", steps=6, **kw))
+    assert straight["val_total"] is not None and straight["train_demos"] == 1 and straight["val_demos"] == 1
+    train(TrainConfig(out=tmp_path / "b", steps=3, **kw))
+    train(TrainConfig(out=tmp_path / "b", steps=6, resume=True, **kw))
+    pa, sa, _ = load_checkpoint(tmp_path / "a")
+    pb, sb, _ = load_checkpoint(tmp_path / "b")
+    for (k, va), (_, vb) in zip(pa.state_dict().items(), pb.state_dict().items()):
+        assert torch.equal(va, vb), k
+    assert [e["step"] for e in sb["log"]] == [3, 6] and sa["log"][-1]["val_total"] == sb["log"][-1]["val_total"]
+    with pytest.raises(UserInputError, match="--resume"):
+        train(TrainConfig(out=tmp_path / "a", steps=6, **kw))
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "c"), "--variant", "dp", "--steps", "2",
+                 "--batch-size", "2", "--quiet"]) == 0
+    assert load_checkpoint(tmp_path / "c")[0].cfg.variant == "dp"
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "d"), "--variant", "gpt"]) == 2

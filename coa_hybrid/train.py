@@ -1,0 +1,141 @@
+"""`coa-hybrid train`: fit the CoA policy (any ablation variant) on a demonstration dataset.
+
+Batches are drawn statelessly: the indices of step k come from a generator seeded with
+(seed, k), so a resumed run continues with exactly the batches it would have seen.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.tasks import TASKS
+from coa_hybrid.training_data import DemoWindows
+from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
+from models.config import VARIANTS, PolicyConfig
+from models.policy import CoAPolicy
+from models.tokenizer import Tokenizer, build_vocab
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: Path
+    out: Path
+    variant: str = "coa"
+    dynamic_selection: bool = True
+    steps: int = 3000
+    batch_size: int = 16
+    lr: float = 3e-4
+    val_every: int = 250
+    val_batches: int = 4
+    val_fraction: float = 0.1
+    seed: int = 0
+    n_obs: int = 2
+    horizon: int = 8
+    resume: bool = False
+    quiet: bool = False
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
+        for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
+            if getattr(self, name) < 1:
+                raise UserInputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.lr < 1 or not 0 <= self.val_fraction < 1:
+            raise UserInputError("--lr must be in (0, 1) and the validation fraction in [0, 1)")
+
+
+def collate(items: list[dict], tokenizer: Tokenizer) -> dict:
+    batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if torch.is_tensor(items[0][k])}
+    batch["words"], batch["words_pad"] = tokenizer.encode([it["instruction"] for it in items])
+    batch["text"] = [it["text"] for it in items]
+    return batch
+
+
+def task_vocabulary(extra: list[str]) -> tuple[str, ...]:
+    """Every word of every task's instructions (for generalisation to unseen phrasings of
+    the same vocabulary) and of `extra`."""
+    texts = list(extra)
+    for cls in TASKS.values():
+        task = cls(obstacles=True)
+        for seed in range(20):
+            ins = task.instructions(task.sample_layout(np.random.default_rng(seed)))
+            texts += list(ins.plain + ins.vague)
+    return build_vocab(texts)
+
+
+def _batch(ds: DemoWindows, idx: np.ndarray, tok: Tokenizer) -> dict:
+    return collate([ds[int(i)] for i in idx], tok)
+
+
+def train(cfg: TrainConfig) -> dict:
+    torch.manual_seed(cfg.seed)
+    probe = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon)
+    n_demos = len(probe.lengths)
+    n_val = int(round(cfg.val_fraction * n_demos)) if n_demos > 1 else 0
+    train_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=range(n_demos - n_val))
+    val_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=range(n_demos - n_val, n_demos)) \
+        if n_val else None
+    out = Path(cfg.out)
+    step0, log = 0, []
+    if cfg.resume and (out / "config.json").exists():
+        try:
+            policy, state, optim = load_checkpoint(out)
+        except CheckpointError as exc:
+            raise UserInputError(str(exc)) from None
+        policy.train()
+        step0, log = int(state.get("step", 0)), state.get("log", [])
+    else:
+        if out.exists() and any(out.iterdir()) and not cfg.resume:
+            raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
+        vocab = task_vocabulary(list(probe.instruction.values()))
+        pcfg = PolicyConfig(variant=cfg.variant, dynamic_selection=cfg.dynamic_selection, n_obs=cfg.n_obs,
+                            horizon=cfg.horizon, vocab=vocab)
+        policy, optim = CoAPolicy(pcfg), {}
+    tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    if optim:
+        restore_optimizer(opt, optim)
+
+    def val_loss() -> float | None:
+        if val_ds is None:
+            return None
+        policy.eval()
+        g = torch.Generator().manual_seed(cfg.seed + 991)
+        rng = np.random.default_rng(cfg.seed + 991)
+        with torch.no_grad():
+            losses = [float(policy.loss(_batch(val_ds, rng.integers(0, len(val_ds), cfg.batch_size), tok), g)["total"])
+                      for _ in range(cfg.val_batches)]
+        policy.train()
+        return float(np.mean(losses))
+
+    bar = tqdm(range(step0, cfg.steps), initial=step0, total=cfg.steps, desc=f"train {cfg.variant}", disable=cfg.quiet,
+               dynamic_ncols=True)
+    t0, last = time.perf_counter(), {}
+    for step in bar:
+        rng = np.random.default_rng([cfg.seed, step])
+        batch = _batch(train_ds, rng.integers(0, len(train_ds), cfg.batch_size), tok)
+        losses = policy.loss(batch, torch.Generator().manual_seed(cfg.seed * 1_000_003 + step))
+        opt.zero_grad()
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        opt.step()
+        last = {k: float(v.detach()) for k, v in losses.items()}
+        if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
+            entry = {"step": step + 1, "train": last, "val_total": val_loss()}
+            log.append(entry)
+            save_checkpoint(out, policy, optimizer=opt, extra={"step": step + 1, "log": log,
+                                                               "train_config": json.loads(json.dumps(asdict(cfg), default=str))})
+            bar.set_postfix(loss=f"{last['total']:.3f}", val=f"{entry['val_total']:.3f}" if entry["val_total"] else "-")
+    bar.close()
+    if step0 >= cfg.steps:
+        raise UserInputError(f"{out} is already trained to step {step0} >= --steps {cfg.steps}")
+    return {"out": str(out), "steps": cfg.steps, "train": last, "val_total": log[-1]["val_total"] if log else None,
+            "wall_time_s": round(time.perf_counter() - t0, 1), "train_demos": n_demos - n_val, "val_demos": n_val}

@@ -1,0 +1,80 @@
+"""Checkpoints: weights as safetensors, the config (vocabulary included) and training state as
+JSON. Never a pickle. Loading checks the files and says what is wrong in one line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from models.config import PolicyConfig
+from models.policy import CoAPolicy
+
+WEIGHTS, CONFIG, STATE = "model.safetensors", "config.json", "train_state.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that is missing, incomplete or does not match its config."""
+
+
+def save_checkpoint(folder: Path, policy: CoAPolicy, *, extra: dict | None = None,
+                    optimizer: torch.optim.Optimizer | None = None) -> Path:
+    """Write weights, config and (optionally) optimizer state + training info atomically-ish
+    (each file via a temporary name)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().clone() for k, v in policy.state_dict().items()}
+    if optimizer is not None:
+        for pid, group in optimizer.state_dict()["state"].items():
+            for k, v in group.items():
+                if torch.is_tensor(v):
+                    tensors[f"__optim__.{pid}.{k}"] = v.detach().contiguous().clone()
+    tmp = folder / (WEIGHTS + ".tmp")
+    save_file(tensors, str(tmp))
+    tmp.replace(folder / WEIGHTS)
+    (folder / (CONFIG + ".tmp")).write_text(policy.cfg.to_json())
+    (folder / (CONFIG + ".tmp")).replace(folder / CONFIG)
+    if extra is not None:
+        (folder / (STATE + ".tmp")).write_text(json.dumps(extra, indent=2))
+        (folder / (STATE + ".tmp")).replace(folder / STATE)
+    return folder
+
+
+def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
+    """Load optimizer tensors saved by `save_checkpoint` back into `optimizer`."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in tensors.items():
+        _, pid, name = key.split(".", 2)
+        state.setdefault(int(pid), {})[name] = v
+    sd = optimizer.state_dict()
+    optimizer.load_state_dict({"state": state, "param_groups": sd["param_groups"]})
+
+
+def load_checkpoint(folder: Path) -> tuple[CoAPolicy, dict, dict[str, torch.Tensor]]:
+    """(policy in eval mode, training state dict ({} if none), optimizer tensors)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointError(f"no checkpoint folder at {folder}")
+    for name in (WEIGHTS, CONFIG):
+        if not (folder / name).is_file():
+            raise CheckpointError(f"{folder} is not a checkpoint: {name} is missing")
+    try:
+        cfg = PolicyConfig.from_json((folder / CONFIG).read_text())
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{folder / CONFIG} is not a valid policy config: {exc}") from None
+    try:
+        tensors = load_file(str(folder / WEIGHTS))
+    except (SafetensorError, OSError, RuntimeError) as exc:
+        raise CheckpointError(f"{folder / WEIGHTS} is not a readable safetensors file: {exc}") from None
+    optim = {k: v for k, v in tensors.items() if k.startswith("__optim__.")}
+    weights = {k: v for k, v in tensors.items() if not k.startswith("__optim__.")}
+    policy = CoAPolicy(cfg)
+    missing, unexpected = policy.load_state_dict(weights, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{folder} does not match its config: missing {sorted(missing)[:3]}, "
+                              f"unexpected {sorted(unexpected)[:3]}")
+    state = json.loads((folder / STATE).read_text()) if (folder / STATE).is_file() else {}
+    return policy.eval(), state, optim

@@ -1,0 +1,85 @@
+"""The policy's configuration: one typed dataclass, validated (after lerobot's configs)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+#: Ablation variants of the paper: full CoA (text + visual affordance), the plain diffusion
+#: policy baseline ("dp": no affordances), text affordance only, visual affordance only.
+VARIANTS = ("coa", "dp", "text", "visual")
+AFFORDANCE_KINDS = ("object", "grasp", "spatial", "movement")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shapes: images (n_cameras, 3, image_size, image_size) per observation step; proprio
+    (proprio_dim,); actions (horizon, action_dim). Chain geometry: n_grasp, n_spatial,
+    n_movement points, coordinates normalized to [0, 1] of the label camera's image.
+
+    variant: one of VARIANTS; dynamic_selection: predict which affordances matter and drop the
+    others (off: every affordance is always used)."""
+
+    variant: str = "coa"
+    dynamic_selection: bool = True
+    n_cameras: int = 2
+    image_size: int = 64
+    patch_size: int = 8
+    n_obs: int = 2
+    proprio_dim: int = 16
+    action_dim: int = 8
+    horizon: int = 8
+    d_model: int = 128
+    n_heads: int = 4
+    n_layers: int = 3
+    overlay_layers: int = 2
+    fusion_layers: int = 2
+    max_text_len: int = 16
+    vocab: tuple[str, ...] = field(default=("<pad>", "<unk>"))
+    n_grasp: int = 3
+    n_spatial: int = 3
+    n_movement: int = 8
+    diffusion_steps: int = 100
+    inference_steps: int = 10
+    unet_channels: tuple[int, ...] = (128, 256)
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size ({self.image_size}) must be a multiple of patch_size ({self.patch_size})")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if not 1 <= self.inference_steps <= self.diffusion_steps:
+            raise ValueError("need 1 <= inference_steps <= diffusion_steps")
+        for name in ("n_cameras", "n_obs", "horizon", "n_layers", "n_grasp", "n_spatial", "n_movement"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.n_movement < 2:
+            raise ValueError("n_movement must be >= 2")
+        object.__setattr__(self, "vocab", tuple(self.vocab))
+        object.__setattr__(self, "unet_channels", tuple(self.unet_channels))
+
+    @property
+    def uses_text(self) -> bool:
+        return self.variant in ("coa", "text")
+
+    @property
+    def uses_visual(self) -> bool:
+        return self.variant in ("coa", "visual")
+
+    @property
+    def uses_affordances(self) -> bool:
+        return self.variant != "dp"
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PolicyConfig":
+        d = json.loads(text)
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}")
+        return cls(**d)

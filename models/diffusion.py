@@ -1,0 +1,112 @@
+"""The diffusion action head: a FiLM-conditioned 1D U-Net over action chunks (Diffusion Policy
+style), a DDPM noise schedule for training and DDIM sampling in a few steps at inference."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def cosine_alphas_cumprod(steps: int) -> torch.Tensor:
+    """alpha_bar_t, t = 0..steps-1 (Nichol & Dhariwal's cosine schedule)."""
+    s = 0.008
+    t = torch.linspace(0, steps, steps + 1, dtype=torch.float64) / steps
+    f = torch.cos((t + s) / (1 + s) * math.pi / 2) ** 2
+    ab = f / f[0]
+    betas = (1 - ab[1:] / ab[:-1]).clamp(max=0.999)
+    return torch.cumprod(1 - betas, 0).float()
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """(B,) integer steps -> (B, dim) sinusoidal embedding."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([args.sin(), args.cos()], dim=1)
+
+
+class FiLMResBlock(nn.Module):
+    """Conv1d residual block whose features are scaled and shifted by the condition (FiLM)."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int):
+        super().__init__()
+        self.conv1 = nn.Sequential(nn.Conv1d(c_in, c_out, 3, padding=1), nn.GroupNorm(8, c_out), nn.Mish())
+        self.conv2 = nn.Sequential(nn.Conv1d(c_out, c_out, 3, padding=1), nn.GroupNorm(8, c_out), nn.Mish())
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.conv1(x)
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        h = h * (1 + scale) + shift
+        return self.conv2(h) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """(B, H, A) noisy actions, (B,) steps, (B, C) condition -> (B, H, A) predicted noise."""
+
+    def __init__(self, action_dim: int, cond_dim: int, channels: tuple[int, ...] = (128, 256)):
+        super().__init__()
+        t_dim = channels[0]
+        self.t_mlp = nn.Sequential(nn.Linear(t_dim, 4 * t_dim), nn.Mish(), nn.Linear(4 * t_dim, t_dim))
+        self.t_dim = t_dim
+        c_dim = cond_dim + t_dim
+        self.down = nn.ModuleList()
+        c_prev = action_dim
+        for c in channels:
+            self.down.append(FiLMResBlock(c_prev, c, c_dim))
+            c_prev = c
+        self.mid = FiLMResBlock(c_prev, c_prev, c_dim)
+        self.up = nn.ModuleList()
+        for c in reversed(channels[:-1]):
+            self.up.append(FiLMResBlock(c_prev + c, c, c_dim))
+            c_prev = c
+        self.out = nn.Conv1d(c_prev, action_dim, 1)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        c = torch.cat([cond, self.t_mlp(timestep_embedding(t, self.t_dim))], dim=1)
+        h = x.transpose(1, 2)
+        skips = []
+        for blk in self.down:
+            h = blk(h, c)
+            skips.append(h)
+        h = self.mid(h, c)
+        for blk, s in zip(self.up, reversed(skips[:-1])):
+            h = blk(torch.cat([h, s], dim=1), c)
+        return self.out(h).transpose(1, 2)
+
+
+class DiffusionHead(nn.Module):
+    """Trains by predicting the noise added to action chunks; samples with DDIM."""
+
+    def __init__(self, action_dim: int, horizon: int, cond_dim: int, steps: int, inference_steps: int,
+                 channels: tuple[int, ...]):
+        super().__init__()
+        self.action_dim, self.horizon, self.steps, self.inference_steps = action_dim, horizon, steps, inference_steps
+        self.net = ConditionalUnet1D(action_dim, cond_dim, channels)
+        self.register_buffer("alphas_cumprod", cosine_alphas_cumprod(steps), persistent=False)
+
+    def loss(self, actions: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDPM loss: actions (B, H, A) in [-1, 1], cond (B, C)."""
+        b = actions.shape[0]
+        t = torch.randint(0, self.steps, (b,), generator=generator)
+        noise = torch.randn(actions.shape, generator=generator)
+        ab = self.alphas_cumprod[t].view(b, 1, 1)
+        noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
+        return nn.functional.mse_loss(self.net(noisy, t, cond), noise)
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """DDIM (eta = 0) from noise in `inference_steps` steps: (B, C) -> (B, H, A) in [-1, 1]."""
+        b = cond.shape[0]
+        x = torch.randn((b, self.horizon, self.action_dim), generator=generator)
+        ts = torch.linspace(self.steps - 1, 0, self.inference_steps).round().long()
+        for i, t in enumerate(ts):
+            ab = self.alphas_cumprod[t]
+            eps = self.net(x, t.repeat(b), cond)
+            x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1.0, 1.0)
+            ab_prev = self.alphas_cumprod[ts[i + 1]] if i + 1 < len(ts) else torch.tensor(1.0)
+            x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
+        return x

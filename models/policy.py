@@ -1,0 +1,189 @@
+"""The Chain-of-Affordance policy (CoA-VLA at a size that trains on a CPU).
+
+    images (B, n_obs, n_cam, 3, S, S), proprio (B, n_obs, P), instruction tokens (B, L)
+      -> backbone: ViT patch tokens + instruction tokens + one proprio token + a chain token,
+         a Transformer over all of them
+      -> chain head (structured): selection logits (4) from the chain token, then the geometry
+         of each affordance (object box, grasp / spatial points, movement polyline) in [0, 1]
+      -> co-injection: text-affordance tokens (the chain embedding and each selected affordance
+         through MLPs) + visual-affordance patch tokens (the chain drawn on the frame, encoded by
+         a second ViT), fused by two Transformer blocks
+      -> FiLM-conditioned diffusion head -> action chunk (B, H, A) in [-1, 1]
+
+Structured heads rather than autoregressive text: coordinates are always well formed and one
+forward pass predicts the whole chain (fast on a CPU); the text form is produced from them by
+the serializer, and the parser still guards every text that comes from elsewhere.
+Drawing the predicted chain needs the overlay renderer, which lives outside this package: the
+caller passes `draw(chain) -> (B, 3, S, S)`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import nn
+
+from models.config import PolicyConfig
+from models.diffusion import DiffusionHead
+from models.vit import PatchEncoder
+
+SELECT_OBJECT, SELECT_GRASP, SELECT_SPATIAL, SELECT_MOVEMENT = range(4)
+
+
+@dataclass
+class ChainTensors:
+    """A chain as tensors: select (B, 4) bool; box (B, 4); grasp (B, k_g, 2); spatial (B, k_s, 2);
+    movement (B, m, 2), all in [0, 1] of the label camera's image; valid masks where known."""
+
+    select: torch.Tensor
+    box: torch.Tensor
+    grasp: torch.Tensor
+    spatial: torch.Tensor
+    movement: torch.Tensor
+    spatial_valid: torch.Tensor | None = None
+    select_logits: torch.Tensor | None = None
+    embedding: torch.Tensor | None = None
+
+
+def _mlp(d_in: int, d_out: int, d_hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+
+
+class CoAPolicy(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.vision = PatchEncoder(cfg.image_size, cfg.patch_size, d, 1, cfg.n_heads, cfg.dropout)
+        self.camera_emb = nn.Parameter(torch.zeros(cfg.n_obs, cfg.n_cameras, 1, d))
+        self.word_emb = nn.Embedding(len(cfg.vocab), d, padding_idx=0)
+        self.word_pos = nn.Parameter(torch.zeros(1, cfg.max_text_len, d))
+        self.proprio = _mlp(cfg.n_obs * cfg.proprio_dim, d, d)
+        self.chain_query = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
+        self.backbone = nn.TransformerEncoder(layer, cfg.n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        k_g, k_s, m = cfg.n_grasp, cfg.n_spatial, cfg.n_movement
+        self.geometry_sizes = (4, 2 * k_g, 2 * k_s, 2 * m)
+        if cfg.uses_affordances:
+            self.select_head = _mlp(2 * d, 4, d)
+            self.geometry_head = _mlp(2 * d, sum(self.geometry_sizes) + k_s, 2 * d)
+            self.chain_embed = _mlp(2 * d, d, d)
+        if cfg.uses_text:
+            # one token for the chain embedding, one per affordance (suppressed when not selected)
+            self.text_tokens = nn.ModuleList([_mlp(d, d, d)] + [_mlp(n, d, d) for n in self.geometry_sizes])
+            self.kind_emb = nn.Parameter(torch.zeros(1, 5, d))
+        if cfg.uses_visual:
+            self.overlay_vision = PatchEncoder(cfg.image_size, cfg.patch_size, d, cfg.overlay_layers, cfg.n_heads,
+                                               cfg.dropout)
+        if cfg.uses_affordances:
+            fuse = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
+            self.fusion = nn.TransformerEncoder(fuse, cfg.fusion_layers, enable_nested_tensor=False)
+        cond_dim = 2 * d if cfg.uses_affordances else d
+        self.head = DiffusionHead(cfg.action_dim, cfg.horizon, cond_dim, cfg.diffusion_steps, cfg.inference_steps,
+                                  cfg.unet_channels)
+
+    # ---- stage 1: context and chain ------------------------------------------------------------
+    def encode(self, images: torch.Tensor, proprio: torch.Tensor, words: torch.Tensor, words_pad: torch.Tensor
+               ) -> torch.Tensor:
+        """(B, n_obs, n_cam, 3, S, S), (B, n_obs, P), (B, L), (B, L) -> context (B, 2d):
+        the pooled scene and the chain token."""
+        b, n_obs, n_cam = images.shape[:3]
+        patches = self.vision(images.flatten(0, 2))  # (B*n_obs*n_cam, N, d)
+        patches = patches.view(b, n_obs, n_cam, -1, patches.shape[-1]) + self.camera_emb
+        patches = patches.flatten(1, 3)
+        w = self.word_emb(words) + self.word_pos[:, : words.shape[1]]
+        p = self.proprio(proprio.flatten(1)).unsqueeze(1)
+        q = self.chain_query.expand(b, -1, -1)
+        x = torch.cat([q, p, w, patches], dim=1)
+        pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool), words_pad,
+                         torch.zeros(b, patches.shape[1], dtype=torch.bool)], dim=1)
+        h = self.norm(self.backbone(x, src_key_padding_mask=pad))
+        return torch.cat([h[:, 0], h[:, 1:].mean(1)], dim=1)
+
+    def predict_chain(self, context: torch.Tensor) -> ChainTensors:
+        """Selection first (dynamic affordance selection), then the geometry of the affordances."""
+        cfg = self.cfg
+        logits = self.select_head(context)
+        if cfg.dynamic_selection:
+            select = logits > 0
+        else:
+            select = torch.ones_like(logits, dtype=torch.bool)
+        g = torch.sigmoid(self.geometry_head(context))
+        n_box, n_g, n_s, n_m = self.geometry_sizes
+        b = context.shape[0]
+        box, grasp, spatial, move, sp_valid = torch.split(g, [n_box, n_g, n_s, n_m, cfg.n_spatial], dim=1)
+        x0, x1 = torch.minimum(box[:, 0], box[:, 2]), torch.maximum(box[:, 0], box[:, 2])
+        y0, y1 = torch.minimum(box[:, 1], box[:, 3]), torch.maximum(box[:, 1], box[:, 3])
+        return ChainTensors(select, torch.stack([x0, y0, x1, y1], 1), grasp.view(b, -1, 2), spatial.view(b, -1, 2),
+                            move.view(b, -1, 2), sp_valid > 0.5, logits, self.chain_embed(context))
+
+    # ---- stage 2: co-injection and actions -------------------------------------------------------
+    def condition(self, context: torch.Tensor, chain: ChainTensors | None, overlay: torch.Tensor | None) -> torch.Tensor:
+        """The diffusion head's condition: the context, fused with the chain's text tokens and the
+        overlay's patch tokens (when the variant uses them)."""
+        cfg = self.cfg
+        if not cfg.uses_affordances:
+            return context[:, cfg.d_model:]
+        b = context.shape[0]
+        tokens, pad = [context[:, : cfg.d_model].unsqueeze(1)], [torch.zeros(b, 1, dtype=torch.bool)]
+        if cfg.uses_text:
+            select = chain.select if cfg.dynamic_selection else torch.ones_like(chain.select)
+            parts = [chain.box, chain.grasp.flatten(1), chain.spatial.flatten(1), chain.movement.flatten(1)]
+            t = [self.text_tokens[0](chain.embedding)]
+            for k, part in enumerate(parts):
+                t.append(self.text_tokens[k + 1](part) * select[:, k: k + 1])  # unselected: zero
+            tokens.append(torch.stack(t, 1) + self.kind_emb)
+            pad.append(torch.cat([torch.zeros(b, 1, dtype=torch.bool), ~select], 1))  # and not attended
+        if cfg.uses_visual:
+            if overlay is None:
+                raise ValueError(f"variant {cfg.variant!r} needs the overlay image")
+            tokens.append(self.overlay_vision(overlay))
+            pad.append(torch.zeros(b, tokens[-1].shape[1], dtype=torch.bool))
+        x = torch.cat(tokens, 1)
+        fused = self.fusion(x, src_key_padding_mask=torch.cat(pad, 1))
+        return torch.cat([context[:, cfg.d_model:], fused[:, 0]], dim=1)
+
+    # ---- training and inference -----------------------------------------------------------------
+    def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Diffusion loss on the action chunk plus, with affordances, the chain loss (selection BCE
+        and L1 on the geometry that is present). The action head is conditioned on the
+        ground-truth chain and overlay (teacher forcing)."""
+        context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+        out = {}
+        chain = None
+        if self.cfg.uses_affordances:
+            pred = self.predict_chain(context)
+            gt_sel = batch["select_mask"].float()
+            out["select"] = nn.functional.binary_cross_entropy_with_logits(pred.select_logits, gt_sel)
+            geo = 0.0
+            for k, (p, g, valid) in enumerate([
+                    (pred.box, batch["box"], batch["select_mask"][:, 0:1]),
+                    (pred.grasp.flatten(1), batch["grasp"].flatten(1), batch["select_mask"][:, 1:2]),
+                    (pred.spatial.flatten(1), batch["spatial"].flatten(1), batch["spatial_valid"].repeat_interleave(2, 1)),
+                    (pred.movement.flatten(1), batch["movement"].flatten(1), batch["select_mask"][:, 3:4])]):
+                w = valid.float().expand_as(p)
+                geo = geo + (torch.abs(p - g) * w).sum() / w.sum().clamp(min=1.0)
+            out["geometry"] = geo
+            chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
+                                 batch["movement"], embedding=pred.embedding)
+        cond = self.condition(context, chain, batch.get("overlay"))
+        out["diffusion"] = self.head.loss(batch["actions"], cond, generator)
+        out["total"] = out["diffusion"] + out.get("select", 0.0) + out.get("geometry", 0.0)
+        return out
+
+    @torch.no_grad()
+    def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, ChainTensors | None]:
+        """Action chunk (B, H, A) in [-1, 1] and the predicted chain (None for the dp variant).
+        `draw(chain)` renders the predicted chain onto the current frame for the visual branch."""
+        context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+        chain = self.predict_chain(context) if self.cfg.uses_affordances else None
+        overlay = None
+        if self.cfg.uses_visual:
+            if draw is None:
+                raise ValueError(f"variant {self.cfg.variant!r} needs draw(chain) for its visual branch")
+            overlay = draw(chain)
+        return self.head.sample(self.condition(context, chain, overlay), generator), chain

@@ -1,0 +1,189 @@
+"""The CoA policy: shapes, a training step, checkpoints, ablation switches, selection."""
+
+import numpy as np
+import pytest
+import torch
+
+from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
+from models.config import PolicyConfig
+from models.diffusion import DiffusionHead, cosine_alphas_cumprod
+from models.policy import CoAPolicy
+from models.tokenizer import Tokenizer, build_vocab
+
+VOCAB = build_vocab(["put the trash in the bin", "clean the table"])
+SMALL = dict(vocab=VOCAB, d_model=32, n_heads=2, n_layers=1, overlay_layers=1, fusion_layers=2, image_size=32,
+             patch_size=8, unet_channels=(32, 64), diffusion_steps=20, inference_steps=4)
+
+
+def _batch(cfg: PolicyConfig, b: int = 4, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    tok = Tokenizer(cfg.vocab, cfg.max_text_len)
+    words, pad = tok.encode(["put the trash in the bin", "clean the table"] * (b // 2))
+    select = torch.tensor([[1, 1, 1, 1], [0, 0, 1, 1]] * (b // 2), dtype=torch.bool)
+    return {
+        "rgb": torch.rand(b, cfg.n_obs, cfg.n_cameras, 3, 48, 48, generator=g),
+        "proprio": torch.randn(b, cfg.n_obs, cfg.proprio_dim, generator=g),
+        "words": words, "words_pad": pad,
+        "actions": torch.rand(b, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1,
+        "select_mask": select,
+        "box": torch.rand(b, 4, generator=g), "grasp": torch.rand(b, cfg.n_grasp, 2, generator=g),
+        "spatial": torch.rand(b, cfg.n_spatial, 2, generator=g), "spatial_valid": torch.ones(b, cfg.n_spatial, dtype=torch.bool),
+        "movement": torch.rand(b, cfg.n_movement, 2, generator=g),
+        "overlay": torch.rand(b, 3, 48, 48, generator=g),
+    }
+
+
+@pytest.mark.parametrize("variant", ["coa", "dp", "text", "visual"])
+def test_shapes_through_every_variant(variant):
+    cfg = PolicyConfig(variant=variant, **SMALL)
+    policy = CoAPolicy(cfg).eval()
+    batch = _batch(cfg)
+    ctx = policy.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+    assert ctx.shape == (4, 2 * cfg.d_model)
+    draw = lambda chain: torch.rand(4, 3, 48, 48)  # noqa: E731
+    actions, chain = policy.predict(batch, draw=draw, generator=torch.Generator().manual_seed(0))
+    assert actions.shape == (4, cfg.horizon, cfg.action_dim)
+    assert float(actions.abs().max()) <= 1.0 + 1e-6
+    if variant == "dp":
+        assert chain is None
+    else:
+        assert chain.select.shape == (4, 4) and chain.box.shape == (4, 4)
+        assert chain.movement.shape == (4, cfg.n_movement, 2)
+        assert torch.all((chain.box[:, 0] <= chain.box[:, 2]) & (chain.box[:, 1] <= chain.box[:, 3]))
+        assert float(chain.grasp.min()) >= 0 and float(chain.grasp.max()) <= 1
+
+
+def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    cfg = PolicyConfig(**SMALL)
+    policy = CoAPolicy(cfg)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    batch = _batch(cfg)
+
+    def loss():
+        return policy.loss(batch, torch.Generator().manual_seed(7))["total"]
+
+    before = float(loss().detach())
+    for _ in range(5):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    assert float(loss().detach()) < before
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
+    torch.manual_seed(1)
+    cfg = PolicyConfig(**SMALL)
+    policy = CoAPolicy(cfg).eval()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    policy.loss(_batch(cfg))["total"].backward()
+    opt.step()
+    save_checkpoint(tmp_path / "ck", policy, optimizer=opt, extra={"step": 1})
+    loaded, state, optim = load_checkpoint(tmp_path / "ck")
+    assert state["step"] == 1 and loaded.cfg == cfg
+    batch = _batch(cfg)
+    draw = lambda chain: torch.full((4, 3, 48, 48), 0.5)  # noqa: E731
+    a1, c1 = policy.predict(batch, draw=draw, generator=torch.Generator().manual_seed(3))
+    a2, c2 = loaded.predict(batch, draw=draw, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a1, a2) and torch.equal(c1.movement, c2.movement)
+    opt2 = torch.optim.AdamW(loaded.parameters(), lr=1e-3)
+    restore_optimizer(opt2, optim)
+    assert opt2.state_dict()["state"].keys() == opt.state_dict()["state"].keys()
+    assert not any(p.suffix == ".pkl" or p.suffix == ".pt" for p in (tmp_path / "ck").iterdir())
+
+
+def test_corrupted_or_missing_checkpoints_are_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint folder"):
+        load_checkpoint(tmp_path / "nope")
+    folder = tmp_path / "bad"
+    save_checkpoint(folder, CoAPolicy(PolicyConfig(**SMALL)))
+    (folder / "model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="not a readable safetensors"):
+        load_checkpoint(folder)
+    (folder / "config.json").write_text('{"variant": "magic"}')
+    with pytest.raises(CheckpointError, match="not a valid policy config"):
+        load_checkpoint(folder)
+
+
+def _condition(policy, batch, overlay=None, select=None):
+    ctx = policy.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+    chain = policy.predict_chain(ctx) if policy.cfg.uses_affordances else None
+    if chain is not None and select is not None:
+        chain.select = select
+    return policy.condition(ctx, chain, overlay)
+
+
+def test_ablation_switches_remove_their_input():
+    torch.manual_seed(2)
+    batch = _batch(PolicyConfig(**SMALL))
+    a, b = torch.zeros(4, 3, 48, 48), torch.ones(4, 3, 48, 48)
+    text_only = CoAPolicy(PolicyConfig(variant="text", **SMALL)).eval()
+    assert not hasattr(text_only, "overlay_vision")
+    assert torch.equal(_condition(text_only, batch, a), _condition(text_only, batch, b))  # the overlay is ignored
+    full = CoAPolicy(PolicyConfig(variant="coa", **SMALL)).eval()
+    assert not torch.allclose(_condition(full, batch, a), _condition(full, batch, b))  # ...and used when on
+    dp = CoAPolicy(PolicyConfig(variant="dp", **SMALL)).eval()
+    assert not hasattr(dp, "select_head") and not hasattr(dp, "fusion")
+    assert _condition(dp, batch).shape[1] == dp.cfg.d_model
+    visual = CoAPolicy(PolicyConfig(variant="visual", **SMALL)).eval()
+    assert not hasattr(visual, "text_tokens")
+    with pytest.raises(ValueError, match="overlay"):
+        _condition(visual, batch, None)
+
+
+def test_selection_suppresses_object_and_grasp_tokens_when_holding():
+    torch.manual_seed(3)
+    policy = CoAPolicy(PolicyConfig(variant="text", **SMALL)).eval()
+    batch = _batch(policy.cfg)
+    holding = torch.tensor([[0, 0, 1, 1]] * 4, dtype=torch.bool)
+    ctx = policy.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+    chain = policy.predict_chain(ctx)
+    chain.select = holding
+    base = policy.condition(ctx, chain, None)
+    # moving the (unselected) object box and grasp points changes nothing
+    chain.box = torch.rand_like(chain.box)
+    chain.grasp = torch.rand_like(chain.grasp)
+    assert torch.allclose(policy.condition(ctx, chain, None), base, atol=1e-6)
+    # while moving the (selected) movement does
+    chain.movement = torch.rand_like(chain.movement)
+    assert not torch.allclose(policy.condition(ctx, chain, None), base, atol=1e-6)
+    # with dynamic selection off, every affordance is used even when the head says otherwise
+    off = CoAPolicy(PolicyConfig(variant="text", dynamic_selection=False, **SMALL)).eval()
+    off.load_state_dict(policy.state_dict())
+    ctx = off.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+    c = off.predict_chain(ctx)
+    assert bool(c.select.all())
+
+
+def test_ddim_sampling_denoises_a_known_chunk():
+    """A head trained briefly on one constant chunk samples near it (the schedule and the
+    sampler agree)."""
+    torch.manual_seed(4)
+    head = DiffusionHead(2, 4, 8, steps=20, inference_steps=5, channels=(16, 32))
+    target = torch.tensor([[0.5, -0.5]]).repeat(4, 1)[None].repeat(8, 1, 1)
+    cond = torch.zeros(8, 8)
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    for _ in range(300):
+        opt.zero_grad()
+        head.loss(target, cond).backward()
+        opt.step()
+    sample = head.sample(cond[:2], torch.Generator().manual_seed(0))
+    assert float((sample - target[:2]).abs().mean()) < 0.15
+    ab = cosine_alphas_cumprod(100)
+    assert torch.all(ab[1:] < ab[:-1]) and 0 < float(ab[-1]) < 0.01
+
+
+def test_config_validates():
+    with pytest.raises(ValueError, match="variant must be one of"):
+        PolicyConfig(variant="gpt")
+    with pytest.raises(ValueError, match="multiple of patch_size"):
+        PolicyConfig(image_size=60, patch_size=8)
+    assert PolicyConfig.from_json(PolicyConfig(**SMALL).to_json()) == PolicyConfig(**SMALL)
+
+
+def test_tokenizer_pads_and_maps_unknown_words():
+    tok = Tokenizer(VOCAB, 6)
+    ids, pad = tok.encode(["clean the table", "wipe the table please now and then"])
+    assert ids.shape == (2, 6) and pad[0].tolist() == [False, False, False, True, True, True]
+    assert ids[1, 0] == 1 and not pad[1].any()  # "wipe" is unknown; the sentence is cut at 6
+    np.testing.assert_array_equal(ids[0, :3].numpy(), [VOCAB.index(w) for w in ("clean", "the", "table")])
