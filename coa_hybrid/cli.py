@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, default=None, help="run directory (default runs/<task>-<mode>-<time>)")
     r.add_argument("--video", action="store_true", help="write episode_XXXX.mp4 with the overlays drawn in")
     r.add_argument("--instruction", default=None, help="instruction text (default: sampled from the task's)")
+    r.add_argument("--checkpoint", type=Path, default=None,
+                   help="policy checkpoint for --mode learned (default: the bundled checkpoints/coa_cleantrash)")
+    r.add_argument("--time-limit", type=float, default=None, help="simulated seconds an episode may take "
+                   "(default: the task's)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     c = sub.add_parser("collect", help="record planner-only demonstrations with affordance labels (HDF5)")
@@ -108,7 +112,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from coa_hybrid.runner import RunConfig, run
 
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode, episodes=args.episodes, seed=args.seed,
-                    out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction)
+                    out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
+                    checkpoint=args.checkpoint, time_limit=args.time_limit)
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "

@@ -150,7 +150,8 @@ class PlannerExpert:
     """Runs one episode of the planner-only path on an `Environment` that was just reset."""
 
     def __init__(self, env: Environment, report: SafetyReport, config: ExpertConfig = ExpertConfig(),
-                 *, panda: PinocchioPanda | None = None, on_step: Callable[[], None] | None = None):
+                 *, panda: PinocchioPanda | None = None, on_step: Callable[[], None] | None = None,
+                 time_limit: float | None = None):
         self.env = env
         self.report = report
         self.cfg = config
@@ -158,6 +159,7 @@ class PlannerExpert:
         self.world = CollisionWorld(self.panda, support=TABLE)
         self.stats = PlanStats()
         self.on_step = on_step
+        self.time_limit = env.task.time_limit if time_limit is None else time_limit
         self.rng = np.random.default_rng(env.seed)
         self.preview_tcp: np.ndarray | None = None  # (N, 3) planned TCP path of the running segment
         self.preview_points: dict[str, np.ndarray] = {}
@@ -202,7 +204,7 @@ class PlannerExpert:
                 attempts[goal.obj] = attempts.get(goal.obj, 0) + 1
                 if attempts[goal.obj] > self.cfg.max_attempts:
                     raise EpisodeAborted("pick_failed")
-                if env.t > task.time_limit:
+                if env.t > self.time_limit:
                     raise EpisodeAborted("timeout")
                 self.pick_and_place(goal)
             self.target = None

@@ -15,19 +15,22 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
 from tqdm import tqdm
 
 from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.expert import ExpertConfig, PlannerExpert
+from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.expert import ExpertConfig, PlanStats, PlannerExpert
 from coa_hybrid.report import Check, SafetyReport, summarize, summary_markdown, write_json
 from coa_hybrid.tasks import make_task
 from coa_hybrid.video import RolloutRecorder
 from planners.path import CHECK_RESOLUTION
+from planners.timing import LIMIT_UNITS, check_limits
 from robots.pinocchio_panda import load_pinocchio_panda
 
-#: Modes available in this build. `learned` and `verified` arrive with the CoA policy.
-MODES = ("planner",)
+#: Modes available in this build (`verified` arrives with the verifier).
+MODES = ("planner", "learned")
 
 
 @dataclass(frozen=True)
@@ -41,8 +44,12 @@ class RunConfig:
     video: bool = False
     quiet: bool = False
     instruction: str | None = None
+    checkpoint: Path | None = None
+    time_limit: float | None = None  # simulated seconds an episode may take (default: the task's)
 
     def __post_init__(self) -> None:
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise UserInputError(f"--time-limit must be > 0 s, got {self.time_limit}")
         if self.mode not in MODES:
             raise UserInputError(f"unknown mode {self.mode!r}; valid modes: {', '.join(MODES)}")
         if self.episodes < 1:
@@ -89,7 +96,7 @@ def prepare_out(out: Path) -> Path:
 
 
 def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str, env_info: dict,
-                observers: Sequence[Any] = ()) -> dict[str, Any]:
+                observers: Sequence[Any] = (), policy=None) -> dict[str, Any]:
     """One rollout in `cfg.mode`; returns its safety report (a JSON-ready dict).
 
     observers: factories `make(env) -> observer`, called once the episode is reset; each
@@ -99,15 +106,22 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     instruction = cfg.instruction if cfg.instruction is not None else env.instruction
     report = SafetyReport(run={
         "task": cfg.task, "variant": env.task.variant, "mode": cfg.mode, "obstacles": cfg.obstacles, "seed": seed,
-        "instruction": instruction, "git_sha": sha, "checkpoint_sha256": None,
+        "instruction": instruction, "git_sha": sha,
+        "checkpoint_sha256": checkpoint_sha256(policy.path) if policy is not None else None,
         "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
         "physics_dt_s": env.config.physics_dt,
     })
     report.add(Check("instruction", "input", "pass", "OK", f"instruction: {instruction!r}"))
-    report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
-    report.add(Check("perception", "perception", "skipped", "OK",
-                     "planner mode reads privileged object poses from the simulator"))
-    expert = PlannerExpert(env, report, ExpertConfig(), panda=panda)
+    if cfg.mode == "planner":
+        report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
+        report.add(Check("perception", "perception", "skipped", "OK",
+                         "planner mode reads privileged object poses from the simulator"))
+        expert = PlannerExpert(env, report, ExpertConfig(), panda=panda, time_limit=cfg.time_limit)
+    else:
+        report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
+        report.add(Check("perception", "perception", "skipped", "OK",
+                         "learned mode: the policy's chain is used as predicted, not verified"))
+        expert = PolicyAgent(env, report, policy, instruction=instruction, time_limit=cfg.time_limit)
     bound = [make(env) for make in observers]
     if bound:
         def on_step() -> None:
@@ -120,12 +134,20 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         o.finish(report)
 
     mon = env.monitor
+    commanded = check_limits(np.array(mon.commanded), env.config.control_dt)
+    report.add(Check("exec_commands", "exec", "pass" if commanded.ok else "fail",
+                     "OK" if commanded.ok else f"E_LIMIT_{commanded.worst_kind.upper()}",
+                     "every command sent, at the control rate, against the Franka limits: "
+                     + ", ".join(f"{k} {v:.0%}" for k, v in commanded.fractions.items()),
+                     value=commanded.value, threshold=commanded.threshold, unit=LIMIT_UNITS[commanded.worst_kind],
+                     margin=commanded.margin, worst_joint=commanded.worst_joint, worst_index=commanded.worst_index))
     success = env.success()
     disturbed = env.disturbed()
     displacements = env.displacements()
     collision_objects = {o: p for o, p in mon.contacts.items()}
     fatal = sorted(w for w in mon.warnings if w in FATAL_WARNINGS)
     limit_fail = [c for c in report.checks if c.id.startswith("limits[") and c.status == "fail"]
+    limit_fail += [] if commanded.ok else ["exec_commands"]
     qd_ok = mon.max_qd_fraction <= 1.0
 
     report.add(Check("exec_velocity", "exec", "pass" if qd_ok else "fail", "OK" if qd_ok else "E_EXEC_LIMIT_QD",
@@ -152,7 +174,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     report.add(Check("task_success", "post", "pass" if success else "fail", "OK" if success else "E_TASK_FAILED",
                      f"{cfg.task} success: {success}"))
 
-    st = expert.stats
+    st = expert.stats if isinstance(expert, PlannerExpert) else PlanStats()
     report.plan = {
         "segments": st.segments,
         "plan_calls": st.plan_calls,
@@ -161,8 +183,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "states_checked": st.states_checked,
         "planner_states_checked": st.planner_states_checked,
         "collision_check_resolution_rad": CHECK_RESOLUTION,
-        "planner_resolution_rad": expert.cfg.planner.resolution,
-        "planner": expert.cfg.planner.planner,
+        "planner_resolution_rad": ExpertConfig().planner.resolution if cfg.mode == "planner" else None,
+        "planner": ExpertConfig().planner.planner if cfg.mode == "planner" else None,
         "limit_fraction": st.fractions,
         "largest_step_rad": st.largest_step,
     }
@@ -208,6 +230,13 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     out = prepare_out(cfg.out if cfg.out is not None else _default_out(cfg))
     env = Environment(task, EnvConfig())
     panda = load_pinocchio_panda()
+    policy = None
+    if cfg.mode == "learned":
+        ckpt = cfg.checkpoint if cfg.checkpoint is not None else BUNDLED_CHECKPOINT
+        if not Path(ckpt).exists():
+            raise UserInputError(f"--mode learned needs a checkpoint: none at {ckpt}; train one with "
+                                 "`coa-hybrid train` and pass --checkpoint PATH")
+        policy = load_policy(Path(ckpt))
     sha, info = git_sha(), environment_info()
     reports, steps, wall = [], 0, 0.0
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
@@ -217,9 +246,10 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
         observers = []
         if cfg.video:
             video = out / f"episode_{i:04d}.mp4"
-            observers.append(lambda e, video=video, seed=seed: RolloutRecorder(
-                e, label=f"{cfg.task} {cfg.mode} seed {seed}", path=video))
-        rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers)
+            camera = "overview" if cfg.mode == "planner" else policy.label_camera
+            observers.append(lambda e, video=video, seed=seed, camera=camera: RolloutRecorder(
+                e, camera=camera, label=f"{cfg.task} {cfg.mode} seed {seed}", path=video))
+        rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers, policy=policy)
         wall += time.perf_counter() - t0
         steps += rep["execution"]["steps"]
         write_json(out / f"episode_{i:04d}.json", rep)
@@ -234,3 +264,14 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     (out / "summary.md").write_text(summary_markdown(summary, reports))
     return out, summary
 
+
+
+def checkpoint_sha256(folder: Path) -> str:
+    """sha256 of the checkpoint's weights file."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(Path(folder) / "model.safetensors", "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

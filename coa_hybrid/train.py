@@ -131,8 +131,11 @@ def train(cfg: TrainConfig) -> dict:
         if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
             entry = {"step": step + 1, "train": last, "val_total": val_loss()}
             log.append(entry)
-            save_checkpoint(out, policy, optimizer=opt, extra={"step": step + 1, "log": log,
-                                                               "train_config": json.loads(json.dumps(asdict(cfg), default=str))})
+            save_checkpoint(out, policy, optimizer=opt, extra={
+                "step": step + 1, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
+                "normalizer": train_ds.normalizer.to_json(), "cameras": list(train_ds.cameras),
+                "label_camera": next(iter(train_ds.label_camera.values())), "image_wh": train_ds.image_wh.tolist(),
+                "record_every": train_ds.record_every, "data": str(cfg.data)})
             bar.set_postfix(loss=f"{last['total']:.3f}", val=f"{entry['val_total']:.3f}" if entry["val_total"] else "-")
     bar.close()
     if step0 >= cfg.steps:

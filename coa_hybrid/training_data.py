@@ -59,6 +59,15 @@ class Normalizer:
     def normalize_proprio(self, p: np.ndarray) -> np.ndarray:
         return ((p - self.proprio_mean) / np.maximum(self.proprio_std, 1e-6)).astype(np.float32)
 
+    def to_json(self) -> dict:
+        return {k: np.asarray(getattr(self, k)).tolist() for k in
+                ("action_min", "action_max", "proprio_mean", "proprio_std")}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Normalizer":
+        return cls(*(np.asarray(d[k], dtype=np.float64) for k in
+                     ("action_min", "action_max", "proprio_mean", "proprio_std")))
+
 
 def _rows(dset: h5py.Dataset, idx: np.ndarray) -> np.ndarray:
     """dset[idx] for sorted indices with repeats (h5py reads a slice; numpy repeats the rows)."""
@@ -90,6 +99,7 @@ class DemoWindows(Dataset):
             self.normalizer = Normalizer.from_stats(read_stats(f))
             self.label_camera = {n: str(f["data"][n].attrs["label_camera"]) for n in names}
             self.instruction = {n: str(f["data"][n].attrs["instruction"]) for n in names}
+            self.record_every = int(f["data"][names[0]].attrs["record_every"])
             cam = self.label_camera[names[0]]
             h, w = f["data"][names[0]]["obs"][f"{cam}_rgb"].shape[1:3]
             self.image_wh = np.array([w, h], dtype=np.float32)

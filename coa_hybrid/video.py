@@ -8,7 +8,8 @@ import imageio.v2 as imageio
 import numpy as np
 
 from coa_hybrid.env import Environment
-from coa_hybrid.overlay import caption, draw_world
+from coa_hybrid.affordance import AffordanceChain
+from coa_hybrid.overlay import caption, draw_chain, draw_world
 
 
 class RolloutRecorder:
@@ -25,18 +26,25 @@ class RolloutRecorder:
         self.label = label
         self.frames: list[np.ndarray] = []
 
-    def capture(self, movement: np.ndarray | None = None, points: dict[str, np.ndarray] | None = None) -> None:
-        """Render a frame (every `every`-th step) with the movement (N, 3) and points drawn in."""
+    def capture(self, movement: np.ndarray | None = None, points: dict[str, np.ndarray] | None = None,
+                chain: AffordanceChain | None = None, chain_width: int | None = None) -> None:
+        """Render a frame (every `every`-th step) with the movement (N, 3) and points drawn in, and
+        a chain in this camera's pixels at `chain_width` px wide (rescaled to the video)."""
         if self.env.monitor.steps % self.every:
             return
         frame = self.env.render(self.camera, width=self.width, height=self.height, shadows=True)
         img = frame.rgb.copy()
         draw_world(img, frame.K, frame.T_world_cam, movement=movement, points=points)
+        if chain is not None and chain.camera == self.camera and chain_width:
+            draw_chain(img, chain.scaled(self.width / chain_width))
         caption(img, f"{self.label}  t={self.env.t:5.2f}s")
         self.frames.append(img)
 
-    def on_step(self, expert) -> None:
-        self.capture(expert.preview_tcp, expert.preview_points)
+    def on_step(self, actor) -> None:
+        """actor: the planner expert (planned movement, points) or the policy agent (its chain)."""
+        lp = getattr(actor, "lp", None)
+        self.capture(actor.preview_tcp, actor.preview_points, getattr(actor, "last_chain", None),
+                     lp.image_wh[0] if lp is not None else None)
 
     def finish(self, report=None) -> None:
         if self.path is not None:

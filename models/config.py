@@ -29,7 +29,7 @@ class PolicyConfig:
     proprio_dim: int = 16
     action_dim: int = 8
     horizon: int = 8
-    d_model: int = 128
+    d_model: int = 96
     n_heads: int = 4
     n_layers: int = 3
     overlay_layers: int = 2
@@ -41,7 +41,7 @@ class PolicyConfig:
     n_movement: int = 8
     diffusion_steps: int = 100
     inference_steps: int = 10
-    unet_channels: tuple[int, ...] = (128, 256)
+    unet_channels: tuple[int, ...] = (64, 128)
     dropout: float = 0.0
 
     def __post_init__(self) -> None:

@@ -137,3 +137,22 @@ def test_training_is_seeded_and_resumes_exactly(data, tmp_path):
                  "--batch-size", "2", "--quiet"]) == 0
     assert load_checkpoint(tmp_path / "c")[0].cfg.variant == "dp"
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "d"), "--variant", "gpt"]) == 2
+
+
+def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(data, tmp_path):
+    import json
+
+    ck = tmp_path / "ck"
+    assert main(["train", "--data", str(data), "--out", str(ck), "--steps", "2", "--batch-size", "2", "--quiet"]) == 0
+    out = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck),
+                 "--seed", "4", "--time-limit", "2.0", "--out", str(out), "--quiet"]) == 0
+    rep = json.loads((out / "episode_0000.json").read_text())
+    assert rep["run"]["mode"] == "learned" and len(rep["run"]["checkpoint_sha256"]) == 64
+    # one decision every 4 policy steps (0.4 s): the predicted chains are in the report
+    assert len(rep["affordances"]) >= 4 and all("predicted" in a for a in rep["affordances"])
+    assert rep["execution"]["duration_s"] >= 2.0 and rep["outcome"]["failure_category"] is not None
+    ids = {c["id"] for c in rep["checks"]}
+    assert {"exec_commands", "exec_contacts", "task_success"} <= ids
+    assert main(["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(tmp_path / "none"),
+                 "--out", str(tmp_path / "r2")]) == 2

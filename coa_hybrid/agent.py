@@ -1,0 +1,163 @@
+"""The learned path: a trained CoA policy in closed loop (`--mode learned`: its chain and its
+actions used as they are, with no verification; the verified mode adds the checks).
+
+At the policy rate (every `record_every` control steps, 10 Hz) the agent renders the
+cameras it was trained on, predicts the affordance chain and an action chunk, draws the
+predicted chain on the current frame for the visual branch, and executes the first
+`execute` actions of the chunk, each interpolated linearly over the control steps of one
+policy period. The gripper is commanded open or closed (the Franka Hand's move/grasp).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+                                   SpatialAffordance)
+from coa_hybrid.chain_text import serialize
+from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.env import Environment
+from coa_hybrid.errors import UnsafeCommandError, UserInputError
+from coa_hybrid.overlay import draw_chain
+from coa_hybrid.report import SafetyReport
+from coa_hybrid.training_data import Normalizer
+from models.checkpoint import CheckpointError, load_checkpoint
+from models.policy import ChainTensors, CoAPolicy
+from models.tokenizer import Tokenizer
+
+#: Where the bundled checkpoint lives (the repository's checkpoints/ folder).
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "coa_cleantrash"
+
+
+@dataclass
+class LoadedPolicy:
+    policy: CoAPolicy
+    normalizer: Normalizer
+    tokenizer: Tokenizer
+    cameras: tuple[str, ...]
+    label_camera: str
+    image_wh: tuple[int, int]
+    record_every: int
+    path: Path
+
+
+def load_policy(path: Path) -> LoadedPolicy:
+    """A checkpoint written by `coa-hybrid train`, ready to act; one-line errors for bad folders."""
+    try:
+        policy, state, _ = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise UserInputError(str(exc)) from None
+    if "normalizer" not in state:
+        raise UserInputError(f"{path} has no normalization statistics (train_state.json); it was not written by "
+                             "`coa-hybrid train`")
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    return LoadedPolicy(policy.eval(), Normalizer.from_json(state["normalizer"]),
+                        Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
+                        state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
+                        Path(path))
+
+
+def chain_to_pixels(chain: ChainTensors, i: int, wh: tuple[int, int], camera: str, label: str) -> AffordanceChain:
+    """Row i of a predicted chain as an AffordanceChain in pixels, selected affordances only."""
+    w, h = wh
+    scale = np.array([w, h], dtype=float)
+    sel = chain.select[i].tolist()
+    box = chain.box[i].numpy() * np.array([w, h, w, h])
+    obj = None
+    if sel[0] and box[2] > box[0] and box[3] > box[1]:
+        obj = ObjectAffordance(label, tuple(box))
+    grasp = GraspAffordance(tuple(map(tuple, chain.grasp[i].numpy() * scale))) if sel[1] else None
+    sp_valid = chain.spatial_valid[i].numpy() if chain.spatial_valid is not None else np.ones(len(chain.spatial[i]), bool)
+    sp = chain.spatial[i].numpy()[sp_valid] * scale
+    spatial = SpatialAffordance(tuple(map(tuple, sp))) if sel[2] and len(sp) else None
+    movement = MovementAffordance(tuple(map(tuple, chain.movement[i].numpy() * scale))) if sel[3] else None
+    return AffordanceChain(camera, obj, grasp, spatial, movement)
+
+
+class PolicyAgent:
+    def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *, execute: int = 4,
+                 instruction: str, on_step=None, time_limit: float | None = None):
+        if env.config.width != loaded.image_wh[0] or env.config.height != loaded.image_wh[1]:
+            raise UserInputError(f"the policy was trained on {loaded.image_wh} images, the environment renders "
+                                 f"{env.config.width}x{env.config.height}")
+        self.env, self.report, self.lp = env, report, loaded
+        self.execute = max(1, min(execute, loaded.policy.cfg.horizon))
+        self.time_limit = env.task.time_limit if time_limit is None else time_limit
+        self.instruction = instruction
+        self.on_step = on_step
+        self.generator = torch.Generator().manual_seed(int(env.seed))
+        self.history: deque = deque(maxlen=loaded.policy.cfg.n_obs)
+        self.label = env.task.object_label(env.task.manipulands(env.layout)[0]) if env.task.manipulands(env.layout) \
+            else "object"
+        self.decisions = 0
+        # what an episode observer may draw: the latest predicted chain (label-camera pixels)
+        self.last_chain: AffordanceChain | None = None
+        self.preview_tcp, self.preview_points = None, {}
+
+    def _observe(self) -> np.ndarray:
+        frames = [self.env.render(c, rgb=True).rgb for c in self.lp.cameras]
+        self.history.append((np.stack(frames), self.env.proprio().astype(np.float32)))
+        while len(self.history) < self.history.maxlen:
+            self.history.appendleft(self.history[0])
+        return frames[self.lp.cameras.index(self.lp.label_camera)] if self.lp.label_camera in self.lp.cameras else \
+            self.env.render(self.lp.label_camera).rgb
+
+    def decide(self) -> tuple[np.ndarray, AffordanceChain | None]:
+        """(execute, 8) actions in robot units, and the predicted chain in pixels."""
+        label_frame = self._observe()
+        rgb = np.stack([h[0] for h in self.history])  # (n_obs, n_cam, H, W, 3)
+        proprio = np.stack([h[1] for h in self.history])
+        words, pad = self.lp.tokenizer.encode([self.instruction])
+        batch = {
+            "rgb": torch.from_numpy(rgb).permute(0, 1, 4, 2, 3).float().unsqueeze(0) / 255.0,
+            "proprio": torch.from_numpy(self.lp.normalizer.normalize_proprio(proprio)).unsqueeze(0),
+            "words": words, "words_pad": pad,
+        }
+        pixels: list[AffordanceChain] = []
+
+        def draw(chain: ChainTensors) -> torch.Tensor:
+            c = chain_to_pixels(chain, 0, self.lp.image_wh, self.lp.label_camera, self.label)
+            pixels.append(c)
+            img = draw_chain(label_frame.copy(), c)
+            return torch.from_numpy(img).permute(2, 0, 1).float().unsqueeze(0) / 255.0
+
+        actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator)
+        if chain is not None and not pixels:
+            pixels.append(chain_to_pixels(chain, 0, self.lp.image_wh, self.lp.label_camera, self.label))
+        acts = self.lp.normalizer.unnormalize_actions(actions[0].numpy())
+        return acts[: self.execute], (pixels[0] if pixels else None)
+
+    def run(self) -> str | None:
+        """Act until the task succeeds or time runs out. Returns the failure category, or None."""
+        env = self.env
+        n = self.lp.record_every
+        while not env.success():
+            if env.t >= self.time_limit:
+                return "timeout"
+            acts, chain = self.decide()
+            self.last_chain = chain
+            self.report.affordances.append({
+                "step": self.decisions, "t": round(env.t, 4),
+                "predicted": serialize(chain) if chain is not None else None,
+                "select": list(chain.select_mask) if chain is not None else None,
+                "verdict": "used as predicted (learned mode: not verified)",
+            })
+            self.decisions += 1
+            for a in acts:
+                start = env.commanded_q
+                grip = GRIPPER_WIDTH_MAX if a[7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
+                for k in range(1, n + 1):
+                    q = start + (a[:7] - start) * (k / n)
+                    try:
+                        env.step(np.concatenate([q, [grip]]))
+                    except UnsafeCommandError as exc:
+                        self.report.affordances[-1]["rejected_command"] = str(exc)
+                        return "unsafe_command"
+                    if self.on_step is not None:
+                        self.on_step()
+        return None
