@@ -30,6 +30,7 @@ from models.checkpoint import CheckpointError, load_checkpoint
 from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer
 
+INFERENCE_THREADS = 1
 #: Where the bundled checkpoint lives (the repository's checkpoints/ folder).
 BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "coa_cleantrash"
 
@@ -55,7 +56,9 @@ def load_policy(path: Path) -> LoadedPolicy:
     if "normalizer" not in state:
         raise UserInputError(f"{path} has no normalization statistics (train_state.json); it was not written by "
                              "`coa-hybrid train`")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    # batch-1 inference is a stream of small ops: one thread is faster than two fighting over two
+    # cores with the simulator (28 ms vs 600 ms a decision here while another process trains)
+    torch.set_num_threads(INFERENCE_THREADS)
     return LoadedPolicy(policy.eval(), Normalizer.from_json(state["normalizer"]),
                         Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
                         state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),

@@ -159,11 +159,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    import torch
-
     from coa_hybrid.train import TrainConfig, train
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
                           seed=args.seed, resume=args.resume, quiet=args.quiet))

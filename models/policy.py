@@ -132,11 +132,19 @@ class CoAPolicy(nn.Module):
         if cfg.uses_text:
             select = chain.select if cfg.dynamic_selection else torch.ones_like(chain.select)
             parts = [chain.box, chain.grasp.flatten(1), chain.spatial.flatten(1), chain.movement.flatten(1)]
-            t = [self.text_tokens[0](chain.embedding)]
-            for k, part in enumerate(parts):
-                t.append(self.text_tokens[k + 1](part) * select[:, k: k + 1])  # unselected: zero
-            tokens.append(torch.stack(t, 1) + self.kind_emb)
-            pad.append(torch.cat([torch.zeros(b, 1, dtype=torch.bool), ~select], 1))  # and not attended
+            if b == 1 and not torch.is_grad_enabled():
+                # one decision at inference: an unselected affordance is not computed at all
+                # (dynamic selection's saving); the same result as masking it out below
+                keep = [0] + [k + 1 for k in range(4) if bool(select[0, k])]
+                t = [self.text_tokens[0](chain.embedding)] + [self.text_tokens[k](parts[k - 1]) for k in keep[1:]]
+                tokens.append(torch.stack(t, 1) + self.kind_emb[:, keep])
+                pad.append(torch.zeros(1, len(keep), dtype=torch.bool))
+            else:
+                t = [self.text_tokens[0](chain.embedding)]
+                for k, part in enumerate(parts):
+                    t.append(self.text_tokens[k + 1](part) * select[:, k: k + 1])  # unselected: zero
+                tokens.append(torch.stack(t, 1) + self.kind_emb)
+                pad.append(torch.cat([torch.zeros(b, 1, dtype=torch.bool), ~select], 1))  # and not attended
         if cfg.uses_visual:
             if overlay is None:
                 raise ValueError(f"variant {cfg.variant!r} needs the overlay image")

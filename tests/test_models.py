@@ -7,7 +7,7 @@ import torch
 from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
 from models.config import PolicyConfig
 from models.diffusion import DiffusionHead, cosine_alphas_cumprod
-from models.policy import CoAPolicy
+from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
 
 VOCAB = build_vocab(["put the trash in the bin", "clean the table"])
@@ -187,3 +187,19 @@ def test_tokenizer_pads_and_maps_unknown_words():
     assert ids.shape == (2, 6) and pad[0].tolist() == [False, False, False, True, True, True]
     assert ids[1, 0] == 1 and not pad[1].any()  # "wipe" is unknown; the sentence is cut at 6
     np.testing.assert_array_equal(ids[0, :3].numpy(), [VOCAB.index(w) for w in ("clean", "the", "table")])
+
+
+def test_dropping_unselected_tokens_at_inference_equals_masking_them():
+    torch.manual_seed(5)
+    policy = CoAPolicy(PolicyConfig(variant="coa", **SMALL)).eval()
+    batch = _batch(policy.cfg, b=2)
+    overlay = batch["overlay"]
+    with torch.no_grad():
+        ctx = policy.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+        chain = policy.predict_chain(ctx)
+        chain.select = torch.tensor([[0, 0, 1, 1], [0, 0, 1, 1]], dtype=torch.bool)
+        both = policy.condition(ctx, chain, overlay)  # batch of 2: the masked path
+        one = ChainTensors(chain.select[:1], chain.box[:1], chain.grasp[:1], chain.spatial[:1], chain.movement[:1],
+                           embedding=chain.embedding[:1])
+        single = policy.condition(ctx[:1], one, overlay[:1])  # batch of 1: the dropped path
+    torch.testing.assert_close(single, both[:1], atol=1e-5, rtol=1e-5)

@@ -1,0 +1,73 @@
+"""Policy steps per second on the CPU: the full CoA model with dynamic affordance selection on
+and off, measured in the same run on the same weights (a checkpoint, or freshly initialised).
+
+    python benchmarks/bench_policy.py [--checkpoint checkpoints/coa_cleantrash] [--steps 30]
+
+A policy step is one decision: render the policy's cameras, predict the chain and an action
+chunk (DDIM), draw the chain for the visual branch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coa_hybrid.agent import INFERENCE_THREADS, LoadedPolicy, PolicyAgent, load_policy
+from coa_hybrid.env import Environment
+from coa_hybrid.report import SafetyReport
+from coa_hybrid.tasks import make_task
+from coa_hybrid.train import task_vocabulary
+from coa_hybrid.training_data import Normalizer
+from models.config import PolicyConfig
+from models.policy import CoAPolicy
+from models.tokenizer import Tokenizer
+
+
+def fresh_policy() -> LoadedPolicy:
+    torch.set_num_threads(INFERENCE_THREADS)
+    cfg = PolicyConfig(vocab=task_vocabulary([]))
+    zeros, ones = np.zeros(16), np.ones(16)
+    norm = Normalizer(np.r_[-np.ones(7), 0.0], np.r_[np.ones(7), 0.08], zeros, ones)
+    return LoadedPolicy(CoAPolicy(cfg).eval(), norm, Tokenizer(cfg.vocab, cfg.max_text_len), ("front", "wrist"),
+                        "front", (128, 128), 5, Path("fresh"))
+
+
+def with_selection(lp: LoadedPolicy, on: bool) -> LoadedPolicy:
+    cfg = dataclasses.replace(lp.policy.cfg, dynamic_selection=on)
+    p = CoAPolicy(cfg).eval()
+    p.load_state_dict(lp.policy.state_dict())
+    return dataclasses.replace(lp, policy=p)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--steps", type=int, default=30)
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    lp = load_policy(args.checkpoint) if args.checkpoint else fresh_policy()
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    env.reset(0)
+    print(f"policy: {args.checkpoint or 'freshly initialised'}, {sum(p.numel() for p in lp.policy.parameters()) / 1e6:.2f} M "
+          f"parameters, {lp.policy.cfg.inference_steps} DDIM steps, torch threads {torch.get_num_threads()}")
+    rates = {}
+    for on in (True, False):
+        agent = PolicyAgent(env, SafetyReport(run={}), with_selection(lp, on), instruction="clean the table")
+        agent.decide()  # warm-up
+        t = time.perf_counter()
+        for _ in range(args.steps):
+            agent.decide()
+        rates[on] = args.steps / (time.perf_counter() - t)
+        print(f"dynamic selection {'on ' if on else 'off'}: {rates[on]:6.1f} policy steps/s")
+    print(f"on/off ratio: {rates[True] / rates[False]:.2f}x (the paper: 6 Hz vs 1 Hz on an RTX 3090, "
+          "from decoding fewer autoregressive tokens)")
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
