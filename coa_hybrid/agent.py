@@ -59,7 +59,11 @@ def load_policy(path: Path) -> LoadedPolicy:
     # batch-1 inference is a stream of small ops: one thread is faster than two fighting over two
     # cores with the simulator (28 ms vs 600 ms a decision here while another process trains)
     torch.set_num_threads(INFERENCE_THREADS)
-    return LoadedPolicy(policy.eval(), Normalizer.from_json(state["normalizer"]),
+    try:
+        normalizer = Normalizer.from_json(state["normalizer"])
+    except (ValueError, KeyError) as exc:
+        raise UserInputError(f"{path}: {exc}; retrain it with `coa-hybrid train`") from None
+    return LoadedPolicy(policy.eval(), normalizer,
                         Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
                         state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
                         Path(path))
@@ -132,7 +136,7 @@ class PolicyAgent:
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator)
         if chain is not None and not pixels:
             pixels.append(chain_to_pixels(chain, 0, self.lp.image_wh, self.lp.label_camera, self.label))
-        acts = self.lp.normalizer.unnormalize_actions(actions[0].numpy())
+        acts = self.lp.normalizer.to_absolute(actions[0].numpy(), self.history[-1][1][:7])
         return acts[: self.execute], (pixels[0] if pixels else None)
 
     def run(self) -> str | None:

@@ -4,7 +4,9 @@ Each item is one decision step t of one demo:
 
     rgb          (n_obs, n_cam, 3, H, W) float32 in [0, 1]   observation history (t-n_obs+1 .. t)
     proprio      (n_obs, 16) float32, standardized with the dataset's statistics
-    actions      (horizon, 8) float32 in [-1, 1]              the action chunk (t .. t+horizon-1)
+    actions      (horizon, 8) float32 in [-1, 1]              the action chunk (t .. t+horizon-1): joint
+                                                              targets relative to the joints at t, and
+                                                              the gripper width
     overlay      (3, H, W) float32 in [0, 1]                  the chain drawn on the label camera's frame t
     select_mask  (4,) bool                                    object, grasp, spatial, movement present
     text         str                                          the chain text at t
@@ -35,7 +37,11 @@ from coa_hybrid.overlay import draw_chain
 
 @dataclass(frozen=True)
 class Normalizer:
-    """Actions to [-1, 1] by their min/max; proprioception standardized by mean/std."""
+    """Actions to [-1, 1] by their min/max; proprioception standardized by mean/std.
+
+    Joint targets are learned relative to the joint positions at the decision step
+    (`relative_actions`): a chunk is a small motion from where the arm is, not an absolute
+    posture whose wrist angle the images barely show."""
 
     action_min: np.ndarray
     action_max: np.ndarray
@@ -46,6 +52,30 @@ class Normalizer:
     def from_stats(cls, stats: dict) -> "Normalizer":
         return cls(stats["actions"]["min"], stats["actions"]["max"], stats["obs/proprio"]["mean"],
                    stats["obs/proprio"]["std"])
+
+    @classmethod
+    def relative_from_demos(cls, f: h5py.File, names: list[str], horizon: int, stats: dict) -> "Normalizer":
+        """Min/max of chunk actions relative to the joints at each step, over the demos."""
+        lo, hi = np.full(8, np.inf), np.full(8, -np.inf)
+        for n in names:
+            a, q = f["data"][n]["actions"][()], f["data"][n]["obs"]["proprio"][()][:, :7]
+            T = len(a)
+            for k in range(horizon):
+                idx = np.minimum(np.arange(T) + k, T - 1)
+                rel = np.concatenate([a[idx, :7] - q, a[idx, 7:]], axis=1)
+                lo, hi = np.minimum(lo, rel.min(0)), np.maximum(hi, rel.max(0))
+        return cls(lo, hi, stats["obs/proprio"]["mean"], stats["obs/proprio"]["std"])
+
+    def to_absolute(self, actions: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Unnormalized relative actions (H, 8) -> absolute joint targets, given the joints q (7,)."""
+        a = self.unnormalize_actions(actions)
+        a[:, :7] += q
+        return a
+
+    def to_relative(self, actions: np.ndarray, q: np.ndarray) -> np.ndarray:
+        rel = np.array(actions, dtype=np.float64)
+        rel[:, :7] -= q
+        return self.normalize_actions(rel)
 
     def _span(self) -> np.ndarray:
         return np.maximum(self.action_max - self.action_min, 1e-6)
@@ -60,11 +90,13 @@ class Normalizer:
         return ((p - self.proprio_mean) / np.maximum(self.proprio_std, 1e-6)).astype(np.float32)
 
     def to_json(self) -> dict:
-        return {k: np.asarray(getattr(self, k)).tolist() for k in
-                ("action_min", "action_max", "proprio_mean", "proprio_std")}
+        d = {k: np.asarray(getattr(self, k)).tolist() for k in ("action_min", "action_max", "proprio_mean", "proprio_std")}
+        return {**d, "actions": "relative_joints"}
 
     @classmethod
     def from_json(cls, d: dict) -> "Normalizer":
+        if d.get("actions") != "relative_joints":
+            raise ValueError("the checkpoint's actions are not relative joint targets (an older format)")
         return cls(*(np.asarray(d[k], dtype=np.float64) for k in
                      ("action_min", "action_max", "proprio_mean", "proprio_std")))
 
@@ -96,7 +128,7 @@ class DemoWindows(Dataset):
             missing = [c for c in self.cameras if c not in have]
             if missing:
                 raise UserInputError(f"cameras {missing} not in the dataset; it has {sorted(have)}")
-            self.normalizer = Normalizer.from_stats(read_stats(f))
+            self.normalizer = Normalizer.relative_from_demos(f, names, horizon, read_stats(f))
             self.label_camera = {n: str(f["data"][n].attrs["label_camera"]) for n in names}
             self.instruction = {n: str(f["data"][n].attrs["instruction"]) for n in names}
             self.record_every = int(f["data"][names[0]].attrs["record_every"])
@@ -127,7 +159,8 @@ class DemoWindows(Dataset):
         item = {
             "rgb": torch.from_numpy(rgb).permute(0, 1, 4, 2, 3).float() / 255.0,
             "proprio": torch.from_numpy(self.normalizer.normalize_proprio(_rows(g["obs"]["proprio"], obs_t))),
-            "actions": torch.from_numpy(self.normalizer.normalize_actions(_rows(g["actions"], act_t))),
+            "actions": torch.from_numpy(self.normalizer.to_relative(_rows(g["actions"], act_t),
+                                                                    g["obs"]["proprio"][t, :7])),
             "select_mask": torch.from_numpy(g["affordance"]["select_mask"][t].astype(bool)),
             "text": text,
             "instruction": self.instruction[name],

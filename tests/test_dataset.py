@@ -85,9 +85,10 @@ def test_windows_for_training(data):
     # the overlay is the frame with the chain drawn on it
     raw = item["rgb"][-1, 0]
     assert float((item["overlay"] - raw).abs().sum()) > 1.0
-    # unnormalize(normalize(a)) == a
+    # actions are relative to the joints at t, and come back exactly
     g = h5py.File(data, "r")["data"]["demo_0"]
-    a = g["actions"][:8]
+    a, q = g["actions"][:8], g["obs"]["proprio"][0, :7]
+    np.testing.assert_allclose(ds.normalizer.to_absolute(item["actions"].numpy(), q), a, atol=1e-5)
     np.testing.assert_allclose(ds.normalizer.unnormalize_actions(ds.normalizer.normalize_actions(a)), a, atol=1e-5)
     last = ds[ds.lengths["demo_0"] - 1]["actions"]
     assert torch.equal(last[0], last[-1])  # the chunk after the end repeats the last action
