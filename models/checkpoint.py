@@ -1,5 +1,6 @@
-"""Checkpoints: weights as safetensors, the config (vocabulary included) and training state as
-JSON. Never a pickle. Loading checks the files and says what is wrong in one line."""
+"""Checkpoints: weights as safetensors (the optimizer state in a second safetensors file, for
+resuming), the config (vocabulary included) and training state as JSON. Never a pickle.
+Loading checks the files and says what is wrong in one line."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from safetensors.torch import load_file, save_file
 from models.config import PolicyConfig
 from models.policy import CoAPolicy
 
-WEIGHTS, CONFIG, STATE = "model.safetensors", "config.json", "train_state.json"
+WEIGHTS, OPTIMIZER, CONFIG, STATE = "model.safetensors", "optimizer.safetensors", "config.json", "train_state.json"
 
 
 class CheckpointError(ValueError):
@@ -27,14 +28,15 @@ def save_checkpoint(folder: Path, policy: CoAPolicy, *, extra: dict | None = Non
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().clone() for k, v in policy.state_dict().items()}
-    if optimizer is not None:
-        for pid, group in optimizer.state_dict()["state"].items():
-            for k, v in group.items():
-                if torch.is_tensor(v):
-                    tensors[f"__optim__.{pid}.{k}"] = v.detach().contiguous().clone()
     tmp = folder / (WEIGHTS + ".tmp")
     save_file(tensors, str(tmp))
     tmp.replace(folder / WEIGHTS)
+    if optimizer is not None:  # a separate file: the weights alone are what a release ships
+        opt = {f"__optim__.{pid}.{k}": v.detach().contiguous().clone()
+               for pid, group in optimizer.state_dict()["state"].items() for k, v in group.items() if torch.is_tensor(v)}
+        tmp = folder / (OPTIMIZER + ".tmp")
+        save_file(opt, str(tmp))
+        tmp.replace(folder / OPTIMIZER)
     (folder / (CONFIG + ".tmp")).write_text(policy.cfg.to_json())
     (folder / (CONFIG + ".tmp")).replace(folder / CONFIG)
     if extra is not None:
@@ -69,6 +71,11 @@ def load_checkpoint(folder: Path) -> tuple[CoAPolicy, dict, dict[str, torch.Tens
         tensors = load_file(str(folder / WEIGHTS))
     except (SafetensorError, OSError, RuntimeError) as exc:
         raise CheckpointError(f"{folder / WEIGHTS} is not a readable safetensors file: {exc}") from None
+    if (folder / OPTIMIZER).is_file():
+        try:
+            tensors.update(load_file(str(folder / OPTIMIZER)))
+        except (SafetensorError, OSError, RuntimeError) as exc:
+            raise CheckpointError(f"{folder / OPTIMIZER} is not a readable safetensors file: {exc}") from None
     optim = {k: v for k, v in tensors.items() if k.startswith("__optim__.")}
     weights = {k: v for k, v in tensors.items() if not k.startswith("__optim__.")}
     policy = CoAPolicy(cfg)
