@@ -90,6 +90,9 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
     restore_optimizer(opt2, optim)
     assert opt2.state_dict()["state"].keys() == opt.state_dict()["state"].keys()
     assert not any(p.suffix == ".pkl" or p.suffix == ".pt" for p in (tmp_path / "ck").iterdir())
+    from safetensors.torch import load_file
+    assert not any(k.startswith("__optim__") for k in load_file(str(tmp_path / "ck" / "model.safetensors")))
+    assert (tmp_path / "ck" / "optimizer.safetensors").is_file()
 
 
 def test_corrupted_or_missing_checkpoints_are_clear_errors(tmp_path):
