@@ -246,9 +246,12 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
         observers = []
         if cfg.video:
             video = out / f"episode_{i:04d}.mp4"
-            camera = "overview" if cfg.mode == "planner" else policy.label_camera
-            observers.append(lambda e, video=video, seed=seed, camera=camera: RolloutRecorder(
-                e, camera=camera, label=f"{cfg.task} {cfg.mode} seed {seed}", path=video))
+            # learned mode: the policy's label camera, at a multiple of its image size, so the
+            # predicted chain (in that camera's pixels) lands where the policy put it
+            view = dict(camera="overview") if cfg.mode == "planner" else dict(
+                camera=policy.label_camera, width=4 * policy.image_wh[0], height=4 * policy.image_wh[1])
+            observers.append(lambda e, video=video, seed=seed, view=view: RolloutRecorder(
+                e, label=f"{cfg.task} {cfg.mode} seed {seed}", path=video, **view))
         rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers, policy=policy)
         wall += time.perf_counter() - t0
         steps += rep["execution"]["steps"]

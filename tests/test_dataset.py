@@ -147,7 +147,7 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(data, tmp_
     assert main(["train", "--data", str(data), "--out", str(ck), "--steps", "2", "--batch-size", "2", "--quiet"]) == 0
     out = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck),
-                 "--seed", "4", "--time-limit", "2.0", "--out", str(out), "--quiet"]) == 0
+                 "--seed", "4", "--time-limit", "2.0", "--out", str(out), "--quiet", "--video"]) == 0
     rep = json.loads((out / "episode_0000.json").read_text())
     assert rep["run"]["mode"] == "learned" and len(rep["run"]["checkpoint_sha256"]) == 64
     # one decision every 4 policy steps (0.4 s): the predicted chains are in the report
@@ -155,5 +155,9 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(data, tmp_
     assert rep["execution"]["duration_s"] >= 2.0 and rep["outcome"]["failure_category"] is not None
     ids = {c["id"] for c in rep["checks"]}
     assert {"exec_commands", "exec_contacts", "task_success"} <= ids
+    # the video shows the policy's camera at the policy image's aspect, so its chain lands right
+    import imageio.v2 as imageio
+    frame = imageio.get_reader(str(out / "episode_0000.mp4")).get_data(0)
+    assert frame.shape == (512, 512, 3)
     assert main(["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(tmp_path / "none"),
                  "--out", str(tmp_path / "r2")]) == 2
