@@ -34,7 +34,7 @@ def fresh_policy() -> LoadedPolicy:
     zeros, ones = np.zeros(16), np.ones(16)
     norm = Normalizer(np.r_[-np.ones(7), 0.0], np.r_[np.ones(7), 0.08], zeros, ones)
     return LoadedPolicy(CoAPolicy(cfg).eval(), norm, Tokenizer(cfg.vocab, cfg.max_text_len), ("front", "wrist"),
-                        "front", (128, 128), 5, Path("fresh"))
+                        "front", (128, 128), 5, Path("fresh"), "")
 
 
 def with_selection(lp: LoadedPolicy, on: bool) -> LoadedPolicy:

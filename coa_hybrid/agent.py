@@ -10,6 +10,7 @@ policy period. The gripper is commanded open or closed (the Franka Hand's move/g
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,7 @@ class LoadedPolicy:
     image_wh: tuple[int, int]
     record_every: int
     path: Path
+    sha256: str  # of the weights file, for the reports
 
 
 def load_policy(path: Path) -> LoadedPolicy:
@@ -66,7 +68,15 @@ def load_policy(path: Path) -> LoadedPolicy:
     return LoadedPolicy(policy.eval(), normalizer,
                         Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
                         state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
-                        Path(path))
+                        Path(path), _sha256(Path(path) / "model.safetensors"))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def chain_to_pixels(chain: ChainTensors, i: int, wh: tuple[int, int], camera: str, label: str) -> AffordanceChain:

@@ -107,7 +107,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     report = SafetyReport(run={
         "task": cfg.task, "variant": env.task.variant, "mode": cfg.mode, "obstacles": cfg.obstacles, "seed": seed,
         "instruction": instruction, "git_sha": sha,
-        "checkpoint_sha256": checkpoint_sha256(policy.path) if policy is not None else None,
+        "checkpoint_sha256": policy.sha256 if policy is not None else None,
         "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
         "physics_dt_s": env.config.physics_dt,
     })
@@ -268,13 +268,3 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     return out, summary
 
 
-
-def checkpoint_sha256(folder: Path) -> str:
-    """sha256 of the checkpoint's weights file."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(Path(folder) / "model.safetensors", "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
