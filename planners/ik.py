@@ -11,7 +11,7 @@ where e is the 6D pose error of the frame (world-aligned), J its Jacobian.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pinocchio as pin
@@ -135,13 +135,8 @@ def solve_ik_restarts(
         if best.ok:
             break
         q0 = rng.uniform(lim.q_min, lim.q_max)
-        res = solve_ik(panda, _replace_init(problem, q0), solver=solver)
+        res = solve_ik(panda, replace(problem, q_init=q0), solver=solver)
         if res.ok or res.position_error < best.position_error:
             best = res
     return best
 
-
-def _replace_init(problem: IKProblem, q0: np.ndarray) -> IKProblem:
-    from dataclasses import replace
-
-    return replace(problem, q_init=q0)

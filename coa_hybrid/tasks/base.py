@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -126,5 +126,3 @@ def object_position(model: mujoco.MjModel, data: mujoco.MjData, obj: str) -> np.
     """World position of an object's body (the object is a body of the same name)."""
     return data.xpos[model.body(obj).id].copy()
 
-
-TaskFactory = Callable[..., Task]
