@@ -152,6 +152,11 @@ class Environment:
                                     and np.allclose(m.geom_size[g], FINGER_PAD_HALF)])
         self._geom_object = [object_of_geom(m, g) for g in range(m.ngeom)]
         self.object_names = sorted({o for o in self._geom_object if o is not None})
+        self.camera_names = [m.camera(i).name for i in range(m.ncam)]
+        self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[self._arm_act].T.copy()
+        # segmentation geom id (+1, -1 = background) -> scene-object index, -1 for robot/background
+        self._seg_lut = np.array([-1] + [self.object_names.index(o) if o is not None else -1
+                                         for o in self._geom_object], dtype=np.int32)
         self._allowed = set(self.task.manipulands(self.layout))
         self._protected = set(self.task.protected(self.layout))
         d.qpos[self._arm_qpos] = HOME_Q
@@ -200,7 +205,7 @@ class Environment:
         lead = (ARM_KV / ARM_KP) * qd_ref
         grip_from = float(d.ctrl[self._grip_act])
         grip_step = np.clip(a[7] / 2.0 - grip_from, -GRIPPER_SPEED * cfg.control_dt, GRIPPER_SPEED * cfg.control_dt)
-        lo, hi = m.actuator_ctrlrange[self._arm_act].T
+        lo, hi = self._ctrl_lo, self._ctrl_hi
         n = cfg.substeps
         for k in range(1, n + 1):
             cmd = prev + (target - prev) * (k / n) + lead
@@ -323,9 +328,8 @@ class Environment:
                width: int | None = None, height: int | None = None, shadows: bool | None = None) -> CameraFrame:
         """Images of one camera at the current state. Shadows cost ~10x in software rendering:
         off for observations (EnvConfig.shadows), on for videos and figures."""
-        names = [self.model.camera(i).name for i in range(self.model.ncam)]
-        if camera not in names:
-            raise UserInputError(f"unknown camera {camera!r}; valid cameras: {', '.join(names)}")
+        if camera not in self.camera_names:
+            raise UserInputError(f"unknown camera {camera!r}; valid cameras: {', '.join(self.camera_names)}")
         w, h = width or self.config.width, height or self.config.height
         r = self._renderer(w, h)
         self.model.light_castshadow[:] = self._light_shadows & (self.config.shadows if shadows is None else shadows)
@@ -344,9 +348,8 @@ class Environment:
             r.update_scene(self.data, camera=camera)
             ids = r.render()
             r.disable_segmentation_rendering()
-            lut = np.array([-1] + [self.object_names.index(o) if o is not None else -1 for o in self._geom_object])
             geom_id = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
-            out["seg"] = lut[geom_id + 1].astype(np.int32)
+            out["seg"] = self._seg_lut[geom_id + 1]
         return CameraFrame(K, T, **out, name=camera, width=w, height=h)
 
     def observe(self, cameras: tuple[str, ...] = (), *, rgb: bool = True, depth: bool = False,

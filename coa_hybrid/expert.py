@@ -111,12 +111,11 @@ class PlanStats:
 
 @dataclass(frozen=True)
 class GraspPlan:
-    """Joint configurations (7,) of one grasp, and the grasp pose T_world_tcp (4, 4)."""
+    """Joint configurations (7,) of one grasp: above it, at it, lifted."""
 
     q_pre: np.ndarray
     q_grasp: np.ndarray
     q_lift: np.ndarray
-    T_world_grasp: np.ndarray
 
 
 class EpisodeAborted(Exception):
@@ -334,7 +333,7 @@ class PlannerExpert:
                     self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"{label}: reachable and collision-free", 0.0)
                     self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, "reachable, straight approach free", 0.0)
                     self._ik_check(f"lift[{obj}]", T_lift, q_lift, "reachable, straight lift free", 0.0)
-                    return GraspPlan(q_pre, q_grasp, q_lift, T_grasp)
+                    return GraspPlan(q_pre, q_grasp, q_lift)
                 tried.append(f"{label}: {reason}")
         self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, cur), None, "; ".join(tried[:4]) +
                        (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)

@@ -146,8 +146,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     displacements = env.displacements()
     collision_objects = {o: p for o, p in mon.contacts.items()}
     fatal = sorted(w for w in mon.warnings if w in FATAL_WARNINGS)
-    limit_fail = [c for c in report.checks if c.id.startswith("limits[") and c.status == "fail"]
-    limit_fail += [] if commanded.ok else ["exec_commands"]
+    limit_fail = not commanded.ok or any(c.id.startswith("limits[") and c.status == "fail" for c in report.checks)
     qd_ok = mon.max_qd_fraction <= 1.0
 
     report.add(Check("exec_velocity", "exec", "pass" if qd_ok else "fail", "OK" if qd_ok else "E_EXEC_LIMIT_QD",
@@ -198,7 +197,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "mujoco_warnings": mon.warnings,
         "invalid": bool(fatal),
     }
-    violations = bool(limit_fail) or not qd_ok or mon.clamped_controls > 0
+    violations = limit_fail or not qd_ok or mon.clamped_controls > 0
     if fatal:
         verdict, category = "error", "physics_invalid"
     elif failure is not None:

@@ -49,11 +49,6 @@ class Normalizer:
     proprio_std: np.ndarray
 
     @classmethod
-    def from_stats(cls, stats: dict) -> "Normalizer":
-        return cls(stats["actions"]["min"], stats["actions"]["max"], stats["obs/proprio"]["mean"],
-                   stats["obs/proprio"]["std"])
-
-    @classmethod
     def relative_from_demos(cls, f: h5py.File, names: list[str], horizon: int, stats: dict) -> "Normalizer":
         """Min/max of chunk actions relative to the joints at each step, over the demos."""
         lo, hi = np.full(8, np.inf), np.full(8, -np.inf)
