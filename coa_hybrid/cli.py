@@ -91,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     from models.config import VARIANTS
 
     t = sub.add_parser("train", help="train the CoA policy (or an ablation variant) on a dataset")
-    t.add_argument("--data", type=Path, required=True, help="a dataset written by `collect`")
+    t.add_argument("--data", type=Path, required=True, action="append",
+                   help="a dataset written by `collect`; repeat to pool several (e.g. with and without obstacles)")
     t.add_argument("--out", type=Path, required=True, help="checkpoint folder (safetensors + JSON)")
     t.add_argument("--variant", default="coa", choices=VARIANTS,
                    help="coa (text + visual affordances), dp (no affordances), text, visual")

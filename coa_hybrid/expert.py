@@ -72,11 +72,13 @@ class ExpertConfig:
     ik_attempts: int = 16
     replans: int = 4
     detour_ratio: float = 1.5
+    via_heights: tuple[float, ...] = (0.36, 0.46)  # TCP heights of over-the-top waypoints tried before OMPL
+    via_ratio: float = 3.0  # longest accepted via path, times the straight joint distance
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
 
     def __post_init__(self) -> None:
         for name in ("clearance", "near_clearance", "contact_margin", "approach_height", "lift_height",
-                     "min_finger_height", "close_time", "release_time", "settle_tolerance"):
+                     "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite value >= 0, got {v}")
@@ -360,6 +362,31 @@ class PlannerExpert:
         self._n_plans += 1
         return zlib.crc32(f"{self.env.seed}:{self._n_plans}".encode())
 
+    def _direct(self, q_start: np.ndarray, q_goal: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str]:
+        """The simplest collision-free path, before any sampling: the straight joint line, else
+        straight lines through one waypoint with the TCP at one of `via_heights` above the midpoint
+        of the two TCP positions (over the obstacles). Both are checked densely. Same query, same
+        path: demonstrations stay consistent from episode to episode, where OMPL's random
+        trees give a different sweep every time."""
+        line = np.stack([q_start, q_goal])
+        if check_path(self.world, line, query).ok:
+            return line, "straight joint line"
+        a, b = self.panda.fk(q_start), self.panda.fk(q_goal)
+        yaw = tcp_yaw(b.homogeneous)
+        q_seed = 0.5 * (q_start + q_goal)
+        longest = self.cfg.via_ratio * max(float(np.linalg.norm(q_goal - q_start)), 0.3)
+        for height in self.cfg.via_heights:
+            mid = 0.5 * (a.translation + b.translation)
+            mid[2] = max(mid[2], height)
+            res = solve_ik(self.panda, IKProblem(top_down_pose(mid, yaw), q_seed, q_posture=q_seed),
+                           solver=self.cfg.ik_solver)
+            if not (res.ok and self.world.is_valid(res.q, query)):
+                continue
+            via = np.stack([q_start, res.q, q_goal])
+            if _path_length(via) <= longest and check_path(self.world, via, query).ok:
+                return via, f"via the waypoint {np.round(mid, 3).tolist()}"
+        return None, ""
+
     def _plan(self, q_start: np.ndarray, q_goal: np.ndarray, query: CollisionQuery) -> PlanResult:
         """OMPL, re-run with new seeds (up to `replans` times) while the path is a detour: longer
         than `detour_ratio` times the straight joint distance; the shortest path is kept. Long
@@ -383,16 +410,20 @@ class PlannerExpert:
         """OMPL from the commanded state to q_goal, TOPP-RA timing, dense re-check, execute."""
         self._sync_world()
         q_start = self.env.commanded_q
-        res = self._plan(q_start, q_goal, query)
+        path, how = self._direct(q_start, q_goal, query)
+        if path is not None:
+            res = PlanResult(path, "exact", 0.0, 0)
+        else:
+            res = self._plan(q_start, q_goal, query)
+            how = f"{self.cfg.planner.planner}: {len(res.path) if res.ok else 0} waypoints at {self.cfg.planner.resolution} rad"
         if not res.ok:
             code = {"invalid_start": "E_START_IN_COLLISION", "invalid_goal": "E_GOAL_IN_COLLISION"}.get(
                 res.status, "E_PLAN_FAILED")
             pair = self.world.check(q_start if res.status == "invalid_start" else q_goal, query).pairs
             self.report.add(Check(f"plan[{name}]", "plan", "fail", code, f"OMPL {res.status}; colliding: {pair}"))
             raise EpisodeAborted("plan_failed")
-        self.report.add(Check(f"plan[{name}]", "plan", "pass", "OK",
-                              f"{self.cfg.planner.planner}: {len(res.path)} waypoints at {self.cfg.planner.resolution} rad",
-                              value=float(len(res.path)), unit="waypoints"))
+        self.report.add(Check(f"plan[{name}]", "plan", "pass", "OK", how, value=float(len(res.path)),
+                              unit="waypoints"))
         traj = self._time_path(res.path)
         if traj is not None and not check_path(self.world, traj.q, query).ok:
             traj = None  # the spline strayed off the checked path: fall back to exact straight segments

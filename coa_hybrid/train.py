@@ -26,7 +26,7 @@ from models.tokenizer import Tokenizer, build_vocab
 
 @dataclass(frozen=True)
 class TrainConfig:
-    data: Path
+    data: tuple[Path, ...]  # one dataset or several (demos of all are pooled)
     out: Path
     variant: str = "coa"
     dynamic_selection: bool = True
@@ -43,6 +43,8 @@ class TrainConfig:
     quiet: bool = False
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
+                           else tuple(Path(p) for p in self.data))
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
@@ -78,11 +80,16 @@ def _batch(ds: DemoWindows, idx: np.ndarray, tok: Tokenizer) -> dict:
 def train(cfg: TrainConfig) -> dict:
     torch.manual_seed(cfg.seed)
     probe = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon)
-    n_demos = len(probe.lengths)
-    n_val = int(round(cfg.val_fraction * n_demos)) if n_demos > 1 else 0
-    train_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=range(n_demos - n_val))
-    val_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=range(n_demos - n_val, n_demos)) \
-        if n_val else None
+    # the last val_fraction of each file's demos validates, so every dataset is in both splits
+    train_idx, val_idx, start = [], [], 0
+    for n in probe.demos_per_file:
+        k = int(round(cfg.val_fraction * n)) if n > 1 else 0
+        train_idx += range(start, start + n - k)
+        val_idx += range(start + n - k, start + n)
+        start += n
+    n_demos, n_val = start, len(val_idx)
+    train_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=train_idx)
+    val_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=val_idx) if n_val else None
     out = Path(cfg.out)
     step0, log = 0, []
     if cfg.resume and (out / "config.json").exists():
@@ -135,7 +142,7 @@ def train(cfg: TrainConfig) -> dict:
                 "step": step + 1, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
                 "normalizer": train_ds.normalizer.to_json(), "cameras": list(train_ds.cameras),
                 "label_camera": next(iter(train_ds.label_camera.values())), "image_wh": train_ds.image_wh.tolist(),
-                "record_every": train_ds.record_every, "data": str(cfg.data)})
+                "record_every": train_ds.record_every, "data": [str(p) for p in cfg.data]})
             bar.set_postfix(loss=f"{last['total']:.3f}", val=f"{entry['val_total']:.3f}" if entry["val_total"] else "-")
     bar.close()
     if step0 >= cfg.steps:

@@ -30,7 +30,7 @@ import torch
 from torch.utils.data import Dataset
 
 from coa_hybrid.chain_text import parse
-from coa_hybrid.dataset import demo_names, open_dataset, read_stats
+from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
 
@@ -49,17 +49,21 @@ class Normalizer:
     proprio_std: np.ndarray
 
     @classmethod
-    def relative_from_demos(cls, f: h5py.File, names: list[str], horizon: int, stats: dict) -> "Normalizer":
-        """Min/max of chunk actions relative to the joints at each step, over the demos."""
+    def relative_from_demos(cls, demos: Sequence[h5py.Group], horizon: int) -> "Normalizer":
+        """Min/max of chunk actions relative to the joints at each step, and the mean/std of the
+        proprioception, over the demo groups (from one file or several)."""
         lo, hi = np.full(8, np.inf), np.full(8, -np.inf)
-        for n in names:
-            a, q = f["data"][n]["actions"][()], f["data"][n]["obs"]["proprio"][()][:, :7]
-            T = len(a)
+        proprio = []
+        for g in demos:
+            a, p = g["actions"][()], g["obs"]["proprio"][()]
+            q, T = p[:, :7], len(a)
+            proprio.append(p.astype(np.float64))
             for k in range(horizon):
                 idx = np.minimum(np.arange(T) + k, T - 1)
                 rel = np.concatenate([a[idx, :7] - q, a[idx, 7:]], axis=1)
                 lo, hi = np.minimum(lo, rel.min(0)), np.maximum(hi, rel.max(0))
-        return cls(lo, hi, stats["obs/proprio"]["mean"], stats["obs/proprio"]["std"])
+        p = np.concatenate(proprio)
+        return cls(lo, hi, p.mean(0), p.std(0))
 
     def to_absolute(self, actions: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Unnormalized relative actions (H, 8) -> absolute joint targets, given the joints q (7,)."""
@@ -103,49 +107,67 @@ def _rows(dset: h5py.Dataset, idx: np.ndarray) -> np.ndarray:
 
 
 class DemoWindows(Dataset):
-    """Windows of observation history + action chunk + chain of a dataset written by `collect`."""
+    """Windows of observation history + action chunk + chain of datasets written by `collect`.
 
-    def __init__(self, path: Path, *, n_obs: int = 2, horizon: int = 8, cameras: Sequence[str] = ("front", "wrist"),
-                 demos: Sequence[int] | None = None, overlay: bool = True):
+    `paths`: one file or several (e.g. CleanTrash with and without the pot); `demos`: indices
+    into the demos of all files in order (file 0's demos first)."""
+
+    def __init__(self, paths: Path | Sequence[Path], *, n_obs: int = 2, horizon: int = 8,
+                 cameras: Sequence[str] = ("front", "wrist"), demos: Sequence[int] | None = None, overlay: bool = True):
         if n_obs < 1 or horizon < 1:
             raise ValueError(f"n_obs and horizon must be >= 1, got {n_obs} and {horizon}")
-        self.path, self.n_obs, self.horizon, self.cameras, self.overlay = Path(path), n_obs, horizon, tuple(cameras), overlay
-        with open_dataset(self.path) as f:
-            names = demo_names(f)
+        self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
+        if not self.paths:
+            raise UserInputError("no dataset given")
+        self.n_obs, self.horizon, self.cameras, self.overlay = n_obs, horizon, tuple(cameras), overlay
+        files: list[h5py.File] = []
+        try:
+            files.extend(open_dataset(p) for p in self.paths)
+            keys = [(i, n) for i, f in enumerate(files) for n in demo_names(f)]
+            self.demos_per_file = [sum(1 for i, _ in keys if i == k) for k in range(len(files))]
             if demos is not None:
-                bad = [d for d in demos if not 0 <= d < len(names)]
+                bad = [d for d in demos if not 0 <= d < len(keys)]
                 if bad:
-                    raise UserInputError(f"demo indices {bad} out of range [0, {len(names) - 1}]")
-                names = [names[d] for d in demos]
-            if not names:
-                raise UserInputError(f"{self.path} holds no demos")
-            have = {k[: -len("_rgb")] for k in f["data"][names[0]]["obs"] if k.endswith("_rgb")}
+                    raise UserInputError(f"demo indices {bad} out of range [0, {len(keys) - 1}]")
+                keys = [keys[d] for d in demos]
+            if not keys:
+                raise UserInputError(f"{', '.join(map(str, self.paths))} hold no demos")
+            groups = {k: files[k[0]]["data"][k[1]] for k in keys}
+            first = groups[keys[0]]
+            have = {k[: -len("_rgb")] for k in first["obs"] if k.endswith("_rgb")}
             missing = [c for c in self.cameras if c not in have]
             if missing:
                 raise UserInputError(f"cameras {missing} not in the dataset; it has {sorted(have)}")
-            self.normalizer = Normalizer.relative_from_demos(f, names, horizon, read_stats(f))
-            self.label_camera = {n: str(f["data"][n].attrs["label_camera"]) for n in names}
-            self.instruction = {n: str(f["data"][n].attrs["instruction"]) for n in names}
-            self.record_every = int(f["data"][names[0]].attrs["record_every"])
-            cam = self.label_camera[names[0]]
-            h, w = f["data"][names[0]]["obs"][f"{cam}_rgb"].shape[1:3]
+            self.normalizer = Normalizer.relative_from_demos(list(groups.values()), horizon)
+            self.label_camera = {k: str(g.attrs["label_camera"]) for k, g in groups.items()}
+            self.instruction = {k: str(g.attrs["instruction"]) for k, g in groups.items()}
+            self.record_every = int(first.attrs["record_every"])
+            cam = self.label_camera[keys[0]]
+            h, w = first["obs"][f"{cam}_rgb"].shape[1:3]
             self.image_wh = np.array([w, h], dtype=np.float32)
-            self.lengths = {n: int(f["data"][n]["actions"].shape[0]) for n in names}
-        self.index = [(n, t) for n in names for t in range(self.lengths[n])]
-        self._file: h5py.File | None = None
+            for k, g in groups.items():
+                if int(g.attrs["record_every"]) != self.record_every or g["obs"][f"{cam}_rgb"].shape[1:3] != (h, w):
+                    raise UserInputError(f"demo {k[1]} of {self.paths[k[0]]} was recorded at another rate or image "
+                                         "size than the first demo; train on datasets collected alike")
+            self.lengths = {k: int(g["actions"].shape[0]) for k, g in groups.items()}
+        finally:
+            for f in files:
+                f.close()
+        self.index = [(k, t) for k in keys for t in range(self.lengths[k])]
+        self._files: dict[int, h5py.File] = {}
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def _f(self) -> h5py.File:
-        if self._file is None:  # opened lazily: one handle per worker process
-            self._file = h5py.File(self.path, "r")
-        return self._file
+    def _group(self, key: tuple[int, str]) -> h5py.Group:
+        if key[0] not in self._files:  # opened lazily: one handle per worker process
+            self._files[key[0]] = h5py.File(self.paths[key[0]], "r")
+        return self._files[key[0]]["data"][key[1]]
 
     def __getitem__(self, i: int) -> dict:
-        name, t = self.index[i]
-        g = self._f()["data"][name]
-        T = self.lengths[name]
+        key, t = self.index[i]
+        g = self._group(key)
+        T = self.lengths[key]
         obs_t = np.clip(np.arange(t - self.n_obs + 1, t + 1), 0, T - 1)
         act_t = np.clip(np.arange(t, t + self.horizon), 0, T - 1)
         rgb = np.stack([_rows(g["obs"][f"{c}_rgb"], obs_t) for c in self.cameras], axis=1)  # (n_obs, n_cam, H, W, 3)
@@ -158,18 +180,18 @@ class DemoWindows(Dataset):
                                                                     g["obs"]["proprio"][t, :7])),
             "select_mask": torch.from_numpy(g["affordance"]["select_mask"][t].astype(bool)),
             "text": text,
-            "instruction": self.instruction[name],
+            "instruction": self.instruction[key],
         }
         aff = g["affordance"]
         wh = self.image_wh
         box = aff["object_bbox"][t] / np.concatenate([wh, wh])
         spatial = aff["spatial_points"][t] / wh
         item["spatial_valid"] = torch.from_numpy(~np.isnan(spatial[:, 0]))
-        for key, value in (("box", box), ("grasp", aff["grasp_points"][t] / wh), ("spatial", spatial),
-                           ("movement", aff["movement_points"][t] / wh)):
-            item[key] = torch.from_numpy(np.nan_to_num(value.astype(np.float32), nan=0.0))
+        for field, value in (("box", box), ("grasp", aff["grasp_points"][t] / wh), ("spatial", spatial),
+                             ("movement", aff["movement_points"][t] / wh)):
+            item[field] = torch.from_numpy(np.nan_to_num(value.astype(np.float32), nan=0.0))
         if self.overlay:
-            cam = self.label_camera[name]
+            cam = self.label_camera[key]
             frame = g["obs"][f"{cam}_rgb"][t].copy()
             draw_chain(frame, parse(text, camera=cam).chain)
             item["overlay"] = torch.from_numpy(frame).permute(2, 0, 1).float() / 255.0

@@ -90,10 +90,22 @@ def test_windows_for_training(data):
     a, q = g["actions"][:8], g["obs"]["proprio"][0, :7]
     np.testing.assert_allclose(ds.normalizer.to_absolute(item["actions"].numpy(), q), a, atol=1e-5)
     np.testing.assert_allclose(ds.normalizer.unnormalize_actions(ds.normalizer.normalize_actions(a)), a, atol=1e-5)
-    last = ds[ds.lengths["demo_0"] - 1]["actions"]
+    last = ds[ds.lengths[(0, "demo_0")] - 1]["actions"]
     assert torch.equal(last[0], last[-1])  # the chunk after the end repeats the last action
     with pytest.raises(UserInputError, match="cameras"):
         DemoWindows(data, cameras=("side",))
+
+
+def test_windows_pool_several_files(data, tmp_path):
+    other = tmp_path / "other.h5"
+    other.write_bytes(data.read_bytes())
+    one, both = DemoWindows(data), DemoWindows([data, other])
+    assert both.demos_per_file == [2, 2] and len(both) == 2 * len(one)
+    assert torch.equal(both[len(one)]["actions"], one[0]["actions"])  # file 1 follows file 0
+    only_second = DemoWindows([data, other], demos=[2])
+    assert list(only_second.lengths) == [(1, "demo_0")]
+    with pytest.raises(UserInputError, match="out of range"):
+        DemoWindows([data, other], demos=[4])
 
 
 def test_show_writes_overlay_pngs(data, tmp_path):
