@@ -14,6 +14,7 @@ import hashlib
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -96,6 +97,42 @@ def chain_to_pixels(chain: ChainTensors, i: int, wh: tuple[int, int], camera: st
     return AffordanceChain(camera, obj, grasp, spatial, movement)
 
 
+def _fixed_rows(points: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """points (k, 2) as exactly n rows (extra dropped, missing zero) and which rows are real."""
+    out, valid = np.zeros((n, 2)), np.zeros(n, bool)
+    k = min(n, len(points))
+    out[:k], valid[:k] = points[:k], True
+    return out, valid
+
+
+def pixels_to_chain(chain: AffordanceChain, template: ChainTensors, wh: tuple[int, int]) -> ChainTensors:
+    """The inverse of `chain_to_pixels` for one chain: what conditions the action head. Geometry of
+    an affordance the chain does not have stays as in `template` (it is masked out by the
+    selection); the chain embedding is the template's."""
+    w, h = wh
+    scale = np.array([w, h], dtype=float)
+    sel = torch.tensor([chain.select_mask], dtype=torch.bool)
+    box = template.box.clone()
+    if chain.object is not None:
+        box[0] = torch.tensor(np.array(chain.object.box) / np.array([w, h, w, h]), dtype=box.dtype)
+    parts = {}
+    for kind in ("grasp", "spatial", "movement"):
+        t = getattr(template, kind).clone()
+        a = getattr(chain, kind)
+        valid = None
+        if a is not None:
+            rows, valid = _fixed_rows(a.uv / scale, t.shape[1])
+            if kind == "movement" or kind == "grasp":
+                rows[~valid] = rows[valid][-1]  # a shorter polyline holds its last point
+            t[0] = torch.tensor(rows, dtype=t.dtype)
+        parts[kind] = (t, valid)
+    sp_valid = template.spatial_valid.clone() if template.spatial_valid is not None else None
+    if parts["spatial"][1] is not None:
+        sp_valid = torch.tensor(parts["spatial"][1][None])
+    return ChainTensors(sel, box, parts["grasp"][0], parts["spatial"][0], parts["movement"][0], sp_valid,
+                        template.select_logits, template.embedding)
+
+
 class PolicyAgent:
     def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *, execute: int = 4,
                  instruction: str, on_step=None, time_limit: float | None = None):
@@ -124,8 +161,10 @@ class PolicyAgent:
         return frames[self.lp.cameras.index(self.lp.label_camera)] if self.lp.label_camera in self.lp.cameras else \
             self.env.render(self.lp.label_camera).rgb
 
-    def decide(self) -> tuple[np.ndarray, AffordanceChain | None]:
-        """(execute, 8) actions in robot units, and the predicted chain in pixels."""
+    def decide(self, refine: Callable[[AffordanceChain], AffordanceChain] | None = None
+               ) -> tuple[np.ndarray, AffordanceChain | None, AffordanceChain | None]:
+        """(execute, 8) actions in robot units, the chain that conditioned them and the chain the
+        policy predicted (both in the label camera's pixels; the same unless `refine` replaced it)."""
         label_frame = self._observe()
         rgb = np.stack([h[0] for h in self.history])  # (n_obs, n_cam, H, W, 3)
         proprio = np.stack([h[1] for h in self.history])
@@ -135,19 +174,23 @@ class PolicyAgent:
             "proprio": torch.from_numpy(self.lp.normalizer.normalize_proprio(proprio)).unsqueeze(0),
             "words": words, "words_pad": pad,
         }
-        pixels: list[AffordanceChain] = []
+        wh, cam = self.lp.image_wh, self.lp.label_camera
+        predicted: list[AffordanceChain] = []
+
+        def refine_tensors(chain: ChainTensors) -> ChainTensors:
+            c = chain_to_pixels(chain, 0, wh, cam, self.label)
+            predicted.append(c)
+            return pixels_to_chain(refine(c), chain, wh)
 
         def draw(chain: ChainTensors) -> torch.Tensor:
-            c = chain_to_pixels(chain, 0, self.lp.image_wh, self.lp.label_camera, self.label)
-            pixels.append(c)
-            img = draw_chain(label_frame.copy(), c)
+            img = draw_chain(label_frame.copy(), chain_to_pixels(chain, 0, wh, cam, self.label))
             return torch.from_numpy(img).permute(2, 0, 1).float().unsqueeze(0) / 255.0
 
-        actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator)
-        if chain is not None and not pixels:
-            pixels.append(chain_to_pixels(chain, 0, self.lp.image_wh, self.lp.label_camera, self.label))
+        actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,
+                                                refine=refine_tensors if refine is not None else None)
+        used = chain_to_pixels(chain, 0, wh, cam, self.label) if chain is not None else None
         acts = self.lp.normalizer.to_absolute(actions[0].numpy(), self.history[-1][1][:7])
-        return acts[: self.execute], (pixels[0] if pixels else None)
+        return acts[: self.execute], used, (predicted[0] if predicted else used)
 
     def run(self) -> str | None:
         """Act until the task succeeds or time runs out. Returns the failure category, or None."""
@@ -156,7 +199,7 @@ class PolicyAgent:
         while not env.success():
             if env.t >= self.time_limit:
                 return "timeout"
-            acts, chain = self.decide()
+            acts, chain, _ = self.decide()
             self.last_chain = chain
             self.report.affordances.append({
                 "step": self.decisions, "t": round(env.t, 4),

@@ -51,14 +51,15 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
     r.add_argument("--task", required=True, choices=sorted(TASKS), help="task name (see `coa-hybrid tasks`)")
     r.add_argument("--obstacles", action="store_true", help="add the task's obstacles (CleanTrash: a flower pot)")
-    r.add_argument("--mode", default="planner", choices=MODES, help="how movement is produced (default: planner)")
+    r.add_argument("--mode", default=None, choices=MODES,
+                   help="how movement is produced (default: verified with the bundled checkpoint, else planner)")
     r.add_argument("--episodes", type=_positive_int, default=1, help="number of rollouts (default 1)")
     r.add_argument("--seed", type=_seed, default=0, help="seed of the first episode; episode i uses seed+i")
     r.add_argument("--out", type=Path, default=None, help="run directory (default runs/<task>-<mode>-<time>)")
     r.add_argument("--video", action="store_true", help="write episode_XXXX.mp4 with the overlays drawn in")
     r.add_argument("--instruction", default=None, help="instruction text (default: sampled from the task's)")
     r.add_argument("--checkpoint", type=Path, default=None,
-                   help="policy checkpoint for --mode learned (default: the bundled checkpoints/coa_cleantrash)")
+                   help="policy checkpoint for --mode learned/verified (default: the bundled checkpoints/coa_cleantrash)")
     r.add_argument("--time-limit", type=float, default=None, help="simulated seconds an episode may take "
                    "(default: the task's)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -101,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=_positive_int, default=16)
     t.add_argument("--lr", type=float, default=3e-4)
     t.add_argument("--val-every", type=_positive_int, default=250, help="validate and save every N steps")
+    t.add_argument("--ema-decay", type=float, default=0.999, help="weight averaging of the shipped weights (0: off)")
     t.add_argument("--seed", type=_seed, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     t.add_argument("--quiet", action="store_true")
@@ -110,9 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from coa_hybrid.runner import RunConfig, run
+    from coa_hybrid.runner import RunConfig, default_mode, run
 
-    cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode, episodes=args.episodes, seed=args.seed,
+    cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes, seed=args.seed,
                     out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
                     checkpoint=args.checkpoint, time_limit=args.time_limit)
     out, s = run(cfg)
@@ -164,7 +166,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
-                          seed=args.seed, resume=args.resume, quiet=args.quiet))
+                          seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

@@ -23,7 +23,8 @@ from coa_hybrid.chain_text import serialize
 from coa_hybrid.dataset import demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.env import EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.labels import LabelConfig, mask_box, resample_polyline, spatial_points
+from coa_hybrid.labels import LabelConfig, mask_box, spatial_points
+from planners.path import resample_polyline
 from coa_hybrid.scene import mirror_shapes
 from coa_hybrid.tasks import make_task
 

@@ -62,10 +62,15 @@ class EnvConfig:
         return int(round(self.control_dt / self.physics_dt))
 
 
+SEG_BACKGROUND = -1
+SEG_ROBOT = -2
+
+
 @dataclass(frozen=True)
 class CameraFrame:
     """One camera's images: rgb (H, W, 3) uint8, depth (H, W) float32 [m], seg (H, W) int32
-    (scene-object index into `Environment.object_names`, -1 for robot/background);
+    (scene-object index into `Environment.object_names`, SEG_ROBOT (-2) for the robot,
+    SEG_BACKGROUND (-1) for anything else);
     K (3, 3) intrinsics [px]; T_world_cam (4, 4), OpenCV axes."""
 
     K: np.ndarray
@@ -154,9 +159,10 @@ class Environment:
         self.object_names = sorted({o for o in self._geom_object if o is not None})
         self.camera_names = [m.camera(i).name for i in range(m.ncam)]
         self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[self._arm_act].T.copy()
-        # segmentation geom id (+1, -1 = background) -> scene-object index, -1 for robot/background
-        self._seg_lut = np.array([-1] + [self.object_names.index(o) if o is not None else -1
-                                         for o in self._geom_object], dtype=np.int32)
+        # segmentation geom id (+1, -1 = background) -> scene-object index, SEG_ROBOT, SEG_BACKGROUND
+        self._seg_lut = np.array([SEG_BACKGROUND] + [
+            self.object_names.index(o) if o is not None else (SEG_ROBOT if self._robot_geom[g] else SEG_BACKGROUND)
+            for g, o in enumerate(self._geom_object)], dtype=np.int32)
         self._allowed = set(self.task.manipulands(self.layout))
         self._protected = set(self.task.protected(self.layout))
         d.qpos[self._arm_qpos] = HOME_Q

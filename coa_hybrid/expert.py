@@ -24,6 +24,7 @@ from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IK_SOLVERS, IKProblem, IKResult, solve_ik
 from planners.ompl_planner import PlannerConfig, PlanResult, plan_joint_path
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
+from planners.poses import tcp_yaw, top_down_pose, wrap
 from planners.timing import (
     LIMIT_UNITS,
     JointTrajectory,
@@ -128,25 +129,6 @@ class EpisodeAborted(Exception):
         self.category = category
 
 
-def top_down_pose(position: np.ndarray, yaw: float, tilt: float = 0.0) -> np.ndarray:
-    """T_world_tcp (4, 4): TCP at `position` (3,), fingers pointing down, closing along the
-    TCP y axis, rotated by `yaw` [rad] about the world z axis (yaw 0 = the home orientation),
-    then tilted by `tilt` [rad] about the closing axis (the pads still face the same faces)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:3, 0] = [c, s, 0.0]
-    T[:3, 2] = [0.0, 0.0, -1.0]
-    T[:3, 1] = np.cross(T[:3, 2], T[:3, 0])
-    ct, st = np.cos(tilt), np.sin(tilt)
-    T[:3, :3] = T[:3, :3] @ np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
-    T[:3, 3] = position
-    return T
-
-
-def tcp_yaw(T_world_tcp: np.ndarray) -> float:
-    return float(np.arctan2(T_world_tcp[1, 0], T_world_tcp[0, 0]))
-
-
 class PlannerExpert:
     """Runs one episode of the planner-only path on an `Environment` that was just reset."""
 
@@ -215,6 +197,11 @@ class PlannerExpert:
         return None
 
     def pick_and_place(self, goal: PickPlace) -> None:
+        if self.pick(goal):
+            self.place(goal)
+
+    def pick(self, goal: PickPlace) -> bool:
+        """Transit, approach, close, lift; on a grasp the object is attached. Returns whether it is held."""
         env, cfg = self.env, self.cfg
         self._sync_world()
         p_obj = env.object_position(goal.obj)
@@ -239,11 +226,25 @@ class PlannerExpert:
         self.straight(g.q_lift, f"lift[{goal.obj}]", near, gripper=GRIPPER_CLOSED)
         if not grasped:
             self.hold(GRIPPER_OPEN, cfg.release_time)
-            return
+            return False
+        self.attach(goal.obj)
+        return True
+
+    def attach(self, obj: str) -> None:
+        """The object is in the hand: the collision world carries it from now on."""
         self._sync_world()
-        held = mirror_shapes(env.model, env.data, {goal.obj})
-        self.world.attach(held, env.q)
-        self.holding = True
+        self.world.attach(mirror_shapes(self.env.model, self.env.data, {obj}), self.env.q)
+        self.target, self.holding = obj, True
+
+    def detach(self) -> None:
+        self.world.detach()
+        self.holding = False
+
+    def place(self, goal: PickPlace) -> None:
+        """Transfer the held object to the release pose, check it is still held, release."""
+        env, cfg = self.env, self.cfg
+        self.target = goal.obj
+        self.preview_points = {"release": np.array(goal.release_xyz)}
         q_rel = self.release_configuration(goal)
         self.move_to(q_rel, f"transfer[{goal.obj}]", self._transit_query(), gripper=GRIPPER_CLOSED)
         gap = float(np.linalg.norm(env.object_position(goal.obj) - env.tcp_pose()[:3, 3]))
@@ -253,8 +254,7 @@ class PlannerExpert:
             f"{goal.obj} still in the hand at the release pose", value=gap, threshold=HOLD_TOLERANCE, unit="m",
             margin=HOLD_TOLERANCE - gap))
         self.hold(GRIPPER_OPEN, cfg.release_time)
-        self.world.detach()
-        self.holding = False
+        self.detach()
 
     # ---- building blocks ---------------------------------------------------------------------
     def solve_pose(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str, float]:
@@ -311,7 +311,7 @@ class PlannerExpert:
         R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
         base = float(np.arctan2(R[1, 0], R[0, 0]))
         cur = tcp_yaw(env.tcp_pose())
-        yaws = sorted((cur + _wrap(base + k * np.pi / 2 - cur) for k in range(4)), key=lambda y: abs(y - cur))
+        yaws = sorted((cur + wrap(base + k * np.pi / 2 - cur) for k in range(4)), key=lambda y: abs(y - cur))
         tried = []
         err = float("nan")
         for tilt in cfg.grasp_tilts:
@@ -524,6 +524,3 @@ def _max_speed(points: np.ndarray, dt: float) -> float:
         return 0.0
     return float(np.max(np.linalg.norm(np.diff(points, axis=0), axis=1)) / dt)
 
-
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)

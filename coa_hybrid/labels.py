@@ -57,19 +57,6 @@ def mask_box(seg: np.ndarray, index: int, *, min_pixels: int = 1) -> tuple[float
     return (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
 
 
-def resample_polyline(points: np.ndarray, m: int) -> np.ndarray:
-    """m points (m, d) evenly spaced by arc length along the polyline points (N, d)."""
-    pts = np.asarray(points, float)
-    if len(pts) == 1:
-        return np.repeat(pts, m, axis=0)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] < 1e-12:
-        return np.repeat(pts[:1], m, axis=0)
-    t = np.linspace(0.0, s[-1], m)
-    return np.column_stack([np.interp(t, s, pts[:, k]) for k in range(pts.shape[1])])
-
-
 def kmeans_medoids(points: np.ndarray, k: int, *, iterations: int = 30, outlier_share: float = 0.0) -> np.ndarray:
     """Cluster points (N, d) with k-means (deterministic farthest-point initialisation); drop
     clusters holding less than `outlier_share` of the points; return each kept cluster's member

@@ -64,9 +64,10 @@ def draw_box(img: np.ndarray, box, colour: tuple[int, int, int], thickness: int 
 
 
 def draw_chain(img: np.ndarray, chain: AffordanceChain, *, colours: dict[str, tuple[int, int, int]] = COLOURS,
-               kinds: tuple[str, ...] = ("object", "grasp", "spatial", "movement")) -> np.ndarray:
-    """Draw the selected affordances of `chain` (in this image's pixels) onto img (H, W, 3) in place."""
-    s = _scale(img)
+               kinds: tuple[str, ...] = ("object", "grasp", "spatial", "movement"), thin: bool = False) -> np.ndarray:
+    """Draw the selected affordances of `chain` (in this image's pixels) onto img (H, W, 3) in place;
+    `thin`: half-size marks (a chain shown for comparison)."""
+    s = _scale(img) * (0.5 if thin else 1.0)
     if chain.movement is not None and "movement" in kinds:
         draw_polyline(img, chain.movement.uv, colours["movement"], max(1, int(round(s))), alpha=0.6)
     if chain.object is not None and "object" in kinds:

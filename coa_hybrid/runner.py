@@ -22,6 +22,7 @@ from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
 from coa_hybrid.expert import ExpertConfig, PlanStats, PlannerExpert
+from coa_hybrid.hybrid import VerifiedAgent
 from coa_hybrid.report import Check, SafetyReport, summarize, summary_markdown, write_json
 from coa_hybrid.tasks import make_task
 from coa_hybrid.video import RolloutRecorder
@@ -29,15 +30,20 @@ from planners.path import CHECK_RESOLUTION
 from planners.timing import LIMIT_UNITS, check_limits
 from robots.pinocchio_panda import load_pinocchio_panda
 
-#: Modes available in this build (`verified` arrives with the verifier).
-MODES = ("planner", "learned")
+MODES = ("planner", "learned", "verified")
+POLICY_MODES = ("learned", "verified")
+
+
+def default_mode() -> str:
+    """`verified` when the bundled checkpoint exists, else `planner` (DESIGN)."""
+    return "verified" if (BUNDLED_CHECKPOINT / "model.safetensors").exists() else "planner"
 
 
 @dataclass(frozen=True)
 class RunConfig:
     task: str
     obstacles: bool = False
-    mode: str = "planner"
+    mode: str = "planner"  # the CLI's default is default_mode()
     episodes: int = 1
     seed: int = 0
     out: Path | None = None
@@ -117,11 +123,14 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("perception", "perception", "skipped", "OK",
                          "planner mode reads privileged object poses from the simulator"))
         expert = PlannerExpert(env, report, ExpertConfig(), panda=panda, time_limit=cfg.time_limit)
-    else:
+    elif cfg.mode == "learned":
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         report.add(Check("perception", "perception", "skipped", "OK",
                          "learned mode: the policy's chain is used as predicted, not verified"))
         expert = PolicyAgent(env, report, policy, instruction=instruction, time_limit=cfg.time_limit)
+    else:
+        report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
+        expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit)
     bound = [make(env) for make in observers]
     if bound:
         def on_step() -> None:
@@ -132,6 +141,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     expert.on_step = None
     for o in bound:
         o.finish(report)
+    if isinstance(expert, VerifiedAgent):
+        expert.summary_checks()
 
     mon = env.monitor
     commanded = check_limits(np.array(mon.commanded), env.config.control_dt)
@@ -173,7 +184,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     report.add(Check("task_success", "post", "pass" if success else "fail", "OK" if success else "E_TASK_FAILED",
                      f"{cfg.task} success: {success}"))
 
-    st = expert.stats if isinstance(expert, PlannerExpert) else PlanStats()
+    st = expert.stats if isinstance(expert, (PlannerExpert, VerifiedAgent)) else PlanStats()
     report.plan = {
         "segments": st.segments,
         "plan_calls": st.plan_calls,
@@ -182,8 +193,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "states_checked": st.states_checked,
         "planner_states_checked": st.planner_states_checked,
         "collision_check_resolution_rad": CHECK_RESOLUTION,
-        "planner_resolution_rad": ExpertConfig().planner.resolution if cfg.mode == "planner" else None,
-        "planner": ExpertConfig().planner.planner if cfg.mode == "planner" else None,
+        "planner_resolution_rad": ExpertConfig().planner.resolution if cfg.mode != "learned" else None,
+        "planner": ExpertConfig().planner.planner if cfg.mode != "learned" else None,
         "limit_fraction": st.fractions,
         "largest_step_rad": st.largest_step,
     }
@@ -196,6 +207,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "max_qd_fraction": mon.max_qd_fraction,
         "mujoco_warnings": mon.warnings,
         "invalid": bool(fatal),
+        "interventions": dict(sorted(expert.interventions.items())) if isinstance(expert, VerifiedAgent) else {},
     }
     violations = limit_fail or not qd_ok or mon.clamped_controls > 0
     if fatal:
@@ -216,7 +228,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "collision": bool(collision_objects),
         "disturbed": sorted(disturbed),
         "violations": violations,
-        "intervened": 0,
+        "intervened": expert.intervention_total if isinstance(expert, VerifiedAgent) else 0,
         "verdict": verdict,
         "failure_category": category,
     }
@@ -230,10 +242,10 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     env = Environment(task, EnvConfig())
     panda = load_pinocchio_panda()
     policy = None
-    if cfg.mode == "learned":
+    if cfg.mode in POLICY_MODES:
         ckpt = cfg.checkpoint if cfg.checkpoint is not None else BUNDLED_CHECKPOINT
         if not Path(ckpt).exists():
-            raise UserInputError(f"--mode learned needs a checkpoint: none at {ckpt}; train one with "
+            raise UserInputError(f"--mode {cfg.mode} needs a checkpoint: none at {ckpt}; train one with "
                                  "`coa-hybrid train` and pass --checkpoint PATH")
         policy = load_policy(Path(ckpt))
     sha, info = git_sha(), environment_info()

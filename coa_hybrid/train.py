@@ -6,7 +6,9 @@ Batches are drawn statelessly: the indices of step k come from a generator seede
 
 from __future__ import annotations
 
+import copy
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -41,6 +43,8 @@ class TrainConfig:
     horizon: int = 8
     resume: bool = False
     quiet: bool = False
+    ema_decay: float = 0.999  # weights that ship: an exponential moving average (0: the raw weights)
+    warmup: int = 200  # steps of linear learning-rate warmup, then cosine decay to 0 at `steps`
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -50,6 +54,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
             if getattr(self, name) < 1:
                 raise UserInputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.ema_decay < 1 or self.warmup < 0:
+            raise UserInputError("--ema-decay must be in [0, 1) and the warmup >= 0 steps")
         if not 0 < self.lr < 1 or not 0 <= self.val_fraction < 1:
             raise UserInputError("--lr must be in (0, 1) and the validation fraction in [0, 1)")
 
@@ -97,6 +103,10 @@ def train(cfg: TrainConfig) -> dict:
             policy, state, optim = load_checkpoint(out)
         except CheckpointError as exc:
             raise UserInputError(str(exc)) from None
+        ema = copy.deepcopy(policy)  # the weights file holds the average; the raw weights come back
+        raw = {k[len("__train__."):]: v for k, v in optim.items() if k.startswith("__train__.")}
+        if raw:
+            policy.load_state_dict(raw)
         policy.train()
         step0, log = int(state.get("step", 0)), state.get("log", [])
     else:
@@ -106,22 +116,30 @@ def train(cfg: TrainConfig) -> dict:
         pcfg = PolicyConfig(variant=cfg.variant, dynamic_selection=cfg.dynamic_selection, n_obs=cfg.n_obs,
                             horizon=cfg.horizon, vocab=vocab)
         policy, optim = CoAPolicy(pcfg), {}
+        ema = copy.deepcopy(policy)
+    ema.eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
     tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=1e-4)
     if optim:
         restore_optimizer(opt, optim)
 
     def val_loss() -> float | None:
+        """On the weights that ship (the average)."""
         if val_ds is None:
             return None
-        policy.eval()
         g = torch.Generator().manual_seed(cfg.seed + 991)
         rng = np.random.default_rng(cfg.seed + 991)
         with torch.no_grad():
-            losses = [float(policy.loss(_batch(val_ds, rng.integers(0, len(val_ds), cfg.batch_size), tok), g)["total"])
+            losses = [float(ema.loss(_batch(val_ds, rng.integers(0, len(val_ds), cfg.batch_size), tok), g)["total"])
                       for _ in range(cfg.val_batches)]
-        policy.train()
         return float(np.mean(losses))
+
+    def lr_at(step: int) -> float:
+        if step < cfg.warmup:
+            return cfg.lr * (step + 1) / cfg.warmup
+        return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
 
     bar = tqdm(range(step0, cfg.steps), initial=step0, total=cfg.steps, desc=f"train {cfg.variant}", disable=cfg.quiet,
                dynamic_ncols=True)
@@ -133,12 +151,21 @@ def train(cfg: TrainConfig) -> dict:
         opt.zero_grad()
         losses["total"].backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step)
         opt.step()
+        with torch.no_grad():
+            decay = min(cfg.ema_decay, (1.0 + step) / (10.0 + step))
+            for pe, pt in zip(ema.state_dict().values(), policy.state_dict().values()):
+                if pe.dtype.is_floating_point:
+                    pe.mul_(decay).add_(pt.detach(), alpha=1.0 - decay)
+                else:
+                    pe.copy_(pt)
         last = {k: float(v.detach()) for k, v in losses.items()}
         if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
             entry = {"step": step + 1, "train": last, "val_total": val_loss()}
             log.append(entry)
-            save_checkpoint(out, policy, optimizer=opt, extra={
+            save_checkpoint(out, ema, optimizer=opt, train_model=policy, extra={
                 "step": step + 1, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
                 "normalizer": train_ds.normalizer.to_json(), "cameras": list(train_ds.cameras),
                 "label_camera": next(iter(train_ds.label_camera.values())), "image_wh": train_ds.image_wh.tolist(),

@@ -9,7 +9,7 @@ import numpy as np
 
 from coa_hybrid.env import Environment
 from coa_hybrid.affordance import AffordanceChain
-from coa_hybrid.overlay import caption, draw_chain, draw_world
+from coa_hybrid.overlay import ALT_COLOURS, caption, draw_chain, draw_world
 
 
 class RolloutRecorder:
@@ -27,24 +27,35 @@ class RolloutRecorder:
         self.frames: list[np.ndarray] = []
 
     def capture(self, movement: np.ndarray | None = None, points: dict[str, np.ndarray] | None = None,
-                chain: AffordanceChain | None = None, chain_width: int | None = None) -> None:
+                chain: AffordanceChain | None = None, chain_width: int | None = None,
+                learned: AffordanceChain | None = None) -> None:
         """Render a frame (every `every`-th step) with the movement (N, 3) and points drawn in, and
-        a chain in this camera's pixels at `chain_width` px wide (rescaled to the video)."""
+        a chain in this camera's pixels at `chain_width` px wide (rescaled to the video). With
+        `learned` (verified mode), two panels side by side: the learned chain (thin, second
+        palette) on the left, the verified chain on the right."""
         if self.env.monitor.steps % self.every:
             return
         frame = self.env.render(self.camera, width=self.width, height=self.height, shadows=True)
         img = frame.rgb.copy()
         draw_world(img, frame.K, frame.T_world_cam, movement=movement, points=points)
+        left = img.copy() if learned is not None else None
+        f = self.width / chain_width if chain_width else 1.0
         if chain is not None and chain.camera == self.camera and chain_width:
-            draw_chain(img, chain.scaled(self.width / chain_width))
-        caption(img, f"{self.label}  t={self.env.t:5.2f}s")
+            draw_chain(img, chain.scaled(f))
+        caption(img, f"{self.label}  t={self.env.t:5.2f}s" + ("  verified" if left is not None else ""))
+        if left is not None:
+            if learned.camera == self.camera and chain_width:
+                draw_chain(left, learned.scaled(f), colours=ALT_COLOURS, thin=True)
+            caption(left, f"{self.label}  t={self.env.t:5.2f}s  learned")
+            img = np.hstack([left, img])
         self.frames.append(img)
 
     def on_step(self, actor) -> None:
-        """actor: the planner expert (planned movement, points) or the policy agent (its chain)."""
+        """actor: the planner expert (planned movement, points), the policy agent (its chain) or
+        the verified agent (learned and verified chains)."""
         lp = getattr(actor, "lp", None)
         self.capture(actor.preview_tcp, actor.preview_points, getattr(actor, "last_chain", None),
-                     lp.image_wh[0] if lp is not None else None)
+                     lp.image_wh[0] if lp is not None else None, getattr(actor, "last_learned_chain", None))
 
     def finish(self, report=None) -> None:
         if self.path is not None:

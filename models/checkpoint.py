@@ -22,9 +22,11 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(folder: Path, policy: CoAPolicy, *, extra: dict | None = None,
-                    optimizer: torch.optim.Optimizer | None = None) -> Path:
+                    optimizer: torch.optim.Optimizer | None = None, train_model: CoAPolicy | None = None) -> Path:
     """Write weights, config and (optionally) optimizer state + training info atomically-ish
-    (each file via a temporary name)."""
+    (each file via a temporary name). `policy` is what ships (the EMA weights when training
+    keeps an average); `train_model`, the raw weights being optimized, goes with the optimizer
+    state so that training resumes exactly."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().clone() for k, v in policy.state_dict().items()}
@@ -34,6 +36,8 @@ def save_checkpoint(folder: Path, policy: CoAPolicy, *, extra: dict | None = Non
     if optimizer is not None:  # a separate file: the weights alone are what a release ships
         opt = {f"__optim__.{pid}.{k}": v.detach().contiguous().clone()
                for pid, group in optimizer.state_dict()["state"].items() for k, v in group.items() if torch.is_tensor(v)}
+        if train_model is not None:
+            opt.update({f"__train__.{k}": v.detach().contiguous().clone() for k, v in train_model.state_dict().items()})
         tmp = folder / (OPTIMIZER + ".tmp")
         save_file(opt, str(tmp))
         tmp.replace(folder / OPTIMIZER)
@@ -49,6 +53,8 @@ def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch
     """Load optimizer tensors saved by `save_checkpoint` back into `optimizer`."""
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, v in tensors.items():
+        if not key.startswith("__optim__."):
+            continue
         _, pid, name = key.split(".", 2)
         state.setdefault(int(pid), {})[name] = v
     sd = optimizer.state_dict()
@@ -56,7 +62,8 @@ def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch
 
 
 def load_checkpoint(folder: Path) -> tuple[CoAPolicy, dict, dict[str, torch.Tensor]]:
-    """(policy in eval mode, training state dict ({} if none), optimizer tensors)."""
+    """(policy in eval mode, training state dict ({} if none), optimizer tensors (and the raw
+    training weights under `__train__.`, when the weights file holds an average))."""
     folder = Path(folder)
     if not folder.is_dir():
         raise CheckpointError(f"no checkpoint folder at {folder}")
@@ -76,8 +83,8 @@ def load_checkpoint(folder: Path) -> tuple[CoAPolicy, dict, dict[str, torch.Tens
             tensors.update(load_file(str(folder / OPTIMIZER)))
         except (SafetensorError, OSError, RuntimeError) as exc:
             raise CheckpointError(f"{folder / OPTIMIZER} is not a readable safetensors file: {exc}") from None
-    optim = {k: v for k, v in tensors.items() if k.startswith("__optim__.")}
-    weights = {k: v for k, v in tensors.items() if not k.startswith("__optim__.")}
+    optim = {k: v for k, v in tensors.items() if k.startswith(("__optim__.", "__train__."))}
+    weights = {k: v for k, v in tensors.items() if not k.startswith(("__optim__.", "__train__."))}
     policy = CoAPolicy(cfg)
     missing, unexpected = policy.load_state_dict(weights, strict=False)
     if missing or unexpected:

@@ -184,11 +184,15 @@ class CoAPolicy(nn.Module):
 
     @torch.no_grad()
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, ChainTensors | None]:
-        """Action chunk (B, H, A) in [-1, 1] and the predicted chain (None for the dp variant).
-        `draw(chain)` renders the predicted chain onto the current frame for the visual branch."""
+                generator: torch.Generator | None = None,
+                refine: Callable[[ChainTensors], ChainTensors] | None = None) -> tuple[torch.Tensor, ChainTensors | None]:
+        """Action chunk (B, H, A) in [-1, 1] and the chain that conditioned it (None for the dp
+        variant). `refine(chain)` replaces the predicted chain before it conditions the head (the
+        verified chain); `draw(chain)` renders it onto the current frame for the visual branch."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
         chain = self.predict_chain(context) if self.cfg.uses_affordances else None
+        if chain is not None and refine is not None:
+            chain = refine(chain)
         overlay = None
         if self.cfg.uses_visual:
             if draw is None:

@@ -29,6 +29,19 @@ def densify(path: np.ndarray, resolution: float) -> np.ndarray:
     return np.vstack(out)
 
 
+def resample_polyline(points: np.ndarray, m: int) -> np.ndarray:
+    """m points (m, d) evenly spaced by arc length along the polyline points (N, d)."""
+    pts = np.asarray(points, float)
+    if len(pts) == 1:
+        return np.repeat(pts, m, axis=0)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] < 1e-12:
+        return np.repeat(pts[:1], m, axis=0)
+    t = np.linspace(0.0, s[-1], m)
+    return np.column_stack([np.interp(t, s, pts[:, k]) for k in range(pts.shape[1])])
+
+
 @dataclass(frozen=True)
 class PathCheck:
     """Result of re-checking a path densely.

@@ -164,7 +164,9 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(data, tmp_
     assert rep["run"]["mode"] == "learned" and len(rep["run"]["checkpoint_sha256"]) == 64
     # one decision every 4 policy steps (0.4 s): the predicted chains are in the report
     assert len(rep["affordances"]) >= 4 and all("predicted" in a for a in rep["affordances"])
-    assert rep["execution"]["duration_s"] >= 2.0 and rep["outcome"]["failure_category"] is not None
+    # an untrained policy: it runs out of time, or the environment refuses a command past a joint stop
+    assert rep["outcome"]["failure_category"] in {"timeout", "unsafe_command"}
+    assert rep["outcome"]["failure_category"] == "unsafe_command" or rep["execution"]["duration_s"] >= 2.0
     ids = {c["id"] for c in rep["checks"]}
     assert {"exec_commands", "exec_contacts", "task_success"} <= ids
     # the video shows the policy's camera at the policy image's aspect, so its chain lands right

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from coa_hybrid.env import Environment
-from coa_hybrid.expert import PlannerExpert, top_down_pose
+from coa_hybrid.expert import PlannerExpert
+from planners.poses import top_down_pose
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.runner import RunConfig, run_episode, environment_info
 from coa_hybrid.tasks import make_task

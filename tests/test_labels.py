@@ -6,7 +6,8 @@ import pytest
 
 from coa_hybrid.collect import DemoRecorder, object_box
 from coa_hybrid.env import Environment
-from coa_hybrid.labels import LabelConfig, kmeans_medoids, mask_box, resample_polyline, spatial_points
+from coa_hybrid.labels import LabelConfig, kmeans_medoids, mask_box, spatial_points
+from planners.path import resample_polyline
 from coa_hybrid.runner import RunConfig, environment_info, run_episode
 from coa_hybrid.scene import mirror_shapes
 from coa_hybrid.tasks import make_task

@@ -1,0 +1,235 @@
+"""The runtime safety filter: every action chunk a policy proposes is checked before any of it
+reaches the robot.
+
+In order, a chunk (k, 8) of joint targets + gripper width is
+
+1. rejected if it has a non-finite entry (`E_ACTION_NONFINITE`) or a joint target outside
+   the Franka range (`E_ACTION_Q_LIMIT`): never clamped;
+2. rejected if its first target is farther than `start_tolerance` from the commanded state
+   (`E_ACTION_DISCONTINUOUS`);
+3. interpolated to the control rate and checked against the velocity, acceleration and jerk
+   limits, continuing from the last commands sent; if it violates them, Ruckig (online, one
+   control step at a time, start-to-target only) tracks it within the limits; when the
+   tracked motion strays more than `max_deviation` from the chunk, the chunk is infeasible
+   (`E_ACTION_INFEASIBLE`);
+4. rejected if the motion that would be sent comes within `lookahead_margin` of an obstacle
+   (coal, at the check resolution: `E_ACTION_COLLISION`).
+
+A rejected chunk sends nothing; `stop()` gives the jerk-limited braking motion from the
+current state instead (the robot never halts from speed in one step). Accepted chunks are
+marked `smoothed` when Ruckig changed them; both count as interventions upstream.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import ruckig
+
+from planners.collision import CollisionQuery, CollisionWorld
+from planners.path import CHECK_RESOLUTION, PathCheck, check_path, densify
+from planners.timing import LimitCheck, check_limits
+from robots.limits import FRANKA_LIMITS, JOINT_NAMES, JointLimits
+
+#: Ruckig tracks within this share of the limits, so finite differences of its samples stay inside them.
+SMOOTHING_SCALE = 0.9
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """start_tolerance: largest jump of a chunk's first target from the commanded joints [rad];
+    max_deviation: largest distance of the smoothed motion from the chunk [rad];
+    lookahead_margin: clearance the motion must keep [m]; gripper_max: widest gripper command [m]."""
+
+    start_tolerance: float = 0.25
+    max_deviation: float = 0.08
+    lookahead_margin: float = 0.005
+    resolution: float = CHECK_RESOLUTION
+    gripper_max: float = 0.08
+
+    def __post_init__(self) -> None:
+        for name in ("start_tolerance", "max_deviation", "lookahead_margin", "resolution", "gripper_max"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a finite value > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """ok: the motion may be sent; q (N, 7), gripper (N,): the commands at the control rate
+    (empty when rejected); smoothed: Ruckig changed the chunk; deviation: largest distance of the
+    sent motion from the chunk [rad]; limits: the limit check of what is sent (or of the raw
+    chunk when it was infeasible); lookahead: the collision check of what is sent."""
+
+    ok: bool
+    code: str
+    reason: str
+    q: np.ndarray = field(repr=False)
+    gripper: np.ndarray = field(repr=False)
+    smoothed: bool = False
+    deviation: float = 0.0
+    limits: LimitCheck | None = field(default=None, repr=False)
+    lookahead: PathCheck | None = field(default=None, repr=False)
+
+
+class SafetyFilter:
+    """Stateful: it remembers the last commands it let through (for continuity and limits)."""
+
+    def __init__(self, world: CollisionWorld, *, dt: float, steps_per_action: int,
+                 limits: JointLimits = FRANKA_LIMITS, config: FilterConfig = FilterConfig()):
+        if dt <= 0 or steps_per_action < 1:
+            raise ValueError(f"need dt > 0 and steps_per_action >= 1, got {dt} and {steps_per_action}")
+        self.world, self.dt, self.n, self.limits, self.cfg = world, dt, steps_per_action, limits, config
+        self._history: deque = deque(maxlen=3)
+        self.counts = {"chunks": 0, "accepted": 0, "smoothed": 0, "rejected": 0}
+
+    def reset(self, q: np.ndarray) -> None:
+        """The robot is at rest at q (7,) (after a reset or a motion the filter did not send)."""
+        q = np.asarray(q, float)
+        self._history.clear()
+        self._history.extend([q.copy(), q.copy(), q.copy()])
+
+    @property
+    def commanded(self) -> np.ndarray:
+        return self._history[-1].copy()
+
+    def _state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h = list(self._history)
+        p, v = h[-1], (h[-1] - h[-2]) / self.dt
+        a = (h[-1] - 2 * h[-2] + h[-3]) / self.dt ** 2
+        return p, v, a
+
+    def _reject(self, code: str, reason: str, **kw) -> FilterResult:
+        self.counts["rejected"] += 1
+        return FilterResult(False, code, reason, np.empty((0, 7)), np.empty(0), **kw)
+
+    def filter(self, chunk: np.ndarray, query: CollisionQuery) -> FilterResult:
+        """Check (and if needed smooth) the chunk (k, 8); on success the filter's state moves to
+        the end of the motion, which the caller must then send in full."""
+        self.counts["chunks"] += 1
+        a = np.asarray(chunk, float)
+        if a.ndim != 2 or a.shape[1] != 8 or len(a) == 0:
+            return self._reject("E_ACTION_SHAPE", f"chunk must have shape (k, 8), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            bad = np.argwhere(~np.isfinite(a))[0]
+            return self._reject("E_ACTION_NONFINITE", f"action {bad[0]} entry {bad[1]} is not finite")
+        lo, hi = self.limits.q_min, self.limits.q_max
+        out = (a[:, :7] < lo) | (a[:, :7] > hi)
+        if np.any(out):
+            i, j = np.argwhere(out)[0]
+            return self._reject("E_ACTION_Q_LIMIT", f"action {i}: {JOINT_NAMES[j]} target {a[i, j]:.4f} rad outside "
+                                f"[{lo[j]}, {hi[j]}]")
+        g = a[:, 7]
+        if np.any(g < 0) or np.any(g > self.cfg.gripper_max):
+            return self._reject("E_ACTION_GRIPPER", f"gripper width outside [0, {self.cfg.gripper_max}] m")
+        p0, v0, acc0 = self._state()
+        jump = float(np.max(np.abs(a[0, :7] - p0)))
+        if jump > self.cfg.start_tolerance:
+            j = int(np.argmax(np.abs(a[0, :7] - p0)))
+            return self._reject("E_ACTION_DISCONTINUOUS", f"first target is {jump:.3f} rad from the commanded "
+                                f"{JOINT_NAMES[j]} (tolerance {self.cfg.start_tolerance} rad)")
+        # the chunk at the control rate: each target reached linearly over one policy period
+        ref, grip, prev = [], [], p0
+        for row in a:
+            for k in range(1, self.n + 1):
+                ref.append(prev + (row[:7] - prev) * (k / self.n))
+                grip.append(row[7])
+            prev = row[:7]
+        ref = np.array(ref)
+        hist = np.array(self._history)
+        raw = check_limits(np.vstack([hist, ref]), self.dt, limits=self.limits)
+        smoothed, sent, lim = False, ref, raw
+        if not raw.ok:
+            sent = self._track(ref, p0, v0, acc0)
+            smoothed = True
+            lim = check_limits(np.vstack([hist, sent]), self.dt, limits=self.limits)
+        deviation = float(np.max(np.abs(sent - ref)))
+        if smoothed and (deviation > self.cfg.max_deviation or not lim.ok):
+            return self._reject("E_ACTION_INFEASIBLE", f"beyond the limits ({raw.worst_kind} of {raw.worst_joint} at "
+                                f"{raw.value:.3g} > {raw.threshold:.3g}) and Ruckig strays {deviation:.3f} rad "
+                                f"(tolerance {self.cfg.max_deviation})", deviation=deviation, limits=raw)
+        look = check_path(self.world, np.vstack([p0, sent]), _with_margin(query, self.cfg.lookahead_margin),
+                          resolution=self.cfg.resolution, clearance_every=1 << 30)
+        if not look.ok:
+            pair = self.world.check(_dense_state(p0, sent, look.first_invalid, self.cfg.resolution),
+                                    _with_margin(query, self.cfg.lookahead_margin)).pairs
+            return self._reject("E_ACTION_COLLISION", f"the motion comes within {self.cfg.lookahead_margin * 1000:.0f} mm "
+                                f"of an obstacle: {list(pair)}", smoothed=smoothed, deviation=deviation, limits=lim,
+                                lookahead=look)
+        self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
+        self.counts["accepted"] += 1
+        self.counts["smoothed"] += int(smoothed)
+        reason = "within the limits and collision-free" if not smoothed else \
+            f"smoothed into the limits by Ruckig (raw {raw.worst_kind} of {raw.worst_joint} at {raw.fractions[raw.worst_kind]:.1f}x)"
+        return FilterResult(True, "R_ACTION_SMOOTHED" if smoothed else "OK", reason, sent, np.array(grip),
+                            smoothed, deviation, lim, look)
+
+    def _ruckig(self) -> tuple[ruckig.Ruckig, ruckig.InputParameter, ruckig.OutputParameter]:
+        otg, inp, out = ruckig.Ruckig(7, self.dt), ruckig.InputParameter(7), ruckig.OutputParameter(7)
+        s = SMOOTHING_SCALE
+        inp.max_velocity = list(s * self.limits.qd_max)
+        inp.max_acceleration = list(s * self.limits.qdd_max)
+        inp.max_jerk = list(s * self.limits.qddd_max)
+        inp.min_position = list(self.limits.q_min)
+        inp.max_position = list(self.limits.q_max)
+        return otg, inp, out
+
+    def _track(self, ref: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Ruckig following the reference (N, 7) one control step at a time from state (p, v, a)."""
+        otg, inp, out = self._ruckig()
+        vmax = SMOOTHING_SCALE * self.limits.qd_max
+        amax = SMOOTHING_SCALE * self.limits.qdd_max
+        inp.current_position, inp.current_velocity = list(p), list(np.clip(v, -vmax, vmax))
+        inp.current_acceleration = list(np.clip(a, -amax, amax))
+        sent, prev = [], p
+        for r in ref:
+            inp.target_position = list(r)
+            inp.target_velocity = list(np.clip((r - prev) / self.dt, -0.9 * vmax, 0.9 * vmax))
+            prev = r
+            res = otg.update(inp, out)
+            if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+                return np.full_like(ref, np.nan)
+            sent.append(np.array(out.new_position))
+            out.pass_to_input(inp)
+        return np.array(sent)
+
+    def stop(self, query: CollisionQuery | None = None, max_time: float = 1.0) -> FilterResult:
+        """The jerk-limited stop from the current state (velocity interface, target rest)."""
+        p, v, a = self._state()
+        if np.max(np.abs(v)) < 1e-9 and np.max(np.abs(a)) < 1e-9:
+            return FilterResult(True, "OK", "at rest", np.empty((0, 7)), np.empty(0))
+        otg, inp, out = self._ruckig()
+        inp.control_interface = ruckig.ControlInterface.Velocity
+        vmax = SMOOTHING_SCALE * self.limits.qd_max
+        amax = SMOOTHING_SCALE * self.limits.qdd_max
+        inp.current_position, inp.current_velocity = list(p), list(np.clip(v, -vmax, vmax))
+        inp.current_acceleration = list(np.clip(a, -amax, amax))
+        inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
+        sent = []
+        for _ in range(int(max_time / self.dt)):
+            res = otg.update(inp, out)
+            sent.append(np.array(out.new_position))
+            out.pass_to_input(inp)
+            if res == ruckig.Result.Finished:
+                break
+        sent = np.array(sent)
+        self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
+        lim = check_limits(np.vstack([p, sent]), self.dt, limits=self.limits)
+        look = check_path(self.world, np.vstack([p, sent]), query, resolution=self.cfg.resolution,
+                          clearance_every=1 << 30) if query is not None else None
+        ok = look is None or look.ok
+        return FilterResult(ok, "OK" if ok else "E_STOP_COLLISION", f"braking over {len(sent) * self.dt:.2f} s",
+                            sent, np.empty(0), True, 0.0, lim, look)
+
+
+def _with_margin(query: CollisionQuery, margin: float) -> CollisionQuery:
+    """The query with its default margin replaced (per-obstacle overrides kept)."""
+    return CollisionQuery(margin=margin, ignore=query.ignore, margins=query.margins, self_collision=query.self_collision)
+
+
+def _dense_state(p0: np.ndarray, sent: np.ndarray, index: int, resolution: float) -> np.ndarray:
+    """The state `index` of the densified motion p0 -> sent (the one a check flagged)."""
+    dense = densify(np.vstack([p0, sent]), resolution)
+    return dense[max(0, min(index, len(dense) - 1))]

@@ -1,0 +1,440 @@
+"""Verification and refinement of a predicted affordance chain, against the robot and the scene.
+
+The policy predicts its chain in one camera's pixels. For each decision step the
+verifier lifts it to 3D with the depth image and the camera calibration, then checks
+each affordance and gives it a verdict:
+
+- object: the box is finite, non-degenerate, inside the image, and overlaps a segmented
+  object (perception check);
+- grasp: a top-down grasp pose built from the points (TCP point, closing axis from the two
+  pad points) is reachable by IK within the joint limits, collision-free at pre-grasp and
+  grasp, and the straight approach between them is free;
+- spatial: each placement point is finite, inside the target region, leaves the object clear
+  of the scene (coal), and its release pose is reachable; bad points are dropped;
+- movement: the polyline, turned into joint waypoints by IK, is collision-free at the check
+  resolution with a clearance margin (default 1 cm); unsafe stretches are re-planned by
+  OMPL between the safe waypoints, and the refined TCP path is returned (to be projected
+  back into the image as the new movement affordance).
+
+Statuses: `accepted` (as predicted), `refined` (repaired, the repair is what is used),
+`rejected` (unusable: the caller falls back to the planner-only path for that segment),
+`skipped` (not selected at this step). Codes are `OK`, `R_*` (refined) or `E_*` (rejected).
+
+Lifting: object, grasp and spatial points lie on surfaces, so they are lifted with the
+depth read at their pixels (a pixel that shows the robot itself is lifted onto the
+support plane instead). A movement point is in the air: the depth image only shows the
+surface under it. It is lifted on its camera ray at a height interpolated from the TCP's
+height now to the height of the chain's goal (the grasp point, or the release height when
+an object is held), and never behind the surface the depth image shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from planners.collision import CollisionQuery, CollisionWorld
+from planners.ik import IKProblem, solve_ik
+from planners.ompl_planner import PlannerConfig, plan_joint_path
+from planners.path import CHECK_RESOLUTION, check_path, resample_polyline
+from planners.placement import placement_clearance
+from planners.poses import closing_yaw, tcp_yaw, top_down_pose
+from planners.shapes import Shape
+from robots.cameras import PinholeCamera
+from robots.pinocchio_panda import PinocchioPanda
+
+STATUSES = ("accepted", "refined", "rejected", "skipped")
+#: Horizontal reach of the Panda from its base axis [m] (datasheet 855 mm), with a little slack.
+PANDA_REACH = 0.86
+#: Half the finger opening drawn for a refined grasp's pad points [m].
+PAD_HALF_WIDTH = 0.02
+
+
+@dataclass(frozen=True)
+class VerifierConfig:
+    """clearance: margin the movement keeps from obstacles [m] (default 1 cm); contact_margin: to the
+    support while near it [m]; approach_height: pre-grasp above the grasp along the fingers [m];
+    min_finger_height: lowest TCP above the support [m]; support_z: support plane height [m];
+    min_box_px: smallest box side [px]; min_iou: box overlap that matches a segmented object;
+    max_waypoint_step: largest joint move between two movement waypoints before it counts as a
+    branch flip [rad]; planner: OMPL settings for the refinement (a small budget: refinement runs
+    inside the control loop)."""
+
+    clearance: float = 0.01
+    contact_margin: float = 0.002
+    approach_height: float = 0.10
+    min_finger_height: float = 0.014
+    support_z: float = 0.0
+    support: str = "table"
+    min_box_px: float = 2.0
+    min_iou: float = 0.25
+    max_waypoint_step: float = 0.8
+    resolution: float = CHECK_RESOLUTION
+    ik_solver: str = "daqp"
+    planner: PlannerConfig = PlannerConfig(max_checks=40_000, timeout=2.0)
+
+    def __post_init__(self) -> None:
+        for name in ("clearance", "contact_margin", "approach_height", "min_finger_height", "min_box_px",
+                     "max_waypoint_step", "resolution"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
+        if not 0 < self.min_iou <= 1:
+            raise ValueError(f"min_iou must be in (0, 1], got {self.min_iou}")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The verdict on one affordance.
+
+    world: the 3D points that are used (refined where repaired) (k, 3) [m]; q: joint
+    configurations (grasp: pre-grasp and grasp (2, 7); movement: the refined joint path (n, 7));
+    match: the segmented object the box matched; repaired: share of movement waypoints repaired;
+    frechet: discrete Fréchet distance between the predicted and the verified movement [m];
+    dropped: indices of dropped spatial points; yaw: grasp yaw [rad]."""
+
+    kind: str
+    status: str
+    code: str
+    reason: str
+    world: np.ndarray | None = field(default=None, repr=False)
+    q: np.ndarray | None = field(default=None, repr=False)
+    match: str | None = None
+    repaired: float = 0.0
+    frechet: float | None = None
+    dropped: tuple[int, ...] = ()
+    yaw: float | None = None
+    planning_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}, got {self.status!r}")
+
+    @property
+    def usable(self) -> bool:
+        return self.status in ("accepted", "refined")
+
+    def to_dict(self) -> dict:
+        d = {"kind": self.kind, "status": self.status, "code": self.code, "reason": self.reason}
+        if self.match is not None:
+            d["match"] = self.match
+        if self.kind == "movement" and self.status != "skipped":
+            d["repaired_share"] = round(self.repaired, 4)
+            d["frechet_m"] = None if self.frechet is None else round(self.frechet, 5)
+        if self.dropped:
+            d["dropped"] = list(self.dropped)
+        if self.world is not None:
+            d["world"] = np.round(self.world, 4).tolist()
+        return d
+
+
+def skipped(kind: str, reason: str = "not selected at this step") -> Verdict:
+    return Verdict(kind, "skipped", "OK", reason)
+
+
+def _rejected(kind: str, code: str, reason: str) -> Verdict:
+    return Verdict(kind, "rejected", code, reason)
+
+
+def discrete_frechet(a: np.ndarray, b: np.ndarray) -> float:
+    """Discrete Fréchet distance between polylines a (n, d) and b (m, d) (Eiter & Mannila)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError("discrete_frechet needs two non-empty polylines")
+    d = np.linalg.norm(a[:, None] - b[None], axis=2)
+    ca = np.empty_like(d)
+    n, m = d.shape
+    for i in range(n):
+        for j in range(m):
+            if i == 0 and j == 0:
+                prev = 0.0
+            elif i == 0:
+                prev = ca[0, j - 1]
+            elif j == 0:
+                prev = ca[i - 1, 0]
+            else:
+                prev = min(ca[i - 1, j], ca[i - 1, j - 1], ca[i, j - 1])
+            ca[i, j] = max(prev, d[i, j])
+    return float(ca[-1, -1])
+
+
+def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """Intersection over union of two boxes (x0, y0, x1, y1)."""
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+# ---- lifting -----------------------------------------------------------------------------------
+def lift_surface(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, robot_mask: np.ndarray | None = None,
+                 support_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (k, 3) of pixels uv (k, 2) on the surfaces the depth image (H, W) [m] shows.
+    Pixels outside the image, with no depth, or showing the robot (robot_mask (H, W) bool) are
+    lifted onto the support plane instead. Returns (points, on_surface (k,) bool)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    h, w = depth.shape
+    ij = np.clip(np.rint(uv).astype(int), 0, [w - 1, h - 1])
+    z = depth[ij[:, 1], ij[:, 0]].astype(float)
+    ok = camera.in_image(uv) & np.isfinite(z) & (z > 0)
+    if robot_mask is not None:
+        ok &= ~robot_mask[ij[:, 1], ij[:, 0]]
+    pts = camera.unproject(uv, np.where(ok, z, 1.0))
+    if not np.all(ok):
+        pts[~ok] = ray_at_height(camera, uv[~ok], np.full(int(np.sum(~ok)), support_z))
+    return pts, ok
+
+
+def ray_at_height(camera: PinholeCamera, uv: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """Where the camera rays through pixels uv (k, 2) reach the world heights (k,) [m]."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    o = camera.T_world_cam[:3, 3]
+    p1 = camera.unproject(uv, np.ones(len(uv)))
+    d = p1 - o
+    dz = np.where(np.abs(d[:, 2]) < 1e-9, -1e-9, d[:, 2])
+    s = (np.asarray(heights, float) - o[2]) / dz
+    s = np.where(s > 0, s, 1.0)  # a height the ray never reaches: the point at unit depth
+    return o + s[:, None] * d
+
+
+def lift_movement(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, z_start: float, z_goal: float,
+                  floor: float = 0.0) -> np.ndarray:
+    """World points (m, 3) of a movement polyline uv (m, 2): on each camera ray at the height
+    interpolated from z_start to z_goal (by arc length in the image), kept at least `floor` [m]
+    in front of the surface the depth image shows at that pixel."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    frac = s / s[-1] if s[-1] > 1e-9 else np.linspace(0.0, 1.0, len(uv))
+    pts = ray_at_height(camera, uv, z_start + frac * (z_goal - z_start))
+    surf, on_surface = lift_surface(camera, uv, depth)
+    o = camera.T_world_cam[:3, 3]
+    d_pt = np.linalg.norm(pts - o, axis=1)
+    d_surf = np.linalg.norm(surf - o, axis=1) - floor
+    behind = on_surface & (d_pt > d_surf)
+    if np.any(behind):
+        pts[behind] = o + (pts[behind] - o) * (d_surf[behind] / d_pt[behind])[:, None]
+    return pts
+
+
+# ---- the verifier ------------------------------------------------------------------------------
+class ChainVerifier:
+    """Checks one chain's affordances against the robot (IK, limits) and the world (coal)."""
+
+    def __init__(self, panda: PinocchioPanda, world: CollisionWorld, config: VerifierConfig = VerifierConfig()):
+        self.panda, self.world, self.cfg = panda, world, config
+
+    def near_query(self, target: str | None) -> CollisionQuery:
+        """Near the target: the target ignored (it is what the fingers close on), the support at
+        the contact margin, everything else at the clearance."""
+        return CollisionQuery(margin=self.cfg.clearance, ignore=frozenset({target}) if target else frozenset(),
+                              margins=((self.cfg.support, self.cfg.contact_margin),))
+
+    def transit_query(self) -> CollisionQuery:
+        return CollisionQuery(margin=self.cfg.clearance)
+
+    # ---- object ------------------------------------------------------------------------------
+    def verify_object(self, box: Sequence[float] | None, image_wh: tuple[int, int],
+                      segmented: dict[str, Sequence[float]]) -> Verdict:
+        """box (x0, y0, x1, y1) [px] against the boxes of the segmented objects (name -> box)."""
+        if box is None:
+            return _rejected("object", "E_OBJECT_MISSING", "no box predicted")
+        b = np.asarray(box, float)
+        if b.shape != (4,) or not np.all(np.isfinite(b)):
+            return _rejected("object", "E_NAN", f"box is not 4 finite numbers: {b.tolist()}")
+        w, h = image_wh
+        if min(b[2] - b[0], b[3] - b[1]) < self.cfg.min_box_px:
+            return _rejected("object", "E_BOX_DEGENERATE",
+                             f"box {np.round(b, 1).tolist()} is under {self.cfg.min_box_px} px on a side")
+        if b[2] <= 0 or b[3] <= 0 or b[0] >= w or b[1] >= h:
+            return _rejected("object", "E_BOX_OUTSIDE", f"box {np.round(b, 1).tolist()} is outside the {w}x{h} image")
+        if not segmented:
+            return _rejected("object", "E_OBJECT_NOT_SEEN", "no candidate object is visible in the segmentation")
+        name, iou = max(((n, box_iou(b, sb)) for n, sb in segmented.items()), key=lambda t: t[1])
+        if iou < self.cfg.min_iou:
+            return _rejected("object", "E_OBJECT_MISMATCH",
+                             f"box overlaps no segmented object (best {name}, IoU {iou:.2f} < {self.cfg.min_iou})")
+        return Verdict("object", "accepted", "OK", f"matches {name} (IoU {iou:.2f})", match=name)
+
+    # ---- grasp -------------------------------------------------------------------------------
+    def verify_grasp(self, points: np.ndarray, q_current: np.ndarray, target: str | None, *,
+                     lifted_on_surface: np.ndarray | None = None) -> Verdict:
+        """points (k, 3) [m]: the TCP point, then (optionally) the two pad points."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        if len(pts) == 0 or not np.all(np.isfinite(pts)):
+            return _rejected("grasp", "E_NAN", "grasp points are missing or not finite")
+        cfg = self.cfg
+        p = pts[0].copy()
+        if np.hypot(p[0], p[1]) > PANDA_REACH:
+            return _rejected("grasp", "E_GRASP_OUT_OF_REACH",
+                             f"grasp point {np.round(p, 3).tolist()} is {np.hypot(p[0], p[1]):.2f} m from the base "
+                             f"axis (reach {PANDA_REACH} m)")
+        notes = []
+        # the TCP pixel shows the object's top: close half way down it, never below the finger floor
+        z_floor = cfg.support_z + cfg.min_finger_height
+        z = max(z_floor, cfg.support_z + 0.5 * (p[2] - cfg.support_z))
+        if lifted_on_surface is not None and not lifted_on_surface[0]:
+            z = z_floor
+            notes.append("TCP pixel shows the robot: grasped at the finger floor")
+        if abs(z - p[2]) > 1e-9:
+            notes.append(f"height {p[2]:.3f} -> {z:.3f} m")
+        p[2] = z
+        T_now = self.panda.fk(q_current).homogeneous
+        if len(pts) >= 3 and np.linalg.norm(pts[2, :2] - pts[1, :2]) > 1e-3:
+            yaw = closing_yaw(pts[2, :2] - pts[1, :2])
+        else:
+            yaw = tcp_yaw(T_now)
+            notes.append("no closing axis: the current wrist yaw")
+        near = self.near_query(target)
+        why = []
+        for k, y in enumerate((yaw, yaw + np.pi)):
+            T_grasp = top_down_pose(p, y)
+            T_pre = T_grasp.copy()
+            T_pre[:3, 3] -= cfg.approach_height * T_grasp[:3, 2]
+            pre = solve_ik(self.panda, IKProblem(T_pre, q_current), solver=cfg.ik_solver)
+            if not pre.ok:
+                why.append("pre-grasp unreachable")
+                continue
+            if not self.world.is_valid(pre.q, self.transit_query()):
+                why.append(f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query()).pairs)}")
+                continue
+            g = solve_ik(self.panda, IKProblem(T_grasp, pre.q), solver=cfg.ik_solver)
+            if not g.ok:
+                why.append("grasp unreachable")
+                continue
+            chk = check_path(self.world, np.stack([pre.q, g.q]), near, resolution=cfg.resolution)
+            if not chk.ok:
+                why.append(f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
+                continue
+            if k == 1:
+                notes.append("wrist turned 180 deg (same closing line)")
+            axis = T_grasp[:3, 1]
+            world = np.stack([p, p - PAD_HALF_WIDTH * axis, p + PAD_HALF_WIDTH * axis])
+            status = "refined" if notes else "accepted"
+            return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
+                           "reachable, pre-grasp and approach collision-free" + (f" ({'; '.join(notes)})" if notes else ""),
+                           world=world, q=np.stack([pre.q, g.q]), yaw=float(y))
+        unreachable = all("unreachable" in w for w in why)
+        return _rejected("grasp", "E_GRASP_UNREACHABLE" if unreachable else "E_GRASP_COLLISION",
+                         f"grasp at {np.round(p, 3).tolist()}: " + "; ".join(why))
+
+    # ---- spatial -----------------------------------------------------------------------------
+    def verify_spatial(self, points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray, *,
+                       object_shapes: Sequence[Shape], reference: np.ndarray, obstacles: Sequence[Shape],
+                       release_height: float, q_current: np.ndarray, resting_z: float | None = None) -> Verdict:
+        """points (k, 3) [m]; the region is the box region_lo..region_hi (3,) [m]; the object
+        (its shapes, centred at `reference`) rests at `resting_z` (default: the point's height);
+        the release pose is top-down at `release_height` [m] above each point's xy."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        if len(pts) == 0:
+            return _rejected("spatial", "E_SPATIAL_MISSING", "no placement points")
+        lo, hi = np.asarray(region_lo, float), np.asarray(region_hi, float)
+        keep, dropped, why = [], [], []
+        yaw = tcp_yaw(self.panda.fk(q_current).homogeneous)
+        for i, p in enumerate(pts):
+            if not np.all(np.isfinite(p)):
+                dropped.append(i), why.append(f"point {i} not finite")
+                continue
+            if np.any(p[:2] < lo[:2]) or np.any(p[:2] > hi[:2]) or not lo[2] <= p[2] <= hi[2]:
+                dropped.append(i), why.append(f"point {i} {np.round(p, 3).tolist()} outside the target region")
+                continue
+            rest = p.copy()
+            if resting_z is not None:
+                rest[2] = resting_z
+            if object_shapes:
+                d = float(placement_clearance(rest[None], object_shapes, reference, obstacles)[0])
+                if d <= 0:
+                    dropped.append(i), why.append(f"point {i}: the object would intersect the scene ({d * 1000:.1f} mm)")
+                    continue
+            T = top_down_pose(np.array([p[0], p[1], release_height]), yaw)
+            r = solve_ik(self.panda, IKProblem(T, q_current), solver=self.cfg.ik_solver)
+            if not r.ok:
+                dropped.append(i), why.append(f"point {i}: release pose unreachable")
+                continue
+            keep.append(rest)
+        if not keep:
+            codes = [w for w in why]
+            code = "E_NAN" if all("finite" in w for w in why) else (
+                "E_SPATIAL_OUTSIDE" if all("outside" in w for w in why) else "E_SPATIAL_UNSAFE")
+            return _rejected("spatial", code, "; ".join(codes))
+        status = "refined" if dropped else "accepted"
+        return Verdict("spatial", status, "OK" if not dropped else "R_SPATIAL_DROPPED",
+                       "free, inside the region, reachable" + (f"; dropped: {'; '.join(why)}" if why else ""),
+                       world=np.array(keep), dropped=tuple(dropped))
+
+    # ---- movement ----------------------------------------------------------------------------
+    def verify_movement(self, points: np.ndarray, q_current: np.ndarray, query: CollisionQuery, *,
+                        seed: int = 0) -> Verdict:
+        """points (m, 3) [m]: the predicted TCP path, starting near the TCP now. The TCP keeps its
+        current orientation along it."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        if len(pts) < 2 or not np.all(np.isfinite(pts)):
+            return _rejected("movement", "E_NAN", "movement points are missing or not finite")
+        cfg = self.cfg
+        T_now = self.panda.fk(q_current).homogeneous
+        if not self.world.is_valid(q_current, query):
+            pair = self.world.check(q_current, query).pairs
+            return _rejected("movement", "E_START_IN_COLLISION", f"the robot is already within the margin: {list(pair)}")
+        # waypoints by IK, each from the previous one (the same branch)
+        qs: list[np.ndarray | None] = [np.asarray(q_current, float)]
+        seed_q = qs[0]
+        for p in pts[1:]:
+            T = T_now.copy()
+            T[:3, 3] = p
+            r = solve_ik(self.panda, IKProblem(T, seed_q), solver=cfg.ik_solver)
+            ok = r.ok and float(np.max(np.abs(r.q - seed_q))) <= cfg.max_waypoint_step and self.world.is_valid(r.q, query)
+            qs.append(r.q if ok else None)
+            if ok:
+                seed_q = r.q
+        path = [qs[0]]
+        repaired = np.zeros(len(pts), bool)
+        planning_s, reasons = 0.0, []
+        i = 1
+        while i < len(qs):
+            if qs[i] is not None and check_path(self.world, np.stack([path[-1], qs[i]]), query,
+                                                resolution=cfg.resolution, clearance_every=1 << 30).ok:
+                path.append(qs[i])
+                i += 1
+                continue
+            # the next waypoint that is itself safe; OMPL from the last safe one to it
+            j = next((k for k in range(i if qs[i] is not None else i + 1, len(qs)) if qs[k] is not None), None)
+            if j is None:
+                repaired[i:] = True
+                reasons.append(f"waypoints {i}..{len(qs) - 1} unreachable or in collision: movement truncated")
+                break
+            res = plan_joint_path(path[-1], qs[j], lambda q: self.world.is_valid(q, query), config=cfg.planner,
+                                  seed=seed + i)
+            planning_s += res.time_s
+            if not res.ok:
+                repaired[i:] = True
+                reasons.append(f"OMPL found no way to waypoint {j} ({res.status}): movement truncated")
+                break
+            repaired[i: max(j, i + 1)] = True  # the waypoints the OMPL path replaces
+            reasons.append(f"segment to waypoint {j} re-planned by OMPL ({len(res.path)} states)")
+            path.extend(res.path[1:])
+            i = j + 1
+        q_path = np.array(path)
+        if len(q_path) < 2:
+            return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE",
+                           "no safe waypoint after the start: " + "; ".join(reasons), repaired=1.0,
+                           planning_s=planning_s)
+        # the dense re-check of the final path (at the check resolution, with clearance)
+        chk = check_path(self.world, q_path, query, resolution=cfg.resolution)
+        if not chk.ok:
+            return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
+                           repaired=1.0, planning_s=planning_s)
+        tcp = np.array([self.panda.fk(q).translation for q in q_path])
+        verified = resample_polyline(tcp, len(pts))
+        frechet = discrete_frechet(pts, verified)
+        share = float(np.mean(repaired[1:]))
+        if not np.any(repaired):
+            return Verdict("movement", "accepted", "OK",
+                           f"{chk.states_checked} states at {cfg.resolution} rad, min clearance "
+                           f"{chk.min_clearance * 1000:.1f} mm", world=verified, q=q_path, repaired=0.0,
+                           frechet=frechet, planning_s=planning_s)
+        return Verdict("movement", "refined", "R_MOVEMENT_REPLANNED", "; ".join(reasons), world=verified, q=q_path,
+                       repaired=share, frechet=frechet, planning_s=planning_s)
+
