@@ -40,8 +40,10 @@ from coa_hybrid.labels import mask_box
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from planners.collision import CollisionQuery
+from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import FilterConfig, SafetyFilter
-from planners.verify import (ChainVerifier, Verdict, VerifierConfig, lift_movement, lift_surface, skipped)
+from planners.verify import (ChainVerifier, Verdict, VerifierConfig, lift_grasp, lift_movement, ray_at_height,
+                             skipped)
 from robots.cameras import PinholeCamera
 from robots.pinocchio_panda import PinocchioPanda
 
@@ -165,7 +167,7 @@ class VerifiedAgent(PolicyAgent):
         elif holding:
             verdicts["grasp"] = skipped("grasp", "the object is already held")
         else:
-            pts, on = lift_surface(camera, chain.grasp.uv, depth, robot_mask, TABLE_TOP_Z)
+            pts, on = lift_grasp(camera, chain.grasp.uv, depth, robot_mask, TABLE_TOP_Z)
             verdicts["grasp"] = v.verify_grasp(pts, q, target, lifted_on_surface=on)
         goal = self._goal(target)
         if chain.spatial is None:
@@ -174,9 +176,9 @@ class VerifiedAgent(PolicyAgent):
             verdicts["spatial"] = skipped("spatial", "nothing left to place")
         else:
             region = env.task.placement_region(env.layout, target)
-            lo = np.array([*(np.array(region.centre_xy) - region.half_xy), region.z - 0.05])
-            hi = np.array([*(np.array(region.centre_xy) + region.half_xy), region.z + 0.03])
-            pts, _ = lift_surface(camera, chain.spatial.uv, depth, robot_mask, TABLE_TOP_Z)
+            lo = np.array([*(np.array(region.centre_xy) - region.half_xy), region.z - 0.01])
+            hi = np.array([*(np.array(region.centre_xy) + region.half_xy), region.z + 0.01])
+            pts = ray_at_height(camera, chain.spatial.uv, np.full(len(chain.spatial.points), region.z + PLACEMENT_LIFT))
             others = [s for s in mirror_shapes(env.model, env.data) if s.name not in (target, TABLE)]
             verdicts["spatial"] = v.verify_spatial(
                 pts, lo, hi, object_shapes=mirror_shapes(env.model, env.data, {target}),
@@ -197,6 +199,8 @@ class VerifiedAgent(PolicyAgent):
             verdicts["movement"] = v.verify_movement(pts, q, self._query(target), seed=env.seed * 1000 + self.decisions)
         for k, vd in verdicts.items():
             self.verdict_counts[k][vd.status] += 1
+        if chain.empty:  # nothing to condition on: the goal counts as rejected (fallback after two)
+            verdicts["chain"] = Verdict("chain", "rejected", "E_EMPTY_CHAIN", "the policy's chain is empty")
         return VerifiedChain(chain, self._refined_chain(chain, verdicts, camera), verdicts)
 
     @staticmethod
@@ -226,7 +230,7 @@ class VerifiedAgent(PolicyAgent):
                 "verdicts": {k: d.to_dict() for k, d in vc.verdicts.items()},
                 "frechet_m": None if mv is None or mv.frechet is None else round(mv.frechet, 5),
                 "repaired_share": None if mv is None or mv.status in ("skipped", "rejected") else round(mv.repaired, 4),
-                "grasp_unreachable": vc.verdicts["grasp"].code == "E_GRASP_UNREACHABLE",
+                "grasp_unreachable": vc.verdicts["grasp"].code in ("E_GRASP_UNREACHABLE", "E_GRASP_OUT_OF_REACH"),
             })
         base.update(entry)
         self.report.affordances.append(base)
@@ -319,7 +323,7 @@ class VerifiedAgent(PolicyAgent):
                 self.last_chain, self.last_learned_chain = used, predicted
                 target = self._target(vc.verdicts["object"].match if vc else None)
                 goal_kind = "spatial" if self.expert.holding else "grasp"
-                if vc is not None and vc.verdicts[goal_kind].status == "rejected":
+                if vc is not None and (vc.verdicts[goal_kind].status == "rejected" or "chain" in vc.verdicts):
                     self._goal_rejections += 1
                 elif vc is not None and vc.verdicts[goal_kind].usable:
                     self._goal_rejections = 0

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coa_hybrid.tasks.base import PlacementRegion
-from planners.placement import free_placements
+from planners.placement import PLACEMENT_LIFT, free_placements
 from planners.shapes import Shape
 
 
@@ -86,8 +86,6 @@ def kmeans_medoids(points: np.ndarray, k: int, *, iterations: int = 30, outlier_
     return np.array(out)
 
 
-#: Candidates are tested this far above the resting height, so resting on the floor is not a collision [m].
-PLACEMENT_LIFT = 0.002
 
 
 def spatial_points(region: PlacementRegion, object_shapes: list[Shape], reference: np.ndarray,

@@ -10,6 +10,10 @@ import numpy as np
 from planners.shapes import Shape
 
 
+#: Placements are tested this far above the resting height, so resting on the floor is not a collision [m].
+PLACEMENT_LIFT = 0.002
+
+
 def _transform(T: np.ndarray) -> coal.Transform3s:
     return coal.Transform3s(T[:3, :3], T[:3, 3])
 

@@ -20,12 +20,14 @@ Statuses: `accepted` (as predicted), `refined` (repaired, the repair is what is 
 `rejected` (unusable: the caller falls back to the planner-only path for that segment),
 `skipped` (not selected at this step). Codes are `OK`, `R_*` (refined) or `E_*` (rejected).
 
-Lifting: object, grasp and spatial points lie on surfaces, so they are lifted with the
-depth read at their pixels (a pixel that shows the robot itself is lifted onto the
-support plane instead). A movement point is in the air: the depth image only shows the
-surface under it. It is lifted on its camera ray at a height interpolated from the TCP's
-height now to the height of the chain's goal (the grasp point, or the release height when
-an object is held), and never behind the surface the depth image shows.
+Lifting (calibration + depth): the grasp's TCP point is lifted with the depth read at its
+pixel (the object's top; a pixel that shows the robot itself is lifted onto the support
+plane instead), its pad points on their rays at that height. A placement point is where the
+object's centre comes to rest, often hidden behind a bin wall: it is lifted on its ray to the
+target region's resting height. A movement point is in the air: the depth image only shows
+the surface under it. It is lifted on its camera ray at a height interpolated from the TCP's
+height now to the height of the chain's goal (the grasp point, or the release height when an
+object is held), and never behind the surface the depth image shows.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IKProblem, solve_ik
 from planners.ompl_planner import PlannerConfig, plan_joint_path
 from planners.path import CHECK_RESOLUTION, check_path, resample_polyline
-from planners.placement import placement_clearance
+from planners.placement import PLACEMENT_LIFT, placement_clearance
 from planners.poses import closing_yaw, tcp_yaw, top_down_pose
 from planners.shapes import Shape
 from robots.cameras import PinholeCamera
@@ -71,6 +73,8 @@ class VerifierConfig:
     min_box_px: float = 2.0
     min_iou: float = 0.25
     max_waypoint_step: float = 0.8
+    grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis, tried in order
+    raise_steps: tuple[float, ...] = (0.025, 0.05, 0.075, 0.1, 0.15)  # [m] a blocked waypoint is raised by
     resolution: float = CHECK_RESOLUTION
     ik_solver: str = "daqp"
     planner: PlannerConfig = PlannerConfig(max_checks=40_000, timeout=2.0)
@@ -200,23 +204,38 @@ def ray_at_height(camera: PinholeCamera, uv: np.ndarray, heights: np.ndarray) ->
     return o + s[:, None] * d
 
 
+def lift_grasp(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, robot_mask: np.ndarray | None = None,
+               support_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp pixels (k, 2): the TCP pixel (first) lifted onto the surface it shows (the object's
+    top), the pad pixels on their rays at that same height (the pads close level with the TCP;
+    their own pixels show whatever lies beyond the object). Returns (points (k, 3), on_surface)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    tcp, on = lift_surface(camera, uv[:1], depth, robot_mask, support_z)
+    if len(uv) == 1:
+        return tcp, on
+    pads = ray_at_height(camera, uv[1:], np.full(len(uv) - 1, tcp[0, 2]))
+    return np.vstack([tcp, pads]), np.concatenate([on, np.ones(len(uv) - 1, bool)])
+
+
 def lift_movement(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, z_start: float, z_goal: float,
                   floor: float = 0.0) -> np.ndarray:
     """World points (m, 3) of a movement polyline uv (m, 2): on each camera ray at the height
     interpolated from z_start to z_goal (by arc length in the image), kept at least `floor` [m]
-    in front of the surface the depth image shows at that pixel."""
+    (along the optical axis) in front of the surface the depth image shows at that pixel."""
     uv = np.asarray(uv, float).reshape(-1, 2)
     seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     frac = s / s[-1] if s[-1] > 1e-9 else np.linspace(0.0, 1.0, len(uv))
     pts = ray_at_height(camera, uv, z_start + frac * (z_goal - z_start))
-    surf, on_surface = lift_surface(camera, uv, depth)
+    h, w = depth.shape
+    ij = np.clip(np.rint(uv).astype(int), 0, [w - 1, h - 1])
+    z_surf = depth[ij[:, 1], ij[:, 0]].astype(float)
     o = camera.T_world_cam[:3, 3]
-    d_pt = np.linalg.norm(pts - o, axis=1)
-    d_surf = np.linalg.norm(surf - o, axis=1) - floor
-    behind = on_surface & (d_pt > d_surf)
+    z_pt = (pts - o) @ camera.T_world_cam[:3, 2]  # depth along the optical axis
+    behind = camera.in_image(uv) & np.isfinite(z_surf) & (z_surf > 0) & (z_pt > z_surf - floor)
     if np.any(behind):
-        pts[behind] = o + (pts[behind] - o) * (d_surf[behind] / d_pt[behind])[:, None]
+        scale = np.maximum(z_surf[behind] - floor, 1e-3) / z_pt[behind]
+        pts[behind] = o + (pts[behind] - o) * scale[:, None]
     return pts
 
 
@@ -290,36 +309,41 @@ class ChainVerifier:
             notes.append("no closing axis: the current wrist yaw")
         near = self.near_query(target)
         why = []
-        for k, y in enumerate((yaw, yaw + np.pi)):
-            T_grasp = top_down_pose(p, y)
-            T_pre = T_grasp.copy()
-            T_pre[:3, 3] -= cfg.approach_height * T_grasp[:3, 2]
-            pre = solve_ik(self.panda, IKProblem(T_pre, q_current), solver=cfg.ik_solver)
-            if not pre.ok:
-                why.append("pre-grasp unreachable")
-                continue
-            if not self.world.is_valid(pre.q, self.transit_query()):
-                why.append(f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query()).pairs)}")
-                continue
-            g = solve_ik(self.panda, IKProblem(T_grasp, pre.q), solver=cfg.ik_solver)
-            if not g.ok:
-                why.append("grasp unreachable")
-                continue
-            chk = check_path(self.world, np.stack([pre.q, g.q]), near, resolution=cfg.resolution)
-            if not chk.ok:
-                why.append(f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
-                continue
-            if k == 1:
-                notes.append("wrist turned 180 deg (same closing line)")
-            axis = T_grasp[:3, 1]
-            world = np.stack([p, p - PAD_HALF_WIDTH * axis, p + PAD_HALF_WIDTH * axis])
-            status = "refined" if notes else "accepted"
-            return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
-                           "reachable, pre-grasp and approach collision-free" + (f" ({'; '.join(notes)})" if notes else ""),
-                           world=world, q=np.stack([pre.q, g.q]), yaw=float(y))
+        for tilt in cfg.grasp_tilts:
+            for k, y in enumerate((yaw, yaw + np.pi)):
+                T_grasp = top_down_pose(p, y, tilt)
+                T_pre = T_grasp.copy()
+                T_pre[:3, 3] -= cfg.approach_height * T_grasp[:3, 2]
+                pre = solve_ik(self.panda, IKProblem(T_pre, q_current), solver=cfg.ik_solver)
+                if not pre.ok:
+                    why.append("pre-grasp unreachable")
+                    continue
+                if not self.world.is_valid(pre.q, self.transit_query()):
+                    why.append(f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query()).pairs)}")
+                    continue
+                g = solve_ik(self.panda, IKProblem(T_grasp, pre.q), solver=cfg.ik_solver)
+                if not g.ok:
+                    why.append("grasp unreachable")
+                    continue
+                chk = check_path(self.world, np.stack([pre.q, g.q]), near, resolution=cfg.resolution)
+                if not chk.ok:
+                    why.append(f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
+                    continue
+                if k == 1:
+                    notes.append("wrist turned 180 deg (same closing line)")
+                if tilt != 0.0:
+                    notes.append(f"tilted {np.degrees(tilt):+.0f} deg about the closing axis")
+                axis = T_grasp[:3, 1]
+                world = np.stack([p, p - PAD_HALF_WIDTH * axis, p + PAD_HALF_WIDTH * axis])
+                status = "refined" if notes else "accepted"
+                return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
+                               "reachable, pre-grasp and approach collision-free" +
+                               (f" ({'; '.join(notes)})" if notes else ""),
+                               world=world, q=np.stack([pre.q, g.q]), yaw=float(y))
         unreachable = all("unreachable" in w for w in why)
         return _rejected("grasp", "E_GRASP_UNREACHABLE" if unreachable else "E_GRASP_COLLISION",
-                         f"grasp at {np.round(p, 3).tolist()}: " + "; ".join(why))
+                         f"grasp at {np.round(p, 3).tolist()}, {len(why)} poses tried: " +
+                         "; ".join(sorted(set(why))[:3]))
 
     # ---- spatial -----------------------------------------------------------------------------
     def verify_spatial(self, points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray, *,
@@ -345,7 +369,8 @@ class ChainVerifier:
             if resting_z is not None:
                 rest[2] = resting_z
             if object_shapes:
-                d = float(placement_clearance(rest[None], object_shapes, reference, obstacles)[0])
+                test = rest + [0.0, 0.0, PLACEMENT_LIFT]
+                d = float(placement_clearance(test[None], object_shapes, reference, obstacles)[0])
                 if d <= 0:
                     dropped.append(i), why.append(f"point {i}: the object would intersect the scene ({d * 1000:.1f} mm)")
                     continue
@@ -366,6 +391,14 @@ class ChainVerifier:
                        world=np.array(keep), dropped=tuple(dropped))
 
     # ---- movement ----------------------------------------------------------------------------
+    def _waypoint(self, T_now: np.ndarray, p: np.ndarray, seed_q: np.ndarray, query: CollisionQuery) -> np.ndarray | None:
+        """IK for the TCP at p with its current orientation, on the branch of seed_q, collision-free."""
+        T = T_now.copy()
+        T[:3, 3] = p
+        r = solve_ik(self.panda, IKProblem(T, seed_q), solver=self.cfg.ik_solver)
+        ok = r.ok and float(np.max(np.abs(r.q - seed_q))) <= self.cfg.max_waypoint_step and self.world.is_valid(r.q, query)
+        return r.q if ok else None
+
     def verify_movement(self, points: np.ndarray, q_current: np.ndarray, query: CollisionQuery, *,
                         seed: int = 0) -> Verdict:
         """points (m, 3) [m]: the predicted TCP path, starting near the TCP now. The TCP keeps its
@@ -380,18 +413,22 @@ class ChainVerifier:
             return _rejected("movement", "E_START_IN_COLLISION", f"the robot is already within the margin: {list(pair)}")
         # waypoints by IK, each from the previous one (the same branch)
         qs: list[np.ndarray | None] = [np.asarray(q_current, float)]
-        seed_q = qs[0]
-        for p in pts[1:]:
-            T = T_now.copy()
-            T[:3, 3] = p
-            r = solve_ik(self.panda, IKProblem(T, seed_q), solver=cfg.ik_solver)
-            ok = r.ok and float(np.max(np.abs(r.q - seed_q))) <= cfg.max_waypoint_step and self.world.is_valid(r.q, query)
-            qs.append(r.q if ok else None)
-            if ok:
-                seed_q = r.q
-        path = [qs[0]]
         repaired = np.zeros(len(pts), bool)
-        planning_s, reasons = 0.0, []
+        raised = 0
+        seed_q = qs[0]
+        for i, p in enumerate(pts[1:], start=1):
+            q = self._waypoint(T_now, p, seed_q, query)
+            for dz in cfg.raise_steps if q is None else ():
+                q = self._waypoint(T_now, p + [0.0, 0.0, dz], seed_q, query)
+                if q is not None:  # blocked (into the table, a wall, the pot): passed over instead
+                    repaired[i] = True
+                    raised += 1
+                    break
+            qs.append(q)
+            if q is not None:
+                seed_q = q
+        path = [qs[0]]
+        planning_s, reasons = 0.0, [f"{raised} blocked waypoint(s) raised clear"] if raised else []
         i = 1
         while i < len(qs):
             if qs[i] is not None and check_path(self.world, np.stack([path[-1], qs[i]]), query,

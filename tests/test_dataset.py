@@ -152,11 +152,17 @@ def test_training_is_seeded_and_resumes_exactly(data, tmp_path):
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "d"), "--variant", "gpt"]) == 2
 
 
-def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(data, tmp_path):
+@pytest.fixture(scope="module")
+def ck(data, tmp_path_factory):
+    """A barely trained checkpoint: its actions are noise, which is what the safety layers are for."""
+    ck = tmp_path_factory.mktemp("ck") / "ck"
+    assert main(["train", "--data", str(data), "--out", str(ck), "--steps", "2", "--batch-size", "2", "--quiet"]) == 0
+    return ck
+
+
+def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(ck, tmp_path):
     import json
 
-    ck = tmp_path / "ck"
-    assert main(["train", "--data", str(data), "--out", str(ck), "--steps", "2", "--batch-size", "2", "--quiet"]) == 0
     out = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck),
                  "--seed", "4", "--time-limit", "2.0", "--out", str(out), "--quiet", "--video"]) == 0
@@ -175,3 +181,31 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(data, tmp_
     assert frame.shape == (512, 512, 3)
     assert main(["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(tmp_path / "none"),
                  "--out", str(tmp_path / "r2")]) == 2
+
+
+def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_path):
+    import json
+
+    import imageio.v2 as imageio
+
+    out = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "verified", "--checkpoint", str(ck),
+                 "--seed", "4", "--out", str(out), "--quiet", "--video"]) == 0
+    rep = json.loads((out / "episode_0000.json").read_text())
+    assert rep["run"]["mode"] == "verified"
+    decisions = [a for a in rep["affordances"] if "filter" in a]
+    assert decisions and all(set(a["verdicts"]) >= {"object", "grasp", "spatial", "movement"} for a in decisions)
+    assert all(a["filter"]["code"] in ("OK", "R_ACTION_SMOOTHED") or a["filter"]["code"].startswith("E_ACTION")
+               for a in decisions)
+    # the noise policy stalls or is rejected; every segment it cannot do falls back to the planner
+    fallbacks = [a for a in rep["affordances"] if "fallback" in a]
+    assert fallbacks and rep["execution"]["interventions"]["fallback_segments"] == len(fallbacks)
+    iv = rep["execution"]["interventions"]
+    assert rep["outcome"]["intervened"] == sum(iv.get(k, 0) for k in ("smoothed_chunks", "rejected_chunks",
+                                                                        "fallback_segments"))
+    checks = {c["id"]: c for c in rep["checks"]}
+    assert checks["exec_commands"]["status"] == "pass" and checks["exec_contacts"]["status"] == "pass"
+    assert checks["runtime_filter"]["status"] == "pass" and "verify[movement]" in checks
+    assert rep["outcome"]["success"] and not rep["outcome"]["violations"]
+    # learned and verified chains side by side
+    assert imageio.get_reader(str(out / "episode_0000.mp4")).get_data(0).shape == (512, 1024, 3)

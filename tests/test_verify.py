@@ -1,0 +1,233 @@
+"""The verifier and the runtime safety filter on hand-made unsafe chains and chunks."""
+
+import numpy as np
+import pytest
+from hypothesis import given, strategies as st
+from hypothesis.extra.numpy import arrays
+
+import coa_hybrid  # noqa: F401  (MUJOCO_GL before mujoco)
+from coa_hybrid.env import EnvConfig, Environment
+from coa_hybrid.scene import TABLE, mirror_shapes
+from coa_hybrid.tasks import make_task
+from coa_hybrid.tasks.clean_trash import BIN_INNER_HALF, POT
+from planners.collision import CollisionQuery, CollisionWorld
+from planners.ik import IKProblem, solve_ik
+from planners.path import check_path
+from planners.placement import PLACEMENT_LIFT
+from planners.safety_filter import SafetyFilter
+from planners.timing import check_limits
+from planners.verify import ChainVerifier, box_iou, discrete_frechet, lift_movement, ray_at_height
+from robots.limits import FRANKA_LIMITS, HOME_Q
+
+SEED = 0  # a layout with the pot between the trash and the bin
+
+
+def _ik(panda, xyz, q0=HOME_Q):
+    """Joints that put the TCP at xyz (3,) with the home orientation."""
+    T = panda.fk(HOME_Q).homogeneous.copy()
+    T[:3, 3] = xyz
+    res = solve_ik(panda, IKProblem(T, q0))
+    assert res.ok
+    return res.q
+
+
+@pytest.fixture(scope="module")
+def scene(panda):
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(SEED)
+    world = CollisionWorld(panda, support=TABLE)
+    world.set_obstacles(mirror_shapes(env.model, env.data))
+    yield env, world, ChainVerifier(panda, world)
+    env.close()
+
+
+# ---- geometry ----------------------------------------------------------------------------------
+finite = st.floats(-1.0, 1.0, allow_nan=False, width=32)
+
+
+@given(arrays(float, st.tuples(st.integers(1, 6), st.just(3)), elements=finite),
+       arrays(float, st.tuples(st.integers(1, 6), st.just(3)), elements=finite))
+def test_frechet_is_a_symmetric_distance_bounded_by_the_endpoints(a, b):
+    d = discrete_frechet(a, b)
+    assert d == pytest.approx(discrete_frechet(b, a))
+    assert d >= max(np.linalg.norm(a[0] - b[0]), np.linalg.norm(a[-1] - b[-1])) - 1e-9
+    assert discrete_frechet(a, a) == 0.0
+
+
+@given(arrays(float, (5, 3), elements=finite), arrays(float, (5, 3), elements=finite))
+def test_frechet_never_exceeds_the_pointwise_distance(a, b):
+    assert discrete_frechet(a, b) <= np.max(np.linalg.norm(a - b, axis=1)) + 1e-9
+
+
+def test_box_iou():
+    assert box_iou((0, 0, 2, 2), (0, 0, 2, 2)) == 1.0
+    assert box_iou((0, 0, 2, 2), (1, 0, 3, 2)) == pytest.approx(1 / 3)
+    assert box_iou((0, 0, 1, 1), (2, 2, 3, 3)) == 0.0
+
+
+def test_rays_reach_the_asked_height_at_the_same_pixel(scene):
+    env = scene[0]
+    cam = env.camera("front")
+    uv = np.array([[20.0, 30.0], [64.0, 64.0], [100.0, 90.0]])
+    pts = ray_at_height(cam, uv, np.array([0.0, 0.1, 0.3]))
+    np.testing.assert_allclose(pts[:, 2], [0.0, 0.1, 0.3], atol=1e-9)
+    np.testing.assert_allclose(cam.project(pts)[0], uv, atol=1e-6)
+
+
+def test_a_movement_is_never_lifted_behind_the_surface(scene):
+    env = scene[0]
+    f = env.render("front", rgb=False, depth=True)
+    cam = f.camera
+    uv = np.array([[40.0, 60.0], [64.0, 64.0], [90.0, 70.0]])
+    pts = lift_movement(cam, uv, f.depth, -0.2, -0.2, floor=0.01)  # asked to go below the table
+    depth_of_pts = (np.linalg.inv(cam.T_world_cam) @ np.c_[pts, np.ones(3)].T)[2]
+    ij = np.rint(uv).astype(int)
+    assert np.all(depth_of_pts <= f.depth[ij[:, 1], ij[:, 0]] - 0.01 + 1e-6)
+
+
+# ---- object --------------------------------------------------------------------------------------
+def test_object_box_checks(scene):
+    v = scene[2]
+    seg = {"trash_0": (48.0, 55.0, 54.0, 62.0)}
+    assert v.verify_object((47.0, 54.0, 55.0, 62.0), (128, 128), seg).match == "trash_0"
+    assert v.verify_object((90.0, 10.0, 99.0, 20.0), (128, 128), seg).code == "E_OBJECT_MISMATCH"
+    assert v.verify_object((50.0, 50.0, 50.5, 60.0), (128, 128), seg).code == "E_BOX_DEGENERATE"
+    assert v.verify_object((np.nan, 0.0, 5.0, 5.0), (128, 128), seg).code == "E_NAN"
+    assert v.verify_object(None, (128, 128), seg).status == "rejected"
+
+
+# ---- grasp ---------------------------------------------------------------------------------------
+def test_a_grasp_on_the_trash_is_reachable_and_one_outside_reach_is_rejected(scene):
+    env, world, v = scene
+    p = env.object_position("trash_0")
+    pads = p + np.array([[0.0, -0.02, 0.0], [0.0, 0.02, 0.0]])
+    ok = v.verify_grasp(np.vstack([p + [0, 0, 0.01], pads]), HOME_Q, "trash_0")
+    assert ok.usable and ok.q.shape == (2, 7)
+    q_pre, q_grasp = ok.q
+    assert world.is_valid(q_pre, v.transit_query())
+    assert check_path(world, ok.q, v.near_query("trash_0")).ok
+    np.testing.assert_allclose(ok.world[0, :2], p[:2], atol=1e-9)
+
+    far = v.verify_grasp(np.array([[1.5, 0.0, 0.02]]), HOME_Q, "trash_0")
+    assert far.status == "rejected" and far.code == "E_GRASP_OUT_OF_REACH" and far.q is None
+    nan = v.verify_grasp(np.array([[np.nan, 0.0, 0.02]]), HOME_Q, "trash_0")
+    assert nan.code == "E_NAN"
+
+
+def test_a_grasp_inside_the_pot_is_rejected_for_collision(scene):
+    env, _, v = scene
+    pot = np.array([*env.layout.pot_xy, 0.06])
+    r = v.verify_grasp(np.array([pot]), HOME_Q, "trash_0")
+    assert r.status == "rejected" and r.code == "E_GRASP_COLLISION"
+
+
+# ---- spatial -------------------------------------------------------------------------------------
+def _spatial(env, v, points):
+    region = env.task.placement_region(env.layout, "trash_0")
+    lo = np.array([*(np.array(region.centre_xy) - region.half_xy), region.z - 0.01])
+    hi = np.array([*(np.array(region.centre_xy) + region.half_xy), region.z + 0.01])
+    shapes = mirror_shapes(env.model, env.data)
+    obj = [s for s in shapes if s.name == "trash_0"]
+    others = [s for s in shapes if s.name not in ("trash_0", TABLE)]
+    return v.verify_spatial(points, lo, hi, object_shapes=obj, reference=env.object_position("trash_0"),
+                            obstacles=others, release_height=0.2, q_current=HOME_Q, resting_z=region.z), region
+
+
+def test_placement_inside_the_bin_wall_is_dropped(scene):
+    env, _, v = scene
+    region = env.task.placement_region(env.layout, "trash_0")
+    cx, cy = region.centre_xy
+    z = region.z + PLACEMENT_LIFT
+    centre = [cx, cy, z]
+    wall = [cx + BIN_INNER_HALF - 0.002, cy, z]  # the wad's centre 2 mm from the wall: it intersects it
+    r, _ = _spatial(env, v, np.array([centre, wall]))
+    assert r.status == "refined" and r.code == "R_SPATIAL_DROPPED" and r.dropped == (1,)
+    assert len(r.world) == 1 and r.world[0, :2] == pytest.approx([cx, cy])
+    only_wall, _ = _spatial(env, v, np.array([wall]))
+    assert only_wall.status == "rejected" and only_wall.code == "E_SPATIAL_UNSAFE"
+    outside, _ = _spatial(env, v, np.array([[cx + 0.3, cy, z]]))
+    assert outside.code == "E_SPATIAL_OUTSIDE"
+    nan, _ = _spatial(env, v, np.array([[np.nan, cy, z]]))
+    assert nan.code == "E_NAN"
+
+
+# ---- movement ------------------------------------------------------------------------------------
+def test_a_movement_through_the_pot_is_replanned_around_it(scene, panda):
+    env, world, v = scene
+    pot = np.array([*env.layout.pot_xy, 0.08])
+    start = panda.fk(HOME_Q).translation
+    q_query = CollisionQuery(margin=0.01)
+    # from above the trash, straight through the pot's body, to above the bin
+    p0 = env.object_position("trash_0") + [0, 0, 0.15]
+    bin_xy = np.array(env.layout.bin_xy)
+    p1 = np.array([*bin_xy, 0.2])
+    q0 = _ik(panda, p0)
+    assert world.is_valid(q0, q_query)
+    pts = np.array([p0, pot + [0, 0, -0.02], pot, pot + [0, 0, 0.02], p1])
+    r = v.verify_movement(pts, q0, q_query)
+    assert r.status == "refined" and r.code == "R_MOVEMENT_REPLANNED" and r.repaired > 0
+    assert check_path(world, r.q, q_query).ok  # the refined joint path keeps the 1 cm margin
+    assert r.frechet > 0.0 and len(r.world) == len(pts)
+    assert not np.allclose(start, r.world[0])
+    clear = v.verify_movement(np.array([p0, p0 + [0, 0, 0.05]]), q0, q_query)
+    assert clear.status == "accepted" and clear.repaired == 0.0 and clear.frechet < 0.01
+    assert v.verify_movement(np.array([p0, [np.nan, 0, 0]]), q0, q_query).code == "E_NAN"
+
+
+# ---- the runtime safety filter -------------------------------------------------------------------
+@pytest.fixture
+def filt(scene):
+    world = scene[1]
+    f = SafetyFilter(world, dt=0.02, steps_per_action=5)
+    f.reset(HOME_Q)
+    return f
+
+
+def _chunk(offsets, joint=0, gripper=0.08):
+    c = np.tile(np.r_[HOME_Q, gripper], (len(offsets), 1))
+    c[:, joint] += offsets
+    return c
+
+
+def test_filter_passes_a_gentle_chunk_unchanged(filt):
+    r = filt.filter(_chunk([0.005, 0.01, 0.015, 0.02]), CollisionQuery())
+    assert r.ok and r.code == "OK" and not r.smoothed and r.q.shape == (20, 7)
+    np.testing.assert_allclose(r.q[-1], _chunk([0.02])[0, :7])
+
+
+def test_filter_smooths_a_fast_chunk_into_the_limits(filt):
+    r = filt.filter(_chunk([0.05, 0.1, 0.15, 0.2]), CollisionQuery())
+    assert r.ok and r.smoothed and r.code == "R_ACTION_SMOOTHED"
+    assert check_limits(np.vstack([np.tile(HOME_Q, (3, 1)), r.q]), 0.02).ok
+    stop = filt.stop(CollisionQuery())
+    assert stop.ok and check_limits(np.vstack([r.q, stop.q]), 0.02).ok
+
+
+@pytest.mark.parametrize("chunk, code", [
+    (_chunk([0.0, np.nan, 0.0, 0.0]), "E_ACTION_NONFINITE"),
+    (_chunk([0.0, 0.0, 0.0, 10.0]), "E_ACTION_Q_LIMIT"),
+    (_chunk([0.6, 0.6, 0.6, 0.6]), "E_ACTION_DISCONTINUOUS"),
+    (_chunk([0.2, -0.2, 0.2, -0.2]), "E_ACTION_INFEASIBLE"),
+    (np.zeros((4, 7)), "E_ACTION_SHAPE"),
+])
+def test_filter_rejects_unsafe_chunks_and_sends_nothing(filt, chunk, code):
+    r = filt.filter(chunk, CollisionQuery())
+    assert not r.ok and r.code == code and len(r.q) == 0
+    assert np.array_equal(filt.commanded, HOME_Q)  # nothing moved the filter's state
+
+
+def test_filter_looks_ahead_for_collisions(scene, filt, panda):
+    env, world, v = scene
+    # a chunk that dives the hand into the pot from just above it
+    pot = np.array([*env.layout.pot_xy, 0.3])
+    q_above = _ik(panda, pot + [0, 0, 0.08])
+    assert world.is_valid(q_above, CollisionQuery(margin=0.01))
+    filt.reset(q_above)
+    q_in = _ik(panda, pot - [0, 0, 0.1], q_above)
+    chunk = np.c_[np.linspace(q_above, q_in, 13)[1:], np.full(12, 0.08)]
+    r = filt.filter(chunk, CollisionQuery())
+    assert not r.ok and r.code == "E_ACTION_COLLISION" and POT in r.reason
+
+
+def test_filter_limits_are_the_franka_ones(filt):
+    assert np.array_equal(filt.limits.q_max, FRANKA_LIMITS.q_max)
