@@ -36,6 +36,19 @@ def _int_at_least(minimum: int, what: str):
     return parse
 
 
+def _csv(valid: tuple[str, ...]):
+    """An argparse type: comma-separated names, each one of `valid`."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        items = tuple(t.strip() for t in text.split(",") if t.strip())
+        bad = [t for t in items if t not in valid]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"unknown {bad or text!r}; valid: {','.join(valid)}")
+        return items
+
+    return parse
+
+
 _positive_int = _int_at_least(1, "a positive integer")
 _seed = _int_at_least(0, "an integer >= 0")
 
@@ -45,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     from coa_hybrid.tasks import TASKS
 
     p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
-    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,train,tasks}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,train,ablate,tasks}")
     sub.required = True
 
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
@@ -107,6 +120,24 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     t.add_argument("--quiet", action="store_true")
 
+    from coa_hybrid.ablate import ABLATION_VARIANTS
+
+    a = sub.add_parser("ablate", help="every mode (and variant) on the same seeds: table, paired tests, plot")
+    a.add_argument("--task", required=True, choices=sorted(TASKS), help="task name (see `coa-hybrid tasks`)")
+    a.add_argument("--obstacles", action="store_true")
+    a.add_argument("--episodes", type=_positive_int, required=True)
+    a.add_argument("--seed", type=_seed, default=0)
+    a.add_argument("--out", type=Path, default=None, help="output directory (default runs/ablate-<task>-<time>)")
+    a.add_argument("--workers", type=_positive_int, default=1, help="parallel worker processes")
+    a.add_argument("--modes", type=_csv(MODES), default=("planner", "learned", "verified"),
+                   help=f"comma-separated, from {','.join(MODES)}")
+    a.add_argument("--variants", type=_csv(ABLATION_VARIANTS), default=("coa",),
+                   help=f"comma-separated, from {','.join(ABLATION_VARIANTS)} (noselect: coa without dynamic selection)")
+    a.add_argument("--checkpoint", type=Path, default=None, help="the coa checkpoint (default: the bundled one)")
+    a.add_argument("--checkpoint-dir", type=Path, default=None, help="other variants' checkpoints: DIR/<variant>")
+    a.add_argument("--time-limit", type=float, default=None, help="simulated seconds per episode (default: the task's)")
+    a.add_argument("--quiet", action="store_true")
+
     sub.add_parser("tasks", help="list the tasks and their variants")
     return p
 
@@ -122,6 +153,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
           f"collisions {s['collision_episodes']}, disturbed {s['disturbed_episodes']}, "
           f"limit violations {s['violation_episodes']}; reports in {out}")
+    return 0
+
+
+def _cmd_ablate(args: argparse.Namespace) -> int:
+    from coa_hybrid.ablate import AblateConfig, ablate
+
+    cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
+                       workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
+                       checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit)
+    out, doc = ablate(cfg)
+    print((out / "ablation.md").read_text().rstrip())
+    print(f"tables and plot in {out}")
     return 0
 
 
@@ -186,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         commands = {"run": _cmd_run, "collect": _cmd_collect, "dataset": _cmd_dataset, "show": _cmd_show,
-                    "train": _cmd_train, "tasks": _cmd_tasks}
+                    "train": _cmd_train, "tasks": _cmd_tasks, "ablate": _cmd_ablate}
         return commands[args.command](args)
     except UserInputError as e:
         print(f"coa-hybrid: error: {e}", file=sys.stderr)

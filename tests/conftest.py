@@ -9,6 +9,27 @@ def panda():
     return load_pinocchio_panda()
 
 
+@pytest.fixture(scope="session")
+def data(tmp_path_factory):
+    """Two CleanTrash demos with the pot (collected once per test session)."""
+    from coa_hybrid.collect import CollectConfig, collect
+
+    path = tmp_path_factory.mktemp("data") / "ct.h5"
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=2, obstacles=True, seed=3, quiet=True))
+    assert r["demos"] == 2 and r["complete"]
+    return path
+
+
+@pytest.fixture(scope="session")
+def ck(data, tmp_path_factory):
+    """A barely trained checkpoint: its actions are noise, which is what the safety layers are for."""
+    from coa_hybrid.cli import main
+
+    ck = tmp_path_factory.mktemp("ck") / "ck"
+    assert main(["train", "--data", str(data), "--out", str(ck), "--steps", "2", "--batch-size", "2", "--quiet"]) == 0
+    return ck
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

@@ -10,14 +10,6 @@ from coa_hybrid.errors import UserInputError
 from coa_hybrid.training_data import DemoWindows
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "ct.h5"
-    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=2, obstacles=True, seed=3, quiet=True))
-    assert r["demos"] == 2 and r["complete"]
-    return path
-
-
 def test_layout_of_a_demo(data):
     with open_dataset(data) as f:
         g = f["data"]["demo_0"]
@@ -150,14 +142,6 @@ def test_training_is_seeded_and_resumes_exactly(data, tmp_path):
                  "--batch-size", "2", "--quiet"]) == 0
     assert load_checkpoint(tmp_path / "c")[0].cfg.variant == "dp"
     assert main(["train", "--data", str(data), "--out", str(tmp_path / "d"), "--variant", "gpt"]) == 2
-
-
-@pytest.fixture(scope="module")
-def ck(data, tmp_path_factory):
-    """A barely trained checkpoint: its actions are noise, which is what the safety layers are for."""
-    ck = tmp_path_factory.mktemp("ck") / "ck"
-    assert main(["train", "--data", str(data), "--out", str(ck), "--steps", "2", "--batch-size", "2", "--quiet"]) == 0
-    return ck
 
 
 def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(ck, tmp_path):

@@ -5,8 +5,7 @@ import pytest
 from hypothesis import given, strategies as st
 from hypothesis.extra.numpy import arrays
 
-import coa_hybrid  # noqa: F401  (MUJOCO_GL before mujoco)
-from coa_hybrid.env import EnvConfig, Environment
+from coa_hybrid.env import EnvConfig, Environment  # coa_hybrid first: MUJOCO_GL before mujoco
 from coa_hybrid.scene import TABLE, mirror_shapes
 from coa_hybrid.tasks import make_task
 from coa_hybrid.tasks.clean_trash import BIN_INNER_HALF, POT

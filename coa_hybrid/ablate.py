@@ -1,0 +1,280 @@
+"""`coa-hybrid ablate`: every mode (and policy variant) on the same seeds, in parallel workers,
+with a table (markdown + JSON), paired tests between modes and a bar plot.
+
+Rows: `planner` once (no learned model), `learned` and `verified` once per variant. Variants
+are checkpoints: `coa` is the bundled checkpoint (or --checkpoint), any other variant is
+`<checkpoint-dir>/<variant>` (trained with `coa-hybrid train --variant ...`), except
+`noselect`, which is the coa checkpoint with dynamic affordance selection turned off at
+inference (every affordance predicted and injected at every step).
+
+Statistics: the success rate with its Wilson 95% interval; McNemar's exact test on the
+paired outcomes (same seeds) between the modes of one variant and against the planner; for
+verified rows, what verification did to the learned chains: the mean discrete Fréchet
+distance between learned and verified movement [m], the share of movement waypoints
+repaired, the share of predicted grasps that were unreachable.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.report import summarize, summary_markdown, write_json
+
+ABLATION_VARIANTS = ("coa", "dp", "text", "visual", "noselect")
+
+
+@dataclass(frozen=True)
+class AblateConfig:
+    task: str
+    episodes: int
+    obstacles: bool = False
+    seed: int = 0
+    out: Path | None = None
+    workers: int = 1
+    modes: tuple[str, ...] = ("planner", "learned", "verified")
+    variants: tuple[str, ...] = ("coa",)
+    checkpoint: Path | None = None  # the coa variant (default: the bundled checkpoint)
+    checkpoint_dir: Path | None = None  # other variants: <dir>/<variant>
+    quiet: bool = False
+    time_limit: float | None = None
+
+    def __post_init__(self) -> None:
+        from coa_hybrid.runner import MODES
+
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            raise UserInputError(f"unknown modes {bad}; valid modes: {', '.join(MODES)}")
+        bad = [v for v in self.variants if v not in ABLATION_VARIANTS]
+        if bad or not self.variants:
+            raise UserInputError(f"unknown variants {bad}; valid variants: {', '.join(ABLATION_VARIANTS)}")
+        if self.episodes < 1 or self.workers < 1 or self.seed < 0:
+            raise UserInputError("--episodes and --workers must be >= 1 and --seed >= 0")
+
+    def rows(self) -> list[tuple[str, str]]:
+        """(mode, variant) of every row, planner first."""
+        out = [("planner", "-")] if "planner" in self.modes else []
+        out += [(m, v) for m in self.modes if m != "planner" for v in self.variants]
+        return out
+
+    def checkpoint_for(self, variant: str) -> Path:
+        from coa_hybrid.agent import BUNDLED_CHECKPOINT
+
+        if variant in ("coa", "noselect"):
+            path = Path(self.checkpoint) if self.checkpoint is not None else BUNDLED_CHECKPOINT
+        elif self.checkpoint_dir is None:
+            raise UserInputError(f"variant {variant!r} needs its checkpoint: pass --checkpoint-dir DIR holding "
+                                 f"DIR/{variant} (trained with `coa-hybrid train --variant {variant}`)")
+        else:
+            path = Path(self.checkpoint_dir) / variant
+        if not (path / "model.safetensors").exists():
+            raise UserInputError(f"no checkpoint for variant {variant!r} at {path}")
+        return path
+
+
+# ---- statistics ----------------------------------------------------------------------------------
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% by default)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mcnemar_exact(a: list[bool], b: list[bool]) -> dict[str, Any]:
+    """McNemar's exact test on paired outcomes: b01 = a fails where b succeeds, b10 = the opposite;
+    two-sided p from the binomial(b01 + b10, 1/2)."""
+    if len(a) != len(b):
+        raise ValueError("paired outcomes need the same seeds")
+    b10 = sum(1 for x, y in zip(a, b) if x and not y)
+    b01 = sum(1 for x, y in zip(a, b) if y and not x)
+    n = b10 + b01
+    k = min(b10, b01)
+    p = 1.0 if n == 0 else min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n)
+    return {"a_only": b10, "b_only": b01, "p_value": p}
+
+
+def movement_metrics(reports: list[dict]) -> dict[str, float | None]:
+    """Learned vs verified chains over every verified decision of these reports."""
+    fre, rep, grasps, unreachable = [], [], 0, 0
+    for r in reports:
+        for a in r["affordances"]:
+            if "verdicts" not in a:
+                continue
+            if a.get("frechet_m") is not None:
+                fre.append(a["frechet_m"])
+            if a.get("repaired_share") is not None:
+                rep.append(a["repaired_share"])
+            if a["verdicts"]["grasp"]["status"] != "skipped":
+                grasps += 1
+                unreachable += bool(a.get("grasp_unreachable"))
+    return {"mean_frechet_m": float(np.mean(fre)) if fre else None,
+            "repaired_share": float(np.mean(rep)) if rep else None,
+            "grasp_unreachable_share": unreachable / grasps if grasps else None}
+
+
+# ---- the workers ---------------------------------------------------------------------------------
+_CACHE: dict = {}
+
+
+def _episode(job: tuple) -> tuple[int, dict, float]:
+    """One episode in a worker process: (row index, report, wall seconds)."""
+    row, mode, variant, seed, ckpt, task, obstacles, time_limit = job
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.env import EnvConfig, Environment
+    from coa_hybrid.runner import RunConfig, environment_info, git_sha, run_episode
+    from coa_hybrid.tasks import make_task
+    from robots.pinocchio_panda import load_pinocchio_panda
+
+    if "env" not in _CACHE:
+        _CACHE["env"] = Environment(make_task(task, obstacles=obstacles), EnvConfig())
+        _CACHE["panda"] = load_pinocchio_panda()
+        _CACHE["sha"], _CACHE["info"] = git_sha(), environment_info()
+    policy = None
+    if ckpt is not None:
+        key = (ckpt, variant)
+        if key not in _CACHE:
+            lp = load_policy(Path(ckpt))
+            if variant == "noselect":
+                lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
+            _CACHE[key] = lp
+        policy = _CACHE[key]
+    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit)
+    t0 = time.perf_counter()
+    rep = run_episode(_CACHE["env"], seed, cfg, panda=_CACHE["panda"], sha=_CACHE["sha"], env_info=_CACHE["info"],
+                      policy=policy)
+    rep["run"]["variant_ablation"] = variant
+    return row, rep, time.perf_counter() - t0
+
+
+def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
+    """Run every row on the same seeds; write each row's run directory, ablation.json/.md/.png."""
+    from coa_hybrid.runner import environment_info, prepare_out
+
+    rows = cfg.rows()
+    ckpts = {v: str(cfg.checkpoint_for(v)) for m, v in rows if m != "planner"}
+    out = prepare_out(cfg.out if cfg.out is not None else Path("runs") / f"ablate-{cfg.task}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if (out / "ablation.json").exists():
+        raise UserInputError(f"output directory {out} already holds an ablation; choose another --out")
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    jobs = [(r, m, v, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit)
+            for r, (m, v) in enumerate(rows) for s in seeds]
+    results: dict[int, dict[int, dict]] = {r: {} for r in range(len(rows))}
+    walls: dict[int, float] = {r: 0.0 for r in range(len(rows))}
+    bar = tqdm(total=len(jobs), desc=f"ablate {cfg.task}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
+    if cfg.workers == 1:
+        it = map(_episode, jobs)
+        pool = None
+    else:
+        pool = mp.get_context("spawn").Pool(cfg.workers)
+        it = pool.imap_unordered(_episode, jobs)
+    try:
+        for row, rep, wall in it:
+            results[row][rep["run"]["seed"]] = rep
+            walls[row] += wall
+            bar.update(1)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    info = environment_info()
+    table, outcomes = [], {}
+    for r, (mode, variant) in enumerate(rows):
+        reports = [results[r][s] for s in seeds]
+        run_dir = out / (mode if mode == "planner" else f"{mode}-{variant}")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for i, rep in enumerate(reports):
+            write_json(run_dir / f"episode_{i:04d}.json", rep)
+        steps = sum(rep["execution"]["steps"] for rep in reports)
+        summary = summarize(reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles, seeds=seeds,
+                            mean_step_hz=steps / walls[r] if walls[r] > 0 else 0.0, env=info)
+        write_json(run_dir / "summary.json", summary)
+        (run_dir / "summary.md").write_text(summary_markdown(summary, reports))
+        lo, hi = wilson_interval(summary["successes"], len(reports))
+        row = {"mode": mode, "variant": variant, "episodes": len(reports), "successes": summary["successes"],
+               "success_rate": summary["success_rate"], "ci_low": lo, "ci_high": hi,
+               "disturbed_episodes": summary["disturbed_episodes"],
+               "collision_episodes": summary["collision_episodes"],
+               "violation_episodes": summary["violation_episodes"], "interventions": summary["interventions"],
+               "steps_per_s": summary["mean_step_hz"],
+               "failure_categories": summary["failure_categories"]}
+        if mode == "verified":
+            row.update(movement_metrics(reports))
+        table.append(row)
+        outcomes[(mode, variant)] = [bool(rep["outcome"]["success"]) for rep in reports]
+    paired = []
+    keys = list(outcomes)
+    for i, a in enumerate(keys):
+        for b in keys[i + 1:]:
+            same_variant = a[1] == b[1]
+            if a[0] == "planner" or same_variant:
+                paired.append({"a": f"{a[0]}-{a[1]}", "b": f"{b[0]}-{b[1]}", **mcnemar_exact(outcomes[a], outcomes[b])})
+    doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": cfg.episodes, "seeds": seeds, "rows": table,
+           "paired": paired, "checkpoints": ckpts, "workers": cfg.workers, "env": info}
+    write_json(out / "ablation.json", doc)
+    (out / "ablation.md").write_text(ablation_markdown(doc))
+    plot_ablation(doc, out / "ablation.png")
+    return out, doc
+
+
+def ablation_markdown(doc: dict) -> str:
+    lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles), "
+             f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}", "",
+             "| mode | variant | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "
+             "interventions | steps/s | Fréchet [m] | waypoints repaired | grasps unreachable |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    for r in doc["rows"]:
+        lines.append(
+            f"| {r['mode']} | {r['variant']} | {r['success_rate']:.0%} ({r['successes']}/{r['episodes']}) | "
+            f"{r['ci_low']:.0%}-{r['ci_high']:.0%} | {r['disturbed_episodes']} | {r['collision_episodes']} | "
+            f"{r['violation_episodes']} | {r['interventions']} | {r['steps_per_s']:.0f} | "
+            f"{f(r.get('mean_frechet_m'), '.3f')} | {f(r.get('repaired_share'), '.0%')} | "
+            f"{f(r.get('grasp_unreachable_share'), '.0%')} |")
+    lines += ["", "Paired (same seeds), McNemar exact test:", "", "| a | b | only a succeeds | only b succeeds | p |",
+              "|---|---|---|---|---|"]
+    for p in doc["paired"]:
+        lines.append(f"| {p['a']} | {p['b']} | {p['a_only']} | {p['b_only']} | {p['p_value']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_ablation(doc: dict, path: Path) -> None:
+    """Success rate with its Wilson interval and the disturbed-obstacle share, per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = doc["rows"]
+    names = [r["mode"] if r["variant"] == "-" else f"{r['mode']}\n{r['variant']}" for r in rows]
+    x = np.arange(len(rows))
+    succ = np.array([r["success_rate"] for r in rows])
+    err = np.array([[r["success_rate"] - r["ci_low"] for r in rows], [r["ci_high"] - r["success_rate"] for r in rows]])
+    dist = np.array([r["disturbed_episodes"] / r["episodes"] for r in rows])
+    fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 2, 3.6), dpi=120)
+    ax.bar(x - 0.2, succ, 0.4, yerr=err, capsize=4, color="#3b7dd8", label="success (95% Wilson CI)")
+    ax.bar(x + 0.2, dist, 0.4, color="#e07b39", label="pot disturbed")
+    ax.set_xticks(x, names)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("share of episodes")
+    ax.set_title(f"{doc['task']}{' + obstacles' if doc['obstacles'] else ''}: {doc['episodes']} seeds per row")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
