@@ -39,6 +39,7 @@ from coa_hybrid.expert import (GRASP_MIN_WIDTH, HOLD_TOLERANCE, EpisodeAborted, 
 from coa_hybrid.labels import mask_box
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
+from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
 from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import FilterConfig, SafetyFilter
@@ -285,6 +286,8 @@ class VerifiedAgent(PolicyAgent):
             self._send(q, self._gripper)
         segment = "place" if ex.holding else "pick"
         goal = self._goal(target)
+        if ex.holding and goal is not None and goal.obj != ex.target:  # the held object, to the same release
+            goal = PickPlace(ex.target, goal.release_xyz)
         self._record(None, {"fallback": f"{segment}[{goal.obj if goal else None}]", "reason": why})
         self.decisions += 1
         if goal is None:

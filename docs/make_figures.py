@@ -7,6 +7,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
+from coa_hybrid.agent import BUNDLED_CHECKPOINT
 from coa_hybrid.env import Environment
 from coa_hybrid.expert import PlannerExpert
 from coa_hybrid.report import SafetyReport
@@ -34,6 +35,36 @@ def main(seed: int = 2) -> None:
     env.close()
     affordance_figure(seed)
     print(f"wrote {OUT / 'rollout.png'}, {OUT / 'cameras.png'} and {OUT / 'affordances.png'}")
+    if (BUNDLED_CHECKPOINT / "model.safetensors").exists():
+        verified_figure(seed)
+        print(f"wrote {OUT / 'verified.png'}")
+
+
+def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:
+    """Learned (left, thin, second palette) and verified (right) chains of the bundled policy at
+    two decisions of a verified rollout, on the policy's front camera."""
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.hybrid import VerifiedAgent
+    from robots.pinocchio_panda import load_pinocchio_panda
+
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    env.reset(seed)
+    lp = load_policy(BUNDLED_CHECKPOINT)
+    agent = VerifiedAgent(env, SafetyReport(run={}), lp, panda=load_pinocchio_panda(), instruction=env.instruction,
+                          time_limit=0.4 * (max(decisions) + 1))
+    rec = RolloutRecorder(env, camera="front", width=384, height=384, fps=5, label=f"seed {seed}")
+    shots: dict[int, np.ndarray] = {}
+
+    def on_step() -> None:
+        n = len(rec.frames)
+        rec.on_step(agent)
+        if len(rec.frames) > n and agent.decisions in decisions and agent.decisions not in shots:
+            shots[agent.decisions] = rec.frames[-1]
+
+    agent.on_step = on_step
+    agent.run()
+    env.close()
+    imageio.imwrite(OUT / "verified.png", np.vstack([shots[d] for d in decisions if d in shots]))
 
 
 def affordance_figure(seed: int) -> None:

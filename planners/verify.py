@@ -74,10 +74,11 @@ class VerifierConfig:
     min_iou: float = 0.25
     max_waypoint_step: float = 0.8
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis, tried in order
-    raise_steps: tuple[float, ...] = (0.025, 0.05, 0.075, 0.1, 0.15)  # [m] a blocked waypoint is raised by
+    raise_steps: tuple[float, ...] = (0.05, 0.1, 0.15)  # [m] a blocked waypoint is raised by, in turn
     resolution: float = CHECK_RESOLUTION
     ik_solver: str = "daqp"
-    planner: PlannerConfig = PlannerConfig(max_checks=40_000, timeout=2.0)
+    # a small budget counted in state checks (deterministic), with a wall-clock cap far above it
+    planner: PlannerConfig = PlannerConfig(max_checks=4_000, timeout=10.0)
 
     def __post_init__(self) -> None:
         for name in ("clearance", "contact_margin", "approach_height", "min_finger_height", "min_box_px",
@@ -206,15 +207,16 @@ def ray_at_height(camera: PinholeCamera, uv: np.ndarray, heights: np.ndarray) ->
 
 def lift_grasp(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, robot_mask: np.ndarray | None = None,
                support_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Grasp pixels (k, 2): the TCP pixel (first) lifted onto the surface it shows (the object's
-    top), the pad pixels on their rays at that same height (the pads close level with the TCP;
-    their own pixels show whatever lies beyond the object). Returns (points (k, 3), on_surface)."""
+    """Grasp pixels (k, 2): the TCP pixel (first) shows the object's surface; the fingers close
+    half way between that surface's height and the support, so the TCP point is taken on its
+    ray at that height (which also undoes the shift of the visible surface towards the camera);
+    the pad pixels on their rays at the same height (the pads close level with the TCP; their
+    own pixels show whatever lies beyond the object). Returns (points (k, 3), on_surface (k,))."""
     uv = np.asarray(uv, float).reshape(-1, 2)
-    tcp, on = lift_surface(camera, uv[:1], depth, robot_mask, support_z)
-    if len(uv) == 1:
-        return tcp, on
-    pads = ray_at_height(camera, uv[1:], np.full(len(uv) - 1, tcp[0, 2]))
-    return np.vstack([tcp, pads]), np.concatenate([on, np.ones(len(uv) - 1, bool)])
+    surf, on = lift_surface(camera, uv[:1], depth, robot_mask, support_z)
+    z = support_z + 0.5 * max(0.0, surf[0, 2] - support_z)
+    pts = ray_at_height(camera, uv, np.full(len(uv), z))
+    return pts, np.concatenate([on, np.ones(len(uv) - 1, bool)])
 
 
 def lift_movement(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, z_start: float, z_goal: float,
@@ -292,9 +294,8 @@ class ChainVerifier:
                              f"grasp point {np.round(p, 3).tolist()} is {np.hypot(p[0], p[1]):.2f} m from the base "
                              f"axis (reach {PANDA_REACH} m)")
         notes = []
-        # the TCP pixel shows the object's top: close half way down it, never below the finger floor
-        z_floor = cfg.support_z + cfg.min_finger_height
-        z = max(z_floor, cfg.support_z + 0.5 * (p[2] - cfg.support_z))
+        z_floor = cfg.support_z + cfg.min_finger_height  # the finger tips reach below the TCP
+        z = max(z_floor, p[2])
         if lifted_on_surface is not None and not lifted_on_surface[0]:
             z = z_floor
             notes.append("TCP pixel shows the robot: grasped at the finger floor")
@@ -429,6 +430,7 @@ class ChainVerifier:
                 seed_q = q
         path = [qs[0]]
         planning_s, reasons = 0.0, [f"{raised} blocked waypoint(s) raised clear"] if raised else []
+        replanned = False
         i = 1
         while i < len(qs):
             if qs[i] is not None and check_path(self.world, np.stack([path[-1], qs[i]]), query,
@@ -452,25 +454,31 @@ class ChainVerifier:
             repaired[i: max(j, i + 1)] = True  # the waypoints the OMPL path replaces
             reasons.append(f"segment to waypoint {j} re-planned by OMPL ({len(res.path)} states)")
             path.extend(res.path[1:])
+            replanned = True
             i = j + 1
         q_path = np.array(path)
         if len(q_path) < 2:
             return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE",
                            "no safe waypoint after the start: " + "; ".join(reasons), repaired=1.0,
                            planning_s=planning_s)
-        # the dense re-check of the final path (at the check resolution, with clearance)
-        chk = check_path(self.world, q_path, query, resolution=cfg.resolution)
-        if not chk.ok:
-            return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
-                           repaired=1.0, planning_s=planning_s)
+        # the dense re-check of a re-planned path (OMPL checked its motions at its own resolution);
+        # without re-planning every segment was already checked at this resolution
+        if replanned:
+            chk = check_path(self.world, q_path, query, resolution=cfg.resolution)
+            if not chk.ok:
+                return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
+                               repaired=1.0, planning_s=planning_s)
+            clearance = chk.min_clearance
+        else:
+            clearance = min(self.world.clearance(q, query)[0] for q in q_path)
         tcp = np.array([self.panda.fk(q).translation for q in q_path])
         verified = resample_polyline(tcp, len(pts))
         frechet = discrete_frechet(pts, verified)
         share = float(np.mean(repaired[1:]))
         if not np.any(repaired):
             return Verdict("movement", "accepted", "OK",
-                           f"{chk.states_checked} states at {cfg.resolution} rad, min clearance "
-                           f"{chk.min_clearance * 1000:.1f} mm", world=verified, q=q_path, repaired=0.0,
+                           f"collision-free at {cfg.resolution} rad, clearance at the waypoints "
+                           f"{clearance * 1000:.1f} mm", world=verified, q=q_path, repaired=0.0,
                            frechet=frechet, planning_s=planning_s)
         return Verdict("movement", "refined", "R_MOVEMENT_REPLANNED", "; ".join(reasons), world=verified, q=q_path,
                        repaired=share, frechet=frechet, planning_s=planning_s)

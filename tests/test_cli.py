@@ -32,7 +32,7 @@ def test_tasks_lists_clean_trash(capsys):
 def test_run_writes_reports_summary_and_video_and_replays(tmp_path):
     out = tmp_path / "run"
     res = _run_cli("run", "--task", "CleanTrash", "--obstacles", "--episodes", "2", "--seed", "5", "--out", str(out),
-                   "--quiet", "--instruction", "clean the table")
+                   "--quiet", "--instruction", "clean the table", "--mode", "planner")
     assert res.returncode == 0, res.stderr
     assert "leaked" not in res.stderr and "Traceback" not in res.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -51,10 +51,26 @@ def test_run_writes_reports_summary_and_video_and_replays(tmp_path):
     # an episode replays alone with its own seed and gives the same report
     again = tmp_path / "again"
     res = _run_cli("run", "--task", "CleanTrash", "--obstacles", "--seed", "6", "--out", str(again), "--quiet",
-                   "--instruction", "clean the table", "--video")
+                   "--instruction", "clean the table", "--video", "--mode", "planner")
     assert res.returncode == 0, res.stderr
     assert json.loads((again / "episode_0000.json").read_text()) == ep
     assert (again / "episode_0000.mp4").stat().st_size > 10_000
     # and an existing run is never overwritten
     res = _run_cli("run", "--task", "CleanTrash", "--out", str(again), "--quiet")
     assert res.returncode == 2 and "already holds a run" in res.stderr
+
+
+def test_the_default_mode_is_verified_with_the_bundled_checkpoint_and_replays_exactly(tmp_path):
+    from coa_hybrid.agent import BUNDLED_CHECKPOINT, load_policy
+
+    lp = load_policy(BUNDLED_CHECKPOINT)
+    assert lp.policy.cfg.variant == "coa" and lp.policy.cfg.dynamic_selection
+    reports = []
+    for name in ("a", "b"):
+        res = _run_cli("run", "--task", "CleanTrash", "--obstacles", "--seed", "11", "--time-limit", "3",
+                       "--out", str(tmp_path / name), "--quiet")
+        assert res.returncode == 0, res.stderr
+        assert "leaked" not in res.stderr and "Traceback" not in res.stderr
+        reports.append(json.loads((tmp_path / name / "episode_0000.json").read_text()))
+    assert reports[0]["run"]["mode"] == "verified" and reports[0]["run"]["checkpoint_sha256"] == lp.sha256
+    assert reports[0] == reports[1]  # same seed, same rollout, same report

@@ -230,3 +230,46 @@ def test_filter_looks_ahead_for_collisions(scene, filt, panda):
 
 def test_filter_limits_are_the_franka_ones(filt):
     assert np.array_equal(filt.limits.q_max, FRANKA_LIMITS.q_max)
+
+
+# ---- a whole chain in pixels, through the verified agent's lifting -------------------------------
+def test_a_pixel_chain_is_lifted_verified_and_refined(ck, panda):
+    from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+                                       SpatialAffordance)
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.chain_text import parse
+    from coa_hybrid.hybrid import VerifiedAgent
+    from coa_hybrid.labels import mask_box
+    from coa_hybrid.report import SafetyReport
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(SEED)
+    agent = VerifiedAgent(env, SafetyReport(run={}), load_policy(ck), panda=panda, instruction="clean the table")
+    f = env.render("front", rgb=False, depth=True, seg=True)
+    cam = f.camera
+    p = env.object_position("trash_0")
+    region = env.task.placement_region(env.layout, "trash_0")
+    pot = np.array([*env.layout.pot_xy, 0.1])
+    tcp = env.tcp_pose()[:3, 3]
+    chain = AffordanceChain(
+        "front",
+        ObjectAffordance("trash", mask_box(f.seg, env.object_names.index("trash_0"))),
+        GraspAffordance.from_world(cam, np.vstack([p, p + [0, -0.02, 0], p + [0, 0.02, 0]])),
+        SpatialAffordance.from_world(cam, np.array([[*region.centre_xy, region.z]])),
+        MovementAffordance.from_world(cam, np.vstack([tcp, np.linspace(pot + [0, 0, 0.1], pot, 4)])))
+    vc = agent.verify(chain, cam, f.depth, f.seg)
+    v = vc.verdicts
+    assert v["object"].status == "accepted" and v["object"].match == "trash_0"
+    assert v["grasp"].usable and np.linalg.norm(v["grasp"].world[0, :2] - p[:2]) < 0.01
+    assert v["spatial"].status == "accepted"
+    assert v["movement"].status in ("refined", "rejected") and v["movement"].status != "accepted"
+    # what conditions the head: accepted as predicted, refined re-projected, rejected removed
+    assert vc.verified.object == chain.object and vc.verified.spatial == chain.spatial
+    assert (vc.verified.movement is None) == (v["movement"].status == "rejected")
+    # an empty text is an empty chain: rejected as a whole
+    empty = agent.verify(parse("", camera="front").chain, cam, f.depth, f.seg)
+    assert empty.verdicts["chain"].code == "E_EMPTY_CHAIN" and empty.verified.empty
+    # NaN in the text never becomes a point: the parser drops it, the affordance is missing
+    nan = parse("grasp: [nan, 5], [3, 4]. movement: [1, 2], [inf, 3]", camera="front")
+    assert nan.problems and nan.chain.movement is None
+    env.close()

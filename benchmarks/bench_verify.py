@@ -1,0 +1,132 @@
+"""Verification cost on the CPU, measured in one run:
+
+1. one chain verified without refinement (object, grasp, two placements, an 8-point movement
+   that is already safe): aim <= 5 ms;
+2. one chain whose movement cuts through the flower pot, re-planned by OMPL: median aim <= 50 ms;
+3. the verified control loop (verification + safety filter, planner fallback off so only the
+   loop itself is timed) against the learned-only loop, on the same policy and seed.
+
+    python benchmarks/bench_verify.py [--checkpoint checkpoints/coa_cleantrash] [--layouts 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.env import Environment
+from coa_hybrid.hybrid import HybridConfig, VerifiedAgent
+from coa_hybrid.report import SafetyReport
+from coa_hybrid.scene import TABLE, mirror_shapes
+from coa_hybrid.tasks import make_task
+from planners.collision import CollisionQuery, CollisionWorld
+from planners.ik import IKProblem, solve_ik
+from planners.placement import PLACEMENT_LIFT
+from planners.verify import ChainVerifier
+from robots.limits import HOME_Q
+from robots.pinocchio_panda import load_pinocchio_panda
+
+
+def _ik(panda, xyz, q0):
+    T = panda.fk(HOME_Q).homogeneous.copy()
+    T[:3, 3] = xyz
+    r = solve_ik(panda, IKProblem(T, q0))
+    return r.q if r.ok else None
+
+
+def chain_timings(env: Environment, panda, layouts: int) -> dict[str, list[float]]:
+    out = {"plain": [], "plain_accepted": [], "refined": [], "refined_ok": []}
+    for seed in range(layouts):
+        env.reset(seed)
+        world = CollisionWorld(panda, support=TABLE)
+        world.set_obstacles(mirror_shapes(env.model, env.data))
+        v = ChainVerifier(panda, world)
+        target = env.task.manipulands(env.layout)[0]
+        p = env.object_position(target)
+        region = env.task.placement_region(env.layout, target)
+        cx, cy = region.centre_xy
+        lo = np.array([cx - region.half_xy[0], cy - region.half_xy[1], region.z - 0.01])
+        hi = np.array([cx + region.half_xy[0], cy + region.half_xy[1], region.z + 0.01])
+        shapes = mirror_shapes(env.model, env.data)
+        obj = [s for s in shapes if s.name == target]
+        others = [s for s in shapes if s.name not in (target, TABLE)]
+        q_query = CollisionQuery(margin=0.01)
+        q0 = _ik(panda, p + [0, 0, 0.15], HOME_Q)
+        if q0 is None or not world.is_valid(q0, q_query):
+            continue
+        z = region.z + PLACEMENT_LIFT
+        spatial = np.array([[cx, cy, z], [cx + 0.03, cy - 0.02, z]])
+        grasp = np.vstack([p + [0, 0, 0.01], p + [0, -0.02, 0], p + [0, 0.02, 0]])
+        up = np.linspace(p + [0, 0, 0.15], p + [0, 0, 0.3], 8)
+
+        def verify(movement):
+            t0 = time.perf_counter()
+            v.verify_object((40.0, 40.0, 50.0, 50.0), (128, 128), {target: (41.0, 41.0, 50.0, 50.0)})
+            v.verify_grasp(grasp, q0, target)
+            v.verify_spatial(spatial, lo, hi, object_shapes=obj, reference=p, obstacles=others, release_height=0.2,
+                             q_current=q0, resting_z=region.z)
+            m = v.verify_movement(movement, q0, q_query, seed=seed)
+            return time.perf_counter() - t0, m
+
+        dt, m = verify(up)
+        out["plain"].append(dt)
+        out["plain_accepted"].append(m.status == "accepted")
+        if env.layout.pot_xy is not None:
+            pot = np.array([*env.layout.pot_xy, 0.08])
+            through = np.array([p + [0, 0, 0.15], pot - [0, 0, 0.03], pot, pot + [0, 0, 0.03],
+                                [*env.layout.bin_xy, 0.2]])
+            dt, m = verify(through)
+            out["refined"].append(dt)
+            out["refined_ok"].append(m.status == "refined")
+    return out
+
+
+def loop_rate(env: Environment, panda, lp, verified: bool, sim_seconds: float) -> tuple[float, float]:
+    """(control steps per wall second, decisions per wall second)."""
+    env.reset(0)
+    rep = SafetyReport(run={})
+    if verified:
+        agent = VerifiedAgent(env, rep, lp, panda=panda, instruction="clean the table", time_limit=sim_seconds,
+                              config=HybridConfig(patience=1e9, max_rejections=10 ** 9))
+    else:
+        agent = PolicyAgent(env, rep, lp, instruction="clean the table", time_limit=sim_seconds)
+    t0 = time.perf_counter()
+    agent.run()
+    wall = time.perf_counter() - t0
+    return env.monitor.steps / wall, agent.decisions / wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, default=None)
+    ap.add_argument("--layouts", type=int, default=20)
+    ap.add_argument("--sim-seconds", type=float, default=6.0)
+    args = ap.parse_args()
+    panda = load_pinocchio_panda()
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    t = chain_timings(env, panda, args.layouts)
+    plain, refined = 1e3 * np.array(t["plain"]), 1e3 * np.array(t["refined"])
+    print(f"chain verification, no refinement ({len(plain)} layouts, movement accepted in "
+          f"{int(np.sum(t['plain_accepted']))}): median {np.median(plain):.2f} ms, p95 {np.percentile(plain, 95):.2f} ms "
+          f"(aim <= 5 ms)")
+    print(f"chain verification with OMPL refinement through the pot ({len(refined)} layouts, refined in "
+          f"{int(np.sum(t['refined_ok']))}): median {np.median(refined):.1f} ms, p95 {np.percentile(refined, 95):.1f} ms "
+          f"(aim median <= 50 ms); {np.median(refined) / np.median(plain):.1f}x the plain chain")
+    ckpt = args.checkpoint or (BUNDLED_CHECKPOINT if (BUNDLED_CHECKPOINT / "model.safetensors").exists() else None)
+    if ckpt is None:
+        print("control loop: no checkpoint (train one, or pass --checkpoint) -- skipped")
+        return
+    lp = load_policy(ckpt)
+    learned = loop_rate(env, panda, lp, False, args.sim_seconds)
+    verified = loop_rate(env, panda, lp, True, args.sim_seconds)
+    print(f"control loop ({ckpt}, {args.sim_seconds} s simulated each): learned {learned[0]:.0f} steps/s "
+          f"({learned[1]:.1f} decisions/s), verified {verified[0]:.0f} steps/s ({verified[1]:.1f} decisions/s): "
+          f"verified runs at {verified[0] / learned[0]:.2f}x the learned loop")
+
+
+if __name__ == "__main__":
+    main()
