@@ -74,12 +74,13 @@ class ExpertConfig:
     replans: int = 4
     detour_ratio: float = 1.5
     via_heights: tuple[float, ...] = (0.36, 0.46)  # TCP heights of over-the-top waypoints tried before OMPL
-    via_ratio: float = 3.0  # longest accepted via path, times the straight joint distance
+    via_ratio: float = 3.0
+    max_straight_jump: float = 0.6  # [rad] largest joint change of the straight approach and lift  # longest accepted via path, times the straight joint distance
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
 
     def __post_init__(self) -> None:
         for name in ("clearance", "near_clearance", "contact_margin", "approach_height", "lift_height",
-                     "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio"):
+                     "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio", "max_straight_jump"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite value >= 0, got {v}")
@@ -152,6 +153,7 @@ class PlannerExpert:
         self.holding = False
         self.grasp_points: dict[str, np.ndarray] = {}
         self._n_plans = 0
+        self._home_yaw = tcp_yaw(self.panda.fk(HOME_Q).homogeneous)
 
     @property
     def _limits(self):
@@ -257,20 +259,32 @@ class PlannerExpert:
         self.detach()
 
     # ---- building blocks ---------------------------------------------------------------------
-    def solve_pose(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str, float]:
+    def solve_pose(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, query: CollisionQuery,
+                   max_jump: float | None = None) -> tuple[np.ndarray | None, str, float]:
         """A collision-free IK solution close to q_seed, or None with the reason.
 
         Tries q_seed first; if that solution is missing or in collision, solves from random
-        seeds and keeps the valid solution nearest q_seed (a far branch means a wild swing).
+        seeds (near the home posture first, then anywhere) and keeps the valid solution nearest
+        q_seed (a far branch means a wild swing); with `max_jump` [rad], solutions farther than
+        that from q_seed in any joint do not count (a short straight move must stay on its branch).
         Returns (q or None, reason, position error [m] of the best solution)."""
         best: IKResult | None = None
         colliding: tuple = ()
         valid: list[np.ndarray] = []
+        jumped = 0
         for attempt in range(self.cfg.ik_attempts):
-            seed_q = q_seed if attempt == 0 else self.rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+            if attempt == 0:
+                seed_q = q_seed
+            elif attempt <= self.cfg.ik_attempts // 2:  # the home branch first: no base flips, no elbow flips
+                seed_q = np.clip(self.rng.normal(HOME_Q, 0.5), FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+            else:
+                seed_q = self.rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
             res = solve_ik(self.panda, IKProblem(T_world_tcp, seed_q, q_posture=q_seed), solver=self.cfg.ik_solver)
             if best is None or res.position_error < best.position_error:
                 best = res
+            if res.ok and max_jump is not None and float(np.max(np.abs(res.q - q_seed))) > max_jump:
+                jumped += 1
+                continue
             if res.ok and self.world.is_valid(res.q, query):
                 if attempt == 0:
                     return res.q, "reachable and collision-free", res.position_error
@@ -282,7 +296,12 @@ class PlannerExpert:
         if valid:
             q = min(valid, key=lambda v: float(np.max(np.abs(v - q_seed))))
             return q, f"reachable and collision-free ({len(valid)} branches, nearest kept)", 0.0
-        reason = UNREACHABLE if not best.ok else f"every solution in collision, e.g. {list(colliding)}"
+        if not best.ok:
+            reason = UNREACHABLE
+        elif colliding:
+            reason = f"every solution in collision, e.g. {list(colliding)}"
+        else:
+            reason = f"every solution {jumped}x more than {max_jump} rad from the start (another branch)"
         return None, reason, best.position_error
 
     def _ik_check(self, name: str, T_world_tcp: np.ndarray, q: np.ndarray | None, reason: str, err: float) -> Check:
@@ -304,14 +323,14 @@ class PlannerExpert:
 
     def grasp_configurations(self, obj: str, grasp_xyz: np.ndarray, near: CollisionQuery) -> "GraspPlan":
         """Pre-grasp, grasp and lift IK for the first grasp that works: the four finger yaws that
-        close on the object's faces (nearest the wrist's yaw first), upright first, then tilted
+        close on the object's faces (nearest the natural yaw first, see `natural_yaw`), upright first, then tilted
         about the closing axis (leaning away from what is in the way). The straight approach
         and the straight lift must be free too. Every kept configuration is reported as a check."""
         env, cfg = self.env, self.cfg
         R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
         base = float(np.arctan2(R[1, 0], R[0, 0]))
-        cur = tcp_yaw(env.tcp_pose())
-        yaws = sorted((cur + wrap(base + k * np.pi / 2 - cur) for k in range(4)), key=lambda y: abs(y - cur))
+        nat = self.natural_yaw(grasp_xyz)
+        yaws = sorted((nat + wrap(base + k * np.pi / 2 - nat) for k in range(4)), key=lambda y: abs(y - nat))
         tried = []
         err = float("nan")
         for tilt in cfg.grasp_tilts:
@@ -324,11 +343,11 @@ class PlannerExpert:
                 q_pre, reason, err = self.solve_pose(T_pre, env.q, self._transit_query())
                 q_grasp = q_lift = None
                 if q_pre is not None:
-                    q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near)
+                    q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near, max_jump=cfg.max_straight_jump)
                     if q_grasp is not None and not check_path(self.world, np.stack([q_pre, q_grasp]), near).ok:
                         q_grasp, reason = None, "the straight approach collides"
                 if q_grasp is not None:
-                    q_lift, reason, err = self.solve_pose(T_lift, q_grasp, near)
+                    q_lift, reason, err = self.solve_pose(T_lift, q_grasp, near, max_jump=cfg.max_straight_jump)
                     if q_lift is not None and not check_path(self.world, np.stack([q_grasp, q_lift]), near).ok:
                         q_lift, reason = None, "the straight lift collides"
                 if q_lift is not None:
@@ -337,26 +356,28 @@ class PlannerExpert:
                     self._ik_check(f"lift[{obj}]", T_lift, q_lift, "reachable, straight lift free", 0.0)
                     return GraspPlan(q_pre, q_grasp, q_lift)
                 tried.append(f"{label}: {reason}")
-        self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, cur), None, "; ".join(tried[:4]) +
+        self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, nat), None, "; ".join(tried[:4]) +
                        (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)
         raise EpisodeAborted("ik_failed")
 
+    def natural_yaw(self, xyz: np.ndarray) -> float:
+        """The TCP yaw of the home posture with the base turned towards xyz: joint 7 stays mid-range.
+        (Choosing the yaw nearest the current wrist lets the wrist drift onto its stop over several
+        picks, and the arm then folds into odd postures to make up for it.)"""
+        return wrap(float(np.arctan2(xyz[1], xyz[0])) + self._home_yaw)
+
     def release_configuration(self, goal: PickPlace) -> np.ndarray:
-        """IK for the release pose, over the four wrist yaws; the one nearest the current state."""
+        """IK for the release pose: the natural yaw, else the other three wrist yaws in turn."""
         env = self.env
-        cur = tcp_yaw(env.tcp_pose())
-        found = []
+        nat = self.natural_yaw(np.array(goal.release_xyz))
         for k in (0, 1, -1, 2):
-            T = top_down_pose(np.array(goal.release_xyz), cur + k * np.pi / 2)
+            T = top_down_pose(np.array(goal.release_xyz), nat + k * np.pi / 2)
             q, reason, err = self.solve_pose(T, env.q, self._transit_query())
             if q is not None:
-                found.append((float(np.max(np.abs(q - env.q))), k, q, T, reason))
-        if not found:
-            self._ik_check(f"release[{goal.obj}]", top_down_pose(np.array(goal.release_xyz), cur), None, reason, err)
-            raise EpisodeAborted("ik_failed")
-        _, k, q, T, reason = min(found, key=lambda f: f[0])
-        self._ik_check(f"release[{goal.obj}]", T, q, f"wrist yaw {90 * k:+d} deg: {reason}", 0.0)
-        return q
+                self._ik_check(f"release[{goal.obj}]", T, q, f"wrist yaw {90 * k:+d} deg from natural: {reason}", 0.0)
+                return q
+        self._ik_check(f"release[{goal.obj}]", top_down_pose(np.array(goal.release_xyz), nat), None, reason, err)
+        raise EpisodeAborted("ik_failed")
 
     def _seed(self) -> int:
         self._n_plans += 1

@@ -330,16 +330,16 @@ class ChainVerifier:
                 if not chk.ok:
                     why.append(f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
                     continue
-                if k == 1:
-                    notes.append("wrist turned 180 deg (same closing line)")
                 if tilt != 0.0:
                     notes.append(f"tilted {np.degrees(tilt):+.0f} deg about the closing axis")
+                # the hand is symmetric: the wrist turned by 180 deg is the same grasp (said, not a refinement)
+                said = notes + (["wrist turned 180 deg, same closing line"] if k == 1 else [])
                 axis = T_grasp[:3, 1]
                 world = np.stack([p, p - PAD_HALF_WIDTH * axis, p + PAD_HALF_WIDTH * axis])
                 status = "refined" if notes else "accepted"
                 return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
                                "reachable, pre-grasp and approach collision-free" +
-                               (f" ({'; '.join(notes)})" if notes else ""),
+                               (f" ({'; '.join(said)})" if said else ""),
                                world=world, q=np.stack([pre.q, g.q]), yaw=float(y))
         unreachable = all("unreachable" in w for w in why)
         return _rejected("grasp", "E_GRASP_UNREACHABLE" if unreachable else "E_GRASP_COLLISION",
