@@ -89,7 +89,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     d = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / d
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
+    return min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))  # p inside, despite rounding
 
 
 def mcnemar_exact(a: list[bool], b: list[bool]) -> dict[str, Any]:
@@ -264,7 +264,8 @@ def plot_ablation(doc: dict, path: Path) -> None:
     names = [r["mode"] if r["variant"] == "-" else f"{r['mode']}\n{r['variant']}" for r in rows]
     x = np.arange(len(rows))
     succ = np.array([r["success_rate"] for r in rows])
-    err = np.array([[r["success_rate"] - r["ci_low"] for r in rows], [r["ci_high"] - r["success_rate"] for r in rows]])
+    err = np.clip([[r["success_rate"] - r["ci_low"] for r in rows], [r["ci_high"] - r["success_rate"] for r in rows]],
+                  0.0, None)
     dist = np.array([r["disturbed_episodes"] / r["episodes"] for r in rows])
     fig, ax = plt.subplots(figsize=(1.6 * len(rows) + 2, 3.6), dpi=120)
     ax.bar(x - 0.2, succ, 0.4, yerr=err, capsize=4, color="#3b7dd8", label="success (95% Wilson CI)")

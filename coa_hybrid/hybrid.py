@@ -41,12 +41,17 @@ from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
+from planners.path import check_path
 from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import FilterConfig, SafetyFilter
 from planners.verify import (ChainVerifier, Verdict, VerifierConfig, lift_grasp, lift_movement, ray_at_height,
                              skipped)
 from robots.cameras import PinholeCamera
 from robots.pinocchio_panda import PinocchioPanda
+
+
+#: How far the arm backs up out of the planner's clearance margin before a fallback [m].
+RETREAT_HEIGHTS = (0.03, 0.06, 0.1, 0.15)
 
 
 @dataclass(frozen=True)
@@ -294,6 +299,7 @@ class VerifiedAgent(PolicyAgent):
             return
         ex.on_step, self.in_fallback = self.on_step, True
         try:
+            self._retreat()
             if ex.holding:
                 ex.place(goal)
             else:
@@ -304,6 +310,27 @@ class VerifiedAgent(PolicyAgent):
         self.filter.reset(self.env.commanded_q)
         self._progress = _Progress()
         self._rejections = self._goal_rejections = 0
+
+    def _retreat(self) -> None:
+        """Before the planner takes over: if the policy left the arm inside the planner's clearance
+        margin (OMPL would refuse the start), back straight up out of it first, checked for contact."""
+        ex, env = self.expert, self.env
+        ex._sync_world()
+        q = env.commanded_q
+        transit = ex._transit_query()
+        if ex.world.is_valid(q, transit):
+            return
+        contact = CollisionQuery(margin=0.0, ignore=frozenset() if ex.holding or ex.target is None
+                                 else frozenset({ex.target}))
+        T = env.tcp_pose()
+        for dz in RETREAT_HEIGHTS:
+            T_up = T.copy()
+            T_up[2, 3] += dz
+            q_up, _, _ = ex.solve_pose(T_up, q, transit, max_jump=ex.cfg.max_straight_jump)
+            if q_up is not None and check_path(ex.world, np.stack([q, q_up]), contact).ok:
+                self.interventions["retreats"] += 1
+                ex.straight(q_up, "retreat", contact, gripper=self._gripper)
+                return
 
     def run(self) -> str | None:
         env = self.env
