@@ -65,6 +65,9 @@ class HybridConfig:
     patience: float = 2.0
     progress_step: float = 0.02
     max_rejections: int = 2
+    #: the chunk look-ahead's margin to the support (the verifier's contact margin is for planned,
+    #: vertical approaches; learned motion sweeps across the table)
+    support_margin: float = 0.004
 
     def __post_init__(self) -> None:
         if self.patience <= 0 or self.progress_step <= 0 or self.max_rejections < 1:
@@ -149,6 +152,10 @@ class VerifiedAgent(PolicyAgent):
 
     def _query(self, target: str | None) -> CollisionQuery:
         return self.verifier.near_query(None if self.expert.holding else target)
+
+    def _filter_query(self, target: str | None) -> CollisionQuery:
+        q = self._query(target)
+        return CollisionQuery(margin=q.margin, ignore=q.ignore, margins=((TABLE, self.cfg.support_margin),))
 
     # ---- verification of one chain -------------------------------------------------------------
     def verify(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray, seg: np.ndarray
@@ -320,8 +327,9 @@ class VerifiedAgent(PolicyAgent):
         transit = ex._transit_query()
         if ex.world.is_valid(q, transit):
             return
-        contact = CollisionQuery(margin=0.0, ignore=frozenset() if ex.holding or ex.target is None
-                                 else frozenset({ex.target}))
+        # what the arm (or the object in the hand) touches now is left behind by moving up: not checked
+        touching = {b for _, b in ex.world.check(q, CollisionQuery(margin=0.0)).pairs if b in ex.world.obstacle_names}
+        contact = CollisionQuery(margin=0.0, ignore=frozenset(touching))
         T = env.tcp_pose()
         for dz in RETREAT_HEIGHTS:
             T_up = T.copy()
@@ -357,7 +365,7 @@ class VerifiedAgent(PolicyAgent):
                     self._goal_rejections += 1
                 elif vc is not None and vc.verdicts[goal_kind].usable:
                     self._goal_rejections = 0
-                res = self.filter.filter(acts, self._query(target))
+                res = self.filter.filter(acts, self._filter_query(target))
                 entry = {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
                                     "deviation_rad": round(res.deviation, 4)}, "actor": "policy"}
                 self._record(vc, entry)
@@ -372,7 +380,7 @@ class VerifiedAgent(PolicyAgent):
                 else:
                     self._rejections += 1
                     self.interventions["rejected_chunks"] += 1
-                    stop = self.filter.stop(self._query(target))
+                    stop = self.filter.stop(self._filter_query(target))
                     for q in stop.q:
                         self._send(q, self._gripper)
                 if self._rejections >= self.cfg.max_rejections:
