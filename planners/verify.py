@@ -78,7 +78,7 @@ class VerifierConfig:
     resolution: float = CHECK_RESOLUTION
     ik_solver: str = "daqp"
     # a small budget counted in state checks (deterministic), with a wall-clock cap far above it
-    planner: PlannerConfig = PlannerConfig(max_checks=4_000, timeout=10.0)
+    planner: PlannerConfig = PlannerConfig(max_checks=4_000, timeout=10.0, simplify=False)
 
     def __post_init__(self) -> None:
         for name in ("clearance", "contact_margin", "approach_height", "min_finger_height", "min_box_px",
@@ -392,12 +392,15 @@ class ChainVerifier:
                        world=np.array(keep), dropped=tuple(dropped))
 
     # ---- movement ----------------------------------------------------------------------------
-    def _waypoint(self, T_now: np.ndarray, p: np.ndarray, seed_q: np.ndarray, query: CollisionQuery) -> np.ndarray | None:
-        """IK for the TCP at p with its current orientation, on the branch of seed_q, collision-free."""
+    def _waypoint(self, T_now: np.ndarray, p: np.ndarray, seed_q: np.ndarray, query: CollisionQuery,
+                  gap: int = 1) -> np.ndarray | None:
+        """IK for the TCP at p with its current orientation, on the branch of seed_q (`gap` waypoints
+        back: the allowed joint change grows with it), collision-free."""
         T = T_now.copy()
         T[:3, 3] = p
         r = solve_ik(self.panda, IKProblem(T, seed_q), solver=self.cfg.ik_solver)
-        ok = r.ok and float(np.max(np.abs(r.q - seed_q))) <= self.cfg.max_waypoint_step and self.world.is_valid(r.q, query)
+        ok = r.ok and float(np.max(np.abs(r.q - seed_q))) <= gap * self.cfg.max_waypoint_step and \
+            self.world.is_valid(r.q, query)
         return r.q if ok else None
 
     def verify_movement(self, points: np.ndarray, q_current: np.ndarray, query: CollisionQuery, *,
@@ -416,18 +419,17 @@ class ChainVerifier:
         qs: list[np.ndarray | None] = [np.asarray(q_current, float)]
         repaired = np.zeros(len(pts), bool)
         raised = 0
-        seed_q = qs[0]
+        seed_q, gap = qs[0], 1
         for i, p in enumerate(pts[1:], start=1):
-            q = self._waypoint(T_now, p, seed_q, query)
+            q = self._waypoint(T_now, p, seed_q, query, gap)
             for dz in cfg.raise_steps if q is None else ():
-                q = self._waypoint(T_now, p + [0.0, 0.0, dz], seed_q, query)
+                q = self._waypoint(T_now, p + [0.0, 0.0, dz], seed_q, query, gap)
                 if q is not None:  # blocked (into the table, a wall, the pot): passed over instead
                     repaired[i] = True
                     raised += 1
                     break
             qs.append(q)
-            if q is not None:
-                seed_q = q
+            seed_q, gap = (q, 1) if q is not None else (seed_q, gap + 1)
         path = [qs[0]]
         planning_s, reasons = 0.0, [f"{raised} blocked waypoint(s) raised clear"] if raised else []
         replanned = False
@@ -464,7 +466,7 @@ class ChainVerifier:
         # the dense re-check of a re-planned path (OMPL checked its motions at its own resolution);
         # without re-planning every segment was already checked at this resolution
         if replanned:
-            chk = check_path(self.world, q_path, query, resolution=cfg.resolution)
+            chk = check_path(self.world, q_path, query, resolution=cfg.resolution, clearance_every=16)
             if not chk.ok:
                 return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
                                repaired=1.0, planning_s=planning_s)
