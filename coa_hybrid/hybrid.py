@@ -61,7 +61,7 @@ class HybridConfig:
     affordances) before it does."""
 
     verifier: VerifierConfig = VerifierConfig()
-    filter: FilterConfig = FilterConfig(max_deviation=0.15)
+    filter: FilterConfig = FilterConfig()
     patience: float = 2.0
     progress_step: float = 0.02
     max_rejections: int = 2

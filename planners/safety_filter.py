@@ -4,7 +4,7 @@ reaches the robot.
 In order, a chunk (k, 8) of joint targets + gripper width is
 
 1. rejected if it has a non-finite entry (`E_ACTION_NONFINITE`) or a joint target outside
-   the Franka range (`E_ACTION_Q_LIMIT`): never clamped;
+   the Franka range less the planner's 0.05 rad inset (`E_ACTION_Q_LIMIT`): never clamped;
 2. rejected if its first target is farther than `start_tolerance` from the commanded state
    (`E_ACTION_DISCONTINUOUS`);
 3. interpolated to the control rate and checked against the velocity, acceleration and jerk
@@ -31,7 +31,7 @@ import ruckig
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path, densify
 from planners.timing import LimitCheck, check_limits
-from robots.limits import FRANKA_LIMITS, JOINT_NAMES, JointLimits
+from robots.limits import FRANKA_LIMITS, JOINT_NAMES, PLANNING_INSET, JointLimits
 
 #: Ruckig tracks within this share of the limits, so finite differences of its samples stay inside them.
 SMOOTHING_SCALE = 0.9
@@ -41,16 +41,19 @@ SMOOTHING_SCALE = 0.9
 class FilterConfig:
     """start_tolerance: largest jump of a chunk's first target from the commanded joints [rad];
     max_deviation: largest distance of the smoothed motion from the chunk [rad];
-    lookahead_margin: clearance the motion must keep [m]; gripper_max: widest gripper command [m]."""
+    lookahead_margin: clearance the motion must keep [m] (the planner's transit clearance: learned
+    motion is tracked less tightly than a timed plan); gripper_max: widest gripper command [m]."""
 
     start_tolerance: float = 0.25
-    max_deviation: float = 0.08
-    lookahead_margin: float = 0.005
+    max_deviation: float = 0.15
+    lookahead_margin: float = 0.01
     resolution: float = CHECK_RESOLUTION
     gripper_max: float = 0.08
+    limit_inset: float = PLANNING_INSET  # targets keep this far from the joint stops, like the planner's [rad]
 
     def __post_init__(self) -> None:
-        for name in ("start_tolerance", "max_deviation", "lookahead_margin", "resolution", "gripper_max"):
+        for name in ("start_tolerance", "max_deviation", "lookahead_margin", "resolution", "gripper_max",
+                     "limit_inset"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a finite value > 0, got {v}")
@@ -115,12 +118,12 @@ class SafetyFilter:
         if not np.all(np.isfinite(a)):
             bad = np.argwhere(~np.isfinite(a))[0]
             return self._reject("E_ACTION_NONFINITE", f"action {bad[0]} entry {bad[1]} is not finite")
-        lo, hi = self.limits.q_min, self.limits.q_max
+        lo, hi = self.limits.q_min + self.cfg.limit_inset, self.limits.q_max - self.cfg.limit_inset
         out = (a[:, :7] < lo) | (a[:, :7] > hi)
         if np.any(out):
             i, j = np.argwhere(out)[0]
             return self._reject("E_ACTION_Q_LIMIT", f"action {i}: {JOINT_NAMES[j]} target {a[i, j]:.4f} rad outside "
-                                f"[{lo[j]}, {hi[j]}]")
+                                f"[{lo[j]:.4f}, {hi[j]:.4f}] (the Franka range less {self.cfg.limit_inset} rad)")
         g = a[:, 7]
         if np.any(g < 0) or np.any(g > self.cfg.gripper_max):
             return self._reject("E_ACTION_GRIPPER", f"gripper width outside [0, {self.cfg.gripper_max}] m")
