@@ -327,8 +327,8 @@ class VerifiedAgent(PolicyAgent):
         transit = ex._transit_query()
         if ex.world.is_valid(q, transit):
             return
-        # what the arm (or the object in the hand) touches now is left behind by moving up: not checked
-        touching = {b for _, b in ex.world.check(q, CollisionQuery(margin=0.0)).pairs if b in ex.world.obstacle_names}
+        # the table under the fingers (or the object in the hand) is left behind by moving up: not checked
+        touching = {b for _, b in ex.world.check(q, CollisionQuery(margin=0.0)).pairs if b == TABLE}
         contact = CollisionQuery(margin=0.0, ignore=frozenset(touching))
         T = env.tcp_pose()
         for dz in RETREAT_HEIGHTS:

@@ -12,8 +12,9 @@ In order, a chunk (k, 8) of joint targets + gripper width is
    control step at a time, start-to-target only) tracks it within the limits; when the
    tracked motion strays more than `max_deviation` from the chunk, the chunk is infeasible
    (`E_ACTION_INFEASIBLE`);
-4. rejected if the motion that would be sent comes within `lookahead_margin` of an obstacle
-   (coal, at the check resolution: `E_ACTION_COLLISION`).
+4. rejected if the motion that would be sent, followed by the jerk-limited stop from its end,
+   comes within `lookahead_margin` of an obstacle (coal, at the check resolution:
+   `E_ACTION_COLLISION`): whatever comes next, the robot can always brake safely.
 
 A rejected chunk sends nothing; `stop()` gives the jerk-limited braking motion from the
 current state instead (the robot never halts from speed in one step). Accepted chunks are
@@ -153,10 +154,15 @@ class SafetyFilter:
             return self._reject("E_ACTION_INFEASIBLE", f"beyond the limits ({raw.worst_kind} of {raw.worst_joint} at "
                                 f"{raw.value:.3g} > {raw.threshold:.3g}) and Ruckig strays {deviation:.3f} rad "
                                 f"(tolerance {self.cfg.max_deviation})", deviation=deviation, limits=raw)
-        look = check_path(self.world, np.vstack([p0, sent]), _with_margin(query, self.cfg.lookahead_margin),
+        # the look-ahead covers the motion and the stop from its end: whatever the next chunk is,
+        # the robot can always brake without touching anything
+        end = np.vstack([hist, sent])[-3:]
+        brake = self._brake(end[-1], (end[-1] - end[-2]) / self.dt, (end[-1] - 2 * end[-2] + end[-3]) / self.dt ** 2)
+        ahead = np.vstack([sent, brake]) if len(brake) else sent
+        look = check_path(self.world, np.vstack([p0, ahead]), _with_margin(query, self.cfg.lookahead_margin),
                           resolution=self.cfg.resolution, clearance_every=1 << 30)
         if not look.ok:
-            pair = self.world.check(_dense_state(p0, sent, look.first_invalid, self.cfg.resolution),
+            pair = self.world.check(_dense_state(p0, ahead, look.first_invalid, self.cfg.resolution),
                                     _with_margin(query, self.cfg.lookahead_margin)).pairs
             return self._reject("E_ACTION_COLLISION", f"the motion comes within {self.cfg.lookahead_margin * 1000:.0f} mm "
                                 f"of an obstacle: {list(pair)}", smoothed=smoothed, deviation=deviation, limits=lim,
@@ -198,11 +204,10 @@ class SafetyFilter:
             out.pass_to_input(inp)
         return np.array(sent)
 
-    def stop(self, query: CollisionQuery | None = None, max_time: float = 1.0) -> FilterResult:
-        """The jerk-limited stop from the current state (velocity interface, target rest)."""
-        p, v, a = self._state()
+    def _brake(self, p: np.ndarray, v: np.ndarray, a: np.ndarray, max_time: float = 1.0) -> np.ndarray:
+        """Positions (N, 7) of the jerk-limited stop from state (p, v, a) (velocity interface, target rest)."""
         if np.max(np.abs(v)) < 1e-9 and np.max(np.abs(a)) < 1e-9:
-            return FilterResult(True, "OK", "at rest", np.empty((0, 7)), np.empty(0))
+            return np.empty((0, 7))
         otg, inp, out = self._ruckig()
         inp.control_interface = ruckig.ControlInterface.Velocity
         vmax = SMOOTHING_SCALE * self.limits.qd_max
@@ -217,7 +222,15 @@ class SafetyFilter:
             out.pass_to_input(inp)
             if res == ruckig.Result.Finished:
                 break
-        sent = np.array(sent)
+        return np.array(sent)
+
+    def stop(self, query: CollisionQuery | None = None) -> FilterResult:
+        """The jerk-limited stop from the current state; every accepted chunk was checked together
+        with this stop, so it is collision-free by construction (re-checked here anyway)."""
+        p, v, a = self._state()
+        sent = self._brake(p, v, a)
+        if not len(sent):
+            return FilterResult(True, "OK", "at rest", np.empty((0, 7)), np.empty(0))
         self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
         lim = check_limits(np.vstack([p, sent]), self.dt, limits=self.limits)
         look = check_path(self.world, np.vstack([p, sent]), query, resolution=self.cfg.resolution,
