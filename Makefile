@@ -22,6 +22,8 @@ test: install
 
 bench: install
 	$(PY) benchmarks/bench_planners.py
+	$(PY) benchmarks/bench_policy.py --checkpoint checkpoints/coa_cleantrash
+	$(PY) benchmarks/bench_verify.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis
