@@ -390,7 +390,7 @@ class PlannerExpert:
         path: demonstrations stay consistent from episode to episode, where OMPL's random
         trees give a different sweep every time."""
         line = np.stack([q_start, q_goal])
-        if check_path(self.world, line, query).ok:
+        if check_path(self.world, line, query, clearance_every=1 << 30).ok:
             return line, "straight joint line"
         a, b = self.panda.fk(q_start), self.panda.fk(q_goal)
         yaw = tcp_yaw(b.homogeneous)
@@ -404,7 +404,7 @@ class PlannerExpert:
             if not (res.ok and self.world.is_valid(res.q, query)):
                 continue
             via = np.stack([q_start, res.q, q_goal])
-            if _path_length(via) <= longest and check_path(self.world, via, query).ok:
+            if _path_length(via) <= longest and check_path(self.world, via, query, clearance_every=1 << 30).ok:
                 return via, f"via the waypoint {np.round(mid, 3).tolist()}"
         return None, ""
 

@@ -192,9 +192,10 @@ class VerifiedAgent(PolicyAgent):
             lo = np.array([*(np.array(region.centre_xy) - region.half_xy), region.z - 0.01])
             hi = np.array([*(np.array(region.centre_xy) + region.half_xy), region.z + 0.01])
             pts = ray_at_height(camera, chain.spatial.uv, np.full(len(chain.spatial.points), region.z + PLACEMENT_LIFT))
-            others = [s for s in mirror_shapes(env.model, env.data) if s.name not in (target, TABLE)]
+            shapes = mirror_shapes(env.model, env.data)
+            others = [s for s in shapes if s.name not in (target, TABLE)]
             verdicts["spatial"] = v.verify_spatial(
-                pts, lo, hi, object_shapes=mirror_shapes(env.model, env.data, {target}),
+                pts, lo, hi, object_shapes=[s for s in shapes if s.name == target],
                 reference=env.object_position(target), obstacles=others, release_height=goal.release_xyz[2],
                 q_current=q, resting_z=region.z)
         if chain.movement is None:

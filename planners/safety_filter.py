@@ -99,11 +99,14 @@ class SafetyFilter:
     def commanded(self) -> np.ndarray:
         return self._history[-1].copy()
 
-    def _state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        h = list(self._history)
-        p, v = h[-1], (h[-1] - h[-2]) / self.dt
-        a = (h[-1] - 2 * h[-2] + h[-3]) / self.dt ** 2
+    def _fd_state(self, last: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p, v, a) at the newest of the last three commands (3, 7), by finite differences."""
+        p, v = last[-1], (last[-1] - last[-2]) / self.dt
+        a = (last[-1] - 2 * last[-2] + last[-3]) / self.dt ** 2
         return p, v, a
+
+    def _state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._fd_state(np.array(self._history))
 
     def _reject(self, code: str, reason: str, **kw) -> FilterResult:
         self.counts["rejected"] += 1
@@ -156,8 +159,7 @@ class SafetyFilter:
                                 f"(tolerance {self.cfg.max_deviation})", deviation=deviation, limits=raw)
         # the look-ahead covers the motion and the stop from its end: whatever the next chunk is,
         # the robot can always brake without touching anything
-        end = np.vstack([hist, sent])[-3:]
-        brake = self._brake(end[-1], (end[-1] - end[-2]) / self.dt, (end[-1] - 2 * end[-2] + end[-3]) / self.dt ** 2)
+        brake = self._brake(*self._fd_state(np.vstack([hist, sent])[-3:]))
         ahead = np.vstack([sent, brake]) if len(brake) else sent
         look = check_path(self.world, np.vstack([p0, ahead]), _with_margin(query, self.cfg.lookahead_margin),
                           resolution=self.cfg.resolution, clearance_every=1 << 30)
@@ -175,7 +177,9 @@ class SafetyFilter:
         return FilterResult(True, "R_ACTION_SMOOTHED" if smoothed else "OK", reason, sent, np.array(grip),
                             smoothed, deviation, lim, look)
 
-    def _ruckig(self) -> tuple[ruckig.Ruckig, ruckig.InputParameter, ruckig.OutputParameter]:
+    def _ruckig(self, p: np.ndarray, v: np.ndarray, a: np.ndarray
+                ) -> tuple[ruckig.Ruckig, ruckig.InputParameter, ruckig.OutputParameter]:
+        """Online Ruckig within the smoothing limits, starting from state (p, v, a) (clipped into them)."""
         otg, inp, out = ruckig.Ruckig(7, self.dt), ruckig.InputParameter(7), ruckig.OutputParameter(7)
         s = SMOOTHING_SCALE
         inp.max_velocity = list(s * self.limits.qd_max)
@@ -183,15 +187,15 @@ class SafetyFilter:
         inp.max_jerk = list(s * self.limits.qddd_max)
         inp.min_position = list(self.limits.q_min)
         inp.max_position = list(self.limits.q_max)
+        vmax, amax = s * self.limits.qd_max, s * self.limits.qdd_max
+        inp.current_position, inp.current_velocity = list(p), list(np.clip(v, -vmax, vmax))
+        inp.current_acceleration = list(np.clip(a, -amax, amax))
         return otg, inp, out
 
     def _track(self, ref: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Ruckig following the reference (N, 7) one control step at a time from state (p, v, a)."""
-        otg, inp, out = self._ruckig()
+        otg, inp, out = self._ruckig(p, v, a)
         vmax = SMOOTHING_SCALE * self.limits.qd_max
-        amax = SMOOTHING_SCALE * self.limits.qdd_max
-        inp.current_position, inp.current_velocity = list(p), list(np.clip(v, -vmax, vmax))
-        inp.current_acceleration = list(np.clip(a, -amax, amax))
         sent, prev = [], p
         for r in ref:
             inp.target_position = list(r)
@@ -208,12 +212,8 @@ class SafetyFilter:
         """Positions (N, 7) of the jerk-limited stop from state (p, v, a) (velocity interface, target rest)."""
         if np.max(np.abs(v)) < 1e-9 and np.max(np.abs(a)) < 1e-9:
             return np.empty((0, 7))
-        otg, inp, out = self._ruckig()
+        otg, inp, out = self._ruckig(p, v, a)
         inp.control_interface = ruckig.ControlInterface.Velocity
-        vmax = SMOOTHING_SCALE * self.limits.qd_max
-        amax = SMOOTHING_SCALE * self.limits.qdd_max
-        inp.current_position, inp.current_velocity = list(p), list(np.clip(v, -vmax, vmax))
-        inp.current_acceleration = list(np.clip(a, -amax, amax))
         inp.target_velocity, inp.target_acceleration = [0.0] * 7, [0.0] * 7
         sent = []
         for _ in range(int(max_time / self.dt)):

@@ -98,7 +98,7 @@ class Verdict:
     configurations (grasp: pre-grasp and grasp (2, 7); movement: the refined joint path (n, 7));
     match: the segmented object the box matched; repaired: share of movement waypoints repaired;
     frechet: discrete Fréchet distance between the predicted and the verified movement [m];
-    dropped: indices of dropped spatial points; yaw: grasp yaw [rad]."""
+    dropped: indices of dropped spatial points."""
 
     kind: str
     status: str
@@ -110,8 +110,6 @@ class Verdict:
     repaired: float = 0.0
     frechet: float | None = None
     dropped: tuple[int, ...] = ()
-    yaw: float | None = None
-    planning_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -340,7 +338,7 @@ class ChainVerifier:
                 return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
                                "reachable, pre-grasp and approach collision-free" +
                                (f" ({'; '.join(said)})" if said else ""),
-                               world=world, q=np.stack([pre.q, g.q]), yaw=float(y))
+                               world=world, q=np.stack([pre.q, g.q]))
         unreachable = all("unreachable" in w for w in why)
         return _rejected("grasp", "E_GRASP_UNREACHABLE" if unreachable else "E_GRASP_COLLISION",
                          f"grasp at {np.round(p, 3).tolist()}, {len(why)} poses tried: " +
@@ -382,10 +380,9 @@ class ChainVerifier:
                 continue
             keep.append(rest)
         if not keep:
-            codes = [w for w in why]
             code = "E_NAN" if all("finite" in w for w in why) else (
                 "E_SPATIAL_OUTSIDE" if all("outside" in w for w in why) else "E_SPATIAL_UNSAFE")
-            return _rejected("spatial", code, "; ".join(codes))
+            return _rejected("spatial", code, "; ".join(why))
         status = "refined" if dropped else "accepted"
         return Verdict("spatial", status, "OK" if not dropped else "R_SPATIAL_DROPPED",
                        "free, inside the region, reachable" + (f"; dropped: {'; '.join(why)}" if why else ""),
@@ -431,7 +428,7 @@ class ChainVerifier:
             qs.append(q)
             seed_q, gap = (q, 1) if q is not None else (seed_q, gap + 1)
         path = [qs[0]]
-        planning_s, reasons = 0.0, [f"{raised} blocked waypoint(s) raised clear"] if raised else []
+        reasons = [f"{raised} blocked waypoint(s) raised clear"] if raised else []
         replanned = False
         i = 1
         while i < len(qs):
@@ -448,7 +445,6 @@ class ChainVerifier:
                 break
             res = plan_joint_path(path[-1], qs[j], lambda q: self.world.is_valid(q, query), config=cfg.planner,
                                   seed=seed + i)
-            planning_s += res.time_s
             if not res.ok:
                 repaired[i:] = True
                 reasons.append(f"OMPL found no way to waypoint {j} ({res.status}): movement truncated")
@@ -461,15 +457,14 @@ class ChainVerifier:
         q_path = np.array(path)
         if len(q_path) < 2:
             return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE",
-                           "no safe waypoint after the start: " + "; ".join(reasons), repaired=1.0,
-                           planning_s=planning_s)
+                           "no safe waypoint after the start: " + "; ".join(reasons), repaired=1.0)
         # the dense re-check of a re-planned path (OMPL checked its motions at its own resolution);
         # without re-planning every segment was already checked at this resolution
         if replanned:
             chk = check_path(self.world, q_path, query, resolution=cfg.resolution, clearance_every=16)
             if not chk.ok:
                 return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
-                               repaired=1.0, planning_s=planning_s)
+                               repaired=1.0)
             clearance = chk.min_clearance
         else:
             clearance = min(self.world.clearance(q, query)[0] for q in q_path)
@@ -481,7 +476,7 @@ class ChainVerifier:
             return Verdict("movement", "accepted", "OK",
                            f"collision-free at {cfg.resolution} rad, clearance at the waypoints "
                            f"{clearance * 1000:.1f} mm", world=verified, q=q_path, repaired=0.0,
-                           frechet=frechet, planning_s=planning_s)
+                           frechet=frechet)
         return Verdict("movement", "refined", "R_MOVEMENT_REPLANNED", "; ".join(reasons), world=verified, q=q_path,
-                       repaired=share, frechet=frechet, planning_s=planning_s)
+                       repaired=share, frechet=frechet)
 

@@ -10,6 +10,23 @@ def panda():
 
 
 @pytest.fixture(scope="session")
+def pose_q(panda):
+    """pose_q(xyz, q0=HOME_Q): joints that put the TCP at xyz (3,) with the home orientation,
+    solved by IK from q0 (the solve must succeed)."""
+    from planners.ik import IKProblem, solve_ik
+    from robots.limits import HOME_Q
+
+    def solve(xyz, q0=HOME_Q):
+        T = panda.fk(HOME_Q).homogeneous.copy()
+        T[:3, 3] = xyz
+        res = solve_ik(panda, IKProblem(T, q0))
+        assert res.ok
+        return res.q
+
+    return solve
+
+
+@pytest.fixture(scope="session")
 def data(tmp_path_factory):
     """Two CleanTrash demos with the pot (collected once per test session)."""
     from coa_hybrid.collect import CollectConfig, collect

@@ -2,20 +2,11 @@ import numpy as np
 import pytest
 
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.ik import IKProblem, solve_ik
 from planners.path import check_path, densify
 from planners.shapes import Shape, box_shape
 from robots.limits import HOME_Q
 
 TABLE = box_shape("table", [0.35, 0.0, -0.02], [0.65, 0.75, 0.02])
-
-
-def _pose_q(panda, xyz, q0=HOME_Q):
-    T = panda.fk(HOME_Q).homogeneous.copy()
-    T[:3, 3] = xyz
-    res = solve_ik(panda, IKProblem(T, q0))
-    assert res.ok
-    return res.q
 
 
 @pytest.fixture
@@ -40,8 +31,8 @@ def test_colliding_pair_is_named(world, panda):
     assert res.min_distance < 0
 
 
-def test_margin_and_ignore(world, panda):
-    q = _pose_q(panda, [0.5, 0.0, 0.12])  # finger tips ~1.0 cm above the table
+def test_margin_and_ignore(world, pose_q):
+    q = pose_q([0.5, 0.0, 0.12])  # finger tips ~1.0 cm above the table
     d, _ = world.clearance(q)
     assert world.is_valid(q, CollisionQuery(margin=0.5 * d))
     assert not world.is_valid(q, CollisionQuery(margin=2.0 * d))
@@ -49,9 +40,9 @@ def test_margin_and_ignore(world, panda):
     assert world.is_valid(q, CollisionQuery(margin=2.0 * d, margins=(("table", 0.5 * d),)))
 
 
-def test_thin_wall_between_sparse_waypoints_is_caught(world, panda):
-    a = _pose_q(panda, [0.45, -0.20, 0.30])
-    b = _pose_q(panda, [0.45, 0.20, 0.30], a)
+def test_thin_wall_between_sparse_waypoints_is_caught(world, pose_q):
+    a = pose_q([0.45, -0.20, 0.30])
+    b = pose_q([0.45, 0.20, 0.30], a)
     wall = box_shape("wall", [0.45, 0.0, 0.30], [0.10, 0.002, 0.10])  # 4 mm thick
     world.set_obstacles([TABLE, wall])
     assert world.is_valid(a) and world.is_valid(b)  # both ends free: only a dense check sees the wall
@@ -60,8 +51,8 @@ def test_thin_wall_between_sparse_waypoints_is_caught(world, panda):
     assert chk.largest_step <= chk.resolution + 1e-12
 
 
-def test_held_object_collides_with_obstacles(world, panda):
-    q = _pose_q(panda, [0.5, 0.0, 0.30])
+def test_held_object_collides_with_obstacles(world, panda, pose_q):
+    q = pose_q([0.5, 0.0, 0.30])
     T_tcp = panda.fk(q).homogeneous
     held = Shape("cup", "box", (0.02, 0.02, 0.10), T_tcp)  # 20 cm tall box in the hand
     post = box_shape("post", T_tcp[:3, 3] - [0, 0, 0.12], [0.03, 0.03, 0.03])  # its top 9 cm below the TCP

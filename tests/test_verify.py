@@ -10,7 +10,6 @@ from coa_hybrid.scene import TABLE, mirror_shapes
 from coa_hybrid.tasks import make_task
 from coa_hybrid.tasks.clean_trash import BIN_INNER_HALF, POT
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.ik import IKProblem, solve_ik
 from planners.path import check_path
 from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import SafetyFilter
@@ -19,15 +18,6 @@ from planners.verify import ChainVerifier, box_iou, discrete_frechet, lift_movem
 from robots.limits import FRANKA_LIMITS, HOME_Q
 
 SEED = 0  # a layout with the pot between the trash and the bin
-
-
-def _ik(panda, xyz, q0=HOME_Q):
-    """Joints that put the TCP at xyz (3,) with the home orientation."""
-    T = panda.fk(HOME_Q).homogeneous.copy()
-    T[:3, 3] = xyz
-    res = solve_ik(panda, IKProblem(T, q0))
-    assert res.ok
-    return res.q
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +141,7 @@ def test_placement_inside_the_bin_wall_is_dropped(scene):
 
 
 # ---- movement ------------------------------------------------------------------------------------
-def test_a_movement_through_the_pot_is_replanned_around_it(scene, panda):
+def test_a_movement_through_the_pot_is_replanned_around_it(scene, panda, pose_q):
     env, world, v = scene
     pot = np.array([*env.layout.pot_xy, 0.08])
     start = panda.fk(HOME_Q).translation
@@ -160,7 +150,7 @@ def test_a_movement_through_the_pot_is_replanned_around_it(scene, panda):
     p0 = env.object_position("trash_0") + [0, 0, 0.15]
     bin_xy = np.array(env.layout.bin_xy)
     p1 = np.array([*bin_xy, 0.2])
-    q0 = _ik(panda, p0)
+    q0 = pose_q(p0)
     assert world.is_valid(q0, q_query)
     pts = np.array([p0, pot + [0, 0, -0.02], pot, pot + [0, 0, 0.02], p1])
     r = v.verify_movement(pts, q0, q_query)
@@ -215,14 +205,14 @@ def test_filter_rejects_unsafe_chunks_and_sends_nothing(filt, chunk, code):
     assert np.array_equal(filt.commanded, HOME_Q)  # nothing moved the filter's state
 
 
-def test_filter_looks_ahead_for_collisions(scene, filt, panda):
+def test_filter_looks_ahead_for_collisions(scene, filt, pose_q):
     env, world, v = scene
     # a chunk that dives the hand into the pot from just above it
     pot = np.array([*env.layout.pot_xy, 0.3])
-    q_above = _ik(panda, pot + [0, 0, 0.08])
+    q_above = pose_q(pot + [0, 0, 0.08])
     assert world.is_valid(q_above, CollisionQuery(margin=0.01))
     filt.reset(q_above)
-    q_in = _ik(panda, pot - [0, 0, 0.1], q_above)
+    q_in = pose_q(pot - [0, 0, 0.1], q_above)
     chunk = np.c_[np.linspace(q_above, q_in, 13)[1:], np.full(12, 0.08)]
     r = filt.filter(chunk, CollisionQuery())
     assert not r.ok and r.code == "E_ACTION_COLLISION" and POT in r.reason
