@@ -113,8 +113,13 @@ def train(cfg: TrainConfig) -> dict:
         if out.exists() and any(out.iterdir()) and not cfg.resume:
             raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
         vocab = task_vocabulary(list(probe.instruction.values()))
+        label = next(iter(probe.label_camera.values()))
+        if label not in probe.cameras:
+            raise UserInputError(f"the chain's camera {label!r} is not among the trained cameras {probe.cameras}")
+        w, h = (int(v) for v in probe.image_wh)
         pcfg = PolicyConfig(variant=cfg.variant, dynamic_selection=cfg.dynamic_selection, n_obs=cfg.n_obs,
-                            horizon=cfg.horizon, vocab=vocab)
+                            horizon=cfg.horizon, vocab=vocab, label_camera_index=probe.cameras.index(label),
+                            locator_size=min(w, h) // 4 * 4)
         policy, optim = CoAPolicy(pcfg), {}
         ema = copy.deepcopy(policy)
     ema.eval()
@@ -125,16 +130,16 @@ def train(cfg: TrainConfig) -> dict:
     if optim:
         restore_optimizer(opt, optim)
 
-    def val_loss() -> float | None:
-        """On the weights that ship (the average)."""
+    def val_loss() -> dict[str, float] | None:
+        """Each loss term on the validation demos, on the weights that ship (the average)."""
         if val_ds is None:
             return None
         g = torch.Generator().manual_seed(cfg.seed + 991)
         rng = np.random.default_rng(cfg.seed + 991)
         with torch.no_grad():
-            losses = [float(ema.loss(_batch(val_ds, rng.integers(0, len(val_ds), cfg.batch_size), tok), g)["total"])
+            losses = [ema.loss(_batch(val_ds, rng.integers(0, len(val_ds), cfg.batch_size), tok), g)
                       for _ in range(cfg.val_batches)]
-        return float(np.mean(losses))
+        return {k: float(np.mean([float(x[k]) for x in losses])) for k in losses[0]}
 
     def lr_at(step: int) -> float:
         if step < cfg.warmup:
@@ -163,7 +168,8 @@ def train(cfg: TrainConfig) -> dict:
                     pe.copy_(pt)
         last = {k: float(v.detach()) for k, v in losses.items()}
         if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
-            entry = {"step": step + 1, "train": last, "val_total": val_loss()}
+            val = val_loss()
+            entry = {"step": step + 1, "train": last, "val": val, "val_total": val["total"] if val else None}
             log.append(entry)
             save_checkpoint(out, ema, optimizer=opt, train_model=policy, extra={
                 "step": step + 1, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),

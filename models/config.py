@@ -43,6 +43,10 @@ class PolicyConfig:
     inference_steps: int = 10
     unet_channels: tuple[int, ...] = (64, 128)
     dropout: float = 0.0
+    # the chain head's locator: a conv stem over the label camera's current frame at this size
+    locator_size: int = 128
+    locator_channels: tuple[int, ...] = (16, 32)
+    label_camera_index: int = 0  # which of the cameras the chain's pixels refer to
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -56,10 +60,15 @@ class PolicyConfig:
         for name in ("n_cameras", "n_obs", "horizon", "n_layers", "n_grasp", "n_spatial", "n_movement"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.label_camera_index < self.n_cameras:
+            raise ValueError(f"label_camera_index must be in [0, {self.n_cameras - 1}], got {self.label_camera_index}")
+        if self.locator_size % 4 or len(self.locator_channels) != 2 or any(c % 8 for c in self.locator_channels):
+            raise ValueError("locator_size must be a multiple of 4 and locator_channels two multiples of 8")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))
         object.__setattr__(self, "unet_channels", tuple(self.unet_channels))
+        object.__setattr__(self, "locator_channels", tuple(self.locator_channels))
 
     @property
     def uses_text(self) -> bool:

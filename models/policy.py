@@ -4,7 +4,9 @@
       -> backbone: ViT patch tokens + instruction tokens + one proprio token + a chain token,
          a Transformer over all of them
       -> chain head (structured): selection logits (4) from the chain token, then the geometry
-         of each affordance (object box, grasp / spatial points, movement polyline) in [0, 1]
+         of each affordance (object box, grasp / spatial points, movement polyline) in [0, 1]:
+         every point located by attention soft-argmax over the label frame (models.locator),
+         the box's size and which placement points exist by MLPs
       -> co-injection: text-affordance tokens (the chain embedding and each selected affordance
          through MLPs) + visual-affordance patch tokens (the chain drawn on the frame, encoded by
          a second ViT), fused by two Transformer blocks
@@ -27,9 +29,22 @@ from torch import nn
 
 from models.config import PolicyConfig
 from models.diffusion import DiffusionHead
+from models.locator import PointLocator
 from models.vit import PatchEncoder
 
 SELECT_OBJECT, SELECT_GRASP, SELECT_SPATIAL, SELECT_MOVEMENT = range(4)
+#: weight of the locator's cross-entropy (the cell of each point) in the chain loss
+LOCATE_WEIGHT = 0.1
+
+
+@dataclass
+class Context:
+    """What the backbone saw: `vector` (B, 2d), the chain token and the pooled scene; and, for
+    the chain head's locator, the label camera's current frame and its patch tokens."""
+
+    vector: torch.Tensor
+    label_frame: torch.Tensor
+    label_tokens: torch.Tensor
 
 
 @dataclass
@@ -45,6 +60,8 @@ class ChainTensors:
     spatial_valid: torch.Tensor | None = None
     select_logits: torch.Tensor | None = None
     embedding: torch.Tensor | None = None
+    point_logits: torch.Tensor | None = None  # (B, n_points, cells): the locator's, for its loss
+    spatial_logits: torch.Tensor | None = None  # (B, k_s): which placement points exist, for its loss
 
 
 def _mlp(d_in: int, d_out: int, d_hidden: int) -> nn.Sequential:
@@ -69,7 +86,9 @@ class CoAPolicy(nn.Module):
         self.geometry_sizes = (4, 2 * k_g, 2 * k_s, 2 * m)
         if cfg.uses_affordances:
             self.select_head = _mlp(2 * d, 4, d)
-            self.geometry_head = _mlp(2 * d, sum(self.geometry_sizes) + k_s, 2 * d)
+            # points: the box centre, the grasp points, the placement points, the movement polyline
+            self.locator = PointLocator(cfg.locator_size, cfg.locator_channels, d, 2 * d, 1 + k_g + k_s + m)
+            self.shape_head = _mlp(2 * d, 2 + k_s, d)  # the box's size; which placement points exist
             self.chain_embed = _mlp(2 * d, d, d)
         if cfg.uses_text:
             # one token for the chain embedding, one per affordance (suppressed when not selected)
@@ -87,9 +106,9 @@ class CoAPolicy(nn.Module):
 
     # ---- stage 1: context and chain ------------------------------------------------------------
     def encode(self, images: torch.Tensor, proprio: torch.Tensor, words: torch.Tensor, words_pad: torch.Tensor
-               ) -> torch.Tensor:
-        """(B, n_obs, n_cam, 3, S, S), (B, n_obs, P), (B, L), (B, L) -> context (B, 2d):
-        the pooled scene and the chain token."""
+               ) -> Context:
+        """(B, n_obs, n_cam, 3, S, S), (B, n_obs, P), (B, L), (B, L) -> the context: the chain
+        token and the pooled scene (B, 2d), with the label frame and its tokens."""
         b, n_obs, n_cam = images.shape[:3]
         patches = self.vision(images.flatten(0, 2))  # (B*n_obs*n_cam, N, d)
         patches = patches.view(b, n_obs, n_cam, -1, patches.shape[-1]) + self.camera_emb
@@ -101,30 +120,36 @@ class CoAPolicy(nn.Module):
         pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool), words_pad,
                          torch.zeros(b, patches.shape[1], dtype=torch.bool)], dim=1)
         h = self.norm(self.backbone(x, src_key_padding_mask=pad))
-        return torch.cat([h[:, 0], h[:, 1:].mean(1)], dim=1)
+        n = patches.shape[1] // (n_obs * n_cam)
+        first = 2 + w.shape[1] + ((n_obs - 1) * n_cam + self.cfg.label_camera_index) * n
+        return Context(torch.cat([h[:, 0], h[:, 1:].mean(1)], dim=1), images[:, -1, self.cfg.label_camera_index],
+                       h[:, first: first + n])
 
-    def predict_chain(self, context: torch.Tensor) -> ChainTensors:
+    def predict_chain(self, context: Context) -> ChainTensors:
         """Selection first (dynamic affordance selection), then the geometry of the affordances."""
         cfg = self.cfg
-        logits = self.select_head(context)
+        v = context.vector
+        logits = self.select_head(v)
         if cfg.dynamic_selection:
             select = logits > 0
         else:
             select = torch.ones_like(logits, dtype=torch.bool)
-        g = torch.sigmoid(self.geometry_head(context))
-        n_box, n_g, n_s, n_m = self.geometry_sizes
-        b = context.shape[0]
-        box, grasp, spatial, move, sp_valid = torch.split(g, [n_box, n_g, n_s, n_m, cfg.n_spatial], dim=1)
-        x0, x1 = torch.minimum(box[:, 0], box[:, 2]), torch.maximum(box[:, 0], box[:, 2])
-        y0, y1 = torch.minimum(box[:, 1], box[:, 3]), torch.maximum(box[:, 1], box[:, 3])
-        return ChainTensors(select, torch.stack([x0, y0, x1, y1], 1), grasp.view(b, -1, 2), spatial.view(b, -1, 2),
-                            move.view(b, -1, 2), sp_valid > 0.5, logits, self.chain_embed(context))
+        points, point_logits = self.locator(context.label_frame, context.label_tokens, v)
+        shape = self.shape_head(v)
+        half = 0.5 * torch.sigmoid(shape[:, :2])
+        centre = points[:, 0]
+        box = torch.cat([(centre - half).clamp(0.0, 1.0), (centre + half).clamp(0.0, 1.0)], dim=1)
+        k_g, k_s = cfg.n_grasp, cfg.n_spatial
+        return ChainTensors(select, box, points[:, 1: 1 + k_g], points[:, 1 + k_g: 1 + k_g + k_s],
+                            points[:, 1 + k_g + k_s:], shape[:, 2:] > 0, logits, self.chain_embed(v), point_logits,
+                            shape[:, 2:])
 
     # ---- stage 2: co-injection and actions -------------------------------------------------------
-    def condition(self, context: torch.Tensor, chain: ChainTensors | None, overlay: torch.Tensor | None) -> torch.Tensor:
+    def condition(self, context: Context, chain: ChainTensors | None, overlay: torch.Tensor | None) -> torch.Tensor:
         """The diffusion head's condition: the context, fused with the chain's text tokens and the
         overlay's patch tokens (when the variant uses them)."""
         cfg = self.cfg
+        context = context.vector
         if not cfg.uses_affordances:
             return context[:, cfg.d_model:]
         b = context.shape[0]
@@ -156,8 +181,9 @@ class CoAPolicy(nn.Module):
 
     # ---- training and inference -----------------------------------------------------------------
     def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Diffusion loss on the action chunk plus, with affordances, the chain loss (selection BCE
-        and L1 on the geometry that is present). The action head is conditioned on the
+        """Diffusion loss on the action chunk plus, with affordances, the chain loss (selection BCE,
+        L1 on the geometry that is present, the locator's cross-entropy on each point's cell, BCE
+        on which placement points exist). The action head is conditioned on the
         ground-truth chain and overlay (teacher forcing)."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
         out = {}
@@ -166,20 +192,31 @@ class CoAPolicy(nn.Module):
             pred = self.predict_chain(context)
             gt_sel = batch["select_mask"].float()
             out["select"] = nn.functional.binary_cross_entropy_with_logits(pred.select_logits, gt_sel)
+            sel, sp_valid = batch["select_mask"], batch["spatial_valid"]
             geo = 0.0
             for k, (p, g, valid) in enumerate([
-                    (pred.box, batch["box"], batch["select_mask"][:, 0:1]),
-                    (pred.grasp.flatten(1), batch["grasp"].flatten(1), batch["select_mask"][:, 1:2]),
-                    (pred.spatial.flatten(1), batch["spatial"].flatten(1), batch["spatial_valid"].repeat_interleave(2, 1)),
-                    (pred.movement.flatten(1), batch["movement"].flatten(1), batch["select_mask"][:, 3:4])]):
+                    (pred.box, batch["box"], sel[:, 0:1]),
+                    (pred.grasp.flatten(1), batch["grasp"].flatten(1), sel[:, 1:2]),
+                    (pred.spatial.flatten(1), batch["spatial"].flatten(1), sp_valid.repeat_interleave(2, 1)),
+                    (pred.movement.flatten(1), batch["movement"].flatten(1), sel[:, 3:4])]):
                 w = valid.float().expand_as(p)
                 geo = geo + (torch.abs(p - g) * w).sum() / w.sum().clamp(min=1.0)
             out["geometry"] = geo
+            # the locator's cells: each point's ground-truth cell, where that point exists
+            box = batch["box"]
+            gt_points = torch.cat([(0.5 * (box[:, :2] + box[:, 2:])).unsqueeze(1), batch["grasp"], batch["spatial"],
+                                   batch["movement"]], dim=1)
+            exists = torch.cat([sel[:, 0:1], sel[:, 1:2].expand(-1, self.cfg.n_grasp), sp_valid,
+                                sel[:, 3:4].expand(-1, self.cfg.n_movement)], dim=1).float()
+            ce = nn.functional.cross_entropy(pred.point_logits.flatten(0, 1), self.locator.cell_index(gt_points).flatten(),
+                                             reduction="none").view_as(exists)
+            out["locate"] = LOCATE_WEIGHT * (ce * exists).sum() / exists.sum().clamp(min=1.0)
+            out["spatial_valid"] = nn.functional.binary_cross_entropy_with_logits(pred.spatial_logits, sp_valid.float())
             chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
                                  batch["movement"], embedding=pred.embedding)
         cond = self.condition(context, chain, batch.get("overlay"))
         out["diffusion"] = self.head.loss(batch["actions"], cond, generator)
-        out["total"] = out["diffusion"] + out.get("select", 0.0) + out.get("geometry", 0.0)
+        out["total"] = out["diffusion"] + sum(out.get(k, 0.0) for k in ("select", "geometry", "locate", "spatial_valid"))
         return out
 
     @torch.no_grad()

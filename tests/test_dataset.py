@@ -152,11 +152,15 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(ck, tmp_pa
                  "--seed", "4", "--time-limit", "2.0", "--out", str(out), "--quiet", "--video"]) == 0
     rep = json.loads((out / "episode_0000.json").read_text())
     assert rep["run"]["mode"] == "learned" and len(rep["run"]["checkpoint_sha256"]) == 64
-    # one decision every 4 policy steps (0.4 s): the predicted chains are in the report
-    assert len(rep["affordances"]) >= 4 and all("predicted" in a for a in rep["affordances"])
-    # an untrained policy: it runs out of time, or the environment refuses a command past a joint stop
+    # the predicted chain of every decision is in the report
+    assert rep["affordances"] and all("predicted" in a for a in rep["affordances"])
+    # an untrained policy: it runs out of time (one decision every 4 policy steps, 0.4 s), or the
+    # environment refuses a command past a joint stop (and the report says which)
     assert rep["outcome"]["failure_category"] in {"timeout", "unsafe_command"}
-    assert rep["outcome"]["failure_category"] == "unsafe_command" or rep["execution"]["duration_s"] >= 2.0
+    if rep["outcome"]["failure_category"] == "timeout":
+        assert rep["execution"]["duration_s"] >= 2.0 and len(rep["affordances"]) >= 5
+    else:
+        assert "outside" in rep["affordances"][-1]["rejected_command"]
     ids = {c["id"] for c in rep["checks"]}
     assert {"exec_commands", "exec_contacts", "task_success"} <= ids
     # the video shows the policy's camera at the policy image's aspect, so its chain lands right

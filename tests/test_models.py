@@ -7,12 +7,13 @@ import torch
 from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
 from models.config import PolicyConfig
 from models.diffusion import DiffusionHead, cosine_alphas_cumprod
-from models.policy import ChainTensors, CoAPolicy
+from models.policy import ChainTensors, CoAPolicy, Context
 from models.tokenizer import Tokenizer, build_vocab
 
 VOCAB = build_vocab(["put the trash in the bin", "clean the table"])
 SMALL = dict(vocab=VOCAB, d_model=32, n_heads=2, n_layers=1, overlay_layers=1, fusion_layers=2, image_size=32,
-             patch_size=8, unet_channels=(32, 64), diffusion_steps=20, inference_steps=4)
+             patch_size=8, unet_channels=(32, 64), diffusion_steps=20, inference_steps=4, locator_size=32,
+             locator_channels=(8, 16))
 
 
 def _batch(cfg: PolicyConfig, b: int = 4, seed: int = 0) -> dict:
@@ -39,7 +40,8 @@ def test_shapes_through_every_variant(variant):
     policy = CoAPolicy(cfg).eval()
     batch = _batch(cfg)
     ctx = policy.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-    assert ctx.shape == (4, 2 * cfg.d_model)
+    assert ctx.vector.shape == (4, 2 * cfg.d_model)
+    assert ctx.label_frame.shape == (4, 3, 48, 48) and ctx.label_tokens.shape == (4, (32 // 8) ** 2, cfg.d_model)
     draw = lambda chain: torch.rand(4, 3, 48, 48)  # noqa: E731
     actions, chain = policy.predict(batch, draw=draw, generator=torch.Generator().manual_seed(0))
     assert actions.shape == (4, cfg.horizon, cfg.action_dim)
@@ -204,5 +206,5 @@ def test_dropping_unselected_tokens_at_inference_equals_masking_them():
         both = policy.condition(ctx, chain, overlay)  # batch of 2: the masked path
         one = ChainTensors(chain.select[:1], chain.box[:1], chain.grasp[:1], chain.spatial[:1], chain.movement[:1],
                            embedding=chain.embedding[:1])
-        single = policy.condition(ctx[:1], one, overlay[:1])  # batch of 1: the dropped path
+        single = policy.condition(Context(ctx.vector[:1], ctx.label_frame[:1], ctx.label_tokens[:1]), one, overlay[:1])  # batch of 1: the dropped path
     torch.testing.assert_close(single, both[:1], atol=1e-5, rtol=1e-5)

@@ -1,0 +1,62 @@
+"""Where the chain's points are: attention soft-argmax over a high-resolution feature map.
+
+Regressing pixel coordinates from a pooled Transformer token is hard to learn from a few
+hundred demonstrations (a first model predicted nearly the same trash box for every layout).
+The locator gives the chain head the inductive bias of keypoint networks instead: a small
+convolutional stem over the label camera's current frame at full resolution, plus the
+backbone's (upsampled) patch tokens of that frame for context, form a grid of keys; each
+point of the chain is a query from the chain context, and its coordinates are the expectation
+of the grid cell centres under the softmax of query . key (translation-equivariant, sub-cell
+precise, and supervised both by the coordinates and by a cross-entropy on the cell).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class PointLocator(nn.Module):
+    """(B, 3, S, S) frame + (B, n, d) backbone patch tokens of it + (B, c) context
+    -> n_points coordinates (B, n_points, 2) in [0, 1] and their logits over the grid
+    (B, n_points, G*G), G = S / 4."""
+
+    def __init__(self, image_size: int, channels: tuple[int, ...], d_model: int, context_dim: int, n_points: int):
+        super().__init__()
+        self.image_size, self.n_points, self.d = image_size, n_points, d_model
+        c1, c2 = channels
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, c1, 3, stride=2, padding=1), nn.GroupNorm(8, c1), nn.GELU(),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1), nn.GroupNorm(8, c2), nn.GELU(),
+            nn.Conv2d(c2, c2, 3, stride=1, padding=1), nn.GroupNorm(8, c2), nn.GELU(),
+            nn.Conv2d(c2, d_model, 1))
+        self.grid = image_size // 4
+        g = self.grid
+        self.pos = nn.Parameter(torch.randn(1, g * g, d_model) * 0.02)
+        self.token_proj = nn.Linear(d_model, d_model)
+        self.queries = nn.Linear(context_dim, n_points * d_model)
+        centres = (torch.arange(g, dtype=torch.float32) + 0.5) / g
+        yy, xx = torch.meshgrid(centres, centres, indexing="ij")
+        self.register_buffer("cells", torch.stack([xx.flatten(), yy.flatten()], 1), persistent=False)  # (G*G, 2)
+
+    def forward(self, frame: torch.Tensor, tokens: torch.Tensor, context: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        s = self.image_size
+        if frame.shape[-1] != s or frame.shape[-2] != s:
+            frame = nn.functional.interpolate(frame, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
+        b, g = frame.shape[0], self.grid
+        keys = self.stem(frame * 2.0 - 1.0).flatten(2).transpose(1, 2)  # (B, G*G, d)
+        n = int(round(tokens.shape[1] ** 0.5))
+        up = self.token_proj(tokens).transpose(1, 2).reshape(b, self.d, n, n)
+        up = nn.functional.interpolate(up, size=(g, g), mode="nearest").flatten(2).transpose(1, 2)
+        keys = keys + up + self.pos
+        q = self.queries(context).view(b, self.n_points, self.d)
+        logits = torch.einsum("bpd,bnd->bpn", q, keys) / self.d ** 0.5
+        return torch.softmax(logits, dim=-1) @ self.cells, logits
+
+    def cell_index(self, points: torch.Tensor) -> torch.Tensor:
+        """(..., 2) coordinates in [0, 1] -> the index of the grid cell holding them (clamped to
+        the grid: points off the image count at its border)."""
+        g = self.grid
+        ij = (points.clamp(0.0, 1.0 - 1e-6) * g).long()
+        return ij[..., 1] * g + ij[..., 0]

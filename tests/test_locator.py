@@ -1,0 +1,43 @@
+"""The chain head's locator: attention soft-argmax finds a point it was trained to find."""
+
+import torch
+
+from models.locator import PointLocator
+
+
+def _images(n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Dark 32x32 frames with one bright 3x3 square at a random place, and its centre in [0, 1]."""
+    img = torch.rand(n, 3, 32, 32, generator=g) * 0.2
+    xy = torch.randint(2, 30, (n, 2), generator=g)
+    for i, (x, y) in enumerate(xy.tolist()):
+        img[i, :, y - 1: y + 2, x - 1: x + 2] = 1.0
+    return img, (xy.float() + 0.5) / 32
+
+
+def test_locator_learns_to_point_at_a_small_object():
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    loc = PointLocator(32, (8, 16), 32, 8, 1)
+    opt = torch.optim.Adam(loc.parameters(), lr=3e-3)
+    tokens, ctx = torch.zeros(32, 4, 32), torch.zeros(32, 8)
+    test_img, test_xy = _images(64, torch.Generator().manual_seed(99))
+    with torch.no_grad():
+        before = float((loc(test_img, tokens[:1].expand(64, -1, -1), ctx[:1].expand(64, -1))[0][:, 0] - test_xy).abs().mean())
+    for _ in range(200):
+        img, xy = _images(32, g)
+        pts, logits = loc(img, tokens, ctx)
+        loss = (pts[:, 0] - xy).abs().mean() + 0.1 * torch.nn.functional.cross_entropy(logits[:, 0], loc.cell_index(xy))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        pts, _ = loc(test_img, tokens[:1].expand(64, -1, -1), ctx[:1].expand(64, -1))
+    err = (pts[:, 0] - test_xy).abs().mean(0) * 32  # pixels
+    assert before * 32 > 5.0  # untrained it points at the middle of the frame
+    assert float(err.max()) < 1.5, err
+
+
+def test_cell_index_clamps_points_off_the_frame():
+    loc = PointLocator(32, (8, 16), 16, 4, 1)  # an 8x8 grid
+    idx = loc.cell_index(torch.tensor([[0.0, 0.0], [0.999, 0.999], [-0.5, 2.0], [0.5, 0.26]]))
+    assert idx.tolist() == [0, 63, 56, 2 * 8 + 4]
