@@ -116,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=3e-4)
     t.add_argument("--val-every", type=_positive_int, default=250, help="validate and save every N steps")
     t.add_argument("--ema-decay", type=float, default=0.999, help="weight averaging of the shipped weights (0: off)")
+    t.add_argument("--dropout", type=float, default=0.0, help="dropout in the Transformer layers (a new run only)")
     t.add_argument("--seed", type=_seed, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     t.add_argument("--quiet", action="store_true")
@@ -209,7 +210,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
-                          seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay))
+                          seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
+                          dropout=args.dropout))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

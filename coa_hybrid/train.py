@@ -45,6 +45,7 @@ class TrainConfig:
     quiet: bool = False
     ema_decay: float = 0.999  # weights that ship: an exponential moving average (0: the raw weights)
     warmup: int = 200  # steps of linear learning-rate warmup, then cosine decay to 0 at `steps`
+    dropout: float = 0.0  # in the Transformer layers (of a new run; a resumed run keeps its own)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -54,6 +55,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
             if getattr(self, name) < 1:
                 raise UserInputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.dropout < 1:
+            raise UserInputError(f"--dropout must be in [0, 1), got {self.dropout}")
         if not 0 <= self.ema_decay < 1 or self.warmup < 0:
             raise UserInputError("--ema-decay must be in [0, 1) and the warmup >= 0 steps")
         if not 0 < self.lr < 1 or not 0 <= self.val_fraction < 1:
@@ -119,7 +122,7 @@ def train(cfg: TrainConfig) -> dict:
         w, h = (int(v) for v in probe.image_wh)
         pcfg = PolicyConfig(variant=cfg.variant, dynamic_selection=cfg.dynamic_selection, n_obs=cfg.n_obs,
                             horizon=cfg.horizon, vocab=vocab, label_camera_index=probe.cameras.index(label),
-                            locator_size=min(w, h) // 4 * 4)
+                            locator_size=min(w, h) // 4 * 4, dropout=cfg.dropout)
         policy, optim = CoAPolicy(pcfg), {}
         ema = copy.deepcopy(policy)
     ema.eval()
@@ -152,6 +155,7 @@ def train(cfg: TrainConfig) -> dict:
     for step in bar:
         rng = np.random.default_rng([cfg.seed, step])
         batch = _batch(train_ds, rng.integers(0, len(train_ds), cfg.batch_size), tok)
+        torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks: a resumed run draws the same ones
         losses = policy.loss(batch, torch.Generator().manual_seed(cfg.seed * 1_000_003 + step))
         opt.zero_grad()
         losses["total"].backward()

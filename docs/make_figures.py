@@ -37,7 +37,27 @@ def main(seed: int = 2) -> None:
     print(f"wrote {OUT / 'rollout.png'}, {OUT / 'cameras.png'} and {OUT / 'affordances.png'}")
     if (BUNDLED_CHECKPOINT / "model.safetensors").exists():
         verified_figure(seed)
-        print(f"wrote {OUT / 'verified.png'}")
+        learned_figure((1000, 1001, 1002, 1003))
+        print(f"wrote {OUT / 'verified.png'} and {OUT / 'learned.png'}")
+
+
+def learned_figure(seeds: tuple[int, ...]) -> None:
+    """The bundled policy's first predicted chain on layouts no demonstration was recorded on,
+    drawn on its front camera (learned mode: as predicted)."""
+    from coa_hybrid.agent import PolicyAgent, load_policy
+
+    lp = load_policy(BUNDLED_CHECKPOINT)
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    shots = []
+    for seed in seeds:
+        env.reset(seed)
+        agent = PolicyAgent(env, SafetyReport(run={}), lp, instruction=env.instruction, time_limit=0.1)
+        rec = RolloutRecorder(env, camera="front", width=384, height=384, fps=5, label=f"seed {seed}")
+        agent.on_step = lambda: rec.on_step(agent)
+        agent.run()
+        shots.append(rec.frames[0])
+    env.close()
+    imageio.imwrite(OUT / "learned.png", np.vstack([np.hstack(shots[:2]), np.hstack(shots[2:])]))
 
 
 def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:

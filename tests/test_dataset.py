@@ -126,13 +126,15 @@ def test_training_is_seeded_and_resumes_exactly(data, tmp_path):
     from coa_hybrid.train import TrainConfig, train
     from models.checkpoint import load_checkpoint
 
-    kw = dict(data=data, batch_size=4, val_every=3, seed=1, quiet=True, val_fraction=0.5)
+    # with dropout: its masks are drawn per step, so a resumed run draws the same ones
+    kw = dict(data=data, batch_size=4, val_every=3, seed=1, quiet=True, val_fraction=0.5, dropout=0.1)
     straight = train(TrainConfig(out=tmp_path / "a", steps=6, **kw))
     assert straight["val_total"] is not None and straight["train_demos"] == 1 and straight["val_demos"] == 1
     train(TrainConfig(out=tmp_path / "b", steps=3, **kw))
     train(TrainConfig(out=tmp_path / "b", steps=6, resume=True, **kw))
     pa, sa, _ = load_checkpoint(tmp_path / "a")
     pb, sb, _ = load_checkpoint(tmp_path / "b")
+    assert pa.cfg.dropout == 0.1
     for (k, va), (_, vb) in zip(pa.state_dict().items(), pb.state_dict().items()):
         assert torch.equal(va, vb), k
     assert [e["step"] for e in sb["log"]] == [3, 6] and sa["log"][-1]["val_total"] == sb["log"][-1]["val_total"]
