@@ -100,6 +100,7 @@ def train(cfg: TrainConfig) -> dict:
     train_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=train_idx)
     val_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=val_idx) if n_val else None
     out = Path(cfg.out)
+    label = next(iter(probe.label_camera.values()))  # the camera the chain's pixels refer to
     step0, log = 0, []
     if cfg.resume and (out / "config.json").exists():
         try:
@@ -116,7 +117,6 @@ def train(cfg: TrainConfig) -> dict:
         if out.exists() and any(out.iterdir()) and not cfg.resume:
             raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
         vocab = task_vocabulary(list(probe.instruction.values()))
-        label = next(iter(probe.label_camera.values()))
         if label not in probe.cameras:
             raise UserInputError(f"the chain's camera {label!r} is not among the trained cameras {probe.cameras}")
         w, h = (int(v) for v in probe.image_wh)
@@ -178,7 +178,7 @@ def train(cfg: TrainConfig) -> dict:
             save_checkpoint(out, ema, optimizer=opt, train_model=policy, extra={
                 "step": step + 1, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
                 "normalizer": train_ds.normalizer.to_json(), "cameras": list(train_ds.cameras),
-                "label_camera": next(iter(train_ds.label_camera.values())), "image_wh": train_ds.image_wh.tolist(),
+                "label_camera": label, "image_wh": train_ds.image_wh.tolist(),
                 "record_every": train_ds.record_every, "data": [str(p) for p in cfg.data]})
             bar.set_postfix(loss=f"{last['total']:.3f}", val=f"{entry['val_total']:.3f}" if entry["val_total"] else "-")
     bar.close()

@@ -149,11 +149,11 @@ class CoAPolicy(nn.Module):
         """The diffusion head's condition: the context, fused with the chain's text tokens and the
         overlay's patch tokens (when the variant uses them)."""
         cfg = self.cfg
-        context = context.vector
+        v = context.vector
         if not cfg.uses_affordances:
-            return context[:, cfg.d_model:]
-        b = context.shape[0]
-        tokens, pad = [context[:, : cfg.d_model].unsqueeze(1)], [torch.zeros(b, 1, dtype=torch.bool)]
+            return v[:, cfg.d_model:]
+        b = v.shape[0]
+        tokens, pad = [v[:, : cfg.d_model].unsqueeze(1)], [torch.zeros(b, 1, dtype=torch.bool)]
         if cfg.uses_text:
             select = chain.select if cfg.dynamic_selection else torch.ones_like(chain.select)
             parts = [chain.box, chain.grasp.flatten(1), chain.spatial.flatten(1), chain.movement.flatten(1)]
@@ -177,7 +177,7 @@ class CoAPolicy(nn.Module):
             pad.append(torch.zeros(b, tokens[-1].shape[1], dtype=torch.bool))
         x = torch.cat(tokens, 1)
         fused = self.fusion(x, src_key_padding_mask=torch.cat(pad, 1))
-        return torch.cat([context[:, cfg.d_model:], fused[:, 0]], dim=1)
+        return torch.cat([v[:, cfg.d_model:], fused[:, 0]], dim=1)
 
     # ---- training and inference -----------------------------------------------------------------
     def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -190,15 +190,14 @@ class CoAPolicy(nn.Module):
         chain = None
         if self.cfg.uses_affordances:
             pred = self.predict_chain(context)
-            gt_sel = batch["select_mask"].float()
-            out["select"] = nn.functional.binary_cross_entropy_with_logits(pred.select_logits, gt_sel)
-            sel, sp_valid = batch["select_mask"], batch["spatial_valid"]
+            sel, sp_valid = batch["select_mask"].bool(), batch["spatial_valid"]
+            out["select"] = nn.functional.binary_cross_entropy_with_logits(pred.select_logits, sel.float())
             geo = 0.0
-            for k, (p, g, valid) in enumerate([
+            for p, g, valid in [
                     (pred.box, batch["box"], sel[:, 0:1]),
                     (pred.grasp.flatten(1), batch["grasp"].flatten(1), sel[:, 1:2]),
                     (pred.spatial.flatten(1), batch["spatial"].flatten(1), sp_valid.repeat_interleave(2, 1)),
-                    (pred.movement.flatten(1), batch["movement"].flatten(1), sel[:, 3:4])]):
+                    (pred.movement.flatten(1), batch["movement"].flatten(1), sel[:, 3:4])]:
                 w = valid.float().expand_as(p)
                 geo = geo + (torch.abs(p - g) * w).sum() / w.sum().clamp(min=1.0)
             out["geometry"] = geo
@@ -212,7 +211,7 @@ class CoAPolicy(nn.Module):
                                              reduction="none").view_as(exists)
             out["locate"] = LOCATE_WEIGHT * (ce * exists).sum() / exists.sum().clamp(min=1.0)
             out["spatial_valid"] = nn.functional.binary_cross_entropy_with_logits(pred.spatial_logits, sp_valid.float())
-            chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
+            chain = ChainTensors(sel, box, batch["grasp"], batch["spatial"],
                                  batch["movement"], embedding=pred.embedding)
         cond = self.condition(context, chain, batch.get("overlay"))
         out["diffusion"] = self.head.loss(batch["actions"], cond, generator)
