@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--episodes", type=_positive_int, required=True, help="demos to keep (failed episodes are rejected)")
     c.add_argument("--seed", type=_seed, default=0, help="first seed (a resumed file continues where it stopped)")
     c.add_argument("--out", type=Path, required=True, help="HDF5 file, e.g. data/cleantrash.h5 (resumed if it exists)")
+    c.add_argument("--perturb", type=float, default=0.0, metavar="RAD",
+                   help="corrective demonstrations (DART): each segment is executed with a smooth joint offset of "
+                        "this std [rad] at its middle, and the clean plan is recorded as the action (default 0: off)")
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -173,7 +176,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from coa_hybrid.collect import CollectConfig, collect
 
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
-                        seed=args.seed, quiet=args.quiet)
+                        seed=args.seed, quiet=args.quiet, perturbation=args.perturb)
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

@@ -93,7 +93,8 @@ class DemoRecorder:
             "control_index": len(self.tcp) - 1,
             "frames": {c: (f.rgb, f.depth, f.T_world_cam) for c, f in frames.items()},
             "proprio": env.proprio(),
-            "command": np.concatenate([env.commanded_q, [env.commanded_gripper]]),
+            # what the expert intends (its clean plan when it perturbs what it sends): the action label
+            "command": np.concatenate([getattr(expert, "intended_q", env.commanded_q), [env.commanded_gripper]]),
             "target": target,
             "holding": holding,
             "box": box,
@@ -200,8 +201,11 @@ class CollectConfig:
     seed: int = 0
     quiet: bool = False
     record: RecordConfig = RecordConfig()
+    perturbation: float = 0.0  # [rad] the expert's corrective-demonstration offsets (ExpertConfig)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.perturbation <= 0.1:
+            raise UserInputError(f"--perturb must be in [0, 0.1] rad, got {self.perturbation}")
         if self.episodes < 1:
             raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
         if self.seed < 0:
@@ -232,7 +236,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         cap = 2 * cfg.episodes + 10
         env = Environment(task, EnvConfig())
         panda = load_pinocchio_panda()
-        run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True)
+        run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation)
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:
@@ -251,6 +255,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
                     "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
                     "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
                     "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
+                    "perturbation": cfg.perturbation,
                     "report": json.dumps(report), **cams})
                 done += 1
                 bar.update(1)

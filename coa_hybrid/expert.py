@@ -77,10 +77,15 @@ class ExpertConfig:
     via_ratio: float = 3.0
     max_straight_jump: float = 0.6  # [rad] largest joint change of the straight approach and lift  # longest accepted via path, times the straight joint distance
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
+    # [rad] demonstrations with corrections (DART): each executed segment is sent with a smooth joint
+    # offset, zero at both ends and of this standard deviation per joint at its middle, while the
+    # planned (clean) target is what the expert intends and what a recorder records; 0: off
+    perturbation: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("clearance", "near_clearance", "contact_margin", "approach_height", "lift_height",
-                     "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio", "max_straight_jump"):
+                     "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio", "max_straight_jump",
+                     "perturbation"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite value >= 0, got {v}")
@@ -153,6 +158,9 @@ class PlannerExpert:
         self.holding = False
         self.grasp_points: dict[str, np.ndarray] = {}
         self._n_plans = 0
+        # the target the expert intends at this control step (the clean plan, also under perturbation)
+        self.intended_q: np.ndarray = env.commanded_q
+        self._perturb_rng = np.random.default_rng([int(env.seed), 0xDA27])
         self._home_yaw = tcp_yaw(self.panda.fk(HOME_Q).homogeneous)
 
     @property
@@ -509,13 +517,25 @@ class PlannerExpert:
             raise EpisodeAborted("limit_violation")
         self.stats.add(chk, {**lim.fractions, "cartesian_v": v_tcp / v_max}, lim.largest_step)
         self.preview_tcp = tcp[:: max(1, len(tcp) // 60)]
-        for q in traj.q[1:]:
-            self._step(q, gripper)
+        offsets = self._perturbation(len(traj.q) - 1)
+        for q, dq in zip(traj.q[1:], offsets):
+            self._step(q, gripper, dq)
         self._settle(gripper)
         self.preview_tcp = None
 
-    def _step(self, q: np.ndarray, gripper: float) -> None:
-        self.env.step(np.concatenate([q, [gripper]]))
+    def _perturbation(self, n: int) -> np.ndarray:
+        """(n, 7) joint offsets for a segment of n steps: sin^2 from zero back to zero, a random
+        direction of `perturbation` rad standard deviation per joint (zero when off)."""
+        if self.cfg.perturbation <= 0 or n < 2:
+            return np.zeros((n, 7))
+        s = np.arange(1, n + 1) / n
+        return np.sin(np.pi * s)[:, None] ** 2 * self._perturb_rng.normal(0.0, self.cfg.perturbation, 7)
+
+    def _step(self, q: np.ndarray, gripper: float, offset: np.ndarray | None = None) -> None:
+        """Send q (+ the perturbation's offset, within the joint range) for one control step."""
+        self.intended_q = np.array(q, dtype=float)
+        sent = q if offset is None else np.clip(q + offset, FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+        self.env.step(np.concatenate([sent, [gripper]]))
         if self.on_step is not None:
             self.on_step()
 

@@ -199,3 +199,43 @@ def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_
     assert rep["outcome"]["success"] and not rep["outcome"]["violations"]
     # learned and verified chains side by side
     assert imageio.get_reader(str(out / "episode_0000.mp4")).get_data(0).shape == (512, 1024, 3)
+
+
+def test_perturbed_demonstrations_record_the_clean_plan(data, tmp_path):
+    """DART: the expert sends its plan plus a smooth offset; the recorded action is the plan, so
+    each label points back from where the arm was pushed to. The clean file's labels are where
+    the arm is one step later (to tracking lag)."""
+    path = tmp_path / "dart.h5"
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=3, quiet=True,
+                              perturbation=0.03))
+    assert r["demos"] == 1
+
+    def label_minus_next_q(file):
+        with open_dataset(file) as f:
+            g = f["data"]["demo_0"]
+            return np.abs(g["actions"][:-1, :7] - g["obs"]["proprio"][1:, :7]).max(1), g.attrs["perturbation"]
+
+    clean, p0 = label_minus_next_q(data)
+    pushed, p1 = label_minus_next_q(path)
+    assert p0 == 0.0 and p1 == 0.03
+    assert clean.max() < 0.005
+    assert np.median(pushed) > 0.005 and pushed.max() > 0.03  # the arm was off its plan, by centimetres
+    with pytest.raises(UserInputError, match="--perturb must be in"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, perturbation=0.5)
+
+
+def test_perturbation_offsets_vanish_at_segment_ends():
+    from coa_hybrid.env import Environment
+    from coa_hybrid.expert import ExpertConfig, PlannerExpert
+    from coa_hybrid.report import SafetyReport
+    from coa_hybrid.tasks import make_task
+
+    env = Environment(make_task("CleanTrash"))
+    env.reset(0)
+    off = PlannerExpert(env, SafetyReport(run={}))._perturbation(50)
+    assert not off.any()
+    on = PlannerExpert(env, SafetyReport(run={}), ExpertConfig(perturbation=0.03))._perturbation(50)
+    assert np.abs(on[-1]).max() < 1e-12 and np.abs(on[0]).max() < 0.03 * 0.01 * 5
+    mid = np.abs(on[24]).max()
+    assert 0.005 < mid < 0.15 and np.all(np.abs(np.diff(on, axis=0)) < 0.01)  # smooth: < 0.5 rad/s at 50 Hz
+    env.close()
