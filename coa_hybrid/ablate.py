@@ -209,6 +209,7 @@ def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
                "collision_episodes": summary["collision_episodes"],
                "violation_episodes": summary["violation_episodes"], "interventions": summary["interventions"],
                "steps_per_s": summary["mean_step_hz"],
+               "first_closing_distance_m": summary["closing_distance_m"]["median_first"],
                "failure_categories": summary["failure_categories"]}
         if mode == "verified":
             row.update(movement_metrics(reports))
@@ -233,8 +234,8 @@ def ablation_markdown(doc: dict) -> str:
     lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles), "
              f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}", "",
              "| mode | variant | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "
-             "interventions | steps/s | Fréchet [m] | waypoints repaired | grasps unreachable |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "interventions | steps/s | first closing [mm] | Fréchet [m] | waypoints repaired | grasps unreachable |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
@@ -244,6 +245,7 @@ def ablation_markdown(doc: dict) -> str:
             f"| {r['mode']} | {r['variant']} | {r['success_rate']:.0%} ({r['successes']}/{r['episodes']}) | "
             f"{r['ci_low']:.0%}-{r['ci_high']:.0%} | {r['disturbed_episodes']} | {r['collision_episodes']} | "
             f"{r['violation_episodes']} | {r['interventions']} | {r['steps_per_s']:.0f} | "
+            f"{f(None if r.get('first_closing_distance_m') is None else 1000 * r['first_closing_distance_m'], '.1f')} | "
             f"{f(r.get('mean_frechet_m'), '.3f')} | {f(r.get('repaired_share'), '.0%')} | "
             f"{f(r.get('grasp_unreachable_share'), '.0%')} |")
     lines += ["", "Paired (same seeds), McNemar exact test:", "", "| a | b | only a succeeds | only b succeeds | p |",

@@ -118,6 +118,9 @@ class ExecutionMonitor:
     max_qd_fraction: float = 0.0
     max_qd_joint: str = ""
     clamped_controls: int = 0
+    # each time the gripper is commanded closed: when, the nearest manipuland, and how far the TCP
+    # was from its centre (how well the grasp was aimed; the expert's are within a millimetre)
+    closings: list[dict] = field(default_factory=list)
 
 
 class Environment:
@@ -221,6 +224,8 @@ class Environment:
             d.ctrl[self._grip_act] = grip_from + grip_step * (k / n)
             mujoco.mj_step(m, d)
             self._watch()
+        if a[7] < 0.5 * GRIPPER_WIDTH_MAX <= self._gripper:
+            self._record_closing()
         self._target, self._gripper = target.copy(), float(a[7])
         self.monitor.steps += 1
         self.monitor.commanded.append(target.copy())
@@ -229,6 +234,12 @@ class Environment:
         if frac[j] > self.monitor.max_qd_fraction:
             self.monitor.max_qd_fraction, self.monitor.max_qd_joint = float(frac[j]), JOINT_NAMES[j]
         return self.observe()
+
+    def _record_closing(self) -> None:
+        tcp = self.data.site_xpos[self._tcp_site]
+        near = sorted((float(np.linalg.norm(self.object_position(o) - tcp)), o) for o in self._allowed)
+        self.monitor.closings.append({"t": round(self.t, 4), "object": near[0][1] if near else None,
+                                      "tcp_distance_m": near[0][0] if near else None})
 
     def _watch(self) -> None:
         d, mon = self.data, self.monitor

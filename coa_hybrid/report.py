@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,6 +123,7 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
         "violation_episodes": sum(bool(r["outcome"]["violations"]) for r in reports),
         "disturbed_episodes": sum(bool(r["outcome"].get("disturbed")) for r in reports),
         "interventions": sum(int(r["outcome"]["intervened"]) for r in reports),
+        "closing_distance_m": _closing_distances(reports),
         "mean_step_hz": mean_step_hz,
         "seeds": seeds,
         "failure_categories": _count(r["outcome"]["failure_category"] for r in reports if r["outcome"]["failure_category"]),
@@ -129,11 +131,25 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
     })
 
 
+def _closing_distances(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """How far from the nearest manipuland the TCP was when the gripper was commanded closed:
+    median over every closing and over each episode's first one [m]."""
+    closings = [r.get("execution", {}).get("gripper_closings", []) for r in reports]
+    every = [c["tcp_distance_m"] for cs in closings for c in cs if c["tcp_distance_m"] is not None]
+    first = [cs[0]["tcp_distance_m"] for cs in closings if cs and cs[0]["tcp_distance_m"] is not None]
+    return {"closings": len(every), "median": float(statistics.median(every)) if every else None,
+            "median_first": float(statistics.median(first)) if first else None}
+
+
 def _count(items) -> dict[str, int]:
     out: dict[str, int] = {}
     for k in items:
         out[k] = out.get(k, 0) + 1
     return dict(sorted(out.items()))
+
+
+def _mm(v: float | None) -> str:
+    return "n/a" if v is None else f"{v * 1000:.1f} mm"
 
 
 def summary_markdown(summary: dict[str, Any], reports: list[dict[str, Any]]) -> str:
@@ -149,6 +165,9 @@ def summary_markdown(summary: dict[str, Any], reports: list[dict[str, Any]]) -> 
         f"| disturbed-obstacle episodes | {s['disturbed_episodes']} |",
         f"| limit-violation episodes | {s['violation_episodes']} |",
         f"| interventions | {s['interventions']} |",
+        f"| gripper closings, median TCP distance to the nearest object (first per episode) | "
+        f"{_mm(s['closing_distance_m']['median'])} ({_mm(s['closing_distance_m']['median_first'])}), "
+        f"{s['closing_distance_m']['closings']} closings |",
         f"| control steps per wall second | {s['mean_step_hz']:.0f} |",
         "",
         "| seed | success | verdict | failure | min clearance [m] | max qd use | sim time [s] |",

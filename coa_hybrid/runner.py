@@ -210,6 +210,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "mujoco_warnings": mon.warnings,
         "invalid": bool(fatal),
         "interventions": dict(sorted(expert.interventions.items())) if isinstance(expert, VerifiedAgent) else {},
+        "gripper_closings": mon.closings,
     }
     violations = limit_fail or not qd_ok or mon.clamped_controls > 0
     if fatal:

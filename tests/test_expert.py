@@ -41,6 +41,10 @@ def test_planner_episode_succeeds_safely(env, panda, seed):
     ids = {c["id"] for c in rep["checks"]}
     assert "task_success" in ids and "undisturbed[flower_pot]" in ids
     assert all(c["status"] != "fail" for c in rep["checks"])
+    # the gripper closed once per wad, each time on it (TCP within 5 mm of the wad's centre)
+    closings = rep["execution"]["gripper_closings"]
+    assert len(closings) == len(env.task.manipulands(env.layout))
+    assert all(c["tcp_distance_m"] < 0.005 for c in closings)
     # every executed segment was checked densely and against the limits first
     segs = {c["id"].split("[", 1)[1] for c in rep["checks"] if c["id"].startswith("collision[")}
     assert segs == {c["id"].split("[", 1)[1] for c in rep["checks"] if c["id"].startswith("limits[")}

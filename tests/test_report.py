@@ -38,3 +38,10 @@ def test_summary_counts():
     assert s["successes"] == 1 and s["success_rate"] == pytest.approx(1 / 3)
     assert s["collision_episodes"] == 1 and s["violation_episodes"] == 1
     assert s["failure_categories"] == {"collision": 1, "x": 1}
+    assert s["closing_distance_m"] == {"closings": 0, "median": None, "median_first": None}
+    closings = [[{"t": 1.0, "object": "a", "tcp_distance_m": 0.05}, {"t": 2.0, "object": "a", "tcp_distance_m": 0.01}],
+                [], [{"t": 3.0, "object": "b", "tcp_distance_m": 0.002}]]
+    reps = [{**rep(False, False, False), "execution": {"gripper_closings": c}} for c in closings]
+    s = summarize(reps, task="T", mode="learned", obstacles=True, seeds=[0, 1, 2], mean_step_hz=1.0, env={})
+    assert s["closing_distance_m"]["closings"] == 3 and s["closing_distance_m"]["median"] == pytest.approx(0.01)
+    assert s["closing_distance_m"]["median_first"] == pytest.approx(0.026)
