@@ -237,9 +237,9 @@ class Environment:
 
     def _record_closing(self) -> None:
         tcp = self.data.site_xpos[self._tcp_site]
-        near = sorted((float(np.linalg.norm(self.object_position(o) - tcp)), o) for o in self._allowed)
-        self.monitor.closings.append({"t": round(self.t, 4), "object": near[0][1] if near else None,
-                                      "tcp_distance_m": near[0][0] if near else None})
+        dist, obj = min(((float(np.linalg.norm(self.object_position(o) - tcp)), o) for o in self._allowed),
+                        default=(None, None))
+        self.monitor.closings.append({"t": round(self.t, 4), "object": obj, "tcp_distance_m": dist})
 
     def _watch(self) -> None:
         d, mon = self.data, self.monitor
