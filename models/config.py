@@ -46,6 +46,7 @@ class PolicyConfig:
     # the chain head's locator: a conv stem over the label camera's current frame at this size
     locator_size: int = 128
     locator_channels: tuple[int, ...] = (16, 32)
+    locator_window: int = 2  # cells each side of the most likely one that a point averages over (0: all)
     label_camera_index: int = 0  # which of the cameras the chain's pixels refer to
 
     def __post_init__(self) -> None:
@@ -64,6 +65,8 @@ class PolicyConfig:
             raise ValueError(f"label_camera_index must be in [0, {self.n_cameras - 1}], got {self.label_camera_index}")
         if self.locator_size % 4 or len(self.locator_channels) != 2 or any(c % 8 for c in self.locator_channels):
             raise ValueError("locator_size must be a multiple of 4 and locator_channels two multiples of 8")
+        if self.locator_window < 0:
+            raise ValueError(f"locator_window must be >= 0, got {self.locator_window}")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))

@@ -87,7 +87,8 @@ class CoAPolicy(nn.Module):
         if cfg.uses_affordances:
             self.select_head = _mlp(2 * d, 4, d)
             # points: the box centre, the grasp points, the placement points, the movement polyline
-            self.locator = PointLocator(cfg.locator_size, cfg.locator_channels, d, 2 * d, 1 + k_g + k_s + m)
+            self.locator = PointLocator(cfg.locator_size, cfg.locator_channels, d, 2 * d, 1 + k_g + k_s + m,
+                                        cfg.locator_window)
             self.shape_head = _mlp(2 * d, 2 + k_s, d)  # the box's size; which placement points exist
             self.chain_embed = _mlp(2 * d, d, d)
         if cfg.uses_text:

@@ -41,3 +41,22 @@ def test_cell_index_clamps_points_off_the_frame():
     loc = PointLocator(32, (8, 16), 16, 4, 1)  # an 8x8 grid
     idx = loc.cell_index(torch.tensor([[0.0, 0.0], [0.999, 0.999], [-0.5, 2.0], [0.5, 0.26]]))
     assert idx.tolist() == [0, 63, 56, 2 * 8 + 4]
+
+
+def test_window_keeps_the_stronger_of_two_places():
+    """Two plausible cells: over the whole grid the point lands between them, on neither;
+    with a window it lands on the stronger one."""
+    whole, windowed = PointLocator(32, (8, 16), 16, 4, 1), PointLocator(32, (8, 16), 16, 4, 1, window=1)
+    logits = torch.full((1, 1, 64), -20.0)
+    logits[0, 0, 1 * 8 + 1] = 5.0  # cell (row 1, col 1): centre (0.1875, 0.1875)
+    logits[0, 0, 6 * 8 + 6] = 4.5  # cell (row 6, col 6): centre (0.8125, 0.8125)
+    p_whole = torch.softmax(whole._windowed(logits), -1) @ whole.cells
+    p_win = torch.softmax(windowed._windowed(logits), -1) @ windowed.cells
+    assert 0.35 < float(p_whole[0, 0, 0]) < 0.65  # between the two
+    assert torch.allclose(p_win[0, 0], torch.tensor([0.1875, 0.1875]), atol=1e-4)  # on the stronger
+
+
+def test_window_is_the_whole_grid_when_it_covers_it():
+    loc = PointLocator(32, (8, 16), 16, 4, 1, window=8)
+    logits = torch.randn(2, 3, 64, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(loc._windowed(logits), logits)
