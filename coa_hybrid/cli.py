@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--perturb", type=float, default=0.0, metavar="RAD",
                    help="corrective demonstrations (DART): each segment is executed with a smooth joint offset of "
                         "this std [rad] at its middle, and the clean plan is recorded as the action (default 0: off)")
+    c.add_argument("--clearance", type=float, default=None, metavar="M",
+                   help="margin [m] the expert keeps from every obstacle in transit (default 0.01); a wider one "
+                        "leaves room for an imitator's errors")
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -176,7 +179,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from coa_hybrid.collect import CollectConfig, collect
 
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
-                        seed=args.seed, quiet=args.quiet, perturbation=args.perturb)
+                        seed=args.seed, quiet=args.quiet, perturbation=args.perturb,
+                        **({} if args.clearance is None else {"clearance": args.clearance}))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

@@ -23,6 +23,7 @@ from coa_hybrid.chain_text import serialize
 from coa_hybrid.dataset import demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.env import EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
+from coa_hybrid.expert import ExpertConfig
 from coa_hybrid.labels import LabelConfig, mask_box, spatial_points
 from planners.path import resample_polyline
 from coa_hybrid.scene import mirror_shapes
@@ -202,10 +203,13 @@ class CollectConfig:
     quiet: bool = False
     record: RecordConfig = RecordConfig()
     perturbation: float = 0.0  # [rad] the expert's corrective-demonstration offsets (ExpertConfig)
+    clearance: float = ExpertConfig.clearance  # [m] the expert's margin from every obstacle in transit
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.perturbation <= 0.1:
             raise UserInputError(f"--perturb must be in [0, 0.1] rad, got {self.perturbation}")
+        if not ExpertConfig.near_clearance <= self.clearance <= 0.1:
+            raise UserInputError(f"--clearance must be in [{ExpertConfig.near_clearance}, 0.1] m, got {self.clearance}")
         if self.episodes < 1:
             raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
         if self.seed < 0:
@@ -236,7 +240,8 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         cap = 2 * cfg.episodes + 10
         env = Environment(task, EnvConfig())
         panda = load_pinocchio_panda()
-        run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation)
+        run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
+                            clearance=cfg.clearance)
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:
@@ -255,7 +260,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
                     "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
                     "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
                     "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
-                    "perturbation": cfg.perturbation,
+                    "perturbation": cfg.perturbation, "clearance": cfg.clearance,
                     "report": json.dumps(report), **cams})
                 done += 1
                 bar.update(1)

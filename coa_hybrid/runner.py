@@ -53,6 +53,7 @@ class RunConfig:
     checkpoint: Path | None = None
     time_limit: float | None = None  # simulated seconds an episode may take (default: the task's)
     perturbation: float = 0.0  # planner mode: the expert's corrective-demonstration offsets [rad] (collect)
+    clearance: float = ExpertConfig.clearance  # planner mode: the expert's margin from obstacles in transit [m]
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
@@ -123,7 +124,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
         report.add(Check("perception", "perception", "skipped", "OK",
                          "planner mode reads privileged object poses from the simulator"))
-        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation), panda=panda,
+        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation, clearance=cfg.clearance), panda=panda,
                                time_limit=cfg.time_limit)
     elif cfg.mode == "learned":
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))

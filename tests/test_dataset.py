@@ -1,3 +1,4 @@
+import json
 import h5py
 import numpy as np
 import pytest
@@ -239,3 +240,22 @@ def test_perturbation_offsets_vanish_at_segment_ends():
     mid = np.abs(on[24]).max()
     assert 0.005 < mid < 0.15 and np.all(np.abs(np.diff(on, axis=0)) < 0.01)  # smooth: < 0.5 rad/s at 50 Hz
     env.close()
+
+
+def test_wider_clearance_demonstrations_keep_it_in_every_transit(tmp_path):
+    """collect --clearance: the expert keeps the wider margin from every obstacle in transit
+    (checked on its dense collision checks), and the file records it per demo."""
+    path = tmp_path / "wide.h5"
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=3, quiet=True,
+                              clearance=0.04))
+    assert r["demos"] == 1
+    with open_dataset(path) as f:
+        g = f["data"]["demo_0"]
+        assert g.attrs["clearance"] == 0.04
+        report = json.loads(g.attrs["report"])
+    transit = [c for c in report["checks"] if c["id"].startswith(("collision[transit", "collision[transfer",
+                                                                    "collision[return_home"))]
+    assert transit and all(c["status"] == "pass" and c["threshold"] == 0.04 for c in transit)
+    assert min(c["value"] for c in transit) >= 0.04
+    with pytest.raises(UserInputError, match="--clearance must be in"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, clearance=0.2)
