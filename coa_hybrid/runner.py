@@ -124,8 +124,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
         report.add(Check("perception", "perception", "skipped", "OK",
                          "planner mode reads privileged object poses from the simulator"))
-        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation, clearance=cfg.clearance), panda=panda,
-                               time_limit=cfg.time_limit)
+        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation, clearance=cfg.clearance),
+                               panda=panda, time_limit=cfg.time_limit)
     elif cfg.mode == "learned":
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         report.add(Check("perception", "perception", "skipped", "OK",

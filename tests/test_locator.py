@@ -1,5 +1,6 @@
 """The chain head's locator: attention soft-argmax finds a point it was trained to find."""
 
+import pytest
 import torch
 
 from models.locator import PointLocator
@@ -14,10 +15,11 @@ def _images(n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     return img, (xy.float() + 0.5) / 32
 
 
-def test_locator_learns_to_point_at_a_small_object():
+@pytest.mark.parametrize("window", [0, 2])
+def test_locator_learns_to_point_at_a_small_object(window):
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
-    loc = PointLocator(32, (8, 16), 32, 8, 1)
+    loc = PointLocator(32, (8, 16), 32, 8, 1, window=window)
     opt = torch.optim.Adam(loc.parameters(), lr=3e-3)
     tokens, ctx = torch.zeros(32, 4, 32), torch.zeros(32, 8)
     test_img, test_xy = _images(64, torch.Generator().manual_seed(99))
