@@ -193,10 +193,12 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
     info = dataset_info(args.path)
     cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
+    expert = ", ".join(f"{k} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
+                       for (k, vs), unit in zip(info["expert"].items(), ("m", "rad")))
     print(f"{info['path']}: {info['task']} (obstacles={info['obstacles']}), {info['demos']} demos, "
           f"{info['steps']} steps, mean length {info['mean_length']:.1f}, cameras {', '.join(info['cameras'])} "
           f"{'x'.join(map(str, info['image_hw']))}, {info['rejected']} of {info['attempted']} episodes rejected, "
-          f"label coverage: {cov}, {info['file_mb']} MB")
+          f"label coverage: {cov}, expert: {expert}, {info['file_mb']} MB")
     return 0
 
 

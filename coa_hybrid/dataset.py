@@ -146,6 +146,10 @@ def open_dataset(path: Path) -> h5py.File:
     return f
 
 
+def _attr(group: h5py.Group, key: str) -> float | None:
+    return float(group.attrs[key]) if key in group.attrs else None
+
+
 def dataset_info(path: Path) -> dict[str, Any]:
     """Demos, steps, mean length, label coverage (share of steps with each affordance) and more."""
     with open_dataset(path) as f:
@@ -170,5 +174,8 @@ def dataset_info(path: Path) -> dict[str, Any]:
             "image_hw": image,
             "label_coverage": {k: float(masks[:, i].mean()) if len(masks) else 0.0
                                for i, k in enumerate(("object", "grasp", "spatial", "movement"))},
+            # how the expert was set when each demo was recorded (None: the demo predates the setting)
+            "expert": {k: sorted({_attr(f["data"][n], k) for n in names}, key=lambda v: (v is None, v))
+                       for k in ("clearance", "perturbation")},
             "file_mb": round(Path(path).stat().st_size / 2**20, 2),
         }
