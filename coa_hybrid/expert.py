@@ -74,8 +74,8 @@ class ExpertConfig:
     replans: int = 4
     detour_ratio: float = 1.5
     via_heights: tuple[float, ...] = (0.36, 0.46)  # TCP heights of over-the-top waypoints tried before OMPL
-    via_ratio: float = 3.0
-    max_straight_jump: float = 0.6  # [rad] largest joint change of the straight approach and lift  # longest accepted via path, times the straight joint distance
+    via_ratio: float = 3.0  # longest accepted via path, times the straight joint distance
+    max_straight_jump: float = 0.6  # [rad] largest joint change of the straight approach and lift
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
     # [rad] demonstrations with corrections (DART): each executed segment is sent with a smooth joint
     # offset, zero at both ends and of this standard deviation per joint at its middle, while the
