@@ -5,7 +5,8 @@ At the policy rate (every `record_every` control steps, 10 Hz) the agent renders
 cameras it was trained on, predicts the affordance chain and an action chunk, draws the
 predicted chain on the current frame for the visual branch, and executes the first
 `execute` actions of the chunk, each interpolated linearly over the control steps of one
-policy period. The gripper is commanded open or closed (the Franka Hand's move/grasp).
+policy period. A head trained by `train --stage head` also gets the robot's state and the
+chain's points lifted by the label camera's depth (rendered only for it). The gripper is commanded open or closed (the Franka Hand's move/grasp).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from coa_hybrid.env import Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.overlay import draw_chain
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.training_data import Normalizer
+from coa_hybrid.training_data import Normalizer, head_state_features
 from models.checkpoint import CheckpointError, load_checkpoint
 from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer
@@ -186,8 +187,17 @@ class PolicyAgent:
             img = draw_chain(label_frame.copy(), chain_to_pixels(chain, 0, wh, cam, self.label))
             return torch.from_numpy(img).permute(2, 0, 1).float().unsqueeze(0) / 255.0
 
+        def head_state(chain: ChainTensors) -> torch.Tensor:
+            """The robot's state and the chain lifted by the label camera's depth (a head that
+            does not see the scene)."""
+            depth = self.env.render(cam, rgb=False, depth=True).depth
+            f = head_state_features(self.history[-1][1], self.lp.normalizer, chain_to_pixels(chain, 0, wh, cam, self.label),
+                                    self.env.camera(cam), depth)
+            return torch.from_numpy(f).unsqueeze(0)
+
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,
-                                                refine=refine_tensors if refine is not None else None)
+                                                refine=refine_tensors if refine is not None else None,
+                                                head_state=head_state)
         used = chain_to_pixels(chain, 0, wh, cam, self.label) if chain is not None else None
         acts = self.lp.normalizer.to_absolute(actions[0].numpy(), self.history[-1][1][:7])
         return acts[: self.execute], used, (predicted[0] if predicted else used)

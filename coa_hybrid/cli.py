@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--dropout", type=float, default=0.0, help="dropout in the Transformer layers (a new run only)")
     t.add_argument("--seed", type=_seed, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    t.add_argument("--stage", default="full", choices=("full", "head"),
+                   help="full: the whole policy from scratch; head: keep --init-from's backbone and chain head, "
+                        "train a new action head on the robot's state and the chain (not the scene)")
+    t.add_argument("--init-from", type=Path, default=None, help="with --stage head: the trained checkpoint to start from")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS
@@ -220,7 +224,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
                           seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
-                          dropout=args.dropout))
+                          dropout=args.dropout, stage=args.stage, init_from=args.init_from))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

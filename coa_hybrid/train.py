@@ -2,6 +2,11 @@
 
 Batches are drawn statelessly: the indices of step k come from a generator seeded with
 (seed, k), so a resumed run continues with exactly the batches it would have seen.
+
+Two stages. "full" trains every part of the policy from scratch on image windows. "head"
+starts from a trained checkpoint (`init_from`), freezes its backbone and chain head, and trains
+a new action head that does not see the scene (head_condition "chain": the robot's state, the
+chain and its overlay, the chain's points lifted to 3D) on every step held in memory.
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +24,14 @@ from tqdm import tqdm
 
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.tasks import TASKS
-from coa_hybrid.training_data import DemoWindows
+from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
 from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
 from models.config import VARIANTS, PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
+
+
+STAGES = ("full", "head")
 
 
 @dataclass(frozen=True)
@@ -46,10 +54,20 @@ class TrainConfig:
     ema_decay: float = 0.999  # weights that ship: an exponential moving average (0: the raw weights)
     warmup: int = 200  # steps of linear learning-rate warmup, then cosine decay to 0 at `steps`
     dropout: float = 0.0  # in the Transformer layers (of a new run; a resumed run keeps its own)
+    stage: str = "full"  # one of STAGES
+    init_from: Path | None = None  # the checkpoint whose backbone and chain head the head stage keeps
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
                            else tuple(Path(p) for p in self.data))
+        if self.stage not in STAGES:
+            raise UserInputError(f"unknown stage {self.stage!r}; valid stages: {', '.join(STAGES)}")
+        if self.init_from is not None:
+            object.__setattr__(self, "init_from", Path(self.init_from))
+        if self.stage == "head" and self.init_from is None and not self.resume:
+            raise UserInputError("--stage head needs --init-from CHECKPOINT (a policy trained with --stage full)")
+        if self.stage == "full" and self.init_from is not None:
+            raise UserInputError("--init-from is for --stage head; --stage full trains from scratch")
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
@@ -86,36 +104,61 @@ def _batch(ds: DemoWindows, idx: np.ndarray, tok: Tokenizer) -> dict:
     return collate([ds[int(i)] for i in idx], tok)
 
 
-def train(cfg: TrainConfig) -> dict:
-    torch.manual_seed(cfg.seed)
-    probe = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon)
-    # the last val_fraction of each file's demos validates, so every dataset is in both splits
+def _split(demos_per_file: list[int], val_fraction: float) -> tuple[list[int], list[int]]:
+    """The last val_fraction of each file's demos validates, so every dataset is in both splits."""
     train_idx, val_idx, start = [], [], 0
-    for n in probe.demos_per_file:
-        k = int(round(cfg.val_fraction * n)) if n > 1 else 0
+    for n in demos_per_file:
+        k = int(round(val_fraction * n)) if n > 1 else 0
         train_idx += range(start, start + n - k)
         val_idx += range(start + n - k, start + n)
         start += n
-    n_demos, n_val = start, len(val_idx)
+    return train_idx, val_idx
+
+
+@dataclass
+class _Run:
+    """What the training loop needs from a stage: the model being optimized (and its state
+    when resumed), batches by index, the loss, and what the checkpoint records."""
+
+    policy: CoAPolicy
+    optim: dict
+    step0: int
+    log: list
+    n_train: int
+    n_val: int
+    train_batch: object  # (indices) -> batch
+    val_batch: object | None
+    loss: object  # (model, batch, generator) -> dict of losses
+    extra: dict
+    train_demos: int
+    val_demos: int
+
+
+def _resume(out: Path) -> tuple[CoAPolicy, CoAPolicy, dict, dict]:
+    """(raw training weights, the average that ships, training state, optimizer tensors)."""
+    try:
+        policy, state, optim = load_checkpoint(out)
+    except CheckpointError as exc:
+        raise UserInputError(str(exc)) from None
+    ema = copy.deepcopy(policy)  # the weights file holds the average; the raw weights come back
+    raw = {k[len("__train__."):]: v for k, v in optim.items() if k.startswith("__train__.")}
+    if raw:
+        policy.load_state_dict(raw)
+    return policy.train(), ema, state, optim
+
+
+def _full_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+    probe = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon)
+    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
     train_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=train_idx)
-    val_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=val_idx) if n_val else None
+    val_ds = DemoWindows(cfg.data, n_obs=cfg.n_obs, horizon=cfg.horizon, demos=val_idx) if val_idx else None
     out = Path(cfg.out)
     label = next(iter(probe.label_camera.values()))  # the camera the chain's pixels refer to
-    step0, log = 0, []
+    step0, log, ema, optim = 0, [], None, {}
     if cfg.resume and (out / "config.json").exists():
-        try:
-            policy, state, optim = load_checkpoint(out)
-        except CheckpointError as exc:
-            raise UserInputError(str(exc)) from None
-        ema = copy.deepcopy(policy)  # the weights file holds the average; the raw weights come back
-        raw = {k[len("__train__."):]: v for k, v in optim.items() if k.startswith("__train__.")}
-        if raw:
-            policy.load_state_dict(raw)
-        policy.train()
+        policy, ema, state, optim = _resume(out)
         step0, log = int(state.get("step", 0)), state.get("log", [])
     else:
-        if out.exists() and any(out.iterdir()) and not cfg.resume:
-            raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
         vocab = task_vocabulary(list(probe.instruction.values()))
         if label not in probe.cameras:
             raise UserInputError(f"the chain's camera {label!r} is not among the trained cameras {probe.cameras}")
@@ -123,24 +166,93 @@ def train(cfg: TrainConfig) -> dict:
         pcfg = PolicyConfig(variant=cfg.variant, dynamic_selection=cfg.dynamic_selection, n_obs=cfg.n_obs,
                             horizon=cfg.horizon, vocab=vocab, label_camera_index=probe.cameras.index(label),
                             locator_size=min(w, h) // 4 * 4, dropout=cfg.dropout)
-        policy, optim = CoAPolicy(pcfg), {}
+        policy = CoAPolicy(pcfg)
+    tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
+    extra = {"normalizer": train_ds.normalizer.to_json(), "cameras": list(train_ds.cameras), "label_camera": label,
+             "image_wh": train_ds.image_wh.tolist(), "record_every": train_ds.record_every}
+    run = _Run(policy, optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
+               lambda idx: _batch(train_ds, idx, tok), (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,
+               lambda model, batch, g: model.loss(batch, g), extra, len(train_idx), len(val_idx))
+    return run, ema
+
+
+def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+    out = Path(cfg.out)
+    resumed = cfg.resume and (out / "config.json").exists()
+    source = out if resumed else cfg.init_from
+    try:
+        base, state, _ = load_checkpoint(source)
+    except CheckpointError as exc:
+        raise UserInputError(str(exc)) from None
+    if "normalizer" not in state:
+        raise UserInputError(f"{source} has no training state (train_state.json); it was not written by "
+                             "`coa-hybrid train`")
+    if not base.cfg.uses_affordances:
+        raise UserInputError(f"{source} is a {base.cfg.variant!r} policy: the head stage needs a chain to condition on")
+    step0, log, ema, optim = 0, [], None, {}
+    if resumed:
+        if state.get("stage") != "head":
+            raise UserInputError(f"{out} was not trained by --stage head; resume it with --stage full")
+        policy, ema, state, optim = _resume(out)
+        step0, log = int(state.get("step", 0)), state.get("log", [])
+    else:
+        if cfg.variant == "dp":
+            raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
+        policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
+                                   dynamic_selection=cfg.dynamic_selection))
+        kept = {k: v for k, v in base.state_dict().items() if not policy.is_head_parameter(k)}
+        missing, unexpected = policy.load_state_dict(kept, strict=False)
+        assert not unexpected and all(policy.is_head_parameter(k) for k in missing), (missing, unexpected)
+    for name, p in policy.named_parameters():  # the backbone and chain head stay as trained
+        p.requires_grad_(policy.is_head_parameter(name))
+    probe = DemoWindows(cfg.data, horizon=policy.cfg.horizon, cameras=tuple(state["cameras"]), overlay=False)
+    label = next(iter(probe.label_camera.values()))
+    if label != state["label_camera"] or probe.image_wh.tolist() != list(state["image_wh"]) or \
+            probe.record_every != int(state["record_every"]):
+        raise UserInputError(f"the data ({label} camera, {probe.image_wh.tolist()} images, every "
+                             f"{probe.record_every} steps) differ from what {source} was trained on")
+    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
+    samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
+                          stats_demos=train_idx, quiet=cfg.quiet,
+                          overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None)
+    is_val = np.isin(samples.demo_index, val_idx)
+    tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
+    extra.update(normalizer=samples.normalizer.to_json(), stage="head",
+                 init_from=str(state.get("init_from", cfg.init_from)))
+    run = _Run(policy, optim, step0, log, len(tr), len(va), lambda idx: samples.batch(tr[idx]),
+               (lambda idx: samples.batch(va[idx])) if len(va) else None,
+               lambda model, batch, g: model.head_loss(batch, g), extra, len(train_idx), len(val_idx))
+    return run, ema
+
+
+def train(cfg: TrainConfig) -> dict:
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    if not cfg.resume and out.exists() and any(out.iterdir()):
+        raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
+    run, ema = (_head_stage if cfg.stage == "head" else _full_stage)(cfg)
+    policy, step0, log = run.policy, run.step0, run.log
+    policy.train()
+    if ema is None:
         ema = copy.deepcopy(policy)
     ema.eval()
     for p in ema.parameters():
         p.requires_grad_(False)
-    tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=1e-4)
-    if optim:
-        restore_optimizer(opt, optim)
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}  # the average keeps them exactly
+    opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=1e-4)
+    if run.optim:
+        restore_optimizer(opt, run.optim)
 
     def val_loss() -> dict[str, float] | None:
         """Each loss term on the validation demos, on the weights that ship (the average)."""
-        if val_ds is None:
+        if run.val_batch is None:
             return None
         g = torch.Generator().manual_seed(cfg.seed + 991)
         rng = np.random.default_rng(cfg.seed + 991)
         with torch.no_grad():
-            losses = [ema.loss(_batch(val_ds, rng.integers(0, len(val_ds), cfg.batch_size), tok), g)
+            losses = [run.loss(ema, run.val_batch(rng.integers(0, run.n_val, cfg.batch_size)), g)
                       for _ in range(cfg.val_batches)]
         return {k: float(np.mean([float(x[k]) for x in losses])) for k in losses[0]}
 
@@ -149,23 +261,25 @@ def train(cfg: TrainConfig) -> dict:
             return cfg.lr * (step + 1) / cfg.warmup
         return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
 
-    bar = tqdm(range(step0, cfg.steps), initial=step0, total=cfg.steps, desc=f"train {cfg.variant}", disable=cfg.quiet,
-               dynamic_ncols=True)
+    bar = tqdm(range(step0, cfg.steps), initial=step0, total=cfg.steps, desc=f"train {cfg.variant} ({cfg.stage})",
+               disable=cfg.quiet, dynamic_ncols=True)
     t0, last = time.perf_counter(), {}
     for step in bar:
         rng = np.random.default_rng([cfg.seed, step])
-        batch = _batch(train_ds, rng.integers(0, len(train_ds), cfg.batch_size), tok)
+        batch = run.train_batch(rng.integers(0, run.n_train, cfg.batch_size))
         torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks: a resumed run draws the same ones
-        losses = policy.loss(batch, torch.Generator().manual_seed(cfg.seed * 1_000_003 + step))
+        losses = run.loss(policy, batch, torch.Generator().manual_seed(cfg.seed * 1_000_003 + step))
         opt.zero_grad()
         losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
         for group in opt.param_groups:
             group["lr"] = lr_at(step)
         opt.step()
         with torch.no_grad():
             decay = min(cfg.ema_decay, (1.0 + step) / (10.0 + step))
-            for pe, pt in zip(ema.state_dict().values(), policy.state_dict().values()):
+            for name, pe, pt in zip(ema.state_dict(), ema.state_dict().values(), policy.state_dict().values()):
+                if name in frozen:
+                    continue
                 if pe.dtype.is_floating_point:
                     pe.mul_(decay).add_(pt.detach(), alpha=1.0 - decay)
                 else:
@@ -177,12 +291,11 @@ def train(cfg: TrainConfig) -> dict:
             log.append(entry)
             save_checkpoint(out, ema, optimizer=opt, train_model=policy, extra={
                 "step": step + 1, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
-                "normalizer": train_ds.normalizer.to_json(), "cameras": list(train_ds.cameras),
-                "label_camera": label, "image_wh": train_ds.image_wh.tolist(),
-                "record_every": train_ds.record_every, "data": [str(p) for p in cfg.data]})
+                **run.extra, "data": [str(p) for p in cfg.data]})
             bar.set_postfix(loss=f"{last['total']:.3f}", val=f"{entry['val_total']:.3f}" if entry["val_total"] else "-")
     bar.close()
     if step0 >= cfg.steps:
         raise UserInputError(f"{out} is already trained to step {step0} >= --steps {cfg.steps}")
     return {"out": str(out), "steps": cfg.steps, "train": last, "val_total": log[-1]["val_total"] if log else None,
-            "wall_time_s": round(time.perf_counter() - t0, 1), "train_demos": n_demos - n_val, "val_demos": n_val}
+            "wall_time_s": round(time.perf_counter() - t0, 1), "train_demos": run.train_demos,
+            "val_demos": run.val_demos}

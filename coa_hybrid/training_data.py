@@ -16,11 +16,17 @@ Each item is one decision step t of one demo:
 
 Histories repeat the first frame before a demo starts; chunks repeat the last action
 after it ends (the robot holds still). Normalization statistics live in the file.
+
+`HeadSamples` is the view for training a head that does not see the scene (`train --stage
+head`): every step's chain, action chunk, overlay and `head_state` (the robot's state with the
+chain's grasp and placement points lifted to 3D, `head_state_features`) held in memory, no
+images besides the overlay.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Sequence
 
@@ -29,10 +35,18 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from tqdm import tqdm
+
+from coa_hybrid.affordance import AffordanceChain
 from coa_hybrid.chain_text import parse
 from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
+from models.config import HEAD_STATE_DIM
+from robots.cameras import PinholeCamera
+
+#: lifted points relative to the TCP [m] are scaled by this (to about unit size) for the head
+LIFT_SCALE = 5.0
 
 
 @dataclass(frozen=True)
@@ -104,6 +118,112 @@ def _rows(dset: h5py.Dataset, idx: np.ndarray) -> np.ndarray:
     """dset[idx] for sorted indices with repeats (h5py reads a slice; numpy repeats the rows)."""
     lo, hi = int(idx.min()), int(idx.max())
     return dset[lo: hi + 1][idx - lo]
+
+
+def chain_fields(aff: h5py.Group, t, wh: np.ndarray) -> dict[str, np.ndarray]:
+    """The chain's geometry at step(s) t of a demo's affordance group, normalized to [0, 1] of
+    the label camera's image (0 where absent): box, grasp, spatial, movement, spatial_valid."""
+    box = aff["object_bbox"][t] / np.concatenate([wh, wh])
+    spatial = aff["spatial_points"][t] / wh
+    out = {"spatial_valid": ~np.isnan(spatial[..., 0])}
+    for field, value in (("box", box), ("grasp", aff["grasp_points"][t] / wh), ("spatial", spatial),
+                         ("movement", aff["movement_points"][t] / wh)):
+        out[field] = np.nan_to_num(value.astype(np.float32), nan=0.0)
+    return out
+
+
+@lru_cache(maxsize=1)
+def _arm():
+    from robots.pinocchio_panda import load_pinocchio_panda
+    return load_pinocchio_panda()
+
+
+def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: AffordanceChain, camera: PinholeCamera,
+                        depth: np.ndarray) -> np.ndarray:
+    """(HEAD_STATE_DIM,) what a head that does not see the scene knows of the robot and the chain:
+    joints + fingers standardized (9); the TCP's position and x, y axes by forward kinematics
+    (9); the mean of the chain's grasp points and of its placement points, lifted to 3D by the
+    depth image of the chain's camera and taken relative to the TCP, times LIFT_SCALE (6; zero
+    where the chain has none). The 2D chain alone leaves the depth along the camera's ray open."""
+    out = np.zeros(HEAD_STATE_DIM, dtype=np.float32)
+    out[:9] = normalizer.normalize_proprio(proprio)[:9]
+    T = _arm().fk(np.asarray(proprio[:7], dtype=float))
+    p, R = T.translation, T.rotation
+    out[9:12], out[12:15], out[15:18] = p, R[:, 0], R[:, 1]
+    lifted = chain.without("object", "movement").lifted(camera, depth)
+    for k, a in ((0, lifted.grasp), (1, lifted.spatial)):
+        if a is not None:
+            out[18 + 3 * k: 21 + 3 * k] = LIFT_SCALE * (np.mean(a.world, axis=0) - p)
+    return out
+
+
+class HeadSamples:
+    """Every step of the demos in memory for `train --stage head`: actions (N, H, 8) in [-1, 1],
+    head_state (N, HEAD_STATE_DIM), the chain's geometry, and (with `overlay_size`) the chain drawn
+    on the label camera's frame, resized to overlay_size as the overlay encoder sees it (uint8).
+
+    `proprio_normalizer`: the statistics the backbone was trained with (kept); the actions are
+    normalized by the range of the demos `stats_demos` (indices into all the files' demos, file
+    0's first; all by default: pass the training split). `demo_index` (N,): each step's demo."""
+
+    def __init__(self, paths: Sequence[Path], proprio_normalizer: Normalizer, *, horizon: int = 8,
+                 stats_demos: Sequence[int] | None = None, overlay_size: int | None = None, quiet: bool = False):
+        self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
+        files = [open_dataset(p) for p in self.paths]
+        try:
+            groups = [f["data"][n] for f in files for n in demo_names(f)]
+            if not groups:
+                raise UserInputError(f"{', '.join(map(str, self.paths))} hold no demos")
+            stats = Normalizer.relative_from_demos(groups if stats_demos is None else [groups[d] for d in stats_demos],
+                                                   horizon)
+            self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max)
+            parts: dict[str, list[np.ndarray]] = {}
+            for g in tqdm(groups, desc="head samples", disable=quiet, dynamic_ncols=True):
+                for k, v in self._demo(g, horizon, overlay_size).items():
+                    parts.setdefault(k, []).append(v)
+        finally:
+            for f in files:
+                f.close()
+        self.demo_index = np.concatenate([np.full(len(a), d) for d, a in enumerate(parts["actions"])])
+        self.arrays = {k: np.concatenate(v) for k, v in parts.items()}
+
+    def _demo(self, g: h5py.Group, horizon: int, overlay_size: int | None) -> dict[str, np.ndarray]:
+        cam = str(g.attrs["label_camera"])
+        actions, proprio = g["actions"][()], g["obs"]["proprio"][()]
+        depth, poses = g["obs"][f"{cam}_depth"][()], g["obs"][f"{cam}_T_world_cam"][()]
+        frames = g["obs"][f"{cam}_rgb"][()] if overlay_size else None
+        h, w = depth.shape[1:]
+        K = np.asarray(g.attrs[f"{cam}_K"], dtype=float)
+        T = len(actions)
+        texts = [v.decode() if isinstance(v, bytes) else str(v) for v in g["affordance"]["text"][()]]
+        out = chain_fields(g["affordance"], slice(None), np.array([w, h], dtype=np.float32))
+        out["select_mask"] = g["affordance"]["select_mask"][()].astype(bool)
+        out["actions"] = np.stack([self.normalizer.to_relative(actions[np.minimum(np.arange(t, t + horizon), T - 1)],
+                                                               proprio[t, :7]) for t in range(T)])
+        states, drawn = [], []
+        for t in range(T):
+            chain = parse(texts[t], camera=cam).chain
+            states.append(head_state_features(proprio[t], self.normalizer, chain,
+                                              PinholeCamera(cam, K, poses[t].astype(float), w, h), depth[t]))
+            if frames is not None:
+                drawn.append(draw_chain(frames[t].copy(), chain))
+        out["head_state"] = np.stack(states)
+        if frames is not None:
+            img = torch.from_numpy(np.stack(drawn)).permute(0, 3, 1, 2).float()
+            if img.shape[-1] != overlay_size or img.shape[-2] != overlay_size:  # as models.vit.PatchEncoder does
+                img = torch.nn.functional.interpolate(img, size=(overlay_size, overlay_size), mode="bilinear",
+                                                      align_corners=False, antialias=True)
+            out["overlay"] = img.round().clamp(0, 255).to(torch.uint8).numpy()
+        return out
+
+    def __len__(self) -> int:
+        return len(self.arrays["actions"])
+
+    def batch(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        out = {k: torch.from_numpy(v[idx]) for k, v in self.arrays.items()}
+        if "overlay" in out:
+            out["overlay"] = out["overlay"].float() / 255.0
+        return out
 
 
 class DemoWindows(Dataset):
@@ -182,14 +302,7 @@ class DemoWindows(Dataset):
             "text": text,
             "instruction": self.instruction[key],
         }
-        aff = g["affordance"]
-        wh = self.image_wh
-        box = aff["object_bbox"][t] / np.concatenate([wh, wh])
-        spatial = aff["spatial_points"][t] / wh
-        item["spatial_valid"] = torch.from_numpy(~np.isnan(spatial[:, 0]))
-        for field, value in (("box", box), ("grasp", aff["grasp_points"][t] / wh), ("spatial", spatial),
-                             ("movement", aff["movement_points"][t] / wh)):
-            item[field] = torch.from_numpy(np.nan_to_num(value.astype(np.float32), nan=0.0))
+        item.update({k: torch.from_numpy(v) for k, v in chain_fields(g["affordance"], t, self.image_wh).items()})
         if self.overlay:
             cam = self.label_camera[key]
             frame = g["obs"][f"{cam}_rgb"][t].copy()

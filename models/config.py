@@ -9,6 +9,15 @@ from dataclasses import asdict, dataclass, field
 #: policy baseline ("dp": no affordances), text affordance only, visual affordance only.
 VARIANTS = ("coa", "dp", "text", "visual")
 AFFORDANCE_KINDS = ("object", "grasp", "spatial", "movement")
+#: What conditions the action head besides the chain: "scene", the backbone's features of the
+#: images, proprioception and instruction; "chain", the robot's state and the chain only (its
+#: grasp and placement points also lifted to 3D relative to the TCP), so the head cannot lean on
+#: image features it memorized (trained by `coa-hybrid train --stage head`).
+HEAD_CONDITIONS = ("scene", "chain")
+#: The head's state features in "chain" mode (computed by the caller, not by the model):
+#: joints + fingers standardized (9), TCP position and x, y axes (9), lifted grasp and placement
+#: points relative to the TCP (6).
+HEAD_STATE_DIM = 24
 
 
 @dataclass(frozen=True)
@@ -18,7 +27,7 @@ class PolicyConfig:
     n_movement points, coordinates normalized to [0, 1] of the label camera's image.
 
     variant: one of VARIANTS; dynamic_selection: predict which affordances matter and drop the
-    others (off: every affordance is always used)."""
+    others (off: every affordance is always used); head_condition: one of HEAD_CONDITIONS."""
 
     variant: str = "coa"
     dynamic_selection: bool = True
@@ -48,6 +57,7 @@ class PolicyConfig:
     locator_channels: tuple[int, ...] = (16, 32)
     locator_window: int = 2  # cells each side of the most likely one that a point averages over (0: all)
     label_camera_index: int = 0  # which of the cameras the chain's pixels refer to
+    head_condition: str = "scene"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -67,6 +77,10 @@ class PolicyConfig:
             raise ValueError("locator_size must be a multiple of 4 and locator_channels two multiples of 8")
         if self.locator_window < 0:
             raise ValueError(f"locator_window must be >= 0, got {self.locator_window}")
+        if self.head_condition not in HEAD_CONDITIONS:
+            raise ValueError(f"head_condition must be one of {HEAD_CONDITIONS}, got {self.head_condition!r}")
+        if self.head_condition == "chain" and self.variant == "dp":
+            raise ValueError("head_condition 'chain' needs affordances; the dp variant has none")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))

@@ -12,6 +12,12 @@
          a second ViT), fused by two Transformer blocks
       -> FiLM-conditioned diffusion head -> action chunk (B, H, A) in [-1, 1]
 
+With `head_condition="chain"` the head does not see the backbone's scene features: the fusion's
+first token is the robot's state (joints, fingers, TCP pose and the chain's grasp and placement
+points lifted to 3D relative to the TCP, `head_state` (B, HEAD_STATE_DIM), computed by the
+caller) in place of the scene vector, and the chain-embedding token is left out. The backbone
+and chain head are then trained first and frozen (`head_loss` trains the rest).
+
 Structured heads rather than autoregressive text: coordinates are always well formed and one
 forward pass predicts the whole chain (fast on a CPU); the text form is produced from them by
 the serializer, and the parser still guards every text that comes from elsewhere.
@@ -27,7 +33,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from models.config import PolicyConfig
+from models.config import HEAD_STATE_DIM, PolicyConfig
 from models.diffusion import DiffusionHead
 from models.locator import PointLocator
 from models.vit import PatchEncoder
@@ -35,6 +41,8 @@ from models.vit import PatchEncoder
 SELECT_OBJECT, SELECT_GRASP, SELECT_SPATIAL, SELECT_MOVEMENT = range(4)
 #: weight of the locator's cross-entropy (the cell of each point) in the chain loss
 LOCATE_WEIGHT = 0.1
+#: the modules (and parameter) that condition and run the action head
+HEAD_PARTS = ("head", "text_tokens", "kind_emb", "overlay_vision", "fusion", "state_encoder")
 
 
 @dataclass
@@ -98,6 +106,9 @@ class CoAPolicy(nn.Module):
         if cfg.uses_visual:
             self.overlay_vision = PatchEncoder(cfg.image_size, cfg.patch_size, d, cfg.overlay_layers, cfg.n_heads,
                                                cfg.dropout)
+        if cfg.head_condition == "chain":
+            self.state_encoder = nn.Sequential(nn.Linear(HEAD_STATE_DIM, d), nn.GELU(), nn.Linear(d, d), nn.GELU(),
+                                               nn.Linear(d, d))
         if cfg.uses_affordances:
             fuse = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
             self.fusion = nn.TransformerEncoder(fuse, cfg.fusion_layers, enable_nested_tensor=False)
@@ -146,31 +157,41 @@ class CoAPolicy(nn.Module):
                             shape[:, 2:])
 
     # ---- stage 2: co-injection and actions -------------------------------------------------------
-    def condition(self, context: Context, chain: ChainTensors | None, overlay: torch.Tensor | None) -> torch.Tensor:
-        """The diffusion head's condition: the context, fused with the chain's text tokens and the
-        overlay's patch tokens (when the variant uses them)."""
+    def condition(self, context: Context | None, chain: ChainTensors | None, overlay: torch.Tensor | None,
+                  head_state: torch.Tensor | None = None) -> torch.Tensor:
+        """The diffusion head's condition: the context (or, with head_condition "chain", the robot's
+        state `head_state`), fused with the chain's text tokens and the overlay's patch tokens
+        (when the variant uses them)."""
         cfg = self.cfg
-        v = context.vector
         if not cfg.uses_affordances:
-            return v[:, cfg.d_model:]
-        b = v.shape[0]
-        tokens, pad = [v[:, : cfg.d_model].unsqueeze(1)], [torch.zeros(b, 1, dtype=torch.bool)]
+            return context.vector[:, cfg.d_model:]
+        if cfg.head_condition == "chain":
+            if head_state is None:
+                raise ValueError("head_condition 'chain' needs head_state (B, HEAD_STATE_DIM)")
+            first = self.state_encoder(head_state)
+        else:
+            first = context.vector[:, : cfg.d_model]
+        b = first.shape[0]
+        tokens, pad = [first.unsqueeze(1)], [torch.zeros(b, 1, dtype=torch.bool)]
         if cfg.uses_text:
             select = chain.select if cfg.dynamic_selection else torch.ones_like(chain.select)
             parts = [chain.box, chain.grasp.flatten(1), chain.spatial.flatten(1), chain.movement.flatten(1)]
+            # the chain-embedding token (index 0) comes from the backbone: only when the scene is used
+            kinds = [k for k in range(5) if k or cfg.head_condition == "scene"]
             if b == 1 and not torch.is_grad_enabled():
                 # one decision at inference: an unselected affordance is not computed at all
                 # (dynamic selection's saving); the same result as masking it out below
-                keep = [0] + [k + 1 for k in range(4) if bool(select[0, k])]
-                t = [self.text_tokens[0](chain.embedding)] + [self.text_tokens[k](parts[k - 1]) for k in keep[1:]]
-                tokens.append(torch.stack(t, 1) + self.kind_emb[:, keep])
-                pad.append(torch.zeros(1, len(keep), dtype=torch.bool))
+                keep = [k for k in kinds if k == 0 or bool(select[0, k - 1])]
+                t = [self.text_tokens[k](chain.embedding if k == 0 else parts[k - 1]) for k in keep]
+                if t:
+                    tokens.append(torch.stack(t, 1) + self.kind_emb[:, keep])
+                    pad.append(torch.zeros(1, len(keep), dtype=torch.bool))
             else:
-                t = [self.text_tokens[0](chain.embedding)]
+                t = [self.text_tokens[0](chain.embedding)] if 0 in kinds else []
                 for k, part in enumerate(parts):
                     t.append(self.text_tokens[k + 1](part) * select[:, k: k + 1])  # unselected: zero
-                tokens.append(torch.stack(t, 1) + self.kind_emb)
-                pad.append(torch.cat([torch.zeros(b, 1, dtype=torch.bool), ~select], 1))  # and not attended
+                tokens.append(torch.stack(t, 1) + self.kind_emb[:, kinds])
+                pad.append(torch.cat([torch.zeros(b, len(kinds) - 4, dtype=torch.bool), ~select], 1))  # not attended
         if cfg.uses_visual:
             if overlay is None:
                 raise ValueError(f"variant {cfg.variant!r} needs the overlay image")
@@ -178,7 +199,8 @@ class CoAPolicy(nn.Module):
             pad.append(torch.zeros(b, tokens[-1].shape[1], dtype=torch.bool))
         x = torch.cat(tokens, 1)
         fused = self.fusion(x, src_key_padding_mask=torch.cat(pad, 1))
-        return torch.cat([v[:, cfg.d_model:], fused[:, 0]], dim=1)
+        own = first if cfg.head_condition == "chain" else context.vector[:, cfg.d_model:]
+        return torch.cat([own, fused[:, 0]], dim=1)
 
     # ---- training and inference -----------------------------------------------------------------
     def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -214,18 +236,38 @@ class CoAPolicy(nn.Module):
             out["spatial_valid"] = nn.functional.binary_cross_entropy_with_logits(pred.spatial_logits, sp_valid.float())
             chain = ChainTensors(sel, box, batch["grasp"], batch["spatial"],
                                  batch["movement"], embedding=pred.embedding)
-        cond = self.condition(context, chain, batch.get("overlay"))
+        cond = self.condition(context, chain, batch.get("overlay"), batch.get("head_state"))
         out["diffusion"] = self.head.loss(batch["actions"], cond, generator)
         out["total"] = out["diffusion"] + sum(out.get(k, 0.0) for k in ("select", "geometry", "locate", "spatial_valid"))
         return out
 
+    def head_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """The diffusion loss alone, for head_condition "chain": the head conditioned on the
+        ground-truth chain, its overlay and `head_state`, without running the backbone (which
+        the head does not see)."""
+        if self.cfg.head_condition != "chain":
+            raise ValueError("head_loss trains a head that does not see the scene (head_condition 'chain')")
+        chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
+                             batch["movement"], batch["spatial_valid"].bool())
+        cond = self.condition(None, chain, batch.get("overlay"), batch["head_state"])
+        diffusion = self.head.loss(batch["actions"], cond, generator)
+        return {"diffusion": diffusion, "total": diffusion}
+
+    def is_head_parameter(self, name: str) -> bool:
+        """Whether a parameter (by its state-dict name) conditions or runs the action head (what
+        `head_loss` trains); the others are the backbone's and the chain head's."""
+        return name.split(".")[0] in HEAD_PARTS
+
     @torch.no_grad()
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
                 generator: torch.Generator | None = None,
-                refine: Callable[[ChainTensors], ChainTensors] | None = None) -> tuple[torch.Tensor, ChainTensors | None]:
+                refine: Callable[[ChainTensors], ChainTensors] | None = None,
+                head_state: Callable[[ChainTensors], torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, ChainTensors | None]:
         """Action chunk (B, H, A) in [-1, 1] and the chain that conditioned it (None for the dp
         variant). `refine(chain)` replaces the predicted chain before it conditions the head (the
-        verified chain); `draw(chain)` renders it onto the current frame for the visual branch."""
+        verified chain); `draw(chain)` renders it onto the current frame for the visual branch;
+        `head_state(chain)` gives the robot's state features for head_condition "chain"."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
         chain = self.predict_chain(context) if self.cfg.uses_affordances else None
         if chain is not None and refine is not None:
@@ -235,4 +277,9 @@ class CoAPolicy(nn.Module):
             if draw is None:
                 raise ValueError(f"variant {self.cfg.variant!r} needs draw(chain) for its visual branch")
             overlay = draw(chain)
-        return self.head.sample(self.condition(context, chain, overlay), generator), chain
+        state = None
+        if self.cfg.head_condition == "chain":
+            if head_state is None:
+                raise ValueError("head_condition 'chain' needs head_state(chain) for the action head")
+            state = head_state(chain)
+        return self.head.sample(self.condition(context, chain, overlay, state), generator), chain

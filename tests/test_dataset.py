@@ -261,3 +261,72 @@ def test_wider_clearance_demonstrations_keep_it_in_every_transit(tmp_path):
     assert min(c["value"] for c in transit) >= 0.04
     with pytest.raises(UserInputError, match="--clearance must be in"):
         CollectConfig(task="CleanTrash", out=path, episodes=1, clearance=0.2)
+
+
+def test_head_samples_lift_the_chain_onto_the_objects(data):
+    """The head stage's view: every step in memory, the robot's state by forward kinematics and
+    the chain's grasp point lifted by the depth image onto the trash it points at."""
+    from coa_hybrid.env import Environment
+    from coa_hybrid.tasks import make_task
+    from coa_hybrid.training_data import LIFT_SCALE, HeadSamples
+    from robots.pinocchio_panda import load_pinocchio_panda
+
+    base = DemoWindows(data).normalizer
+    hs = HeadSamples(data, base, overlay_size=32, quiet=True)
+    with open_dataset(data) as f:
+        proprio = np.concatenate([f["data"][n]["obs"]["proprio"][()] for n in demo_names(f)])
+        seed0 = int(f["data"]["demo_0"].attrs["seed"])
+    a = hs.arrays
+    assert len(hs) == len(proprio) and a["overlay"].shape == (len(proprio), 3, 32, 32) and a["overlay"].dtype == np.uint8
+    np.testing.assert_array_equal(hs.normalizer.proprio_mean, base.proprio_mean)  # the backbone's statistics
+    np.testing.assert_allclose(a["head_state"][:, :9], base.normalize_proprio(proprio)[:, :9], atol=1e-5)
+    tcp = load_pinocchio_panda().fk(proprio[10, :7].astype(float)).translation
+    np.testing.assert_allclose(a["head_state"][10, 9:12], tcp, atol=1e-5)
+    assert list(np.unique(hs.demo_index)) == [0, 1]
+    # the first step's grasp point, lifted, lies on one of the demo's trash objects
+    assert a["select_mask"][0, 1]
+    grasp = a["head_state"][0, 18:21] / LIFT_SCALE + a["head_state"][0, 9:12]
+    task = make_task("CleanTrash", obstacles=True)
+    env = Environment(task)
+    env.reset(seed0)
+    nearest = min(np.linalg.norm(env.object_position(w) - grasp) for w in task.manipulands(env.layout))
+    assert nearest < 0.03
+    # no placement selected: its features are zero
+    off = ~a["select_mask"][:, 2]
+    assert off.any() and np.all(a["head_state"][off, 21:24] == 0)
+
+
+def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, tmp_path, capsys):
+    from coa_hybrid.train import TrainConfig, train
+    from models.checkpoint import load_checkpoint
+
+    out = tmp_path / "head"
+    assert main(["train", "--stage", "head", "--init-from", str(ck), "--data", str(data), "--out", str(out),
+                 "--steps", "4", "--batch-size", "8", "--val-every", "2", "--quiet"]) == 0
+    policy, state, _ = load_checkpoint(out)
+    base, base_state, _ = load_checkpoint(ck)
+    assert policy.cfg.head_condition == "chain" and state["stage"] == "head" and state["init_from"] == str(ck)
+    trained = policy.state_dict()
+    for k, v in base.state_dict().items():
+        if policy.is_head_parameter(k):
+            continue
+        assert torch.equal(v, trained[k]), k  # the backbone and chain head are kept as they were
+    assert state["normalizer"]["proprio_mean"] == base_state["normalizer"]["proprio_mean"]
+    # resumable like the full stage: 2 + 2 steps give the same weights as 4
+    kw = dict(data=data, batch_size=8, val_every=2, quiet=True, stage="head")
+    train(TrainConfig(out=tmp_path / "b", steps=2, init_from=ck, **kw))
+    train(TrainConfig(out=tmp_path / "b", steps=4, resume=True, **kw))
+    for k, v in load_checkpoint(tmp_path / "b")[0].state_dict().items():
+        assert torch.equal(v, trained[k]), k
+    capsys.readouterr()
+    assert main(["train", "--stage", "head", "--data", str(data), "--out", str(tmp_path / "c")]) == 2
+    assert "--init-from" in capsys.readouterr().err
+    assert main(["train", "--init-from", str(ck), "--data", str(data), "--out", str(tmp_path / "c")]) == 2
+    assert main(["train", "--stage", "head", "--variant", "dp", "--init-from", str(ck), "--data", str(data),
+                 "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    # the learned mode feeds such a head the robot's state and the lifted chain
+    run = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(out),
+                 "--seed", "4", "--time-limit", "1.0", "--out", str(run), "--quiet"]) == 0
+    rep = json.loads((run / "episode_0000.json").read_text())
+    assert rep["affordances"] and rep["run"]["mode"] == "learned"

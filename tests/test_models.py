@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
-from models.config import PolicyConfig
+from models.config import HEAD_STATE_DIM, PolicyConfig
 from models.diffusion import DiffusionHead, cosine_alphas_cumprod
 from models.policy import ChainTensors, CoAPolicy, Context
 from models.tokenizer import Tokenizer, build_vocab
@@ -184,6 +184,10 @@ def test_config_validates():
     with pytest.raises(ValueError, match="multiple of patch_size"):
         PolicyConfig(image_size=60, patch_size=8)
     assert PolicyConfig.from_json(PolicyConfig(**SMALL).to_json()) == PolicyConfig(**SMALL)
+    with pytest.raises(ValueError, match="head_condition must be one of"):
+        PolicyConfig(head_condition="images")
+    with pytest.raises(ValueError, match="dp variant"):
+        PolicyConfig(variant="dp", head_condition="chain")
 
 
 def test_tokenizer_pads_and_maps_unknown_words():
@@ -208,3 +212,43 @@ def test_dropping_unselected_tokens_at_inference_equals_masking_them():
                            embedding=chain.embedding[:1])
         single = policy.condition(Context(ctx.vector[:1], ctx.label_frame[:1], ctx.label_tokens[:1]), one, overlay[:1])  # batch of 1: the dropped path
     torch.testing.assert_close(single, both[:1], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("variant", ["coa", "text", "visual"])
+def test_a_chain_conditioned_head_does_not_see_the_scene(variant):
+    """head_condition "chain": the condition depends on the chain, the overlay and the robot's
+    state, never on the backbone's context; the head trains without images or backbone."""
+    torch.manual_seed(6)
+    policy = CoAPolicy(PolicyConfig(variant=variant, head_condition="chain", **SMALL)).eval()
+    batch = _batch(policy.cfg)
+    state = torch.randn(4, HEAD_STATE_DIM)
+    chain = ChainTensors(batch["select_mask"], batch["box"], batch["grasp"], batch["spatial"], batch["movement"],
+                         batch["spatial_valid"])
+    with torch.no_grad():
+        ctx = policy.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+        other = policy.encode(torch.rand_like(batch["rgb"]), -batch["proprio"], batch["words"], batch["words_pad"])
+        cond = policy.condition(ctx, chain, batch["overlay"], state)
+        assert torch.equal(cond, policy.condition(other, chain, batch["overlay"], state))
+        assert torch.equal(cond, policy.condition(None, chain, batch["overlay"], state))
+        assert not torch.allclose(cond, policy.condition(None, chain, batch["overlay"], state + 1))
+        moved = ChainTensors(chain.select, chain.box, chain.grasp, chain.spatial, chain.movement.flip(1),
+                             chain.spatial_valid)
+        if variant != "visual":  # the visual variant sees the chain only as drawn
+            assert not torch.allclose(cond, policy.condition(None, moved, batch["overlay"], state))
+        with pytest.raises(ValueError, match="head_state"):
+            policy.predict(batch, draw=lambda c: batch["overlay"])
+        actions, _ = policy.predict(batch, draw=lambda c: batch["overlay"], head_state=lambda c: state)
+        assert actions.shape == (4, policy.cfg.horizon, policy.cfg.action_dim)
+    # the head alone: no images in the batch, only head parameters get gradients
+    head_batch = {k: v for k, v in batch.items() if k not in ("rgb", "proprio", "words", "words_pad")}
+    head_batch["head_state"] = state
+    policy.train()
+    loss = policy.head_loss(head_batch, torch.Generator().manual_seed(0))["total"]
+    loss.backward()
+    for name, p in policy.named_parameters():
+        assert p.grad is None or policy.is_head_parameter(name), name
+    assert any(p.grad is not None for n, p in policy.named_parameters() if n.startswith("state_encoder"))
+    assert not any(p.grad is not None for n, p in policy.named_parameters() if n.startswith(("vision", "backbone",
+                                                                                            "locator")))
+    with pytest.raises(ValueError, match="does not see the scene"):
+        CoAPolicy(PolicyConfig(**SMALL)).head_loss(head_batch)
