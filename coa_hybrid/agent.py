@@ -6,12 +6,12 @@ cameras it was trained on, predicts the affordance chain and an action chunk, dr
 predicted chain on the current frame for the visual branch, and executes the first
 `execute` actions of the chunk, each interpolated linearly over the control steps of one
 policy period. A head trained by `train --stage head` also gets the robot's state and the
-chain's points lifted by the label camera's depth (rendered only for it). The gripper is commanded open or closed (the Franka Hand's move/grasp).
+chain's points lifted by the label camera's depth (rendered only for it). The gripper is
+commanded open or closed (the Franka Hand's move/grasp).
 """
 
 from __future__ import annotations
 
-import hashlib
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +29,7 @@ from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.overlay import draw_chain
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.training_data import Normalizer, head_state_features
-from models.checkpoint import CheckpointError, load_checkpoint
+from models.checkpoint import CheckpointError, load_checkpoint, weights_sha256
 from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer
 
@@ -70,15 +70,7 @@ def load_policy(path: Path) -> LoadedPolicy:
     return LoadedPolicy(policy.eval(), normalizer,
                         Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
                         state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
-                        Path(path), _sha256(Path(path) / "model.safetensors"))
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+                        Path(path), weights_sha256(Path(path)))
 
 
 def chain_to_pixels(chain: ChainTensors, i: int, wh: tuple[int, int], camera: str, label: str) -> AffordanceChain:
@@ -191,8 +183,8 @@ class PolicyAgent:
             """The robot's state and the chain lifted by the label camera's depth (a head that
             does not see the scene)."""
             depth = self.env.render(cam, rgb=False, depth=True).depth
-            f = head_state_features(self.history[-1][1], self.lp.normalizer, chain_to_pixels(chain, 0, wh, cam, self.label),
-                                    self.env.camera(cam), depth)
+            pixels = chain_to_pixels(chain, 0, wh, cam, self.label)
+            f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), depth)
             return torch.from_numpy(f).unsqueeze(0)
 
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,

@@ -25,7 +25,8 @@ from tqdm import tqdm
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.tasks import TASKS
 from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
-from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
+from models.checkpoint import (CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint,
+                               weights_sha256)
 from models.config import VARIANTS, PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
@@ -219,7 +220,8 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
     extra.update(normalizer=samples.normalizer.to_json(), stage="head",
-                 init_from=str(state.get("init_from", cfg.init_from)))
+                 init_from=str(state.get("init_from", cfg.init_from)),
+                 init_sha256=state.get("init_sha256") if resumed else weights_sha256(cfg.init_from))
     run = _Run(policy, optim, step0, log, len(tr), len(va), lambda idx: samples.batch(tr[idx]),
                (lambda idx: samples.batch(va[idx])) if len(va) else None,
                lambda model, batch, g: model.head_loss(batch, g), extra, len(train_idx), len(val_idx))

@@ -4,6 +4,7 @@ Loading checks the files and says what is wrong in one line."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -47,6 +48,15 @@ def save_checkpoint(folder: Path, policy: CoAPolicy, *, extra: dict | None = Non
         (folder / (STATE + ".tmp")).write_text(json.dumps(extra, indent=2))
         (folder / (STATE + ".tmp")).replace(folder / STATE)
     return folder
+
+
+def weights_sha256(folder: Path) -> str:
+    """The SHA-256 of a checkpoint's weights file (what reports and derived checkpoints cite)."""
+    h = hashlib.sha256()
+    with open(Path(folder) / WEIGHTS, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:

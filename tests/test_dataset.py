@@ -298,7 +298,7 @@ def test_head_samples_lift_the_chain_onto_the_objects(data):
 
 def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, tmp_path, capsys):
     from coa_hybrid.train import TrainConfig, train
-    from models.checkpoint import load_checkpoint
+    from models.checkpoint import load_checkpoint, weights_sha256
 
     out = tmp_path / "head"
     assert main(["train", "--stage", "head", "--init-from", str(ck), "--data", str(data), "--out", str(out),
@@ -306,6 +306,7 @@ def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, 
     policy, state, _ = load_checkpoint(out)
     base, base_state, _ = load_checkpoint(ck)
     assert policy.cfg.head_condition == "chain" and state["stage"] == "head" and state["init_from"] == str(ck)
+    assert state["init_sha256"] == weights_sha256(ck)
     trained = policy.state_dict()
     for k, v in base.state_dict().items():
         if policy.is_head_parameter(k):
