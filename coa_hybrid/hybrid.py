@@ -319,18 +319,26 @@ class VerifiedAgent(PolicyAgent):
         self._progress = _Progress()
         self._rejections = self._goal_rejections = 0
 
+    def left_behind(self, q: np.ndarray) -> frozenset[str]:
+        """What the arm (or the object it holds) touches at q, in the planning world, that a retreat
+        straight up may leave behind unchecked: everything but the task's protected objects."""
+        protected = set(self.env.task.protected(self.env.layout))
+        return frozenset(b for _, b in self.expert.world.check(q, CollisionQuery(margin=0.0)).pairs
+                         if b not in protected)
+
     def _retreat(self) -> None:
         """Before the planner takes over: if the policy left the arm inside the planner's clearance
-        margin (OMPL would refuse the start), back straight up out of it first, checked for contact."""
+        margin (OMPL would refuse the start), back straight up out of it first, checked for contact.
+        What the fingers or the held object already touch is left behind by moving up and is not
+        checked on the way: the table, the bin, a trash object; never a protected object (the pot):
+        touching that, there is no retreat."""
         ex, env = self.expert, self.env
         ex._sync_world()
         q = env.commanded_q
         transit = ex._transit_query()
         if ex.world.is_valid(q, transit):
             return
-        # the table under the fingers (or the object in the hand) is left behind by moving up: not checked
-        touching = {b for _, b in ex.world.check(q, CollisionQuery(margin=0.0)).pairs if b == TABLE}
-        contact = CollisionQuery(margin=0.0, ignore=frozenset(touching))
+        contact = CollisionQuery(margin=0.0, ignore=self.left_behind(q))
         T = env.tcp_pose()
         for dz in RETREAT_HEIGHTS:
             T_up = T.copy()

@@ -183,6 +183,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     source = out if resumed else cfg.init_from
     try:
         base, state, _ = load_checkpoint(source)
+        init_sha256 = state.get("init_sha256") if resumed else weights_sha256(source)  # of what was loaded
     except CheckpointError as exc:
         raise UserInputError(str(exc)) from None
     if "normalizer" not in state:
@@ -221,7 +222,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
     extra.update(normalizer=samples.normalizer.to_json(), stage="head",
                  init_from=str(state.get("init_from", cfg.init_from)),
-                 init_sha256=state.get("init_sha256") if resumed else weights_sha256(cfg.init_from))
+                 init_sha256=init_sha256)
     run = _Run(policy, optim, step0, log, len(tr), len(va), lambda idx: samples.batch(tr[idx]),
                (lambda idx: samples.batch(va[idx])) if len(va) else None,
                lambda model, batch, g: model.head_loss(batch, g), extra, len(train_idx), len(val_idx))

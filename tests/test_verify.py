@@ -263,3 +263,34 @@ def test_a_pixel_chain_is_lifted_verified_and_refined(ck, panda):
     nan = parse("grasp: [nan, 5], [3, 4]. movement: [1, 2], [inf, 3]", camera="front")
     assert nan.problems and nan.chain.movement is None
     env.close()
+
+
+def test_a_retreat_may_leave_the_trash_behind_but_never_the_pot(ck, panda, pose_q):
+    """When the policy leaves a finger on a wad, the planner's start is in collision: the retreat
+    straight up may leave that wad behind unchecked, never the protected pot."""
+    from itertools import product
+
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.hybrid import VerifiedAgent
+    from coa_hybrid.report import SafetyReport
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(SEED)
+    agent = VerifiedAgent(env, SafetyReport(run={}), load_policy(ck), panda=panda, instruction="clean the table")
+    agent.expert._sync_world()
+    world = agent.expert.world
+
+    def touching(centre, name, z):
+        for dx, dy in product((0.0, 0.03, -0.03, 0.045, -0.045), repeat=2):
+            q = pose_q(np.array([centre[0] + dx, centre[1] + dy, z]))
+            if name in {b for _, b in world.check(q, CollisionQuery(margin=0.0)).pairs}:
+                return q
+        raise AssertionError(f"no pose touching {name}")
+
+    wad = env.object_position("trash_0")
+    q = touching(wad, "trash_0", wad[2] + 0.01)
+    assert "trash_0" in agent.left_behind(q)
+    pot = env.layout.pot_xy
+    q = touching(pot, "flower_pot", 0.12)
+    assert "flower_pot" not in agent.left_behind(q)
+    env.close()
