@@ -252,3 +252,18 @@ def test_a_chain_conditioned_head_does_not_see_the_scene(variant):
                                                                                             "locator")))
     with pytest.raises(ValueError, match="does not see the scene"):
         CoAPolicy(PolicyConfig(**SMALL)).head_loss(head_batch)
+
+
+def test_a_chain_conditioned_head_drops_unselected_tokens_like_it_masks_them():
+    torch.manual_seed(7)
+    policy = CoAPolicy(PolicyConfig(variant="coa", head_condition="chain", **SMALL)).eval()
+    batch = _batch(policy.cfg, b=2)
+    state = torch.randn(2, HEAD_STATE_DIM)
+    chain = ChainTensors(torch.tensor([[0, 0, 1, 1], [0, 0, 1, 1]], dtype=torch.bool), batch["box"], batch["grasp"],
+                         batch["spatial"], batch["movement"], batch["spatial_valid"])
+    one = ChainTensors(chain.select[:1], chain.box[:1], chain.grasp[:1], chain.spatial[:1], chain.movement[:1],
+                       chain.spatial_valid[:1])
+    with torch.no_grad():
+        both = policy.condition(None, chain, batch["overlay"], state)  # batch of 2: the masked path
+        single = policy.condition(None, one, batch["overlay"][:1], state[:1])  # batch of 1: the dropped path
+    torch.testing.assert_close(single, both[:1], atol=1e-5, rtol=1e-5)
