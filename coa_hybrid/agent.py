@@ -154,10 +154,12 @@ class PolicyAgent:
         return frames[self.lp.cameras.index(self.lp.label_camera)] if self.lp.label_camera in self.lp.cameras else \
             self.env.render(self.lp.label_camera).rgb
 
-    def decide(self, refine: Callable[[AffordanceChain], AffordanceChain] | None = None
-               ) -> tuple[np.ndarray, AffordanceChain | None, AffordanceChain | None]:
+    def decide(self, refine: Callable[[AffordanceChain], AffordanceChain] | None = None,
+               depth: np.ndarray | None = None) -> tuple[np.ndarray, AffordanceChain | None, AffordanceChain | None]:
         """(execute, 8) actions in robot units, the chain that conditioned them and the chain the
-        policy predicted (both in the label camera's pixels; the same unless `refine` replaced it)."""
+        policy predicted (both in the label camera's pixels; the same unless `refine` replaced it).
+        `depth`: the label camera's depth at this state, when the caller has rendered it already
+        (a head-stage policy needs it; otherwise it is rendered here, only for such a policy)."""
         label_frame = self._observe()
         rgb = np.stack([h[0] for h in self.history])  # (n_obs, n_cam, H, W, 3)
         proprio = np.stack([h[1] for h in self.history])
@@ -182,9 +184,9 @@ class PolicyAgent:
         def head_state(chain: ChainTensors) -> torch.Tensor:
             """The robot's state and the chain lifted by the label camera's depth (a head that
             does not see the scene)."""
-            depth = self.env.render(cam, rgb=False, depth=True).depth
+            d = depth if depth is not None else self.env.render(cam, rgb=False, depth=True).depth
             pixels = chain_to_pixels(chain, 0, wh, cam, self.label)
-            f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), depth)
+            f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), d)
             return torch.from_numpy(f).unsqueeze(0)
 
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,

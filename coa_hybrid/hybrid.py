@@ -365,7 +365,7 @@ class VerifiedAgent(PolicyAgent):
                     holder["vc"] = self.verify(chain, camera, frame.depth, frame.seg)
                     return holder["vc"].verified
 
-                acts, used, predicted = self.decide(refine=refine)
+                acts, used, predicted = self.decide(refine=refine, depth=frame.depth)
                 vc = holder.get("vc")
                 self.last_chain, self.last_learned_chain = used, predicted
                 target = self._target(vc.verdicts["object"].match if vc else None)

@@ -181,22 +181,25 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     out = Path(cfg.out)
     resumed = cfg.resume and (out / "config.json").exists()
     source = out if resumed else cfg.init_from
-    try:
-        base, state, _ = load_checkpoint(source)
-        init_sha256 = state.get("init_sha256") if resumed else weights_sha256(source)  # of what was loaded
-    except CheckpointError as exc:
-        raise UserInputError(str(exc)) from None
+    step0, log, ema, optim = 0, [], None, {}
+    if resumed:
+        base, ema, state, optim = _resume(out)
+        init_sha256 = state.get("init_sha256")
+    else:
+        try:
+            base, state, _ = load_checkpoint(source)
+            init_sha256 = weights_sha256(source)  # of what was loaded
+        except CheckpointError as exc:
+            raise UserInputError(str(exc)) from None
     if "normalizer" not in state:
         raise UserInputError(f"{source} has no training state (train_state.json); it was not written by "
                              "`coa-hybrid train`")
     if not base.cfg.uses_affordances:
         raise UserInputError(f"{source} is a {base.cfg.variant!r} policy: the head stage needs a chain to condition on")
-    step0, log, ema, optim = 0, [], None, {}
     if resumed:
         if state.get("stage") != "head":
             raise UserInputError(f"{out} was not trained by --stage head; resume it with --stage full")
-        policy, ema, state, optim = _resume(out)
-        step0, log = int(state.get("step", 0)), state.get("log", [])
+        policy, step0, log = base, int(state.get("step", 0)), state.get("log", [])
     else:
         if cfg.variant == "dp":
             raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
