@@ -199,7 +199,6 @@ class PolicyAgent:
     def run(self) -> str | None:
         """Act until the task succeeds or time runs out. Returns the failure category, or None."""
         env = self.env
-        n = self.lp.record_every
         while not env.success():
             if env.t >= self.time_limit:
                 return "timeout"
@@ -212,16 +211,28 @@ class PolicyAgent:
                 "verdict": "used as predicted (learned mode: not verified)",
             })
             self.decisions += 1
-            for a in acts:
-                start = env.commanded_q
-                grip = GRIPPER_WIDTH_MAX if a[7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
-                for k in range(1, n + 1):
-                    q = start + (a[:7] - start) * (k / n)
-                    try:
-                        env.step(np.concatenate([q, [grip]]))
-                    except UnsafeCommandError as exc:
-                        self.report.affordances[-1]["rejected_command"] = str(exc)
-                        return "unsafe_command"
-                    if self.on_step is not None:
-                        self.on_step()
+            try:
+                self.send_chunk(acts)
+            except UnsafeCommandError as exc:
+                self.report.affordances[-1]["rejected_command"] = str(exc)
+                return "unsafe_command"
         return None
+
+    def chunk_motion(self, acts: np.ndarray) -> np.ndarray:
+        """The joint commands (k * record_every, 7) that `send_chunk` sends: each action's target
+        reached linearly over one policy period."""
+        n, prev, out = self.lp.record_every, self.env.commanded_q, []
+        for a in acts:
+            out += [prev + (a[:7] - prev) * (k / n) for k in range(1, n + 1)]
+            prev = a[:7]
+        return np.array(out)
+
+    def send_chunk(self, acts: np.ndarray) -> None:
+        """Send the actions as they are (the learned mode); the environment raises
+        UnsafeCommandError for a command outside the joint range."""
+        n = self.lp.record_every
+        for i, q in enumerate(self.chunk_motion(acts)):
+            grip = GRIPPER_WIDTH_MAX if acts[i // n][7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
+            self.env.step(np.concatenate([q, [grip]]))
+            if self.on_step is not None:
+                self.on_step()

@@ -89,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--clearance", type=float, default=None, metavar="M",
                    help="margin [m] the expert keeps from every obstacle in transit (default 0.01); a wider one "
                         "leaves room for an imitator's errors")
+    c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
+                   help="DAgger: this policy drives each episode until it hands over (at a random time, or when the "
+                        "safety filter rejects its chunk, or it stalls); the planner finishes from there and only "
+                        "the planner's part is recorded")
+    c.add_argument("--handover-max", type=float, default=None, metavar="S",
+                   help="with --dagger: the latest hand-over time [s] (default 25)")
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -183,8 +189,9 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     from coa_hybrid.collect import CollectConfig, collect
 
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
-                        seed=args.seed, quiet=args.quiet, perturbation=args.perturb,
-                        **({} if args.clearance is None else {"clearance": args.clearance}))
+                        seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
+                        **({} if args.clearance is None else {"clearance": args.clearance}),
+                        **({} if args.handover_max is None else {"handover_max": args.handover_max}))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

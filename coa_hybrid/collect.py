@@ -20,6 +20,7 @@ from tqdm import tqdm
 from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                    SpatialAffordance)
 from coa_hybrid.chain_text import serialize
+from coa_hybrid.dagger import DaggerConfig
 from coa_hybrid.dataset import demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.env import EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
@@ -58,7 +59,10 @@ def object_box(env: Environment, camera: str, obj: str, cfg: LabelConfig) -> tup
 
 
 class DemoRecorder:
-    def __init__(self, env: Environment, config: RecordConfig = RecordConfig()):
+    """from_start=False: record only once the episode's actor says `recording` (a DAgger
+    episode's expert part); the TCP path (for the movement labels) is kept from the start."""
+
+    def __init__(self, env: Environment, config: RecordConfig = RecordConfig(), *, from_start: bool = True):
         self.env, self.cfg = env, config
         self.rng = np.random.default_rng(env.seed)
         self.tcp: list[np.ndarray] = []  # every control step
@@ -66,7 +70,10 @@ class DemoRecorder:
         self._spatial: dict[str, np.ndarray] = {}
         self.arrays: dict[str, dict[str, np.ndarray] | np.ndarray] | None = None
         self._expert = None
-        self._record(None)  # the state at reset
+        self._phase: int | None = None
+        if from_start:
+            self._phase = env.monitor.steps % config.record_every
+            self._record(None)  # the state at reset
 
     @property
     def label_camera(self):
@@ -75,7 +82,11 @@ class DemoRecorder:
     def on_step(self, expert) -> None:
         self._expert = expert
         self.tcp.append(self.env.tcp_pose()[:3, 3])
-        if self.env.monitor.steps % self.cfg.record_every == 0:
+        if not getattr(expert, "recording", True):
+            return
+        if self._phase is None:  # the first recorded step sets the phase of the rest
+            self._phase = self.env.monitor.steps % self.cfg.record_every
+        if self.env.monitor.steps % self.cfg.record_every == self._phase:
             self._record(expert)
 
     def _record(self, expert) -> None:
@@ -115,7 +126,10 @@ class DemoRecorder:
         return spatial_points(region, obj, env.object_position(target), others, self.cfg.labels, self.rng)
 
     def finish(self, report=None) -> None:
-        """Turn the recording into the demo's arrays (`self.arrays`)."""
+        """Turn the recording into the demo's arrays (`self.arrays`; None when nothing was recorded)."""
+        if not self.steps:
+            self._expert = None
+            return
         self.grasp_points = dict(self._expert.grasp_points) if self._expert is not None else {}
         self.arrays = {"obs": self.observations(), "actions": self.actions(),
                        "affordance": self.labels(self.grasp_points)}
@@ -204,8 +218,13 @@ class CollectConfig:
     record: RecordConfig = RecordConfig()
     perturbation: float = 0.0  # [rad] the expert's corrective-demonstration offsets (ExpertConfig)
     clearance: float = ExpertConfig.clearance  # [m] the expert's margin from every obstacle in transit
+    dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
+    handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
 
     def __post_init__(self) -> None:
+        DaggerConfig(handover_max=self.handover_max)  # validates
+        if self.dagger is not None and self.perturbation:
+            raise UserInputError("--dagger records the planner from the policy's states: it takes no --perturb")
         if not 0.0 <= self.perturbation <= 0.1:
             raise UserInputError(f"--perturb must be in [0, 0.1] rad, got {self.perturbation}")
         if not ExpertConfig.near_clearance <= self.clearance <= 0.1:
@@ -216,14 +235,26 @@ class CollectConfig:
             raise UserInputError(f"--seed must be >= 0, got {self.seed}")
 
 
+#: the fewest recorded steps a DAgger demo keeps (1 s at the 10 Hz policy rate)
+MIN_DAGGER_STEPS = 10
+
+
 def keep_demo(report: dict) -> bool:
+    """The whole episode succeeded cleanly. A DAgger episode: the policy's part too, except for
+    its commands' limits (they are not recorded): the expert's part must keep them."""
     o = report["outcome"]
-    return bool(o["success"] and not o["collision"] and not o["disturbed"] and not o["violations"])
+    clean = bool(o["success"] and not o["collision"] and not o["disturbed"])
+    if report["run"]["mode"] != "dagger":
+        return clean and not o["violations"]
+    checks = {c["id"]: c for c in report["checks"]}
+    expert_ok = checks.get("exec_commands[expert]", {}).get("status") == "pass" and not any(
+        c["id"].startswith("limits[") and c["status"] == "fail" for c in report["checks"])
+    return clean and expert_ok
 
 
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:
     """Run the planner-only expert until `cfg.episodes` demos are kept; resumes an existing file."""
-    from coa_hybrid.runner import RunConfig, environment_info, git_sha, run_episode
+    from coa_hybrid.runner import DAGGER, RunConfig, environment_info, git_sha, run_episode
     from robots.pinocchio_panda import load_pinocchio_panda
 
     task = make_task(cfg.task, obstacles=cfg.obstacles)
@@ -237,31 +268,41 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         resumed = done
         seed = int(meta["next_seed"]) if int(meta["next_seed"]) >= 0 else cfg.seed
         attempted, rejected = int(meta["attempted"]), int(meta["rejected"])
-        cap = 2 * cfg.episodes + 10
+        cap = (4 if cfg.dagger else 2) * cfg.episodes + 10
         env = Environment(task, EnvConfig())
         panda = load_pinocchio_panda()
+        policy = None
+        if cfg.dagger is not None:
+            from coa_hybrid.agent import load_policy
+            policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
-                            clearance=cfg.clearance)
+                            clearance=cfg.clearance, mode=DAGGER if cfg.dagger else "planner",
+                            dagger=DaggerConfig(handover_max=cfg.handover_max))
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:
             recorders: list[DemoRecorder] = []
 
             def make(e, recorders=recorders):
-                recorders.append(DemoRecorder(e, cfg.record))
+                recorders.append(DemoRecorder(e, cfg.record, from_start=cfg.dagger is None))
                 return recorders[-1]
 
-            report = run_episode(env, seed, run_cfg, panda=panda, sha=sha, env_info=info, observers=[make])
+            report = run_episode(env, seed, run_cfg, panda=panda, sha=sha, env_info=info, observers=[make],
+                                 policy=policy)
             attempted += 1
-            if keep_demo(report):
-                rec = recorders[0]
+            rec = recorders[0]
+            if keep_demo(report) and rec.arrays is not None and (cfg.dagger is None or
+                                                                len(rec.steps) >= MIN_DAGGER_STEPS):
+                dagger = {} if cfg.dagger is None else {
+                    "dagger_checkpoint_sha256": policy.sha256, "handover_t": report["execution"]["handover"]["t"],
+                    "handover_reason": report["execution"]["handover"]["reason"]}
                 cams = {f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}
                 write_demo(f, done, rec.arrays, {
                     "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
                     "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
                     "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
                     "perturbation": cfg.perturbation, "clearance": cfg.clearance,
-                    "report": json.dumps(report), **cams})
+                    "report": json.dumps(report), **cams, **dagger})
                 done += 1
                 bar.update(1)
             else:

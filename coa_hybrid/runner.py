@@ -22,6 +22,7 @@ from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
 from coa_hybrid.expert import ExpertConfig, PlanStats, PlannerExpert
+from coa_hybrid.dagger import DaggerAgent, DaggerConfig, handover_time
 from coa_hybrid.hybrid import VerifiedAgent
 from coa_hybrid.report import Check, SafetyReport, summarize, summary_markdown, write_json
 from coa_hybrid.tasks import make_task
@@ -32,6 +33,8 @@ from robots.pinocchio_panda import load_pinocchio_panda
 
 MODES = ("planner", "learned", "verified")
 POLICY_MODES = ("learned", "verified")
+#: collect --dagger's episodes: the policy, then the planner from where it left off (coa_hybrid.dagger)
+DAGGER = "dagger"
 
 
 def default_mode() -> str:
@@ -54,11 +57,12 @@ class RunConfig:
     time_limit: float | None = None  # simulated seconds an episode may take (default: the task's)
     perturbation: float = 0.0  # planner mode: the expert's corrective-demonstration offsets [rad] (collect)
     clearance: float = ExpertConfig.clearance  # planner mode: the expert's margin from obstacles in transit [m]
+    dagger: DaggerConfig = DaggerConfig()  # dagger mode: when the policy hands over to the planner
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
             raise UserInputError(f"--time-limit must be > 0 s, got {self.time_limit}")
-        if self.mode not in MODES:
+        if self.mode not in (*MODES, DAGGER):
             raise UserInputError(f"unknown mode {self.mode!r}; valid modes: {', '.join(MODES)}")
         if self.episodes < 1:
             raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
@@ -131,6 +135,14 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("perception", "perception", "skipped", "OK",
                          "learned mode: the policy's chain is used as predicted, not verified"))
         expert = PolicyAgent(env, report, policy, instruction=instruction, time_limit=cfg.time_limit)
+    elif cfg.mode == DAGGER:
+        report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
+        handover = handover_time(seed, cfg.dagger)
+        report.add(Check("handover", "input", "pass", "OK",
+                         f"the policy hands over to the planner at {handover:.2f} s at the latest"))
+        budget = cfg.time_limit if cfg.time_limit is not None else env.task.time_limit
+        expert = DaggerAgent(env, report, policy, panda=panda, instruction=instruction, handover_at=handover,
+                             time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance))
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit)
@@ -155,6 +167,14 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
                      + ", ".join(f"{k} {v:.0%}" for k, v in commanded.fractions.items()),
                      value=commanded.value, threshold=commanded.threshold, unit=LIMIT_UNITS[commanded.worst_kind],
                      margin=commanded.margin, worst_joint=commanded.worst_joint, worst_index=commanded.worst_index))
+    if isinstance(expert, DaggerAgent) and expert.handover is not None:  # what a DAgger demo records
+        part = check_limits(np.array(mon.commanded[expert.handover["control_step"]:]), env.config.control_dt)
+        report.add(Check("exec_commands[expert]", "exec", "pass" if part.ok else "fail",
+                         "OK" if part.ok else f"E_LIMIT_{part.worst_kind.upper()}",
+                         "the planner's commands after the hand-over, against the Franka limits: "
+                         + ", ".join(f"{k} {v:.0%}" for k, v in part.fractions.items()),
+                         value=part.value, threshold=part.threshold, unit=LIMIT_UNITS[part.worst_kind],
+                         margin=part.margin, worst_joint=part.worst_joint, worst_index=part.worst_index))
     success = env.success()
     disturbed = env.disturbed()
     displacements = env.displacements()
@@ -213,6 +233,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "interventions": dict(sorted(expert.interventions.items())) if isinstance(expert, VerifiedAgent) else {},
         "gripper_closings": mon.closings,
     }
+    if isinstance(expert, DaggerAgent):
+        report.execution["handover"] = expert.handover
     violations = limit_fail or not qd_ok or mon.clamped_controls > 0
     if fatal:
         verdict, category = "error", "physics_invalid"

@@ -6,7 +6,9 @@ Batches are drawn statelessly: the indices of step k come from a generator seede
 Two stages. "full" trains every part of the policy from scratch on image windows. "head"
 starts from a trained checkpoint (`init_from`), freezes its backbone and chain head, and trains
 a new action head that does not see the scene (head_condition "chain": the robot's state, the
-chain and its overlay, the chain's points lifted to 3D) on every step held in memory.
+chain and its overlay, the chain's points lifted to 3D) on every step held in memory. Started
+from a head-stage checkpoint of the same variant, it fine-tunes that head instead (a DAgger
+round on aggregated data).
 """
 
 from __future__ import annotations
@@ -196,6 +198,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
                              "`coa-hybrid train`")
     if not base.cfg.uses_affordances:
         raise UserInputError(f"{source} is a {base.cfg.variant!r} policy: the head stage needs a chain to condition on")
+    warm = False
     if resumed:
         if state.get("stage") != "head":
             raise UserInputError(f"{out} was not trained by --stage head; resume it with --stage full")
@@ -205,7 +208,9 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
             raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
         policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
                                    dynamic_selection=cfg.dynamic_selection))
-        kept = {k: v for k, v in base.state_dict().items() if not policy.is_head_parameter(k)}
+        # a head-stage policy of the same variant passes on its head too (a fine-tune, e.g. a DAgger round)
+        warm = base.cfg.head_condition == "chain" and base.cfg.variant == cfg.variant
+        kept = {k: v for k, v in base.state_dict().items() if warm or not policy.is_head_parameter(k)}
         missing, unexpected = policy.load_state_dict(kept, strict=False)
         assert not unexpected and all(policy.is_head_parameter(k) for k in missing), (missing, unexpected)
     for name, p in policy.named_parameters():  # the backbone and chain head stay as trained
@@ -224,8 +229,8 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
     extra.update(normalizer=samples.normalizer.to_json(), stage="head",
-                 init_from=str(state.get("init_from", cfg.init_from)),
-                 init_sha256=init_sha256)
+                 init_from=str(state["init_from"] if resumed else cfg.init_from),
+                 init_sha256=init_sha256, head_warm_start=bool(state.get("head_warm_start") if resumed else warm))
     run = _Run(policy, optim, step0, log, len(tr), len(va), lambda idx: samples.batch(tr[idx]),
                (lambda idx: samples.batch(va[idx])) if len(va) else None,
                lambda model, batch, g: model.head_loss(batch, g), extra, len(train_idx), len(val_idx))

@@ -95,6 +95,18 @@ class SafetyFilter:
         self._history.clear()
         self._history.extend([q.copy(), q.copy(), q.copy()])
 
+    def follow(self, recent: np.ndarray) -> None:
+        """Commands were sent without the filter: its state (for continuity, limits and the stop)
+        comes from the last of them, (N >= 1, 7) at the control rate."""
+        recent = np.atleast_2d(np.asarray(recent, float))[-3:]
+        self._history.clear()
+        self._history.extend([recent[0].copy()] * (3 - len(recent)) + [r.copy() for r in recent])
+
+    def lookahead(self, p0: np.ndarray, motion: np.ndarray, query: CollisionQuery) -> PathCheck:
+        """The collision check of a motion (N, 7) from p0 at the look-ahead margin."""
+        return check_path(self.world, np.vstack([p0, motion]), _with_margin(query, self.cfg.lookahead_margin),
+                          resolution=self.cfg.resolution, clearance_every=1 << 30)
+
     @property
     def commanded(self) -> np.ndarray:
         return self._history[-1].copy()
@@ -161,8 +173,7 @@ class SafetyFilter:
         # the robot can always brake without touching anything
         brake = self._brake(*self._fd_state(np.vstack([hist, sent])[-3:]))
         ahead = np.vstack([sent, brake]) if len(brake) else sent
-        look = check_path(self.world, np.vstack([p0, ahead]), _with_margin(query, self.cfg.lookahead_margin),
-                          resolution=self.cfg.resolution, clearance_every=1 << 30)
+        look = self.lookahead(p0, ahead, query)
         if not look.ok:
             pair = self.world.check(_dense_state(p0, ahead, look.first_invalid, self.cfg.resolution),
                                     _with_margin(query, self.cfg.lookahead_margin)).pairs

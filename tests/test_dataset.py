@@ -319,6 +319,20 @@ def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, 
     train(TrainConfig(out=tmp_path / "b", steps=4, resume=True, **kw))
     for k, v in load_checkpoint(tmp_path / "b")[0].state_dict().items():
         assert torch.equal(v, trained[k]), k
+    # from a head-stage checkpoint of the same variant the head is fine-tuned (a DAgger round), not new:
+    # whatever the seed, it starts from that head; another seed gives a fresh head another init
+    head = [k for k in trained if policy.is_head_parameter(k)]
+
+    def head_gap(folder):
+        p = load_checkpoint(folder)[0].state_dict()
+        return max(float((p[k] - trained[k]).abs().max()) for k in head)
+
+    train(TrainConfig(out=tmp_path / "warm", steps=1, init_from=out, seed=1, **kw))
+    train(TrainConfig(out=tmp_path / "fresh", steps=1, init_from=ck, seed=1, **kw))
+    warm_state = load_checkpoint(tmp_path / "warm")[1]
+    assert warm_state["head_warm_start"] and warm_state["init_from"] == str(out)
+    assert not load_checkpoint(tmp_path / "fresh")[1]["head_warm_start"]
+    assert head_gap(tmp_path / "warm") < 1e-3 < 1e-2 < head_gap(tmp_path / "fresh")
     capsys.readouterr()
     assert main(["train", "--stage", "head", "--data", str(data), "--out", str(tmp_path / "c")]) == 2
     assert "--init-from" in capsys.readouterr().err

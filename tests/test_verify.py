@@ -218,6 +218,18 @@ def test_filter_looks_ahead_for_collisions(scene, filt, pose_q):
     assert not r.ok and r.code == "E_ACTION_COLLISION" and POT in r.reason
 
 
+def test_filter_follows_commands_sent_without_it_and_stops_from_their_motion(filt):
+    moving = np.tile(HOME_Q, (3, 1))
+    moving[:, 0] += [0.0, 0.03, 0.06]  # 1.5 rad/s on joint 1, sent by someone else
+    filt.follow(moving)
+    assert np.array_equal(filt.commanded, moving[-1])
+    stop = filt.stop(CollisionQuery())
+    assert stop.ok and len(stop.q) > 1 and stop.q[-1, 0] > moving[-1, 0]  # it brakes, it does not jump
+    assert check_limits(np.vstack([moving, stop.q]), 0.02).ok
+    filt.follow(HOME_Q)  # a single command: at rest there
+    assert len(filt.stop(CollisionQuery()).q) == 0
+
+
 def test_filter_limits_are_the_franka_ones(filt):
     assert np.array_equal(filt.limits.q_max, FRANKA_LIMITS.q_max)
 

@@ -1,0 +1,143 @@
+"""DAgger data: the learned policy drives until a hand-over, then the planner-only expert
+finishes the episode from the state the policy left, and only the expert's part is recorded.
+
+Behaviour cloning on planner demos sees only the expert's own states; the policy drifts off them
+and has no label there (the compounding-error problem). Here the policy acts as in the learned
+mode (its chain as predicted, not verified, its chunks sent as they are), watched so that the
+episode stays clean enough to finish. It hands over to the planner
+
+- at a time drawn per seed (`handover_at`, uniform in [min_handover, handover_max]),
+- when its next chunk would leave the joint range or enter the safety filter's look-ahead margin
+  of an obstacle (the policy was about to hit something, or to end the episode on an unsafe
+  command),
+- when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
+
+whichever comes first. The planner then backs out of its clearance margin (the verified mode's
+retreat), finishes the current segment (picks the target, or places what is held) and the rest
+of the task, and returns home. A `DemoRecorder` with `from_start=False` records from the retreat
+on: observations of states the policy reached, labelled by the expert.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.errors import UnsafeCommandError, UserInputError
+from coa_hybrid.expert import EpisodeAborted
+from coa_hybrid.hybrid import VerifiedAgent
+from coa_hybrid.scene import TABLE
+from planners.collision import CollisionQuery
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """handover_max [s]: the latest hand-over (simulated time); min_handover [s]: the earliest."""
+
+    handover_max: float = 25.0
+    min_handover: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_handover < self.handover_max:
+            raise UserInputError(f"--handover-max must be > {self.min_handover} s, got {self.handover_max}")
+
+
+def handover_time(seed: int, config: DaggerConfig) -> float:
+    """The seed's hand-over time [s]: the same seed hands over at the same time."""
+    rng = np.random.default_rng([int(seed), 0xDA66E2])
+    return float(rng.uniform(config.min_handover, config.handover_max))
+
+
+class DaggerAgent(VerifiedAgent):
+    """The learned policy until the hand-over, then the planner (see the module docstring).
+
+    `recording` turns True when the expert takes over; `target`, `holding`, `intended_q` and
+    `grasp_points` are the expert's (what a `DemoRecorder` labels the steps with)."""
+
+    def __init__(self, *args, handover_at: float, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.handover_at = float(handover_at)
+        self.recording = False
+        self.handover: dict | None = None
+
+    # ---- what the recorder reads: the expert's intent ------------------------------------------
+    @property
+    def target(self) -> str | None:
+        return self.expert.target
+
+    @property
+    def holding(self) -> bool:
+        return self.expert.holding
+
+    @property
+    def intended_q(self) -> np.ndarray:
+        return self.expert.intended_q if self.recording else self.env.commanded_q
+
+    @property
+    def grasp_points(self) -> dict[str, np.ndarray]:
+        return self.expert.grasp_points
+
+    # ---- the episode ---------------------------------------------------------------------------
+    def _retreat(self) -> None:
+        self.recording = True  # the expert's part starts here (after the policy's stop)
+        super()._retreat()
+
+    def _handover(self, target: str | None, why: str) -> str | None:
+        """The planner finishes the segment, then the task, then returns home."""
+        self.handover = {"t": round(self.env.t, 4), "reason": why, "decisions": self.decisions,
+                         "control_step": self.env.monitor.steps}
+        self.filter.follow(np.array(self.env.monitor.commanded[-3:]))  # the stop starts from the policy's motion
+        self.report.affordances.append({"step": self.decisions, "handover": why, "t": round(self.env.t, 4)})
+        self._fallback(target, why)
+        if self.expert.holding:  # the fallback picked: place it too
+            self._fallback(target, why)
+        self.expert.on_step = self.on_step
+        try:
+            return self.expert.run()
+        finally:
+            self.expert.on_step = None
+
+    def _unsafe(self, acts: np.ndarray, target: str | None) -> str | None:
+        """Why the chunk must not be sent (a target outside the joint range, or a motion into an
+        obstacle's look-ahead margin), or None."""
+        fc = self.filter.cfg
+        lo, hi = self.filter.limits.q_min + fc.limit_inset, self.filter.limits.q_max - fc.limit_inset
+        if np.any(acts[:, :7] < lo) or np.any(acts[:, :7] > hi):
+            return "q_limit"
+        self.expert._sync_world()
+        q = self._query(target)  # the table only when touched: the learned grasp reaches down to it
+        watch = CollisionQuery(margin=q.margin, ignore=q.ignore, margins=((TABLE, 0.0),))
+        if not self.filter.lookahead(self.env.commanded_q, self.chunk_motion(acts), watch).ok:
+            return "collision"
+        return None
+
+    def run(self) -> str | None:
+        env = self.env
+        try:
+            while not env.success():
+                if env.t >= self.time_limit:
+                    return "timeout"
+                target = self._target(None)
+                if env.t >= self.handover_at:
+                    return self._handover(target, "time")
+                acts, used, _ = self.decide()
+                self.last_chain = self.last_learned_chain = used
+                why = self._unsafe(acts, target)
+                self.report.affordances.append({"step": self.decisions, "t": round(env.t, 4), "actor": "policy",
+                                                "unsafe": why})
+                self.decisions += 1
+                if why is not None:
+                    return self._handover(target, why)
+                self.send_chunk(acts)  # as the learned mode sends it
+                self._gripper = GRIPPER_WIDTH_MAX if acts[-1, 7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
+                self._update_holding()
+                if self._stalled(target):
+                    return self._handover(target, "stalled")
+        except EpisodeAborted as e:
+            return e.category
+        except UnsafeCommandError as exc:
+            self.report.affordances.append({"step": self.decisions, "rejected_command": str(exc)})
+            return "unsafe_command"
+        return None

@@ -1,0 +1,75 @@
+"""DAgger collection: the policy drives, hands over, the planner finishes; only the planner's part
+is recorded, labelled as a planner demo is."""
+
+import json
+
+import numpy as np
+import pytest
+
+from coa_hybrid.cli import main
+from coa_hybrid.collect import CollectConfig, collect, keep_demo
+from coa_hybrid.dagger import DaggerConfig, handover_time
+from coa_hybrid.dataset import open_dataset
+from coa_hybrid.errors import UserInputError
+from robots.limits import HOME_Q
+
+
+def test_handover_time_is_per_seed_and_within_its_range():
+    cfg = DaggerConfig(handover_max=3.0)
+    times = [handover_time(s, cfg) for s in range(200)]
+    assert all(cfg.min_handover <= t <= 3.0 for t in times)
+    assert handover_time(7, cfg) == handover_time(7, cfg) and len(set(times)) == 200
+    assert np.mean(times) == pytest.approx((cfg.min_handover + 3.0) / 2, abs=0.15)  # uniform
+    with pytest.raises(UserInputError, match="--handover-max"):
+        DaggerConfig(handover_max=0.2)
+
+
+@pytest.fixture(scope="module")
+def dagger_demo(ck, tmp_path_factory):
+    path = tmp_path_factory.mktemp("dagger") / "dagger.h5"
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=5, quiet=True,
+                              dagger=ck, handover_max=1.5))
+    assert r["complete"]
+    return path
+
+
+def test_only_the_experts_part_is_recorded(dagger_demo, ck):
+    with open_dataset(dagger_demo) as f:
+        g = f["data"]["demo_0"]
+        rep = json.loads(g.attrs["report"])
+        ho = rep["execution"]["handover"]
+        assert rep["run"]["mode"] == "dagger" and keep_demo(rep)
+        assert g.attrs["handover_reason"] == ho["reason"] and g.attrs["handover_t"] == ho["t"]
+        assert ho["reason"] in ("time", "stalled", "collision", "q_limit") and 0.0 < ho["t"] <= 1.5 + 0.4
+        from models.checkpoint import weights_sha256
+        assert g.attrs["dagger_checkpoint_sha256"] == weights_sha256(ck)
+        T = len(g["actions"])
+        # recorded from the hand-over on, at the policy rate: the policy's part is not in the demo
+        assert T == pytest.approx((rep["execution"]["duration_s"] - ho["t"]) / 0.1, abs=3)
+        proprio = g["obs"]["proprio"][()]
+        assert not np.allclose(proprio[0, :7], HOME_Q, atol=1e-3)  # the policy had moved the arm
+        assert np.allclose(proprio[-1, :7], HOME_Q, atol=0.02)  # the planner brought it home
+        # labels as for a planner demo: actions are where the arm is one recorded step later
+        np.testing.assert_allclose(g["actions"][:-1, :7], proprio[1:, :7], atol=0.05)
+        assert g["affordance"]["movement_points"].shape[0] == T and g["affordance"]["text"].shape == (T,)
+        checks = {c["id"]: c for c in rep["checks"]}
+        assert checks["exec_commands[expert]"]["status"] == "pass"
+        # the policy's decisions are in the report, each with the watch's verdict, up to the hand-over
+        policy = [a for a in rep["affordances"] if a.get("actor") == "policy"]
+        assert policy and all(a["t"] <= ho["t"] for a in policy)
+
+
+def test_a_dagger_demo_trains_like_a_planner_demo(dagger_demo, data):
+    from coa_hybrid.training_data import DemoWindows
+
+    ds = DemoWindows([data, dagger_demo], n_obs=2, horizon=8)
+    assert ds.demos_per_file[1] == 1 and len(ds) > 0
+
+
+def test_dagger_cli_errors(ck, tmp_path, capsys):
+    base = ["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(tmp_path / "d.h5"), "--quiet"]
+    assert main(base + ["--dagger", str(ck), "--perturb", "0.02"]) == 2
+    assert "--perturb" in capsys.readouterr().err
+    assert main(base + ["--dagger", str(ck), "--handover-max", "0"]) == 2
+    assert "--handover-max" in capsys.readouterr().err
+    assert main(base + ["--dagger", str(tmp_path / "missing")]) == 2
