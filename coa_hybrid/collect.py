@@ -240,16 +240,16 @@ MIN_DAGGER_STEPS = 10
 
 
 def keep_demo(report: dict) -> bool:
-    """The whole episode succeeded cleanly. A DAgger episode: the policy's part too, except for
-    its commands' limits (they are not recorded): the expert's part must keep them."""
+    """A planner episode: succeeded, touched nothing, no limit violated. A DAgger episode: it
+    succeeded (nothing protected touched or moved; the policy's part may touch the table or the
+    bin, as success allows) and the expert's part, the one recorded, kept the limits."""
     o = report["outcome"]
-    clean = bool(o["success"] and not o["collision"] and not o["disturbed"])
     if report["run"]["mode"] != "dagger":
-        return clean and not o["violations"]
+        return bool(o["success"] and not o["collision"] and not o["disturbed"] and not o["violations"])
     checks = {c["id"]: c for c in report["checks"]}
     expert_ok = checks.get("exec_commands[expert]", {}).get("status") == "pass" and not any(
         c["id"].startswith("limits[") and c["status"] == "fail" for c in report["checks"])
-    return clean and expert_ok
+    return bool(o["success"] and not report["execution"]["invalid"] and expert_ok)
 
 
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:

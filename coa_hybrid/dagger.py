@@ -7,9 +7,10 @@ mode (its chain as predicted, not verified, its chunks sent as they are), watche
 episode stays clean enough to finish. It hands over to the planner
 
 - at a time drawn per seed (`handover_at`, uniform in [min_handover, handover_max]),
-- when its next chunk would leave the joint range or enter the safety filter's look-ahead margin
-  of an obstacle (the policy was about to hit something, or to end the episode on an unsafe
-  command),
+- when its next chunk would leave the joint range or come within the safety filter's look-ahead
+  margin of a protected object (the pot): the policy was about to end the episode on an unsafe
+  command or to disturb what it must not touch (the table, the bin and the trash it may touch,
+  as success allows),
 - when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
 
 whichever comes first. The planner then backs out of its clearance margin (the verified mode's
@@ -28,7 +29,7 @@ from coa_hybrid.constants import GRIPPER_WIDTH_MAX
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.expert import EpisodeAborted
 from coa_hybrid.hybrid import VerifiedAgent
-from coa_hybrid.scene import TABLE
+from coa_hybrid.scene import mirror_shapes
 from planners.collision import CollisionQuery
 
 
@@ -107,9 +108,11 @@ class DaggerAgent(VerifiedAgent):
         if np.any(acts[:, :7] < lo) or np.any(acts[:, :7] > hi):
             return "q_limit"
         self.expert._sync_world()
-        q = self._query(target)  # the table only when touched: the learned grasp reaches down to it
-        watch = CollisionQuery(margin=q.margin, ignore=q.ignore, margins=((TABLE, 0.0),))
-        if not self.filter.lookahead(self.env.commanded_q, self.chunk_motion(acts), watch).ok:
+        env = self.env
+        protected = set(env.task.protected(env.layout))  # the rest may be touched, as in the learned mode
+        others = {s.name for s in mirror_shapes(env.model, env.data)} - protected
+        watch = CollisionQuery(margin=self._query(target).margin, ignore=frozenset(others))
+        if not self.filter.lookahead(env.commanded_q, self.chunk_motion(acts), watch).ok:
             return "collision"
         return None
 

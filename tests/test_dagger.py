@@ -24,6 +24,20 @@ def test_handover_time_is_per_seed_and_within_its_range():
         DaggerConfig(handover_max=0.2)
 
 
+def _report(mode, *, collision=False, success=True, expert_limits="pass", violations=False):
+    return {"run": {"mode": mode}, "execution": {"invalid": False},
+            "outcome": {"success": success, "collision": collision, "disturbed": [], "violations": violations},
+            "checks": [{"id": "exec_commands[expert]", "status": expert_limits}]}
+
+
+def test_keep_criterion_of_a_dagger_episode():
+    # the policy's part may touch the table (success allows it) and break limits (it is not recorded)
+    assert keep_demo(_report("dagger", collision=True, violations=True))
+    assert not keep_demo(_report("dagger", expert_limits="fail"))  # the recorded part must keep them
+    assert not keep_demo(_report("dagger", success=False))  # a disturbed pot is no success
+    assert not keep_demo(_report("planner", collision=True)) and keep_demo(_report("planner"))
+
+
 @pytest.fixture(scope="module")
 def dagger_demo(ck, tmp_path_factory):
     path = tmp_path_factory.mktemp("dagger") / "dagger.h5"
