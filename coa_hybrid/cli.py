@@ -90,9 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="margin [m] the expert keeps from every obstacle in transit (default 0.01); a wider one "
                         "leaves room for an imitator's errors")
     c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
-                   help="DAgger: this policy drives each episode until it hands over (at a random time, or when the "
-                        "safety filter rejects its chunk, or it stalls); the planner finishes from there and only "
-                        "the planner's part is recorded")
+                   help="DAgger: this policy drives each episode until it hands over (at a time drawn per seed, "
+                        "or before its chunk nears the pot or a joint stop, or when it stalls); the planner finishes "
+                        "from there and only the planner's part is recorded")
     c.add_argument("--handover-max", type=float, default=None, metavar="S",
                    help="with --dagger: the latest hand-over time [s] (default 25)")
     c.add_argument("--quiet", action="store_true")

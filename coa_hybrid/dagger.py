@@ -101,8 +101,8 @@ class DaggerAgent(VerifiedAgent):
             self.expert.on_step = None
 
     def _unsafe(self, acts: np.ndarray, target: str | None) -> str | None:
-        """Why the chunk must not be sent (a target outside the joint range, or a motion into an
-        obstacle's look-ahead margin), or None."""
+        """Why the chunk must not be sent (a target outside the joint range, or a motion into a
+        protected object's look-ahead margin), or None."""
         fc = self.filter.cfg
         lo, hi = self.filter.limits.q_min + fc.limit_inset, self.filter.limits.q_max - fc.limit_inset
         if np.any(acts[:, :7] < lo) or np.any(acts[:, :7] > hi):
