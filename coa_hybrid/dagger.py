@@ -26,8 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-from coa_hybrid.errors import UnsafeCommandError, UserInputError
-from coa_hybrid.expert import EpisodeAborted
+from coa_hybrid.errors import UserInputError
 from coa_hybrid.hybrid import VerifiedAgent
 from coa_hybrid.scene import mirror_shapes
 from planners.collision import CollisionQuery
@@ -103,8 +102,7 @@ class DaggerAgent(VerifiedAgent):
     def _unsafe(self, acts: np.ndarray, target: str | None) -> str | None:
         """Why the chunk must not be sent (a target outside the joint range, or a motion into a
         protected object's look-ahead margin), or None."""
-        fc = self.filter.cfg
-        lo, hi = self.filter.limits.q_min + fc.limit_inset, self.filter.limits.q_max - fc.limit_inset
+        lo, hi = self.filter.range()
         if np.any(acts[:, :7] < lo) or np.any(acts[:, :7] > hi):
             return "q_limit"
         self.expert._sync_world()
@@ -116,31 +114,25 @@ class DaggerAgent(VerifiedAgent):
             return "collision"
         return None
 
-    def run(self) -> str | None:
+    def _act(self) -> str | None:
         env = self.env
-        try:
-            while not env.success():
-                if env.t >= self.time_limit:
-                    return "timeout"
-                target = self._target(None)
-                if env.t >= self.handover_at:
-                    return self._handover(target, "time")
-                acts, used, _ = self.decide()
-                self.last_chain = self.last_learned_chain = used
-                why = self._unsafe(acts, target)
-                self.report.affordances.append({"step": self.decisions, "t": round(env.t, 4), "actor": "policy",
-                                                "unsafe": why})
-                self.decisions += 1
-                if why is not None:
-                    return self._handover(target, why)
-                self.send_chunk(acts)  # as the learned mode sends it
-                self._gripper = GRIPPER_WIDTH_MAX if acts[-1, 7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
-                self._update_holding()
-                if self._stalled(target):
-                    return self._handover(target, "stalled")
-        except EpisodeAborted as e:
-            return e.category
-        except UnsafeCommandError as exc:
-            self.report.affordances.append({"step": self.decisions, "rejected_command": str(exc)})
-            return "unsafe_command"
+        while not env.success():
+            if env.t >= self.time_limit:
+                return "timeout"
+            target = self._target(None)
+            if env.t >= self.handover_at:
+                return self._handover(target, "time")
+            acts, used, _ = self.decide()
+            self.last_chain = self.last_learned_chain = used
+            why = self._unsafe(acts, target)
+            self.report.affordances.append({"step": self.decisions, "t": round(env.t, 4), "actor": "policy",
+                                            "unsafe": why})
+            self.decisions += 1
+            if why is not None:
+                return self._handover(target, why)
+            self.send_chunk(acts)  # as the learned mode sends it
+            self._gripper = GRIPPER_WIDTH_MAX if acts[-1, 7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
+            self._update_holding()
+            if self._stalled(target):
+                return self._handover(target, "stalled")
         return None

@@ -350,59 +350,65 @@ class VerifiedAgent(PolicyAgent):
                 return
 
     def run(self) -> str | None:
-        env = self.env
-        self.filter.reset(env.commanded_q)
-        cam = self.lp.label_camera
+        """Act until the task succeeds or time runs out; the failure category, or None. A planner
+        abort or a command the environment refuses ends the episode (and is reported)."""
+        self.filter.reset(self.env.commanded_q)
         try:
-            while not env.success():
-                if env.t >= self.time_limit:
-                    return "timeout"
-                frame = env.render(cam, rgb=False, depth=True, seg=True)
-                camera = frame.camera
-                holder: dict[str, VerifiedChain] = {}
-
-                def refine(chain: AffordanceChain) -> AffordanceChain:
-                    holder["vc"] = self.verify(chain, camera, frame.depth, frame.seg)
-                    return holder["vc"].verified
-
-                acts, used, predicted = self.decide(refine=refine, depth=frame.depth)
-                vc = holder.get("vc")
-                self.last_chain, self.last_learned_chain = used, predicted
-                target = self._target(vc.verdicts["object"].match if vc else None)
-                goal_kind = "spatial" if self.expert.holding else "grasp"
-                if vc is not None and (vc.verdicts[goal_kind].status == "rejected" or "chain" in vc.verdicts):
-                    self._goal_rejections += 1
-                elif vc is not None and vc.verdicts[goal_kind].usable:
-                    self._goal_rejections = 0
-                res = self.filter.filter(acts, self._filter_query(target))
-                entry = {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
-                                    "deviation_rad": round(res.deviation, 4)}, "actor": "policy"}
-                self._record(vc, entry)
-                self.decisions += 1
-                if res.ok:
-                    self._rejections = 0
-                    self.interventions["smoothed_chunks"] += int(res.smoothed)
-                    for q, g in zip(res.q, res.gripper):
-                        self._gripper = GRIPPER_WIDTH_MAX if g > 0.5 * GRIPPER_WIDTH_MAX else 0.0
-                        self._send(q, self._gripper)
-                    self._update_holding()
-                else:
-                    self._rejections += 1
-                    self.interventions["rejected_chunks"] += 1
-                    stop = self.filter.stop(self._filter_query(target))
-                    for q in stop.q:
-                        self._send(q, self._gripper)
-                if self._rejections >= self.cfg.max_rejections:
-                    self._fallback(target, "rejected_chunks")
-                elif self._goal_rejections >= self.cfg.max_rejections:
-                    self._fallback(target, f"rejected_{goal_kind}")
-                elif self._stalled(target):
-                    self._fallback(target, "stalled")
+            return self._act()
         except EpisodeAborted as e:
             return e.category
         except UnsafeCommandError as exc:
             self.report.affordances.append({"step": self.decisions, "rejected_command": str(exc)})
             return "unsafe_command"
+
+    def _act(self) -> str | None:
+        """The decision loop (raises what `run` turns into a failure category)."""
+        env = self.env
+        cam = self.lp.label_camera
+        while not env.success():
+            if env.t >= self.time_limit:
+                return "timeout"
+            frame = env.render(cam, rgb=False, depth=True, seg=True)
+            camera = frame.camera
+            holder: dict[str, VerifiedChain] = {}
+
+            def refine(chain: AffordanceChain) -> AffordanceChain:
+                holder["vc"] = self.verify(chain, camera, frame.depth, frame.seg)
+                return holder["vc"].verified
+
+            acts, used, predicted = self.decide(refine=refine, depth=frame.depth)
+            vc = holder.get("vc")
+            self.last_chain, self.last_learned_chain = used, predicted
+            target = self._target(vc.verdicts["object"].match if vc else None)
+            goal_kind = "spatial" if self.expert.holding else "grasp"
+            if vc is not None and (vc.verdicts[goal_kind].status == "rejected" or "chain" in vc.verdicts):
+                self._goal_rejections += 1
+            elif vc is not None and vc.verdicts[goal_kind].usable:
+                self._goal_rejections = 0
+            res = self.filter.filter(acts, self._filter_query(target))
+            entry = {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
+                                "deviation_rad": round(res.deviation, 4)}, "actor": "policy"}
+            self._record(vc, entry)
+            self.decisions += 1
+            if res.ok:
+                self._rejections = 0
+                self.interventions["smoothed_chunks"] += int(res.smoothed)
+                for q, g in zip(res.q, res.gripper):
+                    self._gripper = GRIPPER_WIDTH_MAX if g > 0.5 * GRIPPER_WIDTH_MAX else 0.0
+                    self._send(q, self._gripper)
+                self._update_holding()
+            else:
+                self._rejections += 1
+                self.interventions["rejected_chunks"] += 1
+                stop = self.filter.stop(self._filter_query(target))
+                for q in stop.q:
+                    self._send(q, self._gripper)
+            if self._rejections >= self.cfg.max_rejections:
+                self._fallback(target, "rejected_chunks")
+            elif self._goal_rejections >= self.cfg.max_rejections:
+                self._fallback(target, f"rejected_{goal_kind}")
+            elif self._stalled(target):
+                self._fallback(target, "stalled")
         return None
 
     def summary_checks(self) -> None:

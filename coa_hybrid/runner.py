@@ -107,6 +107,17 @@ def prepare_out(out: Path) -> Path:
     return out
 
 
+def _commands_check(report: SafetyReport, check_id: str, what: str, commands: Sequence[np.ndarray], dt: float):
+    """Add the check of `commands` (at the control rate) against the Franka limits; returns the LimitCheck."""
+    c = check_limits(np.array(commands), dt)
+    report.add(Check(check_id, "exec", "pass" if c.ok else "fail", "OK" if c.ok else f"E_LIMIT_{c.worst_kind.upper()}",
+                     f"{what}, at the control rate, against the Franka limits: "
+                     + ", ".join(f"{k} {v:.0%}" for k, v in c.fractions.items()),
+                     value=c.value, threshold=c.threshold, unit=LIMIT_UNITS[c.worst_kind],
+                     margin=c.margin, worst_joint=c.worst_joint, worst_index=c.worst_index))
+    return c
+
+
 def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str, env_info: dict,
                 observers: Sequence[Any] = (), policy=None) -> dict[str, Any]:
     """One rollout in `cfg.mode`; returns its safety report (a JSON-ready dict).
@@ -160,21 +171,10 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         expert.summary_checks()
 
     mon = env.monitor
-    commanded = check_limits(np.array(mon.commanded), env.config.control_dt)
-    report.add(Check("exec_commands", "exec", "pass" if commanded.ok else "fail",
-                     "OK" if commanded.ok else f"E_LIMIT_{commanded.worst_kind.upper()}",
-                     "every command sent, at the control rate, against the Franka limits: "
-                     + ", ".join(f"{k} {v:.0%}" for k, v in commanded.fractions.items()),
-                     value=commanded.value, threshold=commanded.threshold, unit=LIMIT_UNITS[commanded.worst_kind],
-                     margin=commanded.margin, worst_joint=commanded.worst_joint, worst_index=commanded.worst_index))
+    commanded = _commands_check(report, "exec_commands", "every command sent", mon.commanded, env.config.control_dt)
     if isinstance(expert, DaggerAgent) and expert.handover is not None:  # what a DAgger demo records
-        part = check_limits(np.array(mon.commanded[expert.handover["control_step"]:]), env.config.control_dt)
-        report.add(Check("exec_commands[expert]", "exec", "pass" if part.ok else "fail",
-                         "OK" if part.ok else f"E_LIMIT_{part.worst_kind.upper()}",
-                         "the planner's commands after the hand-over, against the Franka limits: "
-                         + ", ".join(f"{k} {v:.0%}" for k, v in part.fractions.items()),
-                         value=part.value, threshold=part.threshold, unit=LIMIT_UNITS[part.worst_kind],
-                         margin=part.margin, worst_joint=part.worst_joint, worst_index=part.worst_index))
+        _commands_check(report, "exec_commands[expert]", "the planner's commands after the hand-over",
+                        mon.commanded[expert.handover["control_step"]:], env.config.control_dt)
     success = env.success()
     disturbed = env.disturbed()
     displacements = env.displacements()

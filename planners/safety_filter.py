@@ -91,9 +91,7 @@ class SafetyFilter:
 
     def reset(self, q: np.ndarray) -> None:
         """The robot is at rest at q (7,) (after a reset or a motion the filter did not send)."""
-        q = np.asarray(q, float)
-        self._history.clear()
-        self._history.extend([q.copy(), q.copy(), q.copy()])
+        self.follow(q)
 
     def follow(self, recent: np.ndarray) -> None:
         """Commands were sent without the filter: its state (for continuity, limits and the stop)
@@ -101,6 +99,10 @@ class SafetyFilter:
         recent = np.atleast_2d(np.asarray(recent, float))[-3:]
         self._history.clear()
         self._history.extend([recent[0].copy()] * (3 - len(recent)) + [r.copy() for r in recent])
+
+    def range(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint targets a chunk may hold: the Franka range less `limit_inset` (lo, hi)."""
+        return self.limits.q_min + self.cfg.limit_inset, self.limits.q_max - self.cfg.limit_inset
 
     def lookahead(self, p0: np.ndarray, motion: np.ndarray, query: CollisionQuery) -> PathCheck:
         """The collision check of a motion (N, 7) from p0 at the look-ahead margin."""
@@ -134,7 +136,7 @@ class SafetyFilter:
         if not np.all(np.isfinite(a)):
             bad = np.argwhere(~np.isfinite(a))[0]
             return self._reject("E_ACTION_NONFINITE", f"action {bad[0]} entry {bad[1]} is not finite")
-        lo, hi = self.limits.q_min + self.cfg.limit_inset, self.limits.q_max - self.cfg.limit_inset
+        lo, hi = self.range()
         out = (a[:, :7] < lo) | (a[:, :7] > hi)
         if np.any(out):
             i, j = np.argwhere(out)[0]
