@@ -91,10 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "leaves room for an imitator's errors")
     c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
                    help="DAgger: this policy drives each episode until it hands over (at a time drawn per seed, "
-                        "or before its chunk nears the pot or a joint stop, or when it stalls); the planner finishes "
+                        "or before its chunk nears the pot, leaves the joint range or takes the wrist near its stop, or when it stalls); the planner finishes "
                         "from there and only the planner's part is recorded")
     c.add_argument("--handover-max", type=float, default=None, metavar="S",
                    help="with --dagger: the latest hand-over time [s] (default 25)")
+    c.add_argument("--stop-margin", type=float, default=None, metavar="RAD",
+                   help="with --dagger: hand over when a wrist joint (5-7) target comes this close to its stop "
+                        "(default 0.5; 0: only past the range)")
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -191,7 +194,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
                         seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
                         **({} if args.clearance is None else {"clearance": args.clearance}),
-                        **({} if args.handover_max is None else {"handover_max": args.handover_max}))
+                        **({} if args.handover_max is None else {"handover_max": args.handover_max}),
+                        **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

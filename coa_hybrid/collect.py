@@ -220,9 +220,10 @@ class CollectConfig:
     clearance: float = ExpertConfig.clearance  # [m] the expert's margin from every obstacle in transit
     dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
+    stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
 
     def __post_init__(self) -> None:
-        DaggerConfig(handover_max=self.handover_max)  # validates
+        DaggerConfig(handover_max=self.handover_max, stop_margin=self.stop_margin)  # validates
         if self.dagger is not None and self.perturbation:
             raise UserInputError("--dagger records the planner from the policy's states: it takes no --perturb")
         if not 0.0 <= self.perturbation <= 0.1:
@@ -277,7 +278,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
                             clearance=cfg.clearance, mode=DAGGER if cfg.dagger else "planner",
-                            dagger=DaggerConfig(handover_max=cfg.handover_max))
+                            dagger=DaggerConfig(handover_max=cfg.handover_max, stop_margin=cfg.stop_margin))
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:

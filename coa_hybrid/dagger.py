@@ -11,6 +11,9 @@ episode stays clean enough to finish. It hands over to the planner
   margin of a protected object (the pot): the policy was about to end the episode on an unsafe
   command or to disturb what it must not touch (the table, the bin and the trash it may touch,
   as success allows),
+- when its next chunk takes a wrist joint (5-7) within `stop_margin` of its stop: over several
+  picks the policy's wrist drifts towards a stop where no demonstration goes (the expert keeps the
+  wrist mid-range, `Expert.natural_yaw`), so the expert's labels there turn it back,
 - when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
 
 whichever comes first. The planner then backs out of its clearance margin (the verified mode's
@@ -30,18 +33,28 @@ from coa_hybrid.errors import UserInputError
 from coa_hybrid.hybrid import VerifiedAgent
 from coa_hybrid.scene import mirror_shapes
 from planners.collision import CollisionQuery
+from robots.limits import JointLimits
 
 
 @dataclass(frozen=True)
 class DaggerConfig:
-    """handover_max [s]: the latest hand-over (simulated time); min_handover [s]: the earliest."""
+    """handover_max [s]: the latest hand-over (simulated time); min_handover [s]: the earliest;
+    stop_margin [rad]: hand over when a wrist joint's target comes this close to its stop (planner
+    demos keep joints 5-7 at least 0.67 rad from their stops; the base and the elbow come closer)."""
 
     handover_max: float = 25.0
     min_handover: float = 0.5
+    stop_margin: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_handover < self.handover_max:
             raise UserInputError(f"--handover-max must be > {self.min_handover} s, got {self.handover_max}")
+        if not 0.0 <= self.stop_margin < 1.0:
+            raise UserInputError(f"--stop-margin must be in [0, 1) rad, got {self.stop_margin}")
+
+
+#: the joints `DaggerConfig.stop_margin` watches: the wrist (joints 5-7)
+WRIST = slice(4, 7)
 
 
 def handover_time(seed: int, config: DaggerConfig) -> float:
@@ -50,15 +63,29 @@ def handover_time(seed: int, config: DaggerConfig) -> float:
     return float(rng.uniform(config.min_handover, config.handover_max))
 
 
+def joint_watch(targets: np.ndarray, allowed: tuple[np.ndarray, np.ndarray], limits: JointLimits,
+                stop_margin: float) -> str | None:
+    """"q_limit" if a joint target (N, 7) is outside `allowed` (lo, hi: the safety filter's range),
+    "near_stop" if a wrist target is within `stop_margin` of its stop, else None."""
+    lo, hi = allowed
+    if np.any(targets < lo) or np.any(targets > hi):
+        return "q_limit"
+    wrist = targets[:, WRIST]
+    if np.any(wrist < limits.q_min[WRIST] + stop_margin) or np.any(wrist > limits.q_max[WRIST] - stop_margin):
+        return "near_stop"
+    return None
+
+
 class DaggerAgent(VerifiedAgent):
     """The learned policy until the hand-over, then the planner (see the module docstring).
 
     `recording` turns True when the expert takes over; `target`, `holding`, `intended_q` and
     `grasp_points` are the expert's (what a `DemoRecorder` labels the steps with)."""
 
-    def __init__(self, *args, handover_at: float, **kwargs):
+    def __init__(self, *args, handover_at: float, stop_margin: float = DaggerConfig.stop_margin, **kwargs):
         super().__init__(*args, **kwargs)
         self.handover_at = float(handover_at)
+        self.stop_margin = float(stop_margin)
         self.recording = False
         self.handover: dict | None = None
 
@@ -100,11 +127,11 @@ class DaggerAgent(VerifiedAgent):
             self.expert.on_step = None
 
     def _unsafe(self, acts: np.ndarray, target: str | None) -> str | None:
-        """Why the chunk must not be sent (a target outside the joint range, or a motion into a
-        protected object's look-ahead margin), or None."""
-        lo, hi = self.filter.range()
-        if np.any(acts[:, :7] < lo) or np.any(acts[:, :7] > hi):
-            return "q_limit"
+        """Why the chunk must not be sent (a target outside the joint range, a wrist target within
+        `stop_margin` of its stop, or a motion into a protected object's look-ahead margin), or None."""
+        why = joint_watch(acts[:, :7], self.filter.range(), self.filter.limits, self.stop_margin)
+        if why is not None:
+            return why
         self.expert._sync_world()
         env = self.env
         protected = set(env.task.protected(env.layout))  # the rest may be touched, as in the learned mode

@@ -54,7 +54,7 @@ def test_only_the_experts_part_is_recorded(dagger_demo, ck):
         ho = rep["execution"]["handover"]
         assert rep["run"]["mode"] == "dagger" and keep_demo(rep)
         assert g.attrs["handover_reason"] == ho["reason"] and g.attrs["handover_t"] == ho["t"]
-        assert ho["reason"] in ("time", "stalled", "collision", "q_limit") and 0.0 < ho["t"] <= 1.5 + 0.4
+        assert ho["reason"] in ("time", "stalled", "collision", "q_limit", "near_stop") and 0.0 < ho["t"] <= 1.5 + 0.4
         from models.checkpoint import weights_sha256
         assert g.attrs["dagger_checkpoint_sha256"] == weights_sha256(ck)
         T = len(g["actions"])
@@ -86,4 +86,26 @@ def test_dagger_cli_errors(ck, tmp_path, capsys):
     assert "--perturb" in capsys.readouterr().err
     assert main(base + ["--dagger", str(ck), "--handover-max", "0"]) == 2
     assert "--handover-max" in capsys.readouterr().err
+    assert main(base + ["--dagger", str(ck), "--stop-margin", "1.5"]) == 2
+    assert "--stop-margin must be in [0, 1) rad" in capsys.readouterr().err
     assert main(base + ["--dagger", str(tmp_path / "missing")]) == 2
+
+
+def test_joint_watch_hands_over_before_a_wrist_stop():
+    from coa_hybrid.dagger import joint_watch
+    from robots.limits import FRANKA_LIMITS as L
+
+    allowed = (L.q_min + 0.05, L.q_max - 0.05)
+    chunk = np.tile(HOME_Q, (8, 1))
+    assert joint_watch(chunk, allowed, L, 0.5) is None
+    drift = chunk.copy()
+    drift[-1, 6] = L.q_max[6] - 0.3  # joint 7 nears its stop (the learned mode's wrist drift)
+    assert joint_watch(drift, allowed, L, 0.5) == "near_stop"
+    assert joint_watch(drift, allowed, L, 0.2) is None  # a narrower margin lets it pass
+    drift[-1, 6] = L.q_max[6] - 0.01  # past the filter's range: that is the reason
+    assert joint_watch(drift, allowed, L, 0.5) == "q_limit"
+    base = chunk.copy()
+    base[:, 0] = L.q_min[0] + 0.2  # the base comes this close in planner demos: not watched
+    assert joint_watch(base, allowed, L, 0.5) is None
+    with pytest.raises(UserInputError, match="--stop-margin"):
+        DaggerConfig(stop_margin=-0.1)
