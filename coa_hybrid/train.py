@@ -223,7 +223,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
                              f"{probe.record_every} steps) differ from what {source} was trained on")
     train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
     samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
-                          stats_demos=train_idx, quiet=cfg.quiet,
+                          stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
                           overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None)
     is_val = np.isin(samples.demo_index, val_idx)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)

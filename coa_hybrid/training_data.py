@@ -164,19 +164,25 @@ class HeadSamples:
 
     `proprio_normalizer`: the statistics the backbone was trained with (kept); the actions are
     normalized by the range of the demos `stats_demos` (indices into all the files' demos, file
-    0's first; all by default: pass the training split). `demo_index` (N,): each step's demo."""
+    0's first; all by default: pass the training split), or, with `keep_action_range`, by the
+    normalizer's own range (a fine-tuned head keeps the scale it was trained on). `demo_index`
+    (N,): each step's demo."""
 
     def __init__(self, paths: Sequence[Path], proprio_normalizer: Normalizer, *, horizon: int = 8,
-                 stats_demos: Sequence[int] | None = None, overlay_size: int | None = None, quiet: bool = False):
+                 stats_demos: Sequence[int] | None = None, keep_action_range: bool = False,
+                 overlay_size: int | None = None, quiet: bool = False):
         self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
         files = [open_dataset(p) for p in self.paths]
         try:
             groups = [f["data"][n] for f in files for n in demo_names(f)]
             if not groups:
                 raise UserInputError(f"{', '.join(map(str, self.paths))} hold no demos")
-            stats = Normalizer.relative_from_demos(groups if stats_demos is None else [groups[d] for d in stats_demos],
-                                                   horizon)
-            self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max)
+            if keep_action_range:
+                self.normalizer = proprio_normalizer
+            else:
+                stats = Normalizer.relative_from_demos(
+                    groups if stats_demos is None else [groups[d] for d in stats_demos], horizon)
+                self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max)
             parts: dict[str, list[np.ndarray]] = {}
             for g in tqdm(groups, desc="head samples", disable=quiet, dynamic_ncols=True):
                 for k, v in self._demo(g, horizon, overlay_size).items():

@@ -1,4 +1,6 @@
 import json
+from dataclasses import replace
+
 import h5py
 import numpy as np
 import pytest
@@ -294,6 +296,14 @@ def test_head_samples_lift_the_chain_onto_the_objects(data):
     # no placement selected: its features are zero
     off = ~a["select_mask"][:, 2]
     assert off.any() and np.all(a["head_state"][off, 21:24] == 0)
+    # a fine-tune keeps the action scale its head was trained on, whatever range the new data span
+    span = hs.normalizer.action_max - hs.normalizer.action_min  # a range twice as wide, same centre
+    wide = replace(hs.normalizer, action_min=hs.normalizer.action_min - span / 2,
+                   action_max=hs.normalizer.action_max + span / 2)
+    kept = HeadSamples(data, wide, keep_action_range=True, quiet=True)
+    np.testing.assert_array_equal(kept.normalizer.action_min, wide.action_min)
+    np.testing.assert_allclose(kept.arrays["actions"], 0.5 * a["actions"], atol=1e-5)
+    assert np.array_equal(HeadSamples(data, wide, quiet=True).normalizer.action_max, hs.normalizer.action_max)
 
 
 def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, tmp_path, capsys):
