@@ -112,6 +112,7 @@ class ExecutionMonitor:
 
     steps: int = 0
     contacts: dict[str, float] = field(default_factory=dict)  # object -> max penetration [m]
+    first_contacts: dict[str, tuple[float, str]] = field(default_factory=dict)  # object -> (t [s], robot body)
     protected_contacts: set[str] = field(default_factory=set)
     warnings: dict[str, int] = field(default_factory=dict)
     commanded: list[np.ndarray] = field(default_factory=list)
@@ -255,6 +256,9 @@ class Environment:
             if other == TABLE and c.dist > 0:
                 continue
             mon.contacts[other] = max(mon.contacts.get(other, 0.0), float(-c.dist))
+            if other not in mon.first_contacts:
+                link = int(self.model.geom_bodyid[g1 if r1 else g2])
+                mon.first_contacts[other] = (round(float(d.time), 4), self.model.body(link).name)
             if other in self._protected:
                 mon.protected_contacts.add(other)
         for w, name in _WARNINGS.items():

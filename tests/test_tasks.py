@@ -82,3 +82,22 @@ def test_every_scene_compiles_rests_and_steps_without_warnings(obstacles):
             assert np.linalg.norm(env.object_position(name) - p0) < 1e-3
         assert not env.disturbed()
     env.close()
+
+
+def test_the_monitor_records_when_and_with_what_the_robot_first_touched_an_object():
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    env.reset(1)
+    for _ in range(5):
+        env.step(np.concatenate([env.commanded_q, [0.08]]))
+    assert POT not in env.monitor.first_contacts
+    m, d = env.model, env.data
+    adr = m.joint(f"{POT}_free").qposadr[0]
+    tcp = env.tcp_pose()[:3, 3]
+    d.qpos[adr:adr + 2] = tcp[:2]  # the pot under the hand, its top in the fingers
+    d.qpos[adr + 2] = tcp[2] - 0.12
+    t0 = env.t
+    for _ in range(3):
+        env.step(np.concatenate([env.commanded_q, [0.08]]))
+    t, body = env.monitor.first_contacts[POT]
+    assert t0 < t <= env.t and POT in env.monitor.protected_contacts
+    assert body.startswith("panda_"), body  # a robot body, by name
