@@ -261,7 +261,9 @@ class PlannerExpert:
         held_ok = gap < HOLD_TOLERANCE
         self.report.add(Check(
             f"holding[{goal.obj}]", "exec", "pass" if held_ok else "fail", "OK" if held_ok else "E_OBJECT_DROPPED",
-            f"{goal.obj} still in the hand at the release pose", value=gap, threshold=HOLD_TOLERANCE, unit="m",
+            f"{goal.obj} still in the hand at the release pose" if held_ok else
+            f"{goal.obj} not in the hand at the release pose ({gap * 1000:.0f} mm from the TCP): dropped on the way",
+            value=gap, threshold=HOLD_TOLERANCE, unit="m",
             margin=HOLD_TOLERANCE - gap))
         self.hold(GRIPPER_OPEN, cfg.release_time)
         self.detach()

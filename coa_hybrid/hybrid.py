@@ -47,6 +47,7 @@ from planners.safety_filter import FilterConfig, SafetyFilter
 from planners.verify import (ChainVerifier, Verdict, VerifierConfig, lift_grasp, lift_movement, ray_at_height,
                              skipped)
 from robots.cameras import PinholeCamera
+from robots.mujoco_panda import ARM_KP, ARM_KV
 from robots.pinocchio_panda import PinocchioPanda
 
 
@@ -103,7 +104,7 @@ class VerifiedAgent(PolicyAgent):
         self.world = self.expert.world
         self.verifier = ChainVerifier(panda, self.world, config.verifier)
         self.filter = SafetyFilter(self.world, dt=env.config.control_dt, steps_per_action=loaded.record_every,
-                                   config=config.filter)
+                                   config=config.filter, servo_lead=ARM_KV / ARM_KP)
         self.interventions: Counter = Counter()
         self.verdict_counts: dict[str, Counter] = {k: Counter() for k in ("object", "grasp", "spatial", "movement")}
         self.last_learned_chain: AffordanceChain | None = None

@@ -13,8 +13,12 @@ In order, a chunk (k, 8) of joint targets + gripper width is
    tracked motion strays more than `max_deviation` from the chunk, the chunk is infeasible
    (`E_ACTION_INFEASIBLE`);
 4. rejected if the motion that would be sent, followed by the jerk-limited stop from its end,
-   comes within `lookahead_margin` of an obstacle (coal, at the check resolution:
-   `E_ACTION_COLLISION`): whatever comes next, the robot can always brake safely.
+   leaves the joint range, or drives the servo's command (position plus its velocity
+   feed-forward, `servo_lead`) past it (`E_ACTION_BRAKE_RANGE`): a chunk that ends fast near a
+   stop leaves no room to brake;
+5. rejected if that motion and stop come within `lookahead_margin` of an obstacle (coal, at
+   the check resolution: `E_ACTION_COLLISION`): whatever comes next, the robot can always
+   brake safely.
 
 A rejected chunk sends nothing; `stop()` gives the jerk-limited braking motion from the
 current state instead (the robot never halts from speed in one step). Accepted chunks are
@@ -82,10 +86,14 @@ class SafetyFilter:
     """Stateful: it remembers the last commands it let through (for continuity and limits)."""
 
     def __init__(self, world: CollisionWorld, *, dt: float, steps_per_action: int,
-                 limits: JointLimits = FRANKA_LIMITS, config: FilterConfig = FilterConfig()):
+                 limits: JointLimits = FRANKA_LIMITS, config: FilterConfig = FilterConfig(),
+                 servo_lead: np.ndarray | None = None):
+        """servo_lead (7,) [s]: the servo's velocity feed-forward (its command is q + servo_lead * qd,
+        clamped to the joint range by the simulator); None: position targets only."""
         if dt <= 0 or steps_per_action < 1:
             raise ValueError(f"need dt > 0 and steps_per_action >= 1, got {dt} and {steps_per_action}")
         self.world, self.dt, self.n, self.limits, self.cfg = world, dt, steps_per_action, limits, config
+        self.servo_lead = np.zeros(7) if servo_lead is None else np.asarray(servo_lead, float)
         self._history: deque = deque(maxlen=3)
         self.counts = {"chunks": 0, "accepted": 0, "smoothed": 0, "rejected": 0}
 
@@ -103,6 +111,20 @@ class SafetyFilter:
     def range(self) -> tuple[np.ndarray, np.ndarray]:
         """The joint targets a chunk may hold: the Franka range less `limit_inset` (lo, hi)."""
         return self.limits.q_min + self.cfg.limit_inset, self.limits.q_max - self.cfg.limit_inset
+
+    def beyond_range(self, p0: np.ndarray, motion: np.ndarray) -> str | None:
+        """Where a motion (N, 7) at the control rate from p0 leaves the joint range, in position or
+        in the servo's command (q + servo_lead * qd), or None."""
+        path = np.vstack([p0, motion])
+        q = path[1:]
+        cmd = q + self.servo_lead * np.diff(path, axis=0) / self.dt
+        for name, x in (("position", q), ("servo command", cmd)):
+            out = (x < self.limits.q_min) | (x > self.limits.q_max)
+            if np.any(out):
+                i, j = np.argwhere(out)[0]
+                return (f"{JOINT_NAMES[j]} {name} {x[i, j]:.4f} rad at step {i} outside "
+                        f"[{self.limits.q_min[j]:.4f}, {self.limits.q_max[j]:.4f}]")
+        return None
 
     def lookahead(self, p0: np.ndarray, motion: np.ndarray, query: CollisionQuery) -> PathCheck:
         """The collision check of a motion (N, 7) from p0 at the look-ahead margin."""
@@ -175,6 +197,10 @@ class SafetyFilter:
         # the robot can always brake without touching anything
         brake = self._brake(*self._fd_state(np.vstack([hist, sent])[-3:]))
         ahead = np.vstack([sent, brake]) if len(brake) else sent
+        past = self.beyond_range(p0, ahead)
+        if past is not None:
+            return self._reject("E_ACTION_BRAKE_RANGE", f"{past}, stopping from the end of the motion",
+                                smoothed=smoothed, deviation=deviation, limits=lim)
         look = self.lookahead(p0, ahead, query)
         if not look.ok:
             pair = self.world.check(_dense_state(p0, ahead, look.first_invalid, self.cfg.resolution),

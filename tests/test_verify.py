@@ -15,7 +15,7 @@ from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import SafetyFilter
 from planners.timing import check_limits
 from planners.verify import ChainVerifier, box_iou, discrete_frechet, lift_movement, ray_at_height
-from robots.limits import FRANKA_LIMITS, HOME_Q
+from robots.limits import FRANKA_LIMITS, HOME_Q, PLANNING_INSET
 
 SEED = 0  # a layout with the pot between the trash and the bin
 
@@ -306,3 +306,38 @@ def test_a_retreat_may_leave_the_trash_behind_but_never_the_pot(ck, panda, pose_
     q = touching(pot, "flower_pot", 0.12)
     assert "flower_pot" not in agent.left_behind(q)
     env.close()
+
+
+def test_filter_keeps_room_to_brake_before_a_joint_stop(scene):
+    """Targets inside the range are not enough: a chunk that ends fast near a stop is rejected,
+    because the stop from its end (and the servo's velocity feed-forward on the way) would pass
+    it. Far enough from the stop the same motion passes, and its stop stays inside."""
+    lead = np.full(7, 0.1)  # the simulated servo's Kv / Kp
+    hi = FRANKA_LIMITS.q_max[6] - PLANNING_INSET
+    dt = 0.02
+
+    def moving_towards_the_stop(end_gap):
+        f = SafetyFilter(scene[1], dt=dt, steps_per_action=5, servo_lead=lead)
+        end = HOME_Q.copy()
+        end[6] = hi - end_gap
+        recent = np.tile(end, (3, 1))
+        recent[:, 6] -= 0.2 + 0.04 * np.arange(3)[::-1]  # 2 rad/s on joint 7, sent before
+        f.follow(recent)
+        return f, np.r_[end, 0.08][None]  # one more policy period at 2 rad/s
+
+    f, chunk = moving_towards_the_stop(0.02)
+    r = f.filter(chunk, CollisionQuery())
+    assert not r.ok and r.code == "E_ACTION_BRAKE_RANGE" and "panda_joint7" in r.reason
+    f, chunk = moving_towards_the_stop(0.6)
+    r = f.filter(chunk, CollisionQuery())
+    assert r.ok, r.reason
+    path = np.vstack([r.q, f.stop(CollisionQuery()).q])
+    assert np.all(path[:, 6] <= FRANKA_LIMITS.q_max[6])
+    assert np.all(path[1:, 6] + lead[6] * np.diff(path[:, 6]) / dt <= FRANKA_LIMITS.q_max[6])
+    assert f.beyond_range(path[0], path[1:]) is None
+    # the same check without a feed-forward: positions only
+    g = SafetyFilter(scene[1], dt=dt, steps_per_action=5)
+    fast = np.tile(HOME_Q, (2, 1))
+    fast[:, 6] = [hi - 0.02, hi + 0.01]  # inside the range, at 1.5 rad/s: the command is 0.15 rad ahead
+    assert g.beyond_range(fast[0], fast[1:]) is None
+    assert "servo command" in f.beyond_range(fast[0], fast[1:])
