@@ -13,7 +13,7 @@ episode stays clean enough to finish. It hands over to the planner
   as success allows),
 - when its next chunk takes a wrist joint (5-7) within `stop_margin` of its stop: over several
   picks the policy's wrist drifts towards a stop where no demonstration goes (the expert keeps the
-  wrist mid-range, `Expert.natural_yaw`), so the expert's labels there turn it back,
+  wrist mid-range, `PlannerExpert.natural_yaw`), so the expert's labels there turn it back,
 - when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
 
 whichever comes first. The planner then backs out of its clearance margin (the verified mode's
