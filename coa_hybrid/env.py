@@ -25,7 +25,7 @@ from coa_hybrid.tasks.base import Task
 from robots.cameras import CAMERAS, PinholeCamera, intrinsics_matrix, mujoco_to_opencv
 from robots.description import TCP_FRAME
 from robots.limits import FINGER_JOINT_NAMES, FINGER_MAX, FRANKA_LIMITS, HOME_Q, JOINT_NAMES
-from robots.mujoco_panda import ARM_KP, ARM_KV, FINGER_PAD_HALF, ROBOT_CONTYPE
+from robots.mujoco_panda import FINGER_PAD_HALF, ROBOT_CONTYPE, SERVO_LEAD
 
 #: Finger speed of the Franka Hand [m/s]: the gripper moves its fingers at this rate towards the command.
 GRIPPER_SPEED = 0.05
@@ -212,7 +212,7 @@ class Environment:
         m, d, cfg = self.model, self.data, self.config
         prev, target = self._target, a[:7]
         qd_ref = (target - prev) / cfg.control_dt
-        lead = (ARM_KV / ARM_KP) * qd_ref
+        lead = SERVO_LEAD * qd_ref
         grip_from = float(d.ctrl[self._grip_act])
         grip_step = np.clip(a[7] / 2.0 - grip_from, -GRIPPER_SPEED * cfg.control_dt, GRIPPER_SPEED * cfg.control_dt)
         lo, hi = self._ctrl_lo, self._ctrl_hi

@@ -47,7 +47,7 @@ from planners.safety_filter import FilterConfig, SafetyFilter
 from planners.verify import (ChainVerifier, Verdict, VerifierConfig, lift_grasp, lift_movement, ray_at_height,
                              skipped)
 from robots.cameras import PinholeCamera
-from robots.mujoco_panda import ARM_KP, ARM_KV
+from robots.mujoco_panda import SERVO_LEAD
 from robots.pinocchio_panda import PinocchioPanda
 
 
@@ -104,7 +104,7 @@ class VerifiedAgent(PolicyAgent):
         self.world = self.expert.world
         self.verifier = ChainVerifier(panda, self.world, config.verifier)
         self.filter = SafetyFilter(self.world, dt=env.config.control_dt, steps_per_action=loaded.record_every,
-                                   config=config.filter, servo_lead=ARM_KV / ARM_KP)
+                                   config=config.filter, servo_lead=SERVO_LEAD)
         self.interventions: Counter = Counter()
         self.verdict_counts: dict[str, Counter] = {k: Counter() for k in ("object", "grasp", "spatial", "movement")}
         self.last_learned_chain: AffordanceChain | None = None

@@ -20,6 +20,8 @@ from robots.limits import FINGER_JOINT_NAMES, FINGER_MAX, FRANKA_LIMITS, JOINT_N
 #: Position-servo gains per joint: stiffness [N m / rad] and damping [N m s / rad].
 ARM_KP = np.array([4500.0, 4500.0, 3500.0, 3500.0, 2000.0, 2000.0, 2000.0])
 ARM_KV = np.array([450.0, 450.0, 350.0, 350.0, 200.0, 200.0, 200.0])
+#: the servo's velocity feed-forward [s]: a position target moving at qd is commanded at q + SERVO_LEAD * qd
+SERVO_LEAD = ARM_KV / ARM_KP
 #: Torque limits [N m] (Franka datasheet).
 ARM_TAU_MAX = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 GRIPPER_KP = 3000.0  # [N/m] per finger
