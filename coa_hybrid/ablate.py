@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.report import summarize, summary_markdown, write_json
 
@@ -46,6 +47,7 @@ class AblateConfig:
     checkpoint_dir: Path | None = None  # other variants: <dir>/<variant>
     quiet: bool = False
     time_limit: float | None = None
+    decoding: Decoding = Decoding()  # the policy rows' decoding (the same for all)
 
     def __post_init__(self) -> None:
         from coa_hybrid.runner import MODES
@@ -130,7 +132,7 @@ _CACHE: dict = {}
 
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
-    row, mode, variant, seed, ckpt, task, obstacles, time_limit = job
+    row, mode, variant, seed, ckpt, task, obstacles, time_limit, decoding = job
     from coa_hybrid.agent import load_policy
     from coa_hybrid.env import EnvConfig, Environment
     from coa_hybrid.runner import RunConfig, environment_info, git_sha, run_episode
@@ -150,7 +152,7 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
                 lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
             _CACHE[key] = lp
         policy = _CACHE[key]
-    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit)
+    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit, decoding=decoding)
     t0 = time.perf_counter()
     rep = run_episode(_CACHE["env"], seed, cfg, panda=_CACHE["panda"], sha=_CACHE["sha"], env_info=_CACHE["info"],
                       policy=policy)
@@ -168,7 +170,7 @@ def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
     if (out / "ablation.json").exists():
         raise UserInputError(f"output directory {out} already holds an ablation; choose another --out")
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    jobs = [(r, m, v, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit)
+    jobs = [(r, m, v, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding)
             for r, (m, v) in enumerate(rows) for s in seeds]
     results: dict[int, dict[int, dict]] = {r: {} for r in range(len(rows))}
     walls: dict[int, float] = {r: 0.0 for r in range(len(rows))}

@@ -5,7 +5,8 @@ At the policy rate (every `record_every` control steps, 10 Hz) the agent renders
 cameras it was trained on, predicts the affordance chain and an action chunk, draws the
 predicted chain on the current frame for the visual branch, and executes the first
 `execute` actions of the chunk, each interpolated linearly over the control steps of one
-policy period. A head trained by `train --stage head` also gets the robot's state and the
+policy period (`Decoding`: how many actions a decision executes, and how many chunks it
+draws to choose from). A head trained by `train --stage head` also gets the robot's state and the
 chain's points lifted by the label camera's depth (rendered only for it). The gripper is
 commanded open or closed (the Franka Hand's move/grasp).
 """
@@ -24,6 +25,7 @@ from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAff
                                    SpatialAffordance)
 from coa_hybrid.chain_text import serialize
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.decoding import Decoding, choose_chunk
 from coa_hybrid.env import Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.overlay import draw_chain
@@ -127,13 +129,21 @@ def pixels_to_chain(chain: AffordanceChain, template: ChainTensors, wh: tuple[in
 
 
 class PolicyAgent:
-    def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *, execute: int = 4,
-                 instruction: str, on_step=None, time_limit: float | None = None):
+    def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *,
+                 decoding: Decoding = Decoding(), instruction: str, on_step=None, time_limit: float | None = None):
         if env.config.width != loaded.image_wh[0] or env.config.height != loaded.image_wh[1]:
             raise UserInputError(f"the policy was trained on {loaded.image_wh} images, the environment renders "
                                  f"{env.config.width}x{env.config.height}")
+        horizon = loaded.policy.cfg.horizon
+        if decoding.execute > horizon:
+            raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {horizon} actions; "
+                                 f"valid: 1..{horizon}")
         self.env, self.report, self.lp = env, report, loaded
-        self.execute = max(1, min(execute, loaded.policy.cfg.horizon))
+        self.decoding = decoding
+        self.execute = decoding.execute
+        # the previous chunk's unexecuted actions (absolute) and the time they start at, for
+        # Decoding.samples > 1
+        self._planned: tuple[float, np.ndarray] | None = None
         self.time_limit = env.task.time_limit if time_limit is None else time_limit
         self.instruction = instruction
         self.on_step = on_step
@@ -191,9 +201,16 @@ class PolicyAgent:
 
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,
                                                 refine=refine_tensors if refine is not None else None,
-                                                head_state=head_state)
+                                                head_state=head_state, samples=self.decoding.samples)
         used = chain_to_pixels(chain, 0, wh, cam, self.label) if chain is not None else None
-        acts = self.lp.normalizer.to_absolute(actions[0].numpy(), self.history[-1][1][:7])
+        q = self.history[-1][1][:7]
+        planned = None
+        if self._planned is not None and abs(self._planned[0] - self.env.t) < 1e-6:
+            planned = self.lp.normalizer.to_relative(self._planned[1], q)
+        k = choose_chunk(actions.numpy(), planned)
+        acts = self.lp.normalizer.to_absolute(actions[k].numpy(), q)
+        period = self.lp.record_every * self.env.config.control_dt
+        self._planned = (self.env.t + self.execute * period, acts[self.execute:]) if self.execute < len(acts) else None
         return acts[: self.execute], used, (predicted[0] if predicted else used)
 
     def run(self) -> str | None:

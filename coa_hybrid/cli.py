@@ -53,6 +53,15 @@ _positive_int = _int_at_least(1, "a positive integer")
 _seed = _int_at_least(0, "an integer >= 0")
 
 
+def _decoding_arguments(p: argparse.ArgumentParser) -> None:
+    """--execute and --samples: how a policy's chunks become commands (coa_hybrid.agent.Decoding)."""
+    p.add_argument("--execute", type=_positive_int, default=4,
+                   help="policy modes: actions of each chunk executed before the next decision (default 4)")
+    p.add_argument("--samples", type=_positive_int, default=1,
+                   help="policy modes: chunks drawn a decision; the one most coherent with the previous chunk "
+                        "is executed (default 1)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from coa_hybrid.runner import MODES
     from coa_hybrid.tasks import TASKS
@@ -75,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="policy checkpoint for --mode learned/verified (default: the bundled checkpoints/coa_cleantrash)")
     r.add_argument("--time-limit", type=float, default=None, help="simulated seconds an episode may take "
                    "(default: the task's)")
+    _decoding_arguments(r)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     c = sub.add_parser("collect", help="record planner-only demonstrations with affordance labels (HDF5)")
@@ -156,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--checkpoint", type=Path, default=None, help="the coa checkpoint (default: the bundled one)")
     a.add_argument("--checkpoint-dir", type=Path, default=None, help="other variants' checkpoints: DIR/<variant>")
     a.add_argument("--time-limit", type=float, default=None, help="simulated seconds per episode (default: the task's)")
+    _decoding_arguments(a)
     a.add_argument("--quiet", action="store_true")
 
     sub.add_parser("tasks", help="list the tasks and their variants")
@@ -163,11 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from coa_hybrid.decoding import Decoding
     from coa_hybrid.runner import RunConfig, default_mode, run
 
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes, seed=args.seed,
                     out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
-                    checkpoint=args.checkpoint, time_limit=args.time_limit)
+                    checkpoint=args.checkpoint, time_limit=args.time_limit,
+                    decoding=Decoding(args.execute, args.samples))
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
@@ -178,10 +191,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     from coa_hybrid.ablate import AblateConfig, ablate
+    from coa_hybrid.decoding import Decoding
 
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
-                       checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit)
+                       checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
+                       decoding=Decoding(args.execute, args.samples))
     out, doc = ablate(cfg)
     print((out / "ablation.md").read_text().rstrip())
     print(f"tables and plot in {out}")

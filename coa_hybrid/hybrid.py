@@ -31,6 +31,7 @@ import numpy as np
 
 from coa_hybrid.affordance import AffordanceChain, GraspAffordance, MovementAffordance, SpatialAffordance
 from coa_hybrid.agent import LoadedPolicy, PolicyAgent
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.chain_text import serialize
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
 from coa_hybrid.env import SEG_ROBOT, Environment
@@ -96,8 +97,8 @@ class _Progress:
 class VerifiedAgent(PolicyAgent):
     def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *, panda: PinocchioPanda,
                  instruction: str, config: HybridConfig = HybridConfig(), expert_config: ExpertConfig = ExpertConfig(),
-                 execute: int = 4, on_step=None, time_limit: float | None = None):
-        super().__init__(env, report, loaded, execute=execute, instruction=instruction, on_step=on_step,
+                 decoding: Decoding = Decoding(), on_step=None, time_limit: float | None = None):
+        super().__init__(env, report, loaded, decoding=decoding, instruction=instruction, on_step=on_step,
                          time_limit=time_limit)
         self.cfg = config
         self.expert = PlannerExpert(env, report, expert_config, panda=panda, time_limit=self.time_limit)

@@ -21,6 +21,7 @@ from tqdm import tqdm
 from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.expert import ExpertConfig, PlanStats, PlannerExpert
 from coa_hybrid.dagger import DaggerAgent, DaggerConfig, handover_time
 from coa_hybrid.hybrid import VerifiedAgent
@@ -58,6 +59,7 @@ class RunConfig:
     perturbation: float = 0.0  # planner mode: the expert's corrective-demonstration offsets [rad] (collect)
     clearance: float = ExpertConfig.clearance  # planner mode: the expert's margin from obstacles in transit [m]
     dagger: DaggerConfig = DaggerConfig()  # dagger mode: when the policy hands over to the planner
+    decoding: Decoding = Decoding()  # policy modes: actions executed a decision, chunks drawn to choose from
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
@@ -134,6 +136,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
         "physics_dt_s": env.config.physics_dt,
     })
+    if policy is not None:
+        report.run["decoding"] = {"execute": cfg.decoding.execute, "samples": cfg.decoding.samples}
     report.add(Check("instruction", "input", "pass", "OK", f"instruction: {instruction!r}"))
     if cfg.mode == "planner":
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
@@ -145,7 +149,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         report.add(Check("perception", "perception", "skipped", "OK",
                          "learned mode: the policy's chain is used as predicted, not verified"))
-        expert = PolicyAgent(env, report, policy, instruction=instruction, time_limit=cfg.time_limit)
+        expert = PolicyAgent(env, report, policy, instruction=instruction, time_limit=cfg.time_limit,
+                             decoding=cfg.decoding)
     elif cfg.mode == DAGGER:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         handover = handover_time(seed, cfg.dagger)
@@ -153,11 +158,12 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
                          f"the policy hands over to the planner at {handover:.2f} s at the latest"))
         budget = cfg.time_limit if cfg.time_limit is not None else env.task.time_limit
         expert = DaggerAgent(env, report, policy, panda=panda, instruction=instruction, handover_at=handover,
-                             stop_margin=cfg.dagger.stop_margin,
+                             stop_margin=cfg.dagger.stop_margin, decoding=cfg.decoding,
                              time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance))
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
-        expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit)
+        expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit,
+                               decoding=cfg.decoding)
     bound = [make(env) for make in observers]
     if bound:
         def on_step() -> None:

@@ -262,10 +262,10 @@ class CoAPolicy(nn.Module):
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
                 generator: torch.Generator | None = None,
                 refine: Callable[[ChainTensors], ChainTensors] | None = None,
-                head_state: Callable[[ChainTensors], torch.Tensor] | None = None
+                head_state: Callable[[ChainTensors], torch.Tensor] | None = None, samples: int = 1
                 ) -> tuple[torch.Tensor, ChainTensors | None]:
-        """Action chunk (B, H, A) in [-1, 1] and the chain that conditioned it (None for the dp
-        variant). `refine(chain)` replaces the predicted chain before it conditions the head (the
+        """Action chunks (B * samples, H, A) in [-1, 1] (`samples` consecutive rows per input, drawn
+        in one batch) and the chain that conditioned them (None for the dp variant). `refine(chain)` replaces the predicted chain before it conditions the head (the
         verified chain); `draw(chain)` renders it onto the current frame for the visual branch;
         `head_state(chain)` gives the robot's state features for head_condition "chain"."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
@@ -282,4 +282,5 @@ class CoAPolicy(nn.Module):
             if head_state is None:
                 raise ValueError("head_condition 'chain' needs head_state(chain) for the action head")
             state = head_state(chain)
-        return self.head.sample(self.condition(context, chain, overlay, state), generator), chain
+        cond = self.condition(context, chain, overlay, state)
+        return self.head.sample(cond.repeat_interleave(samples, dim=0), generator), chain

@@ -176,6 +176,33 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(ck, tmp_pa
     assert frame.shape == (512, 512, 3)
     assert main(["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(tmp_path / "none"),
                  "--out", str(tmp_path / "r2")]) == 2
+    assert rep["run"]["decoding"] == {"execute": 4, "samples": 1}
+
+
+def test_decoding_options_decide_more_often_from_several_samples(ck, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck),
+                 "--seed", "4", "--time-limit", "1.0", "--out", str(out), "--quiet", "--execute", "2",
+                 "--samples", "3"]) == 0
+    rep = json.loads((out / "episode_0000.json").read_text())
+    assert rep["run"]["decoding"] == {"execute": 2, "samples": 3}
+    if rep["outcome"]["failure_category"] == "timeout":  # a decision every 2 policy steps: 0.2 s
+        assert len(rep["affordances"]) == round(rep["execution"]["duration_s"] / 0.2)
+    # the same seed and options give the same report
+    again = tmp_path / "again"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck),
+                 "--seed", "4", "--time-limit", "1.0", "--out", str(again), "--quiet", "--execute", "2",
+                 "--samples", "3"]) == 0
+    rep2 = json.loads((again / "episode_0000.json").read_text())
+    assert rep2["affordances"] == rep["affordances"] and rep2["execution"] == rep["execution"]
+    capsys.readouterr()
+    assert main(["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(ck), "--execute", "9",
+                 "--out", str(tmp_path / "r3"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "valid: 1..8" in err[0]
+    assert main(["run", "--task", "CleanTrash", "--samples", "0"]) == 2
 
 
 def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_path):
