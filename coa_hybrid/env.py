@@ -152,6 +152,7 @@ class Environment:
         self._arm_qpos = np.array([m.joint(n).qposadr[0] for n in JOINT_NAMES])
         self._arm_dof = np.array([m.joint(n).dofadr[0] for n in JOINT_NAMES])
         self._finger_qpos = np.array([m.joint(n).qposadr[0] for n in FINGER_JOINT_NAMES])
+        self._finger_dof = np.array([m.joint(n).dofadr[0] for n in FINGER_JOINT_NAMES])
         self._arm_act = np.array([m.actuator(n).id for n in JOINT_NAMES])
         self._grip_act = m.actuator("gripper").id
         self._tcp_site = m.site(TCP_FRAME).id
@@ -301,6 +302,11 @@ class Environment:
 
     def success(self) -> bool:
         return bool(self.task.success(self.model, self.data, self.layout))
+
+    def finger_speed(self) -> float:
+        """The faster finger's speed [m/s]: ~0 once the gripper has closed on something, or on
+        nothing, or has opened; up to the Franka Hand's speed while the fingers still move."""
+        return float(np.abs(self.data.qvel[self._finger_dof]).max())
 
     def finger_pad_positions(self) -> np.ndarray:
         """World centres (2, 3) [m] of the left and right rubber finger tips."""

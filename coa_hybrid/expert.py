@@ -40,6 +40,8 @@ GRIPPER_OPEN = 0.08  # [m]
 GRIPPER_CLOSED = 0.0
 #: Finger opening after closing above which something is between the fingers [m].
 GRASP_MIN_WIDTH = 0.004
+#: Finger speed below which the fingers have stopped (closed on something or on nothing) [m/s].
+FINGERS_SETTLED = 0.002
 #: A held object's centre stays this close to the TCP [m]; farther means it was dropped.
 HOLD_TOLERANCE = 0.05
 UNREACHABLE = "unreachable"

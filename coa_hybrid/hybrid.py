@@ -36,7 +36,8 @@ from coa_hybrid.chain_text import serialize
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
 from coa_hybrid.env import SEG_ROBOT, Environment
 from coa_hybrid.errors import UnsafeCommandError
-from coa_hybrid.expert import (GRASP_MIN_WIDTH, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig, PlannerExpert)
+from coa_hybrid.expert import (FINGERS_SETTLED, GRASP_MIN_WIDTH, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig,
+                               PlannerExpert)
 from coa_hybrid.labels import mask_box
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
@@ -257,10 +258,16 @@ class VerifiedAgent(PolicyAgent):
             self.on_step()
 
     def _update_holding(self) -> None:
+        """After a chunk: the policy's grasp counts (the planner's world attaches the object) once
+        the fingers, commanded closed, have stopped with something between them (wider than
+        GRASP_MIN_WIDTH) and a manipuland's centre is within HOLD_TOLERANCE of the TCP; an open
+        command releases it. Fingers still closing are not judged: mid-way they are wider than
+        GRASP_MIN_WIDTH whether or not they will close on the object."""
         env, ex = self.env, self.expert
         if ex.holding and self._gripper > 0.5 * GRIPPER_WIDTH_MAX:
             ex.detach()
-        elif not ex.holding and self._gripper < 0.5 * GRIPPER_WIDTH_MAX and env.observe().gripper_width > GRASP_MIN_WIDTH:
+        elif not ex.holding and self._gripper < 0.5 * GRIPPER_WIDTH_MAX and env.finger_speed() < FINGERS_SETTLED \
+                and env.observe().gripper_width > GRASP_MIN_WIDTH:
             tcp = env.tcp_pose()[:3, 3]
             names = list(env.task.manipulands(env.layout))
             d = {n: float(np.linalg.norm(env.object_position(n) - tcp)) for n in names}

@@ -341,3 +341,41 @@ def test_filter_keeps_room_to_brake_before_a_joint_stop(scene):
     fast[:, 6] = [hi - 0.02, hi + 0.01]  # inside the range, at 1.5 rad/s: the command is 0.15 rad ahead
     assert g.beyond_range(fast[0], fast[1:]) is None
     assert "servo command" in f.beyond_range(fast[0], fast[1:])
+
+
+def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, panda):
+    """The verified and DAgger agents judge the policy's grasp after each chunk. Mid-way through
+    closing the fingers are wider than GRASP_MIN_WIDTH whether or not they will close on the
+    wad: judged then, an empty hand was taken for a grasp (and the DAgger planner then carried
+    nothing to the bin, labelled "held"). Without gravity the wad stays where it is put."""
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.expert import GRASP_MIN_WIDTH
+    from coa_hybrid.hybrid import VerifiedAgent
+    from coa_hybrid.report import SafetyReport
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+
+    def close_on(offset_z: float) -> tuple[bool, bool, float]:
+        """Close the hand with trash_0 at the TCP + offset_z: (held while the fingers still
+        moved, held at the end, the final opening)."""
+        env.reset(SEED)
+        env.model.opt.gravity[:] = 0.0
+        agent = VerifiedAgent(env, SafetyReport(run={}), load_policy(ck), panda=panda, instruction="clean the table")
+        joint = env.model.joint("trash_0_free")
+        adr, dof = joint.qposadr[0], joint.dofadr[0]
+        env.data.qpos[adr: adr + 3] = env.tcp_pose()[:3, 3] + [0.0, 0.0, offset_z]
+        env.data.qvel[dof: dof + 6] = 0.0
+        agent._gripper = 0.0  # the policy commanded the gripper closed
+        early = False
+        for _ in range(60):  # 1.2 s: long enough to close
+            env.step(np.concatenate([env.commanded_q, [0.0]]))
+            moving = env.finger_speed() > 0.01
+            agent._update_holding()
+            early |= moving and agent.expert.holding
+        return early, agent.expert.holding, env.observe().gripper_width
+
+    early, held, width = close_on(-0.045)  # below the fingertips, within HOLD_TOLERANCE: nothing between the fingers
+    assert not early and not held and width < GRASP_MIN_WIDTH
+    early, held, width = close_on(0.0)  # between the pads
+    assert not early and held and width > GRASP_MIN_WIDTH
+    env.close()
