@@ -144,10 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--dropout", type=float, default=0.0, help="dropout in the Transformer layers (a new run only)")
     t.add_argument("--seed", type=_seed, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
-    t.add_argument("--stage", default="full", choices=("full", "head"),
-                   help="full: the whole policy from scratch; head: keep --init-from's backbone and chain head, "
+    t.add_argument("--stage", default="full", choices=("full", "head", "select"),
+                   help="full: the whole policy from scratch; select: fine-tune only --init-from's dynamic "
+                        "affordance selection; head: keep --init-from's backbone and chain head, "
                         "train a new action head on the robot's state and the chain (not the scene)")
-    t.add_argument("--init-from", type=Path, default=None, help="with --stage head: the trained checkpoint to start from")
+    t.add_argument("--init-from", type=Path, default=None,
+                   help="with --stage head or select: the trained checkpoint to start from")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS

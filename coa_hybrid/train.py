@@ -3,12 +3,15 @@
 Batches are drawn statelessly: the indices of step k come from a generator seeded with
 (seed, k), so a resumed run continues with exactly the batches it would have seen.
 
-Two stages. "full" trains every part of the policy from scratch on image windows. "head"
+Three stages. "full" trains every part of the policy from scratch on image windows. "head"
 starts from a trained checkpoint (`init_from`), freezes its backbone and chain head, and trains
 a new action head that does not see the scene (head_condition "chain": the robot's state, the
 chain and its overlay, the chain's points lifted to 3D) on every step held in memory. Started
 from a head-stage checkpoint of the same variant, it fine-tunes that head instead (a DAgger
-round on aggregated data).
+round on aggregated data). "select" starts from any checkpoint with affordances and fine-tunes
+dynamic affordance selection alone (the selection MLP on the frozen backbone's context) on
+image windows: the states the first stage never saw (a hand closed on nothing, from DAgger
+demos) without touching the chain's geometry or the action head.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
 
 
-STAGES = ("full", "head")
+STAGES = ("full", "head", "select")
 
 
 @dataclass(frozen=True)
@@ -67,10 +70,11 @@ class TrainConfig:
             raise UserInputError(f"unknown stage {self.stage!r}; valid stages: {', '.join(STAGES)}")
         if self.init_from is not None:
             object.__setattr__(self, "init_from", Path(self.init_from))
-        if self.stage == "head" and self.init_from is None and not self.resume:
-            raise UserInputError("--stage head needs --init-from CHECKPOINT (a policy trained with --stage full)")
+        if self.stage != "full" and self.init_from is None and not self.resume:
+            raise UserInputError(f"--stage {self.stage} needs --init-from CHECKPOINT (a policy trained with "
+                                 "`coa-hybrid train`)")
         if self.stage == "full" and self.init_from is not None:
-            raise UserInputError("--init-from is for --stage head; --stage full trains from scratch")
+            raise UserInputError("--init-from is for --stage head or select; --stage full trains from scratch")
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
@@ -179,14 +183,30 @@ def _full_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     return run, ema
 
 
-def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+@dataclass
+class _Start:
+    """Where a head or select stage starts: the checkpoint loaded (the run's own when resumed),
+    its average and optimizer state when resumed, and the hash of the weights it came from."""
+
+    base: CoAPolicy
+    ema: CoAPolicy | None
+    state: dict
+    optim: dict
+    init_sha256: str | None
+    resumed: bool
+    source: Path
+
+
+def _start(cfg: TrainConfig) -> _Start:
     out = Path(cfg.out)
     resumed = cfg.resume and (out / "config.json").exists()
     source = out if resumed else cfg.init_from
-    step0, log, ema, optim = 0, [], None, {}
+    ema, optim = None, {}
     if resumed:
         base, ema, state, optim = _resume(out)
         init_sha256 = state.get("init_sha256")
+        if state.get("stage", "full") != cfg.stage:
+            raise UserInputError(f"{out} was trained by --stage {state.get('stage', 'full')}; resume it with that stage")
     else:
         try:
             base, state, _ = load_checkpoint(source)
@@ -197,11 +217,25 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
         raise UserInputError(f"{source} has no training state (train_state.json); it was not written by "
                              "`coa-hybrid train`")
     if not base.cfg.uses_affordances:
-        raise UserInputError(f"{source} is a {base.cfg.variant!r} policy: the head stage needs a chain to condition on")
+        raise UserInputError(f"{source} is a {base.cfg.variant!r} policy: the {cfg.stage} stage needs a chain")
+    return _Start(base, ema, state, optim, init_sha256, resumed, Path(source))
+
+
+def _check_same_recording(probe: DemoWindows, state: dict, source: Path) -> None:
+    label = next(iter(probe.label_camera.values()))
+    if label != state["label_camera"] or probe.image_wh.tolist() != list(state["image_wh"]) or \
+            probe.record_every != int(state["record_every"]):
+        raise UserInputError(f"the data ({label} camera, {probe.image_wh.tolist()} images, every "
+                             f"{probe.record_every} steps) differ from what {source} was trained on")
+
+
+def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+    st = _start(cfg)
+    base, ema, state, optim, init_sha256, resumed, source = (st.base, st.ema, st.state, st.optim, st.init_sha256,
+                                                            st.resumed, st.source)
+    step0, log = 0, []
     warm = False
     if resumed:
-        if state.get("stage") != "head":
-            raise UserInputError(f"{out} was not trained by --stage head; resume it with --stage full")
         policy, step0, log = base, int(state.get("step", 0)), state.get("log", [])
     else:
         if cfg.variant == "dp":
@@ -216,11 +250,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     for name, p in policy.named_parameters():  # the backbone and chain head stay as trained
         p.requires_grad_(policy.is_head_parameter(name))
     probe = DemoWindows(cfg.data, horizon=policy.cfg.horizon, cameras=tuple(state["cameras"]), overlay=False)
-    label = next(iter(probe.label_camera.values()))
-    if label != state["label_camera"] or probe.image_wh.tolist() != list(state["image_wh"]) or \
-            probe.record_every != int(state["record_every"]):
-        raise UserInputError(f"the data ({label} camera, {probe.image_wh.tolist()} images, every "
-                             f"{probe.record_every} steps) differ from what {source} was trained on")
+    _check_same_recording(probe, state, source)
     train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
     samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
                           stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
@@ -237,12 +267,42 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     return run, ema
 
 
+def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+    st = _start(cfg)
+    policy, state = st.base, st.state
+    step0, log = (int(state.get("step", 0)), state.get("log", [])) if st.resumed else (0, [])
+    for name, p in policy.named_parameters():  # everything but the selection stays as trained
+        p.requires_grad_(policy.is_select_parameter(name))
+    cams = tuple(state["cameras"])
+    probe = DemoWindows(cfg.data, n_obs=policy.cfg.n_obs, horizon=policy.cfg.horizon, cameras=cams, overlay=False)
+    _check_same_recording(probe, state, st.source)
+    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
+    normalizer = Normalizer.from_json(state["normalizer"])  # the statistics the backbone was trained with
+
+    def windows(demos: list[int]) -> DemoWindows:
+        ds = DemoWindows(cfg.data, n_obs=policy.cfg.n_obs, horizon=policy.cfg.horizon, cameras=cams, demos=demos,
+                         overlay=False)
+        ds.normalizer = normalizer
+        return ds
+
+    train_ds = windows(train_idx)
+    val_ds = windows(val_idx) if val_idx else None
+    tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
+    extra = {k: state[k] for k in ("normalizer", "cameras", "label_camera", "image_wh", "record_every")}
+    extra.update(stage="select", init_from=str(state["init_from"] if st.resumed else cfg.init_from),
+                 init_sha256=st.init_sha256)
+    run = _Run(policy, st.optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
+               lambda idx: _batch(train_ds, idx, tok), (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,
+               lambda model, batch, g: model.select_loss(batch), extra, len(train_idx), len(val_idx))
+    return run, st.ema
+
+
 def train(cfg: TrainConfig) -> dict:
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     if not cfg.resume and out.exists() and any(out.iterdir()):
         raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
-    run, ema = (_head_stage if cfg.stage == "head" else _full_stage)(cfg)
+    run, ema = {"full": _full_stage, "head": _head_stage, "select": _select_stage}[cfg.stage](cfg)
     policy, step0, log = run.policy, run.step0, run.log
     policy.train()
     if ema is None:

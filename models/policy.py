@@ -253,6 +253,21 @@ class CoAPolicy(nn.Module):
         diffusion = self.head.loss(batch["actions"], cond, generator)
         return {"diffusion": diffusion, "total": diffusion}
 
+    def select_loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Dynamic affordance selection alone, for `train --stage select`: the selection BCE on the
+        backbone's context (encoded without gradients: only the selection MLP learns), and the
+        share of selection bits it gets wrong (reported, not trained on)."""
+        with torch.no_grad():
+            context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+        logits = self.select_head(context.vector)
+        target = batch["select_mask"].float()
+        bce = nn.functional.binary_cross_entropy_with_logits(logits, target)
+        return {"select": bce, "select_error": ((logits > 0).float() != target).float().mean(), "total": bce}
+
+    def is_select_parameter(self, name: str) -> bool:
+        """Whether a parameter (by its state-dict name) is dynamic selection's (what `select_loss` trains)."""
+        return name.split(".")[0] == "select_head"
+
     def is_head_parameter(self, name: str) -> bool:
         """Whether a parameter (by its state-dict name) conditions or runs the action head (what
         `head_loss` trains); the others are the backbone's and the chain head's."""

@@ -382,3 +382,43 @@ def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, 
                  "--seed", "4", "--time-limit", "1.0", "--out", str(run), "--quiet"]) == 0
     rep = json.loads((run / "episode_0000.json").read_text())
     assert rep["affordances"] and rep["run"]["mode"] == "learned"
+
+
+def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, data, tmp_path, capsys):
+    """`--stage select` trains only the selection MLP (on the frozen backbone's context): every
+    other weight is the init's, bit for bit; 2 + 2 steps give the
+    weights of 4; the checkpoint acts in closed loop."""
+    import json
+
+    import torch
+
+    from coa_hybrid.cli import main
+    from coa_hybrid.train import TrainConfig, train
+    from models.checkpoint import load_checkpoint, weights_sha256
+
+    kw = dict(data=(data,), stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True, lr=3e-3)
+    train(TrainConfig(out=tmp_path / "s4", steps=4, **kw))
+    train(TrainConfig(out=tmp_path / "s2", steps=2, **kw))
+    train(TrainConfig(out=tmp_path / "s2", steps=4, resume=True, **kw))
+    init = load_checkpoint(ck)[0].state_dict()
+    p4, st4, _ = load_checkpoint(tmp_path / "s4")
+    p22 = load_checkpoint(tmp_path / "s2")[0].state_dict()
+    changed = set()
+    for k, v in p4.state_dict().items():
+        assert torch.equal(v, p22[k]), k
+        if not torch.equal(v, init[k]):
+            changed.add(k.split(".")[0])
+    assert changed == {"select_head"}
+    assert st4["stage"] == "select" and st4["init_sha256"] == weights_sha256(ck)
+    assert st4["normalizer"] == load_checkpoint(ck)[1]["normalizer"]  # the backbone's statistics, kept
+    assert set(st4["log"][0]["train"]) == {"select", "select_error", "total"}
+    run = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint",
+                 str(tmp_path / "s4"), "--seed", "4", "--time-limit", "0.8", "--out", str(run), "--quiet"]) == 0
+    assert json.loads((run / "episode_0000.json").read_text())["affordances"]
+    capsys.readouterr()
+    assert main(["train", "--stage", "select", "--data", str(data), "--out", str(tmp_path / "c")]) == 2
+    assert "--init-from" in capsys.readouterr().err
+    assert main(["train", "--stage", "head", "--resume", "--data", str(data), "--out", str(tmp_path / "s4"),
+                 "--quiet"]) == 2
+    assert "--stage select" in capsys.readouterr().err

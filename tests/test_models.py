@@ -267,3 +267,24 @@ def test_a_chain_conditioned_head_drops_unselected_tokens_like_it_masks_them():
         both = policy.condition(None, chain, batch["overlay"], state)  # batch of 2: the masked path
         single = policy.condition(None, one, batch["overlay"][:1], state[:1])  # batch of 1: the dropped path
     torch.testing.assert_close(single, both[:1], atol=1e-5, rtol=1e-5)
+
+
+def test_the_selection_loss_trains_the_selection_alone_and_learns_a_fixed_batch():
+    torch.manual_seed(0)
+    policy = CoAPolicy(PolicyConfig(**SMALL))
+    batch = _batch(policy.cfg)
+    trainable = [p for n, p in policy.named_parameters() if policy.is_select_parameter(n)]
+    assert trainable and all(n.startswith("select_head.") for n, _ in policy.named_parameters()
+                             if policy.is_select_parameter(n))
+    out = policy.select_loss(batch)
+    out["total"].backward()
+    # the backbone is encoded without gradients: nothing but the selection MLP gets one
+    assert all(p.grad is None for n, p in policy.named_parameters() if not policy.is_select_parameter(n))
+    opt = torch.optim.AdamW(trainable, lr=1e-2)
+    before = float(out["select"].detach())
+    for _ in range(30):
+        opt.zero_grad()
+        policy.select_loss(batch)["total"].backward()
+        opt.step()
+    after = policy.select_loss(batch)
+    assert float(after["select"].detach()) < 0.5 * before and float(after["select_error"]) == 0.0
