@@ -261,13 +261,15 @@ class VerifiedAgent(PolicyAgent):
         """After a chunk: the policy's grasp counts (the planner's world attaches the object) once
         the fingers, commanded closed, have stopped with something between them (wider than
         GRASP_MIN_WIDTH) and a manipuland's centre is within HOLD_TOLERANCE of the TCP; an open
-        command releases it. Fingers still closing are not judged: mid-way they are wider than
+        command releases it, and so does a closed hand whose fingers have shut on nothing (the
+        object slipped out). Fingers still moving are not judged: mid-way they are wider than
         GRASP_MIN_WIDTH whether or not they will close on the object."""
         env, ex = self.env, self.expert
-        if ex.holding and self._gripper > 0.5 * GRIPPER_WIDTH_MAX:
+        settled = env.finger_speed() < FINGERS_SETTLED
+        width = env.observe().gripper_width
+        if ex.holding and (self._gripper > 0.5 * GRIPPER_WIDTH_MAX or (settled and width < GRASP_MIN_WIDTH)):
             ex.detach()
-        elif not ex.holding and self._gripper < 0.5 * GRIPPER_WIDTH_MAX and env.finger_speed() < FINGERS_SETTLED \
-                and env.observe().gripper_width > GRASP_MIN_WIDTH:
+        elif not ex.holding and self._gripper < 0.5 * GRIPPER_WIDTH_MAX and settled and width > GRASP_MIN_WIDTH:
             tcp = env.tcp_pose()[:3, 3]
             names = list(env.task.manipulands(env.layout))
             d = {n: float(np.linalg.norm(env.object_position(n) - tcp)) for n in names}

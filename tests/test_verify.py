@@ -355,9 +355,9 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
 
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
 
-    def close_on(offset_z: float) -> tuple[bool, bool, float]:
+    def close_on(offset_z: float) -> tuple[bool, VerifiedAgent, float]:
         """Close the hand with trash_0 at the TCP + offset_z: (held while the fingers still
-        moved, held at the end, the final opening)."""
+        moved, the agent, the final opening)."""
         env.reset(SEED)
         env.model.opt.gravity[:] = 0.0
         agent = VerifiedAgent(env, SafetyReport(run={}), load_policy(ck), panda=panda, instruction="clean the table")
@@ -378,4 +378,12 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
     assert not early and not held and width < GRASP_MIN_WIDTH
     early, held, width = close_on(0.0)  # between the pads
     assert not early and held and width > GRASP_MIN_WIDTH
+    agent = close_on.agent
+    # the wad slips out: once the fingers have shut on nothing, the hand holds nothing
+    joint = env.model.joint("trash_0_free")
+    env.data.qpos[joint.qposadr[0]: joint.qposadr[0] + 3] += [0.0, 0.0, -0.1]
+    for _ in range(40):
+        env.step(np.concatenate([env.commanded_q, [0.0]]))
+        agent._update_holding()
+    assert not agent.expert.holding and env.observe().gripper_width < GRASP_MIN_WIDTH
     env.close()
