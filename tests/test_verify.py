@@ -372,13 +372,12 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
             moving = env.finger_speed() > 0.01
             agent._update_holding()
             early |= moving and agent.expert.holding
-        return early, agent.expert.holding, env.observe().gripper_width
+        return early, agent, env.observe().gripper_width
 
-    early, held, width = close_on(-0.045)  # below the fingertips, within HOLD_TOLERANCE: nothing between the fingers
-    assert not early and not held and width < GRASP_MIN_WIDTH
-    early, held, width = close_on(0.0)  # between the pads
-    assert not early and held and width > GRASP_MIN_WIDTH
-    agent = close_on.agent
+    early, agent, width = close_on(-0.045)  # below the fingertips, within HOLD_TOLERANCE: nothing between them
+    assert not early and not agent.expert.holding and width < GRASP_MIN_WIDTH
+    early, agent, width = close_on(0.0)  # between the pads
+    assert not early and agent.expert.holding and width > GRASP_MIN_WIDTH
     # the wad slips out: once the fingers have shut on nothing, the hand holds nothing
     joint = env.model.joint("trash_0_free")
     env.data.qpos[joint.qposadr[0]: joint.qposadr[0] + 3] += [0.0, 0.0, -0.1]
