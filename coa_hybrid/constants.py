@@ -14,3 +14,5 @@ CONTROL_DT = 0.02
 
 #: Observation keys per camera.
 RGB, DEPTH, SEG = "rgb", "depth", "seg"
+#: Finger opening after closing above which something is between the fingers [m].
+GRASP_MIN_WIDTH = 0.004

@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from coa_hybrid.constants import GRASP_MIN_WIDTH
 from coa_hybrid.env import Environment
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
@@ -38,8 +39,6 @@ from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
 
 GRIPPER_OPEN = 0.08  # [m]
 GRIPPER_CLOSED = 0.0
-#: Finger opening after closing above which something is between the fingers [m].
-GRASP_MIN_WIDTH = 0.004
 #: Finger speed below which the fingers have stopped (closed on something or on nothing) [m/s].
 FINGERS_SETTLED = 0.002
 #: A held object's centre stays this close to the TCP [m]; farther means it was dropped.

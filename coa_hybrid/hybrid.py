@@ -33,11 +33,10 @@ from coa_hybrid.affordance import AffordanceChain, GraspAffordance, MovementAffo
 from coa_hybrid.agent import LoadedPolicy, PolicyAgent
 from coa_hybrid.decoding import Decoding
 from coa_hybrid.chain_text import serialize
-from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
 from coa_hybrid.env import SEG_ROBOT, Environment
 from coa_hybrid.errors import UnsafeCommandError
-from coa_hybrid.expert import (FINGERS_SETTLED, GRASP_MIN_WIDTH, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig,
-                               PlannerExpert)
+from coa_hybrid.expert import FINGERS_SETTLED, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig, PlannerExpert
 from coa_hybrid.labels import mask_box
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.tasks import TASKS
 from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
@@ -288,11 +289,22 @@ def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     train_ds = windows(train_idx)
     val_ds = windows(val_idx) if val_idx else None
     tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
+    # balanced draws: a window's weight is 1/sqrt(the size of its group), so that the rare states
+    # (a hand shut on nothing) are seen; the loop's uniform indices map through the weights' CDF
+    groups = train_ds.selection_groups(GRASP_MIN_WIDTH, 0.5 * GRIPPER_WIDTH_MAX)
+    counts = np.bincount(groups)
+    cdf = np.cumsum(1.0 / np.sqrt(counts[groups]))
+    cdf /= cdf[-1]
+
+    def balanced(idx: np.ndarray) -> np.ndarray:
+        return np.minimum(np.searchsorted(cdf, (np.asarray(idx) + 0.5) / len(train_ds)), len(train_ds) - 1)
+
     extra = {k: state[k] for k in ("normalizer", "cameras", "label_camera", "image_wh", "record_every")}
     extra.update(stage="select", init_from=str(state["init_from"] if st.resumed else cfg.init_from),
-                 init_sha256=st.init_sha256)
+                 init_sha256=st.init_sha256, selection_groups=int(len(counts)))
     run = _Run(policy, st.optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
-               lambda idx: _batch(train_ds, idx, tok), (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,
+               lambda idx: _batch(train_ds, balanced(idx), tok),
+               (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,
                lambda model, batch, g: model.select_loss(batch), extra, len(train_idx), len(val_idx))
     return run, st.ema
 

@@ -285,6 +285,29 @@ class DemoWindows(Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def selection_groups(self, shut_width: float, open_width: float) -> np.ndarray:
+        """(len,) an integer group per window: its selection label and whether the fingers are
+        shut (closer than shut_width [m]), part-closed or open (wider than open_width): what
+        `train --stage select` balances, since a hand shut on nothing is rare in any demo."""
+        keys: dict[tuple, int] = {}
+        out = np.empty(len(self.index), dtype=np.int64)
+        files = {i: h5py.File(p, "r") for i, p in enumerate(self.paths)}
+        try:
+            i = 0
+            for key in dict.fromkeys(k for k, _ in self.index):
+                g = files[key[0]]["data"][key[1]]
+                sel = g["affordance"]["select_mask"][()].astype(bool)
+                p = g["obs"]["proprio"][()]
+                width = p[:, 7] + p[:, 8]
+                fingers = np.where(width < shut_width, 0, np.where(width > open_width, 2, 1))
+                for t in range(self.lengths[key]):
+                    out[i] = keys.setdefault((*sel[t].tolist(), int(fingers[t])), len(keys))
+                    i += 1
+        finally:
+            for f in files.values():
+                f.close()
+        return out
+
     def _group(self, key: tuple[int, str]) -> h5py.Group:
         if key[0] not in self._files:  # opened lazily: one handle per worker process
             self._files[key[0]] = h5py.File(self.paths[key[0]], "r")

@@ -412,6 +412,15 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     assert st4["stage"] == "select" and st4["init_sha256"] == weights_sha256(ck)
     assert st4["normalizer"] == load_checkpoint(ck)[1]["normalizer"]  # the backbone's statistics, kept
     assert set(st4["log"][0]["train"]) == {"select", "select_error", "total"}
+    # the draws are balanced over (selection, fingers shut / part-closed / open) groups
+    from coa_hybrid.training_data import DemoWindows
+    ds = DemoWindows(data, overlay=False)
+    groups = ds.selection_groups(0.004, 0.04)
+    assert st4["selection_groups"] == len(set(groups.tolist())) >= 2
+    sel = np.stack([ds[i]["select_mask"].numpy() for i in range(0, len(ds), 7)])
+    g = groups[::7]
+    for k in set(g.tolist()):  # one selection label per group
+        assert len({tuple(r) for r in sel[g == k]}) == 1
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint",
                  str(tmp_path / "s4"), "--seed", "4", "--time-limit", "0.8", "--out", str(run), "--quiet"]) == 0

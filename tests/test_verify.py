@@ -349,7 +349,7 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
     wad: judged then, an empty hand was taken for a grasp (and the DAgger planner then carried
     nothing to the bin, labelled "held"). Without gravity the wad stays where it is put."""
     from coa_hybrid.agent import load_policy
-    from coa_hybrid.expert import GRASP_MIN_WIDTH
+    from coa_hybrid.constants import GRASP_MIN_WIDTH
     from coa_hybrid.hybrid import VerifiedAgent
     from coa_hybrid.report import SafetyReport
 
