@@ -290,10 +290,11 @@ def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     val_ds = windows(val_idx) if val_idx else None
     tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
     # balanced draws: a window's weight is 1/sqrt(the size of its group), so that the rare states
-    # (a hand shut on nothing) are seen; the loop's uniform indices map through the weights' CDF
+    # (a hand shut on nothing) are seen, and 0 where its label contradicts the fingers; the
+    # loop's uniform indices map through the weights' CDF
     groups = train_ds.selection_groups(GRASP_MIN_WIDTH, 0.5 * GRIPPER_WIDTH_MAX)
-    counts = np.bincount(groups)
-    cdf = np.cumsum(1.0 / np.sqrt(counts[groups]))
+    counts = np.bincount(groups[groups >= 0])
+    cdf = np.cumsum(np.where(groups >= 0, 1.0 / np.sqrt(counts[np.maximum(groups, 0)]), 0.0))
     cdf /= cdf[-1]
 
     def balanced(idx: np.ndarray) -> np.ndarray:
@@ -301,7 +302,8 @@ def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
 
     extra = {k: state[k] for k in ("normalizer", "cameras", "label_camera", "image_wh", "record_every")}
     extra.update(stage="select", init_from=str(state["init_from"] if st.resumed else cfg.init_from),
-                 init_sha256=st.init_sha256, selection_groups=int(len(counts)))
+                 init_sha256=st.init_sha256, selection_groups=int(len(counts)),
+                 contradicting_windows=int((groups < 0).sum()))
     run = _Run(policy, st.optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
                lambda idx: _batch(train_ds, balanced(idx), tok),
                (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,

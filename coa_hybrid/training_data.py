@@ -288,7 +288,10 @@ class DemoWindows(Dataset):
     def selection_groups(self, shut_width: float, open_width: float) -> np.ndarray:
         """(len,) an integer group per window: its selection label and whether the fingers are
         shut (closer than shut_width [m]), part-closed or open (wider than open_width): what
-        `train --stage select` balances, since a hand shut on nothing is rare in any demo."""
+        `train --stage select` balances, since a hand shut on nothing is rare in any demo.
+        -1 for a window whose label contradicts the fingers: the object "held", yet the fingers
+        shut (it slipped out, or a DAgger round before the holding fix took an empty hand for a
+        grasp)."""
         keys: dict[tuple, int] = {}
         out = np.empty(len(self.index), dtype=np.int64)
         files = {i: h5py.File(p, "r") for i, p in enumerate(self.paths)}
@@ -297,11 +300,13 @@ class DemoWindows(Dataset):
             for key in dict.fromkeys(k for k, _ in self.index):
                 g = files[key[0]]["data"][key[1]]
                 sel = g["affordance"]["select_mask"][()].astype(bool)
+                held = np.array([s in (b"held", "held") for s in g["affordance"]["object_status"][()]])
                 p = g["obs"]["proprio"][()]
                 width = p[:, 7] + p[:, 8]
                 fingers = np.where(width < shut_width, 0, np.where(width > open_width, 2, 1))
                 for t in range(self.lengths[key]):
-                    out[i] = keys.setdefault((*sel[t].tolist(), int(fingers[t])), len(keys))
+                    contradicts = held[t] and fingers[t] == 0
+                    out[i] = -1 if contradicts else keys.setdefault((*sel[t].tolist(), int(fingers[t])), len(keys))
                     i += 1
         finally:
             for f in files.values():

@@ -416,11 +416,21 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     from coa_hybrid.training_data import DemoWindows
     ds = DemoWindows(data, overlay=False)
     groups = ds.selection_groups(0.004, 0.04)
-    assert st4["selection_groups"] == len(set(groups.tolist())) >= 2
+    assert st4["selection_groups"] == len(set(groups.tolist()) - {-1}) >= 2 and st4["contradicting_windows"] == 0
     sel = np.stack([ds[i]["select_mask"].numpy() for i in range(0, len(ds), 7)])
     g = groups[::7]
-    for k in set(g.tolist()):  # one selection label per group
+    for k in set(g.tolist()) - {-1}:  # one selection label per group
         assert len({tuple(r) for r in sel[g == k]}) == 1
+    # a label that contradicts the fingers ("held", the fingers shut) is left out of the draws
+    import shutil
+    bad = tmp_path / "bad.h5"
+    shutil.copy(data, bad)
+    with h5py.File(bad, "r+") as f:
+        g0 = f["data"][demo_names(f)[0]]
+        g0["affordance"]["object_status"][3] = "held"
+        g0["obs"]["proprio"][3, 7:9] = 0.0
+    groups = DemoWindows(bad, overlay=False).selection_groups(0.004, 0.04)
+    assert groups[3] == -1 and (groups >= 0).sum() == len(groups) - 1
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint",
                  str(tmp_path / "s4"), "--seed", "4", "--time-limit", "0.8", "--out", str(run), "--quiet"]) == 0
