@@ -14,6 +14,10 @@ episode stays clean enough to finish. It hands over to the planner
 - when its next chunk takes a wrist joint (5-7) within `stop_margin` of its stop: over several
   picks the policy's wrist drifts towards a stop where no demonstration goes (the expert keeps the
   wrist mid-range, `PlannerExpert.natural_yaw`), so the expert's labels there turn it back,
+- when its next chunk moves a joint by more than SELF_MOTION_JOINT while the TCP stays within
+  SELF_MOTION_TCP (`self_motion`): the 7-DoF arm turning through its redundancy, which relative
+  joint targets leave free; the policy's base and wrist turn together onto joint 7's stop that
+  way, where the expert never goes,
 - when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
 
 whichever comes first. The planner then backs out of its clearance margin (the verified mode's
@@ -61,6 +65,24 @@ def handover_time(seed: int, config: DaggerConfig) -> float:
     """The seed's hand-over time [s]: the same seed hands over at the same time."""
     rng = np.random.default_rng([int(seed), 0xDA66E2])
     return float(rng.uniform(config.min_handover, config.handover_max))
+
+
+#: `self_motion`: a joint moving more than this [rad] over a chunk ... (the expert's demos: 0.13
+#: rad at the 99th percentile of 0.4 s windows with the TCP within 3 cm, 0.43 at most)
+SELF_MOTION_JOINT = 0.45
+#: ... while the TCP stays within this [m] of where it starts
+SELF_MOTION_TCP = 0.03
+
+
+def self_motion(q_now: np.ndarray, targets: np.ndarray, fk, *, joint_step: float = SELF_MOTION_JOINT,
+                tcp_still: float = SELF_MOTION_TCP) -> bool:
+    """Whether the chunk's joint targets (N, 7), from the joints q_now, turn some joint by more
+    than `joint_step` [rad] while every target keeps the TCP within `tcp_still` [m] of its
+    position at q_now (fk(q) -> pin.SE3 of the TCP)."""
+    if np.max(np.abs(targets - q_now)) <= joint_step:
+        return False
+    p0 = fk(q_now).translation
+    return all(np.linalg.norm(fk(q).translation - p0) < tcp_still for q in targets)
 
 
 def joint_watch(targets: np.ndarray, allowed: tuple[np.ndarray, np.ndarray], limits: JointLimits,
@@ -128,10 +150,13 @@ class DaggerAgent(VerifiedAgent):
 
     def _unsafe(self, acts: np.ndarray, target: str | None) -> str | None:
         """Why the chunk must not be sent (a target outside the joint range, a wrist target within
-        `stop_margin` of its stop, or a motion into a protected object's look-ahead margin), or None."""
+        `stop_margin` of its stop, a self-motion, or a motion into a protected object's look-ahead
+        margin), or None."""
         why = joint_watch(acts[:, :7], self.filter.range(), self.filter.limits, self.stop_margin)
         if why is not None:
             return why
+        if self_motion(self.env.q, acts[:, :7], self.expert.panda.fk):
+            return "self_motion"
         self.expert._sync_world()
         env = self.env
         protected = set(env.task.protected(env.layout))  # the rest may be touched, as in the learned mode

@@ -109,3 +109,39 @@ def test_joint_watch_hands_over_before_a_wrist_stop():
     assert joint_watch(base, allowed, L, 0.5) is None
     with pytest.raises(UserInputError, match="--stop-margin"):
         DaggerConfig(stop_margin=-0.1)
+
+
+def test_self_motion_hands_over_when_joints_turn_and_the_tcp_stays(panda):
+    """The learned policy's base and wrist turn together through the arm's redundancy onto joint
+    7's stop; the expert never turns a joint 0.45 rad in a chunk with the TCP within 3 cm."""
+    from coa_hybrid.dagger import self_motion
+
+    fk = panda.fk
+    q0 = HOME_Q.copy()
+
+    def chunk(delta: np.ndarray) -> np.ndarray:  # 4 targets reaching q0 + delta
+        return q0 + np.outer(np.arange(1, 5) / 4, delta)
+
+    wrist = np.zeros(7)
+    wrist[6] = 0.5  # joint 7 turns the hand about the TCP's axis: the TCP stays
+    assert self_motion(q0, chunk(wrist), fk)
+    assert not self_motion(q0, chunk(0.6 * wrist), fk)  # 0.3 rad: as the expert may
+    base = np.zeros(7)
+    base[0] = 0.5  # the base swings the TCP along: a transit, not a self-motion
+    assert not self_motion(q0, chunk(base), fk)
+
+    # a true null-space motion of the position: joints 1-6 and 7 move, the TCP stays put
+    def position_jacobian(q):
+        p = fk(q).translation
+        return np.stack([(fk(q + 1e-6 * e).translation - p) / 1e-6 for e in np.eye(7)], axis=1)
+
+    q, path = q0.copy(), []
+    for _ in range(40):
+        _, _, vt = np.linalg.svd(position_jacobian(q))
+        n = vt[-1] * np.sign(vt[-1][0] or 1.0)  # keep turning the same way
+        q = q + 0.02 * n / np.linalg.norm(n)
+        path.append(q.copy())
+    path = np.array(path)
+    assert np.max(np.abs(path - q0)) > 0.45
+    assert np.linalg.norm(fk(path[-1]).translation - fk(q0).translation) < 0.01
+    assert self_motion(q0, path[9::10], fk)
