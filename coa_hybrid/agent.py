@@ -140,7 +140,6 @@ class PolicyAgent:
                                  f"valid: 1..{horizon}")
         self.env, self.report, self.lp = env, report, loaded
         self.decoding = decoding
-        self.execute = decoding.execute
         # the previous chunk's unexecuted actions (absolute) and the time they start at, for
         # Decoding.samples > 1
         self._planned: tuple[float, np.ndarray] | None = None
@@ -210,8 +209,9 @@ class PolicyAgent:
         k = choose_chunk(actions.numpy(), planned)
         acts = self.lp.normalizer.to_absolute(actions[k].numpy(), q)
         period = self.lp.record_every * self.env.config.control_dt
-        self._planned = (self.env.t + self.execute * period, acts[self.execute:]) if self.execute < len(acts) else None
-        return acts[: self.execute], used, (predicted[0] if predicted else used)
+        n = self.decoding.execute
+        self._planned = (self.env.t + n * period, acts[n:]) if n < len(acts) else None
+        return acts[:n], used, (predicted[0] if predicted else used)
 
     def run(self) -> str | None:
         """Act until the task succeeds or time runs out. Returns the failure category, or None."""

@@ -54,7 +54,7 @@ _seed = _int_at_least(0, "an integer >= 0")
 
 
 def _decoding_arguments(p: argparse.ArgumentParser) -> None:
-    """--execute and --samples: how a policy's chunks become commands (coa_hybrid.agent.Decoding)."""
+    """--execute and --samples: how a policy's chunks become commands (coa_hybrid.decoding.Decoding)."""
     p.add_argument("--execute", type=_positive_int, default=4,
                    help="policy modes: actions of each chunk executed before the next decision (default 4)")
     p.add_argument("--samples", type=_positive_int, default=1,

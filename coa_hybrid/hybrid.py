@@ -31,9 +31,9 @@ import numpy as np
 
 from coa_hybrid.affordance import AffordanceChain, GraspAffordance, MovementAffordance, SpatialAffordance
 from coa_hybrid.agent import LoadedPolicy, PolicyAgent
-from coa_hybrid.decoding import Decoding
 from coa_hybrid.chain_text import serialize
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.env import SEG_ROBOT, Environment
 from coa_hybrid.errors import UnsafeCommandError
 from coa_hybrid.expert import FINGERS_SETTLED, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig, PlannerExpert

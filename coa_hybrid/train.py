@@ -274,18 +274,15 @@ def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     step0, log = (int(state.get("step", 0)), state.get("log", [])) if st.resumed else (0, [])
     for name, p in policy.named_parameters():  # everything but the selection stays as trained
         p.requires_grad_(policy.is_select_parameter(name))
-    cams = tuple(state["cameras"])
-    probe = DemoWindows(cfg.data, n_obs=policy.cfg.n_obs, horizon=policy.cfg.horizon, cameras=cams, overlay=False)
-    _check_same_recording(probe, state, st.source)
-    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
     normalizer = Normalizer.from_json(state["normalizer"])  # the statistics the backbone was trained with
 
-    def windows(demos: list[int]) -> DemoWindows:
-        ds = DemoWindows(cfg.data, n_obs=policy.cfg.n_obs, horizon=policy.cfg.horizon, cameras=cams, demos=demos,
-                         overlay=False)
-        ds.normalizer = normalizer
-        return ds
+    def windows(demos: list[int] | None) -> DemoWindows:
+        return DemoWindows(cfg.data, n_obs=policy.cfg.n_obs, horizon=policy.cfg.horizon,
+                           cameras=tuple(state["cameras"]), demos=demos, overlay=False, normalizer=normalizer)
 
+    probe = windows(None)
+    _check_same_recording(probe, state, st.source)
+    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
     train_ds = windows(train_idx)
     val_ds = windows(val_idx) if val_idx else None
     tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)

@@ -236,10 +236,12 @@ class DemoWindows(Dataset):
     """Windows of observation history + action chunk + chain of datasets written by `collect`.
 
     `paths`: one file or several (e.g. CleanTrash with and without the pot); `demos`: indices
-    into the demos of all files in order (file 0's demos first)."""
+    into the demos of all files in order (file 0's demos first); `normalizer`: the statistics to
+    normalize with (those a trained backbone saw), instead of these demos' own."""
 
     def __init__(self, paths: Path | Sequence[Path], *, n_obs: int = 2, horizon: int = 8,
-                 cameras: Sequence[str] = ("front", "wrist"), demos: Sequence[int] | None = None, overlay: bool = True):
+                 cameras: Sequence[str] = ("front", "wrist"), demos: Sequence[int] | None = None, overlay: bool = True,
+                 normalizer: Normalizer | None = None):
         if n_obs < 1 or horizon < 1:
             raise ValueError(f"n_obs and horizon must be >= 1, got {n_obs} and {horizon}")
         self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
@@ -264,7 +266,7 @@ class DemoWindows(Dataset):
             missing = [c for c in self.cameras if c not in have]
             if missing:
                 raise UserInputError(f"cameras {missing} not in the dataset; it has {sorted(have)}")
-            self.normalizer = Normalizer.relative_from_demos(list(groups.values()), horizon)
+            self.normalizer = normalizer or Normalizer.relative_from_demos(list(groups.values()), horizon)
             self.label_camera = {k: str(g.attrs["label_camera"]) for k, g in groups.items()}
             self.instruction = {k: str(g.attrs["instruction"]) for k, g in groups.items()}
             self.record_every = int(first.attrs["record_every"])

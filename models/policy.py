@@ -280,7 +280,8 @@ class CoAPolicy(nn.Module):
                 head_state: Callable[[ChainTensors], torch.Tensor] | None = None, samples: int = 1
                 ) -> tuple[torch.Tensor, ChainTensors | None]:
         """Action chunks (B * samples, H, A) in [-1, 1] (`samples` consecutive rows per input, drawn
-        in one batch) and the chain that conditioned them (None for the dp variant). `refine(chain)` replaces the predicted chain before it conditions the head (the
+        in one batch) and the chain that conditioned them (None for the dp variant).
+        `refine(chain)` replaces the predicted chain before it conditions the head (the
         verified chain); `draw(chain)` renders it onto the current frame for the visual branch;
         `head_state(chain)` gives the robot's state features for head_condition "chain"."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
