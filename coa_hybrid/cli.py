@@ -11,6 +11,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from coa_hybrid.constants import TRAIN_STAGES
 from coa_hybrid.errors import UserInputError
 
 
@@ -144,12 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--dropout", type=float, default=0.0, help="dropout in the Transformer layers (a new run only)")
     t.add_argument("--seed", type=_seed, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
-    t.add_argument("--stage", default="full", choices=("full", "head", "select"),
+    t.add_argument("--stage", default="full", choices=TRAIN_STAGES,
                    help="full: the whole policy from scratch; select: fine-tune only --init-from's dynamic "
-                        "affordance selection; head: keep --init-from's backbone and chain head, "
+                        "affordance selection; chain: fine-tune its backbone and chain head, the action head "
+                        "kept; head: keep --init-from's backbone and chain head, "
                         "train a new action head on the robot's state and the chain (not the scene)")
     t.add_argument("--init-from", type=Path, default=None,
-                   help="with --stage head or select: the trained checkpoint to start from")
+                   help="with --stage head, select or chain: the trained checkpoint to start from")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS

@@ -16,3 +16,7 @@ CONTROL_DT = 0.02
 RGB, DEPTH, SEG = "rgb", "depth", "seg"
 #: Finger opening after closing above which something is between the fingers [m].
 GRASP_MIN_WIDTH = 0.004
+
+#: `coa-hybrid train --stage`: the whole policy, a new action head, the selection alone, the
+#: backbone and chain head (see coa_hybrid.train).
+TRAIN_STAGES = ("full", "head", "select", "chain")

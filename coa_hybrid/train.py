@@ -11,7 +11,9 @@ from a head-stage checkpoint of the same variant, it fine-tunes that head instea
 round on aggregated data). "select" starts from any checkpoint with affordances and fine-tunes
 dynamic affordance selection alone (the selection MLP on the frozen backbone's context) on
 image windows: the states the first stage never saw (a hand closed on nothing, from DAgger
-demos) without touching the chain's geometry or the action head.
+demos) without touching the chain's geometry or the action head. "chain" fine-tunes the
+backbone and the whole chain head (selection and geometry) the same way, the action head kept:
+the chain a head-stage policy reads, learned from the demos that head was trained on.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
+from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, TRAIN_STAGES
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.tasks import TASKS
 from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
@@ -38,7 +40,7 @@ from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
 
 
-STAGES = ("full", "head", "select")
+STAGES = TRAIN_STAGES
 
 
 @dataclass(frozen=True)
@@ -75,7 +77,7 @@ class TrainConfig:
             raise UserInputError(f"--stage {self.stage} needs --init-from CHECKPOINT (a policy trained with "
                                  "`coa-hybrid train`)")
         if self.stage == "full" and self.init_from is not None:
-            raise UserInputError("--init-from is for --stage head or select; --stage full trains from scratch")
+            raise UserInputError("--init-from is for --stage head, select or chain; --stage full trains from scratch")
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
@@ -268,12 +270,21 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     return run, ema
 
 
-def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
+    """The fine-tunes on image windows, from a checkpoint with a chain: "select" trains the
+    selection MLP alone (on the frozen backbone's context), "chain" the backbone and the chain
+    head (the action head and its conditioning stay bit for bit). Both keep the init's
+    normalization and draw the windows balanced by selection and fingers."""
     st = _start(cfg)
     policy, state = st.base, st.state
     step0, log = (int(state.get("step", 0)), state.get("log", [])) if st.resumed else (0, [])
-    for name, p in policy.named_parameters():  # everything but the selection stays as trained
-        p.requires_grad_(policy.is_select_parameter(name))
+    select = cfg.stage == "select"
+    if not select and policy.cfg.head_condition != "chain":
+        raise UserInputError(f"{st.source}'s action head reads the backbone's scene features, so --stage chain "
+                             "(which keeps that head) would move its input: start from a --stage head checkpoint")
+    trains = policy.is_select_parameter if select else policy.is_chain_parameter
+    for name, p in policy.named_parameters():  # the rest stays as trained
+        p.requires_grad_(trains(name))
     normalizer = Normalizer.from_json(state["normalizer"])  # the statistics the backbone was trained with
 
     def windows(demos: list[int] | None) -> DemoWindows:
@@ -294,17 +305,21 @@ def _select_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     cdf = np.cumsum(np.where(groups >= 0, 1.0 / np.sqrt(counts[np.maximum(groups, 0)]), 0.0))
     cdf /= cdf[-1]
 
-    def balanced(idx: np.ndarray) -> np.ndarray:
+    def drawn(idx: np.ndarray) -> np.ndarray:
         return np.minimum(np.searchsorted(cdf, (np.asarray(idx) + 0.5) / len(train_ds)), len(train_ds) - 1)
 
     extra = {k: state[k] for k in ("normalizer", "cameras", "label_camera", "image_wh", "record_every")}
-    extra.update(stage="select", init_from=str(state["init_from"] if st.resumed else cfg.init_from),
+    extra.update(stage=cfg.stage, init_from=str(state["init_from"] if st.resumed else cfg.init_from),
                  init_sha256=st.init_sha256, selection_groups=int(len(counts)),
                  contradicting_windows=int((groups < 0).sum()))
+    if not select:  # what a head-stage checkpoint records of its head carries over
+        extra.update({k: state[k] for k in ("head_warm_start",) if k in state})
+    loss = (lambda model, batch, g: model.select_loss(batch)) if select else \
+        (lambda model, batch, g: model.chain_loss(batch))
     run = _Run(policy, st.optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
-               lambda idx: _batch(train_ds, balanced(idx), tok),
+               lambda idx: _batch(train_ds, drawn(idx), tok),
                (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,
-               lambda model, batch, g: model.select_loss(batch), extra, len(train_idx), len(val_idx))
+               loss, extra, len(train_idx), len(val_idx))
     return run, st.ema
 
 
@@ -313,7 +328,7 @@ def train(cfg: TrainConfig) -> dict:
     out = Path(cfg.out)
     if not cfg.resume and out.exists() and any(out.iterdir()):
         raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
-    run, ema = {"full": _full_stage, "head": _head_stage, "select": _select_stage}[cfg.stage](cfg)
+    run, ema = {"full": _full_stage, "head": _head_stage}.get(cfg.stage, _window_stage)(cfg)
     policy, step0, log = run.policy, run.step0, run.log
     policy.train()
     if ema is None:

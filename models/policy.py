@@ -209,36 +209,52 @@ class CoAPolicy(nn.Module):
         on which placement points exist). The action head is conditioned on the
         ground-truth chain and overlay (teacher forcing)."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        out = {}
-        chain = None
+        out, chain = {}, None
         if self.cfg.uses_affordances:
             pred = self.predict_chain(context)
-            sel, sp_valid = batch["select_mask"].bool(), batch["spatial_valid"]
-            out["select"] = nn.functional.binary_cross_entropy_with_logits(pred.select_logits, sel.float())
-            geo = 0.0
-            for p, g, valid in [
-                    (pred.box, batch["box"], sel[:, 0:1]),
-                    (pred.grasp.flatten(1), batch["grasp"].flatten(1), sel[:, 1:2]),
-                    (pred.spatial.flatten(1), batch["spatial"].flatten(1), sp_valid.repeat_interleave(2, 1)),
-                    (pred.movement.flatten(1), batch["movement"].flatten(1), sel[:, 3:4])]:
-                w = valid.float().expand_as(p)
-                geo = geo + (torch.abs(p - g) * w).sum() / w.sum().clamp(min=1.0)
-            out["geometry"] = geo
-            # the locator's cells: each point's ground-truth cell, where that point exists
-            box = batch["box"]
-            gt_points = torch.cat([(0.5 * (box[:, :2] + box[:, 2:])).unsqueeze(1), batch["grasp"], batch["spatial"],
-                                   batch["movement"]], dim=1)
-            exists = torch.cat([sel[:, 0:1], sel[:, 1:2].expand(-1, self.cfg.n_grasp), sp_valid,
-                                sel[:, 3:4].expand(-1, self.cfg.n_movement)], dim=1).float()
-            ce = nn.functional.cross_entropy(pred.point_logits.flatten(0, 1), self.locator.cell_index(gt_points).flatten(),
-                                             reduction="none").view_as(exists)
-            out["locate"] = LOCATE_WEIGHT * (ce * exists).sum() / exists.sum().clamp(min=1.0)
-            out["spatial_valid"] = nn.functional.binary_cross_entropy_with_logits(pred.spatial_logits, sp_valid.float())
-            chain = ChainTensors(sel, box, batch["grasp"], batch["spatial"],
+            out.update(self._chain_terms(pred, batch))
+            chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
                                  batch["movement"], embedding=pred.embedding)
         cond = self.condition(context, chain, batch.get("overlay"), batch.get("head_state"))
         out["diffusion"] = self.head.loss(batch["actions"], cond, generator)
         out["total"] = out["diffusion"] + sum(out.get(k, 0.0) for k in ("select", "geometry", "locate", "spatial_valid"))
+        return out
+
+    def _chain_terms(self, pred: ChainTensors, batch: dict) -> dict[str, torch.Tensor]:
+        """The chain loss against the labels: selection BCE, L1 on the geometry that is present,
+        the locator's cross-entropy on each point's cell, BCE on which placement points exist."""
+        sel, sp_valid = batch["select_mask"].bool(), batch["spatial_valid"]
+        out = {"select": nn.functional.binary_cross_entropy_with_logits(pred.select_logits, sel.float())}
+        geo = 0.0
+        for p, g, valid in [
+                (pred.box, batch["box"], sel[:, 0:1]),
+                (pred.grasp.flatten(1), batch["grasp"].flatten(1), sel[:, 1:2]),
+                (pred.spatial.flatten(1), batch["spatial"].flatten(1), sp_valid.repeat_interleave(2, 1)),
+                (pred.movement.flatten(1), batch["movement"].flatten(1), sel[:, 3:4])]:
+            w = valid.float().expand_as(p)
+            geo = geo + (torch.abs(p - g) * w).sum() / w.sum().clamp(min=1.0)
+        out["geometry"] = geo
+        # the locator's cells: each point's ground-truth cell, where that point exists
+        box = batch["box"]
+        gt_points = torch.cat([(0.5 * (box[:, :2] + box[:, 2:])).unsqueeze(1), batch["grasp"], batch["spatial"],
+                               batch["movement"]], dim=1)
+        exists = torch.cat([sel[:, 0:1], sel[:, 1:2].expand(-1, self.cfg.n_grasp), sp_valid,
+                            sel[:, 3:4].expand(-1, self.cfg.n_movement)], dim=1).float()
+        ce = nn.functional.cross_entropy(pred.point_logits.flatten(0, 1), self.locator.cell_index(gt_points).flatten(),
+                                         reduction="none").view_as(exists)
+        out["locate"] = LOCATE_WEIGHT * (ce * exists).sum() / exists.sum().clamp(min=1.0)
+        out["spatial_valid"] = nn.functional.binary_cross_entropy_with_logits(pred.spatial_logits, sp_valid.float())
+        return out
+
+    def chain_loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        """The chain loss alone, for `train --stage chain`: the backbone and chain head trained on
+        the chain labels (of states the first stage never saw: DAgger demos, another expert's
+        margin) without the action head, which the checkpoint keeps as it is."""
+        if not self.cfg.uses_affordances:
+            raise ValueError(f"a {self.cfg.variant!r} policy predicts no chain")
+        out = self._chain_terms(self.predict_chain(self.encode(batch["rgb"], batch["proprio"], batch["words"],
+                                                               batch["words_pad"])), batch)
+        out["total"] = sum(out.values())
         return out
 
     def head_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -267,6 +283,11 @@ class CoAPolicy(nn.Module):
     def is_select_parameter(self, name: str) -> bool:
         """Whether a parameter (by its state-dict name) is dynamic selection's (what `select_loss` trains)."""
         return name.split(".")[0] == "select_head"
+
+    def is_chain_parameter(self, name: str) -> bool:
+        """Whether a parameter is the backbone's or the chain head's (what `chain_loss` trains):
+        everything that neither conditions nor runs the action head."""
+        return not self.is_head_parameter(name)
 
     def is_head_parameter(self, name: str) -> bool:
         """Whether a parameter (by its state-dict name) conditions or runs the action head (what

@@ -441,3 +441,51 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     assert main(["train", "--stage", "head", "--resume", "--data", str(data), "--out", str(tmp_path / "s4"),
                  "--quiet"]) == 2
     assert "--stage select" in capsys.readouterr().err
+
+
+def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly(ck, data, tmp_path, capsys):
+    """`--stage chain` trains the backbone and chain head of a head-stage policy: the action head
+    and its conditioning stay bit for bit, the chain moves; 2 + 2 steps give the weights of 4;
+    a policy whose head reads the backbone is refused."""
+    import json
+
+    import torch
+
+    from coa_hybrid.cli import main
+    from coa_hybrid.train import TrainConfig, train
+    from models.checkpoint import load_checkpoint, weights_sha256
+
+    head = tmp_path / "head"
+    assert main(["train", "--stage", "head", "--init-from", str(ck), "--data", str(data), "--out", str(head),
+                 "--steps", "2", "--batch-size", "4", "--quiet"]) == 0
+    kw = dict(data=(data,), stage="chain", init_from=head, batch_size=8, val_every=2, quiet=True, lr=3e-3)
+    train(TrainConfig(out=tmp_path / "c4", steps=4, **kw))
+    train(TrainConfig(out=tmp_path / "c2", steps=2, **kw))
+    train(TrainConfig(out=tmp_path / "c2", steps=4, resume=True, **kw))
+    base, base_state, _ = load_checkpoint(head)
+    init = base.state_dict()
+    p4, st4, _ = load_checkpoint(tmp_path / "c4")
+    p22 = load_checkpoint(tmp_path / "c2")[0].state_dict()
+    changed = set()
+    for k, v in p4.state_dict().items():
+        assert torch.equal(v, p22[k]), k
+        if p4.is_head_parameter(k):
+            assert torch.equal(v, init[k]), k  # the action head, kept
+        elif not torch.equal(v, init[k]):
+            changed.add(k.split(".")[0])
+    assert {"vision", "backbone", "locator", "select_head", "shape_head"} <= changed
+    assert p4.cfg == base.cfg and st4["stage"] == "chain" and st4["init_sha256"] == weights_sha256(head)
+    assert st4["normalizer"] == base_state["normalizer"]  # the head's action range and the backbone's statistics
+    assert set(st4["log"][0]["train"]) == {"select", "geometry", "locate", "spatial_valid", "total"}
+    # a head stage can start from it again (a warm start: the head carries over)
+    train(TrainConfig(out=tmp_path / "h2", steps=1, data=(data,), stage="head", init_from=tmp_path / "c4",
+                      batch_size=4, val_every=1, quiet=True))
+    assert load_checkpoint(tmp_path / "h2")[1]["head_warm_start"]
+    run = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint",
+                 str(tmp_path / "c4"), "--seed", "4", "--time-limit", "0.8", "--out", str(run), "--quiet"]) == 0
+    assert json.loads((run / "episode_0000.json").read_text())["affordances"]
+    capsys.readouterr()
+    assert main(["train", "--stage", "chain", "--init-from", str(ck), "--data", str(data), "--out",
+                 str(tmp_path / "c"), "--quiet"]) == 2
+    assert "--stage head checkpoint" in capsys.readouterr().err

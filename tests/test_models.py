@@ -288,3 +288,33 @@ def test_the_selection_loss_trains_the_selection_alone_and_learns_a_fixed_batch(
         opt.step()
     after = policy.select_loss(batch)
     assert float(after["select"].detach()) < 0.5 * before and float(after["select_error"]) == 0.0
+
+
+def test_the_chain_loss_trains_backbone_and_chain_head_not_the_action_head():
+    torch.manual_seed(0)
+    policy = CoAPolicy(PolicyConfig(head_condition="chain", **SMALL))
+    batch = _batch(policy.cfg)
+    out = policy.chain_loss(batch)
+    assert set(out) == {"select", "geometry", "locate", "spatial_valid", "total"}
+    out["total"].backward()
+    for n, p in policy.named_parameters():
+        if policy.is_head_parameter(n):  # the head is neither run nor given a gradient
+            assert p.grad is None, n
+    assert all(policy.is_chain_parameter(n) for n in ("vision.patchify.weight", "locator.queries.weight", "select_head.0.weight"))
+    assert policy.vision.patchify.weight.grad.abs().sum() > 0 and policy.select_head[0].weight.grad.abs().sum() > 0
+    trainable = [p for n, p in policy.named_parameters() if policy.is_chain_parameter(n)]
+    opt = torch.optim.AdamW(trainable, lr=3e-3)
+    before = {k: float(v.detach()) for k, v in out.items()}
+    for _ in range(40):
+        opt.zero_grad()
+        policy.chain_loss(batch)["total"].backward()
+        opt.step()
+    after = policy.chain_loss(batch)
+    assert float(after["total"].detach()) < 0.5 * before["total"]
+    assert float(after["geometry"].detach()) < before["geometry"]
+    # the full loss is the same chain terms plus the diffusion loss
+    full = policy.loss({**batch, "head_state": torch.randn(4, HEAD_STATE_DIM)}, torch.Generator().manual_seed(0))
+    for k in ("select", "geometry", "locate", "spatial_valid"):
+        torch.testing.assert_close(full[k], after[k])
+    with pytest.raises(ValueError, match="predicts no chain"):
+        CoAPolicy(PolicyConfig(variant="dp", **SMALL)).chain_loss(batch)
