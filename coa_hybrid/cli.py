@@ -152,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "train a new action head on the robot's state and the chain (not the scene)")
     t.add_argument("--init-from", type=Path, default=None,
                    help="with --stage head, select or chain: the trained checkpoint to start from")
+    t.add_argument("--symmetric-grasp", action="store_true",
+                   help="with --stage head: the head reads the grasp's finger pads in image order, not as labelled "
+                        "(the gripper is the same turned half a turn)")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS
@@ -254,7 +257,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
                           seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
-                          dropout=args.dropout, stage=args.stage, init_from=args.init_from))
+                          dropout=args.dropout, stage=args.stage, init_from=args.init_from,
+                          symmetric_grasp=args.symmetric_grasp))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

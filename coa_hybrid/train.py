@@ -65,6 +65,7 @@ class TrainConfig:
     dropout: float = 0.0  # in the Transformer layers (of a new run; a resumed run keeps its own)
     stage: str = "full"  # one of STAGES
     init_from: Path | None = None  # the checkpoint whose backbone and chain head the head stage keeps
+    symmetric_grasp: bool = False  # head stage: the head reads the finger pads unordered (PolicyConfig)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -78,6 +79,8 @@ class TrainConfig:
                                  "`coa-hybrid train`)")
         if self.stage == "full" and self.init_from is not None:
             raise UserInputError("--init-from is for --stage head, select or chain; --stage full trains from scratch")
+        if self.symmetric_grasp and self.stage != "head":
+            raise UserInputError("--symmetric-grasp is for --stage head (it changes what the action head reads)")
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
@@ -244,7 +247,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
         if cfg.variant == "dp":
             raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
         policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
-                                   dynamic_selection=cfg.dynamic_selection))
+                                   dynamic_selection=cfg.dynamic_selection, symmetric_grasp=cfg.symmetric_grasp))
         # a head-stage policy of the same variant passes on its head too (a fine-tune, e.g. a DAgger round)
         warm = base.cfg.head_condition == "chain" and base.cfg.variant == cfg.variant
         kept = {k: v for k, v in base.state_dict().items() if warm or not policy.is_head_parameter(k)}

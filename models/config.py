@@ -56,8 +56,15 @@ class PolicyConfig:
     locator_size: int = 128
     locator_channels: tuple[int, ...] = (16, 32)
     locator_window: int = 2  # cells each side of the most likely one that a point averages over (0: all)
+    # the grasp points' most likely cell is sought within this many cells of the object box
+    # centre's (0: anywhere): the grasp on the object the chain names (models.locator)
+    grasp_anchor_radius: int = 0
     label_camera_index: int = 0  # which of the cameras the chain's pixels refer to
     head_condition: str = "scene"
+    # the action head reads the grasp's two finger pads (points 1 and 2) in one image order, not
+    # as labelled: the Panda's gripper is the same turned half a turn, so the pads' order is no
+    # information, and a chain that predicts them swapped would turn the wrist half a turn
+    symmetric_grasp: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -75,12 +82,15 @@ class PolicyConfig:
             raise ValueError(f"label_camera_index must be in [0, {self.n_cameras - 1}], got {self.label_camera_index}")
         if self.locator_size % 4 or len(self.locator_channels) != 2 or any(c % 8 for c in self.locator_channels):
             raise ValueError("locator_size must be a multiple of 4 and locator_channels two multiples of 8")
-        if self.locator_window < 0:
-            raise ValueError(f"locator_window must be >= 0, got {self.locator_window}")
+        if self.locator_window < 0 or self.grasp_anchor_radius < 0:
+            raise ValueError(f"locator_window and grasp_anchor_radius must be >= 0, got {self.locator_window} and "
+                             f"{self.grasp_anchor_radius}")
         if self.head_condition not in HEAD_CONDITIONS:
             raise ValueError(f"head_condition must be one of {HEAD_CONDITIONS}, got {self.head_condition!r}")
         if self.head_condition == "chain" and self.variant == "dp":
             raise ValueError("head_condition 'chain' needs affordances; the dp variant has none")
+        if self.symmetric_grasp and self.n_grasp != 3:
+            raise ValueError(f"symmetric_grasp needs the grasp as TCP + two finger pads (n_grasp 3), got {self.n_grasp}")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))

@@ -30,11 +30,14 @@ class PointLocator(nn.Module):
     coordinates' expectation covers (0: all)."""
 
     def __init__(self, image_size: int, channels: tuple[int, ...], d_model: int, context_dim: int, n_points: int,
-                 window: int = 0):
+                 window: int = 0, anchored: tuple[int, ...] = (), anchor_radius: int = 0):
         super().__init__()
-        if window < 0:
-            raise ValueError(f"window must be >= 0 cells, got {window}")
+        if window < 0 or anchor_radius < 0:
+            raise ValueError(f"window and anchor_radius must be >= 0 cells, got {window} and {anchor_radius}")
+        if any(not 0 < i < n_points for i in anchored):
+            raise ValueError(f"anchored points must be in 1..{n_points - 1} (point 0 is the anchor), got {anchored}")
         self.image_size, self.n_points, self.d, self.window = image_size, n_points, d_model, window
+        self.anchored, self.anchor_radius = tuple(anchored), anchor_radius
         c1, c2 = channels
         self.stem = nn.Sequential(
             nn.Conv2d(3, c1, 3, stride=2, padding=1), nn.GroupNorm(8, c1), nn.GELU(),
@@ -65,15 +68,31 @@ class PointLocator(nn.Module):
         logits = torch.einsum("bpd,bnd->bpn", q, keys) / self.d ** 0.5
         return torch.softmax(self._windowed(logits), dim=-1) @ self.cells, logits
 
+    def _near(self, centre: torch.Tensor, cells: int) -> torch.Tensor:
+        """(B, P, 1) cell indices -> (B, P, G*G) whether each cell is within `cells` of them (each axis)."""
+        g = self.grid
+        ij = torch.arange(g * g, device=centre.device)
+        return (((ij // g) - centre // g).abs() <= cells) & (((ij % g) - centre % g).abs() <= cells)
+
     def _windowed(self, logits: torch.Tensor) -> torch.Tensor:
-        """(B, P, G*G) logits with every cell outside the window around the argmax at -inf."""
+        """(B, P, G*G) logits with every cell outside the window around the argmax at -inf. With
+        `anchored` points and an `anchor_radius`, those points' argmax is taken only within
+        anchor_radius cells of point 0's: each point is located on its own, so with several
+        pieces of trash in view the grasp could sit on one and the object on another; anchored,
+        the grasp is on the object the chain names, as a chain decoded in order would be."""
+        best = logits.argmax(-1, keepdim=True)  # (B, P, 1)
+        if self.anchored and self.anchor_radius:
+            idx = list(self.anchored)
+            near_anchor = self._near(best[:, :1], self.anchor_radius)  # (B, 1, G*G)
+            best = best.clone()
+            best[:, idx] = logits[:, idx].masked_fill(~near_anchor, float("-inf")).argmax(-1, keepdim=True)
+            if not self.window:  # the anchored points' expectation stays near the anchor
+                return torch.cat([logits[:, :1], torch.where(
+                    torch.isin(torch.arange(1, logits.shape[1]), torch.tensor(idx)).view(1, -1, 1) & ~near_anchor,
+                    float("-inf"), logits[:, 1:])], 1)
         if not self.window:
             return logits
-        g = self.grid
-        best = logits.argmax(-1, keepdim=True)  # (B, P, 1)
-        ij = torch.arange(g * g, device=logits.device)
-        near = (((ij // g) - best // g).abs() <= self.window) & (((ij % g) - best % g).abs() <= self.window)
-        return logits.masked_fill(~near, float("-inf"))
+        return logits.masked_fill(~self._near(best, self.window), float("-inf"))
 
     def cell_index(self, points: torch.Tensor) -> torch.Tensor:
         """(..., 2) coordinates in [0, 1] -> the index of the grid cell holding them (clamped to

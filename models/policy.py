@@ -72,6 +72,15 @@ class ChainTensors:
     spatial_logits: torch.Tensor | None = None  # (B, k_s): which placement points exist, for its loss
 
 
+def unordered_pads(grasp: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 2) TCP + two finger pads -> the same with the pads in one image order (the one
+    further left first; the upper one first where they are level): the same for a grasp and
+    its half-turn, which the gripper cannot tell apart."""
+    d = grasp[:, 2] - grasp[:, 1]
+    swap = ((d[:, 0] < 0) | ((d[:, 0] == 0) & (d[:, 1] < 0))).view(-1, 1, 1)
+    return torch.where(swap, grasp[:, [0, 2, 1]], grasp)
+
+
 def _mlp(d_in: int, d_out: int, d_hidden: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
 
@@ -96,7 +105,8 @@ class CoAPolicy(nn.Module):
             self.select_head = _mlp(2 * d, 4, d)
             # points: the box centre, the grasp points, the placement points, the movement polyline
             self.locator = PointLocator(cfg.locator_size, cfg.locator_channels, d, 2 * d, 1 + k_g + k_s + m,
-                                        cfg.locator_window)
+                                        cfg.locator_window, anchored=tuple(range(1, 1 + k_g)),
+                                        anchor_radius=cfg.grasp_anchor_radius)
             self.shape_head = _mlp(2 * d, 2 + k_s, d)  # the box's size; which placement points exist
             self.chain_embed = _mlp(2 * d, d, d)
         if cfg.uses_text:
@@ -175,7 +185,8 @@ class CoAPolicy(nn.Module):
         tokens, pad = [first.unsqueeze(1)], [torch.zeros(b, 1, dtype=torch.bool)]
         if cfg.uses_text:
             select = chain.select if cfg.dynamic_selection else torch.ones_like(chain.select)
-            parts = [chain.box, chain.grasp.flatten(1), chain.spatial.flatten(1), chain.movement.flatten(1)]
+            grasp = unordered_pads(chain.grasp) if cfg.symmetric_grasp else chain.grasp
+            parts = [chain.box, grasp.flatten(1), chain.spatial.flatten(1), chain.movement.flatten(1)]
             # the chain-embedding token (index 0) comes from the backbone: only when the scene is used
             kinds = [k for k in range(5) if k or cfg.head_condition == "scene"]
             if b == 1 and not torch.is_grad_enabled():

@@ -373,6 +373,14 @@ def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, 
     capsys.readouterr()
     assert main(["train", "--stage", "head", "--data", str(data), "--out", str(tmp_path / "c")]) == 2
     assert "--init-from" in capsys.readouterr().err
+    # --symmetric-grasp: a warm start that reads the finger pads unordered, recorded in the config
+    assert main(["train", "--stage", "head", "--symmetric-grasp", "--init-from", str(out), "--data", str(data),
+                 "--out", str(tmp_path / "sym"), "--steps", "1", "--batch-size", "4", "--quiet"]) == 0
+    sym_policy, sym_state, _ = load_checkpoint(tmp_path / "sym")
+    assert sym_policy.cfg.symmetric_grasp and not policy.cfg.symmetric_grasp and sym_state["head_warm_start"]
+    capsys.readouterr()
+    assert main(["train", "--symmetric-grasp", "--data", str(data), "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "--stage head" in capsys.readouterr().err
     assert main(["train", "--init-from", str(ck), "--data", str(data), "--out", str(tmp_path / "c")]) == 2
     assert main(["train", "--stage", "head", "--variant", "dp", "--init-from", str(ck), "--data", str(data),
                  "--out", str(tmp_path / "c"), "--quiet"]) == 2

@@ -62,3 +62,26 @@ def test_window_is_the_whole_grid_when_it_covers_it():
     loc = PointLocator(32, (8, 16), 16, 4, 1, window=8)
     logits = torch.randn(2, 3, 64, generator=torch.Generator().manual_seed(0))
     assert torch.equal(loc._windowed(logits), logits)
+
+
+@pytest.mark.parametrize("window", [0, 2])
+def test_anchored_points_take_the_mode_near_the_anchor(window):
+    """Two places for a point (two pieces of trash): anchored, it takes the one near point 0 (the
+    object) though the other is stronger; unanchored, the stronger one."""
+    loc = PointLocator(64, (8, 16), 8, 8, 3, window=window, anchored=(1,), anchor_radius=2)
+    free = PointLocator(64, (8, 16), 8, 8, 3, window=2)
+    g = loc.grid  # 16 cells a side
+    logits = torch.full((1, 3, g * g), -30.0)
+    near, far = 3 * g + 3, 10 * g + 12  # cells (row 3, col 3) and (row 10, col 12)
+    logits[0, 0, 4 * g + 4] = 5.0  # the anchor, one cell from `near`
+    for p in (1, 2):
+        logits[0, p, near], logits[0, p, far] = 4.0, 4.5  # the far mode is the stronger one
+    centre = lambda idx: torch.tensor([(idx % g + 0.5) / g, (idx // g + 0.5) / g])  # noqa: E731
+    for m, expect in ((loc, [near, far]), (free, [far, far])):
+        pts = torch.softmax(m._windowed(logits), -1) @ m.cells
+        for p, cell in zip((1, 2), expect):  # point 2 is not anchored: it keeps the stronger mode
+            if m is loc and p == 2 and not window:
+                continue  # over the whole grid an unanchored point averages both modes
+            torch.testing.assert_close(pts[0, p], centre(cell), atol=0.02, rtol=0)
+    with pytest.raises(ValueError, match="anchored points"):
+        PointLocator(32, (8, 16), 8, 8, 3, anchored=(0,), anchor_radius=2)

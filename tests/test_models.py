@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
 from models.config import HEAD_STATE_DIM, PolicyConfig
@@ -318,3 +320,33 @@ def test_the_chain_loss_trains_backbone_and_chain_head_not_the_action_head():
         torch.testing.assert_close(full[k], after[k])
     with pytest.raises(ValueError, match="predicts no chain"):
         CoAPolicy(PolicyConfig(variant="dp", **SMALL)).chain_loss(batch)
+
+
+@given(st.lists(st.floats(0.0, 1.0, allow_nan=False, width=32), min_size=12, max_size=12))
+def test_unordered_pads_are_the_same_for_a_grasp_and_its_half_turn(xs):
+    from models.policy import unordered_pads
+
+    g = torch.tensor(xs, dtype=torch.float32).view(2, 3, 2)
+    u = unordered_pads(g)
+    torch.testing.assert_close(u, unordered_pads(g[:, [0, 2, 1]]), rtol=0, atol=0)
+    torch.testing.assert_close(u[:, 0], g[:, 0], rtol=0, atol=0)  # the TCP stays first
+    for b in range(2):  # the same two pads, the one further left first
+        assert sorted(map(tuple, u[b, 1:].tolist())) == sorted(map(tuple, g[b, 1:].tolist()))
+        assert u[b, 1, 0] <= u[b, 2, 0]
+
+
+def test_a_symmetric_grasp_head_cannot_tell_swapped_pads_apart():
+    torch.manual_seed(0)
+    batch = _batch(PolicyConfig(**SMALL))
+    state = torch.randn(4, HEAD_STATE_DIM)
+    out = {}
+    for sym in (False, True):
+        policy = CoAPolicy(PolicyConfig(head_condition="chain", symmetric_grasp=sym, **SMALL)).eval()
+        chains = [ChainTensors(batch["select_mask"], batch["box"], g, batch["spatial"], batch["movement"])
+                  for g in (batch["grasp"], batch["grasp"][:, [0, 2, 1]])]
+        with torch.no_grad():
+            out[sym] = [policy.condition(None, c, batch["overlay"], state) for c in chains]
+    torch.testing.assert_close(out[True][0], out[True][1])
+    assert not torch.allclose(out[False][0], out[False][1])
+    with pytest.raises(ValueError, match="n_grasp 3"):
+        PolicyConfig(symmetric_grasp=True, n_grasp=2)
