@@ -3,7 +3,7 @@
 Batches are drawn statelessly: the indices of step k come from a generator seeded with
 (seed, k), so a resumed run continues with exactly the batches it would have seen.
 
-Three stages. "full" trains every part of the policy from scratch on image windows. "head"
+Four stages. "full" trains every part of the policy from scratch on image windows. "head"
 starts from a trained checkpoint (`init_from`), freezes its backbone and chain head, and trains
 a new action head that does not see the scene (head_condition "chain": the robot's state, the
 chain and its overlay, the chain's points lifted to 3D) on every step held in memory. Started
