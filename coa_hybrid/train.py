@@ -40,9 +40,6 @@ from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
 
 
-STAGES = TRAIN_STAGES
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     data: tuple[Path, ...]  # one dataset or several (demos of all are pooled)
@@ -63,15 +60,15 @@ class TrainConfig:
     ema_decay: float = 0.999  # weights that ship: an exponential moving average (0: the raw weights)
     warmup: int = 200  # steps of linear learning-rate warmup, then cosine decay to 0 at `steps`
     dropout: float = 0.0  # in the Transformer layers (of a new run; a resumed run keeps its own)
-    stage: str = "full"  # one of STAGES
+    stage: str = "full"  # one of TRAIN_STAGES
     init_from: Path | None = None  # the checkpoint whose backbone and chain head the head stage keeps
     symmetric_grasp: bool = False  # head stage: the head reads the finger pads unordered (PolicyConfig)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
                            else tuple(Path(p) for p in self.data))
-        if self.stage not in STAGES:
-            raise UserInputError(f"unknown stage {self.stage!r}; valid stages: {', '.join(STAGES)}")
+        if self.stage not in TRAIN_STAGES:
+            raise UserInputError(f"unknown stage {self.stage!r}; valid stages: {', '.join(TRAIN_STAGES)}")
         if self.init_from is not None:
             object.__setattr__(self, "init_from", Path(self.init_from))
         if self.stage != "full" and self.init_from is None and not self.resume:
@@ -315,8 +312,8 @@ def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     extra.update(stage=cfg.stage, init_from=str(state["init_from"] if st.resumed else cfg.init_from),
                  init_sha256=st.init_sha256, selection_groups=int(len(counts)),
                  contradicting_windows=int((groups < 0).sum()))
-    if not select:  # what a head-stage checkpoint records of its head carries over
-        extra.update({k: state[k] for k in ("head_warm_start",) if k in state})
+    if not select and "head_warm_start" in state:  # what a head-stage checkpoint records of its head
+        extra["head_warm_start"] = state["head_warm_start"]
     loss = (lambda model, batch, g: model.select_loss(batch)) if select else \
         (lambda model, batch, g: model.chain_loss(batch))
     run = _Run(policy, st.optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,

@@ -82,14 +82,12 @@ class PointLocator(nn.Module):
         the grasp is on the object the chain names, as a chain decoded in order would be."""
         best = logits.argmax(-1, keepdim=True)  # (B, P, 1)
         if self.anchored and self.anchor_radius:
-            idx = list(self.anchored)
-            near_anchor = self._near(best[:, :1], self.anchor_radius)  # (B, 1, G*G)
-            best = best.clone()
-            best[:, idx] = logits[:, idx].masked_fill(~near_anchor, float("-inf")).argmax(-1, keepdim=True)
+            anchored = torch.zeros(logits.shape[1], dtype=torch.bool, device=logits.device)
+            anchored[list(self.anchored)] = True
+            outside = anchored.view(1, -1, 1) & ~self._near(best[:, :1], self.anchor_radius)  # (B, P, G*G)
             if not self.window:  # the anchored points' expectation stays near the anchor
-                return torch.cat([logits[:, :1], torch.where(
-                    torch.isin(torch.arange(1, logits.shape[1]), torch.tensor(idx)).view(1, -1, 1) & ~near_anchor,
-                    float("-inf"), logits[:, 1:])], 1)
+                return logits.masked_fill(outside, float("-inf"))
+            best = logits.masked_fill(outside, float("-inf")).argmax(-1, keepdim=True)
         if not self.window:
             return logits
         return logits.masked_fill(~self._near(best, self.window), float("-inf"))
