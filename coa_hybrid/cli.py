@@ -109,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--stop-margin", type=float, default=None, metavar="RAD",
                    help="with --dagger: hand over when a wrist joint (5-7) target comes this close to its stop "
                         "(default 0.5; 0: only past the range)")
+    c.add_argument("--miss-handover", action="store_true",
+                   help="with --dagger: also hand over when the fingers, commanded closed, have shut on nothing "
+                        "(a missed or slipped grasp: the expert re-opens and re-grasps)")
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -217,7 +220,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
                         **({} if args.clearance is None else {"clearance": args.clearance}),
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
-                        **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}))
+                        **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
+                        miss_handover=args.miss_handover)
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

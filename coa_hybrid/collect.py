@@ -221,9 +221,12 @@ class CollectConfig:
     dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
+    miss_handover: bool = DaggerConfig.miss_handover  # with dagger: hand over when the fingers shut on nothing
 
     def __post_init__(self) -> None:
         DaggerConfig(handover_max=self.handover_max, stop_margin=self.stop_margin)  # validates
+        if self.miss_handover and self.dagger is None:
+            raise UserInputError("--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT")
         if self.dagger is not None and self.perturbation:
             raise UserInputError("--dagger records the planner from the policy's states: it takes no --perturb")
         if not 0.0 <= self.perturbation <= 0.1:
@@ -278,7 +281,8 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
                             clearance=cfg.clearance, mode=DAGGER if cfg.dagger else "planner",
-                            dagger=DaggerConfig(handover_max=cfg.handover_max, stop_margin=cfg.stop_margin))
+                            dagger=DaggerConfig(handover_max=cfg.handover_max, stop_margin=cfg.stop_margin,
+                                                miss_handover=cfg.miss_handover))
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:

@@ -19,6 +19,9 @@ episode stays clean enough to finish. It hands over to the planner
   joint targets leave free; the policy's base and wrist turn together onto joint 7's stop that
   way, where the expert never goes,
 - when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
+- with `miss_handover`, when the fingers, commanded closed, have shut on nothing (`missed_grasp`):
+  a missed or slipped grasp. The expert never closes on nothing, so the policy has no label
+  there and carries the empty hand on to the bin; the expert's labels re-open and re-grasp,
 
 whichever comes first. The planner then backs out of its clearance margin (the verified mode's
 retreat), finishes the current segment (picks the target, or places what is held) and the rest
@@ -32,8 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
 from coa_hybrid.errors import UserInputError
+from coa_hybrid.expert import FINGERS_SETTLED
 from coa_hybrid.hybrid import VerifiedAgent
 from coa_hybrid.scene import mirror_shapes
 from planners.collision import CollisionQuery
@@ -44,11 +48,14 @@ from robots.limits import JointLimits
 class DaggerConfig:
     """handover_max [s]: the latest hand-over (simulated time); min_handover [s]: the earliest;
     stop_margin [rad]: hand over when a wrist joint's target comes this close to its stop (planner
-    demos keep joints 5-7 at least 0.67 rad from their stops; the base and the elbow come closer)."""
+    demos keep joints 5-7 at least 0.67 rad from their stops; the base and the elbow come closer);
+    miss_handover: hand over when the fingers have shut on nothing (off by default: rounds
+    collected before it reproduce)."""
 
     handover_max: float = 25.0
     min_handover: float = 0.5
     stop_margin: float = 0.5
+    miss_handover: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_handover < self.handover_max:
@@ -85,6 +92,14 @@ def self_motion(q_now: np.ndarray, targets: np.ndarray, fk, *, joint_step: float
     return all(np.linalg.norm(fk(q).translation - p0) < tcp_still for q in targets)
 
 
+def missed_grasp(commanded_width: float, width: float, finger_speed: float, holding: bool) -> bool:
+    """Whether the hand, commanded closed (`commanded_width` below half the opening), has shut on
+    nothing: the fingers have stopped (slower than FINGERS_SETTLED) under GRASP_MIN_WIDTH apart
+    with no object held. Fingers still moving are not judged."""
+    return (commanded_width < 0.5 * GRIPPER_WIDTH_MAX and finger_speed < FINGERS_SETTLED and width < GRASP_MIN_WIDTH
+            and not holding)
+
+
 def joint_watch(targets: np.ndarray, allowed: tuple[np.ndarray, np.ndarray], limits: JointLimits,
                 stop_margin: float) -> str | None:
     """"q_limit" if a joint target (N, 7) is outside `allowed` (lo, hi: the safety filter's range),
@@ -104,10 +119,12 @@ class DaggerAgent(VerifiedAgent):
     `recording` turns True when the expert takes over; `target`, `holding`, `intended_q` and
     `grasp_points` are the expert's (what a `DemoRecorder` labels the steps with)."""
 
-    def __init__(self, *args, handover_at: float, stop_margin: float = DaggerConfig.stop_margin, **kwargs):
+    def __init__(self, *args, handover_at: float, stop_margin: float = DaggerConfig.stop_margin,
+                 miss_handover: bool = DaggerConfig.miss_handover, **kwargs):
         super().__init__(*args, **kwargs)
         self.handover_at = float(handover_at)
         self.stop_margin = float(stop_margin)
+        self.miss_handover = bool(miss_handover)
         self.recording = False
         self.handover: dict | None = None
 
@@ -185,6 +202,9 @@ class DaggerAgent(VerifiedAgent):
             self.send_chunk(acts)  # as the learned mode sends it
             self._gripper = GRIPPER_WIDTH_MAX if acts[-1, 7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
             self._update_holding()
+            if self.miss_handover and missed_grasp(self._gripper, env.observe().gripper_width, env.finger_speed(),
+                                                   self.expert.holding):
+                return self._handover(target, "missed_grasp")
             if self._stalled(target):
                 return self._handover(target, "stalled")
         return None

@@ -158,7 +158,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
                          f"the policy hands over to the planner at {handover:.2f} s at the latest"))
         budget = cfg.time_limit if cfg.time_limit is not None else env.task.time_limit
         expert = DaggerAgent(env, report, policy, panda=panda, instruction=instruction, handover_at=handover,
-                             stop_margin=cfg.dagger.stop_margin, decoding=cfg.decoding,
+                             stop_margin=cfg.dagger.stop_margin, miss_handover=cfg.dagger.miss_handover,
+                             decoding=cfg.decoding,
                              time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance))
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))

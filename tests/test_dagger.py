@@ -145,3 +145,44 @@ def test_self_motion_hands_over_when_joints_turn_and_the_tcp_stays(panda):
     assert np.max(np.abs(path - q0)) > 0.45
     assert np.linalg.norm(fk(path[-1]).translation - fk(q0).translation) < 0.01
     assert self_motion(q0, path[9::10], fk)
+
+
+def test_a_hand_shut_on_nothing_hands_over_with_miss_handover(ck, panda):
+    """The policy closes the hand where there is nothing to grasp: with `miss_handover` the expert
+    takes over once the fingers have shut (a missed grasp), without it only the stall watch does."""
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+    from coa_hybrid.dagger import DaggerAgent, missed_grasp
+    from coa_hybrid.env import EnvConfig, Environment
+    from coa_hybrid.report import SafetyReport
+    from coa_hybrid.tasks import make_task
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    policy = load_policy(ck)
+
+    def episode(miss_handover: bool) -> tuple[str, float]:
+        env.reset(5)
+        agent = DaggerAgent(env, SafetyReport(run={}), policy, panda=panda, instruction=env.instruction,
+                            handover_at=60.0, miss_handover=miss_handover, time_limit=60.0)
+        hold_closed = lambda: (np.tile(np.r_[env.commanded_q, 0.0], (4, 1)), None, None)  # stay, close
+        agent.decide = hold_closed
+        agent._handover = lambda target, why: why
+        return agent._act(), env.t
+
+    why, t = episode(True)
+    assert why == "missed_grasp" and t < 2.0
+    assert env.observe().gripper_width < 0.004 and env.finger_speed() < 0.002
+    why_off, t_off = episode(False)
+    assert why_off == "stalled" and t_off > t
+    # the predicate: judged only once the fingers have stopped, only for a hand commanded closed and empty
+    assert missed_grasp(0.0, 0.001, 0.0, holding=False)
+    assert not missed_grasp(0.0, 0.001, 0.05, holding=False)  # still closing
+    assert not missed_grasp(GRIPPER_WIDTH_MAX, 0.001, 0.0, holding=False)  # commanded open
+    assert not missed_grasp(0.0, 0.02, 0.0, holding=False)  # shut on something
+    assert not missed_grasp(0.0, 0.001, 0.0, holding=True)  # the holding watch releases it first
+
+
+def test_miss_handover_needs_dagger(tmp_path, capsys):
+    base = ["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(tmp_path / "d.h5"), "--quiet"]
+    assert main(base + ["--miss-handover"]) == 2
+    assert "--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT" in capsys.readouterr().err
