@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--symmetric-grasp", action="store_true",
                    help="with --stage head: the head reads the grasp's finger pads in image order, not as labelled "
                         "(the gripper is the same turned half a turn)")
+    t.add_argument("--predicted-chain", type=float, default=0.0, metavar="P",
+                   help="with --stage head: at this share of the steps (0-1) the head is conditioned on the chain "
+                        "the init checkpoint predicts there, not the label (default 0)")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS
@@ -262,7 +265,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
                           seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
                           dropout=args.dropout, stage=args.stage, init_from=args.init_from,
-                          symmetric_grasp=args.symmetric_grasp))
+                          symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

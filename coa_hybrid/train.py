@@ -63,6 +63,7 @@ class TrainConfig:
     stage: str = "full"  # one of TRAIN_STAGES
     init_from: Path | None = None  # the checkpoint whose backbone and chain head the head stage keeps
     symmetric_grasp: bool = False  # head stage: the head reads the finger pads unordered (PolicyConfig)
+    predicted_chain: float = 0.0  # head stage: share of steps conditioned on the init's predicted chain
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -78,6 +79,10 @@ class TrainConfig:
             raise UserInputError("--init-from is for --stage head, select or chain; --stage full trains from scratch")
         if self.symmetric_grasp and self.stage != "head":
             raise UserInputError("--symmetric-grasp is for --stage head (it changes what the action head reads)")
+        if self.predicted_chain and self.stage != "head":
+            raise UserInputError("--predicted-chain is for --stage head (it changes the chain the action head reads)")
+        if not 0.0 <= self.predicted_chain <= 1.0:
+            raise UserInputError(f"--predicted-chain must be in [0, 1], got {self.predicted_chain}")
         if self.variant not in VARIANTS:
             raise UserInputError(f"unknown variant {self.variant!r}; valid variants: {', '.join(VARIANTS)}")
         for name in ("steps", "batch_size", "val_every", "val_batches", "n_obs", "horizon"):
@@ -257,13 +262,16 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
     samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
                           stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
-                          overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None)
+                          overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
+                          chain_policy=base if cfg.predicted_chain else None, predicted_fraction=cfg.predicted_chain,
+                          cameras=tuple(state["cameras"]), seed=cfg.seed)
     is_val = np.isin(samples.demo_index, val_idx)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
     extra.update(normalizer=samples.normalizer.to_json(), stage="head",
                  init_from=str(state["init_from"] if resumed else cfg.init_from),
-                 init_sha256=init_sha256, head_warm_start=bool(state.get("head_warm_start") if resumed else warm))
+                 init_sha256=init_sha256, head_warm_start=bool(state.get("head_warm_start") if resumed else warm),
+                 predicted_chain_steps=int(samples.predicted.sum()))
     run = _Run(policy, optim, step0, log, len(tr), len(va), lambda idx: samples.batch(tr[idx]),
                (lambda idx: samples.batch(va[idx])) if len(va) else None,
                lambda model, batch, g: model.head_loss(batch, g), extra, len(train_idx), len(val_idx))

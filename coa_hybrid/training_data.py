@@ -166,11 +166,27 @@ class HeadSamples:
     normalized by the range of the demos `stats_demos` (indices into all the files' demos, file
     0's first; all by default: pass the training split), or, with `keep_action_range`, by the
     normalizer's own range (a fine-tuned head keeps the scale it was trained on). `demo_index`
-    (N,): each step's demo."""
+    (N,): each step's demo.
+
+    `chain_policy` with `predicted_fraction` p > 0: at a share p of the steps (drawn per demo from
+    `seed`), the chain that conditions the head is the one `chain_policy`'s backbone and chain
+    head predict from that step's observation history (its selection, geometry, overlay and
+    lifted points, exactly as the agent computes them in closed loop), not the label: the head
+    learns the expert's action from the chain it will be given, errors included (a missed
+    grasp the selection reads as "held", grasp points on another wad). `predicted` (N,): which
+    steps got a predicted chain."""
 
     def __init__(self, paths: Sequence[Path], proprio_normalizer: Normalizer, *, horizon: int = 8,
                  stats_demos: Sequence[int] | None = None, keep_action_range: bool = False,
-                 overlay_size: int | None = None, quiet: bool = False):
+                 overlay_size: int | None = None, quiet: bool = False, chain_policy=None,
+                 predicted_fraction: float = 0.0, cameras: Sequence[str] = ("front", "wrist"), seed: int = 0):
+        if not 0.0 <= predicted_fraction <= 1.0:
+            raise UserInputError(f"--predicted-chain must be in [0, 1], got {predicted_fraction}")
+        if predicted_fraction > 0 and chain_policy is None:
+            raise ValueError("predicted_fraction > 0 needs the chain_policy that predicts the chains")
+        self.chain_policy, self.predicted_fraction = chain_policy, float(predicted_fraction)
+        self.cameras, self.seed = tuple(cameras), int(seed)
+        self.proprio_normalizer = proprio_normalizer
         self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
         files = [open_dataset(p) for p in self.paths]
         try:
@@ -184,16 +200,51 @@ class HeadSamples:
                     groups if stats_demos is None else [groups[d] for d in stats_demos], horizon)
                 self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max)
             parts: dict[str, list[np.ndarray]] = {}
-            for g in tqdm(groups, desc="head samples", disable=quiet, dynamic_ncols=True):
-                for k, v in self._demo(g, horizon, overlay_size).items():
+            predicted = []
+            for d, g in enumerate(tqdm(groups, desc="head samples", disable=quiet, dynamic_ncols=True)):
+                arrays, used = self._demo(g, horizon, overlay_size, d)
+                predicted.append(used)
+                for k, v in arrays.items():
                     parts.setdefault(k, []).append(v)
         finally:
             for f in files:
                 f.close()
         self.demo_index = np.concatenate([np.full(len(a), d) for d, a in enumerate(parts["actions"])])
         self.arrays = {k: np.concatenate(v) for k, v in parts.items()}
+        self.predicted = np.concatenate(predicted)
 
-    def _demo(self, g: h5py.Group, horizon: int, overlay_size: int | None) -> dict[str, np.ndarray]:
+    def _predicted_chains(self, g: h5py.Group, steps: np.ndarray, cam: str, wh: tuple[int, int],
+                          batch: int = 64) -> dict[int, tuple[dict[str, np.ndarray], AffordanceChain]]:
+        """For each of `steps`: the chain `chain_policy` predicts from the step's observation history
+        (as `agent.PolicyAgent` feeds it: the same cameras, history and normalization), as the head
+        reads it (normalized geometry and selection) and in pixels (for the overlay and lifting)."""
+        from coa_hybrid.agent import chain_to_pixels
+        from models.tokenizer import Tokenizer
+
+        policy = self.chain_policy
+        n_obs, T = policy.cfg.n_obs, len(g["actions"])
+        rgb = {c: g["obs"][f"{c}_rgb"][()] for c in self.cameras}
+        proprio = self.proprio_normalizer.normalize_proprio(g["obs"]["proprio"][()]).astype(np.float32)
+        words, pad = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len).encode([str(g.attrs["instruction"])])
+        out = {}
+        for i in range(0, len(steps), batch):
+            chunk = steps[i: i + batch]
+            hist = np.clip(chunk[:, None] + np.arange(-n_obs + 1, 1)[None], 0, T - 1)  # (B, n_obs)
+            images = np.stack([rgb[c][hist] for c in self.cameras], axis=2)  # (B, n_obs, n_cam, H, W, 3)
+            with torch.no_grad():
+                context = policy.encode(torch.from_numpy(images).permute(0, 1, 2, 5, 3, 4).float() / 255.0,
+                                        torch.from_numpy(proprio[hist]), words.expand(len(chunk), -1),
+                                        pad.expand(len(chunk), -1))
+                chain = policy.predict_chain(context)
+            for j, t in enumerate(chunk):
+                fields = {"select_mask": chain.select[j].numpy(), "box": chain.box[j].numpy(),
+                          "grasp": chain.grasp[j].numpy(), "spatial": chain.spatial[j].numpy(),
+                          "movement": chain.movement[j].numpy(), "spatial_valid": chain.spatial_valid[j].numpy()}
+                out[int(t)] = (fields, chain_to_pixels(chain, j, wh, cam, "object"))
+        return out
+
+    def _demo(self, g: h5py.Group, horizon: int, overlay_size: int | None, d: int
+              ) -> tuple[dict[str, np.ndarray], np.ndarray]:
         cam = str(g.attrs["label_camera"])
         actions, proprio = g["actions"][()], g["obs"]["proprio"][()]
         depth, poses = g["obs"][f"{cam}_depth"][()], g["obs"][f"{cam}_T_world_cam"][()]
@@ -206,9 +257,17 @@ class HeadSamples:
         out["select_mask"] = g["affordance"]["select_mask"][()].astype(bool)
         out["actions"] = np.stack([self.normalizer.to_relative(actions[np.minimum(np.arange(t, t + horizon), T - 1)],
                                                                proprio[t, :7]) for t in range(T)])
+        used = np.zeros(T, dtype=bool)
+        pred = {}
+        if self.predicted_fraction > 0:
+            used = np.random.default_rng([self.seed, d, 0xC4A1]).random(T) < self.predicted_fraction
+            pred = self._predicted_chains(g, np.flatnonzero(used), cam, (w, h))
+            for t, (fields, _) in pred.items():
+                for k, v in fields.items():
+                    out[k][t] = v
         states, drawn = [], []
         for t in range(T):
-            chain = parse(texts[t], camera=cam).chain
+            chain = pred[t][1] if t in pred else parse(texts[t], camera=cam).chain
             states.append(head_state_features(proprio[t], self.normalizer, chain,
                                               PinholeCamera(cam, K, poses[t].astype(float), w, h), depth[t]))
             if frames is not None:
@@ -220,7 +279,7 @@ class HeadSamples:
                 img = torch.nn.functional.interpolate(img, size=(overlay_size, overlay_size), mode="bilinear",
                                                       align_corners=False, antialias=True)
             out["overlay"] = img.round().clamp(0, 255).to(torch.uint8).numpy()
-        return out
+        return out, used
 
     def __len__(self) -> int:
         return len(self.arrays["actions"])

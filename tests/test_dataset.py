@@ -333,6 +333,54 @@ def test_head_samples_lift_the_chain_onto_the_objects(data):
     assert np.array_equal(HeadSamples(data, wide, quiet=True).normalizer.action_max, hs.normalizer.action_max)
 
 
+def test_head_samples_can_condition_on_the_chain_the_policy_predicts(data, ck, tmp_path, capsys):
+    """--predicted-chain: at a share of the steps the head reads the chain the init's backbone and
+    chain head predict from that step's observation history (as in closed loop), not the label;
+    the other steps and every action label stay as they were."""
+    from coa_hybrid.training_data import HeadSamples, Normalizer
+    from models.checkpoint import load_checkpoint
+    from models.tokenizer import Tokenizer
+
+    policy, state, _ = load_checkpoint(ck)
+    policy.eval()
+    norm = Normalizer.from_json(state["normalizer"])
+    gt = HeadSamples(data, norm, overlay_size=32, quiet=True)
+    kw = dict(overlay_size=32, quiet=True, chain_policy=policy, cameras=tuple(state["cameras"]))
+    pr = HeadSamples(data, norm, predicted_fraction=0.5, **kw)
+    m = pr.predicted
+    assert not gt.predicted.any() and 0.3 < m.mean() < 0.7
+    for k, v in gt.arrays.items():
+        assert np.array_equal(v[~m], pr.arrays[k][~m]), k  # the labelled steps are untouched
+    assert np.array_equal(gt.arrays["actions"], pr.arrays["actions"])  # the expert's labels everywhere
+    assert not np.allclose(gt.arrays["grasp"][m], pr.arrays["grasp"][m])
+    # the predicted steps hold what the backbone predicts from the same window a training batch gives it
+    windows = DemoWindows(data, normalizer=norm, cameras=tuple(state["cameras"]), overlay=False)
+    words, pad = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len).encode([windows[0]["instruction"]])
+    idx = np.flatnonzero(m)[[0, 1, -1]]
+    items = [windows[int(i)] for i in idx]
+    with torch.no_grad():
+        chain = policy.predict_chain(policy.encode(torch.stack([it["rgb"] for it in items]),
+                                                   torch.stack([it["proprio"] for it in items]),
+                                                   words.expand(3, -1), pad.expand(3, -1)))
+    for key, value in (("select_mask", chain.select), ("box", chain.box), ("grasp", chain.grasp),
+                       ("movement", chain.movement)):
+        np.testing.assert_allclose(pr.arrays[key][idx], value.numpy(), atol=1e-5, err_msg=key)
+    # seeded: the same steps again; all of them at 1
+    assert np.array_equal(HeadSamples(data, norm, predicted_fraction=0.5, **kw).predicted, m)
+    assert HeadSamples(data, norm, predicted_fraction=1.0, **kw).predicted.all()
+    with pytest.raises(UserInputError, match=r"--predicted-chain must be in \[0, 1\]"):
+        HeadSamples(data, norm, predicted_fraction=1.5, **kw)
+    # the head stage takes it and records how many steps read a predicted chain
+    out = tmp_path / "pred"
+    assert main(["train", "--stage", "head", "--init-from", str(ck), "--data", str(data), "--out", str(out),
+                 "--predicted-chain", "0.5", "--steps", "2", "--batch-size", "4", "--quiet"]) == 0
+    assert load_checkpoint(out)[1]["predicted_chain_steps"] == int(m.sum())
+    capsys.readouterr()
+    assert main(["train", "--predicted-chain", "0.5", "--data", str(data), "--out", str(tmp_path / "c"),
+                 "--quiet"]) == 2
+    assert "--predicted-chain is for --stage head" in capsys.readouterr().err
+
+
 def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, tmp_path, capsys):
     from coa_hybrid.train import TrainConfig, train
     from models.checkpoint import load_checkpoint, weights_sha256
