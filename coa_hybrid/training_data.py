@@ -185,6 +185,10 @@ class HeadSamples:
         if predicted_fraction > 0 and chain_policy is None:
             raise ValueError("predicted_fraction > 0 needs the chain_policy that predicts the chains")
         self.chain_policy, self.predicted_fraction = chain_policy, float(predicted_fraction)
+        if chain_policy is not None:
+            from models.tokenizer import Tokenizer
+
+            self.tokenizer = Tokenizer(chain_policy.cfg.vocab, chain_policy.cfg.max_text_len)
         self.cameras, self.seed = tuple(cameras), int(seed)
         self.proprio_normalizer = proprio_normalizer
         self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
@@ -214,18 +218,19 @@ class HeadSamples:
         self.predicted = np.concatenate(predicted)
 
     def _predicted_chains(self, g: h5py.Group, steps: np.ndarray, cam: str, wh: tuple[int, int],
-                          batch: int = 64) -> dict[int, tuple[dict[str, np.ndarray], AffordanceChain]]:
+                          proprio: np.ndarray, batch: int = 64
+                          ) -> dict[int, tuple[dict[str, np.ndarray], AffordanceChain]]:
         """For each of `steps`: the chain `chain_policy` predicts from the step's observation history
         (as `agent.PolicyAgent` feeds it: the same cameras, history and normalization), as the head
-        reads it (normalized geometry and selection) and in pixels (for the overlay and lifting)."""
+        reads it (normalized geometry and selection) and in pixels (for the overlay and lifting).
+        `proprio` (T, 16): the demo's, as recorded."""
         from coa_hybrid.agent import chain_to_pixels
-        from models.tokenizer import Tokenizer
 
         policy = self.chain_policy
-        n_obs, T = policy.cfg.n_obs, len(g["actions"])
+        n_obs, T = policy.cfg.n_obs, len(proprio)
         rgb = {c: g["obs"][f"{c}_rgb"][()] for c in self.cameras}
-        proprio = self.proprio_normalizer.normalize_proprio(g["obs"]["proprio"][()]).astype(np.float32)
-        words, pad = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len).encode([str(g.attrs["instruction"])])
+        proprio = self.proprio_normalizer.normalize_proprio(proprio).astype(np.float32)
+        words, pad = self.tokenizer.encode([str(g.attrs["instruction"])])
         out = {}
         for i in range(0, len(steps), batch):
             chunk = steps[i: i + batch]
@@ -261,7 +266,7 @@ class HeadSamples:
         pred = {}
         if self.predicted_fraction > 0:
             used = np.random.default_rng([self.seed, d, 0xC4A1]).random(T) < self.predicted_fraction
-            pred = self._predicted_chains(g, np.flatnonzero(used), cam, (w, h))
+            pred = self._predicted_chains(g, np.flatnonzero(used), cam, (w, h), proprio)
             for t, (fields, _) in pred.items():
                 for k, v in fields.items():
                     out[k][t] = v
