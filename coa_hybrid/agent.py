@@ -195,7 +195,8 @@ class PolicyAgent:
             does not see the scene)."""
             d = depth if depth is not None else self.env.render(cam, rgb=False, depth=True).depth
             pixels = chain_to_pixels(chain, 0, wh, cam, self.label)
-            f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), d)
+            f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), d,
+                                    self.lp.policy.cfg.head_features)
             return torch.from_numpy(f).unsqueeze(0)
 
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,

@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--every", type=_positive_int, default=10, help="write every N-th step as a PNG")
     s.add_argument("--video", action="store_true", help="also write overlay.mp4 of every step")
 
-    from models.config import VARIANTS
+    from models.config import HEAD_STATE_DIMS, VARIANTS
 
     t = sub.add_parser("train", help="train the CoA policy (or an ablation variant) on a dataset")
     t.add_argument("--data", type=Path, required=True, action="append",
@@ -158,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--symmetric-grasp", action="store_true",
                    help="with --stage head: the head reads the grasp's finger pads in image order, not as labelled "
                         "(the gripper is the same turned half a turn)")
+    t.add_argument("--head-features", type=int, default=None, choices=sorted(HEAD_STATE_DIMS),
+                   help="with --stage head: the head's state features (1: joints, TCP pose, lifted grasp and "
+                        "placement; 2 adds the grasp offset at cm scale, the wrist's turn to the finger axis and "
+                        "which points exist); default: the init's for a fine-tune, else 1")
     t.add_argument("--predicted-chain", type=float, default=0.0, metavar="P",
                    help="with --stage head: at this share of the steps (0-1) the head is conditioned on the chain "
                         "the init checkpoint predicts there, not the label (default 0)")
@@ -265,7 +269,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
                           seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
                           dropout=args.dropout, stage=args.stage, init_from=args.init_from,
-                          symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain))
+                          symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
+                          head_features=args.head_features))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

@@ -35,10 +35,12 @@ from coa_hybrid.tasks import TASKS
 from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
 from models.checkpoint import (CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint,
                                weights_sha256)
-from models.config import VARIANTS, PolicyConfig
+from models.config import HEAD_STATE_DIMS, VARIANTS, PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
 
+#: the state features of a new action head (`--head-features`, models.config.HEAD_STATE_DIMS)
+DEFAULT_HEAD_FEATURES = 1
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -64,6 +66,9 @@ class TrainConfig:
     init_from: Path | None = None  # the checkpoint whose backbone and chain head the head stage keeps
     symmetric_grasp: bool = False  # head stage: the head reads the finger pads unordered (PolicyConfig)
     predicted_chain: float = 0.0  # head stage: share of steps conditioned on the init's predicted chain
+    # head stage: the head's state features (HEAD_STATE_DIMS); None: the init's for a fine-tune of a
+    # head-stage checkpoint, else DEFAULT_HEAD_FEATURES
+    head_features: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -81,6 +86,11 @@ class TrainConfig:
             raise UserInputError("--symmetric-grasp is for --stage head (it changes what the action head reads)")
         if self.predicted_chain and self.stage != "head":
             raise UserInputError("--predicted-chain is for --stage head (it changes the chain the action head reads)")
+        if self.head_features is not None and self.stage != "head":
+            raise UserInputError("--head-features is for --stage head (it changes what the action head reads)")
+        if self.head_features is not None and self.head_features not in HEAD_STATE_DIMS:
+            raise UserInputError(f"unknown head feature set {self.head_features}; valid: "
+                                 f"{', '.join(map(str, sorted(HEAD_STATE_DIMS)))}")
         if not 0.0 <= self.predicted_chain <= 1.0:
             raise UserInputError(f"--predicted-chain must be in [0, 1], got {self.predicted_chain}")
         if self.variant not in VARIANTS:
@@ -248,10 +258,14 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     else:
         if cfg.variant == "dp":
             raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
+        is_head = base.cfg.head_condition == "chain"
+        features = cfg.head_features or (base.cfg.head_features if is_head else DEFAULT_HEAD_FEATURES)
         policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
-                                   dynamic_selection=cfg.dynamic_selection, symmetric_grasp=cfg.symmetric_grasp))
-        # a head-stage policy of the same variant passes on its head too (a fine-tune, e.g. a DAgger round)
-        warm = base.cfg.head_condition == "chain" and base.cfg.variant == cfg.variant
+                                   dynamic_selection=cfg.dynamic_selection, symmetric_grasp=cfg.symmetric_grasp,
+                                   head_features=features))
+        # a head-stage policy of the same variant and state features passes on its head too (a
+        # fine-tune, e.g. a DAgger round)
+        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head_features == features
         kept = {k: v for k, v in base.state_dict().items() if warm or not policy.is_head_parameter(k)}
         missing, unexpected = policy.load_state_dict(kept, strict=False)
         assert not unexpected and all(policy.is_head_parameter(k) for k in missing), (missing, unexpected)
@@ -264,7 +278,7 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
                           stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
                           overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
                           chain_policy=base if cfg.predicted_chain else None, predicted_fraction=cfg.predicted_chain,
-                          cameras=tuple(state["cameras"]), seed=cfg.seed)
+                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features)
     is_val = np.isin(samples.demo_index, val_idx)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}

@@ -42,11 +42,14 @@ from coa_hybrid.chain_text import parse
 from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
-from models.config import HEAD_STATE_DIM
+from models.config import HEAD_STATE_DIMS
 from robots.cameras import PinholeCamera
 
 #: lifted points relative to the TCP [m] are scaled by this (to about unit size) for the head
 LIFT_SCALE = 5.0
+#: feature set 2's grasp offset is tanh(offset / FINE_SCALE) [m]: about linear within 2 cm, where
+#: the gripper closes, and saturated beyond 5 cm, where LIFT_SCALE's features already resolve it
+FINE_SCALE = 0.02
 
 
 @dataclass(frozen=True)
@@ -139,13 +142,23 @@ def _arm():
 
 
 def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: AffordanceChain, camera: PinholeCamera,
-                        depth: np.ndarray) -> np.ndarray:
-    """(HEAD_STATE_DIM,) what a head that does not see the scene knows of the robot and the chain:
-    joints + fingers standardized (9); the TCP's position and x, y axes by forward kinematics
-    (9); the mean of the chain's grasp points and of its placement points, lifted to 3D by the
-    depth image of the chain's camera and taken relative to the TCP, times LIFT_SCALE (6; zero
-    where the chain has none). The 2D chain alone leaves the depth along the camera's ray open."""
-    out = np.zeros(HEAD_STATE_DIM, dtype=np.float32)
+                        depth: np.ndarray, features: int = 1) -> np.ndarray:
+    """(HEAD_STATE_DIMS[features],) what a head that does not see the scene knows of the robot and
+    the chain. Feature set 1: joints + fingers standardized (9); the TCP's position and x, y axes
+    by forward kinematics (9); the mean of the chain's grasp points and of its placement points,
+    lifted to 3D by the depth image of the chain's camera and taken relative to the TCP, times
+    LIFT_SCALE (6; zero where the chain has none). The 2D chain alone leaves the depth along the
+    camera's ray open.
+
+    Feature set 2 adds (`grasp_features`, zero where the chain has no grasp): that grasp offset
+    at centimetre scale, tanh(offset / FINE_SCALE) (3), since at LIFT_SCALE the last 2 cm before a
+    closing span 0.1 units; the turn from the gripper's closing axis to the finger pads' axis as
+    (cos 2a, sin 2a) (2), the same for pads swapped and for a gripper turned half a turn (it is
+    symmetric), so the wrist's remaining turn is in the condition rather than left to the pads'
+    pixels; and whether the chain holds a grasp and placement points (2)."""
+    if features not in HEAD_STATE_DIMS:
+        raise ValueError(f"head features must be one of {sorted(HEAD_STATE_DIMS)}, got {features}")
+    out = np.zeros(HEAD_STATE_DIMS[features], dtype=np.float32)
     out[:9] = normalizer.normalize_proprio(proprio)[:9]
     T = _arm().fk(np.asarray(proprio[:7], dtype=float))
     p, R = T.translation, T.rotation
@@ -154,12 +167,47 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
     for k, a in ((0, lifted.grasp), (1, lifted.spatial)):
         if a is not None:
             out[18 + 3 * k: 21 + 3 * k] = LIFT_SCALE * (np.mean(a.world, axis=0) - p)
+    if features >= 2:
+        if lifted.grasp is not None:
+            out[24:29] = grasp_features(lifted.grasp, camera, p, R[:, 1])
+        out[29:31] = lifted.grasp is not None, lifted.spatial is not None
+    return out
+
+
+def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray | None:
+    """World points (N, 3) where the camera rays through pixels `uv` (N, 2) cross the horizontal
+    plane at height z [m]; None where a ray runs (nearly) parallel to it or the plane is behind."""
+    origin = camera.unproject(uv, np.zeros(len(uv)))
+    ray = camera.unproject(uv, np.ones(len(uv))) - origin
+    if np.any(np.abs(ray[:, 2]) < 1e-6):
+        return None
+    s = (z - origin[:, 2]) / ray[:, 2]
+    return None if np.any(s <= 0) else origin + s[:, None] * ray
+
+
+def grasp_features(grasp, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray) -> np.ndarray:
+    """(5,) feature set 2's grasp terms from a lifted grasp (TCP point, then the two finger pads):
+    tanh((mean of its points - tcp) / FINE_SCALE), and (cos 2a, sin 2a) of the horizontal angle a
+    from `closing_axis` (the gripper's y axis, along which the fingers close) to the pads' axis.
+    The pads are lifted onto the horizontal plane through the grasp's first point (the pads' own
+    pixels often read the table's depth beside the object). The angle terms are 0 for a grasp
+    without two pads, or where the axes are (nearly) vertical."""
+    out = np.zeros(5, dtype=np.float32)
+    world = np.asarray(grasp.world, float)
+    out[:3] = np.tanh((world.mean(axis=0) - tcp) / FINE_SCALE)
+    if len(world) >= 3:
+        pads = pads_on_plane(np.asarray(grasp.uv, float)[1:3], camera, float(world[0, 2]))
+        if pads is not None:
+            axis = pads[1, :2] - pads[0, :2]
+            if np.linalg.norm(axis) > 1e-6 and np.linalg.norm(closing_axis[:2]) > 1e-6:
+                a = np.arctan2(axis[1], axis[0]) - np.arctan2(closing_axis[1], closing_axis[0])
+                out[3:5] = np.cos(2 * a), np.sin(2 * a)
     return out
 
 
 class HeadSamples:
     """Every step of the demos in memory for `train --stage head`: actions (N, H, 8) in [-1, 1],
-    head_state (N, HEAD_STATE_DIM), the chain's geometry, and (with `overlay_size`) the chain drawn
+    head_state (N, head state dim), the chain's geometry, and (with `overlay_size`) the chain drawn
     on the label camera's frame, resized to overlay_size as the overlay encoder sees it (uint8).
 
     `proprio_normalizer`: the statistics the backbone was trained with (kept); the actions are
@@ -179,7 +227,8 @@ class HeadSamples:
     def __init__(self, paths: Sequence[Path], proprio_normalizer: Normalizer, *, horizon: int = 8,
                  stats_demos: Sequence[int] | None = None, keep_action_range: bool = False,
                  overlay_size: int | None = None, quiet: bool = False, chain_policy=None,
-                 predicted_fraction: float = 0.0, cameras: Sequence[str] = ("front", "wrist"), seed: int = 0):
+                 predicted_fraction: float = 0.0, cameras: Sequence[str] = ("front", "wrist"), seed: int = 0,
+                 head_features: int = 1):
         if not 0.0 <= predicted_fraction <= 1.0:
             raise UserInputError(f"--predicted-chain must be in [0, 1], got {predicted_fraction}")
         if predicted_fraction > 0 and chain_policy is None:
@@ -189,7 +238,7 @@ class HeadSamples:
             from models.tokenizer import Tokenizer
 
             self.tokenizer = Tokenizer(chain_policy.cfg.vocab, chain_policy.cfg.max_text_len)
-        self.cameras, self.seed = tuple(cameras), int(seed)
+        self.cameras, self.seed, self.head_features = tuple(cameras), int(seed), int(head_features)
         self.proprio_normalizer = proprio_normalizer
         self.paths = (Path(paths),) if isinstance(paths, (str, Path)) else tuple(Path(p) for p in paths)
         files = [open_dataset(p) for p in self.paths]
@@ -274,7 +323,8 @@ class HeadSamples:
         for t in range(T):
             chain = pred[t][1] if t in pred else parse(texts[t], camera=cam).chain
             states.append(head_state_features(proprio[t], self.normalizer, chain,
-                                              PinholeCamera(cam, K, poses[t].astype(float), w, h), depth[t]))
+                                              PinholeCamera(cam, K, poses[t].astype(float), w, h), depth[t],
+                                              self.head_features))
             if frames is not None:
                 drawn.append(draw_chain(frames[t].copy(), chain))
         out["head_state"] = np.stack(states)

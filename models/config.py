@@ -14,10 +14,12 @@ AFFORDANCE_KINDS = ("object", "grasp", "spatial", "movement")
 #: grasp and placement points also lifted to 3D relative to the TCP), so the head cannot lean on
 #: image features it memorized (trained by `coa-hybrid train --stage head`).
 HEAD_CONDITIONS = ("scene", "chain")
-#: The head's state features in "chain" mode (computed by the caller, not by the model):
-#: joints + fingers standardized (9), TCP position and x, y axes (9), lifted grasp and placement
-#: points relative to the TCP (6).
-HEAD_STATE_DIM = 24
+#: The head's state features in "chain" mode (computed by the caller, not by the model), by
+#: feature set (`PolicyConfig.head_features`). 1: joints + fingers standardized (9), TCP position
+#: and x, y axes (9), lifted grasp and placement points relative to the TCP (6). 2 adds the grasp
+#: offset at centimetre scale (3), the turn from the gripper's closing axis to the grasp's finger
+#: axis as a doubled angle (2) and which of grasp and placement the chain holds (2).
+HEAD_STATE_DIMS = {1: 24, 2: 31}
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,9 @@ class PolicyConfig:
     # as labelled: the Panda's gripper is the same turned half a turn, so the pads' order is no
     # information, and a chain that predicts them swapped would turn the wrist half a turn
     symmetric_grasp: bool = False
+    # which head state features a "chain" head reads (HEAD_STATE_DIMS); 1 for checkpoints saved
+    # before feature set 2 existed
+    head_features: int = 1
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -91,11 +96,17 @@ class PolicyConfig:
             raise ValueError("head_condition 'chain' needs affordances; the dp variant has none")
         if self.symmetric_grasp and self.n_grasp != 3:
             raise ValueError(f"symmetric_grasp needs the grasp as TCP + two finger pads (n_grasp 3), got {self.n_grasp}")
+        if self.head_features not in HEAD_STATE_DIMS:
+            raise ValueError(f"head_features must be one of {sorted(HEAD_STATE_DIMS)}, got {self.head_features}")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))
         object.__setattr__(self, "unet_channels", tuple(self.unet_channels))
         object.__setattr__(self, "locator_channels", tuple(self.locator_channels))
+
+    @property
+    def head_state_dim(self) -> int:
+        return HEAD_STATE_DIMS[self.head_features]
 
     @property
     def uses_text(self) -> bool:

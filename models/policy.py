@@ -14,7 +14,7 @@
 
 With `head_condition="chain"` the head does not see the backbone's scene features: the fusion's
 first token is the robot's state (joints, fingers, TCP pose and the chain's grasp and placement
-points lifted to 3D relative to the TCP, `head_state` (B, HEAD_STATE_DIM), computed by the
+points lifted to 3D relative to the TCP, `head_state` (B, cfg.head_state_dim), computed by the
 caller) in place of the scene vector, and the chain-embedding token is left out. The backbone
 and chain head are then trained first and frozen (`head_loss` trains the rest).
 
@@ -33,7 +33,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from models.config import HEAD_STATE_DIM, PolicyConfig
+from models.config import PolicyConfig
 from models.diffusion import DiffusionHead
 from models.locator import PointLocator
 from models.vit import PatchEncoder
@@ -117,7 +117,7 @@ class CoAPolicy(nn.Module):
             self.overlay_vision = PatchEncoder(cfg.image_size, cfg.patch_size, d, cfg.overlay_layers, cfg.n_heads,
                                                cfg.dropout)
         if cfg.head_condition == "chain":
-            self.state_encoder = nn.Sequential(nn.Linear(HEAD_STATE_DIM, d), nn.GELU(), nn.Linear(d, d), nn.GELU(),
+            self.state_encoder = nn.Sequential(nn.Linear(cfg.head_state_dim, d), nn.GELU(), nn.Linear(d, d), nn.GELU(),
                                                nn.Linear(d, d))
         if cfg.uses_affordances:
             fuse = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
@@ -177,7 +177,7 @@ class CoAPolicy(nn.Module):
             return context.vector[:, cfg.d_model:]
         if cfg.head_condition == "chain":
             if head_state is None:
-                raise ValueError("head_condition 'chain' needs head_state (B, HEAD_STATE_DIM)")
+                raise ValueError("head_condition 'chain' needs head_state (B, cfg.head_state_dim)")
             first = self.state_encoder(head_state)
         else:
             first = context.vector[:, : cfg.d_model]

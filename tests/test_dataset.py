@@ -545,3 +545,106 @@ def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly
     assert main(["train", "--stage", "chain", "--init-from", str(ck), "--data", str(data), "--out",
                  str(tmp_path / "c"), "--quiet"]) == 2
     assert "--stage head checkpoint" in capsys.readouterr().err
+
+
+def _oblique_camera():
+    """A 128 x 128 camera 0.75 m above the table, looking down at it obliquely (as the front one)."""
+    from robots.cameras import CameraSpec, PinholeCamera, R_MJCAM_CVCAM, intrinsics_matrix
+
+    spec = CameraSpec("front", 60.0, pos=(1.3, 0.1, 0.8), lookat=(0.5, 0.0, 0.05))
+    x, y = spec.mujoco_xyaxes()[:3], spec.mujoco_xyaxes()[3:]
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, np.cross(x, y)]) @ R_MJCAM_CVCAM
+    T[:3, 3] = spec.pos
+    return PinholeCamera("front", intrinsics_matrix(60.0, 128, 128), T, 128, 128)
+
+
+def test_grasp_features_give_the_wrist_turn_mod_half_a_turn_and_the_offset_at_cm_scale():
+    """Feature set 2's grasp terms: (cos 2a, sin 2a) of the turn a from the gripper's closing axis
+    to the finger pads' axis, whichever pad comes first and whichever way the (symmetric) gripper
+    faces, with the pads lifted onto the grasp point's height even where their pixels read the
+    table behind the object; and tanh(offset / FINE_SCALE)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from coa_hybrid.affordance import GraspAffordance
+    from coa_hybrid.training_data import FINE_SCALE, grasp_features
+
+    cam = _oblique_camera()
+
+    @settings(max_examples=60, deadline=None)
+    @given(theta=st.floats(-np.pi, np.pi), phi=st.floats(-np.pi, np.pi), half_width=st.floats(0.01, 0.04),
+           x=st.floats(0.35, 0.65), y=st.floats(-0.2, 0.2), off=st.floats(-0.1, 0.1))
+    def check(theta, phi, half_width, x, y, off):
+        centre = np.array([x, y, 0.03])
+        d = half_width * np.array([np.cos(theta), np.sin(theta), 0.0])
+        world = np.stack([centre, centre - d, centre + d])
+        uv, _ = cam.project(world)
+        table = cam.unproject(uv, cam.project(world - [0, 0, 0.03])[1])  # the pads' pixels at the table's depth
+        grasp = GraspAffordance(points=tuple(map(tuple, uv)), world=tuple(map(tuple, [world[0], table[1], table[2]])))
+        tcp = centre - np.array([off, 0.0, 0.0])
+        axis = np.array([np.cos(phi), np.sin(phi), 0.0])
+        f = grasp_features(grasp, cam, tcp, axis)
+        lifted_mean = np.mean([world[0], table[1], table[2]], axis=0)  # as lifted by depth, unchanged
+        np.testing.assert_allclose(f[:3], np.tanh((lifted_mean - tcp) / FINE_SCALE), atol=1e-5)
+        np.testing.assert_allclose(f[3:], [np.cos(2 * (theta - phi)), np.sin(2 * (theta - phi))], atol=1e-4)
+        swapped = GraspAffordance(points=(tuple(uv[0]), tuple(uv[2]), tuple(uv[1])),
+                                  world=tuple(map(tuple, [world[0], table[2], table[1]])))
+        np.testing.assert_allclose(grasp_features(swapped, cam, tcp, -axis), f, atol=1e-4)
+
+    check()
+    # a grasp of one point has no axis; a vertical closing axis has no horizontal turn
+    one = GraspAffordance(points=((60.0, 70.0),), world=((0.5, 0.0, 0.03),))
+    assert np.all(grasp_features(one, cam, np.array([0.5, 0.0, 0.03]), np.array([0.0, 1.0, 0.0]))[3:] == 0)
+
+
+def test_head_feature_set_2_extends_set_1_with_the_grasp_terms_and_what_the_chain_holds(data):
+    from coa_hybrid.training_data import FINE_SCALE, LIFT_SCALE, HeadSamples
+
+    base = DemoWindows(data).normalizer
+    one = HeadSamples(data, base, quiet=True).arrays
+    two = HeadSamples(data, base, quiet=True, head_features=2).arrays
+    assert one["head_state"].shape[1] == 24 and two["head_state"].shape[1] == 31
+    np.testing.assert_array_equal(two["head_state"][:, :24], one["head_state"])
+    s, m = two["head_state"], two["select_mask"]
+    np.testing.assert_array_equal(s[:, 29:31], m[:, 1:3].astype(np.float32))  # grasp, placement in the chain
+    has = m[:, 1]
+    assert has.any() and (~has).any() and np.all(s[~has, 24:29] == 0)
+    np.testing.assert_allclose(s[has, 24:27], np.tanh(s[has, 18:21] / LIFT_SCALE / FINE_SCALE), atol=1e-5)
+    # where the expert commands the close, its fingers line up with the labelled pads: no turn left
+    with open_dataset(data) as f:
+        grip = np.concatenate([f["data"][n]["actions"][:, 7] for n in demo_names(f)])
+    closing = np.flatnonzero((grip[:-1] > 0.04) & (grip[1:] < 0.04)) + 1
+    closing = closing[has[closing]]
+    assert len(closing) and np.all(s[closing, 27] > 0.8)
+
+
+def test_head_features_pick_a_new_heads_state_features_and_a_fine_tune_keeps_them(data, ck, tmp_path, capsys):
+    from models.checkpoint import load_checkpoint
+
+    kw = ["--data", str(data), "--steps", "1", "--batch-size", "4", "--quiet"]
+    two = tmp_path / "two"
+    assert main(["train", "--stage", "head", "--head-features", "2", "--init-from", str(ck), "--out", str(two),
+                 *kw]) == 0
+    policy, state, _ = load_checkpoint(two)
+    assert policy.cfg.head_features == 2 and policy.state_encoder[0].in_features == 31
+    assert not state["head_warm_start"]
+    # a fine-tune keeps the init's features and its head; asking for others trains a new head
+    assert main(["train", "--stage", "head", "--init-from", str(two), "--out", str(tmp_path / "warm"), *kw]) == 0
+    warm, warm_state, _ = load_checkpoint(tmp_path / "warm")
+    assert warm.cfg.head_features == 2 and warm_state["head_warm_start"]
+    assert main(["train", "--stage", "head", "--head-features", "1", "--init-from", str(two),
+                 "--out", str(tmp_path / "one"), *kw]) == 0
+    one, one_state, _ = load_checkpoint(tmp_path / "one")
+    assert one.cfg.head_features == 1 and one.state_encoder[0].in_features == 24 and not one_state["head_warm_start"]
+    # the learned mode computes the features the head was trained on
+    run = tmp_path / "run"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(two),
+                 "--seed", "4", "--time-limit", "0.6", "--out", str(run), "--quiet"]) == 0
+    assert json.loads((run / "episode_0000.json").read_text())["affordances"]
+    capsys.readouterr()
+    assert main(["train", "--head-features", "2", "--data", str(data), "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "--stage head" in capsys.readouterr().err
+    assert main(["train", "--stage", "head", "--head-features", "3", "--init-from", str(ck),
+                 "--out", str(tmp_path / "c"), *kw]) == 2
+    assert "1, 2" in capsys.readouterr().err

@@ -1,5 +1,7 @@
 """The CoA policy: shapes, a training step, checkpoints, ablation switches, selection."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -7,10 +9,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from models.checkpoint import CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint
-from models.config import HEAD_STATE_DIM, PolicyConfig
+from models.config import HEAD_STATE_DIMS, PolicyConfig
 from models.diffusion import DiffusionHead, cosine_alphas_cumprod
 from models.policy import ChainTensors, CoAPolicy, Context
 from models.tokenizer import Tokenizer, build_vocab
+
+HEAD_STATE_DIM = HEAD_STATE_DIMS[1]  # the default feature set
 
 VOCAB = build_vocab(["put the trash in the bin", "clean the table"])
 SMALL = dict(vocab=VOCAB, d_model=32, n_heads=2, n_layers=1, overlay_layers=1, fusion_layers=2, image_size=32,
@@ -350,3 +354,18 @@ def test_a_symmetric_grasp_head_cannot_tell_swapped_pads_apart():
     assert not torch.allclose(out[False][0], out[False][1])
     with pytest.raises(ValueError, match="n_grasp 3"):
         PolicyConfig(symmetric_grasp=True, n_grasp=2)
+
+
+def test_the_head_feature_set_sizes_the_state_encoder_and_older_configs_read_set_1():
+    cfg = PolicyConfig(head_condition="chain", head_features=2, **SMALL)
+    policy = CoAPolicy(cfg).eval()
+    assert policy.state_encoder[0].in_features == HEAD_STATE_DIMS[2] == 31
+    batch = _batch(cfg)
+    chain = ChainTensors(batch["select_mask"], batch["box"], batch["grasp"], batch["spatial"], batch["movement"])
+    with torch.no_grad():
+        assert policy.condition(None, chain, batch["overlay"], torch.randn(4, 31)).shape[0] == 4
+    saved = json.loads(cfg.to_json())
+    del saved["head_features"]  # a config written before the feature sets existed
+    assert PolicyConfig.from_json(json.dumps(saved)).head_features == 1
+    with pytest.raises(ValueError, match=r"head_features must be one of \[1, 2\]"):
+        PolicyConfig(head_features=3)
