@@ -42,6 +42,7 @@ from models.tokenizer import Tokenizer, build_vocab
 #: the state features of a new action head (`--head-features`, models.config.HEAD_STATE_DIMS)
 DEFAULT_HEAD_FEATURES = 1
 
+
 @dataclass(frozen=True)
 class TrainConfig:
     data: tuple[Path, ...]  # one dataset or several (demos of all are pooled)
