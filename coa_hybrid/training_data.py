@@ -37,7 +37,7 @@ from torch.utils.data import Dataset
 
 from tqdm import tqdm
 
-from coa_hybrid.affordance import AffordanceChain
+from coa_hybrid.affordance import AffordanceChain, GraspAffordance
 from coa_hybrid.chain_text import parse
 from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
@@ -185,7 +185,7 @@ def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray
     return None if np.any(s <= 0) else origin + s[:, None] * ray
 
 
-def grasp_features(grasp, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray) -> np.ndarray:
+def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray) -> np.ndarray:
     """(5,) feature set 2's grasp terms from a lifted grasp (TCP point, then the two finger pads):
     tanh((mean of its points - tcp) / FINE_SCALE), and (cos 2a, sin 2a) of the horizontal angle a
     from `closing_axis` (the gripper's y axis, along which the fingers close) to the pads' axis.

@@ -547,30 +547,23 @@ def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly
     assert "--stage head checkpoint" in capsys.readouterr().err
 
 
-def _oblique_camera():
-    """A 128 x 128 camera 0.75 m above the table, looking down at it obliquely (as the front one)."""
-    from robots.cameras import CameraSpec, PinholeCamera, R_MJCAM_CVCAM, intrinsics_matrix
-
-    spec = CameraSpec("front", 60.0, pos=(1.3, 0.1, 0.8), lookat=(0.5, 0.0, 0.05))
-    x, y = spec.mujoco_xyaxes()[:3], spec.mujoco_xyaxes()[3:]
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, y, np.cross(x, y)]) @ R_MJCAM_CVCAM
-    T[:3, 3] = spec.pos
-    return PinholeCamera("front", intrinsics_matrix(60.0, 128, 128), T, 128, 128)
-
-
 def test_grasp_features_give_the_wrist_turn_mod_half_a_turn_and_the_offset_at_cm_scale():
-    """Feature set 2's grasp terms: (cos 2a, sin 2a) of the turn a from the gripper's closing axis
-    to the finger pads' axis, whichever pad comes first and whichever way the (symmetric) gripper
-    faces, with the pads lifted onto the grasp point's height even where their pixels read the
-    table behind the object; and tanh(offset / FINE_SCALE)."""
+    """Feature set 2's grasp terms, on the front camera: (cos 2a, sin 2a) of the turn a from the
+    gripper's closing axis to the finger pads' axis, whichever pad comes first and whichever way
+    the (symmetric) gripper faces, with the pads lifted onto the grasp point's height even where
+    their pixels read the table behind the object; and tanh(offset / FINE_SCALE)."""
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
     from coa_hybrid.affordance import GraspAffordance
+    from coa_hybrid.env import Environment
+    from coa_hybrid.tasks import make_task
     from coa_hybrid.training_data import FINE_SCALE, grasp_features
 
-    cam = _oblique_camera()
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    env.reset(0)
+    cam = env.camera("front")  # it looks down at the table obliquely
+    env.close()
 
     @settings(max_examples=60, deadline=None)
     @given(theta=st.floats(-np.pi, np.pi), phi=st.floats(-np.pi, np.pi), half_width=st.floats(0.01, 0.04),
