@@ -112,6 +112,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--miss-handover", action="store_true",
                    help="with --dagger: also hand over when the fingers, commanded closed, have shut on nothing "
                         "(a missed or slipped grasp: the expert re-opens and re-grasps)")
+    c.add_argument("--approach-handover", type=float, default=0.0, metavar="M",
+                   help="with --dagger: instead of at the drawn time, hand over at the policy's first approach "
+                        "after it, once its open, empty hand comes within M [m] of its target's grasp point; the "
+                        "planner grasps straight from there when it can (default 0: off)")
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -228,7 +232,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         **({} if args.clearance is None else {"clearance": args.clearance}),
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
-                        miss_handover=args.miss_handover)
+                        miss_handover=args.miss_handover, approach_handover=args.approach_handover)
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

@@ -222,11 +222,14 @@ class CollectConfig:
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
     miss_handover: bool = DaggerConfig.miss_handover  # with dagger: hand over when the fingers shut on nothing
+    approach_handover: float = DaggerConfig.approach_handover  # [m] with dagger: hand over at an approach this close
 
     def __post_init__(self) -> None:
-        DaggerConfig(handover_max=self.handover_max, stop_margin=self.stop_margin)  # validates
+        self.dagger_config()  # validates
         if self.miss_handover and self.dagger is None:
             raise UserInputError("--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT")
+        if self.approach_handover and self.dagger is None:
+            raise UserInputError("--approach-handover is a DAgger hand-over: it needs --dagger CHECKPOINT")
         if self.dagger is not None and self.perturbation:
             raise UserInputError("--dagger records the planner from the policy's states: it takes no --perturb")
         if not 0.0 <= self.perturbation <= 0.1:
@@ -237,6 +240,11 @@ class CollectConfig:
             raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
         if self.seed < 0:
             raise UserInputError(f"--seed must be >= 0, got {self.seed}")
+
+    def dagger_config(self) -> DaggerConfig:
+        """When a --dagger episode hands over to the planner (validated)."""
+        return DaggerConfig(handover_max=self.handover_max, stop_margin=self.stop_margin,
+                            miss_handover=self.miss_handover, approach_handover=self.approach_handover)
 
 
 #: the fewest recorded steps a DAgger demo keeps (1 s at the 10 Hz policy rate)
@@ -281,8 +289,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
                             clearance=cfg.clearance, mode=DAGGER if cfg.dagger else "planner",
-                            dagger=DaggerConfig(handover_max=cfg.handover_max, stop_margin=cfg.stop_margin,
-                                                miss_handover=cfg.miss_handover))
+                            dagger=cfg.dagger_config())
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:

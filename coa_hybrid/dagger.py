@@ -19,6 +19,12 @@ episode stays clean enough to finish. It hands over to the planner
   joint targets leave free; the policy's base and wrist turn together onto joint 7's stop that
   way, where the expert never goes,
 - when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
+- with `approach_handover` (a distance), not at the drawn time but at the first approach after
+  it: once the policy, its hand open and empty, has brought the TCP within that distance of its
+  target's grasp point. The planner then takes the grasp straight from there when it can
+  (`PlannerExpert.direct_grasp`), so the labels of the policy's own approach say where to go on
+  to and where to close (the policy's closings fall short of the expert's, and no other
+  hand-over labels those states),
 - with `miss_handover`, when the fingers, commanded closed, have shut on nothing (`missed_grasp`):
   a missed or slipped grasp. The expert never closes on nothing, so the policy has no label
   there and carries the empty hand on to the bin; the expert's labels re-open and re-grasp,
@@ -50,20 +56,28 @@ class DaggerConfig:
     stop_margin [rad]: hand over when a wrist joint's target comes this close to its stop (planner
     demos keep joints 5-7 at least 0.67 rad from their stops; the base and the elbow come closer);
     miss_handover: hand over when the fingers have shut on nothing (off by default: rounds
-    collected before it reproduce)."""
+    collected before it reproduce); approach_handover [m]: from the drawn time on, hand over
+    when the empty, open hand comes this close to its target's grasp point, and let the planner
+    grasp straight from there (0: off, hand over at the drawn time)."""
 
     handover_max: float = 25.0
     min_handover: float = 0.5
     stop_margin: float = 0.5
     miss_handover: bool = False
+    approach_handover: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_handover < self.handover_max:
             raise UserInputError(f"--handover-max must be > {self.min_handover} s, got {self.handover_max}")
         if not 0.0 <= self.stop_margin < 1.0:
             raise UserInputError(f"--stop-margin must be in [0, 1) rad, got {self.stop_margin}")
+        if not 0.0 <= self.approach_handover <= APPROACH_MAX:
+            raise UserInputError(f"--approach-handover must be in [0, {APPROACH_MAX}] m (0: off), "
+                                 f"got {self.approach_handover}")
 
 
+#: the largest `DaggerConfig.approach_handover` [m]: farther, the hand is not approaching yet
+APPROACH_MAX = 0.15
 #: the joints `DaggerConfig.stop_margin` watches: the wrist (joints 5-7)
 WRIST = slice(4, 7)
 
@@ -120,9 +134,11 @@ class DaggerAgent(VerifiedAgent):
     `grasp_points` are the expert's (what a `DemoRecorder` labels the steps with)."""
 
     def __init__(self, *args, handover_at: float, stop_margin: float = DaggerConfig.stop_margin,
-                 miss_handover: bool = DaggerConfig.miss_handover, **kwargs):
+                 miss_handover: bool = DaggerConfig.miss_handover,
+                 approach_handover: float = DaggerConfig.approach_handover, **kwargs):
         super().__init__(*args, **kwargs)
         self.handover_at = float(handover_at)
+        self.approach_handover = float(approach_handover)
         self.stop_margin = float(stop_margin)
         self.miss_handover = bool(miss_handover)
         self.recording = False
@@ -146,9 +162,8 @@ class DaggerAgent(VerifiedAgent):
         return self.expert.grasp_points
 
     # ---- the episode ---------------------------------------------------------------------------
-    def _retreat(self) -> None:
+    def _planner_takes_over(self) -> None:
         self.recording = True  # the expert's part starts here (after the policy's stop)
-        super()._retreat()
 
     def _handover(self, target: str | None, why: str) -> str | None:
         """The planner finishes the segment, then the task, then returns home."""
@@ -156,7 +171,7 @@ class DaggerAgent(VerifiedAgent):
                          "control_step": self.env.monitor.steps}
         self.filter.follow(np.array(self.env.monitor.commanded[-3:]))  # the stop starts from the policy's motion
         self.report.affordances.append({"step": self.decisions, "handover": why, "t": round(self.env.t, 4)})
-        self._fallback(target, why)
+        self._fallback(target, why, direct=why == "approach")
         if self.expert.holding:  # the fallback picked: place it too
             self._fallback(target, why)
         self.expert.on_step = self.on_step
@@ -183,6 +198,13 @@ class DaggerAgent(VerifiedAgent):
             return "collision"
         return None
 
+    def _approaching(self, target: str | None) -> bool:
+        """Whether the open, empty hand's TCP is within `approach_handover` of target's grasp point."""
+        if target is None or self.expert.holding or self._gripper < 0.5 * GRIPPER_WIDTH_MAX:
+            return False
+        gap = self.env.tcp_pose()[:3, 3] - self.expert.grasp_point(target)
+        return float(np.linalg.norm(gap)) < self.approach_handover
+
     def _act(self) -> str | None:
         env = self.env
         while not env.success():
@@ -190,7 +212,10 @@ class DaggerAgent(VerifiedAgent):
                 return "timeout"
             target = self._target(None)
             if env.t >= self.handover_at:
-                return self._handover(target, "time")
+                if not self.approach_handover:
+                    return self._handover(target, "time")
+                if self._approaching(target):
+                    return self._handover(target, "approach")
             acts, used, _ = self.decide()
             self.last_chain = self.last_learned_chain = used
             why = self._unsafe(acts, target)

@@ -44,6 +44,12 @@ FINGERS_SETTLED = 0.002
 #: A held object's centre stays this close to the TCP [m]; farther means it was dropped.
 HOLD_TOLERANCE = 0.05
 UNREACHABLE = "unreachable"
+#: `PlannerExpert.direct_grasp`: the TCP's height above the grasp point must be at least this
+#: times its horizontal distance (within 45 degrees of the vertical: the fingers come down on it)
+DIRECT_CONE = 1.0
+#: ... or its horizontal distance at most this [m], at any height: a nudge sideways, within the
+#: open fingers' reach (the pads 4 cm either side of the TCP), as a hand that came down short makes
+DIRECT_NUDGE = 0.025
 
 
 @dataclass(frozen=True)
@@ -211,19 +217,25 @@ class PlannerExpert:
         if self.pick(goal):
             self.place(goal)
 
-    def pick(self, goal: PickPlace) -> bool:
-        """Transit, approach, close, lift; on a grasp the object is attached. Returns whether it is held."""
+    def grasp_point(self, obj: str) -> np.ndarray:
+        """Where the TCP closes on obj (world, (3,)): its centre, no lower than the fingers may go."""
+        p_obj = self.env.object_position(obj)
+        return np.array([p_obj[0], p_obj[1], max(p_obj[2], TABLE_TOP_Z + self.cfg.min_finger_height)])
+
+    def pick(self, goal: PickPlace, plan: "GraspPlan | None" = None) -> bool:
+        """Transit, approach, close, lift; on a grasp the object is attached. Returns whether it is held.
+        With `plan` (a `direct_grasp` from where the arm is), the approach starts here: no transit."""
         env, cfg = self.env, self.cfg
         self._sync_world()
-        p_obj = env.object_position(goal.obj)
-        z = max(p_obj[2], TABLE_TOP_Z + cfg.min_finger_height)
-        grasp_xyz = np.array([p_obj[0], p_obj[1], z])
+        grasp_xyz = self.grasp_point(goal.obj)
         self.preview_points = {"grasp": grasp_xyz, "release": np.array(goal.release_xyz)}
         self.target = goal.obj
         near = self._near_query(goal.obj)
 
-        g = self.grasp_configurations(goal.obj, grasp_xyz, near)
-        self.move_to(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query())
+        g = plan
+        if g is None:
+            g = self.grasp_configurations(goal.obj, grasp_xyz, near)
+            self.move_to(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query())
         self.straight(g.q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_OPEN)
         self.hold(GRIPPER_CLOSED, cfg.close_time)
         width = env.observe().gripper_width
@@ -370,6 +382,57 @@ class PlannerExpert:
         self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, nat), None, "; ".join(tried[:4]) +
                        (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)
         raise EpisodeAborted("ik_failed")
+
+    def direct_grasp(self, obj: str) -> "GraspPlan | None":
+        """A grasp taken straight from where the arm is (`commanded_q`), or None: for a hand already
+        above or just beside the object, as a policy leaves it when it comes close (collect --dagger
+        --approach-handover). The TCP must lie in the cone of DIRECT_CONE above the grasp point or
+        within DIRECT_NUDGE of it horizontally (no long sideways sweep into the object). The wrist yaw is the one of the four that close on the
+        object's faces nearest the hand's own, upright first, then tilted; the grasp within
+        `max_straight_jump` of here, and the straight approach from here and the straight lift
+        free of contact (the near query). Each kept configuration is reported as a check, and a
+        refusal as a skipped `direct_grasp[obj]` check with its reason."""
+        env, cfg = self.env, self.cfg
+        self._sync_world()
+        q0 = env.commanded_q
+        T0 = self.panda.fk(q0).homogeneous
+        grasp_xyz = self.grasp_point(obj)
+        d = T0[:3, 3] - grasp_xyz
+        side = float(np.hypot(d[0], d[1]))
+        if d[2] < DIRECT_CONE * side and side > DIRECT_NUDGE:
+            return self._refuse_direct(obj, f"the hand is beside {obj}, not above it: TCP {d[2] * 100:.1f} cm "
+                                            f"above the grasp point and {side * 100:.1f} cm off it")
+        near = self._near_query(obj)
+        R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
+        base, own = float(np.arctan2(R[1, 0], R[0, 0])), tcp_yaw(T0)
+        yaw = own + min((wrap(base + k * np.pi / 2 - own) for k in range(4)), key=abs)
+        tried = []
+        for tilt in cfg.grasp_tilts:
+            T_grasp = top_down_pose(grasp_xyz, yaw, tilt)
+            T_lift = T_grasp.copy()
+            T_lift[:3, 3] += [0.0, 0.0, cfg.lift_height]
+            label = f"yaw {np.degrees(yaw):.0f} deg, tilt {np.degrees(tilt):.0f} deg"
+            q_grasp, reason, _ = self.solve_pose(T_grasp, q0, near, max_jump=cfg.max_straight_jump)
+            if q_grasp is not None and not check_path(self.world, np.stack([q0, q_grasp]), near).ok:
+                q_grasp, reason = None, "the straight approach from here collides"
+            q_lift = None
+            if q_grasp is not None:
+                q_lift, reason, _ = self.solve_pose(T_lift, q_grasp, near, max_jump=cfg.max_straight_jump)
+                if q_lift is not None and not check_path(self.world, np.stack([q_grasp, q_lift]), near).ok:
+                    q_lift, reason = None, "the straight lift collides"
+            if q_lift is None:
+                tried.append(f"{label}: {reason}")
+                continue
+            self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, f"{label}: straight from here, free", 0.0)
+            self._ik_check(f"lift[{obj}]", T_lift, q_lift, "reachable, straight lift free", 0.0)
+            return GraspPlan(q0, q_grasp, q_lift)
+        return self._refuse_direct(obj, "; ".join(tried[:2]) + (f"; ... {len(tried)} tilts tried" if len(tried) > 2 else ""))
+
+    def _refuse_direct(self, obj: str, reason: str) -> None:
+        """Report why `direct_grasp` takes no grasp from here; None."""
+        self.report.add(Check(f"direct_grasp[{obj}]", "ik", "skipped", "OK",
+                              f"no grasp straight from here ({reason}): retreat, transit, approach"))
+        return None
 
     def natural_yaw(self, xyz: np.ndarray) -> float:
         """The TCP yaw of the home posture with the base turned towards xyz: joint 7 stays mid-range.

@@ -299,8 +299,10 @@ class VerifiedAgent(PolicyAgent):
             return False
         return self.env.t - p.since > self.cfg.patience
 
-    def _fallback(self, target: str | None, why: str) -> None:
-        """The planner-only path for the current segment: pick the target, or place the held object."""
+    def _fallback(self, target: str | None, why: str, *, direct: bool = False) -> None:
+        """The planner-only path for the current segment: pick the target, or place the held object.
+        With `direct`, a pick starts straight from where the arm is when it can
+        (`PlannerExpert.direct_grasp`), else as usual (retreat, transit, approach)."""
         ex = self.expert
         self.interventions["fallback_segments"] += 1
         self.interventions[f"fallback_{why}"] += 1
@@ -317,11 +319,14 @@ class VerifiedAgent(PolicyAgent):
             return
         ex.on_step, self.in_fallback = self.on_step, True
         try:
-            self._retreat()
+            self._planner_takes_over()
+            plan = ex.direct_grasp(goal.obj) if direct and not ex.holding else None
+            if plan is None:
+                self._retreat()
             if ex.holding:
                 ex.place(goal)
             else:
-                ex.pick(goal)
+                ex.pick(goal, plan)
         finally:
             ex.on_step, self.in_fallback = None, False
             self._gripper = GRIPPER_WIDTH_MAX if not ex.holding else 0.0
@@ -335,6 +340,10 @@ class VerifiedAgent(PolicyAgent):
         protected = set(self.env.task.protected(self.env.layout))
         return frozenset(b for _, b in self.expert.world.check(q, CollisionQuery(margin=0.0)).pairs
                          if b not in protected)
+
+    def _planner_takes_over(self) -> None:
+        """Called when the planner starts a segment, after the policy's stop (a hook: the DAgger
+        agent starts recording here)."""
 
     def _retreat(self) -> None:
         """Before the planner takes over: if the policy left the arm inside the planner's clearance

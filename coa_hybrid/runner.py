@@ -155,10 +155,14 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         handover = handover_time(seed, cfg.dagger)
         report.add(Check("handover", "input", "pass", "OK",
-                         f"the policy hands over to the planner at {handover:.2f} s at the latest"))
+                         f"the policy hands over to the planner at {handover:.2f} s at the latest"
+                         if not cfg.dagger.approach_handover else
+                         f"the policy hands over to the planner at its first approach within "
+                         f"{cfg.dagger.approach_handover * 100:.0f} cm of its target after {handover:.2f} s"))
         budget = cfg.time_limit if cfg.time_limit is not None else env.task.time_limit
         expert = DaggerAgent(env, report, policy, panda=panda, instruction=instruction, handover_at=handover,
                              stop_margin=cfg.dagger.stop_margin, miss_handover=cfg.dagger.miss_handover,
+                             approach_handover=cfg.dagger.approach_handover,
                              decoding=cfg.decoding,
                              time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance))
     else:
