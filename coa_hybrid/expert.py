@@ -386,9 +386,9 @@ class PlannerExpert:
     def direct_grasp(self, obj: str) -> "GraspPlan | None":
         """A grasp taken straight from where the arm is (`commanded_q`), or None: for a hand already
         above or just beside the object, as a policy leaves it when it comes close (collect --dagger
-        --approach-handover). The TCP must lie in the cone of DIRECT_CONE above the grasp point or
-        within DIRECT_NUDGE of it horizontally (no long sideways sweep into the object). The wrist yaw is the one of the four that close on the
-        object's faces nearest the hand's own, upright first, then tilted; the grasp within
+        --approach-handover). The TCP must be placed as `direct_reach` allows (no long sideways
+        sweep into the object). The wrist yaw is the one of the four that close on the object's
+        faces nearest the hand's own, upright first, then tilted; the grasp within
         `max_straight_jump` of here, and the straight approach from here and the straight lift
         free of contact (the near query). Each kept configuration is reported as a check, and a
         refusal as a skipped `direct_grasp[obj]` check with its reason."""
@@ -397,11 +397,9 @@ class PlannerExpert:
         q0 = env.commanded_q
         T0 = self.panda.fk(q0).homogeneous
         grasp_xyz = self.grasp_point(obj)
-        d = T0[:3, 3] - grasp_xyz
-        side = float(np.hypot(d[0], d[1]))
-        if d[2] < DIRECT_CONE * side and side > DIRECT_NUDGE:
-            return self._refuse_direct(obj, f"the hand is beside {obj}, not above it: TCP {d[2] * 100:.1f} cm "
-                                            f"above the grasp point and {side * 100:.1f} cm off it")
+        beside = direct_reach(T0[:3, 3], grasp_xyz)
+        if beside is not None:
+            return self._refuse_direct(obj, f"the hand is beside {obj}, not above it: {beside}")
         near = self._near_query(obj)
         R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
         base, own = float(np.arctan2(R[1, 0], R[0, 0])), tcp_yaw(T0)
@@ -618,6 +616,16 @@ class PlannerExpert:
         target = self.env.commanded_q
         for _ in range(int(round(duration / self.env.config.control_dt))):
             self._step(target, gripper)
+
+
+def direct_reach(tcp: np.ndarray, grasp_xyz: np.ndarray) -> str | None:
+    """None if a TCP at `tcp` (3,) may come straight onto `grasp_xyz` (3,): within the cone of
+    DIRECT_CONE above it, or within DIRECT_NUDGE of it horizontally; else where it is, in words."""
+    d = np.asarray(tcp, float) - np.asarray(grasp_xyz, float)
+    side = float(np.hypot(d[0], d[1]))
+    if d[2] >= DIRECT_CONE * side or side <= DIRECT_NUDGE:
+        return None
+    return f"TCP {d[2] * 100:.1f} cm above the grasp point and {side * 100:.1f} cm off it"
 
 
 def _path_length(path: np.ndarray) -> float:

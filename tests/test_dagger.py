@@ -186,3 +186,64 @@ def test_miss_handover_needs_dagger(tmp_path, capsys):
     base = ["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(tmp_path / "d.h5"), "--quiet"]
     assert main(base + ["--miss-handover"]) == 2
     assert "--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT" in capsys.readouterr().err
+
+
+def test_direct_reach_allows_a_hand_above_or_just_beside_the_grasp():
+    from coa_hybrid.expert import DIRECT_NUDGE, direct_reach
+
+    g = np.array([0.45, -0.1, 0.016])
+    assert direct_reach(g + [0.0, 0.0, 0.05], g) is None  # straight above
+    assert direct_reach(g + [0.03, 0.0, 0.04], g) is None  # inside the 45 degree cone
+    assert direct_reach(g + [0.0, DIRECT_NUDGE - 0.002, -0.004], g) is None  # came down short: a nudge
+    beside = direct_reach(g + [0.04, 0.0, 0.01], g)  # low and off: the fingers would sweep into it
+    assert beside == "TCP 1.0 cm above the grasp point and 4.0 cm off it"
+
+
+def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, panda, pose_q):
+    """The policy brings the open hand down over its target: with `approach_handover` the planner
+    takes over once the TCP is within that distance of the grasp point, and grasps straight from
+    there (no retreat, no transit to a pre-grasp); the grasp holds the wad."""
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+    from coa_hybrid.dagger import DaggerAgent
+    from coa_hybrid.env import EnvConfig, Environment
+    from coa_hybrid.report import SafetyReport
+    from coa_hybrid.tasks import make_task
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(3)  # the first wad 32 cm from the pot: the way down stays out of its margin
+    report = SafetyReport(run={})
+    agent = DaggerAgent(env, report, load_policy(ck), panda=panda, instruction=env.instruction, handover_at=0.0,
+                        approach_handover=0.06, time_limit=30.0)
+    target = agent._target(None)
+    grasp = agent.expert.grasp_point(target)
+    q_goal = pose_q(grasp + [0.0, 0.0, 0.04], env.commanded_q)  # 4 cm above: inside the 6 cm ball
+
+    def towards_the_wad():  # 4 actions a decision, at most 0.03 rad a joint each, hand open
+        q = env.commanded_q
+        steps = [q + np.clip(q_goal - q, -0.03 * k, 0.03 * k) for k in range(1, 5)]
+        return np.hstack([steps, np.full((4, 1), GRIPPER_WIDTH_MAX)]), None, None
+
+    agent.decide = towards_the_wad
+    assert not agent._approaching(target)  # at home, far above
+    agent.expert.run = lambda: None  # the rest of the task is the planner's usual run
+    assert agent._act() is None
+    assert agent.handover["reason"] == "approach"
+    ids = [c.id for c in report.checks]
+    assert f"ik[grasp[{target}]]" in ids and f"collision[transit_to_pregrasp[{target}]]" not in ids
+    grasp_check = next(c for c in report.checks if c.id == f"ik[grasp[{target}]]")
+    assert "straight from here" in grasp_check.message
+    assert next(c for c in report.checks if c.id == f"grasp[{target}]").status == "pass"  # it held the wad
+    assert ids.index(f"collision[approach[{target}]]") < ids.index(f"collision[transfer[{target}]]")
+    assert agent.handover["decisions"] >= 1 and agent.recording  # the policy moved the hand down first
+    # a closed or full hand is not approaching
+    agent._gripper = 0.0
+    assert not agent._approaching(target)
+
+
+def test_approach_handover_cli_errors(ck, tmp_path, capsys):
+    base = ["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(tmp_path / "d.h5"), "--quiet"]
+    assert main(base + ["--approach-handover", "0.06"]) == 2
+    assert "--approach-handover is a DAgger hand-over: it needs --dagger CHECKPOINT" in capsys.readouterr().err
+    assert main(base + ["--dagger", str(ck), "--approach-handover", "0.5"]) == 2
+    assert "--approach-handover must be in [0, 0.15] m (0: off), got 0.5" in capsys.readouterr().err
