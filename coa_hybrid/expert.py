@@ -350,8 +350,7 @@ class PlannerExpert:
         about the closing axis (leaning away from what is in the way). The straight approach
         and the straight lift must be free too. Every kept configuration is reported as a check."""
         env, cfg = self.env, self.cfg
-        R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
-        base = float(np.arctan2(R[1, 0], R[0, 0]))
+        base = self._object_yaw(obj)
         nat = self.natural_yaw(grasp_xyz)
         yaws = sorted((nat + wrap(base + k * np.pi / 2 - nat) for k in range(4)), key=lambda y: abs(y - nat))
         tried = []
@@ -366,13 +365,9 @@ class PlannerExpert:
                 q_pre, reason, err = self.solve_pose(T_pre, env.q, self._transit_query())
                 q_grasp = q_lift = None
                 if q_pre is not None:
-                    q_grasp, reason, err = self.solve_pose(T_grasp, q_pre, near, max_jump=cfg.max_straight_jump)
-                    if q_grasp is not None and not check_path(self.world, np.stack([q_pre, q_grasp]), near).ok:
-                        q_grasp, reason = None, "the straight approach collides"
+                    q_grasp, reason, err = self._straight_pose(T_grasp, q_pre, near, "the straight approach collides")
                 if q_grasp is not None:
-                    q_lift, reason, err = self.solve_pose(T_lift, q_grasp, near, max_jump=cfg.max_straight_jump)
-                    if q_lift is not None and not check_path(self.world, np.stack([q_grasp, q_lift]), near).ok:
-                        q_lift, reason = None, "the straight lift collides"
+                    q_lift, reason, err = self._straight_pose(T_lift, q_grasp, near, "the straight lift collides")
                 if q_lift is not None:
                     self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"{label}: reachable and collision-free", 0.0)
                     self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, "reachable, straight approach free", 0.0)
@@ -382,6 +377,21 @@ class PlannerExpert:
         self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, nat), None, "; ".join(tried[:4]) +
                        (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)
         raise EpisodeAborted("ik_failed")
+
+    def _object_yaw(self, obj: str) -> float:
+        """obj's yaw [rad] in the world: its faces lie at this angle plus multiples of pi / 2."""
+        R = self.env.data.xmat[self.env.model.body(obj).id].reshape(3, 3)
+        return float(np.arctan2(R[1, 0], R[0, 0]))
+
+    def _straight_pose(self, T_world_tcp: np.ndarray, q_from: np.ndarray, query: CollisionQuery,
+                       collides: str) -> tuple[np.ndarray | None, str, float]:
+        """`solve_pose` for a short straight move from q_from: a solution within
+        `max_straight_jump` of it whose straight joint line from q_from is free under `query`, or
+        None with the reason (`collides` when the line is what fails), and the position error."""
+        q, reason, err = self.solve_pose(T_world_tcp, q_from, query, max_jump=self.cfg.max_straight_jump)
+        if q is not None and not check_path(self.world, np.stack([q_from, q]), query).ok:
+            return None, collides, err
+        return q, reason, err
 
     def direct_grasp(self, obj: str) -> "GraspPlan | None":
         """A grasp taken straight from where the arm is (`commanded_q`), or None: for a hand already
@@ -401,8 +411,7 @@ class PlannerExpert:
         if beside is not None:
             return self._refuse_direct(obj, f"the hand is beside {obj}, not above it: {beside}")
         near = self._near_query(obj)
-        R = env.data.xmat[env.model.body(obj).id].reshape(3, 3)
-        base, own = float(np.arctan2(R[1, 0], R[0, 0])), tcp_yaw(T0)
+        base, own = self._object_yaw(obj), tcp_yaw(T0)
         yaw = own + min((wrap(base + k * np.pi / 2 - own) for k in range(4)), key=abs)
         tried = []
         for tilt in cfg.grasp_tilts:
@@ -410,14 +419,10 @@ class PlannerExpert:
             T_lift = T_grasp.copy()
             T_lift[:3, 3] += [0.0, 0.0, cfg.lift_height]
             label = f"yaw {np.degrees(yaw):.0f} deg, tilt {np.degrees(tilt):.0f} deg"
-            q_grasp, reason, _ = self.solve_pose(T_grasp, q0, near, max_jump=cfg.max_straight_jump)
-            if q_grasp is not None and not check_path(self.world, np.stack([q0, q_grasp]), near).ok:
-                q_grasp, reason = None, "the straight approach from here collides"
+            q_grasp, reason, _ = self._straight_pose(T_grasp, q0, near, "the straight approach from here collides")
             q_lift = None
             if q_grasp is not None:
-                q_lift, reason, _ = self.solve_pose(T_lift, q_grasp, near, max_jump=cfg.max_straight_jump)
-                if q_lift is not None and not check_path(self.world, np.stack([q_grasp, q_lift]), near).ok:
-                    q_lift, reason = None, "the straight lift collides"
+                q_lift, reason, _ = self._straight_pose(T_lift, q_grasp, near, "the straight lift collides")
             if q_lift is None:
                 tried.append(f"{label}: {reason}")
                 continue

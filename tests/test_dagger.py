@@ -236,7 +236,7 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
     assert next(c for c in report.checks if c.id == f"grasp[{target}]").status == "pass"  # it held the wad
     assert ids.index(f"collision[approach[{target}]]") < ids.index(f"collision[transfer[{target}]]")
     assert agent.handover["decisions"] >= 1 and agent.recording  # the policy moved the hand down first
-    # a closed or full hand is not approaching
+    # a closed hand is not approaching
     agent._gripper = 0.0
     assert not agent._approaching(target)
 
