@@ -100,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--clearance", type=float, default=None, metavar="M",
                    help="margin [m] the expert keeps from every obstacle in transit (default 0.01); a wider one "
                         "leaves room for an imitator's errors")
+    c.add_argument("--travel-height", type=float, default=0.0, metavar="M",
+                   help="the expert goes over the top between the table and the bin: straight up to this TCP "
+                        "height [m] above the table, across, straight down (0.25-0.5; default 0: off, it plans "
+                        "each move directly)")
     c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
                    help="DAgger: this policy drives each episode until it hands over (at a time drawn per seed, "
                         "or before its chunk nears the pot, leaves the joint range or takes the wrist near its stop, or when it stalls); the planner finishes "
@@ -232,7 +236,8 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         **({} if args.clearance is None else {"clearance": args.clearance}),
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
-                        miss_handover=args.miss_handover, approach_handover=args.approach_handover)
+                        miss_handover=args.miss_handover, approach_handover=args.approach_handover,
+                        travel_height=args.travel_height)
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"
@@ -245,8 +250,8 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
     info = dataset_info(args.path)
     cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
-    expert = ", ".join(f"{k} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
-                       for (k, vs), unit in zip(info["expert"].items(), ("m", "rad")))
+    expert = ", ".join(f"{k.replace('_', ' ')} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
+                       for (k, vs), unit in zip(info["expert"].items(), ("m", "rad", "m")))
     print(f"{info['path']}: {info['task']} (obstacles={info['obstacles']}), {info['demos']} demos, "
           f"{info['steps']} steps, mean length {info['mean_length']:.1f}, cameras {', '.join(info['cameras'])} "
           f"{'x'.join(map(str, info['image_hw']))}, {info['rejected']} of {info['attempted']} episodes rejected, "

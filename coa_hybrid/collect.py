@@ -204,6 +204,11 @@ class DemoRecorder:
         return np.concatenate([cmd[1:], cmd[-1:]], axis=0)
 
 
+#: [m] the TCP heights `--travel-height` may take: above the release pose and the pot's foliage
+#: (CleanTrash), within the Panda's comfortable reach over the table
+TRAVEL_HEIGHTS = (0.25, 0.5)
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """episodes: demos to keep (successful, collision-free, nothing disturbed, no violation);
@@ -218,6 +223,7 @@ class CollectConfig:
     record: RecordConfig = RecordConfig()
     perturbation: float = 0.0  # [rad] the expert's corrective-demonstration offsets (ExpertConfig)
     clearance: float = ExpertConfig.clearance  # [m] the expert's margin from every obstacle in transit
+    travel_height: float = ExpertConfig.travel_height  # [m] the expert's over-the-top TCP height; 0: off
     dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
@@ -236,6 +242,9 @@ class CollectConfig:
             raise UserInputError(f"--perturb must be in [0, 0.1] rad, got {self.perturbation}")
         if not ExpertConfig.near_clearance <= self.clearance <= 0.1:
             raise UserInputError(f"--clearance must be in [{ExpertConfig.near_clearance}, 0.1] m, got {self.clearance}")
+        if self.travel_height and not TRAVEL_HEIGHTS[0] <= self.travel_height <= TRAVEL_HEIGHTS[1]:
+            raise UserInputError(f"--travel-height must be 0 (off) or in [{TRAVEL_HEIGHTS[0]}, {TRAVEL_HEIGHTS[1]}] m, "
+                                 f"got {self.travel_height}")
         if self.episodes < 1:
             raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
         if self.seed < 0:
@@ -288,7 +297,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
             from coa_hybrid.agent import load_policy
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
-                            clearance=cfg.clearance, mode=DAGGER if cfg.dagger else "planner",
+                            clearance=cfg.clearance, travel_height=cfg.travel_height, mode=DAGGER if cfg.dagger else "planner",
                             dagger=cfg.dagger_config())
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
@@ -314,6 +323,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
                     "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
                     "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
                     "perturbation": cfg.perturbation, "clearance": cfg.clearance,
+                    "travel_height": cfg.travel_height,
                     "report": json.dumps(report), **cams, **dagger})
                 done += 1
                 bar.update(1)

@@ -61,7 +61,11 @@ class ExpertConfig:
     table while the fingers are near it (approach, grasp, lift); approach_height, lift_height:
     straight vertical moves above the grasp; min_finger_height: lowest TCP height above the
     table (the finger tips reach ~9.5 mm below the TCP); transfer_timing: the slower limits
-    used while an object is held (a fast swing shakes it out of the fingers)."""
+    used while an object is held (a fast swing shakes it out of the fingers); travel_height:
+    with it (> 0), the transit to each pre-grasp and the transfer to the release go over the
+    top (`PlannerExpert.travel`): straight up to this TCP height, across at it, straight down,
+    so the hand never sweeps low past an obstacle (an imitator cuts the corner between the lift
+    and the transfer: it carries too low); 0, the default, is off."""
 
     planner: PlannerConfig = PlannerConfig()
     timing: TimingConfig = TimingConfig()
@@ -83,6 +87,7 @@ class ExpertConfig:
     via_heights: tuple[float, ...] = (0.36, 0.46)  # TCP heights of over-the-top waypoints tried before OMPL
     via_ratio: float = 3.0  # longest accepted via path, times the straight joint distance
     max_straight_jump: float = 0.6  # [rad] largest joint change of the straight approach and lift
+    travel_height: float = 0.0  # [m] TCP height above the table of the over-the-top route; 0: off
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
     # [rad] demonstrations with corrections (DART): each executed segment is sent with a smooth joint
     # offset, zero at both ends and of this standard deviation per joint at its middle, while the
@@ -92,7 +97,7 @@ class ExpertConfig:
     def __post_init__(self) -> None:
         for name in ("clearance", "near_clearance", "contact_margin", "approach_height", "lift_height",
                      "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio", "max_straight_jump",
-                     "perturbation"):
+                     "perturbation", "travel_height"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite value >= 0, got {v}")
@@ -235,7 +240,7 @@ class PlannerExpert:
         g = plan
         if g is None:
             g = self.grasp_configurations(goal.obj, grasp_xyz, near)
-            self.move_to(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query())
+            self.travel(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", self._transit_query(), vertical=near)
         self.straight(g.q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_OPEN)
         self.hold(GRIPPER_CLOSED, cfg.close_time)
         width = env.observe().gripper_width
@@ -269,7 +274,8 @@ class PlannerExpert:
         self.target = goal.obj
         self.preview_points = {"release": np.array(goal.release_xyz)}
         q_rel = self.release_configuration(goal)
-        self.move_to(q_rel, f"transfer[{goal.obj}]", self._transit_query(), gripper=GRIPPER_CLOSED)
+        self.travel(q_rel, f"transfer[{goal.obj}]", self._transit_query(), vertical=self._near_query(goal.obj),
+                    gripper=GRIPPER_CLOSED)
         gap = float(np.linalg.norm(env.object_position(goal.obj) - env.tcp_pose()[:3, 3]))
         held_ok = gap < HOLD_TOLERANCE
         self.report.add(Check(
@@ -530,6 +536,55 @@ class PlannerExpert:
                      for a, b in zip(res.path[:-1], res.path[1:])]
             traj = JointTrajectory(np.vstack([parts[0].q] + [p.q[1:] for p in parts[1:]]), parts[0].dt, "ruckig")
         self.execute(traj, name, query, gripper)
+
+    def travel(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, vertical: CollisionQuery,
+               gripper: float = GRIPPER_OPEN) -> None:
+        """`move_to` q_goal; with `travel_height`, over the top when it can: straight up from here to
+        that TCP height (if below it), `move_to` the pose at that height above q_goal's TCP, straight
+        down onto q_goal. The vertical moves keep `vertical`'s margins (those of the approach and
+        lift), the move across `query`'s. The route is reported as a `travel[name]` check; where a
+        vertical move has no IK solution on its branch or collides, the route is skipped, with
+        the reason, and q_goal is reached by `move_to` as without it."""
+        h = self.cfg.travel_height
+        if h <= 0:
+            return self.move_to(q_goal, name, query, gripper=gripper)
+        self._sync_world()
+        route, reason = self._high_route(q_goal, h, query, vertical)
+        self.report.add(Check(f"travel[{name}]", "plan", "pass" if route else "skipped", "OK",
+                              f"over the top at {h:.2f} m: {reason}" if route else
+                              f"not over the top at {h:.2f} m ({reason}): planned directly"))
+        if route is None:
+            return self.move_to(q_goal, name, query, gripper=gripper)
+        q_up, q_high = route
+        if q_up is not None:
+            self.straight(q_up, f"rise[{name}]", vertical, gripper=gripper)
+        self.move_to(q_high, name, query, gripper=gripper)
+        self.straight(q_goal, f"descend[{name}]", vertical, gripper=gripper)
+
+    def _high_route(self, q_goal: np.ndarray, height: float, query: CollisionQuery,
+                    vertical: CollisionQuery) -> tuple[tuple[np.ndarray | None, np.ndarray] | None, str]:
+        """(q_up or None when already at the height, q_high) of `travel`'s route, and why (or why not)."""
+        q0 = self.env.commanded_q
+        z = TABLE_TOP_Z + height
+        q_up = None
+        T0 = self.panda.fk(q0).homogeneous
+        if T0[2, 3] < z - 1e-3:
+            T0[2, 3] = z
+            q_up, reason, _ = self._straight_pose(T0, q0, vertical, "the straight rise collides")
+            if q_up is None:
+                return None, f"rise: {reason}"
+            if not self.world.is_valid(q_up, query):
+                return None, "the top of the rise is inside the transit margin"
+        Tg = self.panda.fk(q_goal).homogeneous
+        if Tg[2, 3] >= z - 1e-3:
+            return None, "the goal is at or above the height"
+        Tg[2, 3] = z
+        q_high, reason, _ = self._straight_pose(Tg, q_goal, vertical, "the straight descent collides")
+        if q_high is None:
+            return None, f"descent: {reason}"
+        if not self.world.is_valid(q_high, query):
+            return None, "the top of the descent is inside the transit margin"
+        return (q_up, q_high), "up, across, down"
 
     def _tcp_path(self, q: np.ndarray) -> np.ndarray:
         """TCP positions (N, 3) [m] of joint positions q (N, 7)."""

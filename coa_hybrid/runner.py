@@ -58,6 +58,7 @@ class RunConfig:
     time_limit: float | None = None  # simulated seconds an episode may take (default: the task's)
     perturbation: float = 0.0  # planner mode: the expert's corrective-demonstration offsets [rad] (collect)
     clearance: float = ExpertConfig.clearance  # planner mode: the expert's margin from obstacles in transit [m]
+    travel_height: float = ExpertConfig.travel_height  # planner, dagger: the expert's over-the-top height [m]; 0: off
     dagger: DaggerConfig = DaggerConfig()  # dagger mode: when the policy hands over to the planner
     decoding: Decoding = Decoding()  # policy modes: actions executed a decision, chunks drawn to choose from
 
@@ -143,7 +144,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
         report.add(Check("perception", "perception", "skipped", "OK",
                          "planner mode reads privileged object poses from the simulator"))
-        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation, clearance=cfg.clearance),
+        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation, clearance=cfg.clearance,
+                                                            travel_height=cfg.travel_height),
                                panda=panda, time_limit=cfg.time_limit)
     elif cfg.mode == "learned":
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
@@ -164,7 +166,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
                              stop_margin=cfg.dagger.stop_margin, miss_handover=cfg.dagger.miss_handover,
                              approach_handover=cfg.dagger.approach_handover,
                              decoding=cfg.decoding,
-                             time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance))
+                             time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance, travel_height=cfg.travel_height))
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit,

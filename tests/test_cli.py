@@ -17,6 +17,8 @@ def _run_cli(*args):
     (["run", "--task", "CleanTrash", "--mode", "dreaming"], "choose from 'planner'"),
     (["run", "--task", "CleanTrash", "--seed", "-1"], "integer >= 0"),
     (["fly"], "invalid choice"),
+    (["collect", "--task", "CleanTrash", "--episodes", "1", "--out", "x.h5", "--travel-height", "0.1"],
+     "--travel-height must be 0 (off) or in [0.25, 0.5] m, got 0.1"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle, capsys):
     assert main(args) == 2

@@ -36,10 +36,10 @@ def test_info_reports_coverage(data, capsys):
     info = dataset_info(data)
     assert info["demos"] == 2 and info["steps"] > 50 and info["cameras"] == ["front", "wrist"]
     assert info["label_coverage"]["movement"] == 1.0 and 0 < info["label_coverage"]["object"] < 1
-    assert info["expert"] == {"clearance": [0.01], "perturbation": [0.0]}
+    assert info["expert"] == {"clearance": [0.01], "perturbation": [0.0], "travel_height": [0.0]}
     assert main(["dataset", "info", str(data)]) == 0
     out = capsys.readouterr().out
-    assert "2 demos" in out and "expert: clearance 0.01 m, perturbation 0 rad" in out
+    assert "2 demos" in out and "expert: clearance 0.01 m, perturbation 0 rad, travel height 0 m" in out
 
 
 def test_interrupted_demo_is_dropped_and_collection_resumes(data, tmp_path):
@@ -290,6 +290,43 @@ def test_wider_clearance_demonstrations_keep_it_in_every_transit(tmp_path):
     assert min(c["value"] for c in transit) >= 0.04
     with pytest.raises(UserInputError, match="--clearance must be in"):
         CollectConfig(task="CleanTrash", out=path, episodes=1, clearance=0.2)
+
+
+def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
+    """collect --travel-height: the expert lifts each wad straight up to the height, carries it
+    across there and lowers it straight onto the release pose, so the held wad passes the pot
+    high above its foliage; the route is reported, and the file records the height per demo."""
+    from coa_hybrid.tasks.clean_trash import FOLIAGE_RADIUS, FOLIAGE_Z
+
+    path = tmp_path / "high.h5"
+    r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=3, quiet=True,
+                              clearance=0.04, travel_height=0.36))
+    assert r["demos"] == 1
+    with open_dataset(path) as f:
+        g = f["data"]["demo_0"]
+        assert g.attrs["travel_height"] == 0.36
+        report = json.loads(g.attrs["report"])
+        proprio = g["obs"]["proprio"][:]
+    checks = {c["id"]: c for c in report["checks"]}
+    transfers = [k for k in checks if k.startswith("travel[transfer[")]
+    assert transfers and all(checks[k]["status"] == "pass" for k in transfers)
+    for k in transfers:
+        name = k[len("travel["):-1]
+        assert f"collision[rise[{name}]]" in checks and f"collision[descend[{name}]]" in checks
+    # the recorded carries: joint positions while held, by forward kinematics
+    from robots.pinocchio_panda import load_pinocchio_panda
+    from coa_hybrid.env import Environment
+    from coa_hybrid.tasks import make_task
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    env.reset(3)
+    pot = env.object_position("flower_pot")
+    env.close()
+    panda = load_pinocchio_panda()
+    tcp = np.array([panda.fk(q[:7]).translation for q in proprio])
+    near = np.linalg.norm(tcp[:, :2] - pot[:2], axis=1) < FOLIAGE_RADIUS + 0.06
+    assert near.any() and tcp[near, 2].min() > FOLIAGE_Z + FOLIAGE_RADIUS + 0.04
+    with pytest.raises(UserInputError, match="--travel-height must be 0 .off. or in"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, travel_height=0.1)
 
 
 def test_head_samples_lift_the_chain_onto_the_objects(data):
