@@ -233,7 +233,7 @@ class PlannerExpert:
         env, cfg = self.env, self.cfg
         self._sync_world()
         grasp_xyz = self.grasp_point(goal.obj)
-        self.preview_points = {"grasp": grasp_xyz, "release": np.array(goal.release_xyz)}
+        self.preview_points = {"grasp": grasp_xyz, "release": self.release_point(goal)}
         self.target = goal.obj
         near = self._near_query(goal.obj)
 
@@ -272,7 +272,7 @@ class PlannerExpert:
         """Transfer the held object to the release pose, check it is still held, release."""
         env, cfg = self.env, self.cfg
         self.target = goal.obj
-        self.preview_points = {"release": np.array(goal.release_xyz)}
+        self.preview_points = {"release": self.release_point(goal)}
         q_rel = self.release_configuration(goal)
         self.travel(q_rel, f"transfer[{goal.obj}]", self._transit_query(), vertical=self._near_query(goal.obj),
                     gripper=GRIPPER_CLOSED)
@@ -390,11 +390,12 @@ class PlannerExpert:
         return float(np.arctan2(R[1, 0], R[0, 0]))
 
     def _straight_pose(self, T_world_tcp: np.ndarray, q_from: np.ndarray, query: CollisionQuery,
-                       collides: str) -> tuple[np.ndarray | None, str, float]:
+                       collides: str, scale: float = 1.0) -> tuple[np.ndarray | None, str, float]:
         """`solve_pose` for a short straight move from q_from: a solution within
-        `max_straight_jump` of it whose straight joint line from q_from is free under `query`, or
-        None with the reason (`collides` when the line is what fails), and the position error."""
-        q, reason, err = self.solve_pose(T_world_tcp, q_from, query, max_jump=self.cfg.max_straight_jump)
+        `max_straight_jump` (times `scale`, for a longer move) of it whose straight joint line from
+        q_from is free under `query`, or None with the reason (`collides` when the line is what
+        fails), and the position error."""
+        q, reason, err = self.solve_pose(T_world_tcp, q_from, query, max_jump=scale * self.cfg.max_straight_jump)
         if q is not None and not check_path(self.world, np.stack([q_from, q]), query).ok:
             return None, collides, err
         return q, reason, err
@@ -449,17 +450,27 @@ class PlannerExpert:
         picks, and the arm then folds into odd postures to make up for it.)"""
         return wrap(float(np.arctan2(xyz[1], xyz[0])) + self._home_yaw)
 
+    def release_point(self, goal: PickPlace) -> np.ndarray:
+        """Where the TCP opens (world, (3,)): the task's release point, raised to `travel_height`
+        when that is higher (the hand opens over the bin there, and never comes down beside an
+        obstacle that stands taller than the release point)."""
+        p = np.array(goal.release_xyz, dtype=float)
+        if self.cfg.travel_height > 0:
+            p[2] = max(p[2], TABLE_TOP_Z + self.cfg.travel_height)
+        return p
+
     def release_configuration(self, goal: PickPlace) -> np.ndarray:
         """IK for the release pose: the natural yaw, else the other three wrist yaws in turn."""
         env = self.env
-        nat = self.natural_yaw(np.array(goal.release_xyz))
+        p = self.release_point(goal)
+        nat = self.natural_yaw(p)
         for k in (0, 1, -1, 2):
-            T = top_down_pose(np.array(goal.release_xyz), nat + k * np.pi / 2)
+            T = top_down_pose(p, nat + k * np.pi / 2)
             q, reason, err = self.solve_pose(T, env.q, self._transit_query())
             if q is not None:
                 self._ik_check(f"release[{goal.obj}]", T, q, f"wrist yaw {90 * k:+d} deg from natural: {reason}", 0.0)
                 return q
-        self._ik_check(f"release[{goal.obj}]", top_down_pose(np.array(goal.release_xyz), nat), None, reason, err)
+        self._ik_check(f"release[{goal.obj}]", top_down_pose(p, nat), None, reason, err)
         raise EpisodeAborted("ik_failed")
 
     def _seed(self) -> int:
@@ -539,12 +550,14 @@ class PlannerExpert:
 
     def travel(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, vertical: CollisionQuery,
                gripper: float = GRIPPER_OPEN) -> None:
-        """`move_to` q_goal; with `travel_height`, over the top when it can: straight up from here to
-        that TCP height (if below it), `move_to` the pose at that height above q_goal's TCP, straight
-        down onto q_goal. The vertical moves keep `vertical`'s margins (those of the approach and
-        lift), the move across `query`'s. The route is reported as a `travel[name]` check; where a
-        vertical move has no IK solution on its branch or collides, the route is skipped, with
-        the reason, and q_goal is reached by `move_to` as without it."""
+        """`move_to` q_goal; with `travel_height`, over the top where it can: straight up from here to
+        that TCP height (if below it), `move_to` the pose at that height above q_goal's TCP (q_goal
+        itself if it is at the height or above), straight down onto q_goal (if below). The vertical
+        moves keep `vertical`'s margins (those of the approach and lift; the IK branch may turn
+        `max_straight_jump` per `lift_height` of height), the move across `query`'s. The route is
+        reported as a `travel[name]` check; where a vertical move has no IK solution on its branch
+        or collides, or neither is needed, the route is skipped, with the reason, and q_goal is
+        reached by `move_to` as without it."""
         h = self.cfg.travel_height
         if h <= 0:
             return self.move_to(q_goal, name, query, gripper=gripper)
@@ -558,33 +571,39 @@ class PlannerExpert:
         q_up, q_high = route
         if q_up is not None:
             self.straight(q_up, f"rise[{name}]", vertical, gripper=gripper)
-        self.move_to(q_high, name, query, gripper=gripper)
-        self.straight(q_goal, f"descend[{name}]", vertical, gripper=gripper)
+        self.move_to(q_goal if q_high is None else q_high, name, query, gripper=gripper)
+        if q_high is not None:
+            self.straight(q_goal, f"descend[{name}]", vertical, gripper=gripper)
 
-    def _high_route(self, q_goal: np.ndarray, height: float, query: CollisionQuery,
-                    vertical: CollisionQuery) -> tuple[tuple[np.ndarray | None, np.ndarray] | None, str]:
-        """(q_up or None when already at the height, q_high) of `travel`'s route, and why (or why not)."""
-        q0 = self.env.commanded_q
+    def _high_route(self, q_goal: np.ndarray, height: float, query: CollisionQuery, vertical: CollisionQuery
+                    ) -> tuple[tuple[np.ndarray | None, np.ndarray | None] | None, str]:
+        """(q_up, q_high) of `travel`'s route, each None where that vertical move is not needed
+        (here or the goal at the height or above), and what the route is; or None and why not."""
         z = TABLE_TOP_Z + height
-        q_up = None
-        T0 = self.panda.fk(q0).homogeneous
-        if T0[2, 3] < z - 1e-3:
-            T0[2, 3] = z
-            q_up, reason, _ = self._straight_pose(T0, q0, vertical, "the straight rise collides")
-            if q_up is None:
-                return None, f"rise: {reason}"
-            if not self.world.is_valid(q_up, query):
-                return None, "the top of the rise is inside the transit margin"
-        Tg = self.panda.fk(q_goal).homogeneous
-        if Tg[2, 3] >= z - 1e-3:
-            return None, "the goal is at or above the height"
-        Tg[2, 3] = z
-        q_high, reason, _ = self._straight_pose(Tg, q_goal, vertical, "the straight descent collides")
-        if q_high is None:
-            return None, f"descent: {reason}"
-        if not self.world.is_valid(q_high, query):
-            return None, "the top of the descent is inside the transit margin"
-        return (q_up, q_high), "up, across, down"
+
+        def scale(dz: float) -> float:  # max_straight_jump holds for a lift_height; longer moves turn further
+            return max(1.0, dz / self.cfg.lift_height)
+
+        def raised(q: np.ndarray, what: str) -> tuple[np.ndarray | None, str]:
+            T = self.panda.fk(q).homogeneous
+            dz, T[2, 3] = z - T[2, 3], z
+            q_top, reason, _ = self._straight_pose(T, q, vertical, f"the straight {what} collides", scale(dz))
+            if q_top is None:
+                return None, f"{what}: {reason}"
+            if not self.world.is_valid(q_top, query):
+                return None, f"the top of the {what} is inside the transit margin"
+            return q_top, ""
+
+        below = [bool(self.panda.fk(q).translation[2] < z - 1e-3) for q in (self.env.commanded_q, q_goal)]
+        if not any(below):
+            return None, "the hand and the goal are both at the height or above"
+        tops: list[np.ndarray | None] = [None, None]
+        for i, (q, what) in enumerate(((self.env.commanded_q, "rise"), (q_goal, "descent"))):
+            if below[i]:
+                tops[i], reason = raised(q, what)
+                if tops[i] is None:
+                    return None, reason
+        return (tops[0], tops[1]), ", ".join(["up"] * below[0] + ["across"] + ["down"] * below[1])
 
     def _tcp_path(self, q: np.ndarray) -> np.ndarray:
         """TCP positions (N, 3) [m] of joint positions q (N, 7)."""

@@ -294,8 +294,9 @@ def test_wider_clearance_demonstrations_keep_it_in_every_transit(tmp_path):
 
 def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
     """collect --travel-height: the expert lifts each wad straight up to the height, carries it
-    across there and lowers it straight onto the release pose, so the held wad passes the pot
-    high above its foliage; the route is reported, and the file records the height per demo."""
+    across there and opens over the bin at that height; the empty hand goes across at it and
+    straight down onto the next pre-grasp. So the hand passes the pot high above its foliage;
+    the route is reported, and the file records the height per demo."""
     from coa_hybrid.tasks.clean_trash import FOLIAGE_RADIUS, FOLIAGE_Z
 
     path = tmp_path / "high.h5"
@@ -312,7 +313,10 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
     assert transfers and all(checks[k]["status"] == "pass" for k in transfers)
     for k in transfers:
         name = k[len("travel["):-1]
-        assert f"collision[rise[{name}]]" in checks and f"collision[descend[{name}]]" in checks
+        assert checks[k]["message"].endswith("up, across") and f"collision[rise[{name}]]" in checks
+        release = checks[f"ik[release[{name[len('transfer['):-1]}]]"]
+        assert release["status"] == "pass" and f", 0.36]" in release["message"]  # opens at the height
+    assert report["outcome"]["success"]  # each wad dropped from there lands in the bin
     # the recorded carries: joint positions while held, by forward kinematics
     from robots.pinocchio_panda import load_pinocchio_panda
     from coa_hybrid.env import Environment

@@ -92,17 +92,18 @@ def test_a_trajectory_through_an_obstacle_is_never_executed(env, panda):
 
 
 def test_over_the_top_route_is_skipped_with_its_reason_where_it_cannot_apply(env, panda):
-    """travel_height below the release pose: the transfer cannot go over the top, so it is
-    planned directly (a skipped travel check says why) and the episode still succeeds; the
-    transits, whose pre-grasps lie below the height, do go up, across and down."""
+    """travel_height below the lift and the release pose: the transfer has nothing to go over,
+    so it is planned directly (a skipped travel check says why) and the episode still succeeds;
+    the transits, whose pre-grasps lie below the height, go across and down."""
     rep = run_episode(env, 0, RunConfig(task="CleanTrash", obstacles=True, travel_height=0.15), panda=panda,
                       sha="test", env_info=environment_info())
     assert rep["outcome"]["success"] and not rep["outcome"]["disturbed"]
     travel = {c["id"]: c for c in rep["checks"] if c["id"].startswith("travel[")}
     transfers = [c for k, c in travel.items() if k.startswith("travel[transfer[")]
-    assert transfers and all(c["status"] == "skipped" and "at or above the height" in c["message"] for c in transfers)
-    assert not any(c["id"].startswith("collision[descend[transfer") for c in rep["checks"])
+    assert transfers and all(c["status"] == "skipped" and "both at the height or above" in c["message"]
+                             for c in transfers)
+    assert not any(c["id"].startswith(("collision[rise[", "collision[descend[transfer")) for c in rep["checks"])
     transits = [c for k, c in travel.items() if k.startswith("travel[transit_to_pregrasp[")]
-    assert any(c["status"] == "pass" for c in transits)
-    passed = [c["id"][len("travel["):-1] for c in transits if c["status"] == "pass"]
+    assert transits and all(c["status"] == "pass" and c["message"].endswith("across, down") for c in transits)
+    passed = [c["id"][len("travel["):-1] for c in transits]
     assert all(any(c["id"] == f"collision[descend[{n}]]" for c in rep["checks"]) for n in passed)
