@@ -63,9 +63,10 @@ class ExpertConfig:
     table (the finger tips reach ~9.5 mm below the TCP); transfer_timing: the slower limits
     used while an object is held (a fast swing shakes it out of the fingers); travel_height:
     with it (> 0), the transit to each pre-grasp and the transfer to the release go over the
-    top (`PlannerExpert.travel`): straight up to this TCP height, across at it, straight down,
-    so the hand never sweeps low past an obstacle (an imitator cuts the corner between the lift
-    and the transfer: it carries too low); 0, the default, is off."""
+    top (`PlannerExpert.travel`): straight up to this TCP height, across at it, straight down
+    onto the pre-grasp; the hand opens over the bin at that height (`release_point`). So the
+    hand never sweeps low past an obstacle (an imitator cuts the corner between the lift and
+    the transfer: it carries too low); 0, the default, is off."""
 
     planner: PlannerConfig = PlannerConfig()
     timing: TimingConfig = TimingConfig()
