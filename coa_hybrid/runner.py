@@ -74,6 +74,12 @@ class RunConfig:
         if self.instruction is not None and not self.instruction.strip():
             raise UserInputError("--instruction must not be empty")
 
+    def expert_config(self) -> ExpertConfig:
+        """The planner's settings for this run: its clearance and travel height, and in planner mode
+        its DART perturbation (a DAgger demo records the planner from the policy's states, unperturbed)."""
+        return ExpertConfig(perturbation=self.perturbation if self.mode == "planner" else 0.0,
+                            clearance=self.clearance, travel_height=self.travel_height)
+
 
 def git_sha() -> str:
     try:
@@ -144,9 +150,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
         report.add(Check("perception", "perception", "skipped", "OK",
                          "planner mode reads privileged object poses from the simulator"))
-        expert = PlannerExpert(env, report, ExpertConfig(perturbation=cfg.perturbation, clearance=cfg.clearance,
-                                                            travel_height=cfg.travel_height),
-                               panda=panda, time_limit=cfg.time_limit)
+        expert = PlannerExpert(env, report, cfg.expert_config(), panda=panda, time_limit=cfg.time_limit)
     elif cfg.mode == "learned":
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         report.add(Check("perception", "perception", "skipped", "OK",
@@ -166,7 +170,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
                              stop_margin=cfg.dagger.stop_margin, miss_handover=cfg.dagger.miss_handover,
                              approach_handover=cfg.dagger.approach_handover,
                              decoding=cfg.decoding,
-                             time_limit=handover + budget, expert_config=ExpertConfig(clearance=cfg.clearance, travel_height=cfg.travel_height))
+                             time_limit=handover + budget, expert_config=cfg.expert_config())
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit,
