@@ -585,8 +585,7 @@ class PlannerExpert:
         def scale(dz: float) -> float:  # max_straight_jump holds for a lift_height; longer moves turn further
             return max(1.0, dz / self.cfg.lift_height)
 
-        def raised(q: np.ndarray, what: str) -> tuple[np.ndarray | None, str]:
-            T = self.panda.fk(q).homogeneous
+        def raised(q: np.ndarray, T: np.ndarray, what: str) -> tuple[np.ndarray | None, str]:
             dz, T[2, 3] = z - T[2, 3], z
             q_top, reason, _ = self._straight_pose(T, q, vertical, f"the straight {what} collides", scale(dz))
             if q_top is None:
@@ -595,13 +594,15 @@ class PlannerExpert:
                 return None, f"the top of the {what} is inside the transit margin"
             return q_top, ""
 
-        below = [bool(self.panda.fk(q).translation[2] < z - 1e-3) for q in (self.env.commanded_q, q_goal)]
+        ends = [(q, self.panda.fk(q).homogeneous, what) for q, what in ((self.env.commanded_q, "rise"),
+                                                                          (q_goal, "descent"))]
+        below = [bool(T[2, 3] < z - 1e-3) for _, T, _ in ends]
         if not any(below):
             return None, "the hand and the goal are both at the height or above"
         tops: list[np.ndarray | None] = [None, None]
-        for i, (q, what) in enumerate(((self.env.commanded_q, "rise"), (q_goal, "descent"))):
+        for i, (q, T, what) in enumerate(ends):
             if below[i]:
-                tops[i], reason = raised(q, what)
+                tops[i], reason = raised(q, T, what)
                 if tops[i] is None:
                     return None, reason
         return (tops[0], tops[1]), ", ".join(["up"] * below[0] + ["across"] + ["down"] * below[1])
