@@ -102,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "leaves room for an imitator's errors")
     c.add_argument("--travel-height", type=float, default=0.0, metavar="M",
                    help="the expert goes over the top between the table and the bin: straight up to this TCP "
-                        "height [m] above the table, across, straight down (0.25-0.5; default 0: off, it plans "
-                        "each move directly)")
+                        "height [m] above the table, across, and straight down to each grasp; it opens over the "
+                        "bin at that height (0.25-0.5; default 0: off, it plans each move directly)")
     c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
                    help="DAgger: this policy drives each episode until it hands over (at a time drawn per seed, "
                         "or before its chunk nears the pot, leaves the joint range or takes the wrist near its stop, or when it stalls); the planner finishes "
