@@ -57,10 +57,11 @@ _seed = _int_at_least(0, "an integer >= 0")
 def _decoding_arguments(p: argparse.ArgumentParser) -> None:
     """--execute and --samples: how a policy's chunks become commands (coa_hybrid.decoding.Decoding)."""
     p.add_argument("--execute", type=_positive_int, default=4,
-                   help="policy modes: actions of each chunk executed before the next decision (default 4)")
+                   help="with a policy (learned, verified, collect --dagger): actions of each chunk executed "
+                        "before the next decision (default 4)")
     p.add_argument("--samples", type=_positive_int, default=1,
-                   help="policy modes: chunks drawn a decision; the one most coherent with the previous chunk "
-                        "is executed (default 1)")
+                   help="with a policy (learned, verified, collect --dagger): chunks drawn a decision; the one "
+                        "most coherent with the previous chunk is executed (default 1)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -120,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --dagger: instead of at the drawn time, hand over at the policy's first approach "
                         "after it, once its open, empty hand comes within M [m] of its target's grasp point; the "
                         "planner grasps straight from there when it can (default 0: off)")
+    _decoding_arguments(c)
     c.add_argument("--quiet", action="store_true")
 
     d = sub.add_parser("dataset", help="inspect a dataset")
@@ -230,6 +232,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from coa_hybrid.collect import CollectConfig, collect
+    from coa_hybrid.decoding import Decoding
 
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
                         seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
@@ -237,7 +240,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
                         miss_handover=args.miss_handover, approach_handover=args.approach_handover,
-                        travel_height=args.travel_height)
+                        travel_height=args.travel_height, decoding=Decoding(args.execute, args.samples))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

@@ -21,6 +21,7 @@ from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAff
                                    SpatialAffordance)
 from coa_hybrid.chain_text import serialize
 from coa_hybrid.dagger import DaggerConfig
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.dataset import demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.env import EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
@@ -229,9 +230,12 @@ class CollectConfig:
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
     miss_handover: bool = DaggerConfig.miss_handover  # with dagger: hand over when the fingers shut on nothing
     approach_handover: float = DaggerConfig.approach_handover  # [m] with dagger: hand over at an approach this close
+    decoding: Decoding = Decoding()  # with dagger: how the policy's chunks become commands before the hand-over
 
     def __post_init__(self) -> None:
         self.dagger_config()  # validates
+        if self.decoding != Decoding() and self.dagger is None:
+            raise UserInputError("--execute and --samples decode a policy: they need --dagger CHECKPOINT")
         if self.miss_handover and self.dagger is None:
             raise UserInputError("--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT")
         if self.approach_handover and self.dagger is None:
@@ -298,7 +302,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
                             clearance=cfg.clearance, travel_height=cfg.travel_height, mode=DAGGER if cfg.dagger else "planner",
-                            dagger=cfg.dagger_config())
+                            dagger=cfg.dagger_config(), decoding=cfg.decoding)
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:

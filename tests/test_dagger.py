@@ -10,6 +10,7 @@ from coa_hybrid.cli import main
 from coa_hybrid.collect import CollectConfig, collect, keep_demo
 from coa_hybrid.dagger import DaggerConfig, handover_time
 from coa_hybrid.dataset import open_dataset
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.errors import UserInputError
 from robots.limits import HOME_Q
 
@@ -42,7 +43,7 @@ def test_keep_criterion_of_a_dagger_episode():
 def dagger_demo(ck, tmp_path_factory):
     path = tmp_path_factory.mktemp("dagger") / "dagger.h5"
     r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=5, quiet=True,
-                              dagger=ck, handover_max=1.5))
+                              dagger=ck, handover_max=1.5, decoding=Decoding(execute=4, samples=2)))
     assert r["complete"]
     return path
 
@@ -53,6 +54,7 @@ def test_only_the_experts_part_is_recorded(dagger_demo, ck):
         rep = json.loads(g.attrs["report"])
         ho = rep["execution"]["handover"]
         assert rep["run"]["mode"] == "dagger" and keep_demo(rep)
+        assert rep["run"]["decoding"] == {"execute": 4, "samples": 2}  # the policy's part decoded as asked
         assert g.attrs["handover_reason"] == ho["reason"] and g.attrs["handover_t"] == ho["t"]
         assert ho["reason"] in ("time", "stalled", "collision", "q_limit", "near_stop") and 0.0 < ho["t"] <= 1.5 + 0.4
         from models.checkpoint import weights_sha256
@@ -186,6 +188,8 @@ def test_miss_handover_needs_dagger(tmp_path, capsys):
     base = ["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(tmp_path / "d.h5"), "--quiet"]
     assert main(base + ["--miss-handover"]) == 2
     assert "--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT" in capsys.readouterr().err
+    assert main(base + ["--samples", "4"]) == 2
+    assert "--execute and --samples decode a policy: they need --dagger CHECKPOINT" in capsys.readouterr().err
 
 
 def test_direct_reach_allows_a_hand_above_or_just_beside_the_grasp():
