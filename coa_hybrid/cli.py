@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the expert goes over the top between the table and the bin: straight up to this TCP "
                         "height [m] above the table, across, and straight down to each grasp; it opens over the "
                         "bin at that height (0.25-0.5; default 0: off, it plans each move directly)")
+    c.add_argument("--wrist-margin", type=float, default=0.0, metavar="RAD",
+                   help="the expert takes a grasp that brings joint 7 within this much of a stop only when no "
+                        "other works, and hands a DAgger approach over to its usual route rather than grasp "
+                        "there (0-1; default 0: off)")
     c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
                    help="DAgger: this policy drives each episode until it hands over (at a time drawn per seed, "
                         "or before its chunk nears the pot, leaves the joint range or takes the wrist near its stop, or when it stalls); the planner finishes "
@@ -240,7 +244,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
                         miss_handover=args.miss_handover, approach_handover=args.approach_handover,
-                        travel_height=args.travel_height, decoding=Decoding(args.execute, args.samples))
+                        travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=Decoding(args.execute, args.samples))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"
@@ -254,7 +258,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
     info = dataset_info(args.path)
     cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
     expert = ", ".join(f"{k.replace('_', ' ')} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
-                       for (k, vs), unit in zip(info["expert"].items(), ("m", "rad", "m")))
+                       for (k, vs), unit in zip(info["expert"].items(), ("m", "rad", "m", "rad")))
     print(f"{info['path']}: {info['task']} (obstacles={info['obstacles']}), {info['demos']} demos, "
           f"{info['steps']} steps, mean length {info['mean_length']:.1f}, cameras {', '.join(info['cameras'])} "
           f"{'x'.join(map(str, info['image_hw']))}, {info['rejected']} of {info['attempted']} episodes rejected, "

@@ -225,6 +225,7 @@ class CollectConfig:
     perturbation: float = 0.0  # [rad] the expert's corrective-demonstration offsets (ExpertConfig)
     clearance: float = ExpertConfig.clearance  # [m] the expert's margin from every obstacle in transit
     travel_height: float = ExpertConfig.travel_height  # [m] the expert's over-the-top TCP height; 0: off
+    wrist_margin: float = ExpertConfig.wrist_margin  # [rad] the expert's joint-7 margin from its stops; 0: off
     dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
@@ -249,6 +250,8 @@ class CollectConfig:
         if self.travel_height and not TRAVEL_HEIGHTS[0] <= self.travel_height <= TRAVEL_HEIGHTS[1]:
             raise UserInputError(f"--travel-height must be 0 (off) or in [{TRAVEL_HEIGHTS[0]}, {TRAVEL_HEIGHTS[1]}] m, "
                                  f"got {self.travel_height}")
+        if not 0.0 <= self.wrist_margin < 1.0:
+            raise UserInputError(f"--wrist-margin must be in [0, 1) rad, got {self.wrist_margin}")
         if self.episodes < 1:
             raise UserInputError(f"--episodes must be >= 1, got {self.episodes}")
         if self.seed < 0:
@@ -301,7 +304,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
             from coa_hybrid.agent import load_policy
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
-                            clearance=cfg.clearance, travel_height=cfg.travel_height, mode=DAGGER if cfg.dagger else "planner",
+                            clearance=cfg.clearance, travel_height=cfg.travel_height, wrist_margin=cfg.wrist_margin, mode=DAGGER if cfg.dagger else "planner",
                             dagger=cfg.dagger_config(), decoding=cfg.decoding)
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
@@ -327,7 +330,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
                     "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
                     "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
                     "perturbation": cfg.perturbation, "clearance": cfg.clearance,
-                    "travel_height": cfg.travel_height,
+                    "travel_height": cfg.travel_height, "wrist_margin": cfg.wrist_margin,
                     "report": json.dumps(report), **cams, **dagger})
                 done += 1
                 bar.update(1)

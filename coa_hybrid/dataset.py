@@ -176,6 +176,6 @@ def dataset_info(path: Path) -> dict[str, Any]:
                                for i, k in enumerate(("object", "grasp", "spatial", "movement"))},
             # how the expert was set when each demo was recorded (None: the demo predates the setting)
             "expert": {k: sorted({_attr(f["data"][n], k) for n in names}, key=lambda v: (v is None, v))
-                       for k in ("clearance", "perturbation", "travel_height")},
+                       for k in ("clearance", "perturbation", "travel_height", "wrist_margin")},
             "file_mb": round(Path(path).stat().st_size / 2**20, 2),
         }

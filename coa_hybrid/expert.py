@@ -66,7 +66,11 @@ class ExpertConfig:
     top (`PlannerExpert.travel`): straight up to this TCP height, across at it, straight down
     onto the pre-grasp; the hand opens over the bin at that height (`release_point`). So the
     hand never sweeps low past an obstacle (an imitator cuts the corner between the lift and
-    the transfer: it carries too low); 0, the default, is off."""
+    the transfer: it carries too low); 0, the default, is off. wrist_margin: with it (> 0), a
+    grasp that brings joint 7 within this much of a stop is taken only when no other works
+    (`grasp_configurations`), and a grasp straight from the policy's hand is refused for it
+    (`direct_grasp`); the expert takes joint 7 to 0.05 rad of its stop in some demos, and an
+    imitator that overshoots it by that much ends the episode; 0, the default, is off."""
 
     planner: PlannerConfig = PlannerConfig()
     timing: TimingConfig = TimingConfig()
@@ -89,6 +93,7 @@ class ExpertConfig:
     via_ratio: float = 3.0  # longest accepted via path, times the straight joint distance
     max_straight_jump: float = 0.6  # [rad] largest joint change of the straight approach and lift
     travel_height: float = 0.0  # [m] TCP height above the table of the over-the-top route; 0: off
+    wrist_margin: float = 0.0  # [rad] grasps keeping joint 7 this far from its stops first; 0: off
     grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis
     # [rad] demonstrations with corrections (DART): each executed segment is sent with a smooth joint
     # offset, zero at both ends and of this standard deviation per joint at its middle, while the
@@ -98,7 +103,7 @@ class ExpertConfig:
     def __post_init__(self) -> None:
         for name in ("clearance", "near_clearance", "contact_margin", "approach_height", "lift_height",
                      "min_finger_height", "close_time", "release_time", "settle_tolerance", "via_ratio", "max_straight_jump",
-                     "perturbation", "travel_height"):
+                     "perturbation", "travel_height", "wrist_margin"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite value >= 0, got {v}")
@@ -355,13 +360,22 @@ class PlannerExpert:
         """Pre-grasp, grasp and lift IK for the first grasp that works: the four finger yaws that
         close on the object's faces (nearest the natural yaw first, see `natural_yaw`), upright first, then tilted
         about the closing axis (leaning away from what is in the way). The straight approach
-        and the straight lift must be free too. Every kept configuration is reported as a check."""
+        and the straight lift must be free too. With `wrist_margin`, a grasp that takes joint 7
+        near its stop is kept only if none of the others works. Every kept configuration is
+        reported as a check."""
         env, cfg = self.env, self.cfg
         base = self._object_yaw(obj)
         nat = self.natural_yaw(grasp_xyz)
         yaws = sorted((nat + wrap(base + k * np.pi / 2 - nat) for k in range(4)), key=lambda y: abs(y - nat))
         tried = []
         err = float("nan")
+        near_stop = None  # the first grasp found that takes joint 7 within wrist_margin of a stop
+
+        def keep(label, poses, plan):
+            for (name, T, msg), q in zip(poses, (plan.q_pre, plan.q_grasp, plan.q_lift)):
+                self._ik_check(f"{name}[{obj}]", T, q, msg if name != "pregrasp" else f"{label}: {msg}", 0.0)
+            return plan
+
         for tilt in cfg.grasp_tilts:
             for yaw in yaws:
                 T_grasp = top_down_pose(grasp_xyz, yaw, tilt)
@@ -376,14 +390,33 @@ class PlannerExpert:
                 if q_grasp is not None:
                     q_lift, reason, err = self._straight_pose(T_lift, q_grasp, near, "the straight lift collides")
                 if q_lift is not None:
-                    self._ik_check(f"pregrasp[{obj}]", T_pre, q_pre, f"{label}: reachable and collision-free", 0.0)
-                    self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, "reachable, straight approach free", 0.0)
-                    self._ik_check(f"lift[{obj}]", T_lift, q_lift, "reachable, straight lift free", 0.0)
-                    return GraspPlan(q_pre, q_grasp, q_lift)
+                    poses = (("pregrasp", T_pre, "reachable and collision-free"),
+                             ("grasp", T_grasp, "reachable, straight approach free"),
+                             ("lift", T_lift, "reachable, straight lift free"))
+                    plan = GraspPlan(q_pre, q_grasp, q_lift)
+                    stop = self._wrist_near_stop(plan)
+                    if stop is None:
+                        passed = sum("wrist margin" in t for t in tried)
+                        return keep(label + (f" ({passed} grasp{'s' * (passed > 1)} before it passed over: joint 7 "
+                                             f"near its stop)" if passed else ""), poses, plan)
+                    near_stop = near_stop or (f"{label}, {stop}", poses, plan)
+                    reason = stop
                 tried.append(f"{label}: {reason}")
+        if near_stop is not None:
+            return keep(*near_stop)
         self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, nat), None, "; ".join(tried[:4]) +
                        (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)
         raise EpisodeAborted("ik_failed")
+
+    def _wrist_near_stop(self, plan: "GraspPlan") -> str | None:
+        """Why `plan` breaks `wrist_margin` (joint 7 within it of a stop), or None."""
+        m = self.cfg.wrist_margin
+        if not m:
+            return None
+        lo, hi = FRANKA_LIMITS.q_min[6], FRANKA_LIMITS.q_max[6]
+        q7 = np.array([plan.q_pre[6], plan.q_grasp[6], plan.q_lift[6]])
+        gap = float(np.min(np.minimum(q7 - lo, hi - q7)))
+        return None if gap >= m else f"joint 7 {gap:.2f} rad from its stop (wrist margin {m:.2f})"
 
     def _object_yaw(self, obj: str) -> float:
         """obj's yaw [rad] in the world: its faces lie at this angle plus multiples of pi / 2."""
@@ -431,8 +464,9 @@ class PlannerExpert:
             q_lift = None
             if q_grasp is not None:
                 q_lift, reason, _ = self._straight_pose(T_lift, q_grasp, near, "the straight lift collides")
-            if q_lift is None:
-                tried.append(f"{label}: {reason}")
+            stop = None if q_lift is None else self._wrist_near_stop(GraspPlan(q0, q_grasp, q_lift))
+            if q_lift is None or stop is not None:
+                tried.append(f"{label}: {reason if stop is None else stop}")
                 continue
             self._ik_check(f"grasp[{obj}]", T_grasp, q_grasp, f"{label}: straight from here, free", 0.0)
             self._ik_check(f"lift[{obj}]", T_lift, q_lift, "reachable, straight lift free", 0.0)

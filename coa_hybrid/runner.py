@@ -59,6 +59,7 @@ class RunConfig:
     perturbation: float = 0.0  # planner mode: the expert's corrective-demonstration offsets [rad] (collect)
     clearance: float = ExpertConfig.clearance  # planner mode: the expert's margin from obstacles in transit [m]
     travel_height: float = ExpertConfig.travel_height  # planner, dagger: the expert's over-the-top height [m]; 0: off
+    wrist_margin: float = ExpertConfig.wrist_margin  # planner, dagger: the expert's joint-7 margin from its stops [rad]
     dagger: DaggerConfig = DaggerConfig()  # dagger mode: when the policy hands over to the planner
     decoding: Decoding = Decoding()  # policy modes: actions executed a decision, chunks drawn to choose from
 
@@ -75,10 +76,11 @@ class RunConfig:
             raise UserInputError("--instruction must not be empty")
 
     def expert_config(self) -> ExpertConfig:
-        """The planner's settings for this run: its clearance and travel height, and in planner mode
+        """The planner's settings for this run: its clearance, travel height and wrist margin, and in planner mode
         its DART perturbation (a DAgger demo records the planner from the policy's states, unperturbed)."""
         return ExpertConfig(perturbation=self.perturbation if self.mode == "planner" else 0.0,
-                            clearance=self.clearance, travel_height=self.travel_height)
+                            clearance=self.clearance, travel_height=self.travel_height,
+                            wrist_margin=self.wrist_margin)
 
 
 def git_sha() -> str:

@@ -36,10 +36,10 @@ def test_info_reports_coverage(data, capsys):
     info = dataset_info(data)
     assert info["demos"] == 2 and info["steps"] > 50 and info["cameras"] == ["front", "wrist"]
     assert info["label_coverage"]["movement"] == 1.0 and 0 < info["label_coverage"]["object"] < 1
-    assert info["expert"] == {"clearance": [0.01], "perturbation": [0.0], "travel_height": [0.0]}
+    assert info["expert"] == {"clearance": [0.01], "perturbation": [0.0], "travel_height": [0.0], "wrist_margin": [0.0]}
     assert main(["dataset", "info", str(data)]) == 0
     out = capsys.readouterr().out
-    assert "2 demos" in out and "expert: clearance 0.01 m, perturbation 0 rad, travel height 0 m" in out
+    assert "2 demos" in out and "expert: clearance 0.01 m, perturbation 0 rad, travel height 0 m, wrist margin 0 rad" in out
 
 
 def test_interrupted_demo_is_dropped_and_collection_resumes(data, tmp_path):

@@ -107,3 +107,18 @@ def test_over_the_top_route_is_skipped_with_its_reason_where_it_cannot_apply(env
     assert transits and all(c["status"] == "pass" and c["message"].endswith("across, down") for c in transits)
     passed = [c["id"][len("travel["):-1] for c in transits]
     assert all(any(c["id"] == f"collision[descend[{n}]]" for c in rep["checks"]) for n in passed)
+
+
+def test_wrist_margin_keeps_joint_7_off_its_stops(env, panda):
+    """On seed 5 the nearest-yaw grasp of one wad takes joint 7 to 0.05 rad of its lower stop;
+    with a 0.6 rad wrist margin the expert passes over it (the grasp check says so) and every
+    command keeps joint 7 that far from both stops; the episode still succeeds."""
+    from robots.limits import FRANKA_LIMITS as L
+
+    rep = run_episode(env, 5, RunConfig(task="CleanTrash", obstacles=True, wrist_margin=0.6), panda=panda,
+                      sha="test", env_info=environment_info())
+    assert rep["outcome"]["success"] and not rep["outcome"]["collision"]
+    q7 = np.asarray(env.monitor.commanded)[:, 6]
+    assert q7.min() >= L.q_min[6] + 0.6 and q7.max() <= L.q_max[6] - 0.6
+    passed = [c for c in rep["checks"] if c["id"].startswith("ik[pregrasp[") and "passed over" in c["message"]]
+    assert passed and all(c["status"] == "pass" for c in passed)
