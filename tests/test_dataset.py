@@ -331,6 +331,8 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
     assert near.any() and tcp[near, 2].min() > FOLIAGE_Z + FOLIAGE_RADIUS + 0.04
     with pytest.raises(UserInputError, match="--travel-height must be 0 .off. or in"):
         CollectConfig(task="CleanTrash", out=path, episodes=1, travel_height=0.1)
+    with pytest.raises(UserInputError, match=r"--wrist-margin must be in \[0, 1\) rad"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, wrist_margin=-0.1)
 
 
 def test_head_samples_lift_the_chain_onto_the_objects(data):
