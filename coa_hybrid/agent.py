@@ -25,7 +25,7 @@ from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAff
                                    SpatialAffordance)
 from coa_hybrid.chain_text import serialize
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-from coa_hybrid.decoding import Decoding, choose_chunk
+from coa_hybrid.decoding import Decoding, choose_chunk, in_range_mask
 from coa_hybrid.env import Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.overlay import draw_chain
@@ -34,6 +34,7 @@ from coa_hybrid.training_data import Normalizer, head_state_features
 from models.checkpoint import CheckpointError, load_checkpoint, weights_sha256
 from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer
+from robots.limits import FRANKA_LIMITS
 
 INFERENCE_THREADS = 1
 #: Where the bundled checkpoint lives (the repository's checkpoints/ folder).
@@ -151,6 +152,7 @@ class PolicyAgent:
         self.label = env.task.object_label(env.task.manipulands(env.layout)[0]) if env.task.manipulands(env.layout) \
             else "object"
         self.decisions = 0
+        self.out_of_range = 0  # with Decoding.in_range: chunks drawn with a target past the joint range
         # what an episode observer may draw: the latest predicted chain (label-camera pixels)
         self.last_chain: AffordanceChain | None = None
         self.preview_tcp, self.preview_points = None, {}
@@ -207,7 +209,12 @@ class PolicyAgent:
         planned = None
         if self._planned is not None and abs(self._planned[0] - self.env.t) < 1e-6:
             planned = self.lp.normalizer.to_relative(self._planned[1], q)
-        k = choose_chunk(actions.numpy(), planned)
+        allowed = None
+        if self.decoding.in_range:
+            absolute = np.stack([self.lp.normalizer.to_absolute(a, q) for a in actions.numpy()])
+            allowed = in_range_mask(absolute, FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+            self.out_of_range += int((~allowed).sum())
+        k = choose_chunk(actions.numpy(), planned, allowed)
         acts = self.lp.normalizer.to_absolute(actions[k].numpy(), q)
         period = self.lp.record_every * self.env.config.control_dt
         n = self.decoding.execute

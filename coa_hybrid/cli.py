@@ -62,6 +62,9 @@ def _decoding_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=_positive_int, default=1,
                    help="with a policy (learned, verified, collect --dagger): chunks drawn a decision; the one "
                         "most coherent with the previous chunk is executed (default 1)")
+    p.add_argument("--in-range", action="store_true",
+                   help="with --samples K >= 2: choose only among the chunks whose every joint target is inside "
+                        "the joint range (all, when none is); out-of-range chunks drawn are counted in the report")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -211,7 +214,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes, seed=args.seed,
                     out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
                     checkpoint=args.checkpoint, time_limit=args.time_limit,
-                    decoding=Decoding(args.execute, args.samples))
+                    decoding=Decoding(args.execute, args.samples, args.in_range))
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
@@ -227,7 +230,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
                        checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
-                       decoding=Decoding(args.execute, args.samples))
+                       decoding=Decoding(args.execute, args.samples, args.in_range))
     out, doc = ablate(cfg)
     print((out / "ablation.md").read_text().rstrip())
     print(f"tables and plot in {out}")
@@ -244,7 +247,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
                         miss_handover=args.miss_handover, approach_handover=args.approach_handover,
-                        travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=Decoding(args.execute, args.samples))
+                        travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=Decoding(args.execute, args.samples, args.in_range))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"

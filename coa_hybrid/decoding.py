@@ -22,23 +22,43 @@ class Decoding:
     smallest squared distance, in normalized action units, over the steps the two share. At
     the first decision, or when the last chunk was not executed to the end (a verified
     rejection, a planner hand-over), it keeps the medoid of the samples (the one nearest the
-    others): the dominant mode rather than an outlier."""
+    others): the dominant mode rather than an outlier.
+
+    in_range: with samples > 1, only chunks whose every joint target lies inside the joint range
+    are candidates (`in_range_mask`); the others are never sent. Where none is, all are, and the
+    one chosen ends the episode as without it (nothing is clamped). The gripper is symmetric, so
+    a grasp can be taken with the wrist turned either way, and the policy's samples cover both;
+    where one way lies past joint 7's stop, this keeps the other."""
 
     execute: int = 4
     samples: int = 1
+    in_range: bool = False
 
     def __post_init__(self) -> None:
         if self.execute < 1:
             raise UserInputError(f"--execute must be >= 1 action a decision, got {self.execute}")
         if self.samples < 1:
             raise UserInputError(f"--samples must be >= 1 chunk a decision, got {self.samples}")
+        if self.in_range and self.samples < 2:
+            raise UserInputError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
 
 
-def choose_chunk(candidates: np.ndarray, planned: np.ndarray | None) -> int:
+def in_range_mask(chunks: np.ndarray, q_min: np.ndarray, q_max: np.ndarray) -> np.ndarray:
+    """(K,) bool: which of the chunks (K, H, >= 7), absolute joint targets first, keep every
+    target inside [q_min, q_max]."""
+    q = chunks[..., :len(q_min)]
+    return np.all((q >= q_min) & (q <= q_max), axis=(1, 2))
+
+
+def choose_chunk(candidates: np.ndarray, planned: np.ndarray | None, allowed: np.ndarray | None = None) -> int:
     """Index of the chunk to execute among `candidates` (K, H, A), normalized: the one nearest
     `planned` (n, A), the previous chunk's unexecuted actions in the same units, over its first
     n steps; without `planned`, the medoid (the smallest sum of Euclidean distances to the
-    others: robust to an outlier, where squared distances would pull towards the mean)."""
+    others: robust to an outlier, where squared distances would pull towards the mean).
+    `allowed` (K,) bool: only those are chosen from (all, if none is allowed)."""
+    if allowed is not None and allowed.any() and not allowed.all():
+        idx = np.flatnonzero(allowed)
+        return int(idx[choose_chunk(candidates[idx], planned)])
     if len(candidates) == 1:
         return 0
     if planned is not None and len(planned):

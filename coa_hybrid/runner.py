@@ -146,7 +146,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "physics_dt_s": env.config.physics_dt,
     })
     if policy is not None:
-        report.run["decoding"] = {"execute": cfg.decoding.execute, "samples": cfg.decoding.samples}
+        report.run["decoding"] = {"execute": cfg.decoding.execute, "samples": cfg.decoding.samples,
+                                  **({"in_range": True} if cfg.decoding.in_range else {})}
     report.add(Check("instruction", "input", "pass", "OK", f"instruction: {instruction!r}"))
     if cfg.mode == "planner":
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
@@ -256,6 +257,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     }
     if isinstance(expert, DaggerAgent):
         report.execution["handover"] = expert.handover
+    if cfg.decoding.in_range and isinstance(expert, PolicyAgent):
+        report.execution["out_of_range_chunks"] = expert.out_of_range  # drawn, never sent (Decoding.in_range)
     violations = limit_fail or not qd_ok or mon.clamped_controls > 0
     if fatal:
         verdict, category = "error", "physics_invalid"

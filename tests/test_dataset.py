@@ -205,6 +205,28 @@ def test_decoding_options_decide_more_often_from_several_samples(ck, tmp_path, c
     assert main(["run", "--task", "CleanTrash", "--samples", "0"]) == 2
 
 
+def test_in_range_decoding_counts_the_chunks_it_never_sends(ck, tmp_path, monkeypatch):
+    import json
+    from types import SimpleNamespace
+
+    import coa_hybrid.agent as agent
+    from robots.limits import HOME_Q
+
+    args = ["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck), "--seed", "4",
+            "--time-limit", "1.0", "--quiet", "--samples", "3", "--in-range"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    rep = json.loads((tmp_path / "a" / "episode_0000.json").read_text())
+    assert rep["run"]["decoding"] == {"execute": 4, "samples": 3, "in_range": True}
+    n_in_range = 3 * len(rep["affordances"]) - rep["execution"]["out_of_range_chunks"]
+    assert n_in_range > 0  # (the test checkpoint is barely trained: some of its samples leave the range)
+    # a range no chunk keeps (1 mrad about home): every sample drawn is counted, and with none
+    # in range the choice falls back to all of them (the command is then sent and checked as usual)
+    monkeypatch.setattr(agent, "FRANKA_LIMITS", SimpleNamespace(q_min=HOME_Q - 1e-3, q_max=HOME_Q + 1e-3))
+    assert main(args + ["--out", str(tmp_path / "b")]) == 0
+    rep = json.loads((tmp_path / "b" / "episode_0000.json").read_text())
+    assert rep["execution"]["out_of_range_chunks"] == 3 * len(rep["affordances"]) > 0
+
+
 def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_path):
     import json
 

@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from coa_hybrid.decoding import Decoding, choose_chunk
+from coa_hybrid.decoding import Decoding, choose_chunk, in_range_mask
 from coa_hybrid.errors import UserInputError
 
 
@@ -41,3 +41,30 @@ def test_decoding_validates():
         Decoding(execute=0)
     with pytest.raises(UserInputError, match="--samples"):
         Decoding(samples=0)
+    with pytest.raises(UserInputError, match="--in-range chooses among the chunks drawn: it needs --samples 2"):
+        Decoding(samples=1, in_range=True)
+
+
+def test_in_range_keeps_the_coherent_chunk_that_stays_inside_the_joint_range():
+    lo, hi = np.full(7, -2.9), np.full(7, 2.9)
+    chunks = np.zeros((4, 8, 8))
+    chunks[0, :, 2], chunks[1, :, 2], chunks[2, :, 2] = 0.5, 0.3, 0.25
+    chunks[1, 5, 6] = 2.95  # joint 7 past its stop at step 5 of chunk 1
+    chunks[3, :, 0] = -3.0  # joint 1 past its stop throughout
+    chunks[..., 7] = 0.08  # the gripper (not a joint) is not range-checked here
+    np.testing.assert_array_equal(in_range_mask(chunks, lo, hi), [True, False, True, False])
+    planned = chunks[1, :4]  # the plan agrees best with chunk 1, which would leave the range
+    allowed = in_range_mask(chunks, lo, hi)
+    assert choose_chunk(chunks, planned) == 1
+    assert choose_chunk(chunks, planned, allowed) == 2  # the nearest to the plan among those allowed
+    assert choose_chunk(chunks, planned, np.zeros(4, bool)) == 1  # none allowed: as without the mask
+
+
+@settings(max_examples=50, deadline=None)
+@given(arrays(np.float64, (6, 4, 3), elements=st.floats(-1, 1)), arrays(np.bool_, 6), st.booleans())
+def test_an_allowed_chunk_is_chosen_whenever_there_is_one(cands, allowed, with_plan):
+    k = choose_chunk(cands, cands[0, :2].copy() if with_plan else None, allowed)
+    assert allowed[k] or not allowed.any()
+    if allowed.any():  # and it is the one the same rule picks among the allowed alone
+        idx = np.flatnonzero(allowed)
+        assert k == idx[choose_chunk(cands[idx], cands[0, :2].copy() if with_plan else None)]
