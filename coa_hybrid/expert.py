@@ -369,7 +369,7 @@ class PlannerExpert:
         yaws = sorted((nat + wrap(base + k * np.pi / 2 - nat) for k in range(4)), key=lambda y: abs(y - nat))
         tried = []
         err = float("nan")
-        near_stop = None  # the first grasp found that takes joint 7 within wrist_margin of a stop
+        near_stop = []  # the grasps found that take joint 7 within wrist_margin of a stop, in order
 
         def keep(label, poses, plan):
             for (name, T, msg), q in zip(poses, (plan.q_pre, plan.q_grasp, plan.q_lift)):
@@ -396,14 +396,14 @@ class PlannerExpert:
                     plan = GraspPlan(q_pre, q_grasp, q_lift)
                     stop = self._wrist_near_stop(plan)
                     if stop is None:
-                        passed = sum("wrist margin" in t for t in tried)
+                        passed = len(near_stop)
                         return keep(label + (f" ({passed} grasp{'s' * (passed > 1)} before it passed over: joint 7 "
                                              f"near its stop)" if passed else ""), poses, plan)
-                    near_stop = near_stop or (f"{label}, {stop}", poses, plan)
+                    near_stop.append((f"{label}, {stop}", poses, plan))
                     reason = stop
                 tried.append(f"{label}: {reason}")
-        if near_stop is not None:
-            return keep(*near_stop)
+        if near_stop:
+            return keep(*near_stop[0])
         self._ik_check(f"grasp[{obj}]", top_down_pose(grasp_xyz, nat), None, "; ".join(tried[:4]) +
                        (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), err)
         raise EpisodeAborted("ik_failed")
