@@ -209,13 +209,13 @@ class PolicyAgent:
         planned = None
         if self._planned is not None and abs(self._planned[0] - self.env.t) < 1e-6:
             planned = self.lp.normalizer.to_relative(self._planned[1], q)
-        allowed = None
+        allowed = absolute = None
         if self.decoding.in_range:
             absolute = np.stack([self.lp.normalizer.to_absolute(a, q) for a in actions.numpy()])
             allowed = in_range_mask(absolute, FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
             self.out_of_range += int((~allowed).sum())
         k = choose_chunk(actions.numpy(), planned, allowed)
-        acts = self.lp.normalizer.to_absolute(actions[k].numpy(), q)
+        acts = absolute[k] if absolute is not None else self.lp.normalizer.to_absolute(actions[k].numpy(), q)
         period = self.lp.record_every * self.env.config.control_dt
         n = self.decoding.execute
         self._planned = (self.env.t + n * period, acts[n:]) if n < len(acts) else None
