@@ -47,7 +47,7 @@ class AblateConfig:
     checkpoint_dir: Path | None = None  # other variants: <dir>/<variant>
     quiet: bool = False
     time_limit: float | None = None
-    decoding: Decoding = Decoding()  # the policy rows' decoding (the same for all)
+    decoding: Decoding | None = None  # the policy rows' decoding (the same for all); None: each checkpoint's own
 
     def __post_init__(self) -> None:
         from coa_hybrid.runner import MODES

@@ -25,7 +25,7 @@ from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAff
                                    SpatialAffordance)
 from coa_hybrid.chain_text import serialize
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-from coa_hybrid.decoding import Decoding, choose_chunk, in_range_mask
+from coa_hybrid.decoding import Decoding, choose_chunk, in_range_mask, load_decoding
 from coa_hybrid.env import Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.overlay import draw_chain
@@ -52,6 +52,7 @@ class LoadedPolicy:
     record_every: int
     path: Path
     sha256: str  # of the weights file, for the reports
+    decoding: Decoding | None = None  # the one the checkpoint keeps (decoding.DECODING_FILE), if any
 
 
 def load_policy(path: Path) -> LoadedPolicy:
@@ -73,7 +74,7 @@ def load_policy(path: Path) -> LoadedPolicy:
     return LoadedPolicy(policy.eval(), normalizer,
                         Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
                         state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
-                        Path(path), weights_sha256(Path(path)))
+                        Path(path), weights_sha256(Path(path)), load_decoding(Path(path)))
 
 
 def chain_to_pixels(chain: ChainTensors, i: int, wh: tuple[int, int], camera: str, label: str) -> AffordanceChain:

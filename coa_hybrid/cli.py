@@ -54,17 +54,30 @@ _positive_int = _int_at_least(1, "a positive integer")
 _seed = _int_at_least(0, "an integer >= 0")
 
 
-def _decoding_arguments(p: argparse.ArgumentParser) -> None:
-    """--execute and --samples: how a policy's chunks become commands (coa_hybrid.decoding.Decoding)."""
-    p.add_argument("--execute", type=_positive_int, default=4,
-                   help="with a policy (learned, verified, collect --dagger): actions of each chunk executed "
-                        "before the next decision (default 4)")
-    p.add_argument("--samples", type=_positive_int, default=1,
-                   help="with a policy (learned, verified, collect --dagger): chunks drawn a decision; the one "
-                        "most coherent with the previous chunk is executed (default 1)")
-    p.add_argument("--in-range", action="store_true",
+def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
+    """--execute, --samples and --in-range: how a policy's chunks become commands
+    (coa_hybrid.decoding.Decoding). Naming any of them sets the whole decoding (the others at
+    their defaults); naming none runs each checkpoint with the decoding it keeps, else the
+    defaults. `keep`: the help of `coa-hybrid checkpoint`, which writes what they name."""
+    use = "the decoding the checkpoint keeps" if keep else \
+        "with a policy (learned, verified, collect --dagger); naming none of the three uses the checkpoint's own"
+    p.add_argument("--execute", type=_positive_int, default=None,
+                   help=f"{use}: actions of each chunk executed before the next decision (default 4)")
+    p.add_argument("--samples", type=_positive_int, default=None,
+                   help=f"{use}: chunks drawn a decision; the one most coherent with the previous chunk is "
+                        "executed (default 1)")
+    p.add_argument("--in-range", action="store_true", default=None,
                    help="with --samples K >= 2: choose only among the chunks whose every joint target is inside "
                         "the joint range (all, when none is); out-of-range chunks drawn are counted in the report")
+
+
+def _decoding(args: argparse.Namespace):
+    """The Decoding the command line names, or None where it names none (the checkpoint's own)."""
+    from coa_hybrid.decoding import Decoding
+
+    if args.execute is None and args.samples is None and args.in_range is None:
+        return None
+    return Decoding(args.execute or 4, args.samples or 1, bool(args.in_range))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     from coa_hybrid.tasks import TASKS
 
     p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
-    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,train,ablate,tasks}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,train,ablate,checkpoint,tasks}")
     sub.required = True
 
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
@@ -203,18 +216,23 @@ def build_parser() -> argparse.ArgumentParser:
     _decoding_arguments(a)
     a.add_argument("--quiet", action="store_true")
 
+    k = sub.add_parser("checkpoint", help="describe a policy checkpoint; with decoding flags, keep them as its decoding")
+    k.add_argument("path", type=Path, help="a checkpoint folder written by `coa-hybrid train`")
+    _decoding_arguments(k, keep=True)
+    k.add_argument("--default-decoding", action="store_true",
+                   help="forget the decoding the checkpoint keeps (run it with the defaults)")
+
     sub.add_parser("tasks", help="list the tasks and their variants")
     return p
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from coa_hybrid.decoding import Decoding
     from coa_hybrid.runner import RunConfig, default_mode, run
 
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes, seed=args.seed,
                     out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
                     checkpoint=args.checkpoint, time_limit=args.time_limit,
-                    decoding=Decoding(args.execute, args.samples, args.in_range))
+                    decoding=_decoding(args))
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
@@ -225,12 +243,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
     from coa_hybrid.ablate import AblateConfig, ablate
-    from coa_hybrid.decoding import Decoding
 
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
                        checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
-                       decoding=Decoding(args.execute, args.samples, args.in_range))
+                       decoding=_decoding(args))
     out, doc = ablate(cfg)
     print((out / "ablation.md").read_text().rstrip())
     print(f"tables and plot in {out}")
@@ -239,7 +256,6 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from coa_hybrid.collect import CollectConfig, collect
-    from coa_hybrid.decoding import Decoding
 
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
                         seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
@@ -247,7 +263,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
                         miss_handover=args.miss_handover, approach_handover=args.approach_handover,
-                        travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=Decoding(args.execute, args.samples, args.in_range))
+                        travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=_decoding(args))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"
@@ -296,6 +312,32 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_checkpoint(args: argparse.Namespace) -> int:
+    from coa_hybrid.agent import load_policy
+    from coa_hybrid.decoding import Decoding, save_decoding
+    from models.checkpoint import load_checkpoint
+
+    named = _decoding(args)
+    if named is not None and args.default_decoding:
+        raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples "
+                             "and --in-range")
+    lp = load_policy(args.path)  # a clear error for a folder that is not a checkpoint
+    if named is not None or args.default_decoding:
+        save_decoding(args.path, named or Decoding())
+        lp = load_policy(args.path)
+    _, state, _ = load_checkpoint(args.path)
+    cfg = lp.policy.cfg
+    val = next((e["val_total"] for e in reversed(state.get("log", [])) if e.get("val_total") is not None), None)
+    decoding = lp.decoding or Decoding()
+    print(f"{args.path}: variant {cfg.variant}, selection {'on' if cfg.dynamic_selection else 'off'}, "
+          f"head {cfg.head_condition}" + (f" (features {cfg.head_features})" if cfg.head_condition == "chain" else "")
+          + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
+          f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
+          f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'} "
+          f"({'kept in the checkpoint' if lp.decoding is not None else 'the default'})")
+    return 0
+
+
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from coa_hybrid.tasks import TASKS
 
@@ -309,7 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         commands = {"run": _cmd_run, "collect": _cmd_collect, "dataset": _cmd_dataset, "show": _cmd_show,
-                    "train": _cmd_train, "tasks": _cmd_tasks, "ablate": _cmd_ablate}
+                    "train": _cmd_train, "tasks": _cmd_tasks, "ablate": _cmd_ablate,
+                    "checkpoint": _cmd_checkpoint}
         return commands[args.command](args)
     except UserInputError as e:
         print(f"coa-hybrid: error: {e}", file=sys.stderr)

@@ -231,12 +231,13 @@ class CollectConfig:
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
     miss_handover: bool = DaggerConfig.miss_handover  # with dagger: hand over when the fingers shut on nothing
     approach_handover: float = DaggerConfig.approach_handover  # [m] with dagger: hand over at an approach this close
-    decoding: Decoding = Decoding()  # with dagger: how the policy's chunks become commands before the hand-over
+    # with dagger: how the policy's chunks become commands before the hand-over; None: the checkpoint's
+    decoding: Decoding | None = None
 
     def __post_init__(self) -> None:
         self.dagger_config()  # validates
-        if self.decoding != Decoding() and self.dagger is None:
-            raise UserInputError("--execute and --samples decode a policy: they need --dagger CHECKPOINT")
+        if self.decoding is not None and self.dagger is None:
+            raise UserInputError("--execute, --samples and --in-range decode a policy: they need --dagger CHECKPOINT")
         if self.miss_handover and self.dagger is None:
             raise UserInputError("--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT")
         if self.approach_handover and self.dagger is None:

@@ -1,10 +1,13 @@
 """How a policy's action chunks become commands: how many actions a decision executes, and
 how many chunks it draws to choose from (numpy only, so the command line can build it without
-loading torch)."""
+loading torch). A checkpoint folder may keep the decoding it is meant to be run with
+(`DECODING_FILE`); `run`, `ablate` and `collect --dagger` use it unless the command line names one."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -41,6 +44,47 @@ class Decoding:
             raise UserInputError(f"--samples must be >= 1 chunk a decision, got {self.samples}")
         if self.in_range and self.samples < 2:
             raise UserInputError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
+
+    def to_json(self) -> dict:
+        """The decoding as the reports and `DECODING_FILE` write it (in_range only when on)."""
+        return {"execute": self.execute, "samples": self.samples, **({"in_range": True} if self.in_range else {})}
+
+
+#: The optional file of a checkpoint folder that names the decoding it is run with by default
+#: (`coa-hybrid checkpoint CK --samples K ...` writes it).
+DECODING_FILE = "decoding.json"
+
+
+def load_decoding(folder: Path) -> Decoding | None:
+    """The decoding kept in checkpoint `folder` (`DECODING_FILE`), or None where it keeps none.
+    A malformed file is a one-line error naming the valid keys."""
+    path = Path(folder) / DECODING_FILE
+    if not path.is_file():
+        return None
+    fields = {"execute": int, "samples": int, "in_range": bool}
+    valid = "a JSON object of execute (int >= 1), samples (int >= 1) and in_range (true/false)"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserInputError(f"{path} is not readable JSON ({exc}); it must be {valid}") from None
+    if not isinstance(doc, dict) or not set(doc) <= set(fields) or \
+            any(type(v) is not fields[k] for k, v in doc.items()):
+        raise UserInputError(f"{path} must be {valid}, got {json.dumps(doc)[:120]}")
+    try:
+        return Decoding(**doc)
+    except UserInputError as exc:
+        raise UserInputError(f"{path}: {exc}") from None
+
+
+def save_decoding(folder: Path, decoding: Decoding) -> Path | None:
+    """Keep `decoding` in checkpoint `folder` as the one it runs with; the default decoding removes
+    the file (there is nothing to keep). Returns the file written, or None."""
+    path = Path(folder) / DECODING_FILE
+    if decoding == Decoding():
+        path.unlink(missing_ok=True)
+        return None
+    path.write_text(json.dumps(decoding.to_json(), indent=2) + "\n")
+    return path
 
 
 def in_range_mask(chunks: np.ndarray, q_min: np.ndarray, q_max: np.ndarray) -> np.ndarray:

@@ -61,7 +61,18 @@ class RunConfig:
     travel_height: float = ExpertConfig.travel_height  # planner, dagger: the expert's over-the-top height [m]; 0: off
     wrist_margin: float = ExpertConfig.wrist_margin  # planner, dagger: the expert's joint-7 margin from its stops [rad]
     dagger: DaggerConfig = DaggerConfig()  # dagger mode: when the policy hands over to the planner
-    decoding: Decoding = Decoding()  # policy modes: actions executed a decision, chunks drawn to choose from
+    # policy modes: actions executed a decision, chunks drawn to choose from; None: the one the
+    # checkpoint keeps (decoding.DECODING_FILE), else the default
+    decoding: Decoding | None = None
+
+    def decoding_for(self, policy) -> tuple[Decoding, str]:
+        """The decoding a policy runs with and where it comes from: "command line", "checkpoint"
+        (its decoding file) or "default"."""
+        if self.decoding is not None:
+            return self.decoding, "command line"
+        if policy is not None and policy.decoding is not None:
+            return policy.decoding, "checkpoint"
+        return Decoding(), "default"
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
@@ -145,9 +156,9 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
         "physics_dt_s": env.config.physics_dt,
     })
+    decoding, source = cfg.decoding_for(policy)
     if policy is not None:
-        report.run["decoding"] = {"execute": cfg.decoding.execute, "samples": cfg.decoding.samples,
-                                  **({"in_range": True} if cfg.decoding.in_range else {})}
+        report.run["decoding"] = {**decoding.to_json(), "source": source}
     report.add(Check("instruction", "input", "pass", "OK", f"instruction: {instruction!r}"))
     if cfg.mode == "planner":
         report.add(Check("checkpoint", "input", "skipped", "OK", "planner mode uses no learned model"))
@@ -159,7 +170,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         report.add(Check("perception", "perception", "skipped", "OK",
                          "learned mode: the policy's chain is used as predicted, not verified"))
         expert = PolicyAgent(env, report, policy, instruction=instruction, time_limit=cfg.time_limit,
-                             decoding=cfg.decoding)
+                             decoding=decoding)
     elif cfg.mode == DAGGER:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         handover = handover_time(seed, cfg.dagger)
@@ -172,12 +183,12 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
         expert = DaggerAgent(env, report, policy, panda=panda, instruction=instruction, handover_at=handover,
                              stop_margin=cfg.dagger.stop_margin, miss_handover=cfg.dagger.miss_handover,
                              approach_handover=cfg.dagger.approach_handover,
-                             decoding=cfg.decoding,
+                             decoding=decoding,
                              time_limit=handover + budget, expert_config=cfg.expert_config())
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
         expert = VerifiedAgent(env, report, policy, panda=panda, instruction=instruction, time_limit=cfg.time_limit,
-                               decoding=cfg.decoding)
+                               decoding=decoding)
     bound = [make(env) for make in observers]
     if bound:
         def on_step() -> None:
@@ -257,7 +268,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda, sha: str,
     }
     if isinstance(expert, DaggerAgent):
         report.execution["handover"] = expert.handover
-    if cfg.decoding.in_range and isinstance(expert, PolicyAgent):
+    if decoding.in_range and isinstance(expert, PolicyAgent):
         report.execution["out_of_range_chunks"] = expert.out_of_range  # drawn, never sent (Decoding.in_range)
     violations = limit_fail or not qd_ok or mon.clamped_controls > 0
     if fatal:

@@ -54,7 +54,7 @@ def test_only_the_experts_part_is_recorded(dagger_demo, ck):
         rep = json.loads(g.attrs["report"])
         ho = rep["execution"]["handover"]
         assert rep["run"]["mode"] == "dagger" and keep_demo(rep)
-        assert rep["run"]["decoding"] == {"execute": 4, "samples": 2}  # the policy's part decoded as asked
+        assert rep["run"]["decoding"] == {"execute": 4, "samples": 2, "source": "command line"}  # the policy's part decoded as asked
         assert g.attrs["handover_reason"] == ho["reason"] and g.attrs["handover_t"] == ho["t"]
         assert ho["reason"] in ("time", "stalled", "collision", "q_limit", "near_stop") and 0.0 < ho["t"] <= 1.5 + 0.4
         from models.checkpoint import weights_sha256

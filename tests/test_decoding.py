@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from coa_hybrid.decoding import Decoding, choose_chunk, in_range_mask
+from coa_hybrid.decoding import DECODING_FILE, Decoding, choose_chunk, in_range_mask, load_decoding, save_decoding
 from coa_hybrid.errors import UserInputError
 
 
@@ -43,6 +43,22 @@ def test_decoding_validates():
         Decoding(samples=0)
     with pytest.raises(UserInputError, match="--in-range chooses among the chunks drawn: it needs --samples 2"):
         Decoding(samples=1, in_range=True)
+
+
+def test_a_decoding_file_round_trips_and_a_bad_one_is_a_one_line_error(tmp_path):
+    assert load_decoding(tmp_path) is None  # none kept
+    d = Decoding(execute=2, samples=8, in_range=True)
+    assert save_decoding(tmp_path, d) == tmp_path / DECODING_FILE and load_decoding(tmp_path) == d
+    assert save_decoding(tmp_path, Decoding(execute=3)) and load_decoding(tmp_path) == Decoding(execute=3)
+    assert save_decoding(tmp_path, Decoding()) is None and load_decoding(tmp_path) is None  # the default: no file
+    for text, says in (("{", "not readable JSON"), ('[4, 16]', "must be a JSON object"),
+                       ('{"samples": 16, "temperature": 1}', "must be a JSON object"),
+                       ('{"samples": true}', "must be a JSON object"), ('{"in_range": 1, "samples": 4}', "must be"),
+                       ('{"samples": 0}', "--samples must be >= 1"), ('{"in_range": true}', "--in-range chooses")):
+        (tmp_path / DECODING_FILE).write_text(text)
+        with pytest.raises(UserInputError, match=says) as exc:
+            load_decoding(tmp_path)
+        assert str(tmp_path / DECODING_FILE) in str(exc.value) and "\n" not in str(exc.value)
 
 
 def test_in_range_keeps_the_coherent_chunk_that_stays_inside_the_joint_range():
