@@ -25,7 +25,7 @@ from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IK_SOLVERS, IKProblem, IKResult, solve_ik
 from planners.ompl_planner import PlannerConfig, PlanResult, plan_joint_path
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
-from planners.poses import tcp_yaw, top_down_pose, wrap
+from planners.poses import natural_yaw, tcp_yaw, top_down_pose, wrap
 from planners.timing import (
     LIMIT_UNITS,
     JointTrajectory,
@@ -483,7 +483,7 @@ class PlannerExpert:
         """The TCP yaw of the home posture with the base turned towards xyz: joint 7 stays mid-range.
         (Choosing the yaw nearest the current wrist lets the wrist drift onto its stop over several
         picks, and the arm then folds into odd postures to make up for it.)"""
-        return wrap(float(np.arctan2(xyz[1], xyz[0])) + self._home_yaw)
+        return natural_yaw(xyz, self._home_yaw)
 
     def release_point(self, goal: PickPlace) -> np.ndarray:
         """Where the TCP opens (world, (3,)): the task's release point, raised to `travel_height`

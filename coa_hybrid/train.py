@@ -264,10 +264,12 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
         policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
                                    dynamic_selection=cfg.dynamic_selection, symmetric_grasp=cfg.symmetric_grasp,
                                    head_features=features))
-        # a head-stage policy of the same variant and state features passes on its head too (a
-        # fine-tune, e.g. a DAgger round)
-        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head_features == features
+        # a head-stage policy of the same variant passes on its head too (a fine-tune, e.g. a
+        # DAgger round); onto a larger feature set, its added inputs start at zero weight
+        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head_features <= features
         kept = {k: v for k, v in base.state_dict().items() if warm or not policy.is_head_parameter(k)}
+        if warm and base.cfg.head_features < features:
+            kept = policy.widened_state(kept)
         missing, unexpected = policy.load_state_dict(kept, strict=False)
         assert not unexpected and all(policy.is_head_parameter(k) for k in missing), (missing, unexpected)
     for name, p in policy.named_parameters():  # the backbone and chain head stay as trained

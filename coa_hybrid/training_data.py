@@ -43,7 +43,9 @@ from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
 from models.config import HEAD_STATE_DIMS
+from planners.poses import closing_yaw, natural_yaw, tcp_yaw, wrap
 from robots.cameras import PinholeCamera
+from robots.limits import HOME_Q
 
 #: lifted points relative to the TCP [m] are scaled by this (to about unit size) for the head
 LIFT_SCALE = 5.0
@@ -155,7 +157,11 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
     closing span 0.1 units; the turn from the gripper's closing axis to the finger pads' axis as
     (cos 2a, sin 2a) (2), the same for pads swapped and for a gripper turned half a turn (it is
     symmetric), so the wrist's remaining turn is in the condition rather than left to the pads'
-    pixels; and whether the chain holds a grasp and placement points (2)."""
+    pixels; and whether the chain holds a grasp and placement points (2).
+
+    Feature set 3 adds (cos d, sin d) of the turn d to the branch of that grasp the planner takes
+    (`natural_turn`, 2; zero where the angle terms are): a turn a and a + pi close the gripper
+    alike, and only one of them keeps joint 7 off its stop."""
     if features not in HEAD_STATE_DIMS:
         raise ValueError(f"head features must be one of {sorted(HEAD_STATE_DIMS)}, got {features}")
     out = np.zeros(HEAD_STATE_DIMS[features], dtype=np.float32)
@@ -169,7 +175,9 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
             out[18 + 3 * k: 21 + 3 * k] = LIFT_SCALE * (np.mean(a.world, axis=0) - p)
     if features >= 2:
         if lifted.grasp is not None:
-            out[24:29] = grasp_features(lifted.grasp, camera, p, R[:, 1])
+            g = grasp_features(lifted.grasp, camera, p, R[:, 1], turn=features >= 3)
+            out[24:29] = g[:5]
+            out[31:33] = g[5:]
         out[29:31] = lifted.grasp is not None, lifted.spatial is not None
     return out
 
@@ -185,14 +193,24 @@ def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray
     return None if np.any(s <= 0) else origin + s[:, None] * ray
 
 
-def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray) -> np.ndarray:
+@lru_cache(maxsize=1)
+def _home_yaw() -> float:
+    return tcp_yaw(_arm().fk(HOME_Q).homogeneous)
+
+
+def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray,
+                   turn: bool = False) -> np.ndarray:
     """(5,) feature set 2's grasp terms from a lifted grasp (TCP point, then the two finger pads):
     tanh((mean of its points - tcp) / FINE_SCALE), and (cos 2a, sin 2a) of the horizontal angle a
     from `closing_axis` (the gripper's y axis, along which the fingers close) to the pads' axis.
     The pads are lifted onto the horizontal plane through the grasp's first point (the pads' own
     pixels often read the table's depth beside the object). The angle terms are 0 for a grasp
-    without two pads, or where the axes are (nearly) vertical."""
-    out = np.zeros(5, dtype=np.float32)
+    without two pads, or where the axes are (nearly) vertical.
+
+    With `turn`, (7,): feature set 3 adds (cos d, sin d) of the wrist's turn d about the vertical
+    on the branch the planner takes (`natural_turn`, from the yaw whose fingers close along
+    `closing_axis`; d = a mod pi), 0 where the angle terms are."""
+    out = np.zeros(7 if turn else 5, dtype=np.float32)
     world = np.asarray(grasp.world, float)
     out[:3] = np.tanh((world.mean(axis=0) - tcp) / FINE_SCALE)
     if len(world) >= 3:
@@ -202,7 +220,23 @@ def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarra
             if np.linalg.norm(axis) > 1e-6 and np.linalg.norm(closing_axis[:2]) > 1e-6:
                 a = np.arctan2(axis[1], axis[0]) - np.arctan2(closing_axis[1], closing_axis[0])
                 out[3:5] = np.cos(2 * a), np.sin(2 * a)
+                if turn:
+                    d = natural_turn(axis, closing_yaw(closing_axis[:2]), world[0])
+                    out[5:7] = np.cos(d), np.sin(d)
     return out
+
+
+def natural_turn(pads_axis: np.ndarray, yaw: float, grasp_xyz: np.ndarray) -> float:
+    """The turn [rad, -pi..pi) from the TCP yaw `yaw` to the grasp yaw that closes along the
+    horizontal `pads_axis` (2,) on the planner's branch: the gripper is symmetric, so the yaw and
+    the yaw half a turn on close the same; the planner takes the one nearer the natural yaw at
+    the grasp point (`planners.poses.natural_yaw`), which keeps joint 7 mid-range. The doubled
+    angle (cos 2a, sin 2a) cannot tell the two apart."""
+    target = closing_yaw(pads_axis)
+    nat = natural_yaw(grasp_xyz, _home_yaw())
+    if abs(wrap(target - nat)) > np.pi / 2:
+        target += np.pi
+    return wrap(target - yaw)
 
 
 class HeadSamples:

@@ -18,8 +18,9 @@ HEAD_CONDITIONS = ("scene", "chain")
 #: feature set (`PolicyConfig.head_features`). 1: joints + fingers standardized (9), TCP position
 #: and x, y axes (9), lifted grasp and placement points relative to the TCP (6). 2 adds the grasp
 #: offset at centimetre scale (3), the turn from the gripper's closing axis to the grasp's finger
-#: axis as a doubled angle (2) and which of grasp and placement the chain holds (2).
-HEAD_STATE_DIMS = {1: 24, 2: 31}
+#: axis as a doubled angle (2) and which of grasp and placement the chain holds (2). 3 adds the
+#: wrist's turn to the planner's branch of that grasp as an angle (2). Each set extends the last.
+HEAD_STATE_DIMS = {1: 24, 2: 31, 3: 33}
 
 
 @dataclass(frozen=True)

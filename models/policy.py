@@ -305,6 +305,17 @@ class CoAPolicy(nn.Module):
         `head_loss` trains); the others are the backbone's and the chain head's."""
         return name.split(".")[0] in HEAD_PARTS
 
+    def widened_state(self, state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """`state_dict` of a chain head on a smaller head feature set, its state encoder's first
+        layer widened to this policy's inputs with zero weights for the added ones: each feature
+        set extends the one before (models.config.HEAD_STATE_DIMS), so the widened head computes
+        what the old one did until training gives the new features weight."""
+        key = "state_encoder.0.weight"
+        w, n = state_dict[key], self.cfg.head_state_dim
+        if w.shape[1] > n:
+            raise ValueError(f"the head reads {w.shape[1]} state features; this policy's reads {n}: it cannot narrow")
+        return {**state_dict, key: torch.cat([w, w.new_zeros(w.shape[0], n - w.shape[1])], dim=1)}
+
     @torch.no_grad()
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
                 generator: torch.Generator | None = None,

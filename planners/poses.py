@@ -31,6 +31,12 @@ def closing_yaw(direction_xy: np.ndarray) -> float:
     return float(np.arctan2(direction_xy[0], -direction_xy[1]))
 
 
+def natural_yaw(xyz: np.ndarray, home_yaw: float) -> float:
+    """The TCP yaw [rad] of the home posture (whose TCP yaw is `home_yaw`) with the base turned
+    towards the world point xyz: a grasp there at this yaw leaves joint 7 mid-range."""
+    return wrap(float(np.arctan2(xyz[1], xyz[0])) + home_yaw)
+
+
 def wrap(a: float) -> float:
     """An angle wrapped to [-pi, pi)."""
     return float((a + np.pi) % (2 * np.pi) - np.pi)

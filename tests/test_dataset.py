@@ -176,7 +176,7 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(ck, tmp_pa
     assert frame.shape == (512, 512, 3)
     assert main(["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(tmp_path / "none"),
                  "--out", str(tmp_path / "r2")]) == 2
-    assert rep["run"]["decoding"] == {"execute": 4, "samples": 1}
+    assert rep["run"]["decoding"] == {"execute": 4, "samples": 1, "source": "default"}
 
 
 def test_decoding_options_decide_more_often_from_several_samples(ck, tmp_path, capsys):
@@ -187,7 +187,7 @@ def test_decoding_options_decide_more_often_from_several_samples(ck, tmp_path, c
                  "--seed", "4", "--time-limit", "1.0", "--out", str(out), "--quiet", "--execute", "2",
                  "--samples", "3"]) == 0
     rep = json.loads((out / "episode_0000.json").read_text())
-    assert rep["run"]["decoding"] == {"execute": 2, "samples": 3}
+    assert rep["run"]["decoding"] == {"execute": 2, "samples": 3, "source": "command line"}
     if rep["outcome"]["failure_category"] == "timeout":  # a decision every 2 policy steps: 0.2 s
         assert len(rep["affordances"]) == round(rep["execution"]["duration_s"] / 0.2)
     # the same seed and options give the same report
@@ -205,6 +205,59 @@ def test_decoding_options_decide_more_often_from_several_samples(ck, tmp_path, c
     assert main(["run", "--task", "CleanTrash", "--samples", "0"]) == 2
 
 
+def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overrides_it(ck, tmp_path, capsys):
+    import json
+    import shutil
+
+    from coa_hybrid.decoding import DECODING_FILE
+
+    kept = tmp_path / "kept"
+    shutil.copytree(ck, kept)
+    assert main(["checkpoint", str(kept)]) == 0
+    assert "decoding: execute 4, samples 1, in range off (the default)" in capsys.readouterr().out
+    assert main(["checkpoint", str(kept), "--execute", "2", "--samples", "3", "--in-range"]) == 0
+    assert "decoding: execute 2, samples 3, in range on (kept in the checkpoint)" in capsys.readouterr().out
+    assert json.loads((kept / DECODING_FILE).read_text()) == {"execute": 2, "samples": 3, "in_range": True}
+    run = ["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(kept), "--seed", "4",
+           "--time-limit", "1.0", "--quiet"]
+
+    def decoding(out, *flags):
+        assert main(run + ["--out", str(tmp_path / out), *flags]) == 0
+        rep = json.loads((tmp_path / out / "episode_0000.json").read_text())
+        return rep["run"]["decoding"], rep
+
+    d, rep = decoding("a")
+    assert d == {"execute": 2, "samples": 3, "in_range": True, "source": "checkpoint"}
+    if rep["outcome"]["failure_category"] == "timeout":  # a decision every 2 policy steps: 0.2 s
+        assert len(rep["affordances"]) == round(rep["execution"]["duration_s"] / 0.2)
+    assert "out_of_range_chunks" in rep["execution"]
+    # naming any decoding flag sets the whole decoding: the unnamed ones at their defaults
+    d, rep = decoding("b", "--samples", "2")
+    assert d == {"execute": 4, "samples": 2, "source": "command line"} and "out_of_range_chunks" not in rep["execution"]
+    # ablate runs each checkpoint with its own decoding too
+    assert main(["ablate", "--task", "CleanTrash", "--obstacles", "--episodes", "1", "--seed", "4", "--modes", "learned",
+                 "--checkpoint", str(kept), "--time-limit", "1.0", "--out", str(tmp_path / "ab"), "--quiet"]) == 0
+    rep = json.loads(next((tmp_path / "ab").glob("learned*/episode_0000.json")).read_text())
+    assert rep["run"]["decoding"]["source"] == "checkpoint" and rep["run"]["decoding"]["samples"] == 3
+    # the default decoding removes the file; so does --default-decoding
+    assert main(["checkpoint", str(kept), "--samples", "1"]) == 0 and not (kept / DECODING_FILE).exists()
+    assert main(["checkpoint", str(kept), "--samples", "2"]) == 0 and (kept / DECODING_FILE).exists()
+    assert main(["checkpoint", str(kept), "--default-decoding"]) == 0 and not (kept / DECODING_FILE).exists()
+    capsys.readouterr()
+    # bad input: one line each, and nothing written
+    for bad, says in ((["--samples", "1", "--in-range"], "--in-range chooses among the chunks drawn"),
+                      (["--samples", "2", "--default-decoding"], "--default-decoding forgets the kept decoding")):
+        assert main(["checkpoint", str(kept), *bad]) == 2 and not (kept / DECODING_FILE).exists()
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0]
+    assert main(["checkpoint", str(tmp_path / "none")]) == 2
+    assert "no checkpoint folder" in capsys.readouterr().err
+    (kept / DECODING_FILE).write_text('{"samples": "many"}')
+    assert main(run + ["--out", str(tmp_path / "c")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "must be a JSON object of execute (int >= 1), samples (int >= 1) and in_range" in err[0]
+
+
 def test_in_range_decoding_counts_the_chunks_it_never_sends(ck, tmp_path, monkeypatch):
     import json
     from types import SimpleNamespace
@@ -216,7 +269,7 @@ def test_in_range_decoding_counts_the_chunks_it_never_sends(ck, tmp_path, monkey
             "--time-limit", "1.0", "--quiet", "--samples", "3", "--in-range"]
     assert main(args + ["--out", str(tmp_path / "a")]) == 0
     rep = json.loads((tmp_path / "a" / "episode_0000.json").read_text())
-    assert rep["run"]["decoding"] == {"execute": 4, "samples": 3, "in_range": True}
+    assert rep["run"]["decoding"] == {"execute": 4, "samples": 3, "in_range": True, "source": "command line"}
     n_in_range = 3 * len(rep["affordances"]) - rep["execution"]["out_of_range_chunks"]
     assert n_in_range > 0  # (the test checkpoint is barely trained: some of its samples leave the range)
     # a range no chunk keeps (1 mrad about home): every sample drawn is counted, and with none
@@ -654,6 +707,33 @@ def test_grasp_features_give_the_wrist_turn_mod_half_a_turn_and_the_offset_at_cm
     # a grasp of one point has no axis; a vertical closing axis has no horizontal turn
     one = GraspAffordance(points=((60.0, 70.0),), world=((0.5, 0.0, 0.03),))
     assert np.all(grasp_features(one, cam, np.array([0.5, 0.0, 0.03]), np.array([0.0, 1.0, 0.0]))[3:] == 0)
+    assert np.all(grasp_features(one, cam, np.array([0.5, 0.0, 0.03]), np.array([0.0, 1.0, 0.0]), turn=True)[3:] == 0)
+
+
+def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
+    """Feature set 3's turn d: it closes the gripper along the pads (d = a mod pi, the doubled
+    angle's turn), it ends within a quarter turn of the natural yaw at the grasp point (the
+    branch the planner takes, joint 7 mid-range), and whichever pad comes first it is the same."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from coa_hybrid.training_data import _home_yaw, natural_turn
+    from planners.poses import natural_yaw, top_down_pose, wrap
+
+    @settings(max_examples=200, deadline=None)
+    @given(theta=st.floats(-np.pi, np.pi), yaw=st.floats(-np.pi, np.pi), x=st.floats(0.3, 0.7),
+           y=st.floats(-0.3, 0.3))
+    def check(theta, yaw, x, y):
+        pads = np.array([np.cos(theta), np.sin(theta)])
+        grasp = np.array([x, y, 0.03])
+        d = natural_turn(pads, yaw, grasp)
+        assert -np.pi <= d < np.pi
+        closing = top_down_pose(grasp, yaw + d)[:2, 1]  # the fingers' axis at the turned yaw
+        assert abs(abs(float(closing @ pads)) - 1.0) < 1e-6  # along the pads, one way or the other
+        assert abs(wrap(yaw + d - natural_yaw(grasp, _home_yaw()))) <= np.pi / 2 + 1e-9
+        assert abs(wrap(natural_turn(-pads, yaw, grasp) - d)) < 1e-9
+
+    check()
 
 
 def test_head_feature_set_2_extends_set_1_with_the_grasp_terms_and_what_the_chain_holds(data):
@@ -677,6 +757,27 @@ def test_head_feature_set_2_extends_set_1_with_the_grasp_terms_and_what_the_chai
     assert len(closing) and np.all(s[closing, 27] > 0.8)
 
 
+def test_head_feature_set_3_extends_set_2_with_the_turn_on_the_planners_branch(data):
+    from coa_hybrid.training_data import HeadSamples
+
+    base = DemoWindows(data).normalizer
+    two = HeadSamples(data, base, quiet=True, head_features=2).arrays["head_state"]
+    s = HeadSamples(data, base, quiet=True, head_features=3).arrays["head_state"]
+    assert s.shape[1] == 33
+    np.testing.assert_array_equal(s[:, :31], two)
+    pads = np.any(s[:, 27:29] != 0, axis=1)
+    assert pads.any() and np.all(s[~pads, 31:33] == 0)
+    np.testing.assert_allclose(np.hypot(s[pads, 31], s[pads, 32]), 1.0, atol=1e-5)
+    # the turn is the doubled angle's, on one branch: cos 2d = cos 2a
+    np.testing.assert_allclose(2 * s[pads, 31] ** 2 - 1, s[pads, 27], atol=1e-4)
+    # where the planner commands the close, no turn is left on its branch (d near 0, not near pi)
+    with open_dataset(data) as f:
+        grip = np.concatenate([f["data"][n]["actions"][:, 7] for n in demo_names(f)])
+    closing = np.flatnonzero((grip[:-1] > 0.04) & (grip[1:] < 0.04)) + 1
+    closing = closing[pads[closing]]
+    assert len(closing) and np.all(s[closing, 31] > 0.8)
+
+
 def test_head_features_pick_a_new_heads_state_features_and_a_fine_tune_keeps_them(data, ck, tmp_path, capsys):
     from models.checkpoint import load_checkpoint
 
@@ -695,6 +796,12 @@ def test_head_features_pick_a_new_heads_state_features_and_a_fine_tune_keeps_the
                  "--out", str(tmp_path / "one"), *kw]) == 0
     one, one_state, _ = load_checkpoint(tmp_path / "one")
     assert one.cfg.head_features == 1 and one.state_encoder[0].in_features == 24 and not one_state["head_warm_start"]
+    # a larger set extends the init's head (its added inputs start at zero weight: models test)
+    assert main(["train", "--stage", "head", "--head-features", "3", "--init-from", str(two),
+                 "--out", str(tmp_path / "three"), *kw]) == 0
+    three, three_state, _ = load_checkpoint(tmp_path / "three")
+    assert three.cfg.head_features == 3 and three.state_encoder[0].in_features == 33 and three_state["head_warm_start"]
+    assert three_state["normalizer"] == state["normalizer"]  # a warm start keeps the head's action range
     # the learned mode computes the features the head was trained on
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(two),
@@ -703,6 +810,6 @@ def test_head_features_pick_a_new_heads_state_features_and_a_fine_tune_keeps_the
     capsys.readouterr()
     assert main(["train", "--head-features", "2", "--data", str(data), "--out", str(tmp_path / "c"), "--quiet"]) == 2
     assert "--stage head" in capsys.readouterr().err
-    assert main(["train", "--stage", "head", "--head-features", "3", "--init-from", str(ck),
+    assert main(["train", "--stage", "head", "--head-features", "4", "--init-from", str(ck),
                  "--out", str(tmp_path / "c"), *kw]) == 2
-    assert "1, 2" in capsys.readouterr().err
+    assert "1, 2, 3" in capsys.readouterr().err

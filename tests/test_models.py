@@ -367,5 +367,21 @@ def test_the_head_feature_set_sizes_the_state_encoder_and_older_configs_read_set
     saved = json.loads(cfg.to_json())
     del saved["head_features"]  # a config written before the feature sets existed
     assert PolicyConfig.from_json(json.dumps(saved)).head_features == 1
-    with pytest.raises(ValueError, match=r"head_features must be one of \[1, 2\]"):
-        PolicyConfig(head_features=3)
+    with pytest.raises(ValueError, match=r"head_features must be one of \[1, 2, 3\]"):
+        PolicyConfig(head_features=4)
+
+
+def test_a_head_widened_to_a_larger_feature_set_computes_what_it_did():
+    small = CoAPolicy(PolicyConfig(head_condition="chain", head_features=1, **SMALL)).eval()
+    wide = CoAPolicy(PolicyConfig(head_condition="chain", head_features=3, **SMALL)).eval()
+    wide.load_state_dict(wide.widened_state(small.state_dict()))
+    batch = _batch(small.cfg)
+    chain = ChainTensors(batch["select_mask"], batch["box"], batch["grasp"], batch["spatial"], batch["movement"])
+    state = torch.randn(4, HEAD_STATE_DIMS[1])
+    extended = torch.cat([state, torch.randn(4, HEAD_STATE_DIMS[3] - HEAD_STATE_DIMS[1])], dim=1)  # any new features
+    with torch.no_grad():
+        torch.testing.assert_close(wide.condition(None, chain, batch["overlay"], extended),
+                                   small.condition(None, chain, batch["overlay"], state))
+    assert wide.state_encoder[0].weight[:, HEAD_STATE_DIMS[1]:].abs().sum() == 0
+    with pytest.raises(ValueError, match="cannot narrow"):
+        small.widened_state(wide.state_dict())
