@@ -4,7 +4,9 @@ and off, measured in the same run on the same weights (a checkpoint, or freshly 
     python benchmarks/bench_policy.py [--checkpoint checkpoints/coa_cleantrash] [--steps 30]
 
 A policy step is one decision: render the policy's cameras, predict the chain and an action
-chunk (DDIM), draw the chain for the visual branch.
+chunk (DDIM), draw the chain for the visual branch. Decoded as the checkpoint keeps it
+(`coa-hybrid checkpoint`); where that is not the default, the default decoding (one chunk a
+decision) is measured too, with selection on, for the cost of the samples.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 import torch
 
 from coa_hybrid.agent import INFERENCE_THREADS, LoadedPolicy, PolicyAgent, load_policy
+from coa_hybrid.decoding import Decoding
 from coa_hybrid.env import Environment
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.tasks import make_task
@@ -55,17 +58,29 @@ def main() -> None:
     env.reset(0)
     print(f"policy: {args.checkpoint or 'freshly initialised'}, {sum(p.numel() for p in lp.policy.parameters()) / 1e6:.2f} M "
           f"parameters, {lp.policy.cfg.inference_steps} DDIM steps, torch threads {torch.get_num_threads()}")
-    rates = {}
-    for on in (True, False):
-        agent = PolicyAgent(env, SafetyReport(run={}), with_selection(lp, on), instruction="clean the table")
+    decoding = lp.decoding or Decoding()
+
+    def rate(on: bool, dec: Decoding) -> float:
+        env.reset(0)
+        agent = PolicyAgent(env, SafetyReport(run={}), with_selection(lp, on), instruction="clean the table",
+                            decoding=dec)
         agent.decide()  # warm-up
         t = time.perf_counter()
         for _ in range(args.steps):
             agent.decide()
-        rates[on] = args.steps / (time.perf_counter() - t)
+        return args.steps / (time.perf_counter() - t)
+
+    print(f"decoding: {decoding.samples} sample(s) a decision{', in range' if decoding.in_range else ''}")
+    rates = {}
+    for on in (True, False):
+        rates[on] = rate(on, decoding)
         print(f"dynamic selection {'on ' if on else 'off'}: {rates[on]:6.1f} policy steps/s")
     print(f"on/off ratio: {rates[True] / rates[False]:.2f}x (the paper: 6 Hz vs 1 Hz on an RTX 3090, "
           "from decoding fewer autoregressive tokens)")
+    if decoding != Decoding():
+        one = rate(True, Decoding())
+        print(f"one chunk a decision, selection on: {one:6.1f} policy steps/s; the kept decoding runs at "
+              f"{rates[True] / one:.2f}x that rate")
     env.close()
 
 

@@ -188,8 +188,10 @@ def test_miss_handover_needs_dagger(tmp_path, capsys):
     base = ["collect", "--task", "CleanTrash", "--episodes", "1", "--out", str(tmp_path / "d.h5"), "--quiet"]
     assert main(base + ["--miss-handover"]) == 2
     assert "--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT" in capsys.readouterr().err
-    assert main(base + ["--samples", "4"]) == 2
-    assert "--execute and --samples decode a policy: they need --dagger CHECKPOINT" in capsys.readouterr().err
+    for flags in (["--samples", "4"], ["--samples", "1"], ["--execute", "4"], ["--samples", "2", "--in-range"]):
+        assert main(base + flags) == 2  # even the defaults, named: the flags decode a policy
+        assert "--execute, --samples and --in-range decode a policy: they need --dagger CHECKPOINT" in \
+            capsys.readouterr().err
 
 
 def test_direct_reach_allows_a_hand_above_or_just_beside_the_grasp():
