@@ -315,17 +315,19 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_checkpoint(args: argparse.Namespace) -> int:
     from coa_hybrid.agent import load_policy
     from coa_hybrid.decoding import Decoding, save_decoding
-    from models.checkpoint import load_checkpoint
+    from models.checkpoint import CheckpointError, load_checkpoint
 
     named = _decoding(args)
     if named is not None and args.default_decoding:
         raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples "
                              "and --in-range")
-    lp = load_policy(args.path)  # a clear error for a folder that is not a checkpoint
+    try:  # a folder that is not a checkpoint gets nothing written (a malformed decoding file may be replaced)
+        _, state, _ = load_checkpoint(args.path)
+    except CheckpointError as exc:
+        raise UserInputError(str(exc)) from None
     if named is not None or args.default_decoding:
         save_decoding(args.path, named or Decoding())
-        lp = load_policy(args.path)
-    _, state, _ = load_checkpoint(args.path)
+    lp = load_policy(args.path)
     cfg = lp.policy.cfg
     val = next((e["val_total"] for e in reversed(state.get("log", [])) if e.get("val_total") is not None), None)
     decoding = lp.decoding or Decoding()

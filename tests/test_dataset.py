@@ -209,7 +209,7 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     import json
     import shutil
 
-    from coa_hybrid.decoding import DECODING_FILE
+    from coa_hybrid.decoding import DECODING_FILE, Decoding, load_decoding
 
     kept = tmp_path / "kept"
     shutil.copytree(ck, kept)
@@ -256,6 +256,12 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     assert main(run + ["--out", str(tmp_path / "c")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "must be a JSON object of execute (int >= 1), samples (int >= 1) and in_range" in err[0]
+    assert main(["checkpoint", str(kept)]) == 2  # described only once its file is mended
+    assert main(["checkpoint", str(kept), "--samples", "4"]) == 0  # which naming a decoding does
+    assert load_decoding(kept) == Decoding(samples=4)
+    (tmp_path / "empty").mkdir()
+    assert main(["checkpoint", str(tmp_path / "empty"), "--samples", "4"]) == 2  # not a checkpoint: nothing written
+    assert not (tmp_path / "empty" / DECODING_FILE).exists()
 
 
 def test_in_range_decoding_counts_the_chunks_it_never_sends(ck, tmp_path, monkeypatch):
