@@ -25,7 +25,7 @@ from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IK_SOLVERS, IKProblem, IKResult, solve_ik
 from planners.ompl_planner import PlannerConfig, PlanResult, plan_joint_path
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
-from planners.poses import natural_yaw, tcp_yaw, top_down_pose, wrap
+from planners.poses import home_yaw, natural_yaw, tcp_yaw, top_down_pose, wrap
 from planners.timing import (
     LIMIT_UNITS,
     JointTrajectory,
@@ -179,7 +179,7 @@ class PlannerExpert:
         # the target the expert intends at this control step (the clean plan, also under perturbation)
         self.intended_q: np.ndarray = env.commanded_q
         self._perturb_rng = np.random.default_rng([int(env.seed), 0xDA27])
-        self._home_yaw = tcp_yaw(self.panda.fk(HOME_Q).homogeneous)
+        self._home_yaw = home_yaw(self.panda)
 
     @property
     def _limits(self):

@@ -43,9 +43,8 @@ from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
 from models.config import HEAD_STATE_DIMS
-from planners.poses import closing_yaw, natural_yaw, tcp_yaw, wrap
+from planners.poses import closing_yaw, home_yaw, natural_yaw, wrap
 from robots.cameras import PinholeCamera
-from robots.limits import HOME_Q
 
 #: lifted points relative to the TCP [m] are scaled by this (to about unit size) for the head
 LIFT_SCALE = 5.0
@@ -195,7 +194,7 @@ def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray
 
 @lru_cache(maxsize=1)
 def _home_yaw() -> float:
-    return tcp_yaw(_arm().fk(HOME_Q).homogeneous)
+    return home_yaw(_arm())
 
 
 def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from robots.limits import HOME_Q
+
 
 def top_down_pose(position: np.ndarray, yaw: float, tilt: float = 0.0) -> np.ndarray:
     """T_world_tcp (4, 4): TCP at `position` (3,), fingers pointing down, closing along the
@@ -29,6 +31,11 @@ def closing_yaw(direction_xy: np.ndarray) -> float:
     """The yaw of a top-down pose whose fingers close along the horizontal direction (2,)
     (the TCP y axis of `top_down_pose` is (sin yaw, -cos yaw))."""
     return float(np.arctan2(direction_xy[0], -direction_xy[1]))
+
+
+def home_yaw(panda) -> float:
+    """The TCP yaw [rad] of the home posture HOME_Q, by `panda`'s forward kinematics."""
+    return tcp_yaw(panda.fk(HOME_Q).homogeneous)
 
 
 def natural_yaw(xyz: np.ndarray, home_yaw: float) -> float:
