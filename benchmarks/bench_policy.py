@@ -62,15 +62,17 @@ def main() -> None:
 
     def rate(on: bool, dec: Decoding) -> float:
         env.reset(0)
+        # tracking follows the selection: without selection there is nothing to let go of, so it is off
         agent = PolicyAgent(env, SafetyReport(run={}), with_selection(lp, on), instruction="clean the table",
-                            decoding=dec)
+                            decoding=dec if on else dataclasses.replace(dec, track=0))
         agent.decide()  # warm-up
         t = time.perf_counter()
         for _ in range(args.steps):
             agent.decide()
         return args.steps / (time.perf_counter() - t)
 
-    print(f"decoding: {decoding.samples} sample(s) a decision{', in range' if decoding.in_range else ''}")
+    print(f"decoding: {decoding.samples} sample(s) a decision{', in range' if decoding.in_range else ''}"
+          f"{f', track {decoding.track}' if decoding.track else ''}")
     rates = {}
     for on in (True, False):
         rates[on] = rate(on, decoding)

@@ -140,11 +140,18 @@ class PolicyAgent:
         if decoding.execute > horizon:
             raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {horizon} actions; "
                                  f"valid: 1..{horizon}")
+        if decoding.track and not (loaded.policy.cfg.uses_affordances and loaded.policy.cfg.dynamic_selection):
+            raise UserInputError(f"--track follows the object while the chain selects it: it needs a policy with "
+                                 f"affordances and dynamic selection, not {loaded.path} (variant "
+                                 f"{loaded.policy.cfg.variant}, selection "
+                                 f"{'on' if loaded.policy.cfg.dynamic_selection else 'off'}); use --track 0")
         self.env, self.report, self.lp = env, report, loaded
         self.decoding = decoding
         # the previous chunk's unexecuted actions (absolute) and the time they start at, for
         # Decoding.samples > 1
         self._planned: tuple[float, np.ndarray] | None = None
+        # Decoding.track: the previous chain's object and grasp points (model units), while it selected them
+        self._tracked: torch.Tensor | None = None
         self.time_limit = env.task.time_limit if time_limit is None else time_limit
         self.instruction = instruction
         self.on_step = on_step
@@ -204,7 +211,12 @@ class PolicyAgent:
 
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,
                                                 refine=refine_tensors if refine is not None else None,
-                                                head_state=head_state, samples=self.decoding.samples)
+                                                head_state=head_state, samples=self.decoding.samples,
+                                                track=(self._tracked, self.decoding.track)
+                                                if self._tracked is not None else None)
+        if self.decoding.track and chain is not None:
+            keep = bool(chain.select[0, 0]) and bool(chain.select[0, 1])  # object and grasp selected
+            self._tracked = self.lp.policy.tracked_points(chain).detach() if keep else None
         used = chain_to_pixels(chain, 0, wh, cam, self.label) if chain is not None else None
         q = self.history[-1][1][:7]
         planned = None

@@ -55,12 +55,12 @@ _seed = _int_at_least(0, "an integer >= 0")
 
 
 def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
-    """--execute, --samples and --in-range: how a policy's chunks become commands
+    """--execute, --samples, --in-range and --track: how a policy's chunks become commands
     (coa_hybrid.decoding.Decoding). Naming any of them sets the whole decoding (the others at
     their defaults); naming none runs each checkpoint with the decoding it keeps, else the
     defaults. `keep`: the help of `coa-hybrid checkpoint`, which writes what they name."""
     use = "the decoding the checkpoint keeps" if keep else \
-        "with a policy (learned, verified, collect --dagger); naming none of the three uses the checkpoint's own"
+        "with a policy (learned, verified, collect --dagger); naming none of the four uses the checkpoint's own"
     p.add_argument("--execute", type=_positive_int, default=None,
                    help=f"{use}: actions of each chunk executed before the next decision (default 4)")
     p.add_argument("--samples", type=_positive_int, default=None,
@@ -69,15 +69,18 @@ def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
     p.add_argument("--in-range", action="store_true", default=None,
                    help="with --samples K >= 2: choose only among the chunks whose every joint target is inside "
                         "the joint range (all, when none is); out-of-range chunks drawn are counted in the report")
+    p.add_argument("--track", type=_int_at_least(0, "an integer >= 0 (locator cells; 0: off)"), default=None,
+                   help="locate the object and grasp within this many locator cells (4 px of the front frame) of "
+                        "where the previous decision put them, while the chain selects them (default 0: off)")
 
 
 def _decoding(args: argparse.Namespace):
     """The Decoding the command line names, or None where it names none (the checkpoint's own)."""
     from coa_hybrid.decoding import Decoding
 
-    if args.execute is None and args.samples is None and args.in_range is None:
+    if args.execute is None and args.samples is None and args.in_range is None and args.track is None:
         return None
-    return Decoding(args.execute or 4, args.samples or 1, bool(args.in_range))
+    return Decoding(args.execute or 4, args.samples or 1, bool(args.in_range), args.track or 0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -320,7 +323,7 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
     named = _decoding(args)
     if named is not None and args.default_decoding:
         raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples "
-                             "and --in-range")
+                             "--in-range and --track")
     try:  # a folder that is not a checkpoint gets nothing written (a malformed decoding file may be replaced)
         _, state, _ = load_checkpoint(args.path)
     except CheckpointError as exc:
@@ -335,7 +338,8 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
           f"head {cfg.head_condition}" + (f" (features {cfg.head_features})" if cfg.head_condition == "chain" else "")
           + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
           f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
-          f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'} "
+          f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'}, track "
+          f"{decoding.track or 'off'} "
           f"({'kept in the checkpoint' if lp.decoding is not None else 'the default'})")
     return 0
 

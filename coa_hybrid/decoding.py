@@ -31,11 +31,18 @@ class Decoding:
     are candidates (`in_range_mask`); the others are never sent. Where none is, all are, and the
     one chosen ends the episode as without it (nothing is clamped). The gripper is symmetric, so
     a grasp can be taken with the wrist turned either way, and the policy's samples cover both;
-    where one way lies past joint 7's stop, this keeps the other."""
+    where one way lies past joint 7's stop, this keeps the other.
+
+    track: with a policy that predicts a chain, the object box's centre and the grasp points are
+    located within `track` locator cells (each axis; 4 pixels of the 128-pixel front frame) of
+    where the previous decision put them, as long as that decision selected the object and the
+    grasp (`CoAPolicy.predict_chain`); 0: each decision locates them afresh. Once the chain
+    drops them (the object is held), the next target is found anywhere again."""
 
     execute: int = 4
     samples: int = 1
     in_range: bool = False
+    track: int = 0
 
     def __post_init__(self) -> None:
         if self.execute < 1:
@@ -44,10 +51,13 @@ class Decoding:
             raise UserInputError(f"--samples must be >= 1 chunk a decision, got {self.samples}")
         if self.in_range and self.samples < 2:
             raise UserInputError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
+        if self.track < 0:
+            raise UserInputError(f"--track must be >= 0 locator cells (0: off), got {self.track}")
 
     def to_json(self) -> dict:
-        """The decoding as the reports and `DECODING_FILE` write it (in_range only when on)."""
-        return {"execute": self.execute, "samples": self.samples, **({"in_range": True} if self.in_range else {})}
+        """The decoding as the reports and `DECODING_FILE` write it (in_range and track only when on)."""
+        return {"execute": self.execute, "samples": self.samples, **({"in_range": True} if self.in_range else {}),
+                **({"track": self.track} if self.track else {})}
 
 
 #: The optional file of a checkpoint folder that names the decoding it is run with by default
@@ -61,8 +71,8 @@ def load_decoding(folder: Path) -> Decoding | None:
     path = Path(folder) / DECODING_FILE
     if not path.is_file():
         return None
-    fields = {"execute": int, "samples": int, "in_range": bool}
-    valid = "a JSON object of execute (int >= 1), samples (int >= 1) and in_range (true/false)"
+    fields = {"execute": int, "samples": int, "in_range": bool, "track": int}
+    valid = "a JSON object of execute (int >= 1), samples (int >= 1), in_range (true/false) and track (int >= 0)"
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -53,8 +53,11 @@ class PointLocator(nn.Module):
         yy, xx = torch.meshgrid(centres, centres, indexing="ij")
         self.register_buffer("cells", torch.stack([xx.flatten(), yy.flatten()], 1), persistent=False)  # (G*G, 2)
 
-    def forward(self, frame: torch.Tensor, tokens: torch.Tensor, context: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, frame: torch.Tensor, tokens: torch.Tensor, context: torch.Tensor,
+                track: tuple[torch.Tensor, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """`track` = (points (B, T, 2) in [0, 1], radius [cells]): the first T points are located
+        only within `radius` cells of those (each axis), as the previous decision put them (see
+        `_windowed`); the returned logits are the unmasked ones."""
         s = self.image_size
         if frame.shape[-1] != s or frame.shape[-2] != s:
             frame = nn.functional.interpolate(frame, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
@@ -66,13 +69,31 @@ class PointLocator(nn.Module):
         keys = keys + up + self.pos
         q = self.queries(context).view(b, self.n_points, self.d)
         logits = torch.einsum("bpd,bnd->bpn", q, keys) / self.d ** 0.5
-        return torch.softmax(self._windowed(logits), dim=-1) @ self.cells, logits
+        masked = logits if track is None else self._tracked(logits, *track)
+        return torch.softmax(self._windowed(masked), dim=-1) @ self.cells, logits
 
     def _near(self, centre: torch.Tensor, cells: int) -> torch.Tensor:
         """(B, P, 1) cell indices -> (B, P, G*G) whether each cell is within `cells` of them (each axis)."""
         g = self.grid
         ij = torch.arange(g * g, device=centre.device)
         return (((ij // g) - centre // g).abs() <= cells) & (((ij % g) - centre % g).abs() <= cells)
+
+    def _tracked(self, logits: torch.Tensor, points: torch.Tensor, radius: int) -> torch.Tensor:
+        """(B, P, G*G) logits with the first T = points.shape[1] points' cells farther than `radius`
+        cells (each axis) from the cells of `points` (B, T, 2) at -inf. Tracking: at run time the
+        previous decision's object and grasp points say where the target is. Without it, each
+        decision locates them afresh, and in closed loop they jump: between two pieces of trash
+        about equally near the bin, and onto the gripper itself once it is low over the table
+        (in the demonstrations the gripper is at the grasp when it closes)."""
+        if radius < 0:
+            raise ValueError(f"tracking radius must be >= 0 cells, got {radius}")
+        t = points.shape[1]
+        if not 0 < t <= logits.shape[1]:
+            raise ValueError(f"tracking needs 1..{logits.shape[1]} points, got {t}")
+        far = ~self._near(self.cell_index(points).unsqueeze(-1), radius)  # (B, T, G*G)
+        mask = torch.zeros_like(logits, dtype=torch.bool)
+        mask[:, :t] = far
+        return logits.masked_fill(mask, float("-inf"))
 
     def _windowed(self, logits: torch.Tensor) -> torch.Tensor:
         """(B, P, G*G) logits with every cell outside the window around the argmax at -inf. With

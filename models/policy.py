@@ -147,8 +147,10 @@ class CoAPolicy(nn.Module):
         return Context(torch.cat([h[:, 0], h[:, 1:].mean(1)], dim=1), images[:, -1, self.cfg.label_camera_index],
                        h[:, first: first + n])
 
-    def predict_chain(self, context: Context) -> ChainTensors:
-        """Selection first (dynamic affordance selection), then the geometry of the affordances."""
+    def predict_chain(self, context: Context, track: tuple[torch.Tensor, int] | None = None) -> ChainTensors:
+        """Selection first (dynamic affordance selection), then the geometry of the affordances.
+        `track` = (points (B, 1 + n_grasp, 2), radius [cells]): the box centre and grasp points are
+        located within `radius` locator cells of those (`tracked_points` of the previous chain)."""
         cfg = self.cfg
         v = context.vector
         logits = self.select_head(v)
@@ -156,7 +158,7 @@ class CoAPolicy(nn.Module):
             select = logits > 0
         else:
             select = torch.ones_like(logits, dtype=torch.bool)
-        points, point_logits = self.locator(context.label_frame, context.label_tokens, v)
+        points, point_logits = self.locator(context.label_frame, context.label_tokens, v, track)
         shape = self.shape_head(v)
         half = 0.5 * torch.sigmoid(shape[:, :2])
         centre = points[:, 0]
@@ -316,19 +318,26 @@ class CoAPolicy(nn.Module):
             raise ValueError(f"the head reads {w.shape[1]} state features; this policy's reads {n}: it cannot narrow")
         return {**state_dict, key: torch.cat([w, w.new_zeros(w.shape[0], n - w.shape[1])], dim=1)}
 
+    @staticmethod
+    def tracked_points(chain: ChainTensors) -> torch.Tensor:
+        """(B, 1 + n_grasp, 2) the points `predict_chain(track=...)` follows: the object box's centre,
+        then the grasp points."""
+        return torch.cat([(0.5 * (chain.box[:, :2] + chain.box[:, 2:])).unsqueeze(1), chain.grasp], 1)
+
     @torch.no_grad()
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
                 generator: torch.Generator | None = None,
                 refine: Callable[[ChainTensors], ChainTensors] | None = None,
-                head_state: Callable[[ChainTensors], torch.Tensor] | None = None, samples: int = 1
-                ) -> tuple[torch.Tensor, ChainTensors | None]:
+                head_state: Callable[[ChainTensors], torch.Tensor] | None = None, samples: int = 1,
+                track: tuple[torch.Tensor, int] | None = None) -> tuple[torch.Tensor, ChainTensors | None]:
         """Action chunks (B * samples, H, A) in [-1, 1] (`samples` consecutive rows per input, drawn
         in one batch) and the chain that conditioned them (None for the dp variant).
         `refine(chain)` replaces the predicted chain before it conditions the head (the
         verified chain); `draw(chain)` renders it onto the current frame for the visual branch;
-        `head_state(chain)` gives the robot's state features for head_condition "chain"."""
+        `head_state(chain)` gives the robot's state features for head_condition "chain"; `track`
+        (see `predict_chain`) keeps the object and grasp near where they were."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        chain = self.predict_chain(context) if self.cfg.uses_affordances else None
+        chain = self.predict_chain(context, track) if self.cfg.uses_affordances else None
         if chain is not None and refine is not None:
             chain = refine(chain)
         overlay = None

@@ -190,7 +190,7 @@ def test_miss_handover_needs_dagger(tmp_path, capsys):
     assert "--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT" in capsys.readouterr().err
     for flags in (["--samples", "4"], ["--samples", "1"], ["--execute", "4"], ["--samples", "2", "--in-range"]):
         assert main(base + flags) == 2  # even the defaults, named: the flags decode a policy
-        assert "--execute, --samples and --in-range decode a policy: they need --dagger CHECKPOINT" in \
+        assert "--execute, --samples, --in-range and --track decode a policy: they need --dagger CHECKPOINT" in \
             capsys.readouterr().err
 
 

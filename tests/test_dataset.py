@@ -214,9 +214,9 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     kept = tmp_path / "kept"
     shutil.copytree(ck, kept)
     assert main(["checkpoint", str(kept)]) == 0
-    assert "decoding: execute 4, samples 1, in range off (the default)" in capsys.readouterr().out
+    assert "decoding: execute 4, samples 1, in range off, track off (the default)" in capsys.readouterr().out
     assert main(["checkpoint", str(kept), "--execute", "2", "--samples", "3", "--in-range"]) == 0
-    assert "decoding: execute 2, samples 3, in range on (kept in the checkpoint)" in capsys.readouterr().out
+    assert "decoding: execute 2, samples 3, in range on, track off (kept in the checkpoint)" in capsys.readouterr().out
     assert json.loads((kept / DECODING_FILE).read_text()) == {"execute": 2, "samples": 3, "in_range": True}
     run = ["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(kept), "--seed", "4",
            "--time-limit", "1.0", "--quiet"]
@@ -255,7 +255,7 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     (kept / DECODING_FILE).write_text('{"samples": "many"}')
     assert main(run + ["--out", str(tmp_path / "c")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "must be a JSON object of execute (int >= 1), samples (int >= 1) and in_range" in err[0]
+    assert len(err) == 1 and "must be a JSON object of execute (int >= 1), samples (int >= 1), in_range" in err[0]
     assert main(["checkpoint", str(kept)]) == 2  # described only once its file is mended
     assert main(["checkpoint", str(kept), "--samples", "4"]) == 0  # which naming a decoding does
     assert load_decoding(kept) == Decoding(samples=4)
@@ -284,6 +284,73 @@ def test_in_range_decoding_counts_the_chunks_it_never_sends(ck, tmp_path, monkey
     assert main(args + ["--out", str(tmp_path / "b")]) == 0
     rep = json.loads((tmp_path / "b" / "episode_0000.json").read_text())
     assert rep["execution"]["out_of_range_chunks"] == 3 * len(rep["affordances"]) > 0
+
+
+def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_them(ck, tmp_path, monkeypatch,
+                                                                                     capsys):
+    import dataclasses
+    import json
+
+    import numpy as np
+    import torch
+
+    import coa_hybrid.agent as agent
+    from coa_hybrid.decoding import Decoding
+    from coa_hybrid.env import EnvConfig, Environment
+    from coa_hybrid.report import SafetyReport
+    from coa_hybrid.tasks import make_task
+    from models.policy import CoAPolicy
+
+    # the barely trained test policy rarely selects the object: make it select everything but at
+    # every third decision (which drops the object, as once it is held), so both paths are taken
+    predict_chain, calls = CoAPolicy.predict_chain, [0]
+
+    def selecting(self, context, track=None):
+        chain = predict_chain(self, context, track)
+        calls[0] += 1
+        select = torch.ones_like(chain.select)
+        select[:, 0] = calls[0] % 3 != 0
+        return dataclasses.replace(chain, select=select)
+
+    monkeypatch.setattr(CoAPolicy, "predict_chain", selecting)
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(4)
+    lp = agent.load_policy(ck)
+    bot = agent.PolicyAgent(env, SafetyReport(run={}), lp, decoding=Decoding(track=1), instruction=env.instruction)
+    g, window, wh = lp.policy.locator.grid, lp.policy.cfg.locator_window, np.array(lp.image_wh, float)
+    cells = lambda p: np.floor(np.clip(p, 0, 1 - 1e-6) * g)  # noqa: E731
+    tracked = released = 0
+    for i in range(9):
+        before = bot._tracked
+        acts, chain, _ = bot.decide()
+        env.step(np.concatenate([acts[0][:7], [acts[0][7]]]))
+        # a decision that selected the object and grasp passes them on; one that did not, nothing
+        assert (bot._tracked is not None) == (chain.select_mask[0] and chain.select_mask[1])
+        if before is None:
+            released += i > 0
+            continue
+        tracked += 1
+        points = np.array([0.5 * (np.array(chain.object.box[:2]) + chain.object.box[2:])] if chain.object else [])
+        ref = before[0].numpy() if chain.object else before[0, 1:].numpy()
+        points = np.concatenate([points.reshape(-1, 2), np.asarray(chain.grasp.uv)]) / wh
+        assert np.all(np.abs(cells(points) - cells(ref[:len(points)])) <= 1 + window)
+    assert tracked >= 4 and released >= 2
+    # in a run, the report names it; a policy without dynamic selection never lets go of its
+    # target: refused, in one line
+    run = ["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck), "--seed", "4",
+           "--time-limit", "1.0", "--quiet"]
+    assert main(run + ["--track", "1", "--out", str(tmp_path / "a")]) == 0
+    rep = json.loads((tmp_path / "a" / "episode_0000.json").read_text())
+    assert rep["run"]["decoding"] == {"execute": 4, "samples": 1, "track": 1, "source": "command line"}
+    lp.policy.cfg = dataclasses.replace(lp.policy.cfg, dynamic_selection=False)
+    monkeypatch.setattr(agent, "load_policy", lambda path: lp)
+    import coa_hybrid.runner as runner
+    monkeypatch.setattr(runner, "load_policy", lambda path: lp)
+    capsys.readouterr()
+    assert main(run + ["--track", "2", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--track follows the object while the chain selects it" in err[0]
+    assert main(run + ["--track", "-1", "--out", str(tmp_path / "c")]) == 2
 
 
 def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_path):

@@ -2,6 +2,8 @@
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from models.locator import PointLocator
 
@@ -85,3 +87,54 @@ def test_anchored_points_take_the_mode_near_the_anchor(window):
             torch.testing.assert_close(pts[0, p], centre(cell), atol=0.02, rtol=0)
     with pytest.raises(ValueError, match="anchored points"):
         PointLocator(32, (8, 16), 8, 8, 3, anchored=(0,), anchor_radius=2)
+
+
+def _cell_centre(loc: PointLocator, idx: int) -> torch.Tensor:
+    g = loc.grid
+    return torch.tensor([(idx % g + 0.5) / g, (idx // g + 0.5) / g])
+
+
+@pytest.mark.parametrize("window", [0, 2])
+def test_tracked_points_stay_near_where_they_were(window):
+    """Two places for the object (two pieces of trash, or the gripper low over the table): tracked,
+    the first points take the one near the previous decision's though the other is stronger; the
+    points after them are not tracked; the logits returned are the model's, unmasked."""
+    torch.manual_seed(0)
+    loc = PointLocator(64, (8, 16), 8, 8, 3, window=window).eval()
+    g = loc.grid  # 16 cells a side
+    frame, tokens, context = torch.rand(1, 3, 64, 64), torch.randn(1, 4, 8), torch.randn(1, 8)
+    logits = torch.full((1, 3, g * g), -30.0)
+    near, far = 3 * g + 3, 10 * g + 12
+    logits[0, :, near], logits[0, :, far] = 4.0, 4.5  # the far mode is the stronger one
+    previous = torch.stack([_cell_centre(loc, 4 * g + 4)] * 2).unsqueeze(0)  # (1, 2, 2): one cell from `near`
+    tracked = torch.softmax(loc._windowed(loc._tracked(logits, previous, 2)), -1) @ loc.cells
+    free = torch.softmax(loc._windowed(logits), -1) @ loc.cells
+    for p in (0, 1):
+        torch.testing.assert_close(tracked[0, p], _cell_centre(loc, near), atol=0.02, rtol=0)
+    if window:  # over the whole grid a free point averages both modes
+        torch.testing.assert_close(free[0, 0], _cell_centre(loc, far), atol=0.02, rtol=0)
+        torch.testing.assert_close(tracked[0, 2], _cell_centre(loc, far), atol=0.02, rtol=0)
+    with torch.no_grad():
+        pts, raw = loc(frame, tokens, context, track=(previous, 2))
+        pts_free, raw_free = loc(frame, tokens, context)
+    assert torch.equal(raw, raw_free)  # the loss sees the model's logits, not the tracking mask
+    assert torch.equal(pts[0, 2], pts_free[0, 2])  # an untracked point is located as before
+    with pytest.raises(ValueError, match="tracking radius"):
+        loc._tracked(logits, previous, -1)
+    with pytest.raises(ValueError, match="tracking needs 1..3 points"):
+        loc._tracked(logits, torch.zeros(1, 4, 2), 1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(0, 4), st.integers(0, 2))
+def test_a_tracked_point_lands_within_the_radius(seed, radius, window):
+    """Whatever the logits, a tracked point's cell is within radius + window cells of the tracked
+    cell (each axis): the argmax is sought within the radius, the expectation within the window."""
+    g_ = torch.Generator().manual_seed(seed)
+    loc = PointLocator(64, (8, 16), 8, 8, 2, window=window)
+    logits = torch.randn(2, 2, loc.grid ** 2, generator=g_) * 5
+    previous = torch.rand(2, 1, 2, generator=g_)
+    pts = torch.softmax(loc._windowed(loc._tracked(logits, previous, radius)), -1) @ loc.cells
+    cell = lambda p: torch.stack([(p[..., 0] * loc.grid).floor(), (p[..., 1] * loc.grid).floor()], -1)  # noqa: E731
+    gap = (cell(pts[:, 0]) - cell(previous[:, 0].clamp(0, 1 - 1e-6))).abs()
+    assert torch.all(gap <= radius + window + 1e-6)
