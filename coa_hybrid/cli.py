@@ -322,7 +322,7 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
 
     named = _decoding(args)
     if named is not None and args.default_decoding:
-        raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples "
+        raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples, "
                              "--in-range and --track")
     try:  # a folder that is not a checkpoint gets nothing written (a malformed decoding file may be replaced)
         _, state, _ = load_checkpoint(args.path)

@@ -237,7 +237,8 @@ class CollectConfig:
     def __post_init__(self) -> None:
         self.dagger_config()  # validates
         if self.decoding is not None and self.dagger is None:
-            raise UserInputError("--execute, --samples, --in-range and --track decode a policy: they need --dagger CHECKPOINT")
+            raise UserInputError("--execute, --samples, --in-range and --track decode a policy: "
+                                 "they need --dagger CHECKPOINT")
         if self.miss_handover and self.dagger is None:
             raise UserInputError("--miss-handover is a DAgger hand-over: it needs --dagger CHECKPOINT")
         if self.approach_handover and self.dagger is None:

@@ -57,7 +57,7 @@ class PointLocator(nn.Module):
                 track: tuple[torch.Tensor, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """`track` = (points (B, T, 2) in [0, 1], radius [cells]): the first T points are located
         only within `radius` cells of those (each axis), as the previous decision put them (see
-        `_windowed`); the returned logits are the unmasked ones."""
+        `_tracked`); the returned logits are the unmasked ones."""
         s = self.image_size
         if frame.shape[-1] != s or frame.shape[-2] != s:
             frame = nn.functional.interpolate(frame, size=(s, s), mode="bilinear", align_corners=False, antialias=True)
