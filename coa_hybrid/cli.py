@@ -78,9 +78,8 @@ def _decoding(args: argparse.Namespace):
     """The Decoding the command line names, or None where it names none (the checkpoint's own)."""
     from coa_hybrid.decoding import Decoding
 
-    if args.execute is None and args.samples is None and args.in_range is None and args.track is None:
-        return None
-    return Decoding(args.execute or 4, args.samples or 1, bool(args.in_range), args.track or 0)
+    named = {k: getattr(args, k) for k in ("execute", "samples", "in_range", "track") if getattr(args, k) is not None}
+    return Decoding(**named) if named else None  # the unnamed ones at Decoding's defaults
 
 
 def build_parser() -> argparse.ArgumentParser:

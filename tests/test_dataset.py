@@ -343,7 +343,6 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     rep = json.loads((tmp_path / "a" / "episode_0000.json").read_text())
     assert rep["run"]["decoding"] == {"execute": 4, "samples": 1, "track": 1, "source": "command line"}
     lp.policy.cfg = dataclasses.replace(lp.policy.cfg, dynamic_selection=False)
-    monkeypatch.setattr(agent, "load_policy", lambda path: lp)
     import coa_hybrid.runner as runner
     monkeypatch.setattr(runner, "load_policy", lambda path: lp)
     capsys.readouterr()
