@@ -133,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "from there and only the planner's part is recorded")
     c.add_argument("--handover-max", type=float, default=None, metavar="S",
                    help="with --dagger: the latest hand-over time [s] (default 25)")
+    c.add_argument("--handover-min", type=float, default=None, metavar="S",
+                   help="with --dagger: the earliest drawn hand-over time [s] (default 0.5); a later one leaves the "
+                        "first pick to the policy, so the labels fall on its later approaches (the safety, miss "
+                        "and stall hand-overs still come whenever they are due)")
     c.add_argument("--stop-margin", type=float, default=None, metavar="RAD",
                    help="with --dagger: hand over when a wrist joint (5-7) target comes this close to its stop "
                         "(default 0.5; 0: only past the range)")
@@ -263,6 +267,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                         seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
                         **({} if args.clearance is None else {"clearance": args.clearance}),
                         **({} if args.handover_max is None else {"handover_max": args.handover_max}),
+                        **({} if args.handover_min is None else {"handover_min": args.handover_min}),
                         **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
                         miss_handover=args.miss_handover, approach_handover=args.approach_handover,
                         travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=_decoding(args))

@@ -67,8 +67,11 @@ class DaggerConfig:
     approach_handover: float = 0.0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.min_handover < self.handover_max:
-            raise UserInputError(f"--handover-max must be > {self.min_handover} s, got {self.handover_max}")
+        if self.min_handover < 0.0:
+            raise UserInputError(f"--handover-min must be >= 0 s, got {self.min_handover}")
+        if not self.min_handover < self.handover_max:
+            raise UserInputError(f"--handover-max must be > --handover-min ({self.min_handover} s), "
+                                 f"got {self.handover_max}")
         if not 0.0 <= self.stop_margin < 1.0:
             raise UserInputError(f"--stop-margin must be in [0, 1) rad, got {self.stop_margin}")
         if not 0.0 <= self.approach_handover <= APPROACH_MAX:

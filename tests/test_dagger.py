@@ -25,6 +25,22 @@ def test_handover_time_is_per_seed_and_within_its_range():
         DaggerConfig(handover_max=0.2)
 
 
+def test_a_later_earliest_handover_shifts_every_drawn_time():
+    """--handover-min leaves the first pick to the policy: every seed's drawn time lies in
+    [min, max], spread over it, and the same seed draws the same time."""
+    cfg = DaggerConfig(min_handover=8.0, handover_max=45.0)
+    times = np.array([handover_time(s, cfg) for s in range(300)])
+    assert times.min() >= 8.0 and times.max() <= 45.0
+    assert np.mean(times) == pytest.approx(26.5, abs=1.5) and np.mean(times < 12.0) < 0.2
+    assert handover_time(3, cfg) == handover_time(3, cfg)
+    assert CollectConfig(task="CleanTrash", out="d.h5", episodes=1, dagger="ck", handover_min=8.0,
+                         handover_max=45.0).dagger_config() == cfg
+    with pytest.raises(UserInputError, match="--handover-min must be >= 0"):
+        DaggerConfig(min_handover=-1.0)
+    with pytest.raises(UserInputError, match=r"--handover-max must be > --handover-min \(8.0 s\)"):
+        DaggerConfig(min_handover=8.0, handover_max=5.0)
+
+
 def _report(mode, *, collision=False, success=True, expert_limits="pass", violations=False):
     return {"run": {"mode": mode}, "execution": {"invalid": False},
             "outcome": {"success": success, "collision": collision, "disturbed": [], "violations": violations},
@@ -88,6 +104,8 @@ def test_dagger_cli_errors(ck, tmp_path, capsys):
     assert "--perturb" in capsys.readouterr().err
     assert main(base + ["--dagger", str(ck), "--handover-max", "0"]) == 2
     assert "--handover-max" in capsys.readouterr().err
+    assert main(base + ["--dagger", str(ck), "--handover-min", "30", "--handover-max", "20"]) == 2
+    assert "--handover-max must be > --handover-min (30.0 s)" in capsys.readouterr().err
     assert main(base + ["--dagger", str(ck), "--stop-margin", "1.5"]) == 2
     assert "--stop-margin must be in [0, 1) rad" in capsys.readouterr().err
     assert main(base + ["--dagger", str(tmp_path / "missing")]) == 2
