@@ -228,7 +228,7 @@ class CollectConfig:
     wrist_margin: float = ExpertConfig.wrist_margin  # [rad] the expert's joint-7 margin from its stops; 0: off
     dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
-    handover_min: float = DaggerConfig.min_handover  # [s] with dagger: the earliest drawn hand-over
+    handover_min: float = DaggerConfig.handover_min  # [s] with dagger: the earliest drawn hand-over
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
     miss_handover: bool = DaggerConfig.miss_handover  # with dagger: hand over when the fingers shut on nothing
     approach_handover: float = DaggerConfig.approach_handover  # [m] with dagger: hand over at an approach this close
@@ -262,8 +262,9 @@ class CollectConfig:
 
     def dagger_config(self) -> DaggerConfig:
         """When a --dagger episode hands over to the planner (validated)."""
-        return DaggerConfig(handover_max=self.handover_max, min_handover=self.handover_min, stop_margin=self.stop_margin,
-                            miss_handover=self.miss_handover, approach_handover=self.approach_handover)
+        return DaggerConfig(handover_max=self.handover_max, handover_min=self.handover_min,
+                            stop_margin=self.stop_margin, miss_handover=self.miss_handover,
+                            approach_handover=self.approach_handover)
 
 
 #: the fewest recorded steps a DAgger demo keeps (1 s at the 10 Hz policy rate)

@@ -6,7 +6,7 @@ and has no label there (the compounding-error problem). Here the policy acts as 
 mode (its chain as predicted, not verified, its chunks sent as they are), watched so that the
 episode stays clean enough to finish. It hands over to the planner
 
-- at a time drawn per seed (`handover_at`, uniform in [min_handover, handover_max]),
+- at a time drawn per seed (`handover_at`, uniform in [handover_min, handover_max]),
 - when its next chunk would leave the joint range or come within the safety filter's look-ahead
   margin of a protected object (the pot): the policy was about to end the episode on an unsafe
   command or to disturb what it must not touch (the table, the bin and the trash it may touch,
@@ -52,7 +52,7 @@ from robots.limits import JointLimits
 
 @dataclass(frozen=True)
 class DaggerConfig:
-    """handover_max [s]: the latest hand-over (simulated time); min_handover [s]: the earliest;
+    """handover_max [s]: the latest hand-over (simulated time); handover_min [s]: the earliest;
     stop_margin [rad]: hand over when a wrist joint's target comes this close to its stop (planner
     demos keep joints 5-7 at least 0.67 rad from their stops; the base and the elbow come closer);
     miss_handover: hand over when the fingers have shut on nothing (off by default: rounds
@@ -61,16 +61,16 @@ class DaggerConfig:
     grasp straight from there (0: off, hand over at the drawn time)."""
 
     handover_max: float = 25.0
-    min_handover: float = 0.5
+    handover_min: float = 0.5
     stop_margin: float = 0.5
     miss_handover: bool = False
     approach_handover: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.min_handover < 0.0:
-            raise UserInputError(f"--handover-min must be >= 0 s, got {self.min_handover}")
-        if not self.min_handover < self.handover_max:
-            raise UserInputError(f"--handover-max must be > --handover-min ({self.min_handover} s), "
+        if self.handover_min < 0.0:
+            raise UserInputError(f"--handover-min must be >= 0 s, got {self.handover_min}")
+        if not self.handover_min < self.handover_max:
+            raise UserInputError(f"--handover-max must be > --handover-min ({self.handover_min} s), "
                                  f"got {self.handover_max}")
         if not 0.0 <= self.stop_margin < 1.0:
             raise UserInputError(f"--stop-margin must be in [0, 1) rad, got {self.stop_margin}")
@@ -88,7 +88,7 @@ WRIST = slice(4, 7)
 def handover_time(seed: int, config: DaggerConfig) -> float:
     """The seed's hand-over time [s]: the same seed hands over at the same time."""
     rng = np.random.default_rng([int(seed), 0xDA66E2])
-    return float(rng.uniform(config.min_handover, config.handover_max))
+    return float(rng.uniform(config.handover_min, config.handover_max))
 
 
 #: `self_motion`: a joint moving more than this [rad] over a chunk ... (the expert's demos: 0.13

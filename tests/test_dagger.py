@@ -15,30 +15,28 @@ from coa_hybrid.errors import UserInputError
 from robots.limits import HOME_Q
 
 
-def test_handover_time_is_per_seed_and_within_its_range():
-    cfg = DaggerConfig(handover_max=3.0)
-    times = [handover_time(s, cfg) for s in range(200)]
-    assert all(cfg.min_handover <= t <= 3.0 for t in times)
-    assert handover_time(7, cfg) == handover_time(7, cfg) and len(set(times)) == 200
-    assert np.mean(times) == pytest.approx((cfg.min_handover + 3.0) / 2, abs=0.15)  # uniform
+@pytest.mark.parametrize("lo, hi, tol", [(None, 3.0, 0.15), (8.0, 45.0, 1.5)])
+def test_handover_time_is_per_seed_and_within_its_range(lo, hi, tol):
+    """Uniform in [--handover-min, --handover-max] (min 0.5 s by default; a later one leaves the
+    first pick to the policy), the same time for the same seed."""
+    cfg = DaggerConfig(handover_max=hi, **({} if lo is None else {"handover_min": lo}))
+    times = np.array([handover_time(s, cfg) for s in range(300)])
+    assert np.all((cfg.handover_min <= times) & (times <= hi))
+    assert handover_time(7, cfg) == handover_time(7, cfg) and len(set(times)) == 300
+    assert np.mean(times) == pytest.approx((cfg.handover_min + hi) / 2, abs=tol)  # uniform
     with pytest.raises(UserInputError, match="--handover-max"):
         DaggerConfig(handover_max=0.2)
 
 
-def test_a_later_earliest_handover_shifts_every_drawn_time():
-    """--handover-min leaves the first pick to the policy: every seed's drawn time lies in
-    [min, max], spread over it, and the same seed draws the same time."""
-    cfg = DaggerConfig(min_handover=8.0, handover_max=45.0)
-    times = np.array([handover_time(s, cfg) for s in range(300)])
-    assert times.min() >= 8.0 and times.max() <= 45.0
-    assert np.mean(times) == pytest.approx(26.5, abs=1.5) and np.mean(times < 12.0) < 0.2
-    assert handover_time(3, cfg) == handover_time(3, cfg)
+def test_a_later_earliest_handover_reaches_the_dagger_config_and_is_validated():
+    times = np.array([handover_time(s, DaggerConfig(handover_min=8.0, handover_max=45.0)) for s in range(300)])
+    assert np.mean(times < 12.0) < 0.2  # few hand-overs left near the first pick
     assert CollectConfig(task="CleanTrash", out="d.h5", episodes=1, dagger="ck", handover_min=8.0,
-                         handover_max=45.0).dagger_config() == cfg
+                         handover_max=45.0).dagger_config() == DaggerConfig(handover_min=8.0, handover_max=45.0)
     with pytest.raises(UserInputError, match="--handover-min must be >= 0"):
-        DaggerConfig(min_handover=-1.0)
+        DaggerConfig(handover_min=-1.0)
     with pytest.raises(UserInputError, match=r"--handover-max must be > --handover-min \(8.0 s\)"):
-        DaggerConfig(min_handover=8.0, handover_max=5.0)
+        DaggerConfig(handover_min=8.0, handover_max=5.0)
 
 
 def _report(mode, *, collision=False, success=True, expert_limits="pass", violations=False):
