@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from coa_hybrid import action_space
 from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                    SpatialAffordance)
 from coa_hybrid.chain_text import serialize
@@ -30,7 +31,7 @@ from coa_hybrid.env import Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.overlay import draw_chain
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.training_data import Normalizer, head_state_features
+from coa_hybrid.training_data import Normalizer, chain_anchor, head_state_features
 from models.checkpoint import CheckpointError, load_checkpoint, weights_sha256
 from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer
@@ -200,13 +201,19 @@ class PolicyAgent:
             img = draw_chain(label_frame.copy(), chain_to_pixels(chain, 0, wh, cam, self.label))
             return torch.from_numpy(img).permute(2, 0, 1).float().unsqueeze(0) / 255.0
 
+        q = self.history[-1][1][:7].astype(float)
+        tcp_space = self.lp.policy.cfg.action_space == "tcp"
+        anchor: list[np.ndarray] = []
+
         def head_state(chain: ChainTensors) -> torch.Tensor:
             """The robot's state and the chain lifted by the label camera's depth (a head that
-            does not see the scene)."""
+            does not see the scene); for TCP actions, also the chain's anchor."""
             d = depth if depth is not None else self.env.render(cam, rgb=False, depth=True).depth
             pixels = chain_to_pixels(chain, 0, wh, cam, self.label)
             f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), d,
                                     self.lp.policy.cfg.head_features)
+            if tcp_space:
+                anchor.append(chain_anchor(pixels, self.env.camera(cam), d, action_space.tcp_poses(q)[0][0]))
             return torch.from_numpy(f).unsqueeze(0)
 
         actions, chain = self.lp.policy.predict(batch, draw=draw, generator=self.generator,
@@ -218,17 +225,32 @@ class PolicyAgent:
             keep = bool(chain.select[0, 0]) and bool(chain.select[0, 1])  # object and grasp selected
             self._tracked = self.lp.policy.tracked_points(chain).detach() if keep else None
         used = chain_to_pixels(chain, 0, wh, cam, self.label) if chain is not None else None
-        q = self.history[-1][1][:7]
+        chunks, norm = actions.numpy(), self.lp.normalizer
+        if tcp_space:  # TCP targets anchored on the chain, to joints by IK (coa_hybrid.action_space)
+            def absolute_of(a: np.ndarray) -> tuple[np.ndarray, bool]:
+                targets, err = action_space.decode(norm.unnormalize_actions(a), q, anchor[-1])
+                return targets, bool(np.all(err <= action_space.REACH_TOL))
+
+            def normalized(targets: np.ndarray) -> np.ndarray:
+                return norm.normalize_actions(action_space.encode_targets(targets, q, anchor[-1]))
+        else:
+            def absolute_of(a: np.ndarray) -> tuple[np.ndarray, bool]:
+                return norm.to_absolute(a, q), True
+
+            def normalized(targets: np.ndarray) -> np.ndarray:
+                return norm.to_relative(targets, q)
         planned = None
         if self._planned is not None and abs(self._planned[0] - self.env.t) < 1e-6:
-            planned = self.lp.normalizer.to_relative(self._planned[1], q)
+            planned = normalized(self._planned[1])
         allowed = absolute = None
         if self.decoding.in_range:
-            absolute = np.stack([self.lp.normalizer.to_absolute(a, q) for a in actions.numpy()])
-            allowed = in_range_mask(absolute, FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+            decoded = [absolute_of(a) for a in chunks]
+            absolute = np.stack([a for a, _ in decoded])
+            allowed = in_range_mask(absolute, FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max) & \
+                np.array([reached for _, reached in decoded])
             self.out_of_range += int((~allowed).sum())
-        k = choose_chunk(actions.numpy(), planned, allowed)
-        acts = absolute[k] if absolute is not None else self.lp.normalizer.to_absolute(actions[k].numpy(), q)
+        k = choose_chunk(chunks, planned, allowed)
+        acts = absolute[k] if absolute is not None else absolute_of(chunks[k])[0]
         period = self.lp.record_every * self.env.config.control_dt
         n = self.decoding.execute
         self._planned = (self.env.t + n * period, acts[n:]) if n < len(acts) else None

@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--every", type=_positive_int, default=10, help="write every N-th step as a PNG")
     s.add_argument("--video", action="store_true", help="also write overlay.mp4 of every step")
 
-    from models.config import HEAD_STATE_DIMS, VARIANTS
+    from models.config import ACTION_SPACES, HEAD_STATE_DIMS, VARIANTS
 
     t = sub.add_parser("train", help="train the CoA policy (or an ablation variant) on a dataset")
     t.add_argument("--data", type=Path, required=True, action="append",
@@ -198,6 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --stage head: the head's state features (1: joints, TCP pose, lifted grasp and "
                         "placement; 2 adds the grasp offset at cm scale, the wrist's turn to the finger axis and "
                         "which points exist); default: the init's for a fine-tune, else 1")
+    t.add_argument("--action-space", default=None, choices=sorted(ACTION_SPACES),
+                   help="with --stage head: what the head predicts (joints: joint targets relative to the joints; "
+                        "tcp: TCP targets, x-y relative to the chain's lifted grasp or placement, turned into joints "
+                        "by IK); default: the init's for a fine-tune, else joints")
     t.add_argument("--predicted-chain", type=float, default=0.0, metavar="P",
                    help="with --stage head: at this share of the steps (0-1) the head is conditioned on the chain "
                         "the init checkpoint predicts there, not the label (default 0)")
@@ -312,7 +316,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
                           dropout=args.dropout, stage=args.stage, init_from=args.init_from,
                           symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
-                          head_features=args.head_features))
+                          head_features=args.head_features, action_space=args.action_space))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")
@@ -339,7 +343,8 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
     val = next((e["val_total"] for e in reversed(state.get("log", [])) if e.get("val_total") is not None), None)
     decoding = lp.decoding or Decoding()
     print(f"{args.path}: variant {cfg.variant}, selection {'on' if cfg.dynamic_selection else 'off'}, "
-          f"head {cfg.head_condition}" + (f" (features {cfg.head_features})" if cfg.head_condition == "chain" else "")
+          f"head {cfg.head_condition}" + (f" (features {cfg.head_features}, {cfg.action_space} actions)"
+                                            if cfg.head_condition == "chain" else "")
           + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
           f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
           f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'}, track "

@@ -35,7 +35,7 @@ from coa_hybrid.tasks import TASKS
 from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
 from models.checkpoint import (CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint,
                                weights_sha256)
-from models.config import HEAD_STATE_DIMS, VARIANTS, PolicyConfig
+from models.config import ACTION_SPACES, HEAD_STATE_DIMS, VARIANTS, PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
 
@@ -70,6 +70,9 @@ class TrainConfig:
     # head stage: the head's state features (HEAD_STATE_DIMS); None: the init's for a fine-tune of a
     # head-stage checkpoint, else DEFAULT_HEAD_FEATURES
     head_features: int | None = None
+    # head stage: what the new head's actions are (ACTION_SPACES); None: the init's for a fine-tune
+    # of a head-stage checkpoint, else "joints"
+    action_space: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -92,6 +95,10 @@ class TrainConfig:
         if self.head_features is not None and self.head_features not in HEAD_STATE_DIMS:
             raise UserInputError(f"unknown head feature set {self.head_features}; valid: "
                                  f"{', '.join(map(str, sorted(HEAD_STATE_DIMS)))}")
+        if self.action_space is not None and self.stage != "head":
+            raise UserInputError("--action-space is for --stage head (it changes what the action head predicts)")
+        if self.action_space is not None and self.action_space not in ACTION_SPACES:
+            raise UserInputError(f"unknown action space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}")
         if not 0.0 <= self.predicted_chain <= 1.0:
             raise UserInputError(f"--predicted-chain must be in [0, 1], got {self.predicted_chain}")
         if self.variant not in VARIANTS:
@@ -261,12 +268,14 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
             raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
         is_head = base.cfg.head_condition == "chain"
         features = cfg.head_features or (base.cfg.head_features if is_head else DEFAULT_HEAD_FEATURES)
+        space = cfg.action_space or (base.cfg.action_space if is_head else "joints")
         policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
                                    dynamic_selection=cfg.dynamic_selection, symmetric_grasp=cfg.symmetric_grasp,
-                                   head_features=features))
-        # a head-stage policy of the same variant passes on its head too (a fine-tune, e.g. a
-        # DAgger round); onto a larger feature set, its added inputs start at zero weight
-        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head_features <= features
+                                   head_features=features, action_space=space, action_dim=ACTION_SPACES[space]))
+        # a head-stage policy of the same variant and action space passes on its head too (a
+        # fine-tune, e.g. a DAgger round); onto a larger feature set, its added inputs start at zero weight
+        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head_features <= features and \
+            base.cfg.action_space == space
         kept = {k: v for k, v in base.state_dict().items() if warm or not policy.is_head_parameter(k)}
         if warm and base.cfg.head_features < features:
             kept = policy.widened_state(kept)
@@ -281,7 +290,8 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
                           stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
                           overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
                           chain_policy=base if cfg.predicted_chain else None, predicted_fraction=cfg.predicted_chain,
-                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features)
+                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features,
+                          action_space=policy.cfg.action_space)
     is_val = np.isin(samples.demo_index, val_idx)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}

@@ -37,12 +37,14 @@ from torch.utils.data import Dataset
 
 from tqdm import tqdm
 
+from coa_hybrid import action_space
+from coa_hybrid.action_space import anchor_point
 from coa_hybrid.affordance import AffordanceChain, GraspAffordance
 from coa_hybrid.chain_text import parse
 from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
-from models.config import HEAD_STATE_DIMS
+from models.config import ACTION_SPACES, HEAD_STATE_DIMS
 from planners.poses import closing_yaw, home_yaw, natural_yaw, wrap
 from robots.cameras import PinholeCamera
 
@@ -65,6 +67,9 @@ class Normalizer:
     action_max: np.ndarray
     proprio_mean: np.ndarray
     proprio_std: np.ndarray
+    # what the actions are (models.config.ACTION_SPACES): "joints", joint targets relative to the
+    # joints; "tcp", TCP targets anchored on the chain (coa_hybrid.action_space)
+    space: str = "joints"
 
     @classmethod
     def relative_from_demos(cls, demos: Sequence[h5py.Group], horizon: int) -> "Normalizer":
@@ -84,15 +89,19 @@ class Normalizer:
         return cls(lo, hi, p.mean(0), p.std(0))
 
     def to_absolute(self, actions: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Unnormalized relative actions (H, 8) -> absolute joint targets, given the joints q (7,)."""
+        """Normalized relative actions (H, 8) -> absolute joint targets, given the joints q (7,)."""
+        self._joint_space()
         a = self.unnormalize_actions(actions)
         a[:, :7] += q
         return a
 
     def to_relative(self, actions: np.ndarray, q: np.ndarray) -> np.ndarray:
-        rel = np.array(actions, dtype=np.float64)
-        rel[:, :7] -= q
-        return self.normalize_actions(rel)
+        self._joint_space()
+        return self.normalize_actions(relative_joints(actions, q))
+
+    def _joint_space(self) -> None:
+        if self.space != "joints":
+            raise ValueError(f"these statistics are of {self.space!r} actions (coa_hybrid.action_space), not joints")
 
     def _span(self) -> np.ndarray:
         return np.maximum(self.action_max - self.action_min, 1e-6)
@@ -108,14 +117,27 @@ class Normalizer:
 
     def to_json(self) -> dict:
         d = {k: np.asarray(getattr(self, k)).tolist() for k in ("action_min", "action_max", "proprio_mean", "proprio_std")}
-        return {**d, "actions": "relative_joints"}
+        return {**d, "actions": _SPACE_TAGS[self.space]}
 
     @classmethod
     def from_json(cls, d: dict) -> "Normalizer":
-        if d.get("actions") != "relative_joints":
-            raise ValueError("the checkpoint's actions are not relative joint targets (an older format)")
+        space = {tag: s for s, tag in _SPACE_TAGS.items()}.get(d.get("actions"))
+        if space is None:
+            raise ValueError(f"the checkpoint's actions are {d.get('actions')!r}, not one of "
+                             f"{sorted(_SPACE_TAGS.values())} (an older format)")
         return cls(*(np.asarray(d[k], dtype=np.float64) for k in
-                     ("action_min", "action_max", "proprio_mean", "proprio_std")))
+                     ("action_min", "action_max", "proprio_mean", "proprio_std")), space=space)
+
+
+#: how train_state.json names each action space's actions
+_SPACE_TAGS = {"joints": "relative_joints", "tcp": "anchored_tcp"}
+
+
+def relative_joints(actions: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Unnormalized joint-space actions: targets + gripper (H, 8) with the joints q (7,) subtracted."""
+    rel = np.array(actions, dtype=np.float64)
+    rel[:, :7] -= q
+    return rel
 
 
 def _rows(dset: h5py.Dataset, idx: np.ndarray) -> np.ndarray:
@@ -168,7 +190,7 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
     T = _arm().fk(np.asarray(proprio[:7], dtype=float))
     p, R = T.translation, T.rotation
     out[9:12], out[12:15], out[15:18] = p, R[:, 0], R[:, 1]
-    lifted = chain.without("object", "movement").lifted(camera, depth)
+    lifted = lift_targets(chain, camera, depth)
     for k, a in ((0, lifted.grasp), (1, lifted.spatial)):
         if a is not None:
             out[18 + 3 * k: 21 + 3 * k] = LIFT_SCALE * (np.mean(a.world, axis=0) - p)
@@ -179,6 +201,20 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
             out[31:33] = g[5:]
         out[29:31] = lifted.grasp is not None, lifted.spatial is not None
     return out
+
+
+def lift_targets(chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray) -> AffordanceChain:
+    """The chain's grasp and placement points lifted to 3D by the depth image of its camera (what the
+    head's state features and the TCP action space's anchor read); object and movement dropped."""
+    return chain.without("object", "movement").lifted(camera, depth)
+
+
+def chain_anchor(chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray, tcp: np.ndarray) -> np.ndarray:
+    """(2,) the TCP action space's anchor (`coa_hybrid.action_space`): the x-y of the mean of the
+    chain's lifted grasp points, else of its lifted placement points, else of the TCP (3,)."""
+    lifted = lift_targets(chain, camera, depth)
+    return anchor_point(*(None if a is None else np.mean(a.world, axis=0) for a in (lifted.grasp, lifted.spatial)),
+                        tcp)
 
 
 def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray | None:
@@ -239,12 +275,15 @@ def natural_turn(pads_axis: np.ndarray, yaw: float, grasp_xyz: np.ndarray) -> fl
 
 
 class HeadSamples:
-    """Every step of the demos in memory for `train --stage head`: actions (N, H, 8) in [-1, 1],
+    """Every step of the demos in memory for `train --stage head`: actions (N, H, A) in [-1, 1],
     head_state (N, head state dim), the chain's geometry, and (with `overlay_size`) the chain drawn
     on the label camera's frame, resized to overlay_size as the overlay encoder sees it (uint8).
 
-    `proprio_normalizer`: the statistics the backbone was trained with (kept); the actions are
-    normalized by the range of the demos `stats_demos` (indices into all the files' demos, file
+    `action_space` (models.config.ACTION_SPACES): "joints", each chunk's joint targets relative to
+    the joints at its step; "tcp", its TCP targets anchored on that step's chain
+    (`coa_hybrid.action_space`, the anchor from the chain that conditions the head: the label, or
+    the predicted chain where one is used). `proprio_normalizer`: the statistics the backbone was
+    trained with (kept); the actions are normalized by the range of the demos `stats_demos` (indices into all the files' demos, file
     0's first; all by default: pass the training split), or, with `keep_action_range`, by the
     normalizer's own range (a fine-tuned head keeps the scale it was trained on). `demo_index`
     (N,): each step's demo.
@@ -261,7 +300,10 @@ class HeadSamples:
                  stats_demos: Sequence[int] | None = None, keep_action_range: bool = False,
                  overlay_size: int | None = None, quiet: bool = False, chain_policy=None,
                  predicted_fraction: float = 0.0, cameras: Sequence[str] = ("front", "wrist"), seed: int = 0,
-                 head_features: int = 1):
+                 head_features: int = 1, action_space: str = "joints"):
+        if action_space not in ACTION_SPACES:
+            raise ValueError(f"action space must be one of {sorted(ACTION_SPACES)}, got {action_space!r}")
+        self.action_space = action_space
         if not 0.0 <= predicted_fraction <= 1.0:
             raise UserInputError(f"--predicted-chain must be in [0, 1], got {predicted_fraction}")
         if predicted_fraction > 0 and chain_policy is None:
@@ -279,12 +321,16 @@ class HeadSamples:
             groups = [f["data"][n] for f in files for n in demo_names(f)]
             if not groups:
                 raise UserInputError(f"{', '.join(map(str, self.paths))} hold no demos")
+            stats_groups = groups if stats_demos is None else [groups[d] for d in stats_demos]
             if keep_action_range:
+                if proprio_normalizer.space != self.action_space:
+                    raise ValueError(f"the kept action range is of {proprio_normalizer.space!r} actions, not "
+                                     f"{self.action_space!r}")
                 self.normalizer = proprio_normalizer
-            else:
-                stats = Normalizer.relative_from_demos(
-                    groups if stats_demos is None else [groups[d] for d in stats_demos], horizon)
-                self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max)
+            elif self.action_space == "joints":
+                stats = Normalizer.relative_from_demos(stats_groups, horizon)
+                self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max,
+                                          space="joints")
             parts: dict[str, list[np.ndarray]] = {}
             predicted = []
             for d, g in enumerate(tqdm(groups, desc="head samples", disable=quiet, dynamic_ncols=True)):
@@ -295,6 +341,12 @@ class HeadSamples:
         finally:
             for f in files:
                 f.close()
+        raw = parts.pop("raw_actions")  # (T, H, A) per demo, unnormalized
+        if not keep_action_range and self.action_space != "joints":  # the range of the demos' own chunks
+            picked = np.concatenate(raw if stats_demos is None else [raw[d] for d in stats_demos])
+            self.normalizer = replace(proprio_normalizer, action_min=picked.min(axis=(0, 1)),
+                                      action_max=picked.max(axis=(0, 1)), space=self.action_space)
+        parts["actions"] = [self.normalizer.normalize_actions(r) for r in raw]
         self.demo_index = np.concatenate([np.full(len(a), d) for d, a in enumerate(parts["actions"])])
         self.arrays = {k: np.concatenate(v) for k, v in parts.items()}
         self.predicted = np.concatenate(predicted)
@@ -342,8 +394,13 @@ class HeadSamples:
         texts = [v.decode() if isinstance(v, bytes) else str(v) for v in g["affordance"]["text"][()]]
         out = chain_fields(g["affordance"], slice(None), np.array([w, h], dtype=np.float32))
         out["select_mask"] = g["affordance"]["select_mask"][()].astype(bool)
-        out["actions"] = np.stack([self.normalizer.to_relative(actions[np.minimum(np.arange(t, t + horizon), T - 1)],
-                                                               proprio[t, :7]) for t in range(T)])
+        chunks = np.minimum(np.arange(T)[:, None] + np.arange(horizon)[None], T - 1)  # (T, H) action rows
+        if self.action_space == "joints":
+            out["raw_actions"] = np.stack([relative_joints(actions[chunks[t]], proprio[t, :7]) for t in range(T)])
+        else:  # TCP actions: every target's and step's pose once, each chunk anchored on its step's chain
+            target_p, target_R = action_space.tcp_poses(actions)
+            now_p, now_R = action_space.tcp_poses(proprio)
+            raw = np.empty((T, horizon, ACTION_SPACES["tcp"]))
         used = np.zeros(T, dtype=bool)
         pred = {}
         if self.predicted_fraction > 0:
@@ -355,12 +412,18 @@ class HeadSamples:
         states, drawn = [], []
         for t in range(T):
             chain = pred[t][1] if t in pred else parse(texts[t], camera=cam).chain
-            states.append(head_state_features(proprio[t], self.normalizer, chain,
-                                              PinholeCamera(cam, K, poses[t].astype(float), w, h), depth[t],
+            camera = PinholeCamera(cam, K, poses[t].astype(float), w, h)
+            states.append(head_state_features(proprio[t], self.proprio_normalizer, chain, camera, depth[t],
                                               self.head_features))
+            if self.action_space == "tcp":
+                c = chunks[t]
+                raw[t] = action_space.encode(target_p[c], target_R[c], actions[c, 7], now_R[t],
+                                             chain_anchor(chain, camera, depth[t], now_p[t]))
             if frames is not None:
                 drawn.append(draw_chain(frames[t].copy(), chain))
         out["head_state"] = np.stack(states)
+        if self.action_space == "tcp":
+            out["raw_actions"] = raw
         if frames is not None:
             img = torch.from_numpy(np.stack(drawn)).permute(0, 3, 1, 2).float()
             if img.shape[-1] != overlay_size or img.shape[-2] != overlay_size:  # as models.vit.PatchEncoder does

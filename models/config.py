@@ -21,6 +21,10 @@ HEAD_CONDITIONS = ("scene", "chain")
 #: axis as a doubled angle (2) and which of grasp and placement the chain holds (2). 3 adds the
 #: wrist's turn to the planner's branch of that grasp as an angle (2). Each set extends the last.
 HEAD_STATE_DIMS = {1: 24, 2: 31, 3: 33}
+#: What the action head's actions are, and their size: "joints", joint targets relative to the
+#: joints at the decision step + gripper (8); "tcp", TCP targets anchored on the chain's lifted
+#: grasp or placement + gripper (7; coa_hybrid.action_space), for a "chain" head only.
+ACTION_SPACES = {"joints": 8, "tcp": 7}
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,8 @@ class PolicyConfig:
     # which head state features a "chain" head reads (HEAD_STATE_DIMS); 1 for checkpoints saved
     # before feature set 2 existed
     head_features: int = 1
+    # what the action head predicts (ACTION_SPACES); action_dim must be its size
+    action_space: str = "joints"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -99,6 +105,13 @@ class PolicyConfig:
             raise ValueError(f"symmetric_grasp needs the grasp as TCP + two finger pads (n_grasp 3), got {self.n_grasp}")
         if self.head_features not in HEAD_STATE_DIMS:
             raise ValueError(f"head_features must be one of {sorted(HEAD_STATE_DIMS)}, got {self.head_features}")
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(f"action_space must be one of {sorted(ACTION_SPACES)}, got {self.action_space!r}")
+        if self.action_dim != ACTION_SPACES[self.action_space]:
+            raise ValueError(f"action_space {self.action_space!r} has actions of {ACTION_SPACES[self.action_space]}, "
+                             f"got action_dim {self.action_dim}")
+        if self.action_space == "tcp" and self.head_condition != "chain":
+            raise ValueError("action_space 'tcp' is anchored on the lifted chain: it needs head_condition 'chain'")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))

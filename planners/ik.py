@@ -140,3 +140,36 @@ def solve_ik_restarts(
             best = res
     return best
 
+
+
+def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarray, rotations: np.ndarray, *,
+                 iterations: int = 5, tol: float = 1e-6, damping: float = 1e-6, frame: str = TCP_FRAME
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Joint positions (N, 7) that put `frame` at each of N nearby poses in turn (positions (N, 3),
+    rotations (N, 3, 3), world), and each pose's remaining position error [m] (N,).
+
+    Resolved-rate IK for a stream of targets a few centimetres apart (an action chunk): from the
+    previous solution (`q_start` for the first), damped Gauss-Newton steps dq = J^T (J J^T +
+    damping I)^-1 e on the 6D error, unweighted, until its norm is under `tol` or after `iterations`
+    steps (two, for poses a few centimetres apart). Unlike `solve_ik` it has no joint bounds and no
+    posture term: the minimal-norm step adds no motion the pose does not ask for, and a pose that
+    lies past the joint range gives joints past it, which the caller checks (nothing is clamped)."""
+    positions, rotations = np.asarray(positions, float), np.asarray(rotations, float)
+    if positions.ndim != 2 or positions.shape[1] != 3 or rotations.shape != (len(positions), 3, 3):
+        raise ValueError(f"need positions (N, 3) and rotations (N, 3, 3), got {positions.shape} and {rotations.shape}")
+    model, data = panda.model, panda.model.createData()
+    fid = panda.frame_id(frame)
+    q = np.asarray(q_start, float).copy()
+    out, err = np.empty((len(positions), model.nq)), np.empty(len(positions))
+    eye = damping * np.eye(6)
+    for i, (p, R) in enumerate(zip(positions, rotations)):
+        target = pin.SE3(R, p)
+        for k in range(iterations + 1):
+            pin.framesForwardKinematics(model, data, q)
+            e = _pose_error(data.oMf[fid], target)
+            if k == iterations or np.linalg.norm(e) < tol:
+                break
+            J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
+            q = q + J.T @ np.linalg.solve(J @ J.T + eye, e)
+        out[i], err[i] = q, np.linalg.norm(e[:3])
+    return out, err

@@ -1,0 +1,90 @@
+"""The action head's TCP action space (`PolicyConfig.action_space` "tcp", `train --stage head
+--action-space tcp`), anchored on the chain.
+
+Each action of a chunk is 7 numbers: the TCP's target position, in x and y relative to the
+chain's *anchor* and in z absolute [m]; its target orientation relative to the TCP's at the
+decision step, as a rotation vector in world axes [rad]; and the gripper width [m]. The anchor
+is the chain's grasp lifted to 3D by the label camera's depth (the mean of its points, as the
+head's state features lift it), or, where the chain has no grasp, its placement points, or,
+where it has neither, the TCP itself.
+
+Why: in the joint space (the default, relative joint targets) the head must turn the grasp's
+offset, which it reads in its condition, into a joint motion that ends on it, and it ends
+centimetres off. Relative to the anchor, the end of a descent onto the grasp is the same few
+numbers for every wad anywhere on the table (translation equivariance in x-y), so the head's
+precision at the grasp is the chain's. Height stays absolute: the table and the wads' heights
+do not move, while a grasp point lifted from the pads' pixels reads the table's depth or the
+wad's by a few pixels' difference.
+
+The chunk is turned back into joint targets by resolved-rate IK from the joints at the decision
+step (`planners.ik.follow_poses`), without bounds: a pose past the joint range gives targets
+past it, handled as any joint target past its range (`Decoding.in_range`, the environment's
+check). A pose the IK does not reach is reported by its remaining error.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pinocchio as pin
+
+#: the largest remaining IK position error [m] of a TCP target that still counts as reached
+REACH_TOL = 2e-3
+
+
+@lru_cache(maxsize=1)
+def _arm():
+    from robots.pinocchio_panda import load_pinocchio_panda
+    return load_pinocchio_panda()
+
+
+def tcp_poses(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics of joint positions q (N, >= 7): TCP positions (N, 3), rotations (N, 3, 3)."""
+    arm = _arm()
+    q = np.atleast_2d(np.asarray(q, float))[:, :7]
+    poses = [arm.fk(row) for row in q]
+    return np.array([T.translation for T in poses]), np.array([T.rotation for T in poses])
+
+
+def anchor_point(grasp: np.ndarray | None, placement: np.ndarray | None, tcp: np.ndarray) -> np.ndarray:
+    """(2,) the x-y the chunk's positions are relative to: the lifted grasp (3,) if the chain has
+    one, else the lifted placement, else the TCP."""
+    for p in (grasp, placement, tcp):
+        if p is not None:
+            return np.asarray(p, float)[:2].copy()
+    raise ValueError("anchor_point needs at least the TCP")
+
+
+def encode(positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, R_now: np.ndarray,
+           anchor: np.ndarray) -> np.ndarray:
+    """(H, 7) unnormalized TCP actions from the chunk's target TCP poses (positions (H, 3),
+    rotations (H, 3, 3)) and gripper widths (H,), relative to the TCP's rotation at the decision
+    step R_now (3, 3) and the anchor's x-y (2,)."""
+    out = np.empty((len(positions), 7))
+    out[:, :3] = positions
+    out[:, :2] -= anchor
+    out[:, 3:6] = [pin.log3(R @ R_now.T) for R in rotations]
+    out[:, 6] = gripper
+    return out
+
+
+def encode_targets(targets: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> np.ndarray:
+    """`encode` of a chunk of absolute joint targets + gripper (H, 8), from the joints q_now (7,)."""
+    p, R = tcp_poses(targets)
+    _, R_now = tcp_poses(q_now)
+    return encode(p, R, np.asarray(targets)[:, 7], R_now[0], anchor)
+
+
+def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unnormalized TCP actions (H, 7) -> absolute joint targets + gripper (H, 8), by resolved-rate
+    IK from q_now (7,), and each target's remaining position error [m] (H,)."""
+    from planners.ik import follow_poses
+
+    a = np.asarray(actions, float)
+    _, R_now = tcp_poses(q_now)
+    positions = a[:, :3].copy()
+    positions[:, :2] += anchor
+    rotations = np.array([pin.exp3(w) @ R_now[0] for w in a[:, 3:6]])
+    q, err = follow_poses(_arm(), np.asarray(q_now, float)[:7], positions, rotations)
+    return np.concatenate([q, a[:, 6:7]], axis=1), err
