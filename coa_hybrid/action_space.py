@@ -76,9 +76,11 @@ def encode_targets(targets: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -
     return encode(p, R, np.asarray(targets)[:, 7], R_now[0], anchor)
 
 
-def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
     """Unnormalized TCP actions (H, 7) -> absolute joint targets + gripper (H, 8), by resolved-rate
-    IK from q_now (7,), and each target's remaining position error [m] (H,)."""
+    IK from q_now (7,), and each target's remaining position error [m] (H,). `rest` (7,): the
+    posture the arm's redundancy is pulled towards (the agent passes the demos' mean joints)."""
     from planners.ik import follow_poses
 
     a = np.asarray(actions, float)
@@ -86,5 +88,5 @@ def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> tuple[
     positions = a[:, :3].copy()
     positions[:, :2] += anchor
     rotations = np.array([pin.exp3(w) @ R_now[0] for w in a[:, 3:6]])
-    q, err = follow_poses(_arm(), np.asarray(q_now, float)[:7], positions, rotations)
+    q, err = follow_poses(_arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
     return np.concatenate([q, a[:, 6:7]], axis=1), err

@@ -143,17 +143,22 @@ def solve_ik_restarts(
 
 
 def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarray, rotations: np.ndarray, *,
-                 iterations: int = 5, tol: float = 1e-6, damping: float = 1e-6, frame: str = TCP_FRAME
+                 iterations: int = 5, tol: float = 1e-6, damping: float = 1e-4, max_step: float = 0.3,
+                 rest: np.ndarray | None = None, rest_gain: float = 0.1, frame: str = TCP_FRAME
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Joint positions (N, 7) that put `frame` at each of N nearby poses in turn (positions (N, 3),
     rotations (N, 3, 3), world), and each pose's remaining position error [m] (N,).
 
     Resolved-rate IK for a stream of targets a few centimetres apart (an action chunk): from the
-    previous solution (`q_start` for the first), damped Gauss-Newton steps dq = J^T (J J^T +
-    damping I)^-1 e on the 6D error, unweighted, until its norm is under `tol` or after `iterations`
-    steps (two, for poses a few centimetres apart). Unlike `solve_ik` it has no joint bounds and no
-    posture term: the minimal-norm step adds no motion the pose does not ask for, and a pose that
-    lies past the joint range gives joints past it, which the caller checks (nothing is clamped)."""
+    previous solution (`q_start` for the first), damped least-squares steps dq = J^T (J J^T +
+    damping I)^-1 e on the 6D error, unweighted, each at most `max_step` rad on any joint (the
+    damping and the cap keep a pose near a singularity from throwing the arm), until the error's
+    norm is under `tol` or after `iterations` steps (two, for poses a few centimetres apart).
+    With `rest` (7,), each pose's first step also moves the joints a share `rest_gain` of the way
+    to that posture within the Jacobian's null space, which leaves the pose where it is and keeps
+    the redundant arm from drifting towards its stops. Unlike `solve_ik` it has no joint bounds: a
+    pose that lies past the joint range gives joints past it, which the caller checks (nothing is
+    clamped)."""
     positions, rotations = np.asarray(positions, float), np.asarray(rotations, float)
     if positions.ndim != 2 or positions.shape[1] != 3 or rotations.shape != (len(positions), 3, 3):
         raise ValueError(f"need positions (N, 3) and rotations (N, 3, 3), got {positions.shape} and {rotations.shape}")
@@ -170,6 +175,10 @@ def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarr
             if k == iterations or np.linalg.norm(e) < tol:
                 break
             J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
-            q = q + J.T @ np.linalg.solve(J @ J.T + eye, e)
+            pinv = J.T @ np.linalg.inv(J @ J.T + eye)
+            dq = pinv @ e
+            if rest is not None and k == 0:
+                dq += (np.eye(model.nv) - pinv @ J) @ (rest_gain * (np.asarray(rest, float) - q))
+            q = q + dq * min(1.0, max_step / max(float(np.abs(dq).max()), 1e-12))
         out[i], err[i] = q, np.linalg.norm(e[:3])
     return out, err

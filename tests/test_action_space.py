@@ -30,7 +30,8 @@ def _chunk(q, steps, horizon=8):
 @settings(max_examples=30, deadline=None)
 def test_decoding_a_chunk_reaches_its_poses_and_follows_its_anchor(q, steps, anchor, shift):
     """encode then decode gives joint targets whose TCP poses are the chunk's (the 7-joint arm may
-    reach them another way), and the same actions decoded about a moved anchor move in x-y with it."""
+    reach them another way, and does with a rest posture), and the same actions decoded about a
+    moved anchor move in x-y with it."""
     chunk = _chunk(q, steps)
     anchor, shift = np.array(anchor), np.array(shift)
     actions = action_space.encode_targets(chunk, q, anchor)
@@ -42,6 +43,9 @@ def test_decoding_a_chunk_reaches_its_poses_and_follows_its_anchor(q, steps, anc
     p2, R2 = action_space.tcp_poses(targets)
     np.testing.assert_allclose(p2, p, atol=1e-4)
     assert max(np.linalg.norm(pin.log3(a @ b.T)) for a, b in zip(R2, R)) < 1e-3
+    rested, err = action_space.decode(actions, q, anchor, rest=HOME_Q)
+    assert np.all(err < 1e-4)
+    np.testing.assert_allclose(action_space.tcp_poses(rested)[0], p, atol=1e-4)
     moved, err = action_space.decode(actions, q, anchor + shift)
     assert np.all(err < 1e-3)
     np.testing.assert_allclose(action_space.tcp_poses(moved)[0], p + np.append(shift, 0.0), atol=1e-3)
@@ -164,8 +168,8 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
         p0 = action_space.tcp_poses(q0)[0][0]
         np.testing.assert_allclose(action_space.tcp_poses(acts)[0] - p0,
                                    np.outer(np.arange(1, 5), [move, 0, 0]), atol=2e-4)
-        if move == 0:
-            np.testing.assert_allclose(acts[:, :7], np.tile(q0, (4, 1)), atol=1e-4)
+        rest = lp.normalizer.proprio_mean[:7]  # the redundancy moves towards the demos' mean posture
+        assert np.linalg.norm(acts[-1, :7] - rest) < np.linalg.norm(q0 - rest)
     # and an episode runs with it as `run` decodes it, in range
     run = tmp_path / "run"
     monkeypatch.undo()
