@@ -34,16 +34,18 @@ REACH_TOL = 2e-3
 
 
 @lru_cache(maxsize=1)
-def _arm():
+def arm():
+    """The arm's Pinocchio model, loaded once per process: the kinematics of this action space and
+    of the head's state features (`training_data.head_state_features`)."""
     from robots.pinocchio_panda import load_pinocchio_panda
     return load_pinocchio_panda()
 
 
 def tcp_poses(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Forward kinematics of joint positions q (N, >= 7): TCP positions (N, 3), rotations (N, 3, 3)."""
-    arm = _arm()
+    panda = arm()
     q = np.atleast_2d(np.asarray(q, float))[:, :7]
-    poses = [arm.fk(row) for row in q]
+    poses = [panda.fk(row) for row in q]
     return np.array([T.translation for T in poses]), np.array([T.rotation for T in poses])
 
 
@@ -88,5 +90,5 @@ def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.
     positions = a[:, :3].copy()
     positions[:, :2] += anchor
     rotations = np.array([pin.exp3(w) @ R_now[0] for w in a[:, 3:6]])
-    q, err = follow_poses(_arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
+    q, err = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
     return np.concatenate([q, a[:, 6:7]], axis=1), err

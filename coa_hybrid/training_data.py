@@ -38,7 +38,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from coa_hybrid import action_space
-from coa_hybrid.action_space import anchor_point
+from coa_hybrid.action_space import anchor_point, arm
 from coa_hybrid.affordance import AffordanceChain, GraspAffordance
 from coa_hybrid.chain_text import parse
 from coa_hybrid.dataset import demo_names, open_dataset
@@ -158,12 +158,6 @@ def chain_fields(aff: h5py.Group, t, wh: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-@lru_cache(maxsize=1)
-def _arm():
-    from robots.pinocchio_panda import load_pinocchio_panda
-    return load_pinocchio_panda()
-
-
 def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: AffordanceChain, camera: PinholeCamera,
                         depth: np.ndarray, features: int = 1) -> np.ndarray:
     """(HEAD_STATE_DIMS[features],) what a head that does not see the scene knows of the robot and
@@ -187,7 +181,7 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
         raise ValueError(f"head features must be one of {sorted(HEAD_STATE_DIMS)}, got {features}")
     out = np.zeros(HEAD_STATE_DIMS[features], dtype=np.float32)
     out[:9] = normalizer.normalize_proprio(proprio)[:9]
-    T = _arm().fk(np.asarray(proprio[:7], dtype=float))
+    T = arm().fk(np.asarray(proprio[:7], dtype=float))
     p, R = T.translation, T.rotation
     out[9:12], out[12:15], out[15:18] = p, R[:, 0], R[:, 1]
     lifted = lift_targets(chain, camera, depth)
@@ -230,7 +224,7 @@ def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray
 
 @lru_cache(maxsize=1)
 def _home_yaw() -> float:
-    return home_yaw(_arm())
+    return home_yaw(arm())
 
 
 def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray,
@@ -321,14 +315,14 @@ class HeadSamples:
             groups = [f["data"][n] for f in files for n in demo_names(f)]
             if not groups:
                 raise UserInputError(f"{', '.join(map(str, self.paths))} hold no demos")
-            stats_groups = groups if stats_demos is None else [groups[d] for d in stats_demos]
             if keep_action_range:
                 if proprio_normalizer.space != self.action_space:
                     raise ValueError(f"the kept action range is of {proprio_normalizer.space!r} actions, not "
                                      f"{self.action_space!r}")
                 self.normalizer = proprio_normalizer
             elif self.action_space == "joints":
-                stats = Normalizer.relative_from_demos(stats_groups, horizon)
+                stats = Normalizer.relative_from_demos(
+                    groups if stats_demos is None else [groups[d] for d in stats_demos], horizon)
                 self.normalizer = replace(proprio_normalizer, action_min=stats.action_min, action_max=stats.action_max,
                                           space="joints")
             parts: dict[str, list[np.ndarray]] = {}

@@ -141,7 +141,6 @@ def solve_ik_restarts(
     return best
 
 
-
 def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarray, rotations: np.ndarray, *,
                  iterations: int = 5, tol: float = 1e-6, damping: float = 1e-4, max_step: float = 0.3,
                  rest: np.ndarray | None = None, rest_gain: float = 0.1, frame: str = TCP_FRAME
