@@ -2,11 +2,13 @@
 --action-space tcp`), anchored on the chain.
 
 Each action of a chunk is 7 numbers: the TCP's target position, in x and y relative to the
-chain's *anchor* and in z absolute [m]; its target orientation relative to the TCP's at the
-decision step, as a rotation vector in world axes [rad]; and the gripper width [m]. The anchor
-is the chain's grasp lifted to 3D by the label camera's depth (the mean of its points, as the
-head's state features lift it), or, where the chain has no grasp, its placement points, or,
-where it has neither, the TCP itself.
+chain's *anchor* and in z absolute [m]; its target orientation relative to the *natural*
+orientation at the TCP's position at the decision step (`reference_rotation`: top-down, at
+`planners.poses.natural_yaw`, the home posture with the base turned towards that point, which
+leaves joint 7 mid-range), as a rotation vector in world axes [rad]; and the gripper width [m].
+The anchor is the chain's grasp lifted to 3D by the label camera's depth (the mean of its
+points, as the head's state features lift it), or, where the chain has no grasp, its placement
+points, or, where it has neither, the TCP itself.
 
 Why: in the joint space (the default, relative joint targets) the head must turn the grasp's
 offset, which it reads in its condition, into a joint motion that ends on it, and it ends
@@ -14,7 +16,12 @@ centimetres off. Relative to the anchor, the end of a descent onto the grasp is 
 numbers for every wad anywhere on the table (translation equivariance in x-y), so the head's
 precision at the grasp is the chain's. Height stays absolute: the table and the wads' heights
 do not move, while a grasp point lifted from the pads' pixels reads the table's depth or the
-wad's by a few pixels' difference.
+wad's by a few pixels' difference. The orientation's frame depends on where the TCP is, not on
+how the wrist is turned: a head's small bias in the turn does not add up over the decisions.
+(The first version of this space took the turn relative to the TCP's own orientation; its head
+turned the wrist on and on, through the quarter turn to the symmetric gripper's other branch
+and on to joint 7's stop.) The planner's demos stay near the natural orientation: half their
+targets within 0.34 rad of it, 90% within 1.3 rad.
 
 The chunk is turned back into joint targets by resolved-rate IK from the joints at the decision
 step (`planners.ik.follow_poses`), without bounds: a pose past the joint range gives targets
@@ -31,6 +38,20 @@ import pinocchio as pin
 
 #: the largest remaining IK position error [m] of a TCP target that still counts as reached
 REACH_TOL = 2e-3
+
+
+@lru_cache(maxsize=1)
+def home_tcp_yaw() -> float:
+    """The TCP yaw [rad] of the home posture (`planners.poses.home_yaw` of `arm()`)."""
+    from planners.poses import home_yaw
+    return home_yaw(arm())
+
+
+def reference_rotation(tcp: np.ndarray) -> np.ndarray:
+    """(3, 3) the orientation a chunk's target orientations are relative to: top-down, at the
+    natural yaw at the decision step's TCP position (3,)."""
+    from planners.poses import natural_yaw, top_down_pose
+    return top_down_pose(np.zeros(3), natural_yaw(np.asarray(tcp, float), home_tcp_yaw()))[:3, :3]
 
 
 @lru_cache(maxsize=1)
@@ -58,15 +79,16 @@ def anchor_point(grasp: np.ndarray | None, placement: np.ndarray | None, tcp: np
     raise ValueError("anchor_point needs at least the TCP")
 
 
-def encode(positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, R_now: np.ndarray,
+def encode(positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, tcp: np.ndarray,
            anchor: np.ndarray) -> np.ndarray:
     """(H, 7) unnormalized TCP actions from the chunk's target TCP poses (positions (H, 3),
-    rotations (H, 3, 3)) and gripper widths (H,), relative to the TCP's rotation at the decision
-    step R_now (3, 3) and the anchor's x-y (2,)."""
+    rotations (H, 3, 3)) and gripper widths (H,), relative to the anchor's x-y (2,) and to the
+    reference orientation of the TCP position at the decision step tcp (3,) (`reference_rotation`)."""
     out = np.empty((len(positions), 7))
     out[:, :3] = positions
     out[:, :2] -= anchor
-    out[:, 3:6] = [pin.log3(R @ R_now.T) for R in rotations]
+    R_ref = reference_rotation(tcp)
+    out[:, 3:6] = [pin.log3(R @ R_ref.T) for R in rotations]
     out[:, 6] = gripper
     return out
 
@@ -74,8 +96,7 @@ def encode(positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, R_
 def encode_targets(targets: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> np.ndarray:
     """`encode` of a chunk of absolute joint targets + gripper (H, 8), from the joints q_now (7,)."""
     p, R = tcp_poses(targets)
-    _, R_now = tcp_poses(q_now)
-    return encode(p, R, np.asarray(targets)[:, 7], R_now[0], anchor)
+    return encode(p, R, np.asarray(targets)[:, 7], tcp_poses(q_now)[0][0], anchor)
 
 
 def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.ndarray | None = None
@@ -86,9 +107,9 @@ def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.
     from planners.ik import follow_poses
 
     a = np.asarray(actions, float)
-    _, R_now = tcp_poses(q_now)
     positions = a[:, :3].copy()
     positions[:, :2] += anchor
-    rotations = np.array([pin.exp3(w) @ R_now[0] for w in a[:, 3:6]])
+    R_ref = reference_rotation(tcp_poses(q_now)[0][0])
+    rotations = np.array([pin.exp3(w) @ R_ref for w in a[:, 3:6]])
     q, err = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
     return np.concatenate([q, a[:, 6:7]], axis=1), err

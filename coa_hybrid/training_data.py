@@ -26,7 +26,6 @@ images besides the overlay.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from pathlib import Path
 from typing import Sequence
 
@@ -45,7 +44,7 @@ from coa_hybrid.dataset import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.overlay import draw_chain
 from models.config import ACTION_SPACES, HEAD_STATE_DIMS
-from planners.poses import closing_yaw, home_yaw, natural_yaw, wrap
+from planners.poses import closing_yaw, natural_yaw, wrap
 from robots.cameras import PinholeCamera
 
 #: lifted points relative to the TCP [m] are scaled by this (to about unit size) for the head
@@ -129,8 +128,9 @@ class Normalizer:
                      ("action_min", "action_max", "proprio_mean", "proprio_std")), space=space)
 
 
-#: how train_state.json names each action space's actions
-_SPACE_TAGS = {"joints": "relative_joints", "tcp": "anchored_tcp"}
+#: how train_state.json names each action space's actions ("anchored_tcp" was the TCP space's first
+#: version, its turn relative to the TCP's: such a checkpoint is refused, not decoded in the new frame)
+_SPACE_TAGS = {"joints": "relative_joints", "tcp": "anchored_tcp_natural_yaw"}
 
 
 def relative_joints(actions: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -222,11 +222,6 @@ def pads_on_plane(uv: np.ndarray, camera: PinholeCamera, z: float) -> np.ndarray
     return None if np.any(s <= 0) else origin + s[:, None] * ray
 
 
-@lru_cache(maxsize=1)
-def _home_yaw() -> float:
-    return home_yaw(arm())
-
-
 def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray,
                    turn: bool = False) -> np.ndarray:
     """(5,) feature set 2's grasp terms from a lifted grasp (TCP point, then the two finger pads):
@@ -262,7 +257,7 @@ def natural_turn(pads_axis: np.ndarray, yaw: float, grasp_xyz: np.ndarray) -> fl
     the grasp point (`planners.poses.natural_yaw`), which keeps joint 7 mid-range. The doubled
     angle (cos 2a, sin 2a) cannot tell the two apart."""
     target = closing_yaw(pads_axis)
-    nat = natural_yaw(grasp_xyz, _home_yaw())
+    nat = natural_yaw(grasp_xyz, action_space.home_tcp_yaw())
     if abs(wrap(target - nat)) > np.pi / 2:
         target += np.pi
     return wrap(target - yaw)
@@ -393,7 +388,7 @@ class HeadSamples:
             out["raw_actions"] = np.stack([relative_joints(actions[chunks[t]], proprio[t, :7]) for t in range(T)])
         else:  # TCP actions: every target's and step's pose once, each chunk anchored on its step's chain
             target_p, target_R = action_space.tcp_poses(actions)
-            now_p, now_R = action_space.tcp_poses(proprio)
+            now_p = action_space.tcp_poses(proprio)[0]
             raw = np.empty((T, horizon, ACTION_SPACES["tcp"]))
         used = np.zeros(T, dtype=bool)
         pred = {}
@@ -411,7 +406,7 @@ class HeadSamples:
                                               self.head_features))
             if self.action_space == "tcp":
                 c = chunks[t]
-                raw[t] = action_space.encode(target_p[c], target_R[c], actions[c, 7], now_R[t],
+                raw[t] = action_space.encode(target_p[c], target_R[c], actions[c, 7], now_p[t],
                                              chain_anchor(chain, camera, depth[t], now_p[t]))
             if frames is not None:
                 drawn.append(draw_chain(frames[t].copy(), chain))

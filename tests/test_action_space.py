@@ -51,6 +51,30 @@ def test_decoding_a_chunk_reaches_its_poses_and_follows_its_anchor(q, steps, anc
     np.testing.assert_allclose(action_space.tcp_poses(moved)[0], p + np.append(shift, 0.0), atol=1e-3)
 
 
+@given(q=_postures, turn=st.floats(-0.5, 0.5), w=st.tuples(*[st.floats(-0.2, 0.2)] * 3))
+@settings(max_examples=30, deadline=None)
+def test_orientations_are_relative_to_the_natural_yaw_not_to_the_wrist(q, turn, w):
+    """The same action decodes to the same TCP orientation whatever the wrist's turn at the decision
+    step (a head's bias cannot add up over decisions), and the top-down pose at the natural yaw at
+    the TCP is the zero turn."""
+    from planners.poses import natural_yaw, top_down_pose
+
+    p, R = action_space.tcp_poses(q)
+    turned = q.copy()
+    turned[6] += turn  # the wrist turned about the flange: the TCP stays where it is
+    np.testing.assert_allclose(action_space.tcp_poses(turned)[0], p, atol=1e-9)
+    anchor = np.array([0.4, 0.0])
+    near = pin.exp3(np.array(w)) @ R[0]  # a target orientation near the wrist's now
+    action = action_space.encode(p, near[None], np.full(1, 0.04), p[0], anchor)
+    a, _ = action_space.decode(action, q, anchor)
+    b, _ = action_space.decode(action, turned, anchor)
+    Ra, Rb = action_space.tcp_poses(a)[1][0], action_space.tcp_poses(b)[1][0]
+    assert np.linalg.norm(pin.log3(Ra @ near.T)) < 1e-3 and np.linalg.norm(pin.log3(Rb @ near.T)) < 1e-3
+    natural = top_down_pose(p[0], natural_yaw(p[0], action_space.home_tcp_yaw()))
+    enc = action_space.encode(p, natural[None, :3, :3], np.zeros(1), p[0], anchor)
+    np.testing.assert_allclose(enc[0, 3:6], 0.0, atol=1e-9)
+
+
 def test_the_anchor_is_the_grasp_else_the_placement_else_the_tcp():
     g, s, t = np.array([0.5, 0.1, 0.02]), np.array([0.3, -0.3, 0.1]), np.array([0.4, 0.0, 0.5])
     assert np.array_equal(action_space.anchor_point(g, s, t), g[:2])
@@ -78,7 +102,7 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
     """Every step's chunk, unnormalized and decoded about the anchor of that step's chain, gives
     back the expert's TCP targets; the anchor of a step whose chain holds a grasp is that grasp."""
     from coa_hybrid.dataset import demo_names, open_dataset
-    from coa_hybrid.training_data import LIFT_SCALE, DemoWindows, HeadSamples
+    from coa_hybrid.training_data import LIFT_SCALE, DemoWindows, HeadSamples, Normalizer
 
     base = DemoWindows(data).normalizer
     joints = HeadSamples(data, base, quiet=True)
@@ -101,9 +125,12 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
         assert np.all(err < 1e-3)
         np.testing.assert_allclose(action_space.tcp_poses(targets)[0], action_space.tcp_poses(chunk)[0], atol=2e-3)
     # the statistics say what the actions are; joint-space helpers refuse them
-    assert hs.normalizer.to_json()["actions"] == "anchored_tcp"
+    stats = hs.normalizer.to_json()
+    assert stats["actions"] == "anchored_tcp_natural_yaw"
     with pytest.raises(ValueError, match="tcp"):
         hs.normalizer.to_absolute(a["actions"][0], proprio[0, :7])
+    with pytest.raises(ValueError, match="'anchored_tcp', not one of"):  # the first version's turn frame
+        Normalizer.from_json({**stats, "actions": "anchored_tcp"})
     with pytest.raises(ValueError, match="action space"):
         HeadSamples(data, base, quiet=True, action_space="cartesian")
 
@@ -119,7 +146,7 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
                  "--out", str(tcp), *kw]) == 0
     policy, state, _ = load_checkpoint(tcp)
     assert policy.cfg.action_space == "tcp" and policy.cfg.action_dim == 7 and not state["head_warm_start"]
-    assert state["normalizer"]["actions"] == "anchored_tcp" and len(state["normalizer"]["action_min"]) == 7
+    assert state["normalizer"]["actions"] == "anchored_tcp_natural_yaw" and len(state["normalizer"]["action_min"]) == 7
     # a fine-tune keeps the init's action space and head; asking for joints trains a new head
     assert main(["train", "--stage", "head", "--variant", "text", "--init-from", str(tcp),
                  "--out", str(tmp_path / "warm"), *kw]) == 0
@@ -158,6 +185,7 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
             chunk = np.zeros((8, 7))
             chunk[:, :3] = p[0] + np.outer(np.arange(1, 9), [move, 0.0, 0.0])
             chunk[:, :2] -= anchors[-1]
+            chunk[:, 3:6] = pin.log3(R[0] @ action_space.reference_rotation(p[0]).T)  # the wrist as it is
             chunk[:, 6] = 0.08
             return agent.torch.from_numpy(lp.normalizer.normalize_actions(chunk))[None], chain
 
