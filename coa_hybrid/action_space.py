@@ -1,13 +1,11 @@
 """The action head's TCP action space (`PolicyConfig.action_space` "tcp", `train --stage head
 --action-space tcp`), anchored on the chain.
 
-Each action of a chunk is 10 numbers: the TCP's target position, in x and y relative to the
+Each action of a chunk is 7 numbers: the TCP's target position, in x and y relative to the
 chain's *anchor* and in z absolute [m]; its target orientation relative to the *natural*
 orientation at the TCP's position at the decision step (`reference_rotation`: top-down, at
 `planners.poses.natural_yaw`, the home posture with the base turned towards that point, which
-leaves joint 7 mid-range), as a rotation vector in world axes [rad]; the gripper width [m]; and
-the elbow's target point (on joint 4's axis), like the TCP's in x-y relative to the anchor and
-in z absolute [m].
+leaves joint 7 mid-range), as a rotation vector in world axes [rad]; and the gripper width [m].
 The anchor is the chain's grasp lifted to 3D by the label camera's depth (the mean of its
 points, as the head's state features lift it), or, where the chain has no grasp, its placement
 points, or, where it has neither, the TCP itself.
@@ -25,16 +23,10 @@ turned the wrist on and on, through the quarter turn to the symmetric gripper's 
 and on to joint 7's stop.) The planner's demos stay near the natural orientation: half their
 targets within 0.34 rad of it, 90% within 1.3 rad.
 
-The elbow resolves the arm's redundancy, the one joint-space direction that leaves the TCP's
-pose as it is: the planner keeps the forearm clear of the obstacles with it, and an IK left to
-choose (the first version pulled towards the demos' mean posture) swung the forearm into the
-pot in 17 of 50 episodes. The head predicts where the demos hold the elbow.
-
 The chunk is turned back into joint targets by resolved-rate IK from the joints at the decision
-step (`planners.ik.follow_poses`, the elbow point as the task in the pose's null space), without
-bounds: a pose past the joint range gives targets past it, handled as any joint target past its
-range (`Decoding.in_range`, the environment's check). A pose the IK does not reach is reported
-by its remaining error.
+step (`planners.ik.follow_poses`), without bounds: a pose past the joint range gives targets
+past it, handled as any joint target past its range (`Decoding.in_range`, the environment's
+check). A pose the IK does not reach is reported by its remaining error.
 """
 
 from __future__ import annotations
@@ -46,10 +38,6 @@ import pinocchio as pin
 
 #: the largest remaining IK position error [m] of a TCP target that still counts as reached
 REACH_TOL = 2e-3
-#: numbers an action: TCP position (3), orientation (3), gripper width (1), elbow point (3)
-ACTION_DIM = 10
-#: the frame whose origin is the elbow point of an action (on joint 4's axis)
-ELBOW_FRAME = "panda_link4"
 
 
 @lru_cache(maxsize=1)
@@ -91,47 +79,37 @@ def anchor_point(grasp: np.ndarray | None, placement: np.ndarray | None, tcp: np
     raise ValueError("anchor_point needs at least the TCP")
 
 
-def elbow_points(q: np.ndarray) -> np.ndarray:
-    """(N, 3) the elbow's position (`ELBOW_FRAME`'s origin, on joint 4's axis) at joint positions q (N, >= 7)."""
-    panda = arm()
-    return np.array([panda.fk(row, ELBOW_FRAME).translation for row in np.atleast_2d(np.asarray(q, float))[:, :7]])
-
-
-def encode(positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, elbows: np.ndarray, tcp: np.ndarray,
+def encode(positions: np.ndarray, rotations: np.ndarray, gripper: np.ndarray, tcp: np.ndarray,
            anchor: np.ndarray) -> np.ndarray:
-    """(H, 10) unnormalized TCP actions from the chunk's target TCP poses (positions (H, 3),
-    rotations (H, 3, 3)), gripper widths (H,) and elbow points (H, 3), relative to the anchor's x-y
-    (2,) and to the reference orientation of the TCP position at the decision step tcp (3,)
-    (`reference_rotation`)."""
-    out = np.empty((len(positions), ACTION_DIM))
+    """(H, 7) unnormalized TCP actions from the chunk's target TCP poses (positions (H, 3),
+    rotations (H, 3, 3)) and gripper widths (H,), relative to the anchor's x-y (2,) and to the
+    reference orientation of the TCP position at the decision step tcp (3,) (`reference_rotation`)."""
+    out = np.empty((len(positions), 7))
     out[:, :3] = positions
+    out[:, :2] -= anchor
     R_ref = reference_rotation(tcp)
     out[:, 3:6] = [pin.log3(R @ R_ref.T) for R in rotations]
     out[:, 6] = gripper
-    out[:, 7:10] = elbows
-    for block in (slice(0, 2), slice(7, 9)):
-        out[:, block] -= anchor
     return out
 
 
 def encode_targets(targets: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> np.ndarray:
     """`encode` of a chunk of absolute joint targets + gripper (H, 8), from the joints q_now (7,)."""
     p, R = tcp_poses(targets)
-    return encode(p, R, np.asarray(targets)[:, 7], elbow_points(targets), tcp_poses(q_now)[0][0], anchor)
+    return encode(p, R, np.asarray(targets)[:, 7], tcp_poses(q_now)[0][0], anchor)
 
 
-def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unnormalized TCP actions (H, 10) -> absolute joint targets + gripper (H, 8), by resolved-rate
-    IK from q_now (7,) with each action's elbow point as the task in the pose's null space, and
-    each target's remaining TCP position error [m] (H,)."""
+def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Unnormalized TCP actions (H, 7) -> absolute joint targets + gripper (H, 8), by resolved-rate
+    IK from q_now (7,), and each target's remaining position error [m] (H,). `rest` (7,): the
+    posture the arm's redundancy is pulled towards (the agent passes the demos' mean joints)."""
     from planners.ik import follow_poses
 
     a = np.asarray(actions, float)
-    positions, elbows = a[:, :3].copy(), a[:, 7:10].copy()
+    positions = a[:, :3].copy()
     positions[:, :2] += anchor
-    elbows[:, :2] += anchor
     R_ref = reference_rotation(tcp_poses(q_now)[0][0])
     rotations = np.array([pin.exp3(w) @ R_ref for w in a[:, 3:6]])
-    q, err = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, elbow=elbows,
-                          elbow_frame=ELBOW_FRAME)
+    q, err = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
     return np.concatenate([q, a[:, 6:7]], axis=1), err

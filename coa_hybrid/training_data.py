@@ -128,10 +128,9 @@ class Normalizer:
                      ("action_min", "action_max", "proprio_mean", "proprio_std")), space=space)
 
 
-#: how train_state.json names each action space's actions (the TCP space's earlier versions,
-#: "anchored_tcp" with its turn relative to the TCP's and "anchored_tcp_natural_yaw" without the
-#: elbow, are refused, not decoded as the current one)
-_SPACE_TAGS = {"joints": "relative_joints", "tcp": "anchored_tcp_elbow"}
+#: how train_state.json names each action space's actions ("anchored_tcp" was the TCP space's first
+#: version, its turn relative to the TCP's: such a checkpoint is refused, not decoded in the new frame)
+_SPACE_TAGS = {"joints": "relative_joints", "tcp": "anchored_tcp_natural_yaw"}
 
 
 def relative_joints(actions: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -389,7 +388,6 @@ class HeadSamples:
             out["raw_actions"] = np.stack([relative_joints(actions[chunks[t]], proprio[t, :7]) for t in range(T)])
         else:  # TCP actions: every target's and step's pose once, each chunk anchored on its step's chain
             target_p, target_R = action_space.tcp_poses(actions)
-            target_elbow = action_space.elbow_points(actions)
             now_p = action_space.tcp_poses(proprio)[0]
             raw = np.empty((T, horizon, ACTION_SPACES["tcp"]))
         used = np.zeros(T, dtype=bool)
@@ -408,7 +406,7 @@ class HeadSamples:
                                               self.head_features))
             if self.action_space == "tcp":
                 c = chunks[t]
-                raw[t] = action_space.encode(target_p[c], target_R[c], actions[c, 7], target_elbow[c], now_p[t],
+                raw[t] = action_space.encode(target_p[c], target_R[c], actions[c, 7], now_p[t],
                                              chain_anchor(chain, camera, depth[t], now_p[t]))
             if frames is not None:
                 drawn.append(draw_chain(frames[t].copy(), chain))

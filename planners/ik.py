@@ -143,7 +143,7 @@ def solve_ik_restarts(
 
 def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarray, rotations: np.ndarray, *,
                  iterations: int = 5, tol: float = 1e-6, damping: float = 1e-4, max_step: float = 0.3,
-                 elbow: np.ndarray | None = None, elbow_frame: str = "panda_link4", frame: str = TCP_FRAME
+                 rest: np.ndarray | None = None, rest_gain: float = 0.1, frame: str = TCP_FRAME
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Joint positions (N, 7) that put `frame` at each of N nearby poses in turn (positions (N, 3),
     rotations (N, 3, 3), world), and each pose's remaining position error [m] (N,).
@@ -153,20 +153,16 @@ def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarr
     damping I)^-1 e on the 6D error, unweighted, each at most `max_step` rad on any joint (the
     damping and the cap keep a pose near a singularity from throwing the arm), until the error's
     norm is under `tol` or after `iterations` steps (two, for poses a few centimetres apart).
-    With `elbow` (N, 3), each step also moves `elbow_frame`'s origin towards that pose's elbow
-    point as a second task inside the pose's null space (task priority: the pose comes first,
-    the elbow takes the redundancy, the arm's swing about its shoulder-wrist line; a point off the
-    circle the elbow can reach gives its nearest). Unlike `solve_ik` it has no joint bounds: a
+    With `rest` (7,), each pose's first step also moves the joints a share `rest_gain` of the way
+    to that posture within the Jacobian's null space, which leaves the pose where it is and keeps
+    the redundant arm from drifting towards its stops. Unlike `solve_ik` it has no joint bounds: a
     pose that lies past the joint range gives joints past it, which the caller checks (nothing is
     clamped)."""
     positions, rotations = np.asarray(positions, float), np.asarray(rotations, float)
     if positions.ndim != 2 or positions.shape[1] != 3 or rotations.shape != (len(positions), 3, 3):
         raise ValueError(f"need positions (N, 3) and rotations (N, 3, 3), got {positions.shape} and {rotations.shape}")
-    if elbow is not None and np.shape(elbow) != positions.shape:
-        raise ValueError(f"need elbow points (N, 3) like the positions, got {np.shape(elbow)}")
     model, data = panda.model, panda.model.createData()
     fid = panda.frame_id(frame)
-    eid = panda.frame_id(elbow_frame) if elbow is not None else None
     q = np.asarray(q_start, float).copy()
     out, err = np.empty((len(positions), model.nq)), np.empty(len(positions))
     eye = damping * np.eye(6)
@@ -175,17 +171,13 @@ def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarr
         for k in range(iterations + 1):
             pin.framesForwardKinematics(model, data, q)
             e = _pose_error(data.oMf[fid], target)
-            e_elbow = None if eid is None else elbow[i] - data.oMf[eid].translation
-            if k == iterations or (np.linalg.norm(e) < tol and (e_elbow is None or np.linalg.norm(e_elbow) < tol)):
+            if k == iterations or np.linalg.norm(e) < tol:
                 break
             J = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL_WORLD_ALIGNED)
             pinv = J.T @ np.linalg.inv(J @ J.T + eye)
             dq = pinv @ e
-            if eid is not None:
-                null = np.eye(model.nv) - pinv @ J
-                Je = pin.computeFrameJacobian(model, data, q, eid, pin.LOCAL_WORLD_ALIGNED)[:3]
-                A = Je @ null
-                dq += null @ (A.T @ np.linalg.solve(A @ A.T + damping * np.eye(3), e_elbow - Je @ dq))
+            if rest is not None and k == 0:
+                dq += (np.eye(model.nv) - pinv @ J) @ (rest_gain * (np.asarray(rest, float) - q))
             q = q + dq * min(1.0, max_step / max(float(np.abs(dq).max()), 1e-12))
         out[i], err[i] = q, np.linalg.norm(e[:3])
     return out, err

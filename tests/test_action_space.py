@@ -29,30 +29,23 @@ def _chunk(q, steps, horizon=8):
        shift=st.tuples(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1)))
 @settings(max_examples=30, deadline=None)
 def test_decoding_a_chunk_reaches_its_poses_and_follows_its_anchor(q, steps, anchor, shift):
-    """encode then decode gives back the chunk's joint targets (its TCP poses and its elbow points
-    fix the 7-joint arm's posture); an elbow point off the circle the elbow can reach leaves the
-    TCP's poses as they are (the pose comes first); and the same actions decoded about a moved
-    anchor move in x-y with it."""
+    """encode then decode gives joint targets whose TCP poses are the chunk's (the 7-joint arm may
+    reach them another way, and does with a rest posture), and the same actions decoded about a
+    moved anchor move in x-y with it."""
     chunk = _chunk(q, steps)
     anchor, shift = np.array(anchor), np.array(shift)
     actions = action_space.encode_targets(chunk, q, anchor)
-    assert actions.shape == (8, action_space.ACTION_DIM) and np.array_equal(actions[:, 6], chunk[:, 7])
+    assert actions.shape == (8, 7) and np.array_equal(actions[:, 6], chunk[:, 7])
     p, R = action_space.tcp_poses(chunk)
-    elbow = action_space.elbow_points(chunk)
-    np.testing.assert_allclose(actions[:, 2], p[:, 2])  # heights stay absolute
-    np.testing.assert_allclose(actions[:, 9], elbow[:, 2])
+    np.testing.assert_allclose(actions[:, 2], p[:, 2])  # height stays absolute
     targets, err = action_space.decode(actions, q, anchor)
     assert targets.shape == (8, 8) and np.all(err < 1e-4)
     p2, R2 = action_space.tcp_poses(targets)
     np.testing.assert_allclose(p2, p, atol=1e-4)
     assert max(np.linalg.norm(pin.log3(a @ b.T)) for a, b in zip(R2, R)) < 1e-3
-    np.testing.assert_allclose(action_space.elbow_points(targets), elbow, atol=1e-3)
-    np.testing.assert_allclose(targets[:, :7], chunk[:, :7], atol=1e-2)
-    off = actions.copy()
-    off[:, 7:10] += [0.0, 0.03, 0.03]
-    swung, err = action_space.decode(off, q, anchor)
+    rested, err = action_space.decode(actions, q, anchor, rest=HOME_Q)
     assert np.all(err < 1e-4)
-    np.testing.assert_allclose(action_space.tcp_poses(swung)[0], p, atol=1e-4)
+    np.testing.assert_allclose(action_space.tcp_poses(rested)[0], p, atol=1e-4)
     moved, err = action_space.decode(actions, q, anchor + shift)
     assert np.all(err < 1e-3)
     np.testing.assert_allclose(action_space.tcp_poses(moved)[0], p + np.append(shift, 0.0), atol=1e-3)
@@ -72,13 +65,13 @@ def test_orientations_are_relative_to_the_natural_yaw_not_to_the_wrist(q, turn, 
     np.testing.assert_allclose(action_space.tcp_poses(turned)[0], p, atol=1e-9)
     anchor = np.array([0.4, 0.0])
     near = pin.exp3(np.array(w)) @ R[0]  # a target orientation near the wrist's now
-    action = action_space.encode(p, near[None], np.full(1, 0.04), action_space.elbow_points(q), p[0], anchor)
+    action = action_space.encode(p, near[None], np.full(1, 0.04), p[0], anchor)
     a, _ = action_space.decode(action, q, anchor)
     b, _ = action_space.decode(action, turned, anchor)
     Ra, Rb = action_space.tcp_poses(a)[1][0], action_space.tcp_poses(b)[1][0]
     assert np.linalg.norm(pin.log3(Ra @ near.T)) < 1e-3 and np.linalg.norm(pin.log3(Rb @ near.T)) < 1e-3
     natural = top_down_pose(p[0], natural_yaw(p[0], action_space.home_tcp_yaw()))
-    enc = action_space.encode(p, natural[None, :3, :3], np.zeros(1), action_space.elbow_points(q), p[0], anchor)
+    enc = action_space.encode(p, natural[None, :3, :3], np.zeros(1), p[0], anchor)
     np.testing.assert_allclose(enc[0, 3:6], 0.0, atol=1e-9)
 
 
@@ -103,8 +96,6 @@ def test_follow_poses_does_not_clamp_a_pose_past_the_joint_range(panda):
     assert np.all(err < 1e-4) and out[-1, 6] > FRANKA_LIMITS.q_max[6]
     with pytest.raises(ValueError, match="positions"):
         follow_poses(panda, q, np.zeros((2, 3)), np.zeros((3, 3, 3)))
-    with pytest.raises(ValueError, match="elbow points"):
-        follow_poses(panda, q, np.zeros((2, 3)), np.zeros((2, 3, 3)), elbow=np.zeros((3, 3)))
 
 
 def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_anchor(data):
@@ -118,7 +109,7 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
     hs = HeadSamples(data, base, quiet=True, action_space="tcp")
     a = hs.arrays
     assert hs.normalizer.space == "tcp" and joints.normalizer.space == "joints"
-    assert a["actions"].shape == (len(hs), 8, action_space.ACTION_DIM) and a["actions"].min() >= -1 - 1e-6 and a["actions"].max() <= 1 + 1e-6
+    assert a["actions"].shape == (len(hs), 8, 7) and a["actions"].min() >= -1 - 1e-6 and a["actions"].max() <= 1 + 1e-6
     np.testing.assert_array_equal(a["head_state"], joints.arrays["head_state"])  # the same condition
     with open_dataset(data) as f:
         g = f["data"][demo_names(f)[0]]
@@ -135,12 +126,11 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
         np.testing.assert_allclose(action_space.tcp_poses(targets)[0], action_space.tcp_poses(chunk)[0], atol=2e-3)
     # the statistics say what the actions are; joint-space helpers refuse them
     stats = hs.normalizer.to_json()
-    assert stats["actions"] == "anchored_tcp_elbow"
+    assert stats["actions"] == "anchored_tcp_natural_yaw"
     with pytest.raises(ValueError, match="tcp"):
         hs.normalizer.to_absolute(a["actions"][0], proprio[0, :7])
-    for old in ("anchored_tcp", "anchored_tcp_natural_yaw"):  # the earlier versions: refused
-        with pytest.raises(ValueError, match=f"'{old}', not one of"):
-            Normalizer.from_json({**stats, "actions": old})
+    with pytest.raises(ValueError, match="'anchored_tcp', not one of"):  # the first version's turn frame
+        Normalizer.from_json({**stats, "actions": "anchored_tcp"})
     with pytest.raises(ValueError, match="action space"):
         HeadSamples(data, base, quiet=True, action_space="cartesian")
 
@@ -155,8 +145,8 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
     assert main(["train", "--stage", "head", "--variant", "text", "--action-space", "tcp", "--init-from", str(ck),
                  "--out", str(tcp), *kw]) == 0
     policy, state, _ = load_checkpoint(tcp)
-    assert policy.cfg.action_space == "tcp" and policy.cfg.action_dim == 10 and not state["head_warm_start"]
-    assert state["normalizer"]["actions"] == "anchored_tcp_elbow" and len(state["normalizer"]["action_min"]) == 10
+    assert policy.cfg.action_space == "tcp" and policy.cfg.action_dim == 7 and not state["head_warm_start"]
+    assert state["normalizer"]["actions"] == "anchored_tcp_natural_yaw" and len(state["normalizer"]["action_min"]) == 7
     # a fine-tune keeps the init's action space and head; asking for joints trains a new head
     assert main(["train", "--stage", "head", "--variant", "text", "--init-from", str(tcp),
                  "--out", str(tmp_path / "warm"), *kw]) == 0
@@ -172,8 +162,8 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
     assert "--stage head" in capsys.readouterr().err
     with pytest.raises(UserInputError, match="joints, tcp"):
         TrainConfig(data=data, out=tmp_path / "c", stage="head", init_from=ck, action_space="cartesian")
-    # the learned mode decodes its chunks about the chain's anchor: a chunk that holds the TCP and
-    # the elbow where they are holds them, and one that moves the TCP 1 cm along x moves it so
+    # the learned mode decodes its chunks about the chain's anchor: a chunk that holds the TCP where
+    # it is gives back the joints it started from, and one that moves it 1 cm along x moves it so
     import coa_hybrid.agent as agent
     from coa_hybrid.decoding import Decoding
     from coa_hybrid.env import EnvConfig, Environment
@@ -192,13 +182,11 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
             _, chain = predict(batch, **kw)  # the real chain and anchor, then a chunk we know
             q = env.proprio()[:7].astype(float)
             p, R = action_space.tcp_poses(q)
-            chunk = np.zeros((8, action_space.ACTION_DIM))
+            chunk = np.zeros((8, 7))
             chunk[:, :3] = p[0] + np.outer(np.arange(1, 9), [move, 0.0, 0.0])
             chunk[:, :2] -= anchors[-1]
             chunk[:, 3:6] = pin.log3(R[0] @ action_space.reference_rotation(p[0]).T)  # the wrist as it is
             chunk[:, 6] = 0.08
-            chunk[:, 7:10] = action_space.elbow_points(q)[0]  # and the elbow
-            chunk[:, 7:9] -= anchors[-1]
             return agent.torch.from_numpy(lp.normalizer.normalize_actions(chunk))[None], chain
 
         monkeypatch.setattr(lp.policy, "predict", planned)
@@ -208,9 +196,8 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
         p0 = action_space.tcp_poses(q0)[0][0]
         np.testing.assert_allclose(action_space.tcp_poses(acts)[0] - p0,
                                    np.outer(np.arange(1, 5), [move, 0, 0]), atol=2e-4)
-        if not move:  # and the elbow held where it is (with the TCP moving, its circle moves)
-            np.testing.assert_allclose(action_space.elbow_points(acts), action_space.elbow_points(q0)[[0] * 4],
-                                       atol=1e-3)
+        rest = lp.normalizer.proprio_mean[:7]  # the redundancy moves towards the demos' mean posture
+        assert np.linalg.norm(acts[-1, :7] - rest) < np.linalg.norm(q0 - rest)
     # and an episode runs with it as `run` decodes it, in range
     run = tmp_path / "run"
     monkeypatch.undo()
@@ -224,11 +211,11 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
 def test_the_config_names_the_action_space_and_its_size():
     from models.config import PolicyConfig
 
-    cfg = PolicyConfig(head_condition="chain", action_space="tcp", action_dim=10)
+    cfg = PolicyConfig(head_condition="chain", action_space="tcp", action_dim=7)
     assert PolicyConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(ValueError, match="action_dim"):
         PolicyConfig(head_condition="chain", action_space="tcp")
     with pytest.raises(ValueError, match="head_condition 'chain'"):
-        PolicyConfig(action_space="tcp", action_dim=10)
+        PolicyConfig(action_space="tcp", action_dim=7)
     with pytest.raises(ValueError, match="action_space must be one of"):
         PolicyConfig(action_space="cartesian")
