@@ -124,6 +124,8 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
         targets, err = action_space.decode(raw[t], proprio[t, :7], anchor)
         assert np.all(err < 1e-3)
         np.testing.assert_allclose(action_space.tcp_poses(targets)[0], action_space.tcp_poses(chunk)[0], atol=2e-3)
+        turns = [pin.log3(a @ b.T) for a, b in zip(action_space.tcp_poses(targets)[1], action_space.tcp_poses(chunk)[1])]
+        assert np.abs(turns).max() < 1e-2  # and the expert's orientations, about the natural one
     # the statistics say what the actions are; joint-space helpers refuse them
     stats = hs.normalizer.to_json()
     assert stats["actions"] == "anchored_tcp_natural_yaw"
