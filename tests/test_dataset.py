@@ -789,7 +789,8 @@ def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    from coa_hybrid.training_data import _home_yaw, natural_turn
+    from coa_hybrid.action_space import home_tcp_yaw
+    from coa_hybrid.training_data import natural_turn
     from planners.poses import natural_yaw, top_down_pose, wrap
 
     @settings(max_examples=200, deadline=None)
@@ -802,7 +803,7 @@ def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
         assert -np.pi <= d < np.pi
         closing = top_down_pose(grasp, yaw + d)[:2, 1]  # the fingers' axis at the turned yaw
         assert abs(abs(float(closing @ pads)) - 1.0) < 1e-6  # along the pads, one way or the other
-        assert abs(wrap(yaw + d - natural_yaw(grasp, _home_yaw()))) <= np.pi / 2 + 1e-9
+        assert abs(wrap(yaw + d - natural_yaw(grasp, home_tcp_yaw()))) <= np.pi / 2 + 1e-9
         assert abs(wrap(natural_turn(-pads, yaw, grasp) - d)) < 1e-9
 
     check()
