@@ -36,6 +36,8 @@ from functools import lru_cache
 import numpy as np
 import pinocchio as pin
 
+from planners.poses import home_yaw, natural_yaw, top_down_pose
+
 #: the largest remaining IK position error [m] of a TCP target that still counts as reached
 REACH_TOL = 2e-3
 
@@ -43,14 +45,12 @@ REACH_TOL = 2e-3
 @lru_cache(maxsize=1)
 def home_tcp_yaw() -> float:
     """The TCP yaw [rad] of the home posture (`planners.poses.home_yaw` of `arm()`)."""
-    from planners.poses import home_yaw
     return home_yaw(arm())
 
 
 def reference_rotation(tcp: np.ndarray) -> np.ndarray:
     """(3, 3) the orientation a chunk's target orientations are relative to: top-down, at the
     natural yaw at the decision step's TCP position (3,)."""
-    from planners.poses import natural_yaw, top_down_pose
     return top_down_pose(np.zeros(3), natural_yaw(np.asarray(tcp, float), home_tcp_yaw()))[:3, :3]
 
 
