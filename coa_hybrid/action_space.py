@@ -26,7 +26,8 @@ targets within 0.34 rad of it, 90% within 1.3 rad.
 The chunk is turned back into joint targets by resolved-rate IK from the joints at the decision
 step (`planners.ik.follow_poses`), without bounds: a pose past the joint range gives targets
 past it, handled as any joint target past its range (`Decoding.in_range`, the environment's
-check). A pose the IK does not reach is reported by its remaining error.
+check). A pose the IK does not reach within `REACH_TOL` in position or `TURN_TOL` in orientation
+is reported as not reached.
 """
 
 from __future__ import annotations
@@ -36,10 +37,13 @@ from functools import lru_cache
 import numpy as np
 import pinocchio as pin
 
+from planners.ik import follow_poses
 from planners.poses import home_yaw, natural_yaw, top_down_pose
 
 #: the largest remaining IK position error [m] of a TCP target that still counts as reached
 REACH_TOL = 2e-3
+#: the largest remaining IK orientation error [rad] of a TCP target that still counts as reached
+TURN_TOL = 0.05
 
 
 @lru_cache(maxsize=1)
@@ -102,14 +106,13 @@ def encode_targets(targets: np.ndarray, q_now: np.ndarray, anchor: np.ndarray) -
 def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.ndarray | None = None
            ) -> tuple[np.ndarray, np.ndarray]:
     """Unnormalized TCP actions (H, 7) -> absolute joint targets + gripper (H, 8), by resolved-rate
-    IK from q_now (7,), and each target's remaining position error [m] (H,). `rest` (7,): the
-    posture the arm's redundancy is pulled towards (the agent passes the demos' mean joints)."""
-    from planners.ik import follow_poses
-
+    IK from q_now (7,), and whether the IK reached each target (H,): within `REACH_TOL` of its
+    position and `TURN_TOL` of its orientation. `rest` (7,): the posture the arm's redundancy is
+    pulled towards (the agent passes the demos' mean joints)."""
     a = np.asarray(actions, float)
     positions = a[:, :3].copy()
     positions[:, :2] += anchor
     R_ref = reference_rotation(tcp_poses(q_now)[0][0])
     rotations = np.array([pin.exp3(w) @ R_ref for w in a[:, 3:6]])
-    q, err = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
-    return np.concatenate([q, a[:, 6:7]], axis=1), err
+    q, err, turn = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
+    return np.concatenate([q, a[:, 6:7]], axis=1), (err <= REACH_TOL) & (turn <= TURN_TOL)

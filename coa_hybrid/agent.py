@@ -228,9 +228,9 @@ class PolicyAgent:
         chunks, norm = actions.numpy(), self.lp.normalizer
         if tcp_space:  # TCP targets anchored on the chain, to joints by IK (coa_hybrid.action_space)
             def absolute_of(a: np.ndarray) -> tuple[np.ndarray, bool]:
-                targets, err = action_space.decode(norm.unnormalize_actions(a), q, anchor[-1],
-                                                   rest=norm.proprio_mean[:7])
-                return targets, bool(np.all(err <= action_space.REACH_TOL))
+                targets, reached = action_space.decode(norm.unnormalize_actions(a), q, anchor[-1],
+                                                       rest=norm.proprio_mean[:7])
+                return targets, bool(reached.all())
 
             def normalized(targets: np.ndarray) -> np.ndarray:
                 return norm.normalize_actions(action_space.encode_targets(targets, q, anchor[-1]))

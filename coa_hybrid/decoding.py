@@ -29,7 +29,7 @@ class Decoding:
 
     in_range: with samples > 1, only chunks whose every joint target lies inside the joint range
     are candidates (`in_range_mask`; for a policy with TCP actions, also every target reached by
-    the IK, `action_space.REACH_TOL`); the others are never sent. Where none is, all are, and the
+    the IK, within `action_space.REACH_TOL` and `TURN_TOL`); the others are never sent. Where none is, all are, and the
     one chosen ends the episode as without it (nothing is clamped). The gripper is symmetric, so
     a grasp can be taken with the wrist turned either way, and the policy's samples cover both;
     where one way lies past joint 7's stop, this keeps the other.

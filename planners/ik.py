@@ -144,9 +144,10 @@ def solve_ik_restarts(
 def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarray, rotations: np.ndarray, *,
                  iterations: int = 5, tol: float = 1e-6, damping: float = 1e-4, max_step: float = 0.3,
                  rest: np.ndarray | None = None, rest_gain: float = 0.1, frame: str = TCP_FRAME
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Joint positions (N, 7) that put `frame` at each of N nearby poses in turn (positions (N, 3),
-    rotations (N, 3, 3), world), and each pose's remaining position error [m] (N,).
+    rotations (N, 3, 3), world), and each pose's remaining position error [m] (N,) and
+    orientation error [rad] (N,).
 
     Resolved-rate IK for a stream of targets a few centimetres apart (an action chunk): from the
     previous solution (`q_start` for the first), damped least-squares steps dq = J^T (J J^T +
@@ -164,7 +165,7 @@ def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarr
     model, data = panda.model, panda.model.createData()
     fid = panda.frame_id(frame)
     q = np.asarray(q_start, float).copy()
-    out, err = np.empty((len(positions), model.nq)), np.empty(len(positions))
+    out, err, turn = np.empty((len(positions), model.nq)), np.empty(len(positions)), np.empty(len(positions))
     eye = damping * np.eye(6)
     for i, (p, R) in enumerate(zip(positions, rotations)):
         target = pin.SE3(R, p)
@@ -179,5 +180,5 @@ def follow_poses(panda: PinocchioPanda, q_start: np.ndarray, positions: np.ndarr
             if rest is not None and k == 0:
                 dq += (np.eye(model.nv) - pinv @ J) @ (rest_gain * (np.asarray(rest, float) - q))
             q = q + dq * min(1.0, max_step / max(float(np.abs(dq).max()), 1e-12))
-        out[i], err[i] = q, np.linalg.norm(e[:3])
-    return out, err
+        out[i], err[i], turn[i] = q, np.linalg.norm(e[:3]), np.linalg.norm(e[3:])
+    return out, err, turn

@@ -38,16 +38,16 @@ def test_decoding_a_chunk_reaches_its_poses_and_follows_its_anchor(q, steps, anc
     assert actions.shape == (8, 7) and np.array_equal(actions[:, 6], chunk[:, 7])
     p, R = action_space.tcp_poses(chunk)
     np.testing.assert_allclose(actions[:, 2], p[:, 2])  # height stays absolute
-    targets, err = action_space.decode(actions, q, anchor)
-    assert targets.shape == (8, 8) and np.all(err < 1e-4)
+    targets, reached = action_space.decode(actions, q, anchor)
+    assert targets.shape == (8, 8) and reached.all()
     p2, R2 = action_space.tcp_poses(targets)
     np.testing.assert_allclose(p2, p, atol=1e-4)
     assert max(np.linalg.norm(pin.log3(a @ b.T)) for a, b in zip(R2, R)) < 1e-3
-    rested, err = action_space.decode(actions, q, anchor, rest=HOME_Q)
-    assert np.all(err < 1e-4)
+    rested, reached = action_space.decode(actions, q, anchor, rest=HOME_Q)
+    assert reached.all()
     np.testing.assert_allclose(action_space.tcp_poses(rested)[0], p, atol=1e-4)
-    moved, err = action_space.decode(actions, q, anchor + shift)
-    assert np.all(err < 1e-3)
+    moved, reached = action_space.decode(actions, q, anchor + shift)
+    assert reached.all()
     np.testing.assert_allclose(action_space.tcp_poses(moved)[0], p + np.append(shift, 0.0), atol=1e-3)
 
 
@@ -75,6 +75,25 @@ def test_orientations_are_relative_to_the_natural_yaw_not_to_the_wrist(q, turn, 
     np.testing.assert_allclose(enc[0, 3:6], 0.0, atol=1e-9)
 
 
+def test_a_turn_the_ik_cannot_make_in_one_chunk_is_not_reached_though_its_position_is():
+    """A target at the TCP's own position but turned 1.9 rad about the vertical from the natural
+    orientation (more than the IK's 5 steps of at most 0.3 rad turn it) is left within
+    `REACH_TOL` of its position but more than `TURN_TOL` off its orientation, and counts as not
+    reached; the same position at the natural orientation counts as reached."""
+    from planners.ik import follow_poses
+
+    q = HOME_Q.copy()
+    p, _ = action_space.tcp_poses(q)
+    action = np.zeros((2, 7))
+    action[:, :3] = p[0]
+    action[1, 3:6] = [0.0, 0.0, 1.9]
+    R_ref = action_space.reference_rotation(p[0])
+    _, err, turn = follow_poses(action_space.arm(), q, action[:, :3], np.array([R_ref, pin.exp3(action[1, 3:6]) @ R_ref]))
+    assert np.all(err <= action_space.REACH_TOL) and turn[0] < 1e-4 and turn[1] > action_space.TURN_TOL
+    _, reached = action_space.decode(action, q, np.zeros(2))
+    assert reached.tolist() == [True, False]
+
+
 def test_the_anchor_is_the_grasp_else_the_placement_else_the_tcp():
     g, s, t = np.array([0.5, 0.1, 0.02]), np.array([0.3, -0.3, 0.1]), np.array([0.4, 0.0, 0.5])
     assert np.array_equal(action_space.anchor_point(g, s, t), g[:2])
@@ -92,8 +111,9 @@ def test_follow_poses_does_not_clamp_a_pose_past_the_joint_range(panda):
     q[6] = FRANKA_LIMITS.q_max[6] - 0.1
     path = q + np.outer(np.linspace(0.02, 0.2, 10), np.eye(7)[6])  # turning the wrist on, past its stop
     poses = [panda.fk(x) for x in path]
-    out, err = follow_poses(panda, q, np.array([T.translation for T in poses]), np.array([T.rotation for T in poses]))
-    assert np.all(err < 1e-4) and out[-1, 6] > FRANKA_LIMITS.q_max[6]
+    out, err, turn = follow_poses(panda, q, np.array([T.translation for T in poses]),
+                                  np.array([T.rotation for T in poses]))
+    assert np.all(err < 1e-4) and np.all(turn < 1e-4) and out[-1, 6] > FRANKA_LIMITS.q_max[6]
     with pytest.raises(ValueError, match="positions"):
         follow_poses(panda, q, np.zeros((2, 3)), np.zeros((3, 3, 3)))
 
@@ -121,8 +141,8 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
         tcp = a["head_state"][t, 9:12]
         anchor = (a["head_state"][t, 18:21] / LIFT_SCALE + tcp)[:2]  # the lifted grasp, as the head reads it
         chunk = acts[np.minimum(np.arange(t, t + 8), len(acts) - 1)]
-        targets, err = action_space.decode(raw[t], proprio[t, :7], anchor)
-        assert np.all(err < 1e-3)
+        targets, reached = action_space.decode(raw[t], proprio[t, :7], anchor)
+        assert reached.all()
         np.testing.assert_allclose(action_space.tcp_poses(targets)[0], action_space.tcp_poses(chunk)[0], atol=2e-3)
         turns = [pin.log3(a @ b.T) for a, b in zip(action_space.tcp_poses(targets)[1], action_space.tcp_poses(chunk)[1])]
         assert np.abs(turns).max() < 1e-2  # and the expert's orientations, about the natural one
