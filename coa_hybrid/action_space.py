@@ -39,11 +39,18 @@ import pinocchio as pin
 
 from planners.ik import follow_poses
 from planners.poses import home_yaw, natural_yaw, top_down_pose
+from robots.limits import HOME_Q
 
 #: the largest remaining IK position error [m] of a TCP target that still counts as reached
 REACH_TOL = 2e-3
 #: the largest remaining IK orientation error [rad] of a TCP target that still counts as reached
 TURN_TOL = 0.05
+#: the posture the IK's null-space pull tends to (the agent's `decode(rest=...)`): the home
+#: posture, the branch the expert's IK seeds on. The demos' mean joints, used before, average the
+#: base's turn to either side (and joint 3's with it) into a posture the expert never takes; in a
+#: kinematic replay of 50 demos they leave the elbow and forearm 4x farther off the expert's
+#: (`benchmarks/replay_redundancy.py`).
+REST = HOME_Q
 
 
 @lru_cache(maxsize=1)
@@ -108,7 +115,7 @@ def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.
     """Unnormalized TCP actions (H, 7) -> absolute joint targets + gripper (H, 8), by resolved-rate
     IK from q_now (7,), and whether the IK reached each target (H,): within `REACH_TOL` of its
     position and `TURN_TOL` of its orientation. `rest` (7,): the posture the arm's redundancy is
-    pulled towards (the agent passes the demos' mean joints)."""
+    pulled towards (the agent passes `REST`)."""
     a = np.asarray(actions, float)
     positions = a[:, :3].copy()
     positions[:, :2] += anchor

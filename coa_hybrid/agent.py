@@ -229,7 +229,7 @@ class PolicyAgent:
         if tcp_space:  # TCP targets anchored on the chain, to joints by IK (coa_hybrid.action_space)
             def absolute_of(a: np.ndarray) -> tuple[np.ndarray, bool]:
                 targets, reached = action_space.decode(norm.unnormalize_actions(a), q, anchor[-1],
-                                                       rest=norm.proprio_mean[:7])
+                                                       rest=action_space.REST)
                 return targets, bool(reached.all())
 
             def normalized(targets: np.ndarray) -> np.ndarray:
