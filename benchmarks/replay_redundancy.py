@@ -2,7 +2,10 @@
 demos replayed kinematically through `action_space.encode_targets` and `decode`, for each rest
 posture of the IK's null-space pull, against the demos' mean posture measured in the same run.
 
-    python benchmarks/replay_redundancy.py data/cleantrash.h5 [more.h5 ...] [--demos 25]
+    python benchmarks/replay_redundancy.py data/cleantrash.h5 [more.h5 ...] [--demos 25] [--checkpoint DIR]
+
+The baseline is the rest posture the agent used before: the mean joints of a checkpoint's
+training demos (its normalizer's, with --checkpoint), else of the replayed demos.
 
 Each demo is replayed from its first joints: every decision (4 actions, as the agent executes
 them) encodes the expert's next targets about the replayed joints and decodes them back by IK,
@@ -54,7 +57,8 @@ def replay(actions: np.ndarray, q0: np.ndarray, rest: np.ndarray | None) -> tupl
         targets, _ = action_space.decode(action_space.encode_targets(chunk, q, anchor), q, anchor, rest=rest)
         for got, want in zip(targets, chunk):
             dev.append(np.linalg.norm(link_positions(got) - link_positions(want), axis=1).max())
-        worst_tcp = max(worst_tcp, float(np.abs(action_space.tcp_poses(targets)[0] - action_space.tcp_poses(chunk)[0]).max()))
+        gap = action_space.tcp_poses(targets)[0] - action_space.tcp_poses(chunk)[0]
+        worst_tcp = max(worst_tcp, float(np.abs(gap).max()))
         q = targets[-1, :7]
     return np.array(dev), worst_tcp
 
@@ -63,6 +67,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", type=Path, nargs="+")
     ap.add_argument("--demos", type=int, default=25, help="demos replayed per file (default 25)")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="take the baseline's mean joints from its normalizer")
     args = ap.parse_args()
     demos = []
     for path in args.data:
@@ -70,7 +75,12 @@ def main() -> None:
             for name in demo_names(f)[: args.demos]:
                 g = f["data"][name]
                 demos.append((g["actions"][()], g["obs"]["proprio"][()]))
-    mean = np.concatenate([p[:, :7] for _, p in demos]).mean(0)
+    if args.checkpoint is not None:
+        from coa_hybrid.agent import load_policy
+
+        mean = np.asarray(load_policy(args.checkpoint).normalizer.proprio_mean[:7], float)
+    else:
+        mean = np.concatenate([p[:, :7] for _, p in demos]).mean(0)
     rests = {"demos' mean posture (baseline)": mean, "no pull": None, "action_space.REST": action_space.REST}
     print(f"demos from {', '.join(map(str, args.data))}; {EXECUTE} actions a decision")
     swung = [bool(np.abs(p[:, 0] - HOME_Q[0]).max() >= 1.0) for _, p in demos]
@@ -83,9 +93,11 @@ def main() -> None:
             med[sw].append(np.median(d))
             worst[sw].append(d.max())
             tcp = max(tcp, e)
-        rows[label] = [np.median(v) if v else float("nan") for v in (med[False], worst[False], med[True], worst[True])] + [tcp]
+        parts = (med[False], worst[False], med[True], worst[True])
+        rows[label] = [np.median(v) if v else float("nan") for v in parts] + [tcp]
     base = rows["demos' mean posture (baseline)"]
-    print("| rest posture | home branch: median | worst (median) | ratio | swung over: median | worst (median) | ratio | largest TCP error |")
+    print("| rest posture | home branch: median | worst (median) | ratio "
+          "| swung over: median | worst (median) | ratio | largest TCP error |")
     print("|---|---|---|---|---|---|---|---|")
     for label, (m0, w0, m1, w1, tcp) in rows.items():
         print(f"| {label} | {1000 * m0:.1f} mm | {1000 * w0:.1f} mm | {w0 / base[1]:.2f}x | {1000 * m1:.1f} mm | "

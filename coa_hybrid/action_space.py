@@ -47,9 +47,10 @@ REACH_TOL = 2e-3
 TURN_TOL = 0.05
 #: the posture the IK's null-space pull tends to (the agent's `decode(rest=...)`): the home
 #: posture, the branch the expert's IK seeds on. The demos' mean joints, used before, average the
-#: base's turn to either side (and joint 3's with it) into a posture the expert never takes; in a
-#: kinematic replay of 50 demos they leave the elbow and forearm 4x farther off the expert's
-#: (`benchmarks/replay_redundancy.py`).
+#: base's turn to either side (and joint 3's with it) into a posture the expert never takes: in a
+#: kinematic replay of the demos that keep the home branch they leave the elbow and forearm 3x
+#: farther off the expert's (`benchmarks/replay_redundancy.py`). Neither pull follows the demos
+#: where the expert swung the elbow over to clear the pot.
 REST = HOME_Q
 
 

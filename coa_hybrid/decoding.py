@@ -29,10 +29,10 @@ class Decoding:
 
     in_range: with samples > 1, only chunks whose every joint target lies inside the joint range
     are candidates (`in_range_mask`; for a policy with TCP actions, also every target reached by
-    the IK, within `action_space.REACH_TOL` and `TURN_TOL`); the others are never sent. Where none is, all are, and the
-    one chosen ends the episode as without it (nothing is clamped). The gripper is symmetric, so
-    a grasp can be taken with the wrist turned either way, and the policy's samples cover both;
-    where one way lies past joint 7's stop, this keeps the other.
+    the IK, within `action_space.REACH_TOL` and `TURN_TOL`); the others are never sent. Where
+    none is, all are, and the one chosen ends the episode as without it (nothing is clamped).
+    The gripper is symmetric, so a grasp can be taken with the wrist turned either way, and the
+    policy's samples cover both; where one way lies past joint 7's stop, this keeps the other.
 
     track: with a policy that predicts a chain, the object box's centre and the grasp points are
     located within `track` locator cells (each axis; 4 pixels of the 128-pixel front frame) of
