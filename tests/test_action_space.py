@@ -218,8 +218,9 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
         p0 = action_space.tcp_poses(q0)[0][0]
         np.testing.assert_allclose(action_space.tcp_poses(acts)[0] - p0,
                                    np.outer(np.arange(1, 5), [move, 0, 0]), atol=2e-4)
-        rest = lp.normalizer.proprio_mean[:7]  # the redundancy moves towards the demos' mean posture
-        assert np.linalg.norm(acts[-1, :7] - rest) < np.linalg.norm(q0 - rest)
+        np.testing.assert_allclose(q0, action_space.REST, atol=1e-9)  # the episode starts at the rest posture
+        if not move:  # a chunk holding the TCP leaves the joints as they are (no error, no null-space pull)
+            np.testing.assert_allclose(acts[:, :7], np.repeat(q0[None], len(acts), 0), atol=1e-3)
     # and an episode runs with it as `run` decodes it, in range
     run = tmp_path / "run"
     monkeypatch.undo()
