@@ -28,39 +28,27 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-import pinocchio as pin
 from tqdm import tqdm
 
 from coa_hybrid import action_space
 from coa_hybrid.dataset import demo_names
-from robots.limits import HOME_Q
 
 LINKS = ("panda_link4", "panda_link5", "panda_link6")
 EXECUTE = 4  # actions of a chunk executed a decision (Decoding.execute's default)
 
 
 def link_positions(q: np.ndarray) -> np.ndarray:
-    """(3, 3) world positions of LINKS at the joints q (7,)."""
-    model = action_space.arm().model
-    data = model.createData()
-    pin.framesForwardKinematics(model, data, np.asarray(q[:7], float))
-    return np.array([data.oMf[model.getFrameId(n)].translation for n in LINKS])
+    """(3, 3) world positions of LINKS at the joints q (>= 7,)."""
+    return np.array([action_space.arm().fk(q[:7], n).translation for n in LINKS])
 
 
 def replay(actions: np.ndarray, q0: np.ndarray, rest: np.ndarray | None) -> tuple[np.ndarray, float]:
     """Each step's worst link deviation from the expert's [m] (T,), and the largest TCP position
-    error the IK left [m]."""
-    q, dev, worst_tcp = q0[:7].astype(float), [], 0.0
-    for t in range(0, len(actions), EXECUTE):
-        chunk = actions[t:t + EXECUTE]
-        anchor = action_space.tcp_poses(q)[0][0, :2]
-        targets, _ = action_space.decode(action_space.encode_targets(chunk, q, anchor), q, anchor, rest=rest)
-        for got, want in zip(targets, chunk):
-            dev.append(np.linalg.norm(link_positions(got) - link_positions(want), axis=1).max())
-        gap = action_space.tcp_poses(targets)[0] - action_space.tcp_poses(chunk)[0]
-        worst_tcp = max(worst_tcp, float(np.abs(gap).max()))
-        q = targets[-1, :7]
-    return np.array(dev), worst_tcp
+    error the IK left [m] (`action_space.replay`)."""
+    got, _ = action_space.replay(actions, q0, rest, execute=EXECUTE)
+    dev = np.array([np.linalg.norm(link_positions(a) - link_positions(b), axis=1).max() for a, b in zip(got, actions)])
+    gap = action_space.tcp_poses(got)[0] - action_space.tcp_poses(actions)[0]
+    return dev, float(np.abs(gap).max())
 
 
 def main() -> None:
@@ -83,7 +71,7 @@ def main() -> None:
         mean = np.concatenate([p[:, :7] for _, p in demos]).mean(0)
     rests = {"demos' mean posture (baseline)": mean, "no pull": None, "action_space.REST": action_space.REST}
     print(f"demos from {', '.join(map(str, args.data))}; {EXECUTE} actions a decision")
-    swung = [bool(np.abs(p[:, 0] - HOME_Q[0]).max() >= 1.0) for _, p in demos]
+    swung = [not action_space.on_home_branch(p) for _, p in demos]
     print(f"{len(demos)} demos: {len(demos) - sum(swung)} on the home branch, {sum(swung)} swung over")
     rows = {}
     for label, rest in rests.items():
@@ -99,10 +87,15 @@ def main() -> None:
     print("| rest posture | home branch: median | worst (median) | ratio "
           "| swung over: median | worst (median) | ratio | largest TCP error |")
     print("|---|---|---|---|---|---|---|---|")
-    for label, (m0, w0, m1, w1, tcp) in rows.items():
-        print(f"| {label} | {1000 * m0:.1f} mm | {1000 * w0:.1f} mm | {w0 / base[1]:.2f}x | {1000 * m1:.1f} mm | "
-              f"{1000 * w1:.1f} mm | {w1 / base[3]:.2f}x | {1000 * tcp:.2f} mm |")
+    def mm(v: float) -> str:
+        return "-" if np.isnan(v) else f"{1000 * v:.1f} mm"
 
+    def ratio(v: float, b: float) -> str:
+        return "-" if np.isnan(v) else f"{v / b:.2f}x"
+
+    for label, (m0, w0, m1, w1, tcp) in rows.items():
+        print(f"| {label} | {mm(m0)} | {mm(w0)} | {ratio(w0, base[1])} | {mm(m1)} | {mm(w1)} | {ratio(w1, base[3])} "
+              f"| {1000 * tcp:.2f} mm |")
 
 if __name__ == "__main__":
     main()

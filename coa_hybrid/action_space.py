@@ -124,3 +124,32 @@ def decode(actions: np.ndarray, q_now: np.ndarray, anchor: np.ndarray, rest: np.
     rotations = np.array([pin.exp3(w) @ R_ref for w in a[:, 3:6]])
     q, err, turn = follow_poses(arm(), np.asarray(q_now, float)[:7], positions, rotations, rest=rest)
     return np.concatenate([q, a[:, 6:7]], axis=1), (err <= REACH_TOL) & (turn <= TURN_TOL)
+
+
+#: how far the base may turn from home [rad] while the arm keeps the home branch, where the
+#: expert's IK seeds first; past it the expert has swung the elbow over (around the pot)
+HOME_BRANCH_BASE = 1.0
+
+
+def on_home_branch(q: np.ndarray) -> bool:
+    """Whether the joints (T, >=7) keep the base within `HOME_BRANCH_BASE` of home throughout."""
+    return bool(np.abs(np.asarray(q)[:, 0] - HOME_Q[0]).max() < HOME_BRANCH_BASE)
+
+
+def replay(targets: np.ndarray, q0: np.ndarray, rest: np.ndarray | None = REST, execute: int = 4
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """A demo's absolute joint targets + gripper (T, 8) replayed kinematically through the space:
+    each decision (`execute` actions, as the agent executes them) encodes the next targets about
+    the replayed joints, anchored on the TCP, and decodes them back by IK; the replay goes on from
+    where that left the arm, not from the demo's joints, so a redundancy the IK resolves otherwise
+    than the expert adds up as in a closed loop. Returns the replayed targets (T, 8) and whether
+    each was reached (T,). q0: the demo's first joints."""
+    q, out, reached = np.asarray(q0, float)[:7], [], []
+    for t in range(0, len(targets), execute):
+        chunk = np.asarray(targets[t:t + execute], float)
+        anchor = tcp_poses(q)[0][0, :2]
+        got, ok = decode(encode_targets(chunk, q, anchor), q, anchor, rest=rest)
+        out.append(got)
+        reached.append(ok)
+        q = got[-1, :7]
+    return np.concatenate(out), np.concatenate(reached)

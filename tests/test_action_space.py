@@ -245,38 +245,40 @@ def test_the_config_names_the_action_space_and_its_size():
 
 
 def test_the_rest_posture_keeps_the_replayed_elbow_near_the_experts(data):
-    """The fixture's demos replayed through encode and decode, 4 actions a decision, each decision
-    from where the last left the arm. On the demos that keep the expert's home branch (the base
-    within 1 rad of home: the branch its IK seeds first), the IK's pull towards
+    """The fixture's demos replayed through encode and decode (`action_space.replay`: 4 actions a
+    decision, each decision from where the last left the arm). On the demos that keep the expert's
+    home branch (`on_home_branch`: the branch its IK seeds first), the IK's pull towards
     `action_space.REST` keeps the elbow and forearm nearer the expert's than a pull towards the
     demos' mean joints (the rest posture used before); the TCP is reached either way. (Where the
     expert swung the elbow over, the base turned 2-2.6 rad, neither pull follows it.)"""
     from coa_hybrid.dataset import demo_names, open_dataset
 
-    model = action_space.arm().model
-    pdata = model.createData()
-    links = [model.getFrameId(n) for n in ("panda_link4", "panda_link5", "panda_link6")]
+    arm = action_space.arm()
 
     def elbow(q):
-        pin.framesForwardKinematics(model, pdata, np.asarray(q[:7], float))
-        return np.array([pdata.oMf[f].translation for f in links])
+        return np.array([arm.fk(q[:7], n).translation for n in ("panda_link4", "panda_link5", "panda_link6")])
 
     with open_dataset(data) as f:
         demos = [(f["data"][n]["actions"][()], f["data"][n]["obs"]["proprio"][()]) for n in demo_names(f)]
     mean = np.concatenate([p[:, :7] for _, p in demos]).mean(0)
-    home_branch = [(a, p) for a, p in demos if np.abs(p[:, 0] - HOME_Q[0]).max() < 1.0]
+    home_branch = [(a, p) for a, p in demos if action_space.on_home_branch(p)]
     assert home_branch
     dev = {}
     for label, rest in (("rest", action_space.REST), ("mean", mean)):
         steps = []
         for acts, proprio in home_branch:
-            q = proprio[0, :7].astype(float)
-            for t in range(0, len(acts), 4):
-                chunk = acts[t:t + 4]
-                anchor = action_space.tcp_poses(q)[0][0, :2]
-                out, reached = action_space.decode(action_space.encode_targets(chunk, q, anchor), q, anchor, rest=rest)
-                assert reached.all()
-                steps += [np.linalg.norm(elbow(a) - elbow(b), axis=1).max() for a, b in zip(out, chunk)]
-                q = out[-1, :7]
+            out, reached = action_space.replay(acts, proprio[0], rest)
+            assert out.shape == acts.shape and reached.all()
+            np.testing.assert_allclose(action_space.tcp_poses(out)[0], action_space.tcp_poses(acts)[0], atol=2e-3)
+            steps += [np.linalg.norm(elbow(a) - elbow(b), axis=1).max() for a, b in zip(out, acts)]
         dev[label] = float(np.median(steps))
     assert dev["rest"] < 0.5 * dev["mean"], dev
+
+
+def test_the_home_branch_is_the_base_within_a_radian_of_home():
+    path = np.tile(HOME_Q, (5, 1))
+    assert action_space.on_home_branch(path)
+    path[3, 0] = HOME_Q[0] + action_space.HOME_BRANCH_BASE + 0.01  # one step swung over is enough
+    assert not action_space.on_home_branch(path)
+    path[3, 0] = HOME_Q[0] - action_space.HOME_BRANCH_BASE + 0.01
+    assert action_space.on_home_branch(path)
