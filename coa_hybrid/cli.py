@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--predicted-chain", type=float, default=0.0, metavar="P",
                    help="with --stage head: at this share of the steps (0-1) the head is conditioned on the chain "
                         "the init checkpoint predicts there, not the label (default 0)")
+    t.add_argument("--select-fingers", action="store_true",
+                   help="with --stage select: dynamic selection reads the finger widths directly, beside the "
+                        "backbone's context (their weights start at zero)")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS
@@ -316,7 +319,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
                           dropout=args.dropout, stage=args.stage, init_from=args.init_from,
                           symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
-                          head_features=args.head_features, action_space=args.action_space))
+                          head_features=args.head_features, action_space=args.action_space,
+                          select_fingers=args.select_fingers))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")
@@ -345,6 +349,7 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
     print(f"{args.path}: variant {cfg.variant}, selection {'on' if cfg.dynamic_selection else 'off'}, "
           f"head {cfg.head_condition}" + (f" (features {cfg.head_features}, {cfg.action_space} actions)"
                                             if cfg.head_condition == "chain" else "")
+          + (", selection reads the fingers" if cfg.select_fingers else "")
           + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
           f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
           f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'}, track "

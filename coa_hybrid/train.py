@@ -73,6 +73,9 @@ class TrainConfig:
     # head stage: what the new head's actions are (ACTION_SPACES); None: the init's for a fine-tune
     # of a head-stage checkpoint, else "joints"
     action_space: str | None = None
+    # select stage: the selection reads the finger widths directly (PolicyConfig.select_fingers);
+    # from an init without it, the fingers' inputs start at zero weight
+    select_fingers: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -99,6 +102,8 @@ class TrainConfig:
             raise UserInputError("--action-space is for --stage head (it changes what the action head predicts)")
         if self.action_space is not None and self.action_space not in ACTION_SPACES:
             raise UserInputError(f"unknown action space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}")
+        if self.select_fingers and self.stage != "select":
+            raise UserInputError("--select-fingers is for --stage select (it changes what dynamic selection reads)")
         if not 0.0 <= self.predicted_chain <= 1.0:
             raise UserInputError(f"--predicted-chain must be in [0, 1], got {self.predicted_chain}")
         if self.variant not in VARIANTS:
@@ -317,6 +322,10 @@ def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     if not select and policy.cfg.head_condition != "chain":
         raise UserInputError(f"{st.source}'s action head reads the backbone's scene features, so --stage chain "
                              "(which keeps that head) would move its input: start from a --stage head checkpoint")
+    if select and cfg.select_fingers and not policy.cfg.select_fingers:  # (a resumed run has it already)
+        wider = CoAPolicy(replace(policy.cfg, select_fingers=True))
+        wider.load_state_dict(wider.widened_state(policy.state_dict()))
+        policy = wider
     trains = policy.is_select_parameter if select else policy.is_chain_parameter
     for name, p in policy.named_parameters():  # the rest stays as trained
         p.requires_grad_(trains(name))

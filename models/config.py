@@ -25,6 +25,8 @@ HEAD_STATE_DIMS = {1: 24, 2: 31, 3: 33}
 #: joints at the decision step + gripper (8); "tcp", TCP targets anchored on the chain's lifted
 #: grasp or placement + gripper (7; coa_hybrid.action_space), for a "chain" head only.
 ACTION_SPACES = {"joints": 8, "tcp": 7}
+#: where the two finger widths sit in the proprioception (after the 7 joints)
+FINGERS = slice(7, 9)
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,10 @@ class PolicyConfig:
     head_features: int = 1
     # what the action head predicts (ACTION_SPACES); action_dim must be its size
     action_space: str = "joints"
+    # dynamic selection reads the current finger widths (the last observation step's proprio 7-8,
+    # standardized) directly, beside the backbone's context: the paper's selection from
+    # proprioception, without the fingers' two numbers diluted among the scene's tokens
+    select_fingers: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -112,6 +118,9 @@ class PolicyConfig:
                              f"got action_dim {self.action_dim}")
         if self.action_space == "tcp" and self.head_condition != "chain":
             raise ValueError("action_space 'tcp' is anchored on the lifted chain: it needs head_condition 'chain'")
+        if self.select_fingers and (self.variant == "dp" or self.proprio_dim < FINGERS.stop):
+            raise ValueError("select_fingers needs a selection (a variant with affordances) and the fingers in the "
+                             f"proprioception (proprio_dim >= {FINGERS.stop})")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))

@@ -33,7 +33,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from models.config import PolicyConfig
+from models.config import FINGERS, PolicyConfig
 from models.diffusion import DiffusionHead
 from models.locator import PointLocator
 from models.vit import PatchEncoder
@@ -53,6 +53,7 @@ class Context:
     vector: torch.Tensor
     label_frame: torch.Tensor
     label_tokens: torch.Tensor
+    fingers: torch.Tensor | None = None  # (B, 2) the last step's standardized finger widths
 
 
 @dataclass
@@ -102,7 +103,7 @@ class CoAPolicy(nn.Module):
         k_g, k_s, m = cfg.n_grasp, cfg.n_spatial, cfg.n_movement
         self.geometry_sizes = (4, 2 * k_g, 2 * k_s, 2 * m)
         if cfg.uses_affordances:
-            self.select_head = _mlp(2 * d, 4, d)
+            self.select_head = _mlp(2 * d + (2 if cfg.select_fingers else 0), 4, d)
             # points: the box centre, the grasp points, the placement points, the movement polyline
             self.locator = PointLocator(cfg.locator_size, cfg.locator_channels, d, 2 * d, 1 + k_g + k_s + m,
                                         cfg.locator_window, anchored=tuple(range(1, 1 + k_g)),
@@ -145,7 +146,14 @@ class CoAPolicy(nn.Module):
         n = patches.shape[1] // (n_obs * n_cam)
         first = 2 + w.shape[1] + ((n_obs - 1) * n_cam + self.cfg.label_camera_index) * n
         return Context(torch.cat([h[:, 0], h[:, 1:].mean(1)], dim=1), images[:, -1, self.cfg.label_camera_index],
-                       h[:, first: first + n])
+                       h[:, first: first + n], proprio[:, -1, FINGERS])
+
+    def select_logits(self, context: Context) -> torch.Tensor:
+        """(B, 4) dynamic selection's logits from the context (and, with `select_fingers`, the fingers)."""
+        v = context.vector
+        if self.cfg.select_fingers:
+            v = torch.cat([v, context.fingers], dim=1)
+        return self.select_head(v)
 
     def predict_chain(self, context: Context, track: tuple[torch.Tensor, int] | None = None) -> ChainTensors:
         """Selection first (dynamic affordance selection), then the geometry of the affordances.
@@ -153,7 +161,7 @@ class CoAPolicy(nn.Module):
         located within `radius` locator cells of those (`tracked_points` of the previous chain)."""
         cfg = self.cfg
         v = context.vector
-        logits = self.select_head(v)
+        logits = self.select_logits(context)
         if cfg.dynamic_selection:
             select = logits > 0
         else:
@@ -288,7 +296,7 @@ class CoAPolicy(nn.Module):
         share of selection bits it gets wrong (reported, not trained on)."""
         with torch.no_grad():
             context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        logits = self.select_head(context.vector)
+        logits = self.select_logits(context)
         target = batch["select_mask"].float()
         bce = nn.functional.binary_cross_entropy_with_logits(logits, target)
         return {"select": bce, "select_error": ((logits > 0).float() != target).float().mean(), "total": bce}
@@ -308,15 +316,21 @@ class CoAPolicy(nn.Module):
         return name.split(".")[0] in HEAD_PARTS
 
     def widened_state(self, state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """`state_dict` of a chain head on a smaller head feature set, its state encoder's first
-        layer widened to this policy's inputs with zero weights for the added ones: each feature
-        set extends the one before (models.config.HEAD_STATE_DIMS), so the widened head computes
-        what the old one did until training gives the new features weight."""
-        key = "state_encoder.0.weight"
-        w, n = state_dict[key], self.cfg.head_state_dim
-        if w.shape[1] > n:
-            raise ValueError(f"the head reads {w.shape[1]} state features; this policy's reads {n}: it cannot narrow")
-        return {**state_dict, key: torch.cat([w, w.new_zeros(w.shape[0], n - w.shape[1])], dim=1)}
+        """`state_dict` of a policy whose input layers read fewer inputs than this one's, widened with
+        zero weights for the added inputs, so the widened policy computes what the old one did until
+        training gives them weight: a chain head's state encoder on a smaller head feature set (each
+        set extends the one before, models.config.HEAD_STATE_DIMS), and a selection without
+        `select_fingers` (the fingers come after the context)."""
+        out = dict(state_dict)
+        for key, module in (("state_encoder.0.weight", "state_encoder"), ("select_head.0.weight", "select_head")):
+            if key not in out or not hasattr(self, module):
+                continue
+            w, n = out[key], getattr(self, module)[0].in_features
+            if w.shape[1] > n:
+                raise ValueError(f"{module} reads {w.shape[1]} inputs in the state given, {n} in this policy: "
+                                 "it cannot narrow")
+            out[key] = torch.cat([w, w.new_zeros(w.shape[0], n - w.shape[1])], dim=1)
+        return out
 
     @staticmethod
     def tracked_points(chain: ChainTensors) -> torch.Tensor:

@@ -689,6 +689,38 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     assert "--stage select" in capsys.readouterr().err
 
 
+def test_the_select_stage_can_give_the_selection_the_fingers_and_resumes_exactly(ck, data, tmp_path, capsys):
+    """`--stage select --select-fingers` from a checkpoint whose selection reads the context only:
+    the saved policy's selection also reads the finger widths (their weights trained from zero),
+    everything but the selection MLP is the init's, 2 + 2 steps give the weights of 4, and the
+    option is refused outside the select stage."""
+    import torch
+
+    from coa_hybrid.cli import main
+    from coa_hybrid.train import TrainConfig, train
+    from models.checkpoint import load_checkpoint
+
+    kw = dict(data=(data,), stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True, lr=3e-3,
+              select_fingers=True)
+    train(TrainConfig(out=tmp_path / "f4", steps=4, **kw))
+    train(TrainConfig(out=tmp_path / "f2", steps=2, **kw))
+    train(TrainConfig(out=tmp_path / "f2", steps=4, resume=True, **kw))
+    init = load_checkpoint(ck)[0]
+    assert not init.cfg.select_fingers
+    p4 = load_checkpoint(tmp_path / "f4")[0]
+    p22 = load_checkpoint(tmp_path / "f2")[0].state_dict()
+    assert p4.cfg.select_fingers and p4.select_head[0].in_features == init.select_head[0].in_features + 2
+    assert p4.select_head[0].weight[:, -2:].abs().sum() > 0  # the fingers' weights have moved off zero
+    for k, v in p4.state_dict().items():
+        assert torch.equal(v, p22[k]), k
+        if not k.startswith("select_head."):
+            assert torch.equal(v, init.state_dict()[k]), k
+    capsys.readouterr()
+    assert main(["train", "--stage", "chain", "--select-fingers", "--init-from", str(ck), "--data", str(data),
+                 "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "--stage select" in capsys.readouterr().err
+
+
 def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly(ck, data, tmp_path, capsys):
     """`--stage chain` trains the backbone and chain head of a head-stage policy: the action head
     and its conditioning stay bit for bit, the chain moves; 2 + 2 steps give the weights of 4;

@@ -385,3 +385,34 @@ def test_a_head_widened_to_a_larger_feature_set_computes_what_it_did():
     assert wide.state_encoder[0].weight[:, HEAD_STATE_DIMS[1]:].abs().sum() == 0
     with pytest.raises(ValueError, match="cannot narrow"):
         small.widened_state(wide.state_dict())
+
+
+def test_a_selection_that_reads_the_fingers_starts_as_it_was_and_reads_the_last_steps_widths():
+    """`select_fingers`: the selection MLP reads the last observation step's two finger widths
+    beside the context. Widened from a selection without them (zero weights), it gives the same
+    logits whatever the fingers; once they have weight, the logits follow the last step's widths
+    (proprio 7-8) and nothing else of the proprioception."""
+    from models.config import FINGERS
+
+    torch.manual_seed(0)
+    plain = CoAPolicy(PolicyConfig(**SMALL)).eval()
+    reads = CoAPolicy(PolicyConfig(select_fingers=True, **SMALL)).eval()
+    assert reads.select_head[0].in_features == plain.select_head[0].in_features + 2
+    reads.load_state_dict(reads.widened_state(plain.state_dict()))
+    batch = _batch(plain.cfg)
+    with torch.no_grad():
+        ctx = reads.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+        torch.testing.assert_close(ctx.fingers, batch["proprio"][:, -1, FINGERS])
+        torch.testing.assert_close(reads.select_logits(ctx), plain.select_logits(ctx))
+        reads.select_head[0].weight[:, -2:].normal_()
+        moved = Context(ctx.vector, ctx.label_frame, ctx.label_tokens, ctx.fingers + 1.0)
+        assert not torch.allclose(reads.select_logits(moved), reads.select_logits(ctx))
+        earlier = batch["proprio"].clone()
+        earlier[:, 0, FINGERS] += 1.0  # an earlier step's fingers: only through the context
+        ctx2 = reads.encode(batch["rgb"], earlier, batch["words"], batch["words_pad"])
+        torch.testing.assert_close(ctx2.fingers, ctx.fingers)
+    with pytest.raises(ValueError, match="select_fingers needs a selection"):
+        PolicyConfig(select_fingers=True, variant="dp")
+    saved = json.loads(PolicyConfig(**SMALL).to_json())
+    del saved["select_fingers"]  # a config written before the option existed
+    assert PolicyConfig.from_json(json.dumps(saved)).select_fingers is False
