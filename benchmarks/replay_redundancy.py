@@ -42,6 +42,15 @@ def link_positions(q: np.ndarray) -> np.ndarray:
     return np.array([action_space.arm().fk(q[:7], n).translation for n in LINKS])
 
 
+def mm(v: float) -> str:
+    """A length [m] in millimetres, "-" for a branch without demos (nan)."""
+    return "-" if np.isnan(v) else f"{1000 * v:.1f} mm"
+
+
+def ratio(v: float, b: float) -> str:
+    return "-" if np.isnan(v) else f"{v / b:.2f}x"
+
+
 def replay(actions: np.ndarray, q0: np.ndarray, rest: np.ndarray | None) -> tuple[np.ndarray, float]:
     """Each step's worst link deviation from the expert's [m] (T,), and the largest TCP position
     error the IK left [m] (`action_space.replay`)."""
@@ -87,15 +96,10 @@ def main() -> None:
     print("| rest posture | home branch: median | worst (median) | ratio "
           "| swung over: median | worst (median) | ratio | largest TCP error |")
     print("|---|---|---|---|---|---|---|---|")
-    def mm(v: float) -> str:
-        return "-" if np.isnan(v) else f"{1000 * v:.1f} mm"
-
-    def ratio(v: float, b: float) -> str:
-        return "-" if np.isnan(v) else f"{v / b:.2f}x"
-
     for label, (m0, w0, m1, w1, tcp) in rows.items():
         print(f"| {label} | {mm(m0)} | {mm(w0)} | {ratio(w0, base[1])} | {mm(m1)} | {mm(w1)} | {ratio(w1, base[3])} "
               f"| {1000 * tcp:.2f} mm |")
+
 
 if __name__ == "__main__":
     main()

@@ -8,8 +8,7 @@ first one's (the baseline) from the same run.
 The hand holds something when its fingers are between GRASP_MIN_WIDTH (4 mm) and half open with
 a wad's centre within the planner's HOLD_TOLERANCE (5 cm) of the TCP and off the table (its
 centre 3 cm above the table: the labels call a wad held from the lift, not while the fingers
-close on it). Fingers: shut (under 4 mm
-apart), part-closed, or open (wider than 75 mm). Each decision is judged on the state in which
+close on it). Fingers: shut (under 4 mm apart), part-closed, or open (wider than 75 mm). Each decision is judged on the state in which
 it was taken (its first control step). Episodes run as `run --mode learned` runs them, with the
 checkpoint's kept decoding and the task's time limit.
 """
@@ -36,8 +35,8 @@ OPEN_WIDTH = 0.075  # [m]: fingers this far apart are open (fully open: GRIPPER_
 LIFTED = 0.03  # [m]: a wad whose centre is this far above the table is off it
 
 
-def hand_holds(env: Environment) -> bool:
-    width = env.observe().gripper_width
+def hand_holds(env: Environment, width: float) -> bool:
+    """Whether the hand, its fingers `width` [m] apart, holds a wad (the module's docstring)."""
     if not GRASP_MIN_WIDTH < width < 0.5 * GRIPPER_WIDTH_MAX:
         return False
     tcp = env.tcp_pose()[:3, 3]
@@ -58,7 +57,8 @@ class DecisionProbe:
     def on_step(self, agent) -> None:
         if agent.decisions > self._seen:
             self._seen = agent.decisions
-            self.states.append((hand_holds(self.env), fingers_state(self.env.observe().gripper_width)))
+            width = self.env.observe().gripper_width
+            self.states.append((hand_holds(self.env, width), fingers_state(width)))
 
     def finish(self, report: dict) -> None:
         pass

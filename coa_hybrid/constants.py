@@ -1,12 +1,15 @@
 """Keys, shapes and rates shared across the project (one place, like lerobot's constants)."""
 
+from models.config import FINGERS
+
 #: Action: 7 joint position targets [rad] + gripper opening width [m] (0 closed .. 0.08 open).
 ACTION_DIM = 8
 GRIPPER_WIDTH_MAX = 0.08
 
-#: Proprioception layout: joint positions (7) [rad], finger positions (2) [m], joint velocities (7) [rad/s].
+#: Proprioception layout: joint positions (7) [rad], finger positions (2) [m], joint velocities (7) [rad/s]
+#: (the fingers' place is the policy's too: models.config.FINGERS, which dynamic selection can read).
 PROPRIO_DIM = 16
-PROPRIO_SLICES = {"q": slice(0, 7), "fingers": slice(7, 9), "qd": slice(9, 16)}
+PROPRIO_SLICES = {"q": slice(0, 7), "fingers": FINGERS, "qd": slice(9, 16)}
 
 #: Default rates: physics step and control step [s]; the control step is a whole multiple.
 PHYSICS_DT = 0.002
