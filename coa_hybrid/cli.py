@@ -11,7 +11,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from coa_hybrid.constants import TRAIN_STAGES
+from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS
 from coa_hybrid.errors import UserInputError
 
 
@@ -208,6 +208,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--select-fingers", action="store_true",
                    help="with --stage select: dynamic selection reads the finger widths directly, beside the "
                         "backbone's context (their weights start at zero)")
+    t.add_argument("--select-patterns", action="store_true",
+                   help="with --stage select: dynamic selection predicts one of the 16 patterns of selected "
+                        "affordances, not four independent bits (it starts as the bits' product)")
+    t.add_argument("--draws", default="balanced", choices=WINDOW_DRAWS,
+                   help="with --stage select or chain: balanced (rare selection-and-finger states drawn more "
+                        "often, the default) or uniform training windows")
     t.add_argument("--quiet", action="store_true")
 
     from coa_hybrid.ablate import ABLATION_VARIANTS
@@ -320,7 +326,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                           dropout=args.dropout, stage=args.stage, init_from=args.init_from,
                           symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
                           head_features=args.head_features, action_space=args.action_space,
-                          select_fingers=args.select_fingers))
+                          select_fingers=args.select_fingers, select_patterns=args.select_patterns,
+                          draws=args.draws))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")
@@ -350,6 +357,7 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
           f"head {cfg.head_condition}" + (f" (features {cfg.head_features}, {cfg.action_space} actions)"
                                             if cfg.head_condition == "chain" else "")
           + (", selection reads the fingers" if cfg.select_fingers else "")
+          + (", selection over patterns" if cfg.select_patterns else "")
           + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
           f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
           f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'}, track "

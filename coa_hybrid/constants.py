@@ -23,3 +23,8 @@ GRASP_MIN_WIDTH = 0.004
 #: `coa-hybrid train --stage`: the whole policy, a new action head, the selection alone, the
 #: backbone and chain head (see coa_hybrid.train).
 TRAIN_STAGES = ("full", "head", "select", "chain")
+#: how the select and chain stages draw their training windows: "balanced", a window's weight
+#: 1/sqrt(the size of its selection-and-fingers group), so that rare states are seen; "uniform",
+#: every window alike (the labels' own frequencies). Both leave out windows whose label
+#: contradicts the fingers.
+WINDOW_DRAWS = ("balanced", "uniform")

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, TRAIN_STAGES
+from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, TRAIN_STAGES, WINDOW_DRAWS
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.tasks import TASKS
 from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
@@ -76,6 +76,11 @@ class TrainConfig:
     # select stage: the selection reads the finger widths directly (PolicyConfig.select_fingers);
     # from an init without it, the fingers' inputs start at zero weight
     select_fingers: bool = False
+    # select stage: the selection predicts whole patterns (PolicyConfig.select_patterns); from an
+    # init with four bits, the patterns start as the bits' product (the same selection)
+    select_patterns: bool = False
+    # select and chain stages: how the training windows are drawn (WINDOW_DRAWS)
+    draws: str = "balanced"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))
@@ -104,6 +109,12 @@ class TrainConfig:
             raise UserInputError(f"unknown action space {self.action_space!r}; valid: {', '.join(ACTION_SPACES)}")
         if self.select_fingers and self.stage != "select":
             raise UserInputError("--select-fingers is for --stage select (it changes what dynamic selection reads)")
+        if self.select_patterns and self.stage != "select":
+            raise UserInputError("--select-patterns is for --stage select (it changes what dynamic selection predicts)")
+        if self.draws not in WINDOW_DRAWS:
+            raise UserInputError(f"unknown draws {self.draws!r}; valid: {', '.join(WINDOW_DRAWS)}")
+        if self.draws != "balanced" and self.stage not in ("select", "chain"):
+            raise UserInputError("--draws is for --stage select or chain (the stages that draw image windows)")
         if not 0.0 <= self.predicted_chain <= 1.0:
             raise UserInputError(f"--predicted-chain must be in [0, 1], got {self.predicted_chain}")
         if self.variant not in VARIANTS:
@@ -310,6 +321,15 @@ def _head_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     return run, ema
 
 
+def window_weights(groups: np.ndarray, draws: str) -> np.ndarray:
+    """Each training window's draw weight from its selection-and-fingers group (-1: its label
+    contradicts the fingers, weight 0): "balanced", 1/sqrt(the size of its group), so that the
+    rare states (a hand shut on nothing) are seen; "uniform", 1 (WINDOW_DRAWS)."""
+    counts = np.bincount(groups[groups >= 0], minlength=1)
+    weight = 1.0 / np.sqrt(np.maximum(counts[np.maximum(groups, 0)], 1)) if draws == "balanced" else np.ones(len(groups))
+    return np.where(groups >= 0, weight, 0.0)
+
+
 def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     """The fine-tunes on image windows, from a checkpoint with a chain: "select" trains the
     selection MLP alone (on the frozen backbone's context), "chain" the backbone and the chain
@@ -322,8 +342,10 @@ def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     if not select and policy.cfg.head_condition != "chain":
         raise UserInputError(f"{st.source}'s action head reads the backbone's scene features, so --stage chain "
                              "(which keeps that head) would move its input: start from a --stage head checkpoint")
-    if select and cfg.select_fingers and not policy.cfg.select_fingers:  # (a resumed run has it already)
-        wider = CoAPolicy(replace(policy.cfg, select_fingers=True))
+    wider_cfg = replace(policy.cfg, select_fingers=policy.cfg.select_fingers or cfg.select_fingers,
+                        select_patterns=policy.cfg.select_patterns or cfg.select_patterns)
+    if select and wider_cfg != policy.cfg:  # (a resumed run has it already)
+        wider = CoAPolicy(wider_cfg)
         wider.load_state_dict(wider.widened_state(policy.state_dict()))
         policy = wider
     trains = policy.is_select_parameter if select else policy.is_chain_parameter
@@ -341,12 +363,10 @@ def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
     train_ds = windows(train_idx)
     val_ds = windows(val_idx) if val_idx else None
     tok = Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len)
-    # balanced draws: a window's weight is 1/sqrt(the size of its group), so that the rare states
-    # (a hand shut on nothing) are seen, and 0 where its label contradicts the fingers; the
-    # loop's uniform indices map through the weights' CDF
+    # the loop's uniform indices map through the draw weights' CDF
     groups = train_ds.selection_groups(GRASP_MIN_WIDTH, 0.5 * GRIPPER_WIDTH_MAX)
     counts = np.bincount(groups[groups >= 0])
-    cdf = np.cumsum(np.where(groups >= 0, 1.0 / np.sqrt(counts[np.maximum(groups, 0)]), 0.0))
+    cdf = np.cumsum(window_weights(groups, cfg.draws))
     cdf /= cdf[-1]
 
     def drawn(idx: np.ndarray) -> np.ndarray:
@@ -354,7 +374,7 @@ def _window_stage(cfg: TrainConfig) -> tuple[_Run, CoAPolicy | None]:
 
     extra = {k: state[k] for k in ("normalizer", "cameras", "label_camera", "image_wh", "record_every")}
     extra.update(stage=cfg.stage, init_from=str(state["init_from"] if st.resumed else cfg.init_from),
-                 init_sha256=st.init_sha256, selection_groups=int(len(counts)),
+                 init_sha256=st.init_sha256, selection_groups=int(len(counts)), draws=cfg.draws,
                  contradicting_windows=int((groups < 0).sum()))
     if not select and "head_warm_start" in state:  # what a head-stage checkpoint records of its head
         extra["head_warm_start"] = state["head_warm_start"]

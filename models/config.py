@@ -83,6 +83,10 @@ class PolicyConfig:
     # standardized) directly, beside the backbone's context: the paper's selection from
     # proprioception, without the fingers' two numbers diluted among the scene's tokens
     select_fingers: bool = False
+    # dynamic selection predicts one of the 16 patterns of selected affordances (a softmax over
+    # whole patterns, SELECT_PATTERNS) rather than four independent bits: the labels use a few
+    # patterns, and independent bits can combine into ones no state has (object without grasp)
+    select_patterns: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -121,6 +125,8 @@ class PolicyConfig:
         if self.select_fingers and (self.variant == "dp" or self.proprio_dim < FINGERS.stop):
             raise ValueError("select_fingers needs a selection (a variant with affordances) and the fingers in the "
                              f"proprioception (proprio_dim >= {FINGERS.stop})")
+        if self.select_patterns and self.variant == "dp":
+            raise ValueError("select_patterns needs a selection (a variant with affordances)")
         if self.n_movement < 2:
             raise ValueError("n_movement must be >= 2")
         object.__setattr__(self, "vocab", tuple(self.vocab))

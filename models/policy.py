@@ -3,7 +3,8 @@
     images (B, n_obs, n_cam, 3, S, S), proprio (B, n_obs, P), instruction tokens (B, L)
       -> backbone: ViT patch tokens + instruction tokens + one proprio token + a chain token,
          a Transformer over all of them
-      -> chain head (structured): selection logits (4) from the chain token, then the geometry
+      -> chain head (structured): selection logits from the chain token (4 independent bits, or
+         with `select_patterns` one of the 16 patterns of bits), then the geometry
          of each affordance (object box, grasp / spatial points, movement polyline) in [0, 1]:
          every point located by attention soft-argmax over the label frame (models.locator),
          the box's size and which placement points exist by MLPs
@@ -43,6 +44,15 @@ SELECT_OBJECT, SELECT_GRASP, SELECT_SPATIAL, SELECT_MOVEMENT = range(4)
 LOCATE_WEIGHT = 0.1
 #: the modules (and parameter) that condition and run the action head
 HEAD_PARTS = ("head", "text_tokens", "kind_emb", "overlay_vision", "fusion", "state_encoder")
+#: dynamic selection's patterns (`PolicyConfig.select_patterns`): row p selects affordance k
+#: (object, grasp, spatial, movement) where bit 3 - k of p is set, so 15 selects all, 3 spatial
+#: and movement (holding), 1 movement alone
+SELECT_PATTERNS = torch.tensor([[(p >> (3 - k)) & 1 for k in range(4)] for p in range(16)], dtype=torch.bool)
+
+
+def pattern_index(select: torch.Tensor) -> torch.Tensor:
+    """(B, 4) bool selection -> (B,) its row in SELECT_PATTERNS."""
+    return (select.long() * torch.tensor([8, 4, 2, 1])).sum(1)
 
 
 @dataclass
@@ -103,7 +113,8 @@ class CoAPolicy(nn.Module):
         k_g, k_s, m = cfg.n_grasp, cfg.n_spatial, cfg.n_movement
         self.geometry_sizes = (4, 2 * k_g, 2 * k_s, 2 * m)
         if cfg.uses_affordances:
-            self.select_head = _mlp(2 * d + (2 if cfg.select_fingers else 0), 4, d)
+            self.select_head = _mlp(2 * d + (2 if cfg.select_fingers else 0),
+                                    len(SELECT_PATTERNS) if cfg.select_patterns else 4, d)
             # points: the box centre, the grasp points, the placement points, the movement polyline
             self.locator = PointLocator(cfg.locator_size, cfg.locator_channels, d, 2 * d, 1 + k_g + k_s + m,
                                         cfg.locator_window, anchored=tuple(range(1, 1 + k_g)),
@@ -149,11 +160,27 @@ class CoAPolicy(nn.Module):
                        h[:, first: first + n], proprio[:, -1, FINGERS])
 
     def select_logits(self, context: Context) -> torch.Tensor:
-        """(B, 4) dynamic selection's logits from the context (and, with `select_fingers`, the fingers)."""
+        """Dynamic selection's logits from the context (and, with `select_fingers`, the fingers):
+        (B, 4), one per affordance, or with `select_patterns` (B, 16), one per SELECT_PATTERNS row."""
         v = context.vector
         if self.cfg.select_fingers:
             v = torch.cat([v, context.fingers], dim=1)
         return self.select_head(v)
+
+    def selection(self, logits: torch.Tensor) -> torch.Tensor:
+        """`select_logits` -> (B, 4) bool: the bits with positive logits, or the most likely pattern."""
+        if self.cfg.select_patterns:
+            return SELECT_PATTERNS[logits.argmax(1)]
+        return logits > 0
+
+    def selection_loss(self, logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Against the labels' (B, 4) bool selection: "select", the BCE of the bits or the
+        cross-entropy of the pattern; "select_error", the share of bits the selection gets wrong."""
+        if self.cfg.select_patterns:
+            loss = nn.functional.cross_entropy(logits, pattern_index(target))
+        else:
+            loss = nn.functional.binary_cross_entropy_with_logits(logits, target.float())
+        return {"select": loss, "select_error": (self.selection(logits) != target).float().mean()}
 
     def predict_chain(self, context: Context, track: tuple[torch.Tensor, int] | None = None) -> ChainTensors:
         """Selection first (dynamic affordance selection), then the geometry of the affordances.
@@ -163,7 +190,7 @@ class CoAPolicy(nn.Module):
         v = context.vector
         logits = self.select_logits(context)
         if cfg.dynamic_selection:
-            select = logits > 0
+            select = self.selection(logits)
         else:
             select = torch.ones_like(logits, dtype=torch.bool)
         points, point_logits = self.locator(context.label_frame, context.label_tokens, v, track)
@@ -245,7 +272,7 @@ class CoAPolicy(nn.Module):
         """The chain loss against the labels: selection BCE, L1 on the geometry that is present,
         the locator's cross-entropy on each point's cell, BCE on which placement points exist."""
         sel, sp_valid = batch["select_mask"].bool(), batch["spatial_valid"]
-        out = {"select": nn.functional.binary_cross_entropy_with_logits(pred.select_logits, sel.float())}
+        out = {"select": self.selection_loss(pred.select_logits, sel)["select"]}
         geo = 0.0
         for p, g, valid in [
                 (pred.box, batch["box"], sel[:, 0:1]),
@@ -296,10 +323,9 @@ class CoAPolicy(nn.Module):
         share of selection bits it gets wrong (reported, not trained on)."""
         with torch.no_grad():
             context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        logits = self.select_logits(context)
-        target = batch["select_mask"].float()
-        bce = nn.functional.binary_cross_entropy_with_logits(logits, target)
-        return {"select": bce, "select_error": ((logits > 0).float() != target).float().mean(), "total": bce}
+        out = self.selection_loss(self.select_logits(context), batch["select_mask"].bool())
+        out["total"] = out["select"]
+        return out
 
     def is_select_parameter(self, name: str) -> bool:
         """Whether a parameter (by its state-dict name) is dynamic selection's (what `select_loss` trains)."""
@@ -320,8 +346,14 @@ class CoAPolicy(nn.Module):
         zero weights for the added inputs, so the widened policy computes what the old one did until
         training gives them weight: a chain head's state encoder on a smaller head feature set (each
         set extends the one before, models.config.HEAD_STATE_DIMS), and a selection without
-        `select_fingers` (the fingers come after the context)."""
+        `select_fingers` (the fingers come after the context). A selection of four bits becomes one
+        over patterns (`select_patterns`) that scores each pattern by half the sum of its bits'
+        signed logits: its softmax is the product of the bits' sigmoids, the same selection."""
         out = dict(state_dict)
+        if self.cfg.uses_affordances and self.cfg.select_patterns and out["select_head.2.weight"].shape[0] == 4:
+            signs = 2.0 * SELECT_PATTERNS.float() - 1.0  # (16, 4)
+            for key in ("select_head.2.weight", "select_head.2.bias"):
+                out[key] = 0.5 * signs.to(out[key].dtype) @ out[key]
         for key, module in (("state_encoder.0.weight", "state_encoder"), ("select_head.0.weight", "select_head")):
             if key not in out or not hasattr(self, module):
                 continue

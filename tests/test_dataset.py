@@ -918,3 +918,49 @@ def test_head_features_pick_a_new_heads_state_features_and_a_fine_tune_keeps_the
     assert main(["train", "--stage", "head", "--head-features", "4", "--init-from", str(ck),
                  "--out", str(tmp_path / "c"), *kw]) == 2
     assert "1, 2, 3" in capsys.readouterr().err
+
+
+def test_the_select_stage_can_learn_whole_patterns_from_uniform_draws(ck, data, tmp_path, capsys):
+    """`--stage select --select-patterns --draws uniform` from a checkpoint with four selection
+    bits: the saved policy selects over the 16 patterns (its last layer trained from the bits'
+    product), everything but the selection MLP is the init's, the draws are recorded, and both
+    options are refused outside the stages they change."""
+    import torch
+
+    from coa_hybrid.cli import main
+    from coa_hybrid.train import TrainConfig, train
+    from models.checkpoint import load_checkpoint
+
+    out = tmp_path / "p4"
+    train(TrainConfig(data=(data,), out=out, stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True,
+                      lr=3e-3, steps=4, select_patterns=True, draws="uniform"))
+    init = load_checkpoint(ck)[0]
+    p4, st4, _ = load_checkpoint(out)
+    assert p4.cfg.select_patterns and not init.cfg.select_patterns and p4.select_head[-1].out_features == 16
+    widened = p4.widened_state(init.state_dict())
+    assert not torch.equal(p4.select_head[-1].weight, widened["select_head.2.weight"])  # trained from there
+    for k, v in p4.state_dict().items():
+        if not k.startswith("select_head."):
+            assert torch.equal(v, init.state_dict()[k]), k
+    assert st4["draws"] == "uniform" and st4["train_config"]["select_patterns"]
+    capsys.readouterr()
+    assert main(["train", "--stage", "head", "--select-patterns", "--init-from", str(ck), "--data", str(data),
+                 "--out", str(tmp_path / "h"), "--quiet"]) == 2
+    assert "--stage select" in capsys.readouterr().err
+    assert main(["train", "--stage", "head", "--draws", "uniform", "--init-from", str(ck), "--data", str(data),
+                 "--out", str(tmp_path / "h"), "--quiet"]) == 2
+    assert "--stage select or chain" in capsys.readouterr().err
+    assert main(["train", "--stage", "select", "--draws", "rare", "--init-from", str(ck), "--data", str(data),
+                 "--out", str(tmp_path / "h"), "--quiet"]) == 2
+    assert "balanced" in capsys.readouterr().err
+
+
+def test_window_draws_weigh_groups_balanced_or_alike_and_leave_out_contradictions():
+    from coa_hybrid.train import window_weights
+
+    groups = np.array([0, 0, 0, 0, 1, -1, 2, 2])
+    np.testing.assert_allclose(window_weights(groups, "uniform"), [1, 1, 1, 1, 1, 0, 1, 1])
+    w = window_weights(groups, "balanced")
+    np.testing.assert_allclose(w, [0.5, 0.5, 0.5, 0.5, 1, 0, 2 ** -0.5, 2 ** -0.5])
+    # a group's share of the draws grows as the square root of its size
+    assert w[groups == 0].sum() / w[groups == 2].sum() == pytest.approx(np.sqrt(4 / 2))

@@ -416,3 +416,47 @@ def test_a_selection_that_reads_the_fingers_starts_as_it_was_and_reads_the_last_
     saved = json.loads(PolicyConfig(**SMALL).to_json())
     del saved["select_fingers"]  # a config written before the option existed
     assert PolicyConfig.from_json(json.dumps(saved)).select_fingers is False
+
+
+def test_a_selection_over_patterns_starts_as_the_bits_and_learns_whole_patterns():
+    """`select_patterns`: the selection is the most likely of the 16 patterns. Widened from four
+    independent bits, each pattern scores half its bits' signed logits, so the selection is the
+    same and the cross-entropy of a pattern is the sum of its bits' BCE. Trained on labels whose
+    bits are not independent, it fits them exactly, and its selection is always a pattern row."""
+    from models.policy import SELECT_PATTERNS, pattern_index
+
+    torch.manual_seed(0)
+    bits = CoAPolicy(PolicyConfig(**SMALL)).eval()
+    patterns = CoAPolicy(PolicyConfig(select_patterns=True, **SMALL))
+    assert patterns.select_head[-1].out_features == 16
+    patterns.load_state_dict(patterns.widened_state(bits.state_dict()))
+    patterns.eval()
+    v = 3.0 * torch.randn(500, bits.select_head[0].in_features)
+    with torch.no_grad():
+        lb, lp = bits.select_head(v), patterns.select_head(v)
+    assert torch.equal(bits.selection(lb), patterns.selection(lp))
+    target = torch.rand(500, 4) > 0.5
+    torch.testing.assert_close(patterns.selection_loss(lp, target)["select"], 4 * bits.selection_loss(lb, target)["select"])
+    assert torch.equal(SELECT_PATTERNS[pattern_index(target)], target)
+    # labels from the three common patterns (all, holding, placing): learned as patterns
+    batch = _batch(patterns.cfg, b=6)
+    n = 6
+    batch["select_mask"] = SELECT_PATTERNS[torch.tensor([15, 3, 1, 15, 3, 1])]
+    opt = torch.optim.AdamW([p for k, p in patterns.named_parameters() if patterns.is_select_parameter(k)], lr=1e-2)
+    patterns.train()
+    for _ in range(40):
+        opt.zero_grad()
+        patterns.select_loss(batch)["total"].backward()
+        opt.step()
+    patterns.eval()
+    out = patterns.select_loss(batch)
+    assert float(out["select_error"]) == 0.0 and float(out["select"].detach()) < 0.1
+    with torch.no_grad():
+        chain = patterns.predict_chain(patterns.encode(batch["rgb"], batch["proprio"], batch["words"],
+                                                       batch["words_pad"]))
+    assert torch.equal(chain.select, batch["select_mask"]) and chain.select_logits.shape == (n, 16)
+    with pytest.raises(ValueError, match="select_patterns needs a selection"):
+        PolicyConfig(select_patterns=True, variant="dp")
+    saved = json.loads(PolicyConfig(**SMALL).to_json())
+    del saved["select_patterns"]  # a config written before the option existed
+    assert PolicyConfig.from_json(json.dumps(saved)).select_patterns is False
