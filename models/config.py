@@ -85,7 +85,7 @@ class PolicyConfig:
     select_fingers: bool = False
     # dynamic selection predicts one of the 16 patterns of selected affordances (a softmax over
     # whole patterns, SELECT_PATTERNS) rather than four independent bits: the labels use a few
-    # patterns, and independent bits can combine into ones no state has (object without grasp)
+    # patterns, and independent bits combine freely into rare ones (an object without its grasp)
     select_patterns: bool = False
 
     def __post_init__(self) -> None:

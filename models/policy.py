@@ -192,7 +192,7 @@ class CoAPolicy(nn.Module):
         if cfg.dynamic_selection:
             select = self.selection(logits)
         else:
-            select = torch.ones_like(logits, dtype=torch.bool)
+            select = torch.ones(logits.shape[0], 4, dtype=torch.bool)
         points, point_logits = self.locator(context.label_frame, context.label_tokens, v, track)
         shape = self.shape_head(v)
         half = 0.5 * torch.sigmoid(shape[:, :2])

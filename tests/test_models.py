@@ -455,6 +455,11 @@ def test_a_selection_over_patterns_starts_as_the_bits_and_learns_whole_patterns(
         chain = patterns.predict_chain(patterns.encode(batch["rgb"], batch["proprio"], batch["words"],
                                                        batch["words_pad"]))
     assert torch.equal(chain.select, batch["select_mask"]) and chain.select_logits.shape == (n, 16)
+    # with dynamic selection off, a pattern selection selects every affordance, as the bits do
+    off = CoAPolicy(PolicyConfig(select_patterns=True, dynamic_selection=False, **SMALL)).eval()
+    with torch.no_grad():
+        everything = off.predict_chain(off.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"]))
+    assert everything.select.shape == (n, 4) and bool(everything.select.all())
     with pytest.raises(ValueError, match="select_patterns needs a selection"):
         PolicyConfig(select_patterns=True, variant="dp")
     saved = json.loads(PolicyConfig(**SMALL).to_json())
