@@ -47,12 +47,13 @@ HEAD_PARTS = ("head", "text_tokens", "kind_emb", "overlay_vision", "fusion", "st
 #: dynamic selection's patterns (`PolicyConfig.select_patterns`): row p selects affordance k
 #: (object, grasp, spatial, movement) where bit 3 - k of p is set, so 15 selects all, 3 spatial
 #: and movement (holding), 1 movement alone
-SELECT_PATTERNS = torch.tensor([[(p >> (3 - k)) & 1 for k in range(4)] for p in range(16)], dtype=torch.bool)
+_PATTERN_BITS = 2 ** torch.arange(3, -1, -1)  # affordance k's bit in a pattern's index: 8, 4, 2, 1
+SELECT_PATTERNS = (torch.arange(16).unsqueeze(1) & _PATTERN_BITS) > 0
 
 
 def pattern_index(select: torch.Tensor) -> torch.Tensor:
     """(B, 4) bool selection -> (B,) its row in SELECT_PATTERNS."""
-    return (select.long() * torch.tensor([8, 4, 2, 1])).sum(1)
+    return (select.long() * _PATTERN_BITS).sum(1)
 
 
 @dataclass
