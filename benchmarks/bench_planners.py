@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 
-from coa_hybrid.env import Environment
-from coa_hybrid.expert import ExpertConfig, PlannerExpert
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.agents.planner.expert import ExpertConfig, PlannerExpert
 from planners.poses import top_down_pose
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.scene import TABLE, mirror_shapes
+from coa_hybrid.sim.scene import TABLE, mirror_shapes
 from coa_hybrid.tasks import make_task
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IKProblem, solve_ik

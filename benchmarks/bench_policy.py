@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coa_hybrid.agent import INFERENCE_THREADS, LoadedPolicy, PolicyAgent, load_policy
-from coa_hybrid.decoding import Decoding
-from coa_hybrid.env import Environment
+from coa_hybrid.agents.learned import INFERENCE_THREADS, LoadedPolicy, PolicyAgent, load_policy
+from coa_hybrid.policy.decoding import Decoding
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.tasks import make_task
-from coa_hybrid.train import task_vocabulary
-from coa_hybrid.training_data import Normalizer
+from coa_hybrid.training.stages import task_vocabulary
+from coa_hybrid.data.windows import Normalizer
 from models.config import PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
-from coa_hybrid.env import Environment
-from coa_hybrid.hybrid import HybridConfig, VerifiedAgent
+from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.agents.verified import HybridConfig, VerifiedAgent
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.scene import TABLE, mirror_shapes
+from coa_hybrid.sim.scene import TABLE, mirror_shapes
 from coa_hybrid.tasks import make_task
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IKProblem, solve_ik

@@ -30,8 +30,8 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid import action_space
-from coa_hybrid.dataset import demo_names
+from coa_hybrid.policy import action_space
+from coa_hybrid.data.store import demo_names
 
 LINKS = ("panda_link4", "panda_link5", "panda_link6")
 EXECUTE = 4  # actions of a chunk executed a decision (Decoding.execute's default)
@@ -73,7 +73,7 @@ def main() -> None:
                 g = f["data"][name]
                 demos.append((g["actions"][()], g["obs"]["proprio"][()]))
     if args.checkpoint is not None:
-        from coa_hybrid.agent import load_policy
+        from coa_hybrid.agents.learned import load_policy
 
         mean = np.asarray(load_policy(args.checkpoint).normalizer.proprio_mean[:7], float)
     else:

@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.agent import load_policy
+from coa_hybrid.agents.learned import load_policy
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
-from coa_hybrid.env import Environment
-from coa_hybrid.expert import HOLD_TOLERANCE
-from coa_hybrid.runner import RunConfig, environment_info, run_episode
-from coa_hybrid.scene import TABLE_TOP_Z
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.agents.planner.expert import HOLD_TOLERANCE
+from coa_hybrid.evaluation.runner import RunConfig, environment_info, run_episode
+from coa_hybrid.sim.scene import TABLE_TOP_Z
 from coa_hybrid.tasks import make_task
 from robots.pinocchio_panda import load_pinocchio_panda
 

@@ -56,7 +56,7 @@ _seed = _int_at_least(0, "an integer >= 0")
 
 def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
     """--execute, --samples, --in-range and --track: how a policy's chunks become commands
-    (coa_hybrid.decoding.Decoding). Naming any of them sets the whole decoding (the others at
+    (coa_hybrid.policy.decoding.Decoding). Naming any of them sets the whole decoding (the others at
     their defaults); naming none runs each checkpoint with the decoding it keeps, else the
     defaults. `keep`: the help of `coa-hybrid checkpoint`, which writes what they name."""
     use = "the decoding the checkpoint keeps" if keep else \
@@ -76,14 +76,14 @@ def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
 
 def _decoding(args: argparse.Namespace):
     """The Decoding the command line names, or None where it names none (the checkpoint's own)."""
-    from coa_hybrid.decoding import Decoding
+    from coa_hybrid.policy.decoding import Decoding
 
     named = {k: getattr(args, k) for k in ("execute", "samples", "in_range", "track") if getattr(args, k) is not None}
     return Decoding(**named) if named else None  # the unnamed ones at Decoding's defaults
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from coa_hybrid.runner import MODES
+    from coa_hybrid.evaluation.runner import MODES
     from coa_hybrid.tasks import TASKS
 
     p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "often, the default) or uniform training windows")
     t.add_argument("--quiet", action="store_true")
 
-    from coa_hybrid.ablate import ABLATION_VARIANTS
+    from coa_hybrid.evaluation.ablate import ABLATION_VARIANTS
 
     a = sub.add_parser("ablate", help="every mode (and variant) on the same seeds: table, paired tests, plot")
     a.add_argument("--task", required=True, choices=sorted(TASKS), help="task name (see `coa-hybrid tasks`)")
@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from coa_hybrid.runner import RunConfig, default_mode, run
+    from coa_hybrid.evaluation.runner import RunConfig, default_mode, run
 
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes, seed=args.seed,
                     out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
@@ -261,7 +261,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_ablate(args: argparse.Namespace) -> int:
-    from coa_hybrid.ablate import AblateConfig, ablate
+    from coa_hybrid.evaluation.ablate import AblateConfig, ablate
 
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
@@ -274,7 +274,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from coa_hybrid.collect import CollectConfig, collect
+    from coa_hybrid.data.collect import CollectConfig, collect
 
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
                         seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
@@ -292,7 +292,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_dataset(args: argparse.Namespace) -> int:
-    from coa_hybrid.dataset import dataset_info
+    from coa_hybrid.data.store import dataset_info
 
     info = dataset_info(args.path)
     cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
@@ -306,7 +306,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from coa_hybrid.show import load_demo, overlay_frames, record_live, write_overlays
+    from coa_hybrid.evaluation.show import load_demo, overlay_frames, record_live, write_overlays
 
     if args.data is not None:
         rgb, texts, camera = load_demo(args.data, args.demo)
@@ -318,7 +318,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
 
     r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
                           steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
@@ -335,8 +335,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_checkpoint(args: argparse.Namespace) -> int:
-    from coa_hybrid.agent import load_policy
-    from coa_hybrid.decoding import Decoding, save_decoding
+    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.decoding import Decoding, save_decoding
     from models.checkpoint import CheckpointError, load_checkpoint
 
     named = _decoding(args)

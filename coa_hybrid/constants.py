@@ -21,7 +21,7 @@ RGB, DEPTH, SEG = "rgb", "depth", "seg"
 GRASP_MIN_WIDTH = 0.004
 
 #: `coa-hybrid train --stage`: the whole policy, a new action head, the selection alone, the
-#: backbone and chain head (see coa_hybrid.train).
+#: backbone and chain head (see coa_hybrid.training.stages).
 TRAIN_STAGES = ("full", "head", "select", "chain")
 #: how the select and chain stages draw their training windows: "balanced", a window's weight
 #: 1/sqrt(the size of its selection-and-fingers group), so that rare states are seen; "uniform",

@@ -7,12 +7,12 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
-from coa_hybrid.agent import BUNDLED_CHECKPOINT
-from coa_hybrid.env import Environment
-from coa_hybrid.expert import PlannerExpert
+from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.agents.planner.expert import PlannerExpert
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.tasks import make_task
-from coa_hybrid.video import RolloutRecorder
+from coa_hybrid.evaluation.video import RolloutRecorder
 
 OUT = Path(__file__).resolve().parent / "images"
 
@@ -44,7 +44,7 @@ def main(seed: int = 2) -> None:
 def learned_figure(seeds: tuple[int, ...]) -> None:
     """The bundled policy's first predicted chain on layouts no demonstration was recorded on,
     drawn on its front camera (learned mode: as predicted)."""
-    from coa_hybrid.agent import PolicyAgent, load_policy
+    from coa_hybrid.agents.learned import PolicyAgent, load_policy
 
     lp = load_policy(BUNDLED_CHECKPOINT)
     env = Environment(make_task("CleanTrash", obstacles=True))
@@ -63,8 +63,8 @@ def learned_figure(seeds: tuple[int, ...]) -> None:
 def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:
     """Learned (left, thin, second palette) and verified (right) chains of the bundled policy at
     two decisions of a verified rollout, on the policy's front camera."""
-    from coa_hybrid.agent import load_policy
-    from coa_hybrid.hybrid import VerifiedAgent
+    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.agents.verified import VerifiedAgent
     from robots.pinocchio_panda import load_pinocchio_panda
 
     env = Environment(make_task("CleanTrash", obstacles=True))
@@ -89,9 +89,9 @@ def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:
 
 def affordance_figure(seed: int) -> None:
     """One frame per affordance type (and the whole chain) from a labelled live rollout."""
-    from coa_hybrid.chain_text import parse
-    from coa_hybrid.overlay import caption, draw_chain
-    from coa_hybrid.show import record_live
+    from coa_hybrid.affordances.text import parse
+    from coa_hybrid.affordances.overlay import caption, draw_chain
+    from coa_hybrid.evaluation.show import record_live
     import cv2
 
     rgb, texts, camera = record_live("CleanTrash", True, seed)

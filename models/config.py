@@ -23,7 +23,7 @@ HEAD_CONDITIONS = ("scene", "chain")
 HEAD_STATE_DIMS = {1: 24, 2: 31, 3: 33}
 #: What the action head's actions are, and their size: "joints", joint targets relative to the
 #: joints at the decision step + gripper (8); "tcp", TCP targets anchored on the chain's lifted
-#: grasp or placement + gripper (7; coa_hybrid.action_space), for a "chain" head only.
+#: grasp or placement + gripper (7; coa_hybrid.policy.action_space), for a "chain" head only.
 ACTION_SPACES = {"joints": 8, "tcp": 7}
 #: where the two finger widths sit in the proprioception (after the 7 joints)
 FINGERS = slice(7, 9)

@@ -29,7 +29,7 @@ def pose_q(panda):
 @pytest.fixture(scope="session")
 def data(tmp_path_factory):
     """Two CleanTrash demos with the pot (collected once per test session)."""
-    from coa_hybrid.collect import CollectConfig, collect
+    from coa_hybrid.data.collect import CollectConfig, collect
 
     path = tmp_path_factory.mktemp("data") / "ct.h5"
     r = collect(CollectConfig(task="CleanTrash", out=path, episodes=2, obstacles=True, seed=3, quiet=True))

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from coa_hybrid.ablate import mcnemar_exact, wilson_interval
+from coa_hybrid.evaluation.ablate import mcnemar_exact, wilson_interval
 from coa_hybrid.cli import main
 
 

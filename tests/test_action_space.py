@@ -1,4 +1,4 @@
-"""The TCP action space (coa_hybrid.action_space): targets anchored on the chain, back to joints by IK."""
+"""The TCP action space (coa_hybrid.policy.action_space): targets anchored on the chain, back to joints by IK."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coa_hybrid import action_space
+from coa_hybrid.policy import action_space
 from coa_hybrid.cli import main
 from robots.limits import HOME_Q
 
@@ -121,8 +121,8 @@ def test_follow_poses_does_not_clamp_a_pose_past_the_joint_range(panda):
 def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_anchor(data):
     """Every step's chunk, unnormalized and decoded about the anchor of that step's chain, gives
     back the expert's TCP targets; the anchor of a step whose chain holds a grasp is that grasp."""
-    from coa_hybrid.dataset import demo_names, open_dataset
-    from coa_hybrid.training_data import LIFT_SCALE, DemoWindows, HeadSamples, Normalizer
+    from coa_hybrid.data.store import demo_names, open_dataset
+    from coa_hybrid.data.windows import LIFT_SCALE, DemoWindows, HeadSamples, Normalizer
 
     base = DemoWindows(data).normalizer
     joints = HeadSamples(data, base, quiet=True)
@@ -158,7 +158,7 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
 
 
 def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, tmp_path, capsys, monkeypatch):
-    from coa_hybrid.train import TrainConfig
+    from coa_hybrid.training.stages import TrainConfig
     from coa_hybrid.errors import UserInputError
     from models.checkpoint import load_checkpoint
 
@@ -186,9 +186,9 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
         TrainConfig(data=data, out=tmp_path / "c", stage="head", init_from=ck, action_space="cartesian")
     # the learned mode decodes its chunks about the chain's anchor: a chunk that holds the TCP where
     # it is gives back the joints it started from, and one that moves it 1 cm along x moves it so
-    import coa_hybrid.agent as agent
-    from coa_hybrid.decoding import Decoding
-    from coa_hybrid.env import EnvConfig, Environment
+    import coa_hybrid.agents.learned as agent
+    from coa_hybrid.policy.decoding import Decoding
+    from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
 
@@ -251,7 +251,7 @@ def test_the_rest_posture_keeps_the_replayed_elbow_near_the_experts(data):
     `action_space.REST` keeps the elbow and forearm nearer the expert's than a pull towards the
     demos' mean joints (the rest posture used before); the TCP is reached either way. (Where the
     expert swung the elbow over, the base turned 2-2.6 rad, neither pull follows it.)"""
-    from coa_hybrid.dataset import demo_names, open_dataset
+    from coa_hybrid.data.store import demo_names, open_dataset
 
     arm = action_space.arm()
 

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                    SpatialAffordance)
-from coa_hybrid.env import Environment
-from coa_hybrid.overlay import COLOURS, draw_chain
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.affordances.overlay import COLOURS, draw_chain
 from coa_hybrid.tasks import make_task
 
 

@@ -2,9 +2,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                    SpatialAffordance)
-from coa_hybrid.chain_text import parse, serialize
+from coa_hybrid.affordances.text import parse, serialize
 
 coord = st.integers(-50, 600)
 point = st.tuples(coord, coord)

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from coa_hybrid.cli import main
-from coa_hybrid.collect import CollectConfig, collect, keep_demo
-from coa_hybrid.dagger import DaggerConfig, handover_time
-from coa_hybrid.dataset import open_dataset
-from coa_hybrid.decoding import Decoding
+from coa_hybrid.data.collect import CollectConfig, collect, keep_demo
+from coa_hybrid.agents.dagger import DaggerConfig, handover_time
+from coa_hybrid.data.store import open_dataset
+from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.errors import UserInputError
 from robots.limits import HOME_Q
 
@@ -90,7 +90,7 @@ def test_only_the_experts_part_is_recorded(dagger_demo, ck):
 
 
 def test_a_dagger_demo_trains_like_a_planner_demo(dagger_demo, data):
-    from coa_hybrid.training_data import DemoWindows
+    from coa_hybrid.data.windows import DemoWindows
 
     ds = DemoWindows([data, dagger_demo], n_obs=2, horizon=8)
     assert ds.demos_per_file[1] == 1 and len(ds) > 0
@@ -110,7 +110,7 @@ def test_dagger_cli_errors(ck, tmp_path, capsys):
 
 
 def test_joint_watch_hands_over_before_a_wrist_stop():
-    from coa_hybrid.dagger import joint_watch
+    from coa_hybrid.agents.dagger import joint_watch
     from robots.limits import FRANKA_LIMITS as L
 
     allowed = (L.q_min + 0.05, L.q_max - 0.05)
@@ -132,7 +132,7 @@ def test_joint_watch_hands_over_before_a_wrist_stop():
 def test_self_motion_hands_over_when_joints_turn_and_the_tcp_stays(panda):
     """The learned policy's base and wrist turn together through the arm's redundancy onto joint
     7's stop; the expert never turns a joint 0.45 rad in a chunk with the TCP within 3 cm."""
-    from coa_hybrid.dagger import self_motion
+    from coa_hybrid.agents.dagger import self_motion
 
     fk = panda.fk
     q0 = HOME_Q.copy()
@@ -168,10 +168,10 @@ def test_self_motion_hands_over_when_joints_turn_and_the_tcp_stays(panda):
 def test_a_hand_shut_on_nothing_hands_over_with_miss_handover(ck, panda):
     """The policy closes the hand where there is nothing to grasp: with `miss_handover` the expert
     takes over once the fingers have shut (a missed grasp), without it only the stall watch does."""
-    from coa_hybrid.agent import load_policy
+    from coa_hybrid.agents.learned import load_policy
     from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-    from coa_hybrid.dagger import DaggerAgent, missed_grasp
-    from coa_hybrid.env import EnvConfig, Environment
+    from coa_hybrid.agents.dagger import DaggerAgent, missed_grasp
+    from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
 
@@ -211,7 +211,7 @@ def test_miss_handover_needs_dagger(tmp_path, capsys):
 
 
 def test_direct_reach_allows_a_hand_above_or_just_beside_the_grasp():
-    from coa_hybrid.expert import DIRECT_NUDGE, direct_reach
+    from coa_hybrid.agents.planner.expert import DIRECT_NUDGE, direct_reach
 
     g = np.array([0.45, -0.1, 0.016])
     assert direct_reach(g + [0.0, 0.0, 0.05], g) is None  # straight above
@@ -225,10 +225,10 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
     """The policy brings the open hand down over its target: with `approach_handover` the planner
     takes over once the TCP is within that distance of the grasp point, and grasps straight from
     there (no retreat, no transit to a pre-grasp); the grasp holds the wad."""
-    from coa_hybrid.agent import load_policy
+    from coa_hybrid.agents.learned import load_policy
     from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-    from coa_hybrid.dagger import DaggerAgent
-    from coa_hybrid.env import EnvConfig, Environment
+    from coa_hybrid.agents.dagger import DaggerAgent
+    from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
 

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from coa_hybrid.cli import main
-from coa_hybrid.collect import CollectConfig, collect
-from coa_hybrid.dataset import dataset_info, demo_names, open_dataset, open_for_collection, read_stats
+from coa_hybrid.data.collect import CollectConfig, collect
+from coa_hybrid.data.store import dataset_info, demo_names, open_dataset, open_for_collection, read_stats
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.training_data import DemoWindows
+from coa_hybrid.data.windows import DemoWindows
 
 
 def test_layout_of_a_demo(data):
@@ -128,7 +128,7 @@ def test_collect_command_and_its_errors(tmp_path, capsys):
 
 
 def test_training_is_seeded_and_resumes_exactly(data, tmp_path):
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
     from models.checkpoint import load_checkpoint
 
     # with dropout: its masks are drawn per step, so a resumed run draws the same ones
@@ -209,7 +209,7 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     import json
     import shutil
 
-    from coa_hybrid.decoding import DECODING_FILE, Decoding, load_decoding
+    from coa_hybrid.policy.decoding import DECODING_FILE, Decoding, load_decoding
 
     kept = tmp_path / "kept"
     shutil.copytree(ck, kept)
@@ -268,7 +268,7 @@ def test_in_range_decoding_counts_the_chunks_it_never_sends(ck, tmp_path, monkey
     import json
     from types import SimpleNamespace
 
-    import coa_hybrid.agent as agent
+    import coa_hybrid.agents.learned as agent
     from robots.limits import HOME_Q
 
     args = ["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck), "--seed", "4",
@@ -294,9 +294,9 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     import numpy as np
     import torch
 
-    import coa_hybrid.agent as agent
-    from coa_hybrid.decoding import Decoding
-    from coa_hybrid.env import EnvConfig, Environment
+    import coa_hybrid.agents.learned as agent
+    from coa_hybrid.policy.decoding import Decoding
+    from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
     from models.policy import CoAPolicy
@@ -343,7 +343,7 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     rep = json.loads((tmp_path / "a" / "episode_0000.json").read_text())
     assert rep["run"]["decoding"] == {"execute": 4, "samples": 1, "track": 1, "source": "command line"}
     lp.policy.cfg = dataclasses.replace(lp.policy.cfg, dynamic_selection=False)
-    import coa_hybrid.runner as runner
+    import coa_hybrid.evaluation.runner as runner
     monkeypatch.setattr(runner, "load_policy", lambda path: lp)
     capsys.readouterr()
     assert main(run + ["--track", "2", "--out", str(tmp_path / "b")]) == 2
@@ -404,8 +404,8 @@ def test_perturbed_demonstrations_record_the_clean_plan(data, tmp_path):
 
 
 def test_perturbation_offsets_vanish_at_segment_ends():
-    from coa_hybrid.env import Environment
-    from coa_hybrid.expert import ExpertConfig, PlannerExpert
+    from coa_hybrid.sim.env import Environment
+    from coa_hybrid.agents.planner.expert import ExpertConfig, PlannerExpert
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
 
@@ -466,7 +466,7 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
     assert report["outcome"]["success"]  # each wad dropped from there lands in the bin
     # the recorded carries: joint positions while held, by forward kinematics
     from robots.pinocchio_panda import load_pinocchio_panda
-    from coa_hybrid.env import Environment
+    from coa_hybrid.sim.env import Environment
     from coa_hybrid.tasks import make_task
     env = Environment(make_task("CleanTrash", obstacles=True))
     env.reset(3)
@@ -485,9 +485,9 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
 def test_head_samples_lift_the_chain_onto_the_objects(data):
     """The head stage's view: every step in memory, the robot's state by forward kinematics and
     the chain's grasp point lifted by the depth image onto the trash it points at."""
-    from coa_hybrid.env import Environment
+    from coa_hybrid.sim.env import Environment
     from coa_hybrid.tasks import make_task
-    from coa_hybrid.training_data import LIFT_SCALE, HeadSamples
+    from coa_hybrid.data.windows import LIFT_SCALE, HeadSamples
     from robots.pinocchio_panda import load_pinocchio_panda
 
     base = DemoWindows(data).normalizer
@@ -527,7 +527,7 @@ def test_head_samples_can_condition_on_the_chain_the_policy_predicts(data, ck, t
     """--predicted-chain: at a share of the steps the head reads the chain the init's backbone and
     chain head predict from that step's observation history (as in closed loop), not the label;
     the other steps and every action label stay as they were."""
-    from coa_hybrid.training_data import HeadSamples, Normalizer
+    from coa_hybrid.data.windows import HeadSamples, Normalizer
     from models.checkpoint import load_checkpoint
     from models.tokenizer import Tokenizer
 
@@ -572,7 +572,7 @@ def test_head_samples_can_condition_on_the_chain_the_policy_predicts(data, ck, t
 
 
 def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, tmp_path, capsys):
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
     from models.checkpoint import load_checkpoint, weights_sha256
 
     out = tmp_path / "head"
@@ -639,7 +639,7 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     import torch
 
     from coa_hybrid.cli import main
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
     from models.checkpoint import load_checkpoint, weights_sha256
 
     kw = dict(data=(data,), stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True, lr=3e-3)
@@ -659,7 +659,7 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     assert st4["normalizer"] == load_checkpoint(ck)[1]["normalizer"]  # the backbone's statistics, kept
     assert set(st4["log"][0]["train"]) == {"select", "select_error", "total"}
     # the draws are balanced over (selection, fingers shut / part-closed / open) groups
-    from coa_hybrid.training_data import DemoWindows
+    from coa_hybrid.data.windows import DemoWindows
     ds = DemoWindows(data, overlay=False)
     groups = ds.selection_groups(0.004, 0.04)
     assert st4["selection_groups"] == len(set(groups.tolist()) - {-1}) >= 2 and st4["contradicting_windows"] == 0
@@ -697,7 +697,7 @@ def test_the_select_stage_can_give_the_selection_the_fingers_and_resumes_exactly
     import torch
 
     from coa_hybrid.cli import main
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
     from models.checkpoint import load_checkpoint
 
     kw = dict(data=(data,), stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True, lr=3e-3,
@@ -730,7 +730,7 @@ def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly
     import torch
 
     from coa_hybrid.cli import main
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
     from models.checkpoint import load_checkpoint, weights_sha256
 
     head = tmp_path / "head"
@@ -777,10 +777,10 @@ def test_grasp_features_give_the_wrist_turn_mod_half_a_turn_and_the_offset_at_cm
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    from coa_hybrid.affordance import GraspAffordance
-    from coa_hybrid.env import Environment
+    from coa_hybrid.affordances.types import GraspAffordance
+    from coa_hybrid.sim.env import Environment
     from coa_hybrid.tasks import make_task
-    from coa_hybrid.training_data import FINE_SCALE, grasp_features
+    from coa_hybrid.data.windows import FINE_SCALE, grasp_features
 
     env = Environment(make_task("CleanTrash", obstacles=True))
     env.reset(0)
@@ -821,8 +821,8 @@ def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    from coa_hybrid.action_space import home_tcp_yaw
-    from coa_hybrid.training_data import natural_turn
+    from coa_hybrid.policy.action_space import home_tcp_yaw
+    from coa_hybrid.data.windows import natural_turn
     from planners.poses import natural_yaw, top_down_pose, wrap
 
     @settings(max_examples=200, deadline=None)
@@ -842,7 +842,7 @@ def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
 
 
 def test_head_feature_set_2_extends_set_1_with_the_grasp_terms_and_what_the_chain_holds(data):
-    from coa_hybrid.training_data import FINE_SCALE, LIFT_SCALE, HeadSamples
+    from coa_hybrid.data.windows import FINE_SCALE, LIFT_SCALE, HeadSamples
 
     base = DemoWindows(data).normalizer
     one = HeadSamples(data, base, quiet=True).arrays
@@ -863,7 +863,7 @@ def test_head_feature_set_2_extends_set_1_with_the_grasp_terms_and_what_the_chai
 
 
 def test_head_feature_set_3_extends_set_2_with_the_turn_on_the_planners_branch(data):
-    from coa_hybrid.training_data import HeadSamples
+    from coa_hybrid.data.windows import HeadSamples
 
     base = DemoWindows(data).normalizer
     two = HeadSamples(data, base, quiet=True, head_features=2).arrays["head_state"]
@@ -928,7 +928,7 @@ def test_the_select_stage_can_learn_whole_patterns_from_uniform_draws(ck, data, 
     import torch
 
     from coa_hybrid.cli import main
-    from coa_hybrid.train import TrainConfig, train
+    from coa_hybrid.training.stages import TrainConfig, train
     from models.checkpoint import load_checkpoint
 
     out = tmp_path / "p4"
@@ -956,7 +956,7 @@ def test_the_select_stage_can_learn_whole_patterns_from_uniform_draws(ck, data, 
 
 
 def test_window_draws_weigh_groups_balanced_or_alike_and_leave_out_contradictions():
-    from coa_hybrid.train import window_weights
+    from coa_hybrid.training.stages import window_weights
 
     groups = np.array([0, 0, 0, 0, 1, -1, 2, 2])
     np.testing.assert_allclose(window_weights(groups, "uniform"), [1, 1, 1, 1, 1, 0, 1, 1])

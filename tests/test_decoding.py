@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from coa_hybrid.decoding import DECODING_FILE, Decoding, choose_chunk, in_range_mask, load_decoding, save_decoding
+from coa_hybrid.policy.decoding import DECODING_FILE, Decoding, choose_chunk, in_range_mask, load_decoding, save_decoding
 from coa_hybrid.errors import UserInputError
 
 

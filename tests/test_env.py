@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from coa_hybrid.env import EnvConfig, Environment
+from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.tasks import make_task
 from robots.cameras import project

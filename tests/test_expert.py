@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from coa_hybrid.env import Environment
-from coa_hybrid.expert import PlannerExpert
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.agents.planner.expert import PlannerExpert
 from planners.poses import top_down_pose
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.runner import RunConfig, run_episode, environment_info
+from coa_hybrid.evaluation.runner import RunConfig, run_episode, environment_info
 from coa_hybrid.tasks import make_task
 
 
@@ -70,7 +70,7 @@ def test_an_unreachable_goal_aborts_with_a_failed_check(env, panda):
 
 
 def test_a_trajectory_through_an_obstacle_is_never_executed(env, panda):
-    from coa_hybrid.expert import EpisodeAborted
+    from coa_hybrid.agents.planner.expert import EpisodeAborted
     from planners.ik import IKProblem, solve_ik
     from planners.shapes import box_shape
     from planners.timing import JointTrajectory

@@ -4,12 +4,12 @@ import cv2
 import numpy as np
 import pytest
 
-from coa_hybrid.collect import DemoRecorder, object_box
-from coa_hybrid.env import Environment
-from coa_hybrid.labels import LabelConfig, kmeans_medoids, mask_box, spatial_points
+from coa_hybrid.data.collect import DemoRecorder, object_box
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.affordances.labels import LabelConfig, kmeans_medoids, mask_box, spatial_points
 from planners.path import resample_polyline
-from coa_hybrid.runner import RunConfig, environment_info, run_episode
-from coa_hybrid.scene import mirror_shapes
+from coa_hybrid.evaluation.runner import RunConfig, environment_info, run_episode
+from coa_hybrid.sim.scene import mirror_shapes
 from coa_hybrid.tasks import make_task
 from planners.placement import free_placements
 
@@ -145,7 +145,7 @@ def test_selection_drops_object_and_grasp_while_holding(demo):
     no_box = ~aff["select_mask"][:, 0]
     assert set(status[no_box]) <= {"hidden", "held", "none"}
     # the text says the same as the arrays
-    from coa_hybrid.chain_text import parse
+    from coa_hybrid.affordances.text import parse
     for i in range(0, len(aff["text"]), 9):
         assert parse(str(aff["text"][i])).chain.select_mask == tuple(aff["select_mask"][i])
 

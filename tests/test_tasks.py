@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from coa_hybrid.errors import UnknownTaskError, UserInputError
-from coa_hybrid.env import Environment
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.tasks import TASKS, make_task
 from coa_hybrid.tasks.clean_trash import BIN_INNER_HALF, POT, POT_RADIUS, _segment_distance
 

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from coa_hybrid.env import EnvConfig, Environment  # coa_hybrid first: MUJOCO_GL before mujoco
-from coa_hybrid.scene import TABLE, mirror_shapes
+from coa_hybrid.sim.env import EnvConfig, Environment  # coa_hybrid first: MUJOCO_GL before mujoco
+from coa_hybrid.sim.scene import TABLE, mirror_shapes
 from coa_hybrid.tasks import make_task
 from coa_hybrid.tasks.clean_trash import BIN_INNER_HALF, POT
 from planners.collision import CollisionQuery, CollisionWorld
@@ -236,12 +236,12 @@ def test_filter_limits_are_the_franka_ones(filt):
 
 # ---- a whole chain in pixels, through the verified agent's lifting -------------------------------
 def test_a_pixel_chain_is_lifted_verified_and_refined(ck, panda):
-    from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+    from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                        SpatialAffordance)
-    from coa_hybrid.agent import load_policy
-    from coa_hybrid.chain_text import parse
-    from coa_hybrid.hybrid import VerifiedAgent
-    from coa_hybrid.labels import mask_box
+    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.affordances.text import parse
+    from coa_hybrid.agents.verified import VerifiedAgent
+    from coa_hybrid.affordances.labels import mask_box
     from coa_hybrid.report import SafetyReport
 
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
@@ -282,8 +282,8 @@ def test_a_retreat_may_leave_the_trash_behind_but_never_the_pot(ck, panda, pose_
     straight up may leave that wad behind unchecked, never the protected pot."""
     from itertools import product
 
-    from coa_hybrid.agent import load_policy
-    from coa_hybrid.hybrid import VerifiedAgent
+    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.agents.verified import VerifiedAgent
     from coa_hybrid.report import SafetyReport
 
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
@@ -348,9 +348,9 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
     closing the fingers are wider than GRASP_MIN_WIDTH whether or not they will close on the
     wad: judged then, an empty hand was taken for a grasp (and the DAgger planner then carried
     nothing to the bin, labelled "held"). Without gravity the wad stays where it is put."""
-    from coa_hybrid.agent import load_policy
+    from coa_hybrid.agents.learned import load_policy
     from coa_hybrid.constants import GRASP_MIN_WIDTH
-    from coa_hybrid.hybrid import VerifiedAgent
+    from coa_hybrid.agents.verified import VerifiedAgent
     from coa_hybrid.report import SafetyReport
 
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())

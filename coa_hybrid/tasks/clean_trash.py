@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from coa_hybrid.scene import TABLE_TOP_Z, world_geom
+from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, object_position, register
 
 BIN = "bin"

@@ -18,23 +18,23 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.env import FATAL_WARNINGS, EnvConfig, Environment
+from coa_hybrid.sim.env import FATAL_WARNINGS, EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.agent import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
-from coa_hybrid.decoding import Decoding
-from coa_hybrid.expert import ExpertConfig, PlanStats, PlannerExpert
-from coa_hybrid.dagger import DaggerAgent, DaggerConfig, handover_time
-from coa_hybrid.hybrid import VerifiedAgent
+from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.policy.decoding import Decoding
+from coa_hybrid.agents.planner.expert import ExpertConfig, PlanStats, PlannerExpert
+from coa_hybrid.agents.dagger import DaggerAgent, DaggerConfig, handover_time
+from coa_hybrid.agents.verified import VerifiedAgent
 from coa_hybrid.report import Check, SafetyReport, summarize, summary_markdown, write_json
 from coa_hybrid.tasks import make_task
-from coa_hybrid.video import RolloutRecorder
+from coa_hybrid.evaluation.video import RolloutRecorder
 from planners.path import CHECK_RESOLUTION
 from planners.timing import LIMIT_UNITS, check_limits
 from robots.pinocchio_panda import load_pinocchio_panda
 
 MODES = ("planner", "learned", "verified")
 POLICY_MODES = ("learned", "verified")
-#: collect --dagger's episodes: the policy, then the planner from where it left off (coa_hybrid.dagger)
+#: collect --dagger's episodes: the policy, then the planner from where it left off (coa_hybrid.agents.dagger)
 DAGGER = "dagger"
 
 

@@ -43,9 +43,9 @@ import numpy as np
 
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.expert import FINGERS_SETTLED
-from coa_hybrid.hybrid import VerifiedAgent
-from coa_hybrid.scene import mirror_shapes
+from coa_hybrid.agents.planner.expert import FINGERS_SETTLED
+from coa_hybrid.agents.verified import VerifiedAgent
+from coa_hybrid.sim.scene import mirror_shapes
 from planners.collision import CollisionQuery
 from robots.limits import JointLimits
 

@@ -8,10 +8,10 @@ import cv2
 import imageio.v2 as imageio
 import numpy as np
 
-from coa_hybrid.chain_text import parse
-from coa_hybrid.dataset import demo_names, open_dataset
+from coa_hybrid.affordances.text import parse
+from coa_hybrid.data.store import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.overlay import caption, draw_chain
+from coa_hybrid.affordances.overlay import caption, draw_chain
 
 
 def overlay_frames(rgb: np.ndarray, texts: list[str], *, scale: int = 3, camera: str = "front") -> list[np.ndarray]:
@@ -58,9 +58,9 @@ def write_overlays(frames: list[np.ndarray], out: Path, *, every: int = 10, vide
 
 def record_live(task: str, obstacles: bool, seed: int) -> tuple[np.ndarray, list[str], str]:
     """Roll out one planner-only episode and label it, as `collect` would."""
-    from coa_hybrid.collect import LABEL_CAMERA, DemoRecorder
-    from coa_hybrid.env import Environment
-    from coa_hybrid.runner import RunConfig, environment_info, run_episode
+    from coa_hybrid.data.collect import LABEL_CAMERA, DemoRecorder
+    from coa_hybrid.sim.env import Environment
+    from coa_hybrid.evaluation.runner import RunConfig, environment_info, run_episode
     from coa_hybrid.tasks import make_task
     from robots.pinocchio_panda import load_pinocchio_panda
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
-from coa_hybrid.env import Environment
-from coa_hybrid.affordance import AffordanceChain
-from coa_hybrid.overlay import ALT_COLOURS, caption, draw_chain, draw_world
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.affordances.types import AffordanceChain
+from coa_hybrid.affordances.overlay import ALT_COLOURS, caption, draw_chain, draw_world
 
 
 class RolloutRecorder:

@@ -17,9 +17,9 @@ from typing import Callable
 import numpy as np
 
 from coa_hybrid.constants import GRASP_MIN_WIDTH
-from coa_hybrid.env import Environment
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.report import Check, SafetyReport
-from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
+from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.ik import IK_SOLVERS, IKProblem, IKResult, solve_ik

@@ -21,17 +21,17 @@ from typing import Callable
 import numpy as np
 import torch
 
-from coa_hybrid import action_space
-from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+from coa_hybrid.policy import action_space
+from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                    SpatialAffordance)
-from coa_hybrid.chain_text import serialize
+from coa_hybrid.affordances.text import serialize
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-from coa_hybrid.decoding import Decoding, choose_chunk, in_range_mask, load_decoding
-from coa_hybrid.env import Environment
+from coa_hybrid.policy.decoding import Decoding, choose_chunk, in_range_mask, load_decoding
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.errors import UnsafeCommandError, UserInputError
-from coa_hybrid.overlay import draw_chain
+from coa_hybrid.affordances.overlay import draw_chain
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.training_data import Normalizer, chain_anchor, head_state_features
+from coa_hybrid.data.windows import Normalizer, chain_anchor, head_state_features
 from models.checkpoint import CheckpointError, load_checkpoint, weights_sha256
 from models.policy import ChainTensors, CoAPolicy
 from models.tokenizer import Tokenizer
@@ -39,7 +39,7 @@ from robots.limits import FRANKA_LIMITS
 
 INFERENCE_THREADS = 1
 #: Where the bundled checkpoint lives (the repository's checkpoints/ folder).
-BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "coa_cleantrash"
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "coa_cleantrash"
 
 
 @dataclass
@@ -226,7 +226,7 @@ class PolicyAgent:
             self._tracked = self.lp.policy.tracked_points(chain).detach() if keep else None
         used = chain_to_pixels(chain, 0, wh, cam, self.label) if chain is not None else None
         chunks, norm = actions.numpy(), self.lp.normalizer
-        if tcp_space:  # TCP targets anchored on the chain, to joints by IK (coa_hybrid.action_space)
+        if tcp_space:  # TCP targets anchored on the chain, to joints by IK (coa_hybrid.policy.action_space)
             def absolute_of(a: np.ndarray) -> tuple[np.ndarray, bool]:
                 targets, reached = action_space.decode(norm.unnormalize_actions(a), q, anchor[-1],
                                                        rest=action_space.REST)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from coa_hybrid.affordance import AFFORDANCE_TYPES, KINDS, AffordanceChain, ObjectAffordance
+from coa_hybrid.affordances.types import AFFORDANCE_TYPES, KINDS, AffordanceChain, ObjectAffordance
 
 _KEY = re.compile(r"(object|grasp|spatial|movement)\s*:", re.IGNORECASE)
 _NUM = r"[-+]?\d+(?:\.\d+)?"

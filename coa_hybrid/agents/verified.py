@@ -29,17 +29,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coa_hybrid.affordance import AffordanceChain, GraspAffordance, MovementAffordance, SpatialAffordance
-from coa_hybrid.agent import LoadedPolicy, PolicyAgent
-from coa_hybrid.chain_text import serialize
+from coa_hybrid.affordances.types import AffordanceChain, GraspAffordance, MovementAffordance, SpatialAffordance
+from coa_hybrid.agents.learned import LoadedPolicy, PolicyAgent
+from coa_hybrid.affordances.text import serialize
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
-from coa_hybrid.decoding import Decoding
-from coa_hybrid.env import SEG_ROBOT, Environment
+from coa_hybrid.policy.decoding import Decoding
+from coa_hybrid.sim.env import SEG_ROBOT, Environment
 from coa_hybrid.errors import UnsafeCommandError
-from coa_hybrid.expert import FINGERS_SETTLED, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig, PlannerExpert
-from coa_hybrid.labels import mask_box
+from coa_hybrid.agents.planner.expert import FINGERS_SETTLED, HOLD_TOLERANCE, EpisodeAborted, ExpertConfig, PlannerExpert
+from coa_hybrid.affordances.labels import mask_box
 from coa_hybrid.report import Check, SafetyReport
-from coa_hybrid.scene import TABLE, TABLE_TOP_Z, mirror_shapes
+from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
 from planners.path import check_path

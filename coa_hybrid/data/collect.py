@@ -17,18 +17,18 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.affordance import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
+from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                    SpatialAffordance)
-from coa_hybrid.chain_text import serialize
-from coa_hybrid.dagger import DaggerConfig
-from coa_hybrid.decoding import Decoding
-from coa_hybrid.dataset import demo_names, open_for_collection, update_stats, write_demo
-from coa_hybrid.env import EnvConfig, Environment
+from coa_hybrid.affordances.text import serialize
+from coa_hybrid.agents.dagger import DaggerConfig
+from coa_hybrid.policy.decoding import Decoding
+from coa_hybrid.data.store import demo_names, open_for_collection, update_stats, write_demo
+from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.expert import ExpertConfig
-from coa_hybrid.labels import LabelConfig, mask_box, spatial_points
+from coa_hybrid.agents.planner.expert import ExpertConfig
+from coa_hybrid.affordances.labels import LabelConfig, mask_box, spatial_points
 from planners.path import resample_polyline
-from coa_hybrid.scene import mirror_shapes
+from coa_hybrid.sim.scene import mirror_shapes
 from coa_hybrid.tasks import make_task
 
 #: Cameras the policy sees, and the one the affordances are drawn in.
@@ -226,7 +226,7 @@ class CollectConfig:
     clearance: float = ExpertConfig.clearance  # [m] the expert's margin from every obstacle in transit
     travel_height: float = ExpertConfig.travel_height  # [m] the expert's over-the-top TCP height; 0: off
     wrist_margin: float = ExpertConfig.wrist_margin  # [rad] the expert's joint-7 margin from its stops; 0: off
-    dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.dagger) instead
+    dagger: Path | None = None  # a policy checkpoint: record DAgger episodes (coa_hybrid.agents.dagger) instead
     handover_max: float = DaggerConfig.handover_max  # [s] with dagger: the latest hand-over to the expert
     handover_min: float = DaggerConfig.handover_min  # [s] with dagger: the earliest drawn hand-over
     stop_margin: float = DaggerConfig.stop_margin  # [rad] with dagger: hand over this close to a wrist stop
@@ -286,7 +286,7 @@ def keep_demo(report: dict) -> bool:
 
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:
     """Run the planner-only expert until `cfg.episodes` demos are kept; resumes an existing file."""
-    from coa_hybrid.runner import DAGGER, RunConfig, environment_info, git_sha, run_episode
+    from coa_hybrid.evaluation.runner import DAGGER, RunConfig, environment_info, git_sha, run_episode
     from robots.pinocchio_panda import load_pinocchio_panda
 
     task = make_task(cfg.task, obstacles=cfg.obstacles)
@@ -305,7 +305,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         panda = load_pinocchio_panda()
         policy = None
         if cfg.dagger is not None:
-            from coa_hybrid.agent import load_policy
+            from coa_hybrid.agents.learned import load_policy
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
                             clearance=cfg.clearance, travel_height=cfg.travel_height, wrist_margin=cfg.wrist_margin, mode=DAGGER if cfg.dagger else "planner",

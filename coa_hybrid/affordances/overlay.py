@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from coa_hybrid.affordance import AffordanceChain
+from coa_hybrid.affordances.types import AffordanceChain
 from robots.cameras import project
 
 COLOURS = {

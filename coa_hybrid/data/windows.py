@@ -36,13 +36,13 @@ from torch.utils.data import Dataset
 
 from tqdm import tqdm
 
-from coa_hybrid import action_space
-from coa_hybrid.action_space import anchor_point, arm
-from coa_hybrid.affordance import AffordanceChain, GraspAffordance
-from coa_hybrid.chain_text import parse
-from coa_hybrid.dataset import demo_names, open_dataset
+from coa_hybrid.policy import action_space
+from coa_hybrid.policy.action_space import anchor_point, arm
+from coa_hybrid.affordances.types import AffordanceChain, GraspAffordance
+from coa_hybrid.affordances.text import parse
+from coa_hybrid.data.store import demo_names, open_dataset
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.overlay import draw_chain
+from coa_hybrid.affordances.overlay import draw_chain
 from models.config import ACTION_SPACES, HEAD_STATE_DIMS
 from planners.poses import closing_yaw, natural_yaw, wrap
 from robots.cameras import PinholeCamera
@@ -67,7 +67,7 @@ class Normalizer:
     proprio_mean: np.ndarray
     proprio_std: np.ndarray
     # what the actions are (models.config.ACTION_SPACES): "joints", joint targets relative to the
-    # joints; "tcp", TCP targets anchored on the chain (coa_hybrid.action_space)
+    # joints; "tcp", TCP targets anchored on the chain (coa_hybrid.policy.action_space)
     space: str = "joints"
 
     @classmethod
@@ -100,7 +100,7 @@ class Normalizer:
 
     def _joint_space(self) -> None:
         if self.space != "joints":
-            raise ValueError(f"these statistics are of {self.space!r} actions (coa_hybrid.action_space), not joints")
+            raise ValueError(f"these statistics are of {self.space!r} actions (coa_hybrid.policy.action_space), not joints")
 
     def _span(self) -> np.ndarray:
         return np.maximum(self.action_max - self.action_min, 1e-6)
@@ -204,7 +204,7 @@ def lift_targets(chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarra
 
 
 def chain_anchor(chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray, tcp: np.ndarray) -> np.ndarray:
-    """(2,) the TCP action space's anchor (`coa_hybrid.action_space`): the x-y of the mean of the
+    """(2,) the TCP action space's anchor (`coa_hybrid.policy.action_space`): the x-y of the mean of the
     chain's lifted grasp points, else of its lifted placement points, else of the TCP (3,)."""
     lifted = lift_targets(chain, camera, depth)
     return anchor_point(*(None if a is None else np.mean(a.world, axis=0) for a in (lifted.grasp, lifted.spatial)),
@@ -270,7 +270,7 @@ class HeadSamples:
 
     `action_space` (models.config.ACTION_SPACES): "joints", each chunk's joint targets relative to
     the joints at its step; "tcp", its TCP targets anchored on that step's chain
-    (`coa_hybrid.action_space`, the anchor from the chain that conditions the head: the label, or
+    (`coa_hybrid.policy.action_space`, the anchor from the chain that conditions the head: the label, or
     the predicted chain where one is used). `proprio_normalizer`: the statistics the backbone was
     trained with (kept); the actions are normalized by the range of the demos `stats_demos` (indices into all the files' demos, file
     0's first; all by default: pass the training split), or, with `keep_action_range`, by the
@@ -347,7 +347,7 @@ class HeadSamples:
         (as `agent.PolicyAgent` feeds it: the same cameras, history and normalization), as the head
         reads it (normalized geometry and selection) and in pixels (for the overlay and lifting).
         `proprio` (T, 16): the demo's, as recorded."""
-        from coa_hybrid.agent import chain_to_pixels
+        from coa_hybrid.agents.learned import chain_to_pixels
 
         policy = self.chain_policy
         n_obs, T = policy.cfg.n_obs, len(proprio)

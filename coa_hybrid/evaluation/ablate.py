@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.decoding import Decoding
+from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.report import summarize, summary_markdown, write_json
 
@@ -50,7 +50,7 @@ class AblateConfig:
     decoding: Decoding | None = None  # the policy rows' decoding (the same for all); None: each checkpoint's own
 
     def __post_init__(self) -> None:
-        from coa_hybrid.runner import MODES
+        from coa_hybrid.evaluation.runner import MODES
 
         bad = [m for m in self.modes if m not in MODES]
         if bad or not self.modes:
@@ -68,7 +68,7 @@ class AblateConfig:
         return out
 
     def checkpoint_for(self, variant: str) -> Path:
-        from coa_hybrid.agent import BUNDLED_CHECKPOINT
+        from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT
 
         if variant in ("coa", "noselect"):
             path = Path(self.checkpoint) if self.checkpoint is not None else BUNDLED_CHECKPOINT
@@ -133,9 +133,9 @@ _CACHE: dict = {}
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
     row, mode, variant, seed, ckpt, task, obstacles, time_limit, decoding = job
-    from coa_hybrid.agent import load_policy
-    from coa_hybrid.env import EnvConfig, Environment
-    from coa_hybrid.runner import RunConfig, environment_info, git_sha, run_episode
+    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.sim.env import EnvConfig, Environment
+    from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
     from coa_hybrid.tasks import make_task
     from robots.pinocchio_panda import load_pinocchio_panda
 
@@ -162,7 +162,7 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
 
 def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
     """Run every row on the same seeds; write each row's run directory, ablation.json/.md/.png."""
-    from coa_hybrid.runner import environment_info, prepare_out
+    from coa_hybrid.evaluation.runner import environment_info, prepare_out
 
     rows = cfg.rows()
     ckpts = {v: str(cfg.checkpoint_for(v)) for m, v in rows if m != "planner"}

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, TRAIN_STAGES, WINDOW_DRAWS
 from coa_hybrid.errors import UserInputError
 from coa_hybrid.tasks import TASKS
-from coa_hybrid.training_data import DemoWindows, HeadSamples, Normalizer
+from coa_hybrid.data.windows import DemoWindows, HeadSamples, Normalizer
 from models.checkpoint import (CheckpointError, load_checkpoint, restore_optimizer, save_checkpoint,
                                weights_sha256)
 from models.config import ACTION_SPACES, HEAD_STATE_DIMS, VARIANTS, PolicyConfig

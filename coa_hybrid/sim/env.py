@@ -20,7 +20,7 @@ import numpy as np
 
 from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM
 from coa_hybrid.errors import CoaError, UnsafeCommandError, UserInputError
-from coa_hybrid.scene import TABLE, build_base_spec, object_of_geom
+from coa_hybrid.sim.scene import TABLE, build_base_spec, object_of_geom
 from coa_hybrid.tasks.base import Task
 from robots.cameras import CAMERAS, PinholeCamera, intrinsics_matrix, mujoco_to_opencv
 from robots.description import TCP_FRAME
