@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from coa_hybrid.agents.learned import INFERENCE_THREADS, LoadedPolicy, PolicyAgent, load_policy
+from coa_hybrid.agents.learned import LoadedPolicy, PolicyAgent
+from coa_hybrid.policy.loading import load_policy, INFERENCE_THREADS
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.report import SafetyReport

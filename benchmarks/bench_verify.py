@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.agents.learned import PolicyAgent
+from coa_hybrid.policy.loading import load_policy, BUNDLED_CHECKPOINT
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.agents.verified import HybridConfig, VerifiedAgent
 from coa_hybrid.report import SafetyReport

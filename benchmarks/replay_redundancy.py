@@ -73,7 +73,7 @@ def main() -> None:
                 g = f["data"][name]
                 demos.append((g["actions"][()], g["obs"]["proprio"][()]))
     if args.checkpoint is not None:
-        from coa_hybrid.agents.learned import load_policy
+        from coa_hybrid.policy.loading import load_policy
 
         mean = np.asarray(load_policy(args.checkpoint).normalizer.proprio_mean[:7], float)
     else:

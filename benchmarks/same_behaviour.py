@@ -17,6 +17,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -48,8 +49,11 @@ def record(out: Path, seeds: list[int], time_limit: float | None) -> None:
 
 
 def _report(path: Path) -> dict:
+    """The report without what names the checkout: its git sha and the folder it lies in."""
     doc = json.loads(path.read_text())
     doc["run"].pop("git_sha", None)
+    for check in doc["checks"]:
+        check["message"] = re.sub(r"\S*/(checkpoints/)", r"\1", check["message"])
     return doc
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.agents.learned import load_policy
+from coa_hybrid.policy.loading import load_policy
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.agents.planner.expert import HOLD_TOLERANCE

@@ -335,7 +335,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_checkpoint(args: argparse.Namespace) -> int:
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.policy.decoding import Decoding, save_decoding
     from models.checkpoint import CheckpointError, load_checkpoint
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
-from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT
+from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.agents.planner.expert import PlannerExpert
 from coa_hybrid.report import SafetyReport
@@ -44,7 +44,8 @@ def main(seed: int = 2) -> None:
 def learned_figure(seeds: tuple[int, ...]) -> None:
     """The bundled policy's first predicted chain on layouts no demonstration was recorded on,
     drawn on its front camera (learned mode: as predicted)."""
-    from coa_hybrid.agents.learned import PolicyAgent, load_policy
+    from coa_hybrid.agents.learned import PolicyAgent
+    from coa_hybrid.policy.loading import load_policy
 
     lp = load_policy(BUNDLED_CHECKPOINT)
     env = Environment(make_task("CleanTrash", obstacles=True))
@@ -63,7 +64,7 @@ def learned_figure(seeds: tuple[int, ...]) -> None:
 def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:
     """Learned (left, thin, second palette) and verified (right) chains of the bundled policy at
     two decisions of a verified rollout, on the policy's front camera."""
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.agents.verified import VerifiedAgent
     from robots.pinocchio_panda import load_pinocchio_panda
 

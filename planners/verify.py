@@ -1,8 +1,8 @@
 """Verification and refinement of a predicted affordance chain, against the robot and the scene.
 
-The policy predicts its chain in one camera's pixels. For each decision step the
-verifier lifts it to 3D with the depth image and the camera calibration, then checks
-each affordance and gives it a verdict:
+The policy predicts its chain in one camera's pixels; the caller lifts it to 3D with the
+depth image and the camera calibration. The verifier checks each affordance and gives it a
+verdict:
 
 - object: the box is finite, non-degenerate, inside the image, and overlaps a segmented
   object (perception check);
@@ -19,15 +19,6 @@ each affordance and gives it a verdict:
 Statuses: `accepted` (as predicted), `refined` (repaired, the repair is what is used),
 `rejected` (unusable: the caller falls back to the planner-only path for that segment),
 `skipped` (not selected at this step). Codes are `OK`, `R_*` (refined) or `E_*` (rejected).
-
-Lifting (calibration + depth): the grasp's TCP point is lifted with the depth read at its
-pixel (the object's top; a pixel that shows the robot itself is lifted onto the support
-plane instead), its pad points on their rays at that height. A placement point is where the
-object's centre comes to rest, often hidden behind a bin wall: it is lifted on its ray to the
-target region's resting height. A movement point is in the air: the depth image only shows
-the surface under it. It is lifted on its camera ray at a height interpolated from the TCP's
-height now to the height of the chain's goal (the grasp point, or the release height when an
-object is held), and never behind the surface the depth image shows.
 """
 
 from __future__ import annotations
@@ -44,7 +35,6 @@ from planners.path import CHECK_RESOLUTION, check_path, resample_polyline
 from planners.placement import PLACEMENT_LIFT, placement_clearance
 from planners.poses import closing_yaw, tcp_yaw, top_down_pose
 from planners.shapes import Shape
-from robots.cameras import PinholeCamera
 from robots.pinocchio_panda import PinocchioPanda
 
 STATUSES = ("accepted", "refined", "rejected", "skipped")
@@ -170,73 +160,6 @@ def box_iou(a: Sequence[float], b: Sequence[float]) -> float:
     inter = ix * iy
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return float(inter / union) if union > 0 else 0.0
-
-
-# ---- lifting -----------------------------------------------------------------------------------
-def lift_surface(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, robot_mask: np.ndarray | None = None,
-                 support_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """World points (k, 3) of pixels uv (k, 2) on the surfaces the depth image (H, W) [m] shows.
-    Pixels outside the image, with no depth, or showing the robot (robot_mask (H, W) bool) are
-    lifted onto the support plane instead. Returns (points, on_surface (k,) bool)."""
-    uv = np.asarray(uv, float).reshape(-1, 2)
-    h, w = depth.shape
-    ij = np.clip(np.rint(uv).astype(int), 0, [w - 1, h - 1])
-    z = depth[ij[:, 1], ij[:, 0]].astype(float)
-    ok = camera.in_image(uv) & np.isfinite(z) & (z > 0)
-    if robot_mask is not None:
-        ok &= ~robot_mask[ij[:, 1], ij[:, 0]]
-    pts = camera.unproject(uv, np.where(ok, z, 1.0))
-    if not np.all(ok):
-        pts[~ok] = ray_at_height(camera, uv[~ok], np.full(int(np.sum(~ok)), support_z))
-    return pts, ok
-
-
-def ray_at_height(camera: PinholeCamera, uv: np.ndarray, heights: np.ndarray) -> np.ndarray:
-    """Where the camera rays through pixels uv (k, 2) reach the world heights (k,) [m]."""
-    uv = np.asarray(uv, float).reshape(-1, 2)
-    o = camera.T_world_cam[:3, 3]
-    p1 = camera.unproject(uv, np.ones(len(uv)))
-    d = p1 - o
-    dz = np.where(np.abs(d[:, 2]) < 1e-9, -1e-9, d[:, 2])
-    s = (np.asarray(heights, float) - o[2]) / dz
-    s = np.where(s > 0, s, 1.0)  # a height the ray never reaches: the point at unit depth
-    return o + s[:, None] * d
-
-
-def lift_grasp(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, robot_mask: np.ndarray | None = None,
-               support_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Grasp pixels (k, 2): the TCP pixel (first) shows the object's surface; the fingers close
-    half way between that surface's height and the support, so the TCP point is taken on its
-    ray at that height (which also undoes the shift of the visible surface towards the camera);
-    the pad pixels on their rays at the same height (the pads close level with the TCP; their
-    own pixels show whatever lies beyond the object). Returns (points (k, 3), on_surface (k,))."""
-    uv = np.asarray(uv, float).reshape(-1, 2)
-    surf, on = lift_surface(camera, uv[:1], depth, robot_mask, support_z)
-    z = support_z + 0.5 * max(0.0, surf[0, 2] - support_z)
-    pts = ray_at_height(camera, uv, np.full(len(uv), z))
-    return pts, np.concatenate([on, np.ones(len(uv) - 1, bool)])
-
-
-def lift_movement(camera: PinholeCamera, uv: np.ndarray, depth: np.ndarray, z_start: float, z_goal: float,
-                  floor: float = 0.0) -> np.ndarray:
-    """World points (m, 3) of a movement polyline uv (m, 2): on each camera ray at the height
-    interpolated from z_start to z_goal (by arc length in the image), kept at least `floor` [m]
-    (along the optical axis) in front of the surface the depth image shows at that pixel."""
-    uv = np.asarray(uv, float).reshape(-1, 2)
-    seg = np.linalg.norm(np.diff(uv, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    frac = s / s[-1] if s[-1] > 1e-9 else np.linspace(0.0, 1.0, len(uv))
-    pts = ray_at_height(camera, uv, z_start + frac * (z_goal - z_start))
-    h, w = depth.shape
-    ij = np.clip(np.rint(uv).astype(int), 0, [w - 1, h - 1])
-    z_surf = depth[ij[:, 1], ij[:, 0]].astype(float)
-    o = camera.T_world_cam[:3, 3]
-    z_pt = (pts - o) @ camera.T_world_cam[:3, 2]  # depth along the optical axis
-    behind = camera.in_image(uv) & np.isfinite(z_surf) & (z_surf > 0) & (z_pt > z_surf - floor)
-    if np.any(behind):
-        scale = np.maximum(z_surf[behind] - floor, 1e-3) / z_pt[behind]
-        pts[behind] = o + (pts[behind] - o) * scale[:, None]
-    return pts
 
 
 # ---- the verifier ------------------------------------------------------------------------------

@@ -80,6 +80,22 @@ def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray, T_world_cam: np.
     return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
 
+#: a camera ray whose height changes by less than this per unit depth [m] counts as level
+RAY_LEVEL = 1e-9
+
+
+def pixel_index(uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(k, 2) integer (column, row) of pixels uv (k, 2): rounded to the nearest pixel, clamped into the image."""
+    return np.clip(np.rint(np.asarray(uv, float).reshape(-1, 2)).astype(int), 0, [width - 1, height - 1])
+
+
+def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(k,) the depth image (H, W) [m] read at pixels uv (k, 2) (`pixel_index`)."""
+    h, w = depth.shape
+    ij = pixel_index(uv, w, h)
+    return depth[ij[:, 1], ij[:, 0]].astype(float)
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     """A calibrated camera: intrinsics K (3, 3) [px] for a width x height image, and its pose
@@ -98,6 +114,18 @@ class PinholeCamera:
     def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """World points (N, 3) of pixels (N, 2) at depths (N,) [m] along the optical axis."""
         return unproject(uv, depth, self.K, self.T_world_cam)
+
+    def at_height(self, uv: np.ndarray, heights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (k, 3) where the rays through pixels uv (k, 2) reach world heights (k,) [m], and
+        (k,) bool whether each ray reaches its height (ahead of the camera, not level); a ray that
+        does not gets its point at unit depth."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        o = self.T_world_cam[:3, 3]
+        d = self.unproject(uv, np.ones(len(uv))) - o
+        level = np.abs(d[:, 2]) < RAY_LEVEL
+        s = (np.asarray(heights, float) - o[2]) / np.where(level, -RAY_LEVEL, d[:, 2])
+        reaches = ~level & (s > 0)
+        return o + np.where(s > 0, s, 1.0)[:, None] * d, reaches
 
     def in_image(self, uv: np.ndarray) -> np.ndarray:
         """(N,) bool: the pixel lies inside the image."""

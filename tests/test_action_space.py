@@ -122,7 +122,8 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
     """Every step's chunk, unnormalized and decoded about the anchor of that step's chain, gives
     back the expert's TCP targets; the anchor of a step whose chain holds a grasp is that grasp."""
     from coa_hybrid.data.store import demo_names, open_dataset
-    from coa_hybrid.data.windows import LIFT_SCALE, DemoWindows, HeadSamples, Normalizer
+    from coa_hybrid.data.windows import DemoWindows, HeadSamples, Normalizer
+    from coa_hybrid.policy.features import LIFT_SCALE
 
     base = DemoWindows(data).normalizer
     joints = HeadSamples(data, base, quiet=True)

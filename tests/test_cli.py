@@ -63,7 +63,7 @@ def test_run_writes_reports_summary_and_video_and_replays(tmp_path):
 
 
 def test_the_default_mode_is_verified_with_the_bundled_checkpoint_and_replays_exactly(tmp_path):
-    from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT, load_policy
+    from coa_hybrid.policy.loading import load_policy, BUNDLED_CHECKPOINT
 
     lp = load_policy(BUNDLED_CHECKPOINT)
     assert lp.policy.cfg.variant == "coa" and lp.policy.cfg.dynamic_selection

@@ -168,7 +168,7 @@ def test_self_motion_hands_over_when_joints_turn_and_the_tcp_stays(panda):
 def test_a_hand_shut_on_nothing_hands_over_with_miss_handover(ck, panda):
     """The policy closes the hand where there is nothing to grasp: with `miss_handover` the expert
     takes over once the fingers have shut (a missed grasp), without it only the stall watch does."""
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.constants import GRIPPER_WIDTH_MAX
     from coa_hybrid.agents.dagger import DaggerAgent, missed_grasp
     from coa_hybrid.sim.env import EnvConfig, Environment
@@ -225,7 +225,7 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
     """The policy brings the open hand down over its target: with `approach_handover` the planner
     takes over once the TCP is within that distance of the grasp point, and grasps straight from
     there (no retreat, no transit to a pre-grasp); the grasp holds the wad."""
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.constants import GRIPPER_WIDTH_MAX
     from coa_hybrid.agents.dagger import DaggerAgent
     from coa_hybrid.sim.env import EnvConfig, Environment

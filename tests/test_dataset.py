@@ -487,7 +487,8 @@ def test_head_samples_lift_the_chain_onto_the_objects(data):
     the chain's grasp point lifted by the depth image onto the trash it points at."""
     from coa_hybrid.sim.env import Environment
     from coa_hybrid.tasks import make_task
-    from coa_hybrid.data.windows import LIFT_SCALE, HeadSamples
+    from coa_hybrid.data.windows import HeadSamples
+    from coa_hybrid.policy.features import LIFT_SCALE
     from robots.pinocchio_panda import load_pinocchio_panda
 
     base = DemoWindows(data).normalizer
@@ -780,7 +781,7 @@ def test_grasp_features_give_the_wrist_turn_mod_half_a_turn_and_the_offset_at_cm
     from coa_hybrid.affordances.types import GraspAffordance
     from coa_hybrid.sim.env import Environment
     from coa_hybrid.tasks import make_task
-    from coa_hybrid.data.windows import FINE_SCALE, grasp_features
+    from coa_hybrid.policy.features import grasp_features, FINE_SCALE
 
     env = Environment(make_task("CleanTrash", obstacles=True))
     env.reset(0)
@@ -822,7 +823,7 @@ def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
     from hypothesis import strategies as st
 
     from coa_hybrid.policy.action_space import home_tcp_yaw
-    from coa_hybrid.data.windows import natural_turn
+    from coa_hybrid.policy.features import natural_turn
     from planners.poses import natural_yaw, top_down_pose, wrap
 
     @settings(max_examples=200, deadline=None)
@@ -842,7 +843,8 @@ def test_the_natural_turn_picks_the_planners_branch_of_the_symmetric_grasp():
 
 
 def test_head_feature_set_2_extends_set_1_with_the_grasp_terms_and_what_the_chain_holds(data):
-    from coa_hybrid.data.windows import FINE_SCALE, LIFT_SCALE, HeadSamples
+    from coa_hybrid.data.windows import HeadSamples
+    from coa_hybrid.policy.features import FINE_SCALE, LIFT_SCALE
 
     base = DemoWindows(data).normalizer
     one = HeadSamples(data, base, quiet=True).arrays

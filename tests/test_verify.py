@@ -14,7 +14,8 @@ from planners.path import check_path
 from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import SafetyFilter
 from planners.timing import check_limits
-from planners.verify import ChainVerifier, box_iou, discrete_frechet, lift_movement, ray_at_height
+from coa_hybrid.affordances.lifting import lift_movement
+from planners.verify import ChainVerifier, box_iou, discrete_frechet
 from robots.limits import FRANKA_LIMITS, HOME_Q, PLANNING_INSET
 
 SEED = 0  # a layout with the pot between the trash and the bin
@@ -58,7 +59,8 @@ def test_rays_reach_the_asked_height_at_the_same_pixel(scene):
     env = scene[0]
     cam = env.camera("front")
     uv = np.array([[20.0, 30.0], [64.0, 64.0], [100.0, 90.0]])
-    pts = ray_at_height(cam, uv, np.array([0.0, 0.1, 0.3]))
+    pts, reached = cam.at_height(uv, np.array([0.0, 0.1, 0.3]))
+    assert reached.all()
     np.testing.assert_allclose(pts[:, 2], [0.0, 0.1, 0.3], atol=1e-9)
     np.testing.assert_allclose(cam.project(pts)[0], uv, atol=1e-6)
 
@@ -238,7 +240,7 @@ def test_filter_limits_are_the_franka_ones(filt):
 def test_a_pixel_chain_is_lifted_verified_and_refined(ck, panda):
     from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
                                        SpatialAffordance)
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.affordances.text import parse
     from coa_hybrid.agents.verified import VerifiedAgent
     from coa_hybrid.affordances.labels import mask_box
@@ -282,7 +284,7 @@ def test_a_retreat_may_leave_the_trash_behind_but_never_the_pot(ck, panda, pose_
     straight up may leave that wad behind unchecked, never the protected pot."""
     from itertools import product
 
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.agents.verified import VerifiedAgent
     from coa_hybrid.report import SafetyReport
 
@@ -348,7 +350,7 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
     closing the fingers are wider than GRASP_MIN_WIDTH whether or not they will close on the
     wad: judged then, an empty hand was taken for a grasp (and the DAgger planner then carried
     nothing to the bin, labelled "held"). Without gravity the wad stays where it is put."""
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.constants import GRASP_MIN_WIDTH
     from coa_hybrid.agents.verified import VerifiedAgent
     from coa_hybrid.report import SafetyReport

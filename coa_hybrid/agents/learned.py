@@ -14,121 +14,25 @@ commanded open or closed (the Franka Hand's move/grasp).
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
-from coa_hybrid.policy import action_space
-from coa_hybrid.affordances.types import (AffordanceChain, GraspAffordance, MovementAffordance, ObjectAffordance,
-                                   SpatialAffordance)
-from coa_hybrid.affordances.text import serialize
-from coa_hybrid.constants import GRIPPER_WIDTH_MAX
-from coa_hybrid.policy.decoding import Decoding, choose_chunk, in_range_mask, load_decoding
-from coa_hybrid.sim.env import Environment
-from coa_hybrid.errors import UnsafeCommandError, UserInputError
 from coa_hybrid.affordances.overlay import draw_chain
+from coa_hybrid.affordances.tensors import chain_to_pixels, pixels_to_chain
+from coa_hybrid.affordances.text import serialize
+from coa_hybrid.affordances.types import AffordanceChain
+from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.errors import UnsafeCommandError, UserInputError
+from coa_hybrid.policy import action_space
+from coa_hybrid.policy.decoding import Decoding, choose_chunk, in_range_mask
+from coa_hybrid.policy.features import chain_anchor, head_state_features
+from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import SafetyReport
-from coa_hybrid.data.windows import Normalizer, chain_anchor, head_state_features
-from models.checkpoint import CheckpointError, load_checkpoint, weights_sha256
-from models.policy import ChainTensors, CoAPolicy
-from models.tokenizer import Tokenizer
+from coa_hybrid.sim.env import Environment
+from models.policy import ChainTensors
 from robots.limits import FRANKA_LIMITS
-
-INFERENCE_THREADS = 1
-#: Where the bundled checkpoint lives (the repository's checkpoints/ folder).
-BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "coa_cleantrash"
-
-
-@dataclass
-class LoadedPolicy:
-    policy: CoAPolicy
-    normalizer: Normalizer
-    tokenizer: Tokenizer
-    cameras: tuple[str, ...]
-    label_camera: str
-    image_wh: tuple[int, int]
-    record_every: int
-    path: Path
-    sha256: str  # of the weights file, for the reports
-    decoding: Decoding | None = None  # the one the checkpoint keeps (decoding.DECODING_FILE), if any
-
-
-def load_policy(path: Path) -> LoadedPolicy:
-    """A checkpoint written by `coa-hybrid train`, ready to act; one-line errors for bad folders."""
-    try:
-        policy, state, _ = load_checkpoint(path)
-    except CheckpointError as exc:
-        raise UserInputError(str(exc)) from None
-    if "normalizer" not in state:
-        raise UserInputError(f"{path} has no normalization statistics (train_state.json); it was not written by "
-                             "`coa-hybrid train`")
-    # batch-1 inference is a stream of small ops: one thread is faster than two fighting over two
-    # cores with the simulator (28 ms vs 600 ms a decision here while another process trains)
-    torch.set_num_threads(INFERENCE_THREADS)
-    try:
-        normalizer = Normalizer.from_json(state["normalizer"])
-    except (ValueError, KeyError) as exc:
-        raise UserInputError(f"{path}: {exc}; retrain it with `coa-hybrid train`") from None
-    return LoadedPolicy(policy.eval(), normalizer,
-                        Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
-                        state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
-                        Path(path), weights_sha256(Path(path)), load_decoding(Path(path)))
-
-
-def chain_to_pixels(chain: ChainTensors, i: int, wh: tuple[int, int], camera: str, label: str) -> AffordanceChain:
-    """Row i of a predicted chain as an AffordanceChain in pixels, selected affordances only."""
-    w, h = wh
-    scale = np.array([w, h], dtype=float)
-    sel = chain.select[i].tolist()
-    box = chain.box[i].numpy() * np.array([w, h, w, h])
-    obj = None
-    if sel[0] and box[2] > box[0] and box[3] > box[1]:
-        obj = ObjectAffordance(label, tuple(box))
-    grasp = GraspAffordance(tuple(map(tuple, chain.grasp[i].numpy() * scale))) if sel[1] else None
-    sp_valid = chain.spatial_valid[i].numpy() if chain.spatial_valid is not None else np.ones(len(chain.spatial[i]), bool)
-    sp = chain.spatial[i].numpy()[sp_valid] * scale
-    spatial = SpatialAffordance(tuple(map(tuple, sp))) if sel[2] and len(sp) else None
-    movement = MovementAffordance(tuple(map(tuple, chain.movement[i].numpy() * scale))) if sel[3] else None
-    return AffordanceChain(camera, obj, grasp, spatial, movement)
-
-
-def _fixed_rows(points: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """points (k, 2) as exactly n rows (extra dropped, missing zero) and which rows are real."""
-    out, valid = np.zeros((n, 2)), np.zeros(n, bool)
-    k = min(n, len(points))
-    out[:k], valid[:k] = points[:k], True
-    return out, valid
-
-
-def pixels_to_chain(chain: AffordanceChain, template: ChainTensors, wh: tuple[int, int]) -> ChainTensors:
-    """The inverse of `chain_to_pixels` for one chain: what conditions the action head. Geometry of
-    an affordance the chain does not have stays as in `template` (it is masked out by the
-    selection); the chain embedding is the template's."""
-    w, h = wh
-    scale = np.array([w, h], dtype=float)
-    sel = torch.tensor([chain.select_mask], dtype=torch.bool)
-    box = template.box.clone()
-    if chain.object is not None:
-        box[0] = torch.tensor(np.array(chain.object.box) / np.array([w, h, w, h]), dtype=box.dtype)
-    parts = {}
-    for kind in ("grasp", "spatial", "movement"):
-        t = getattr(template, kind).clone()
-        a = getattr(chain, kind)
-        valid = None
-        if a is not None:
-            rows, valid = _fixed_rows(a.uv / scale, t.shape[1])
-            if kind == "movement" or kind == "grasp":
-                rows[~valid] = rows[valid][-1]  # a shorter polyline holds its last point
-            t[0] = torch.tensor(rows, dtype=t.dtype)
-        parts[kind] = (t, valid)
-    sp_valid = template.spatial_valid.clone() if template.spatial_valid is not None else None
-    if parts["spatial"][1] is not None:
-        sp_valid = torch.tensor(parts["spatial"][1][None])
-    return ChainTensors(sel, box, parts["grasp"][0], parts["spatial"][0], parts["movement"][0], sp_valid,
-                        template.select_logits, template.embedding)
 
 
 class PolicyAgent:

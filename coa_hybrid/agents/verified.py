@@ -45,8 +45,8 @@ from planners.collision import CollisionQuery
 from planners.path import check_path
 from planners.placement import PLACEMENT_LIFT
 from planners.safety_filter import FilterConfig, SafetyFilter
-from planners.verify import (ChainVerifier, Verdict, VerifierConfig, lift_grasp, lift_movement, ray_at_height,
-                             skipped)
+from coa_hybrid.affordances.lifting import lift_grasp, lift_movement
+from planners.verify import skipped, ChainVerifier, Verdict, VerifierConfig
 from robots.cameras import PinholeCamera
 from robots.mujoco_panda import SERVO_LEAD
 from robots.pinocchio_panda import PinocchioPanda
@@ -193,7 +193,7 @@ class VerifiedAgent(PolicyAgent):
             region = env.task.placement_region(env.layout, target)
             lo = np.array([*(np.array(region.centre_xy) - region.half_xy), region.z - 0.01])
             hi = np.array([*(np.array(region.centre_xy) + region.half_xy), region.z + 0.01])
-            pts = ray_at_height(camera, chain.spatial.uv, np.full(len(chain.spatial.points), region.z + PLACEMENT_LIFT))
+            pts = camera.at_height(chain.spatial.uv, np.full(len(chain.spatial.points), region.z + PLACEMENT_LIFT))[0]
             shapes = mirror_shapes(env.model, env.data)
             others = [s for s in shapes if s.name not in (target, TABLE)]
             verdicts["spatial"] = v.verify_spatial(

@@ -305,7 +305,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         panda = load_pinocchio_panda()
         policy = None
         if cfg.dagger is not None:
-            from coa_hybrid.agents.learned import load_policy
+            from coa_hybrid.policy.loading import load_policy
             policy = load_policy(cfg.dagger)
         run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, perturbation=cfg.perturbation,
                             clearance=cfg.clearance, travel_height=cfg.travel_height, wrist_margin=cfg.wrist_margin, mode=DAGGER if cfg.dagger else "planner",

@@ -68,7 +68,7 @@ class AblateConfig:
         return out
 
     def checkpoint_for(self, variant: str) -> Path:
-        from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT
+        from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT
 
         if variant in ("coa", "noselect"):
             path = Path(self.checkpoint) if self.checkpoint is not None else BUNDLED_CHECKPOINT
@@ -133,7 +133,7 @@ _CACHE: dict = {}
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
     row, mode, variant, seed, ckpt, task, obstacles, time_limit, decoding = job
-    from coa_hybrid.agents.learned import load_policy
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
     from coa_hybrid.tasks import make_task

@@ -20,7 +20,8 @@ from tqdm import tqdm
 
 from coa_hybrid.sim.env import FATAL_WARNINGS, EnvConfig, Environment
 from coa_hybrid.errors import UserInputError
-from coa_hybrid.agents.learned import BUNDLED_CHECKPOINT, PolicyAgent, load_policy
+from coa_hybrid.agents.learned import PolicyAgent
+from coa_hybrid.policy.loading import load_policy, BUNDLED_CHECKPOINT
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.agents.planner.expert import ExpertConfig, PlanStats, PlannerExpert
 from coa_hybrid.agents.dagger import DaggerAgent, DaggerConfig, handover_time

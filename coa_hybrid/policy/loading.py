@@ -1,0 +1,55 @@
+"""A trained policy loaded from its checkpoint folder, ready to act (one-line errors for bad folders)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from coa_hybrid.errors import UserInputError
+from coa_hybrid.policy.decoding import Decoding, load_decoding
+from coa_hybrid.policy.features import Normalizer
+from models.checkpoint import CheckpointError, load_checkpoint, weights_sha256
+from models.policy import CoAPolicy
+from models.tokenizer import Tokenizer
+
+
+INFERENCE_THREADS = 1
+
+#: Where the bundled checkpoint lives (the repository's checkpoints/ folder).
+BUNDLED_CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "coa_cleantrash"
+
+@dataclass
+class LoadedPolicy:
+    policy: CoAPolicy
+    normalizer: Normalizer
+    tokenizer: Tokenizer
+    cameras: tuple[str, ...]
+    label_camera: str
+    image_wh: tuple[int, int]
+    record_every: int
+    path: Path
+    sha256: str  # of the weights file, for the reports
+    decoding: Decoding | None = None  # the one the checkpoint keeps (decoding.DECODING_FILE), if any
+
+def load_policy(path: Path) -> LoadedPolicy:
+    """A checkpoint written by `coa-hybrid train`, ready to act; one-line errors for bad folders."""
+    try:
+        policy, state, _ = load_checkpoint(path)
+    except CheckpointError as exc:
+        raise UserInputError(str(exc)) from None
+    if "normalizer" not in state:
+        raise UserInputError(f"{path} has no normalization statistics (train_state.json); it was not written by "
+                             "`coa-hybrid train`")
+    # batch-1 inference is a stream of small ops: one thread is faster than two fighting over two
+    # cores with the simulator (28 ms vs 600 ms a decision here while another process trains)
+    torch.set_num_threads(INFERENCE_THREADS)
+    try:
+        normalizer = Normalizer.from_json(state["normalizer"])
+    except (ValueError, KeyError) as exc:
+        raise UserInputError(f"{path}: {exc}; retrain it with `coa-hybrid train`") from None
+    return LoadedPolicy(policy.eval(), normalizer,
+                        Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
+                        state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
+                        Path(path), weights_sha256(Path(path)), load_decoding(Path(path)))
