@@ -98,7 +98,7 @@ def loop_rate(env: Environment, panda, lp, verified: bool, sim_seconds: float) -
     t0 = time.perf_counter()
     agent.run()
     wall = time.perf_counter() - t0
-    return env.monitor.steps / wall, agent.decisions / wall
+    return env.monitor.steps / wall, agent.log.decisions / wall
 
 
 def main() -> None:

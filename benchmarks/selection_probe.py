@@ -55,8 +55,8 @@ class DecisionProbe:
         self.env, self.states, self._seen = env, [], 0
 
     def on_step(self, agent) -> None:
-        if agent.decisions > self._seen:
-            self._seen = agent.decisions
+        if agent.log.decisions > self._seen:
+            self._seen = agent.log.decisions
             width = self.env.observe().gripper_width
             self.states.append((hand_holds(self.env, width), fingers_state(width)))
 

@@ -12,7 +12,7 @@ import traceback
 from pathlib import Path
 
 from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS
-from coa_hybrid.errors import UserInputError
+from coa_hybrid.errors import ConfigError, UserInputError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -55,23 +55,18 @@ _seed = _int_at_least(0, "an integer >= 0")
 
 
 def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
-    """--execute, --samples, --in-range and --track: how a policy's chunks become commands
-    (coa_hybrid.policy.decoding.Decoding). Naming any of them sets the whole decoding (the others at
-    their defaults); naming none runs each checkpoint with the decoding it keeps, else the
-    defaults. `keep`: the help of `coa-hybrid checkpoint`, which writes what they name."""
-    use = "the decoding the checkpoint keeps" if keep else \
-        "with a policy (learned, verified, collect --dagger); naming none of the four uses the checkpoint's own"
+    """How a policy's chunks become commands (`Decoding`); naming any of these flags sets the whole
+    decoding (the others at their defaults), naming none uses the checkpoint's own."""
+    use = "kept as the checkpoint's decoding: " if keep else ""
     p.add_argument("--execute", type=_positive_int, default=None,
-                   help=f"{use}: actions of each chunk executed before the next decision (default 4)")
+                   help=f"{use}actions of each chunk executed before the next decision (default 4)")
     p.add_argument("--samples", type=_positive_int, default=None,
-                   help=f"{use}: chunks drawn a decision; the one most coherent with the previous chunk is "
-                        "executed (default 1)")
+                   help=f"{use}chunks drawn a decision; the one most coherent with the last is executed (default 1)")
     p.add_argument("--in-range", action="store_true", default=None,
-                   help="with --samples K >= 2: choose only among the chunks whose every joint target is inside "
-                        "the joint range (all, when none is); out-of-range chunks drawn are counted in the report")
+                   help=f"{use}with --samples >= 2: choose only among chunks inside the joint range")
     p.add_argument("--track", type=_int_at_least(0, "an integer >= 0 (locator cells; 0: off)"), default=None,
-                   help="locate the object and grasp within this many locator cells (4 px of the front frame) of "
-                        "where the previous decision put them, while the chain selects them (default 0: off)")
+                   help=f"{use}locate the object and grasp within this many locator cells of the last decision's "
+                        "(default 0: off)")
 
 
 def _decoding(args: argparse.Namespace):
@@ -79,21 +74,14 @@ def _decoding(args: argparse.Namespace):
     from coa_hybrid.policy.decoding import Decoding
 
     named = {k: getattr(args, k) for k in ("execute", "samples", "in_range", "track") if getattr(args, k) is not None}
-    return Decoding(**named) if named else None  # the unnamed ones at Decoding's defaults
+    return Decoding(**named) if named else None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from coa_hybrid.evaluation.runner import MODES
-    from coa_hybrid.tasks import TASKS
-
-    p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
-    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="{run,collect,dataset,show,train,ablate,checkpoint,tasks}")
-    sub.required = True
-
+def _add_run(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
-    r.add_argument("--task", required=True, choices=sorted(TASKS), help="task name (see `coa-hybrid tasks`)")
+    r.add_argument("--task", required=True, choices=tasks, help="task name (see `coa-hybrid tasks`)")
     r.add_argument("--obstacles", action="store_true", help="add the task's obstacles (CleanTrash: a flower pot)")
-    r.add_argument("--mode", default=None, choices=MODES,
+    r.add_argument("--mode", default=None, choices=modes,
                    help="how movement is produced (default: verified with the bundled checkpoint, else planner)")
     r.add_argument("--episodes", type=_positive_int, default=1, help="number of rollouts (default 1)")
     r.add_argument("--seed", type=_seed, default=0, help="seed of the first episode; episode i uses seed+i")
@@ -101,65 +89,54 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--video", action="store_true", help="write episode_XXXX.mp4 with the overlays drawn in")
     r.add_argument("--instruction", default=None, help="instruction text (default: sampled from the task's)")
     r.add_argument("--checkpoint", type=Path, default=None,
-                   help="policy checkpoint for --mode learned/verified (default: the bundled checkpoints/coa_cleantrash)")
+                   help="policy for --mode learned/verified (default: the bundled checkpoints/coa_cleantrash)")
     r.add_argument("--time-limit", type=float, default=None, help="simulated seconds an episode may take "
                    "(default: the task's)")
     _decoding_arguments(r)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
+
+def _add_collect(sub, tasks: list[str]) -> None:
     c = sub.add_parser("collect", help="record planner-only demonstrations with affordance labels (HDF5)")
-    c.add_argument("--task", required=True, choices=sorted(TASKS))
+    c.add_argument("--task", required=True, choices=tasks)
     c.add_argument("--obstacles", action="store_true")
     c.add_argument("--episodes", type=_positive_int, required=True, help="demos to keep (failed episodes are rejected)")
     c.add_argument("--seed", type=_seed, default=0, help="first seed (a resumed file continues where it stopped)")
     c.add_argument("--out", type=Path, required=True, help="HDF5 file, e.g. data/cleantrash.h5 (resumed if it exists)")
     c.add_argument("--perturb", type=float, default=0.0, metavar="RAD",
-                   help="corrective demonstrations (DART): each segment is executed with a smooth joint offset of "
-                        "this std [rad] at its middle, and the clean plan is recorded as the action (default 0: off)")
+                   help="DART: execute each segment with a smooth joint offset of this std, record the clean plan")
     c.add_argument("--clearance", type=float, default=None, metavar="M",
-                   help="margin [m] the expert keeps from every obstacle in transit (default 0.01); a wider one "
-                        "leaves room for an imitator's errors")
+                   help="margin the expert keeps from every obstacle in transit (default 0.01)")
     c.add_argument("--travel-height", type=float, default=0.0, metavar="M",
-                   help="the expert goes over the top between the table and the bin: straight up to this TCP "
-                        "height [m] above the table, across, and straight down to each grasp; it opens over the "
-                        "bin at that height (0.25-0.5; default 0: off, it plans each move directly)")
+                   help="go over the top at this TCP height above the table (0.25-0.5; default 0: off)")
     c.add_argument("--wrist-margin", type=float, default=0.0, metavar="RAD",
-                   help="the expert takes a grasp that brings joint 7 within this much of a stop only when no "
-                        "other works, and hands a DAgger approach over to its usual route rather than grasp "
-                        "there (0-1; default 0: off)")
+                   help="take a grasp with joint 7 this near a stop only when no other works (default 0: off)")
     c.add_argument("--dagger", type=Path, default=None, metavar="CHECKPOINT",
-                   help="DAgger: this policy drives each episode until it hands over (at a time drawn per seed, "
-                        "or before its chunk nears the pot, leaves the joint range or takes the wrist near its stop, or when it stalls); the planner finishes "
-                        "from there and only the planner's part is recorded")
+                   help="DAgger: this policy drives until it hands over; only the planner's part is recorded")
     c.add_argument("--handover-max", type=float, default=None, metavar="S",
-                   help="with --dagger: the latest hand-over time [s] (default 25)")
+                   help="with --dagger: the latest drawn hand-over time (default 25)")
     c.add_argument("--handover-min", type=float, default=None, metavar="S",
-                   help="with --dagger: the earliest drawn hand-over time [s] (default 0.5); a later one leaves the "
-                        "first pick to the policy, so the labels fall on its later approaches (the safety, miss "
-                        "and stall hand-overs still come whenever they are due)")
+                   help="with --dagger: the earliest drawn hand-over time (default 0.5)")
     c.add_argument("--stop-margin", type=float, default=None, metavar="RAD",
-                   help="with --dagger: hand over when a wrist joint (5-7) target comes this close to its stop "
-                        "(default 0.5; 0: only past the range)")
+                   help="with --dagger: hand over when a wrist target comes this near its stop (default 0.5)")
     c.add_argument("--miss-handover", action="store_true",
-                   help="with --dagger: also hand over when the fingers, commanded closed, have shut on nothing "
-                        "(a missed or slipped grasp: the expert re-opens and re-grasps)")
+                   help="with --dagger: also hand over when the fingers have shut on nothing")
     c.add_argument("--approach-handover", type=float, default=0.0, metavar="M",
-                   help="with --dagger: instead of at the drawn time, hand over at the policy's first approach "
-                        "after it, once its open, empty hand comes within M [m] of its target's grasp point; the "
-                        "planner grasps straight from there when it can (default 0: off)")
+                   help="with --dagger: hand over at the first approach within M of the target after the drawn time")
     _decoding_arguments(c)
     c.add_argument("--quiet", action="store_true")
 
+
+def _add_dataset_and_show(sub, tasks: list[str]) -> None:
     d = sub.add_parser("dataset", help="inspect a dataset")
     dsub = d.add_subparsers(dest="dataset_command", parser_class=_Parser, metavar="{info}")
     dsub.required = True
     di = dsub.add_parser("info", help="demos, steps, mean length, label coverage")
     di.add_argument("path", type=Path)
-
     s = sub.add_parser("show", help="draw the affordance chain on the frames of a demo or a live rollout")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a dataset written by `collect`")
-    src.add_argument("--task", choices=sorted(TASKS), help="roll out this task live instead")
+    src.add_argument("--task", choices=tasks, help="roll out this task live instead")
     s.add_argument("--demo", type=_seed, default=0, help="demo index in --data (default 0)")
     s.add_argument("--obstacles", action="store_true", help="with --task")
     s.add_argument("--seed", type=_seed, default=0, help="with --task")
@@ -167,11 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--every", type=_positive_int, default=10, help="write every N-th step as a PNG")
     s.add_argument("--video", action="store_true", help="also write overlay.mp4 of every step")
 
+
+def _add_train(sub) -> None:
     from models.config import ACTION_SPACES, HEAD_STATE_DIMS, VARIANTS
 
     t = sub.add_parser("train", help="train the CoA policy (or an ablation variant) on a dataset")
     t.add_argument("--data", type=Path, required=True, action="append",
-                   help="a dataset written by `collect`; repeat to pool several (e.g. with and without obstacles)")
+                   help="a dataset written by `collect`; repeat to pool several")
     t.add_argument("--out", type=Path, required=True, help="checkpoint folder (safetensors + JSON)")
     t.add_argument("--variant", default="coa", choices=VARIANTS,
                    help="coa (text + visual affordances), dp (no affordances), text, visual")
@@ -185,48 +164,39 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=_seed, default=0)
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     t.add_argument("--stage", default="full", choices=TRAIN_STAGES,
-                   help="full: the whole policy from scratch; select: fine-tune only --init-from's dynamic "
-                        "affordance selection; chain: fine-tune its backbone and chain head, the action head "
-                        "kept; head: keep --init-from's backbone and chain head, "
-                        "train a new action head on the robot's state and the chain (not the scene)")
+                   help="full: from scratch; head: a new action head on the chain; select: fine-tune dynamic "
+                        "selection; chain: fine-tune the backbone and chain head")
     t.add_argument("--init-from", type=Path, default=None,
                    help="with --stage head, select or chain: the trained checkpoint to start from")
     t.add_argument("--symmetric-grasp", action="store_true",
-                   help="with --stage head: the head reads the grasp's finger pads in image order, not as labelled "
-                        "(the gripper is the same turned half a turn)")
+                   help="with --stage head: the head reads the finger pads in image order, not as labelled")
     t.add_argument("--head-features", type=int, default=None, choices=sorted(HEAD_STATE_DIMS),
-                   help="with --stage head: the head's state features (1: joints, TCP pose, lifted grasp and "
-                        "placement; 2 adds the grasp offset at cm scale, the wrist's turn to the finger axis and "
-                        "which points exist); default: the init's for a fine-tune, else 1")
+                   help="with --stage head: the head's state feature set (docs/cli.md); default: the init's, else 1")
     t.add_argument("--action-space", default=None, choices=sorted(ACTION_SPACES),
-                   help="with --stage head: what the head predicts (joints: joint targets relative to the joints; "
-                        "tcp: TCP targets, x-y relative to the chain's lifted grasp or placement, turned into joints "
-                        "by IK); default: the init's for a fine-tune, else joints")
+                   help="with --stage head: joints or tcp actions; default: the init's, else joints")
     t.add_argument("--predicted-chain", type=float, default=0.0, metavar="P",
-                   help="with --stage head: at this share of the steps (0-1) the head is conditioned on the chain "
-                        "the init checkpoint predicts there, not the label (default 0)")
+                   help="with --stage head: the share of steps conditioned on the init's predicted chain (default 0)")
     t.add_argument("--select-fingers", action="store_true",
-                   help="with --stage select: dynamic selection reads the finger widths directly, beside the "
-                        "backbone's context (their weights start at zero)")
+                   help="with --stage select: the selection reads the finger widths directly")
     t.add_argument("--select-patterns", action="store_true",
-                   help="with --stage select: dynamic selection predicts one of the 16 patterns of selected "
-                        "affordances, not four independent bits (it starts as the bits' product)")
+                   help="with --stage select: the selection predicts one of 16 patterns, not four bits")
     t.add_argument("--draws", default="balanced", choices=WINDOW_DRAWS,
-                   help="with --stage select or chain: balanced (rare selection-and-finger states drawn more "
-                        "often, the default) or uniform training windows")
+                   help="with --stage select or chain: balanced (rare states more often, the default) or uniform")
     t.add_argument("--quiet", action="store_true")
 
+
+def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     from coa_hybrid.evaluation.ablate import ABLATION_VARIANTS
 
     a = sub.add_parser("ablate", help="every mode (and variant) on the same seeds: table, paired tests, plot")
-    a.add_argument("--task", required=True, choices=sorted(TASKS), help="task name (see `coa-hybrid tasks`)")
+    a.add_argument("--task", required=True, choices=tasks, help="task name (see `coa-hybrid tasks`)")
     a.add_argument("--obstacles", action="store_true")
     a.add_argument("--episodes", type=_positive_int, required=True)
     a.add_argument("--seed", type=_seed, default=0)
     a.add_argument("--out", type=Path, default=None, help="output directory (default runs/ablate-<task>-<time>)")
     a.add_argument("--workers", type=_positive_int, default=1, help="parallel worker processes")
-    a.add_argument("--modes", type=_csv(MODES), default=("planner", "learned", "verified"),
-                   help=f"comma-separated, from {','.join(MODES)}")
+    a.add_argument("--modes", type=_csv(modes), default=("planner", "learned", "verified"),
+                   help=f"comma-separated, from {','.join(modes)}")
     a.add_argument("--variants", type=_csv(ABLATION_VARIANTS), default=("coa",),
                    help=f"comma-separated, from {','.join(ABLATION_VARIANTS)} (noselect: coa without dynamic selection)")
     a.add_argument("--checkpoint", type=Path, default=None, help="the coa checkpoint (default: the bundled one)")
@@ -234,24 +204,37 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--time-limit", type=float, default=None, help="simulated seconds per episode (default: the task's)")
     _decoding_arguments(a)
     a.add_argument("--quiet", action="store_true")
-
     k = sub.add_parser("checkpoint", help="describe a policy checkpoint; with decoding flags, keep them as its decoding")
     k.add_argument("path", type=Path, help="a checkpoint folder written by `coa-hybrid train`")
     _decoding_arguments(k, keep=True)
     k.add_argument("--default-decoding", action="store_true",
                    help="forget the decoding the checkpoint keeps (run it with the defaults)")
-
     sub.add_parser("tasks", help="list the tasks and their variants")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from coa_hybrid.agents.modes import RUN_MODES
+    from coa_hybrid.tasks import TASKS
+
+    p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser,
+                           metavar="{run,collect,dataset,show,train,ablate,checkpoint,tasks}")
+    sub.required = True
+    tasks = sorted(TASKS)
+    _add_run(sub, RUN_MODES, tasks)
+    _add_collect(sub, tasks)
+    _add_dataset_and_show(sub, tasks)
+    _add_train(sub)
+    _add_ablate_checkpoint_tasks(sub, RUN_MODES, tasks)
     return p
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from coa_hybrid.evaluation.runner import RunConfig, default_mode, run
 
-    cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes, seed=args.seed,
-                    out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
-                    checkpoint=args.checkpoint, time_limit=args.time_limit,
-                    decoding=_decoding(args))
+    cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes,
+                    seed=args.seed, out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
+                    checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args))
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
@@ -273,17 +256,24 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _given(args: argparse.Namespace, **names: str) -> dict:
+    """{field: value} of the flags given (not None), named by field: `_given(args, field="flag_attr")`."""
+    return {field: getattr(args, attr) for field, attr in names.items() if getattr(args, attr) is not None}
+
+
 def _cmd_collect(args: argparse.Namespace) -> int:
+    from coa_hybrid.agents.dagger import DaggerConfig
+    from coa_hybrid.agents.planner import ExpertConfig
     from coa_hybrid.data.collect import CollectConfig, collect
 
+    expert = ExpertConfig(perturbation=args.perturb, travel_height=args.travel_height, wrist_margin=args.wrist_margin,
+                          **_given(args, clearance="clearance"))
+    dagger = DaggerConfig(miss_handover=args.miss_handover, approach_handover=args.approach_handover,
+                          **_given(args, handover_max="handover_max", handover_min="handover_min",
+                                   stop_margin="stop_margin"))
     cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
-                        seed=args.seed, quiet=args.quiet, perturbation=args.perturb, dagger=args.dagger,
-                        **({} if args.clearance is None else {"clearance": args.clearance}),
-                        **({} if args.handover_max is None else {"handover_max": args.handover_max}),
-                        **({} if args.handover_min is None else {"handover_min": args.handover_min}),
-                        **({} if args.stop_margin is None else {"stop_margin": args.stop_margin}),
-                        miss_handover=args.miss_handover, approach_handover=args.approach_handover,
-                        travel_height=args.travel_height, wrist_margin=args.wrist_margin, decoding=_decoding(args))
+                        seed=args.seed, quiet=args.quiet, expert=expert, policy=args.dagger, dagger=dagger,
+                        decoding=_decoding(args))
     r = collect(cfg, command=" ".join(["coa-hybrid", *sys.argv[1:]]))
     print(f"{r['path']}: {r['demos']} demos ({r['new_demos']} new, {r['rejected']} episodes rejected of "
           f"{r['attempted']}), {r['wall_time_s']} s, {r['demos_per_min']} demos/min, {r['file_mb']} MB"
@@ -318,16 +308,17 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from coa_hybrid.training.stages import TrainConfig, train
+    from coa_hybrid.training.config import HeadOptions, SelectOptions, TrainConfig, WindowOptions
+    from coa_hybrid.training.stages import train
 
-    r = train(TrainConfig(data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection,
-                          steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
-                          seed=args.seed, resume=args.resume, quiet=args.quiet, ema_decay=args.ema_decay,
-                          dropout=args.dropout, stage=args.stage, init_from=args.init_from,
-                          symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
-                          head_features=args.head_features, action_space=args.action_space,
-                          select_fingers=args.select_fingers, select_patterns=args.select_patterns,
-                          draws=args.draws))
+    r = train(TrainConfig(
+        data=args.data, out=args.out, variant=args.variant, dynamic_selection=not args.no_selection, steps=args.steps,
+        batch_size=args.batch_size, lr=args.lr, val_every=args.val_every, seed=args.seed, resume=args.resume,
+        quiet=args.quiet, ema_decay=args.ema_decay, dropout=args.dropout, stage=args.stage, init_from=args.init_from,
+        head=HeadOptions(symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
+                         head_features=args.head_features, action_space=args.action_space),
+        select=SelectOptions(select_fingers=args.select_fingers, select_patterns=args.select_patterns),
+        windows=WindowOptions(draws=args.draws)))
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")
@@ -382,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
                     "train": _cmd_train, "tasks": _cmd_tasks, "ablate": _cmd_ablate,
                     "checkpoint": _cmd_checkpoint}
         return commands[args.command](args)
-    except UserInputError as e:
+    except (UserInputError, ConfigError) as e:
         print(f"coa-hybrid: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -15,6 +15,31 @@ PROPRIO_SLICES = {"q": slice(0, 7), "fingers": FINGERS, "qd": slice(9, 16)}
 PHYSICS_DT = 0.002
 CONTROL_DT = 0.02
 
+#: Half the widest opening [m]: a commanded width below it closes the hand, above it opens it.
+GRIPPER_HALF = 0.5 * GRIPPER_WIDTH_MAX
+
+
+def gripper_closed(width: float) -> bool:
+    """Whether a gripper width [m] commands the hand closed."""
+    return width < GRIPPER_HALF
+
+
+def gripper_open(width: float) -> bool:
+    """Whether a gripper width [m] commands the hand open."""
+    return width > GRIPPER_HALF
+
+
+def gripper_command(width: float) -> float:
+    """The Franka Hand's command for a width [m]: fully open, or closed (grasp)."""
+    return GRIPPER_WIDTH_MAX if gripper_open(width) else 0.0
+
+
+#: Salts that keep an episode's random streams apart: numpy seeds [seed, salt].
+PERTURBATION_SALT = 0xDA27
+HANDOVER_SALT = 0xDA66E2
+#: ... and [seed, demo, salt] for the steps a head stage conditions on a predicted chain.
+PREDICTED_CHAIN_SALT = 0xC4A1
+
 #: Observation keys per camera.
 RGB, DEPTH, SEG = "rgb", "depth", "seg"
 #: Finger opening after closing above which something is between the fingers [m].

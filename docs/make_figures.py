@@ -23,7 +23,7 @@ def main(seed: int = 2) -> None:
     env.reset(seed)
     rec = RolloutRecorder(env, width=480, height=360, fps=10, label=f"CleanTrash planner seed {seed}")
     expert = PlannerExpert(env, SafetyReport(run={}))
-    expert.on_step = lambda: rec.capture(expert.preview_tcp, expert.preview_points)
+    expert.actuator.on_step = lambda: rec.capture(expert.preview_tcp, expert.preview_points)
     expert.run()
     frames = rec.frames
     picks = [frames[int(f * (len(frames) - 1))] for f in (0.08, 0.2, 0.33, 0.45)]
@@ -54,7 +54,7 @@ def learned_figure(seeds: tuple[int, ...]) -> None:
         env.reset(seed)
         agent = PolicyAgent(env, SafetyReport(run={}), lp, instruction=env.instruction, time_limit=0.1)
         rec = RolloutRecorder(env, camera="front", width=384, height=384, fps=5, label=f"seed {seed}")
-        agent.on_step = lambda: rec.on_step(agent)
+        agent.actuator.on_step = lambda: rec.on_step(agent)
         agent.run()
         shots.append(rec.frames[0])
     env.close()
@@ -79,10 +79,10 @@ def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:
     def on_step() -> None:
         n = len(rec.frames)
         rec.on_step(agent)
-        if len(rec.frames) > n and agent.decisions in decisions and agent.decisions not in shots:
-            shots[agent.decisions] = rec.frames[-1]
+        if len(rec.frames) > n and agent.log.decisions in decisions and agent.log.decisions not in shots:
+            shots[agent.log.decisions] = rec.frames[-1]
 
-    agent.on_step = on_step
+    agent.actuator.on_step = on_step
     agent.run()
     env.close()
     imageio.imwrite(OUT / "verified.png", np.vstack([shots[d] for d in decisions if d in shots]))

@@ -17,6 +17,10 @@ import pinocchio as pin
 from planners.shapes import Shape
 from robots.pinocchio_panda import PinocchioPanda
 
+#: Margin kept from every obstacle in transit [m] (planned and learned motion alike).
+TRANSIT_CLEARANCE = 0.01
+#: Margin kept from the support while the fingers are near it (approach, grasp, lift) [m].
+CONTACT_MARGIN = 0.002
 #: Robot links whose capsules rest on the support surface (the table) by construction.
 BASE_LINKS = ("panda_link0", "panda_link1")
 #: Links a held object may touch (it is between the fingers).
@@ -33,7 +37,7 @@ class CollisionQuery:
     self_collision: check the SRDF-filtered self-collision pairs.
     """
 
-    margin: float = 0.01
+    margin: float = TRANSIT_CLEARANCE
     ignore: frozenset[str] = frozenset()
     margins: tuple[tuple[str, float], ...] = ()
     self_collision: bool = True

@@ -1,6 +1,6 @@
 """Planner errors (children of the project's CoaError)."""
 
-from robots.errors import CoaError
+from robots.errors import CoaError, ConfigError  # noqa: F401  (re-exported)
 
 
 class PlanningError(CoaError):

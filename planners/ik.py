@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -23,6 +24,7 @@ from robots.limits import FRANKA_LIMITS, PLANNING_INSET, JointLimits
 from robots.pinocchio_panda import PinocchioPanda
 
 IK_SOLVERS = ("daqp", "osqp")
+DEFAULT_IK_SOLVER = "daqp"
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,15 @@ class IKProblem:
         object.__setattr__(self, "q_init", q)
 
 
+class PoseSolution(NamedTuple):
+    """A configuration q (7,) [rad] that reaches a pose and passes the caller's checks, or None with
+    the reason; error: the IK's position error [m]."""
+
+    q: np.ndarray | None
+    reason: str
+    error: float = float("nan")
+
+
 @dataclass(frozen=True)
 class IKResult:
     """q (7,); ok when both errors are under tolerance; errors in [m] and [rad]."""
@@ -87,7 +98,7 @@ def _solve_qp(P: np.ndarray, c: np.ndarray, lb: np.ndarray, ub: np.ndarray, solv
     return qpsolvers.solve_qp(P, c, lb=lb, ub=ub, solver=solver)
 
 
-def solve_ik(panda: PinocchioPanda, problem: IKProblem, *, solver: str = "daqp") -> IKResult:
+def solve_ik(panda: PinocchioPanda, problem: IKProblem, *, solver: str = DEFAULT_IK_SOLVER) -> IKResult:
     """Solve `problem` from its q_init; never leaves the (inset) joint limits."""
     if solver not in IK_SOLVERS:
         raise ValueError(f"IK solver must be one of {IK_SOLVERS}, got {solver!r}")
@@ -126,7 +137,7 @@ def solve_ik(panda: PinocchioPanda, problem: IKProblem, *, solver: str = "daqp")
 
 
 def solve_ik_restarts(
-    panda: PinocchioPanda, problem: IKProblem, *, rng: np.random.Generator, restarts: int = 8, solver: str = "daqp"
+    panda: PinocchioPanda, problem: IKProblem, *, rng: np.random.Generator, restarts: int = 8, solver: str = DEFAULT_IK_SOLVER
 ) -> IKResult:
     """`solve_ik` from q_init, then from random configurations until one converges."""
     best = solve_ik(panda, problem, solver=solver)

@@ -17,7 +17,7 @@ import ompl.base as ob
 import ompl.geometric as og
 import ompl.util as ou
 
-from planners.errors import PlanningError
+from planners.errors import ConfigError, PlanningError
 from robots.limits import FRANKA_LIMITS, PLANNING_INSET, JointLimits
 
 PLANNERS: dict[str, Callable] = {
@@ -47,11 +47,11 @@ class PlannerConfig:
 
     def __post_init__(self) -> None:
         if self.planner not in PLANNERS:
-            raise ValueError(f"planner must be one of {sorted(PLANNERS)}, got {self.planner!r}")
+            raise ConfigError(f"planner must be one of {sorted(PLANNERS)}, got {self.planner!r}")
         if not 0 < self.resolution <= 0.01:
-            raise ValueError(f"resolution must be in (0, 0.01] rad, got {self.resolution}")
+            raise ConfigError(f"resolution must be in (0, 0.01] rad, got {self.resolution}")
         if self.timeout <= 0 or self.max_checks <= 0:
-            raise ValueError("timeout and max_checks must be positive")
+            raise ConfigError("timeout and max_checks must be positive")
 
 
 @dataclass(frozen=True)

@@ -42,6 +42,21 @@ def resample_polyline(points: np.ndarray, m: int) -> np.ndarray:
     return np.column_stack([np.interp(t, s, pts[:, k]) for k in range(pts.shape[1])])
 
 
+def interpolate_chunk(q0: np.ndarray, targets: np.ndarray, steps: int) -> np.ndarray:
+    """The commands (k * steps, n) of a chunk of targets (k, >= n) from q0 (n,): each target reached
+    linearly over `steps` control steps."""
+    prev, out, n = q0, [], len(q0)
+    for row in targets:
+        out += [prev + (row[:n] - prev) * (k / steps) for k in range(1, steps + 1)]
+        prev = row[:n]
+    return np.array(out)
+
+
+def path_length(path: np.ndarray) -> float:
+    """Joint-space length [rad] of a path (k, n)."""
+    return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+
+
 @dataclass(frozen=True)
 class PathCheck:
     """Result of re-checking a path densely.
@@ -65,17 +80,18 @@ def check_path(
     query: CollisionQuery = CollisionQuery(),
     *,
     resolution: float = CHECK_RESOLUTION,
-    clearance_every: int = 4,
+    clearance_every: int | None = 4,
 ) -> PathCheck:
     """Re-check `path` (k, 7) at `resolution`, computing clearance on every `clearance_every`-th
-    state (and on the first and last)."""
+    state and on the first and last (None: on those two only)."""
     dense = densify(path, resolution)
     first_invalid = -1
     for i, q in enumerate(dense):
         if not world.is_valid(q, query):
             first_invalid = i
             break
-    idx = sorted(set(range(0, len(dense), max(1, clearance_every))) | {len(dense) - 1})
+    every = len(dense) if clearance_every is None else max(1, clearance_every)
+    idx = sorted(set(range(0, len(dense), every)) | {len(dense) - 1})
     best, pair = float("inf"), ("", "")
     for i in idx:
         d, p = world.clearance(dense[i], query)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import ruckig
 
+from planners.errors import ConfigError
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path, densify
 from planners.timing import LimitCheck, check_limits
@@ -61,7 +62,7 @@ class FilterConfig:
                      "limit_inset"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a finite value > 0, got {v}")
+                raise ConfigError(f"{name} must be a finite value > 0, got {v}")
 
 
 @dataclass(frozen=True)
@@ -129,7 +130,7 @@ class SafetyFilter:
     def lookahead(self, p0: np.ndarray, motion: np.ndarray, query: CollisionQuery) -> PathCheck:
         """The collision check of a motion (N, 7) from p0 at the look-ahead margin."""
         return check_path(self.world, np.vstack([p0, motion]), _with_margin(query, self.cfg.lookahead_margin),
-                          resolution=self.cfg.resolution, clearance_every=1 << 30)
+                          resolution=self.cfg.resolution, clearance_every=None)
 
     @property
     def commanded(self) -> np.ndarray:
@@ -273,7 +274,7 @@ class SafetyFilter:
         self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
         lim = check_limits(np.vstack([p, sent]), self.dt, limits=self.limits)
         look = check_path(self.world, np.vstack([p, sent]), query, resolution=self.cfg.resolution,
-                          clearance_every=1 << 30) if query is not None else None
+                          clearance_every=None) if query is not None else None
         ok = look is None or look.ok
         return FilterResult(ok, "OK" if ok else "E_STOP_COLLISION", f"braking over {len(sent) * self.dt:.2f} s",
                             sent, np.empty(0), True, 0.0, lim, look)

@@ -20,6 +20,7 @@ import toppra
 import toppra.algorithm as ta_algo
 import toppra.constraint as ta_constraint
 
+from planners.errors import ConfigError
 from planners.path import densify
 from robots.limits import FRANKA_LIMITS, JOINT_NAMES, JointLimits
 
@@ -55,7 +56,7 @@ class TimingConfig:
     def __post_init__(self) -> None:
         self.limits()  # validates the scales
         if not 0.0 < self.cartesian_speed <= FRANKA_LIMITS.cartesian_v_max:
-            raise ValueError(f"cartesian_speed must be in (0, {FRANKA_LIMITS.cartesian_v_max}] m/s, "
+            raise ConfigError(f"cartesian_speed must be in (0, {FRANKA_LIMITS.cartesian_v_max}] m/s, "
                              f"got {self.cartesian_speed}")
 
     def limits(self, base: JointLimits = FRANKA_LIMITS) -> JointLimits:

@@ -28,8 +28,10 @@ from typing import Sequence
 
 import numpy as np
 
-from planners.collision import CollisionQuery, CollisionWorld
-from planners.ik import IKProblem, solve_ik
+from planners.collision import CONTACT_MARGIN, TRANSIT_CLEARANCE, CollisionQuery, CollisionWorld
+from planners.errors import ConfigError
+from planners.grasp import GraspConfig, GraspPose, grasp_poses, search_grasps
+from planners.ik import DEFAULT_IK_SOLVER, IKProblem, PoseSolution, solve_ik
 from planners.ompl_planner import PlannerConfig, plan_joint_path
 from planners.path import CHECK_RESOLUTION, check_path, resample_polyline
 from planners.placement import PLACEMENT_LIFT, placement_clearance
@@ -46,38 +48,34 @@ PAD_HALF_WIDTH = 0.02
 
 @dataclass(frozen=True)
 class VerifierConfig:
-    """clearance: margin the movement keeps from obstacles [m] (default 1 cm); contact_margin: to the
-    support while near it [m]; approach_height: pre-grasp above the grasp along the fingers [m];
-    min_finger_height: lowest TCP above the support [m]; support_z: support plane height [m];
+    """clearance: margin the movement keeps from obstacles [m]; contact_margin: to the support while
+    near it [m]; grasp: the grasp search's geometry; support_z: support plane height [m];
     min_box_px: smallest box side [px]; min_iou: box overlap that matches a segmented object;
     max_waypoint_step: largest joint move between two movement waypoints before it counts as a
-    branch flip [rad]; planner: OMPL settings for the refinement (a small budget: refinement runs
-    inside the control loop)."""
+    branch flip [rad]; raise_steps: heights a blocked waypoint is raised by in turn [m]; planner:
+    OMPL settings for the refinement (a small budget: refinement runs inside the control loop)."""
 
-    clearance: float = 0.01
-    contact_margin: float = 0.002
-    approach_height: float = 0.10
-    min_finger_height: float = 0.014
+    clearance: float = TRANSIT_CLEARANCE
+    contact_margin: float = CONTACT_MARGIN
+    grasp: GraspConfig = GraspConfig()
     support_z: float = 0.0
     support: str = "table"
     min_box_px: float = 2.0
     min_iou: float = 0.25
     max_waypoint_step: float = 0.8
-    grasp_tilts: tuple[float, ...] = (0.0, 0.35, -0.35, 0.6, -0.6)  # [rad] about the closing axis, tried in order
-    raise_steps: tuple[float, ...] = (0.05, 0.1, 0.15)  # [m] a blocked waypoint is raised by, in turn
+    raise_steps: tuple[float, ...] = (0.05, 0.1, 0.15)
     resolution: float = CHECK_RESOLUTION
-    ik_solver: str = "daqp"
+    ik_solver: str = DEFAULT_IK_SOLVER
     # a small budget counted in state checks (deterministic), with a wall-clock cap far above it
     planner: PlannerConfig = PlannerConfig(max_checks=4_000, timeout=10.0, simplify=False)
 
     def __post_init__(self) -> None:
-        for name in ("clearance", "contact_margin", "approach_height", "min_finger_height", "min_box_px",
-                     "max_waypoint_step", "resolution"):
+        for name in ("clearance", "contact_margin", "min_box_px", "max_waypoint_step", "resolution"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
-                raise ValueError(f"{name} must be a finite value >= 0, got {v}")
+                raise ConfigError(f"{name} must be a finite value >= 0, got {v}")
         if not 0 < self.min_iou <= 1:
-            raise ValueError(f"min_iou must be in (0, 1], got {self.min_iou}")
+            raise ConfigError(f"min_iou must be in (0, 1], got {self.min_iou}")
 
 
 @dataclass(frozen=True)
@@ -215,7 +213,7 @@ class ChainVerifier:
                              f"grasp point {np.round(p, 3).tolist()} is {np.hypot(p[0], p[1]):.2f} m from the base "
                              f"axis (reach {PANDA_REACH} m)")
         notes = []
-        z_floor = cfg.support_z + cfg.min_finger_height  # the finger tips reach below the TCP
+        z_floor = cfg.support_z + cfg.grasp.min_finger_height  # the finger tips reach below the TCP
         z = max(z_floor, p[2])
         if lifted_on_surface is not None and not lifted_on_surface[0]:
             z = z_floor
@@ -230,42 +228,42 @@ class ChainVerifier:
             yaw = tcp_yaw(T_now)
             notes.append("no closing axis: the current wrist yaw")
         near = self.near_query(target)
-        why = []
-        for tilt in cfg.grasp_tilts:
-            for k, y in enumerate((yaw, yaw + np.pi)):
-                T_grasp = top_down_pose(p, y, tilt)
-                T_pre = T_grasp.copy()
-                T_pre[:3, 3] -= cfg.approach_height * T_grasp[:3, 2]
-                pre = solve_ik(self.panda, IKProblem(T_pre, q_current), solver=cfg.ik_solver)
-                if not pre.ok:
-                    why.append("pre-grasp unreachable")
-                    continue
-                if not self.world.is_valid(pre.q, self.transit_query()):
-                    why.append(f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query()).pairs)}")
-                    continue
-                g = solve_ik(self.panda, IKProblem(T_grasp, pre.q), solver=cfg.ik_solver)
-                if not g.ok:
-                    why.append("grasp unreachable")
-                    continue
-                chk = check_path(self.world, np.stack([pre.q, g.q]), near, resolution=cfg.resolution)
-                if not chk.ok:
-                    why.append(f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
-                    continue
-                if tilt != 0.0:
-                    notes.append(f"tilted {np.degrees(tilt):+.0f} deg about the closing axis")
-                # the hand is symmetric: the wrist turned by 180 deg is the same grasp (said, not a refinement)
-                said = notes + (["wrist turned 180 deg, same closing line"] if k == 1 else [])
-                axis = T_grasp[:3, 1]
-                world = np.stack([p, p - PAD_HALF_WIDTH * axis, p + PAD_HALF_WIDTH * axis])
-                status = "refined" if notes else "accepted"
-                return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
-                               "reachable, pre-grasp and approach collision-free" +
-                               (f" ({'; '.join(said)})" if said else ""),
-                               world=world, q=np.stack([pre.q, g.q]))
-        unreachable = all("unreachable" in w for w in why)
-        return _rejected("grasp", "E_GRASP_UNREACHABLE" if unreachable else "E_GRASP_COLLISION",
-                         f"grasp at {np.round(p, 3).tolist()}, {len(why)} poses tried: " +
-                         "; ".join(sorted(set(why))[:3]))
+
+        def pre_grasp(pose: GraspPose, _) -> PoseSolution:
+            pre = solve_ik(self.panda, IKProblem(pose.pre, q_current), solver=cfg.ik_solver)
+            if not pre.ok:
+                return PoseSolution(None, "pre-grasp unreachable")
+            if not self.world.is_valid(pre.q, self.transit_query()):
+                return PoseSolution(None, f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query()).pairs)}")
+            return PoseSolution(pre.q, "")
+
+        def approach(pose: GraspPose, q_pre: np.ndarray) -> PoseSolution:
+            g = solve_ik(self.panda, IKProblem(pose.grasp, q_pre), solver=cfg.ik_solver)
+            if not g.ok:
+                return PoseSolution(None, "grasp unreachable")
+            chk = check_path(self.world, np.stack([q_pre, g.q]), near, resolution=cfg.resolution)
+            if not chk.ok:
+                return PoseSolution(None, f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
+            return PoseSolution(g.q, "")
+
+        found = search_grasps(grasp_poses(p, (yaw, yaw + np.pi), cfg.grasp), (pre_grasp, approach))
+        why = [reason for _, reason in found.tried]
+        if found.pose is None:
+            unreachable = all("unreachable" in w for w in why)
+            return _rejected("grasp", "E_GRASP_UNREACHABLE" if unreachable else "E_GRASP_COLLISION",
+                             f"grasp at {np.round(p, 3).tolist()}, {len(why)} poses tried: " +
+                             "; ".join(sorted(set(why))[:3]))
+        pose = found.pose
+        if pose.tilt != 0.0:
+            notes.append(f"tilted {np.degrees(pose.tilt):+.0f} deg about the closing axis")
+        # the hand is symmetric: the wrist turned by 180 deg is the same grasp (said, not a refinement)
+        said = notes + (["wrist turned 180 deg, same closing line"] if pose.turn == 1 else [])
+        axis = pose.grasp[:3, 1]
+        world = np.stack([p, p - PAD_HALF_WIDTH * axis, p + PAD_HALF_WIDTH * axis])
+        status = "refined" if notes else "accepted"
+        return Verdict("grasp", status, "OK" if status == "accepted" else "R_GRASP_ADJUSTED",
+                       "reachable, pre-grasp and approach collision-free" + (f" ({'; '.join(said)})" if said else ""),
+                       world=world, q=np.stack(found.q))
 
     # ---- spatial -----------------------------------------------------------------------------
     def verify_spatial(self, points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray, *,
@@ -356,7 +354,7 @@ class ChainVerifier:
         i = 1
         while i < len(qs):
             if qs[i] is not None and check_path(self.world, np.stack([path[-1], qs[i]]), query,
-                                                resolution=cfg.resolution, clearance_every=1 << 30).ok:
+                                                resolution=cfg.resolution, clearance_every=None).ok:
                 path.append(qs[i])
                 i += 1
                 continue

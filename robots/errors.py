@@ -9,6 +9,10 @@ class CoaError(Exception):
     """Base class of every error this project raises on purpose."""
 
 
+class ConfigError(CoaError, ValueError):
+    """A configuration value outside what is valid; the message names what is."""
+
+
 class RobotDescriptionError(CoaError):
     """The robot description cannot be found or built."""
 

@@ -159,8 +159,8 @@ def test_head_samples_in_the_tcp_space_hold_the_experts_poses_about_the_chains_a
 
 
 def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, tmp_path, capsys, monkeypatch):
-    from coa_hybrid.training.stages import TrainConfig
-    from coa_hybrid.errors import UserInputError
+    from coa_hybrid.training.config import HeadOptions, TrainConfig
+    from coa_hybrid.errors import ConfigError
     from models.checkpoint import load_checkpoint
 
     kw = ["--data", str(data), "--steps", "2", "--batch-size", "4", "--quiet"]
@@ -183,11 +183,12 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
     capsys.readouterr()
     assert main(["train", "--action-space", "tcp", "--data", str(data), "--out", str(tmp_path / "c"), "--quiet"]) == 2
     assert "--stage head" in capsys.readouterr().err
-    with pytest.raises(UserInputError, match="joints, tcp"):
-        TrainConfig(data=data, out=tmp_path / "c", stage="head", init_from=ck, action_space="cartesian")
+    with pytest.raises(ConfigError, match="joints, tcp"):
+        TrainConfig(data=data, out=tmp_path / "c", stage="head", init_from=ck, head=HeadOptions(action_space="cartesian"))
     # the learned mode decodes its chunks about the chain's anchor: a chunk that holds the TCP where
     # it is gives back the joints it started from, and one that moves it 1 cm along x moves it so
     import coa_hybrid.agents.learned as agent
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.policy.decoding import Decoding
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
@@ -198,7 +199,7 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
     monkeypatch.setattr(agent, "chain_anchor", lambda *a: anchors.append(real_anchor(*a)) or anchors[-1])
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
     env.reset(4)
-    lp = agent.load_policy(tcp)
+    lp = load_policy(tcp)
     predict = lp.policy.predict
     for move in (0.0, 0.01):
         def planned(batch, **kw):

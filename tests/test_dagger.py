@@ -11,7 +11,7 @@ from coa_hybrid.data.collect import CollectConfig, collect, keep_demo
 from coa_hybrid.agents.dagger import DaggerConfig, handover_time
 from coa_hybrid.data.store import open_dataset
 from coa_hybrid.policy.decoding import Decoding
-from coa_hybrid.errors import UserInputError
+from coa_hybrid.errors import ConfigError
 from robots.limits import HOME_Q
 
 
@@ -24,18 +24,18 @@ def test_handover_time_is_per_seed_and_within_its_range(lo, hi, tol):
     assert np.all((cfg.handover_min <= times) & (times <= hi))
     assert handover_time(7, cfg) == handover_time(7, cfg) and len(set(times)) == 300
     assert np.mean(times) == pytest.approx((cfg.handover_min + hi) / 2, abs=tol)  # uniform
-    with pytest.raises(UserInputError, match="--handover-max"):
+    with pytest.raises(ConfigError, match="--handover-max"):
         DaggerConfig(handover_max=0.2)
 
 
 def test_a_later_earliest_handover_reaches_the_dagger_config_and_is_validated():
     times = np.array([handover_time(s, DaggerConfig(handover_min=8.0, handover_max=45.0)) for s in range(300)])
     assert np.mean(times < 12.0) < 0.2  # few hand-overs left near the first pick
-    assert CollectConfig(task="CleanTrash", out="d.h5", episodes=1, dagger="ck", handover_min=8.0,
-                         handover_max=45.0).dagger_config() == DaggerConfig(handover_min=8.0, handover_max=45.0)
-    with pytest.raises(UserInputError, match="--handover-min must be >= 0"):
+    assert CollectConfig(task="CleanTrash", out="d.h5", episodes=1, policy="ck",
+                         dagger=DaggerConfig(handover_min=8.0, handover_max=45.0)).dagger.handover_min == 8.0
+    with pytest.raises(ConfigError, match="--handover-min must be >= 0"):
         DaggerConfig(handover_min=-1.0)
-    with pytest.raises(UserInputError, match=r"--handover-max must be > --handover-min \(8.0 s\)"):
+    with pytest.raises(ConfigError, match=r"--handover-max must be > --handover-min \(8.0 s\)"):
         DaggerConfig(handover_min=8.0, handover_max=5.0)
 
 
@@ -57,7 +57,7 @@ def test_keep_criterion_of_a_dagger_episode():
 def dagger_demo(ck, tmp_path_factory):
     path = tmp_path_factory.mktemp("dagger") / "dagger.h5"
     r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=5, quiet=True,
-                              dagger=ck, handover_max=1.5, decoding=Decoding(execute=4, samples=2)))
+                              policy=ck, dagger=DaggerConfig(handover_max=1.5), decoding=Decoding(execute=4, samples=2)))
     assert r["complete"]
     return path
 
@@ -125,7 +125,7 @@ def test_joint_watch_hands_over_before_a_wrist_stop():
     base = chunk.copy()
     base[:, 0] = L.q_min[0] + 0.2  # the base comes this close in planner demos: not watched
     assert joint_watch(base, allowed, L, 0.5) is None
-    with pytest.raises(UserInputError, match="--stop-margin"):
+    with pytest.raises(ConfigError, match="--stop-margin"):
         DaggerConfig(stop_margin=-0.1)
 
 
@@ -170,6 +170,7 @@ def test_a_hand_shut_on_nothing_hands_over_with_miss_handover(ck, panda):
     takes over once the fingers have shut (a missed grasp), without it only the stall watch does."""
     from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+    from coa_hybrid.agents.base import EpisodeEnd
     from coa_hybrid.agents.dagger import DaggerAgent, missed_grasp
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
@@ -181,10 +182,10 @@ def test_a_hand_shut_on_nothing_hands_over_with_miss_handover(ck, panda):
     def episode(miss_handover: bool) -> tuple[str, float]:
         env.reset(5)
         agent = DaggerAgent(env, SafetyReport(run={}), policy, panda=panda, instruction=env.instruction,
-                            handover_at=60.0, miss_handover=miss_handover, time_limit=60.0)
+                            handover_at=60.0, config=DaggerConfig(miss_handover=miss_handover), time_limit=60.0)
         hold_closed = lambda: (np.tile(np.r_[env.commanded_q, 0.0], (4, 1)), None, None)  # stay, close
-        agent.decide = hold_closed
-        agent._handover = lambda target, why: why
+        agent.policy.decide = hold_closed
+        agent._handover = lambda target, why: EpisodeEnd(why)
         return agent._act(), env.t
 
     why, t = episode(True)
@@ -211,7 +212,8 @@ def test_miss_handover_needs_dagger(tmp_path, capsys):
 
 
 def test_direct_reach_allows_a_hand_above_or_just_beside_the_grasp():
-    from coa_hybrid.agents.planner.expert import DIRECT_NUDGE, direct_reach
+    from coa_hybrid.agents.planner.config import DIRECT_NUDGE
+    from coa_hybrid.agents.planner.grasps import direct_reach
 
     g = np.array([0.45, -0.1, 0.016])
     assert direct_reach(g + [0.0, 0.0, 0.05], g) is None  # straight above
@@ -236,9 +238,9 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
     env.reset(3)  # the first wad 32 cm from the pot: the way down stays out of its margin
     report = SafetyReport(run={})
     agent = DaggerAgent(env, report, load_policy(ck), panda=panda, instruction=env.instruction, handover_at=0.0,
-                        approach_handover=0.06, time_limit=30.0)
-    target = agent._target(None)
-    grasp = agent.expert.grasp_point(target)
+                        config=DaggerConfig(approach_handover=0.06), time_limit=30.0)
+    target = agent.supervisor.target(None)
+    grasp = agent.expert.grasps.grasp_point(target)
     q_goal = pose_q(grasp + [0.0, 0.0, 0.04], env.commanded_q)  # 4 cm above: inside the 6 cm ball
 
     def towards_the_wad():  # 4 actions a decision, at most 0.03 rad a joint each, hand open
@@ -246,7 +248,7 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
         steps = [q + np.clip(q_goal - q, -0.03 * k, 0.03 * k) for k in range(1, 5)]
         return np.hstack([steps, np.full((4, 1), GRIPPER_WIDTH_MAX)]), None, None
 
-    agent.decide = towards_the_wad
+    agent.policy.decide = towards_the_wad
     assert not agent._approaching(target)  # at home, far above
     agent.expert.run = lambda: None  # the rest of the task is the planner's usual run
     assert agent._act() is None
@@ -259,7 +261,7 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
     assert ids.index(f"collision[approach[{target}]]") < ids.index(f"collision[transfer[{target}]]")
     assert agent.handover["decisions"] >= 1 and agent.recording  # the policy moved the hand down first
     # a closed hand is not approaching
-    agent._gripper = 0.0
+    agent.supervisor.gripper = 0.0
     assert not agent._approaching(target)
 
 

@@ -9,8 +9,10 @@ import torch
 from coa_hybrid.cli import main
 from coa_hybrid.data.collect import CollectConfig, collect
 from coa_hybrid.data.store import dataset_info, demo_names, open_dataset, open_for_collection, read_stats
-from coa_hybrid.errors import UserInputError
+from coa_hybrid.agents.planner import ExpertConfig
+from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.data.windows import DemoWindows
+from coa_hybrid.training.config import SelectOptions, WindowOptions
 
 
 def test_layout_of_a_demo(data):
@@ -295,6 +297,7 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     import torch
 
     import coa_hybrid.agents.learned as agent
+    from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.policy.decoding import Decoding
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
@@ -315,7 +318,7 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     monkeypatch.setattr(CoAPolicy, "predict_chain", selecting)
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
     env.reset(4)
-    lp = agent.load_policy(ck)
+    lp = load_policy(ck)
     bot = agent.PolicyAgent(env, SafetyReport(run={}), lp, decoding=Decoding(track=1), instruction=env.instruction)
     g, window, wh = lp.policy.locator.grid, lp.policy.cfg.locator_window, np.array(lp.image_wh, float)
     cells = lambda p: np.floor(np.clip(p, 0, 1 - 1e-6) * g)  # noqa: E731
@@ -386,7 +389,7 @@ def test_perturbed_demonstrations_record_the_clean_plan(data, tmp_path):
     the arm is one step later (to tracking lag)."""
     path = tmp_path / "dart.h5"
     r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=3, quiet=True,
-                              perturbation=0.03))
+                              expert=ExpertConfig(perturbation=0.03)))
     assert r["demos"] == 1
 
     def label_minus_next_q(file):
@@ -399,8 +402,8 @@ def test_perturbed_demonstrations_record_the_clean_plan(data, tmp_path):
     assert p0 == 0.0 and p1 == 0.03
     assert clean.max() < 0.005
     assert np.median(pushed) > 0.005 and pushed.max() > 0.03  # the arm was off its plan, by centimetres
-    with pytest.raises(UserInputError, match="--perturb must be in"):
-        CollectConfig(task="CleanTrash", out=path, episodes=1, perturbation=0.5)
+    with pytest.raises(ConfigError, match="--perturb must be in"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(perturbation=0.5))
 
 
 def test_perturbation_offsets_vanish_at_segment_ends():
@@ -411,9 +414,9 @@ def test_perturbation_offsets_vanish_at_segment_ends():
 
     env = Environment(make_task("CleanTrash"))
     env.reset(0)
-    off = PlannerExpert(env, SafetyReport(run={}))._perturbation(50)
+    off = PlannerExpert(env, SafetyReport(run={})).executor._perturbation(50)
     assert not off.any()
-    on = PlannerExpert(env, SafetyReport(run={}), ExpertConfig(perturbation=0.03))._perturbation(50)
+    on = PlannerExpert(env, SafetyReport(run={}), ExpertConfig(perturbation=0.03)).executor._perturbation(50)
     assert np.abs(on[-1]).max() < 1e-12 and np.abs(on[0]).max() < 0.03 * 0.01 * 5
     mid = np.abs(on[24]).max()
     assert 0.005 < mid < 0.15 and np.all(np.abs(np.diff(on, axis=0)) < 0.01)  # smooth: < 0.5 rad/s at 50 Hz
@@ -425,7 +428,7 @@ def test_wider_clearance_demonstrations_keep_it_in_every_transit(tmp_path):
     (checked on its dense collision checks), and the file records it per demo."""
     path = tmp_path / "wide.h5"
     r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=3, quiet=True,
-                              clearance=0.04))
+                              expert=ExpertConfig(clearance=0.04)))
     assert r["demos"] == 1
     with open_dataset(path) as f:
         g = f["data"]["demo_0"]
@@ -435,8 +438,8 @@ def test_wider_clearance_demonstrations_keep_it_in_every_transit(tmp_path):
                                                                     "collision[return_home"))]
     assert transit and all(c["status"] == "pass" and c["threshold"] == 0.04 for c in transit)
     assert min(c["value"] for c in transit) >= 0.04
-    with pytest.raises(UserInputError, match="--clearance must be in"):
-        CollectConfig(task="CleanTrash", out=path, episodes=1, clearance=0.2)
+    with pytest.raises(ConfigError, match="--clearance must be in"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(clearance=0.2))
 
 
 def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
@@ -448,7 +451,7 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
 
     path = tmp_path / "high.h5"
     r = collect(CollectConfig(task="CleanTrash", out=path, episodes=1, obstacles=True, seed=3, quiet=True,
-                              clearance=0.04, travel_height=0.36))
+                              expert=ExpertConfig(clearance=0.04, travel_height=0.36)))
     assert r["demos"] == 1
     with open_dataset(path) as f:
         g = f["data"]["demo_0"]
@@ -476,10 +479,10 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
     tcp = np.array([panda.fk(q[:7]).translation for q in proprio])
     near = np.linalg.norm(tcp[:, :2] - pot[:2], axis=1) < FOLIAGE_RADIUS + 0.06
     assert near.any() and tcp[near, 2].min() > FOLIAGE_Z + FOLIAGE_RADIUS + 0.04
-    with pytest.raises(UserInputError, match="--travel-height must be 0 .off. or in"):
-        CollectConfig(task="CleanTrash", out=path, episodes=1, travel_height=0.1)
-    with pytest.raises(UserInputError, match=r"--wrist-margin must be in \[0, 1\) rad"):
-        CollectConfig(task="CleanTrash", out=path, episodes=1, wrist_margin=-0.1)
+    with pytest.raises(ConfigError, match="--travel-height must be 0 .off. or in"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(travel_height=0.1))
+    with pytest.raises(ConfigError, match=r"--wrist-margin must be in \[0, 1\) rad"):
+        CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(wrist_margin=-0.1))
 
 
 def test_head_samples_lift_the_chain_onto_the_objects(data):
@@ -559,7 +562,7 @@ def test_head_samples_can_condition_on_the_chain_the_policy_predicts(data, ck, t
     # seeded: the same steps again; all of them at 1
     assert np.array_equal(HeadSamples(data, norm, predicted_fraction=0.5, **kw).predicted, m)
     assert HeadSamples(data, norm, predicted_fraction=1.0, **kw).predicted.all()
-    with pytest.raises(UserInputError, match=r"--predicted-chain must be in \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"--predicted-chain must be in \[0, 1\]"):
         HeadSamples(data, norm, predicted_fraction=1.5, **kw)
     # the head stage takes it and records how many steps read a predicted chain
     out = tmp_path / "pred"
@@ -702,7 +705,7 @@ def test_the_select_stage_can_give_the_selection_the_fingers_and_resumes_exactly
     from models.checkpoint import load_checkpoint
 
     kw = dict(data=(data,), stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True, lr=3e-3,
-              select_fingers=True)
+              select=SelectOptions(select_fingers=True))
     train(TrainConfig(out=tmp_path / "f4", steps=4, **kw))
     train(TrainConfig(out=tmp_path / "f2", steps=2, **kw))
     train(TrainConfig(out=tmp_path / "f2", steps=4, resume=True, **kw))
@@ -935,7 +938,8 @@ def test_the_select_stage_can_learn_whole_patterns_from_uniform_draws(ck, data, 
 
     out = tmp_path / "p4"
     train(TrainConfig(data=(data,), out=out, stage="select", init_from=ck, batch_size=8, val_every=2, quiet=True,
-                      lr=3e-3, steps=4, select_patterns=True, draws="uniform"))
+                      lr=3e-3, steps=4, select=SelectOptions(select_patterns=True),
+                      windows=WindowOptions(draws="uniform")))
     init = load_checkpoint(ck)[0]
     p4, st4, _ = load_checkpoint(out)
     assert p4.cfg.select_patterns and not init.cfg.select_patterns and p4.select_head[-1].out_features == 16
@@ -944,7 +948,7 @@ def test_the_select_stage_can_learn_whole_patterns_from_uniform_draws(ck, data, 
     for k, v in p4.state_dict().items():
         if not k.startswith("select_head."):
             assert torch.equal(v, init.state_dict()[k]), k
-    assert st4["draws"] == "uniform" and st4["train_config"]["select_patterns"]
+    assert st4["draws"] == "uniform" and st4["train_config"]["select"]["select_patterns"]
     capsys.readouterr()
     assert main(["train", "--stage", "head", "--select-patterns", "--init-from", str(ck), "--data", str(data),
                  "--out", str(tmp_path / "h"), "--quiet"]) == 2

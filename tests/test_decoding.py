@@ -5,7 +5,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from coa_hybrid.policy.decoding import DECODING_FILE, Decoding, choose_chunk, in_range_mask, load_decoding, save_decoding
-from coa_hybrid.errors import UserInputError
+from coa_hybrid.errors import ConfigError, UserInputError
 
 
 def test_the_chunk_coherent_with_the_plan_is_kept():
@@ -37,13 +37,13 @@ def test_a_candidate_equal_to_the_plan_is_always_chosen(cands, k, n):
 
 def test_decoding_validates():
     assert Decoding() == Decoding(4, 1)
-    with pytest.raises(UserInputError, match="--execute"):
+    with pytest.raises(ConfigError, match="--execute"):
         Decoding(execute=0)
-    with pytest.raises(UserInputError, match="--samples"):
+    with pytest.raises(ConfigError, match="--samples"):
         Decoding(samples=0)
-    with pytest.raises(UserInputError, match="--in-range chooses among the chunks drawn: it needs --samples 2"):
+    with pytest.raises(ConfigError, match="--in-range chooses among the chunks drawn: it needs --samples 2"):
         Decoding(samples=1, in_range=True)
-    with pytest.raises(UserInputError, match="--track must be >= 0"):
+    with pytest.raises(ConfigError, match="--track must be >= 0"):
         Decoding(track=-1)
     assert Decoding(track=2).to_json() == {"execute": 4, "samples": 1, "track": 2}
     assert "track" not in Decoding().to_json()

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from coa_hybrid.sim.env import EnvConfig, Environment
-from coa_hybrid.errors import UnsafeCommandError, UserInputError
+from coa_hybrid.errors import ConfigError, UnsafeCommandError, UserInputError
 from coa_hybrid.tasks import make_task
 from robots.cameras import project
 from robots.limits import FRANKA_LIMITS, HOME_Q
@@ -20,7 +20,7 @@ def _hold(env):
 
 
 def test_control_step_must_divide_the_physics_step():
-    with pytest.raises(UserInputError, match="whole multiple"):
+    with pytest.raises(ConfigError, match="whole multiple"):
         EnvConfig(control_dt=0.025, physics_dt=0.002 * 1.5)
     assert EnvConfig(control_dt=0.02, physics_dt=0.002).substeps == 10
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from coa_hybrid.sim.env import Environment
-from coa_hybrid.agents.planner.expert import PlannerExpert
+from coa_hybrid.agents.planner import ExpertConfig, PlannerExpert
 from planners.poses import top_down_pose
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.evaluation.runner import RunConfig, run_episode, environment_info
@@ -62,7 +62,7 @@ def test_an_unreachable_goal_aborts_with_a_failed_check(env, panda):
     ex = PlannerExpert(env, rep, panda=panda)
     far = top_down_pose(np.array([1.5, 0.0, 0.1]), 0.0)
     with pytest.raises(Exception) as info:
-        ex.ik(far, env.q, "far", ex._transit_query())
+        ex.solver.require(far, env.q, "far", ex.cfg.transit_query())
     assert type(info.value).__name__ == "EpisodeAborted"
     fails = rep.failed()
     assert fails and fails[-1].code == "E_IK_UNREACHABLE" and fails[-1].unit == "m"
@@ -70,7 +70,7 @@ def test_an_unreachable_goal_aborts_with_a_failed_check(env, panda):
 
 
 def test_a_trajectory_through_an_obstacle_is_never_executed(env, panda):
-    from coa_hybrid.agents.planner.expert import EpisodeAborted
+    from coa_hybrid.errors import EpisodeAborted
     from planners.ik import IKProblem, solve_ik
     from planners.shapes import box_shape
     from planners.timing import JointTrajectory
@@ -86,7 +86,7 @@ def test_a_trajectory_through_an_obstacle_is_never_executed(env, panda):
     ex.world.set_obstacles([box_shape("wall", [0.45, 0.0, 0.3], [0.2, 0.003, 0.2])])
     traj = JointTrajectory(np.linspace(qa, qb, 50), env.config.control_dt, "test")
     with pytest.raises(EpisodeAborted):
-        ex.execute(traj, "through_wall", ex._transit_query(), 0.08)
+        ex.executor.execute(traj, "through_wall", ex.cfg.transit_query(), 0.08)
     assert "E_PATH_COLLISION" in {c.code for c in rep.failed()}
     assert env.monitor.steps == 0
 
@@ -95,7 +95,7 @@ def test_over_the_top_route_is_skipped_with_its_reason_where_it_cannot_apply(env
     """travel_height below the lift and the release pose: the transfer has nothing to go over,
     so it is planned directly (a skipped travel check says why) and the episode still succeeds;
     the transits, whose pre-grasps lie below the height, go across and down."""
-    rep = run_episode(env, 0, RunConfig(task="CleanTrash", obstacles=True, travel_height=0.15), panda=panda,
+    rep = run_episode(env, 0, RunConfig(task="CleanTrash", obstacles=True, expert=ExpertConfig(travel_height=0.15)), panda=panda,
                       sha="test", env_info=environment_info())
     assert rep["outcome"]["success"] and not rep["outcome"]["disturbed"]
     travel = {c["id"]: c for c in rep["checks"] if c["id"].startswith("travel[")}
@@ -115,7 +115,7 @@ def test_wrist_margin_keeps_joint_7_off_its_stops(env, panda):
     command keeps joint 7 that far from both stops; the episode still succeeds."""
     from robots.limits import FRANKA_LIMITS as L
 
-    rep = run_episode(env, 5, RunConfig(task="CleanTrash", obstacles=True, wrist_margin=0.6), panda=panda,
+    rep = run_episode(env, 5, RunConfig(task="CleanTrash", obstacles=True, expert=ExpertConfig(wrist_margin=0.6)), panda=panda,
                       sha="test", env_info=environment_info())
     assert rep["outcome"]["success"] and not rep["outcome"]["collision"]
     q7 = np.asarray(env.monitor.commanded)[:, 6]

@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from coa_hybrid.data.collect import DemoRecorder, object_box
+from coa_hybrid.data.collect import DemoRecorder
+from coa_hybrid.data.recorder import object_box
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.affordances.labels import LabelConfig, kmeans_medoids, mask_box, spatial_points
 from planners.path import resample_polyline

@@ -3,7 +3,8 @@ import math
 
 import pytest
 
-from coa_hybrid.report import Check, SafetyReport, summarize
+from coa_hybrid.evaluation.summary import summarize
+from coa_hybrid.report import Check, SafetyReport
 
 
 def test_check_validates_stage_status_and_code():

@@ -291,7 +291,7 @@ def test_a_retreat_may_leave_the_trash_behind_but_never_the_pot(ck, panda, pose_
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
     env.reset(SEED)
     agent = VerifiedAgent(env, SafetyReport(run={}), load_policy(ck), panda=panda, instruction="clean the table")
-    agent.expert._sync_world()
+    agent.expert.sync_world()
     world = agent.expert.world
 
     def touching(centre, name, z):
@@ -303,10 +303,10 @@ def test_a_retreat_may_leave_the_trash_behind_but_never_the_pot(ck, panda, pose_
 
     wad = env.object_position("trash_0")
     q = touching(wad, "trash_0", wad[2] + 0.01)
-    assert "trash_0" in agent.left_behind(q)
+    assert "trash_0" in agent.supervisor.left_behind(q)
     pot = env.layout.pot_xy
     q = touching(pot, "flower_pot", 0.12)
-    assert "flower_pot" not in agent.left_behind(q)
+    assert "flower_pot" not in agent.supervisor.left_behind(q)
     env.close()
 
 
@@ -367,12 +367,12 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
         adr, dof = joint.qposadr[0], joint.dofadr[0]
         env.data.qpos[adr: adr + 3] = env.tcp_pose()[:3, 3] + [0.0, 0.0, offset_z]
         env.data.qvel[dof: dof + 6] = 0.0
-        agent._gripper = 0.0  # the policy commanded the gripper closed
+        agent.supervisor.gripper = 0.0  # the policy commanded the gripper closed
         early = False
         for _ in range(60):  # 1.2 s: long enough to close
             env.step(np.concatenate([env.commanded_q, [0.0]]))
             moving = env.finger_speed() > 0.01
-            agent._update_holding()
+            agent.supervisor.update_holding()
             early |= moving and agent.expert.holding
         return early, agent, env.observe().gripper_width
 
@@ -385,6 +385,6 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
     env.data.qpos[joint.qposadr[0]: joint.qposadr[0] + 3] += [0.0, 0.0, -0.1]
     for _ in range(40):
         env.step(np.concatenate([env.commanded_q, [0.0]]))
-        agent._update_holding()
+        agent.supervisor.update_holding()
     assert not agent.expert.holding and env.observe().gripper_width < GRASP_MIN_WIDTH
     env.close()

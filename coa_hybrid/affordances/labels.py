@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from coa_hybrid.errors import ConfigError
 from coa_hybrid.tasks.base import PlacementRegion
 from planners.placement import PLACEMENT_LIFT, free_placements
 from planners.shapes import Shape
@@ -43,9 +44,9 @@ class LabelConfig:
 
     def __post_init__(self) -> None:
         if self.n_movement < 2 or self.n_spatial < 1 or self.spatial_samples < self.n_spatial:
-            raise ValueError("need n_movement >= 2, n_spatial >= 1, spatial_samples >= n_spatial")
+            raise ConfigError("need n_movement >= 2, n_spatial >= 1, spatial_samples >= n_spatial")
         if self.horizon <= 0 or not 0 <= self.outlier_share < 1 or self.box_supersample < 1:
-            raise ValueError("need horizon > 0 s, 0 <= outlier_share < 1 and box_supersample >= 1")
+            raise ConfigError("need horizon > 0 s, 0 <= outlier_share < 1 and box_supersample >= 1")
 
 
 def mask_box(seg: np.ndarray, index: int, *, min_pixels: int = 1) -> tuple[float, float, float, float] | None:

@@ -1,53 +1,40 @@
-"""DAgger data: the learned policy drives until a hand-over, then the planner-only expert
-finishes the episode from the state the policy left, and only the expert's part is recorded.
+"""DAgger data (`collect --dagger`): the learned policy drives until a hand-over, then the
+planner-only expert finishes the episode from the state the policy left, and only the expert's
+part is recorded (its labels on states the policy reached).
 
-Behaviour cloning on planner demos sees only the expert's own states; the policy drifts off them
-and has no label there (the compounding-error problem). Here the policy acts as in the learned
-mode (its chain as predicted, not verified, its chunks sent as they are), watched so that the
-episode stays clean enough to finish. It hands over to the planner
-
-- at a time drawn per seed (`handover_at`, uniform in [handover_min, handover_max]),
-- when its next chunk would leave the joint range or come within the safety filter's look-ahead
-  margin of a protected object (the pot): the policy was about to end the episode on an unsafe
-  command or to disturb what it must not touch (the table, the bin and the trash it may touch,
-  as success allows),
-- when its next chunk takes a wrist joint (5-7) within `stop_margin` of its stop: over several
-  picks the policy's wrist drifts towards a stop where no demonstration goes (the expert keeps the
-  wrist mid-range, `PlannerExpert.natural_yaw`), so the expert's labels there turn it back,
-- when its next chunk moves a joint by more than SELF_MOTION_JOINT while the TCP stays within
-  SELF_MOTION_TCP (`self_motion`): the 7-DoF arm turning through its redundancy, which relative
-  joint targets leave free; the policy's base and wrist turn together onto joint 7's stop that
-  way, where the expert never goes,
-- when it stalls (no progress of `HybridConfig.progress_step` in `patience` seconds),
-- with `approach_handover` (a distance), not at the drawn time but at the first approach after
-  it: once the policy, its hand open and empty, has brought the TCP within that distance of its
-  target's grasp point. The planner then takes the grasp straight from there when it can
-  (`PlannerExpert.direct_grasp`), so the labels of the policy's own approach say where to go on
-  to and where to close (the policy's closings fall short of the expert's, and no other
-  hand-over labels those states),
-- with `miss_handover`, when the fingers, commanded closed, have shut on nothing (`missed_grasp`):
-  a missed or slipped grasp. The expert never closes on nothing, so the policy has no label
-  there and carries the empty hand on to the bin; the expert's labels re-open and re-grasp,
-
-whichever comes first. The planner then backs out of its clearance margin (the verified mode's
-retreat), finishes the current segment (picks the target, or places what is held) and the rest
-of the task, and returns home. A `DemoRecorder` with `from_start=False` records from the retreat
-on: observations of states the policy reached, labelled by the expert.
+The policy acts as in the learned mode (its chain as predicted, its chunks sent as they are),
+watched so that the episode stays clean enough to finish. It hands over to the planner at a time
+drawn per seed; when its next chunk would leave the joint range, bring a wrist joint within
+`stop_margin` of its stop, turn the arm through its redundancy (`self_motion`), or come within
+the look-ahead margin of a protected object; when it stalls; with `approach_handover`, at its
+first approach after the drawn time; with `miss_handover`, when the fingers shut on nothing.
+The planner then backs out of its clearance margin, finishes the segment and the task.
 """
+
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
-from coa_hybrid.errors import UserInputError
-from coa_hybrid.agents.planner.expert import FINGERS_SETTLED
-from coa_hybrid.agents.verified import VerifiedAgent
+from coa_hybrid.agents.base import EpisodeEnd, decision_loop
+from coa_hybrid.agents.learned import PolicyAgent
+from coa_hybrid.agents.planner import ExpertConfig
+from coa_hybrid.agents.planner.config import FINGERS_SETTLED
+from coa_hybrid.agents.supervision import VERIFIED_KINDS, HybridConfig, Supervisor
+from coa_hybrid.constants import GRASP_MIN_WIDTH, HANDOVER_SALT, gripper_closed, gripper_command
+from coa_hybrid.errors import ConfigError, EpisodeAborted, UnsafeCommandError
+from coa_hybrid.policy.decoding import Decoding
+from coa_hybrid.policy.loading import LoadedPolicy
+from coa_hybrid.report import FailureCategory, SafetyReport, add_command_check
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import mirror_shapes
 from planners.collision import CollisionQuery
 from robots.limits import JointLimits
+from robots.pinocchio_panda import PinocchioPanda
 
 
 @dataclass(frozen=True)
@@ -68,14 +55,14 @@ class DaggerConfig:
 
     def __post_init__(self) -> None:
         if self.handover_min < 0.0:
-            raise UserInputError(f"--handover-min must be >= 0 s, got {self.handover_min}")
+            raise ConfigError(f"--handover-min must be >= 0 s, got {self.handover_min}")
         if not self.handover_min < self.handover_max:
-            raise UserInputError(f"--handover-max must be > --handover-min ({self.handover_min} s), "
+            raise ConfigError(f"--handover-max must be > --handover-min ({self.handover_min} s), "
                                  f"got {self.handover_max}")
         if not 0.0 <= self.stop_margin < 1.0:
-            raise UserInputError(f"--stop-margin must be in [0, 1) rad, got {self.stop_margin}")
+            raise ConfigError(f"--stop-margin must be in [0, 1) rad, got {self.stop_margin}")
         if not 0.0 <= self.approach_handover <= APPROACH_MAX:
-            raise UserInputError(f"--approach-handover must be in [0, {APPROACH_MAX}] m (0: off), "
+            raise ConfigError(f"--approach-handover must be in [0, {APPROACH_MAX}] m (0: off), "
                                  f"got {self.approach_handover}")
 
 
@@ -87,7 +74,7 @@ WRIST = slice(4, 7)
 
 def handover_time(seed: int, config: DaggerConfig) -> float:
     """The seed's hand-over time [s]: the same seed hands over at the same time."""
-    rng = np.random.default_rng([int(seed), 0xDA66E2])
+    rng = np.random.default_rng([int(seed), HANDOVER_SALT])
     return float(rng.uniform(config.handover_min, config.handover_max))
 
 
@@ -113,7 +100,7 @@ def missed_grasp(commanded_width: float, width: float, finger_speed: float, hold
     """Whether the hand, commanded closed (`commanded_width` below half the opening), has shut on
     nothing: the fingers have stopped (slower than FINGERS_SETTLED) under GRASP_MIN_WIDTH apart
     with no object held. Fingers still moving are not judged."""
-    return (commanded_width < 0.5 * GRIPPER_WIDTH_MAX and finger_speed < FINGERS_SETTLED and width < GRASP_MIN_WIDTH
+    return (gripper_closed(commanded_width) and finger_speed < FINGERS_SETTLED and width < GRASP_MIN_WIDTH
             and not holding)
 
 
@@ -130,24 +117,31 @@ def joint_watch(targets: np.ndarray, allowed: tuple[np.ndarray, np.ndarray], lim
     return None
 
 
-class DaggerAgent(VerifiedAgent):
+class DaggerAgent:
     """The learned policy until the hand-over, then the planner (see the module docstring).
 
     `recording` turns True when the expert takes over; `target`, `holding`, `intended_q` and
     `grasp_points` are the expert's (what a `DemoRecorder` labels the steps with)."""
 
-    def __init__(self, *args, handover_at: float, stop_margin: float = DaggerConfig.stop_margin,
-                 miss_handover: bool = DaggerConfig.miss_handover,
-                 approach_handover: float = DaggerConfig.approach_handover, **kwargs):
-        super().__init__(*args, **kwargs)
+    def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *, panda: PinocchioPanda,
+                 instruction: str, handover_at: float, config: DaggerConfig = DaggerConfig(),
+                 expert_config: ExpertConfig = ExpertConfig(), decoding: Decoding = Decoding(),
+                 time_limit: float | None = None):
+        self.env, self.report, self.cfg = env, report, config
+        self.policy = PolicyAgent(env, report, loaded, decoding=decoding, instruction=instruction,
+                                  time_limit=time_limit)
+        self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, self.policy.time_limit
+        self.hybrid = HybridConfig()
+        self.supervisor = Supervisor(self.policy, panda, self.hybrid, expert_config)
+        self.supervisor.on_takeover = self._takeover
+        self.expert, self.filter = self.supervisor.expert, self.supervisor.filter
         self.handover_at = float(handover_at)
-        self.approach_handover = float(approach_handover)
-        self.stop_margin = float(stop_margin)
-        self.miss_handover = bool(miss_handover)
         self.recording = False
         self.handover: dict | None = None
+        self.last_chain = self.last_learned_chain = None
+        self.chain_width = self.policy.chain_width
 
-    # ---- what the recorder reads: the expert's intent ------------------------------------------
+    # ---- what the recorder and the episode runner read: the expert's intent --------------------
     @property
     def target(self) -> str | None:
         return self.expert.target
@@ -164,75 +158,115 @@ class DaggerAgent(VerifiedAgent):
     def grasp_points(self) -> dict[str, np.ndarray]:
         return self.expert.grasp_points
 
+    @property
+    def stats(self):
+        return self.expert.stats
+
+    @property
+    def preview_tcp(self):
+        return self.supervisor.preview_tcp
+
+    @property
+    def preview_points(self):
+        return self.supervisor.preview_points
+
+    @property
+    def interventions(self):
+        return self.supervisor.interventions
+
+    @property
+    def intervention_total(self) -> int:
+        return self.supervisor.intervention_total
+
+    def finish(self, report: SafetyReport) -> None:
+        """The supervisor's tallies (the policy's part is neither verified nor filtered: all zero)."""
+        self.supervisor.summary_checks(report, {k: Counter() for k in VERIFIED_KINDS})
+
+    def command_checks(self, report: SafetyReport) -> None:
+        """What a DAgger demo records, the planner's commands after the hand-over, against the limits."""
+        if self.handover is not None:
+            add_command_check(report, "exec_commands[expert]", "the planner's commands after the hand-over",
+                              self.env.monitor.commanded[self.handover["control_step"]:], self.env.config.control_dt)
+
+    def execution(self) -> dict[str, Any]:
+        return {"handover": self.handover, **self.policy.execution()}
+
     # ---- the episode ---------------------------------------------------------------------------
-    def _planner_takes_over(self) -> None:
+    def _takeover(self) -> None:
         self.recording = True  # the expert's part starts here (after the policy's stop)
 
-    def _handover(self, target: str | None, why: str) -> str | None:
+    def _handover(self, target: str | None, why: str) -> EpisodeEnd:
         """The planner finishes the segment, then the task, then returns home."""
-        self.handover = {"t": round(self.env.t, 4), "reason": why, "decisions": self.decisions,
-                         "control_step": self.env.monitor.steps}
-        self.filter.follow(np.array(self.env.monitor.commanded[-3:]))  # the stop starts from the policy's motion
-        self.report.affordances.append({"step": self.decisions, "handover": why, "t": round(self.env.t, 4)})
-        self._fallback(target, why, direct=why == "approach")
+        env, sup = self.env, self.supervisor
+        self.handover = {"t": round(env.t, 4), "reason": why, "decisions": self.log.decisions,
+                         "control_step": env.monitor.steps}
+        self.filter.follow(np.array(env.monitor.commanded[-3:]))  # the stop starts from the policy's motion
+        self.log.add({"step": self.log.decisions, "handover": why, "t": round(env.t, 4)})
+        sup.fallback(target, why, direct=why == "approach")
         if self.expert.holding:  # the fallback picked: place it too
-            self._fallback(target, why)
-        self.expert.on_step = self.on_step
-        try:
-            return self.expert.run()
-        finally:
-            self.expert.on_step = None
+            sup.fallback(target, why)
+        return EpisodeEnd(self.expert.run())
 
     def _unsafe(self, acts: np.ndarray, target: str | None) -> str | None:
         """Why the chunk must not be sent (a target outside the joint range, a wrist target within
         `stop_margin` of its stop, a self-motion, or a motion into a protected object's look-ahead
         margin), or None."""
-        why = joint_watch(acts[:, :7], self.filter.range(), self.filter.limits, self.stop_margin)
+        why = joint_watch(acts[:, :7], self.filter.range(), self.filter.limits, self.cfg.stop_margin)
         if why is not None:
             return why
         if self_motion(self.env.q, acts[:, :7], self.expert.panda.fk):
             return "self_motion"
-        self.expert._sync_world()
+        self.expert.sync_world()
         env = self.env
         protected = set(env.task.protected(env.layout))  # the rest may be touched, as in the learned mode
         others = {s.name for s in mirror_shapes(env.model, env.data)} - protected
-        watch = CollisionQuery(margin=self._query(target).margin, ignore=frozenset(others))
-        if not self.filter.lookahead(env.commanded_q, self.chunk_motion(acts), watch).ok:
+        watch = CollisionQuery(margin=self.hybrid.verifier.clearance, ignore=frozenset(others))
+        if not self.filter.lookahead(env.commanded_q, self.policy.chunk_motion(acts), watch).ok:
             return "collision"
         return None
 
     def _approaching(self, target: str | None) -> bool:
         """Whether the open, empty hand's TCP is within `approach_handover` of target's grasp point."""
-        if target is None or self.expert.holding or self._gripper < 0.5 * GRIPPER_WIDTH_MAX:
+        if target is None or self.expert.holding or gripper_closed(self.supervisor.gripper):
             return False
-        gap = self.env.tcp_pose()[:3, 3] - self.expert.grasp_point(target)
-        return float(np.linalg.norm(gap)) < self.approach_handover
+        gap = self.env.tcp_pose()[:3, 3] - self.expert.grasps.grasp_point(target)
+        return float(np.linalg.norm(gap)) < self.cfg.approach_handover
 
-    def _act(self) -> str | None:
-        env = self.env
-        while not env.success():
-            if env.t >= self.time_limit:
-                return "timeout"
-            target = self._target(None)
-            if env.t >= self.handover_at:
-                if not self.approach_handover:
-                    return self._handover(target, "time")
-                if self._approaching(target):
-                    return self._handover(target, "approach")
-            acts, used, _ = self.decide()
-            self.last_chain = self.last_learned_chain = used
-            why = self._unsafe(acts, target)
-            self.report.affordances.append({"step": self.decisions, "t": round(env.t, 4), "actor": "policy",
-                                            "unsafe": why})
-            self.decisions += 1
-            if why is not None:
-                return self._handover(target, why)
-            self.send_chunk(acts)  # as the learned mode sends it
-            self._gripper = GRIPPER_WIDTH_MAX if acts[-1, 7] > 0.5 * GRIPPER_WIDTH_MAX else 0.0
-            self._update_holding()
-            if self.miss_handover and missed_grasp(self._gripper, env.observe().gripper_width, env.finger_speed(),
+    def run(self) -> FailureCategory | None:
+        self.filter.reset(self.env.commanded_q)
+        try:
+            return self._act()
+        except EpisodeAborted as e:
+            return e.category
+        except UnsafeCommandError as exc:
+            self.log.add({"step": self.log.decisions, "rejected_command": str(exc)})
+            return FailureCategory.UNSAFE_COMMAND
+
+    def _act(self) -> FailureCategory | None:
+        """The decision loop (raises what `run` turns into a failure category)."""
+        return decision_loop(self.env, self.time_limit, self._step)
+
+    def _step(self) -> EpisodeEnd | None:
+        env, sup = self.env, self.supervisor
+        target = sup.target(None)
+        if env.t >= self.handover_at:
+            if not self.cfg.approach_handover:
+                return self._handover(target, "time")
+            if self._approaching(target):
+                return self._handover(target, "approach")
+        acts, used, _ = self.policy.decide()
+        self.last_chain = self.last_learned_chain = used
+        why = self._unsafe(acts, target)
+        self.log.add({"step": self.log.decisions, "t": round(env.t, 4), "actor": "policy", "unsafe": why})
+        self.log.decisions += 1
+        if why is not None:
+            return self._handover(target, why)
+        self.policy.send_chunk(acts)  # as the learned mode sends it
+        sup.gripper = gripper_command(acts[-1, 7])
+        sup.update_holding()
+        if self.cfg.miss_handover and missed_grasp(sup.gripper, env.observe().gripper_width, env.finger_speed(),
                                                    self.expert.holding):
-                return self._handover(target, "missed_grasp")
-            if self._stalled(target):
-                return self._handover(target, "stalled")
+            return self._handover(target, "missed_grasp")
+        if sup.stalled(target):
+            return self._handover(target, "stalled")
         return None

@@ -25,7 +25,7 @@ images besides the overlay.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
@@ -39,8 +39,10 @@ from tqdm import tqdm
 from coa_hybrid.affordances.overlay import draw_chain
 from coa_hybrid.affordances.tensors import chain_fields, chain_to_pixels
 from coa_hybrid.affordances.text import parse
+from coa_hybrid.affordances.types import AffordanceChain
+from coa_hybrid.constants import PREDICTED_CHAIN_SALT
 from coa_hybrid.data.store import demo_names, open_dataset
-from coa_hybrid.errors import UserInputError
+from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.policy import action_space
 from coa_hybrid.policy.features import Normalizer, chain_anchor, head_state_features, relative_joints
 from models.config import ACTION_SPACES
@@ -84,7 +86,7 @@ class HeadSamples:
             raise ValueError(f"action space must be one of {sorted(ACTION_SPACES)}, got {action_space!r}")
         self.action_space = action_space
         if not 0.0 <= predicted_fraction <= 1.0:
-            raise UserInputError(f"--predicted-chain must be in [0, 1], got {predicted_fraction}")
+            raise ConfigError(f"--predicted-chain must be in [0, 1], got {predicted_fraction}")
         if predicted_fraction > 0 and chain_policy is None:
             raise ValueError("predicted_fraction > 0 needs the chain_policy that predicts the chains")
         self.chain_policy, self.predicted_fraction = chain_policy, float(predicted_fraction)
@@ -181,7 +183,7 @@ class HeadSamples:
         used = np.zeros(T, dtype=bool)
         pred = {}
         if self.predicted_fraction > 0:
-            used = np.random.default_rng([self.seed, d, 0xC4A1]).random(T) < self.predicted_fraction
+            used = np.random.default_rng([self.seed, d, PREDICTED_CHAIN_SALT]).random(T) < self.predicted_fraction
             pred = self._predicted_chains(g, np.flatnonzero(used), cam, (w, h), proprio)
             for t, (fields, _) in pred.items():
                 for k, v in fields.items():

@@ -53,9 +53,8 @@ class RolloutRecorder:
     def on_step(self, actor) -> None:
         """actor: the planner expert (planned movement, points), the policy agent (its chain) or
         the verified agent (learned and verified chains)."""
-        lp = getattr(actor, "lp", None)
-        self.capture(actor.preview_tcp, actor.preview_points, getattr(actor, "last_chain", None),
-                     lp.image_wh[0] if lp is not None else None, getattr(actor, "last_learned_chain", None))
+        self.capture(actor.preview_tcp, actor.preview_points, actor.last_chain, actor.chain_width,
+                     actor.last_learned_chain)
 
     def finish(self, report=None) -> None:
         if self.path is not None:

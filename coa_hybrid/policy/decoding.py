@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coa_hybrid.errors import UserInputError
+from coa_hybrid.errors import ConfigError, UserInputError
 
 
 @dataclass(frozen=True)
@@ -47,13 +47,13 @@ class Decoding:
 
     def __post_init__(self) -> None:
         if self.execute < 1:
-            raise UserInputError(f"--execute must be >= 1 action a decision, got {self.execute}")
+            raise ConfigError(f"--execute must be >= 1 action a decision, got {self.execute}")
         if self.samples < 1:
-            raise UserInputError(f"--samples must be >= 1 chunk a decision, got {self.samples}")
+            raise ConfigError(f"--samples must be >= 1 chunk a decision, got {self.samples}")
         if self.in_range and self.samples < 2:
-            raise UserInputError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
+            raise ConfigError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
         if self.track < 0:
-            raise UserInputError(f"--track must be >= 0 locator cells (0: off), got {self.track}")
+            raise ConfigError(f"--track must be >= 0 locator cells (0: off), got {self.track}")
 
     def to_json(self) -> dict:
         """The decoding as the reports and `DECODING_FILE` write it (in_range and track only when on)."""
@@ -83,7 +83,7 @@ def load_decoding(folder: Path) -> Decoding | None:
         raise UserInputError(f"{path} must be {valid}, got {json.dumps(doc)[:120]}")
     try:
         return Decoding(**doc)
-    except UserInputError as exc:
+    except ConfigError as exc:
         raise UserInputError(f"{path}: {exc}") from None
 
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM
-from coa_hybrid.errors import CoaError, UnsafeCommandError, UserInputError
+from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM, gripper_closed
+from coa_hybrid.errors import CoaError, ConfigError, UnsafeCommandError, UserInputError
 from coa_hybrid.sim.scene import TABLE, build_base_spec, object_of_geom
 from coa_hybrid.tasks.base import Task
 from robots.cameras import CAMERAS, PinholeCamera, intrinsics_matrix, mujoco_to_opencv
@@ -49,13 +49,13 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         if self.physics_dt <= 0 or self.control_dt <= 0:
-            raise UserInputError("control_dt and physics_dt must be > 0 s")
+            raise ConfigError("control_dt and physics_dt must be > 0 s")
         ratio = self.control_dt / self.physics_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise UserInputError(
+            raise ConfigError(
                 f"control_dt ({self.control_dt} s) must be a whole multiple of physics_dt ({self.physics_dt} s)")
         if self.width < 16 or self.height < 16:
-            raise UserInputError(f"camera images must be at least 16x16 px, got {self.width}x{self.height}")
+            raise ConfigError(f"camera images must be at least 16x16 px, got {self.width}x{self.height}")
 
     @property
     def substeps(self) -> int:
@@ -226,7 +226,7 @@ class Environment:
             d.ctrl[self._grip_act] = grip_from + grip_step * (k / n)
             mujoco.mj_step(m, d)
             self._watch()
-        if a[7] < 0.5 * GRIPPER_WIDTH_MAX <= self._gripper:
+        if gripper_closed(a[7]) and not gripper_closed(self._gripper):
             self._record_closing()
         self._target, self._gripper = target.copy(), float(a[7])
         self.monitor.steps += 1

@@ -1,0 +1,81 @@
+"""What every agent shares: the actuator that sends commands, the log of its decisions, and the
+protocol the episode runner and the episode's observers see."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Protocol
+
+import numpy as np
+
+from coa_hybrid.report import FailureCategory, SafetyReport
+from coa_hybrid.sim.env import Environment
+
+
+class Actuator:
+    """Sends one control step to the environment, then tells the episode's observers (`on_step`)."""
+
+    def __init__(self, env: Environment):
+        self.env = env
+        self.on_step: Callable[[], None] | None = None
+
+    def send(self, q: np.ndarray, gripper: float) -> None:
+        """Joint targets q (7,) [rad] and the gripper width [m] for one control step."""
+        self.env.step(np.concatenate([q, [gripper]]))
+        if self.on_step is not None:
+            self.on_step()
+
+
+class DecisionLog:
+    """The report's per-decision entries (`report.affordances`) and the number of decisions so far."""
+
+    def __init__(self, report: SafetyReport):
+        self.report = report
+        self.decisions = 0
+
+    def add(self, entry: dict[str, Any]) -> dict[str, Any]:
+        self.report.affordances.append(entry)
+        return entry
+
+
+class EpisodeEnd(NamedTuple):
+    """A decision that ends the episode, with its failure (None: it ended well)."""
+
+    failure: FailureCategory | None
+
+
+def decision_loop(env: Environment, time_limit: float, decide: Callable[[], EpisodeEnd | None]
+                  ) -> FailureCategory | None:
+    """Call `decide` until the task succeeds, it ends the episode, or the time [s] is up."""
+    while not env.success():
+        if env.t >= time_limit:
+            return FailureCategory.TIMEOUT
+        end = decide()
+        if end is not None:
+            return end.failure
+    return None
+
+
+class Agent(Protocol):
+    """What the episode runner needs of an agent (`coa_hybrid.agents.modes.MODES` builds them).
+
+    Observers read, after every control step: `preview_tcp` (N, 3) and `preview_points` (name ->
+    (3,)) of a planned motion, `last_chain` and `last_learned_chain` (label-camera pixels, at
+    `chain_width` px wide) of a policy's decision, and for demonstration labels `target`,
+    `holding`, `intended_q` (7,), `grasp_points` (object -> (3, 3)) and `recording`."""
+
+    actuator: Actuator
+    stats: Any  # PlanStats of the segments the planner executed
+    interventions: dict[str, int]
+    intervention_total: int
+
+    def run(self) -> FailureCategory | None:
+        """Act until the task is done, the time is up or a check fails; the failure, or None."""
+
+    def finish(self, report: SafetyReport) -> None:
+        """Add the checks that sum up the episode (after the observers have finished)."""
+
+    def command_checks(self, report: SafetyReport) -> None:
+        """Add checks of the commands sent, beside the runner's own."""
+
+    def execution(self) -> dict[str, Any]:
+        """The agent's fields of the report's `execution` block."""

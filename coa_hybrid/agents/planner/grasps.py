@@ -1,0 +1,160 @@
+"""The planner's grasps and releases from the objects' poses (the privileged reference: a real
+cell would read them from perception), through the one grasp search (`planners.grasp`)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from coa_hybrid.agents.planner.config import DIRECT_CONE, DIRECT_NUDGE, ExpertConfig
+from coa_hybrid.agents.planner.solver import PoseSolver
+from coa_hybrid.errors import EpisodeAborted
+from coa_hybrid.report import Check, FailureCategory, SafetyReport
+from coa_hybrid.sim.env import Environment
+from coa_hybrid.sim.scene import TABLE_TOP_Z
+from coa_hybrid.tasks.base import PickPlace
+from planners.collision import CollisionQuery
+from planners.grasp import GraspPose, face_yaws, grasp_poses, search_grasps
+from planners.ik import PoseSolution
+from planners.poses import home_yaw, natural_yaw, tcp_yaw, top_down_pose
+from robots.limits import FRANKA_LIMITS
+
+
+class GraspPlan(NamedTuple):
+    """Joint configurations (7,) [rad] of one grasp: above it, at it, lifted."""
+
+    q_pre: np.ndarray
+    q_grasp: np.ndarray
+    q_lift: np.ndarray
+
+
+def direct_reach(tcp: np.ndarray, grasp_xyz: np.ndarray) -> str | None:
+    """None if a TCP at `tcp` (3,) may come straight onto `grasp_xyz` (3,): within the cone of
+    DIRECT_CONE above it, or within DIRECT_NUDGE of it horizontally; else where it is, in words."""
+    d = np.asarray(tcp, float) - np.asarray(grasp_xyz, float)
+    side = float(np.hypot(d[0], d[1]))
+    if d[2] >= DIRECT_CONE * side or side <= DIRECT_NUDGE:
+        return None
+    return f"TCP {d[2] * 100:.1f} cm above the grasp point and {side * 100:.1f} cm off it"
+
+
+class Grasps:
+    """Grasp and release configurations for the task's objects, each reported as checks."""
+
+    def __init__(self, env: Environment, report: SafetyReport, solver: PoseSolver, config: ExpertConfig):
+        self.env, self.report, self.solver, self.cfg = env, report, solver, config
+        self._home_yaw = home_yaw(solver.panda)
+
+    def natural_yaw(self, xyz: np.ndarray) -> float:
+        """The TCP yaw of the home posture with the base turned towards xyz: joint 7 stays mid-range."""
+        return natural_yaw(xyz, self._home_yaw)
+
+    def grasp_point(self, obj: str) -> np.ndarray:
+        """Where the TCP closes on obj (world, (3,)): its centre, no lower than the fingers may go."""
+        p_obj = self.env.object_position(obj)
+        return np.array([p_obj[0], p_obj[1], max(p_obj[2], TABLE_TOP_Z + self.cfg.grasp.min_finger_height)])
+
+    def object_yaw(self, obj: str) -> float:
+        """obj's yaw [rad] in the world: its faces lie at this angle plus multiples of pi / 2."""
+        R = self.env.data.xmat[self.env.model.body(obj).id].reshape(3, 3)
+        return float(np.arctan2(R[1, 0], R[0, 0]))
+
+    def wrist_near_stop(self, plan: GraspPlan) -> str | None:
+        """Why `plan` breaks `wrist_margin` (joint 7 within it of a stop), or None."""
+        m = self.cfg.wrist_margin
+        if not m:
+            return None
+        lo, hi = FRANKA_LIMITS.q_min[6], FRANKA_LIMITS.q_max[6]
+        q7 = np.array([plan.q_pre[6], plan.q_grasp[6], plan.q_lift[6]])
+        gap = float(np.min(np.minimum(q7 - lo, hi - q7)))
+        return None if gap >= m else f"joint 7 {gap:.2f} rad from its stop (wrist margin {m:.2f})"
+
+    def _report(self, obj: str, label: str, pose: GraspPose, plan: GraspPlan) -> GraspPlan:
+        for name, T, msg, q in (("pregrasp", pose.pre, f"{label}: reachable and collision-free", plan.q_pre),
+                                ("grasp", pose.grasp, "reachable, straight approach free", plan.q_grasp),
+                                ("lift", pose.lift, "reachable, straight lift free", plan.q_lift)):
+            self.solver.check(f"{name}[{obj}]", T, q, msg, 0.0)
+        return plan
+
+    def configurations(self, obj: str, grasp_xyz: np.ndarray, near: CollisionQuery) -> GraspPlan:
+        """Pre-grasp, grasp and lift for the first grasp that works: the four yaws that close on the
+        object's faces (nearest the natural yaw first), upright first, then tilted; the straight
+        approach and lift free too. With `wrist_margin`, a grasp with joint 7 near its stop is kept
+        only if none of the others works."""
+        env, solver = self.env, self.solver
+        nat = self.natural_yaw(grasp_xyz)
+        stages = (
+            lambda pose, _: solver.solve(pose.pre, env.q, self.cfg.transit_query()),
+            lambda pose, q: solver.straight(pose.grasp, q, near, "the straight approach collides"),
+            lambda pose, q: solver.straight(pose.lift, q, near, "the straight lift collides"))
+        found = search_grasps(grasp_poses(grasp_xyz, face_yaws(self.object_yaw(obj), nat), self.cfg.grasp), stages,
+                              accept=lambda pose, q: self.wrist_near_stop(GraspPlan(*q)))
+        if found.pose is not None:
+            passed = len(found.deferred)
+            return self._report(obj, found.pose.label + (
+                f" ({passed} grasp{'s' * (passed > 1)} before it passed over: joint 7 near its stop)" if passed else ""),
+                found.pose, GraspPlan(*found.q))
+        if found.deferred:
+            pose, q, stop = found.deferred[0]
+            return self._report(obj, f"{pose.label}, {stop}", pose, GraspPlan(*q))
+        tried = [f"{pose.label}: {reason}" for pose, reason in found.tried]
+        solver.check(f"grasp[{obj}]", top_down_pose(grasp_xyz, nat), None, "; ".join(tried[:4]) +
+                     (f"; ... {len(tried)} grasps tried" if len(tried) > 4 else ""), found.error)
+        raise EpisodeAborted(FailureCategory.IK_FAILED)
+
+    def direct(self, obj: str) -> GraspPlan | None:
+        """A grasp taken straight from where the arm is (`commanded_q`), or None: for a hand already
+        above or just beside the object (`direct_reach`), at the face yaw nearest the hand's own,
+        upright first, then tilted; the grasp within `max_straight_jump`, the straight approach and
+        lift free. A refusal is reported as a skipped `direct_grasp[obj]` check."""
+        env, solver = self.env, self.solver
+        q0 = env.commanded_q
+        T0 = solver.panda.fk(q0).homogeneous
+        grasp_xyz = self.grasp_point(obj)
+        beside = direct_reach(T0[:3, 3], grasp_xyz)
+        if beside is not None:
+            return self._refuse_direct(obj, f"the hand is beside {obj}, not above it: {beside}")
+        near = self.cfg.near_query(obj)
+        own = tcp_yaw(T0)
+        stages = (
+            lambda pose, _: solver.straight(pose.grasp, q0, near, "the straight approach from here collides"),
+            lambda pose, q: solver.straight(pose.lift, q, near, "the straight lift collides"))
+        found = search_grasps(grasp_poses(grasp_xyz, face_yaws(self.object_yaw(obj), own)[:1], self.cfg.grasp),
+                              stages, accept=lambda pose, q: self.wrist_near_stop(GraspPlan(q0, *q)))
+        if found.pose is None:
+            tried = [f"{pose.label}: {reason}" for pose, reason in found.tried]
+            return self._refuse_direct(obj, "; ".join(tried[:2]) +
+                                       (f"; ... {len(tried)} tilts tried" if len(tried) > 2 else ""))
+        q_grasp, q_lift = found.q
+        solver.check(f"grasp[{obj}]", found.pose.grasp, q_grasp, f"{found.pose.label}: straight from here, free", 0.0)
+        solver.check(f"lift[{obj}]", found.pose.lift, q_lift, "reachable, straight lift free", 0.0)
+        return GraspPlan(q0, q_grasp, q_lift)
+
+    def _refuse_direct(self, obj: str, reason: str) -> None:
+        self.report.add(Check(f"direct_grasp[{obj}]", "ik", "skipped", "OK",
+                              f"no grasp straight from here ({reason}): retreat, transit, approach"))
+        return None
+
+    def release_point(self, goal: PickPlace) -> np.ndarray:
+        """Where the TCP opens (world, (3,)): the task's release point, raised to `travel_height`
+        when that is higher (the hand opens over the bin there)."""
+        p = np.array(goal.release_xyz, dtype=float)
+        if self.cfg.travel_height > 0:
+            p[2] = max(p[2], TABLE_TOP_Z + self.cfg.travel_height)
+        return p
+
+    def release_configuration(self, goal: PickPlace) -> np.ndarray:
+        """IK for the release pose: the natural yaw, else the other three wrist yaws in turn."""
+        p = self.release_point(goal)
+        nat = self.natural_yaw(p)
+        sol = PoseSolution(None, "", float("nan"))
+        for k in (0, 1, -1, 2):
+            T = top_down_pose(p, nat + k * np.pi / 2)
+            sol = self.solver.solve(T, self.env.q, self.cfg.transit_query())
+            if sol.q is not None:
+                self.solver.check(f"release[{goal.obj}]", T, sol.q,
+                                  f"wrist yaw {90 * k:+d} deg from natural: {sol.reason}", 0.0)
+                return sol.q
+        self.solver.check(f"release[{goal.obj}]", top_down_pose(p, nat), None, sol.reason, sol.error)
+        raise EpisodeAborted(FailureCategory.IK_FAILED)

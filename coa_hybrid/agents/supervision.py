@@ -1,0 +1,233 @@
+"""The planner watching a policy-driven episode (the verified and DAgger agents hold one): who
+holds what, whether the segment progresses, the safety filter every chunk passes, and the
+planner taking a segment over (the fallback), backing out of the clearance margin first."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from coa_hybrid.agents.planner import ExpertConfig, PlannerExpert
+from coa_hybrid.agents.planner.config import FINGERS_SETTLED, HOLD_TOLERANCE
+from coa_hybrid.agents.learned import PolicyAgent
+from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, gripper_closed, gripper_open
+from coa_hybrid.errors import ConfigError
+from coa_hybrid.report import Check, SafetyReport
+from coa_hybrid.tasks.base import PickPlace
+from planners.collision import CollisionQuery
+from planners.path import check_path
+from planners.safety_filter import FilterConfig, SafetyFilter
+from planners.verify import VerifierConfig
+from robots.mujoco_panda import SERVO_LEAD
+from robots.pinocchio_panda import PinocchioPanda
+
+#: How far the arm backs up out of the planner's clearance margin before a fallback [m].
+RETREAT_HEIGHTS = (0.03, 0.06, 0.1, 0.15)
+#: The affordances whose verdicts the verified agent counts (`Supervisor.summary_checks`).
+VERIFIED_KINDS = ("object", "grasp", "spatial", "movement")
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """patience [s] of policy control without `progress_step` [m] of progress before the segment
+    falls back to the planner; max_rejections: consecutive rejected chunks (or goal affordances)
+    before it does; support_margin [m]: the chunk look-ahead's margin to the table."""
+
+    verifier: VerifierConfig = VerifierConfig()
+    filter: FilterConfig = FilterConfig()
+    patience: float = 2.0
+    progress_step: float = 0.02
+    max_rejections: int = 2
+    support_margin: float = 0.004
+
+    def __post_init__(self) -> None:
+        if self.patience <= 0 or self.progress_step <= 0 or self.max_rejections < 1:
+            raise ConfigError("need patience > 0 s, progress_step > 0 m and max_rejections >= 1")
+
+
+@dataclass
+class _Progress:
+    """Best distance to the segment's goal so far [m], and when it last improved [s]."""
+
+    key: tuple = ()
+    best: float = float("inf")
+    since: float = 0.0
+
+
+class Supervisor:
+    """The planner (`expert`, sharing the policy's actuator), the safety filter, and the tallies of
+    interventions; `gripper` is the width [m] last commanded by the policy's side."""
+
+    def __init__(self, policy: PolicyAgent, panda: PinocchioPanda, config: HybridConfig,
+                 expert_config: ExpertConfig):
+        env = policy.env
+        self.env, self.report, self.policy, self.cfg = env, policy.report, policy, config
+        self.log = policy.log
+        self.expert = PlannerExpert(env, policy.report, expert_config, panda=panda, actuator=policy.actuator,
+                                    time_limit=policy.time_limit)
+        self.world = self.expert.world
+        self.filter = SafetyFilter(self.world, dt=env.config.control_dt, steps_per_action=policy.lp.record_every,
+                                   config=config.filter, servo_lead=SERVO_LEAD)
+        self.interventions: Counter = Counter()
+        self.in_fallback = False
+        self.gripper = GRIPPER_WIDTH_MAX
+        self.rejections = 0  # consecutive chunks the filter rejected
+        self.goal_rejections = 0  # consecutive decisions whose goal affordance was rejected
+        self.on_takeover: Callable[[], None] | None = None  # called when the planner starts a segment
+        self._progress = _Progress()
+
+    # ---- the segment -------------------------------------------------------------------------
+    def goal(self, obj: str | None = None) -> PickPlace | None:
+        """The task's goal for obj, else its first goal (None: nothing left)."""
+        goals = self.env.task.pick_place_goals(self.env.model, self.env.data, self.env.layout)
+        if obj is not None:
+            for g in goals:
+                if g.obj == obj:
+                    return g
+        return goals[0] if goals else None
+
+    def target(self, matched: str | None) -> str | None:
+        """The object of the segment: the held one, else `matched` if it is left to do, else the first."""
+        if self.expert.holding:
+            return self.expert.target
+        goals = self.env.task.pick_place_goals(self.env.model, self.env.data, self.env.layout)
+        names = [g.obj for g in goals]
+        return matched if matched in names else (names[0] if names else None)
+
+    def _progress_distance(self, target: str | None) -> tuple[tuple, float]:
+        env = self.env
+        if target is None:
+            return (), 0.0
+        if self.expert.holding:
+            goal = self.goal(target)
+            if goal is None:
+                return ("place", target), 0.0
+            d = float(np.linalg.norm(env.object_position(target)[:2] - np.array(goal.release_xyz[:2])))
+            return ("place", target), d
+        return ("pick", target), float(np.linalg.norm(env.object_position(target) - env.tcp_pose()[:3, 3]))
+
+    def stalled(self, target: str | None) -> bool:
+        """Whether the segment has made no `progress_step` of progress in `patience` seconds."""
+        key, d = self._progress_distance(target)
+        p = self._progress
+        if key != p.key:
+            self._progress = _Progress(key, d, self.env.t)
+            return False
+        if d < p.best - self.cfg.progress_step:
+            p.best, p.since = d, self.env.t
+            return False
+        return self.env.t - p.since > self.cfg.patience
+
+    def update_holding(self) -> None:
+        """After a chunk: a grasp counts (the planner's world attaches the object) once the fingers,
+        commanded closed, have stopped with something between them and a manipuland's centre is
+        within HOLD_TOLERANCE of the TCP; an open command, or fingers shut on nothing, release it."""
+        env, ex = self.env, self.expert
+        settled = env.finger_speed() < FINGERS_SETTLED
+        width = env.observe().gripper_width
+        if ex.holding and (gripper_open(self.gripper) or (settled and width < GRASP_MIN_WIDTH)):
+            ex.detach()
+        elif not ex.holding and gripper_closed(self.gripper) and settled and width > GRASP_MIN_WIDTH:
+            tcp = env.tcp_pose()[:3, 3]
+            names = list(env.task.manipulands(env.layout))
+            d = {n: float(np.linalg.norm(env.object_position(n) - tcp)) for n in names}
+            near = min(d, key=d.get) if d else None
+            if near is not None and d[near] < HOLD_TOLERANCE:
+                ex.attach(near)
+
+    # ---- the planner takes over --------------------------------------------------------------
+    def fallback(self, target: str | None, why: str, *, direct: bool = False) -> None:
+        """The planner-only path for the current segment: pick the target, or place the held
+        object; with `direct`, a pick straight from where the arm is when it can."""
+        ex = self.expert
+        self.interventions["fallback_segments"] += 1
+        self.interventions[f"fallback_{why}"] += 1
+        for q in self.filter.stop().q:
+            ex.actuator.send(q, self.gripper)
+        segment = "place" if ex.holding else "pick"
+        goal = self.goal(target)
+        if ex.holding and goal is not None and goal.obj != ex.target:  # the held object, to the same release
+            goal = PickPlace(ex.target, goal.release_xyz)
+        self.log.add({"step": self.log.decisions, "t": round(self.env.t, 4),
+                      "fallback": f"{segment}[{goal.obj if goal else None}]", "reason": why})
+        self.log.decisions += 1
+        if goal is None:
+            return
+        self.in_fallback = True
+        try:
+            if self.on_takeover is not None:
+                self.on_takeover()
+            plan = ex.direct_grasp(goal.obj) if direct and not ex.holding else None
+            if plan is None:
+                self.retreat()
+            if ex.holding:
+                ex.place(goal)
+            else:
+                ex.pick(goal, plan)
+        finally:
+            self.in_fallback = False
+            self.gripper = GRIPPER_WIDTH_MAX if not ex.holding else 0.0
+        self.filter.reset(self.env.commanded_q)
+        self._progress = _Progress()
+        self.rejections = self.goal_rejections = 0
+
+    def left_behind(self, q: np.ndarray) -> frozenset[str]:
+        """What the arm (or its held object) touches at q that a retreat straight up may leave
+        unchecked: everything but the task's protected objects."""
+        protected = set(self.env.task.protected(self.env.layout))
+        return frozenset(b for _, b in self.world.check(q, CollisionQuery(margin=0.0)).pairs if b not in protected)
+
+    def retreat(self) -> None:
+        """If the policy left the arm inside the planner's clearance margin (OMPL would refuse the
+        start), back straight up out of it, checked for contact with all but what is already
+        touched (never a protected object: touching that, there is no retreat)."""
+        ex, env = self.expert, self.env
+        ex.sync_world()
+        q = env.commanded_q
+        transit = ex.cfg.transit_query()
+        if self.world.is_valid(q, transit):
+            return
+        contact = CollisionQuery(margin=0.0, ignore=self.left_behind(q))
+        T = env.tcp_pose()
+        for dz in RETREAT_HEIGHTS:
+            T_up = T.copy()
+            T_up[2, 3] += dz
+            q_up = ex.solver.solve(T_up, q, transit, max_jump=ex.cfg.max_straight_jump).q
+            if q_up is not None and check_path(self.world, np.stack([q, q_up]), contact).ok:
+                self.interventions["retreats"] += 1
+                ex.executor.straight(q_up, "retreat", contact, gripper=self.gripper)
+                return
+
+    # ---- the report ----------------------------------------------------------------------------
+    def summary_checks(self, report: SafetyReport, verdict_counts: dict[str, Counter]) -> None:
+        """The verifier's verdict counts and the filter's tallies, as checks."""
+        for kind in VERIFIED_KINDS:
+            c = verdict_counts[kind]
+            n = sum(c.values())
+            report.add(Check(
+                f"verify[{kind}]", "perception" if kind == "object" else ("ik" if kind == "grasp" else "plan"),
+                "pass" if n else "skipped", "OK",
+                f"{kind} affordances over {n} decisions: " + (", ".join(f"{s} {c[s]}" for s in sorted(c)) or "none"),
+                value=float(c["rejected"]), threshold=float(n), unit="rejected"))
+        fc = self.filter.counts
+        report.add(Check(
+            "runtime_filter", "pre_exec", "pass", "OK",
+            f"{fc['chunks']} chunks: {fc['accepted']} sent ({fc['smoothed']} smoothed by Ruckig), {fc['rejected']} "
+            f"rejected; {self.interventions['fallback_segments']} segments fell back to the planner",
+            value=float(fc["rejected"]), threshold=float(fc["chunks"]), unit="chunks rejected"))
+
+    @property
+    def intervention_total(self) -> int:
+        return int(self.interventions["smoothed_chunks"] + self.interventions["rejected_chunks"]
+                   + self.interventions["fallback_segments"])
+
+    @property
+    def preview_tcp(self) -> np.ndarray | None:
+        return self.expert.preview_tcp if self.in_fallback else None
+
+    @property
+    def preview_points(self) -> dict[str, np.ndarray]:
+        return self.expert.preview_points if self.in_fallback else {}

@@ -1,0 +1,79 @@
+"""A run's summary (summary.json, summary.md) from its episode reports."""
+
+from __future__ import annotations
+
+import statistics
+from typing import Any
+
+from coa_hybrid.report import clean
+
+
+def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles: bool, seeds: list[int],
+              mean_step_hz: float, env: dict[str, Any]) -> dict[str, Any]:
+    """summary.json of a run, from its episode reports."""
+    n = len(reports)
+    succ = sum(bool(r["outcome"]["success"]) for r in reports)
+    return clean({
+        "task": task,
+        "mode": mode,
+        "obstacles": obstacles,
+        "episodes": n,
+        "successes": succ,
+        "success_rate": succ / n if n else 0.0,
+        "collision_episodes": sum(bool(r["outcome"]["collision"]) for r in reports),
+        "violation_episodes": sum(bool(r["outcome"]["violations"]) for r in reports),
+        "disturbed_episodes": sum(bool(r["outcome"].get("disturbed")) for r in reports),
+        "interventions": sum(int(r["outcome"]["intervened"]) for r in reports),
+        "closing_distance_m": _closing_distances(reports),
+        "mean_step_hz": mean_step_hz,
+        "seeds": seeds,
+        "failure_categories": _count(r["outcome"]["failure_category"] for r in reports if r["outcome"]["failure_category"]),
+        "env": env,
+    })
+
+def _closing_distances(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """How far from the nearest manipuland the TCP was when the gripper was commanded closed:
+    median over every closing and over each episode's first one [m]."""
+    closings = [r.get("execution", {}).get("gripper_closings", []) for r in reports]
+    every = [c["tcp_distance_m"] for cs in closings for c in cs if c["tcp_distance_m"] is not None]
+    first = [cs[0]["tcp_distance_m"] for cs in closings if cs and cs[0]["tcp_distance_m"] is not None]
+    return {"closings": len(every), "median": float(statistics.median(every)) if every else None,
+            "median_first": float(statistics.median(first)) if first else None}
+
+def _count(items) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for k in items:
+        out[k] = out.get(k, 0) + 1
+    return dict(sorted(out.items()))
+
+def _mm(v: float | None) -> str:
+    return "n/a" if v is None else f"{v * 1000:.1f} mm"
+
+def summary_markdown(summary: dict[str, Any], reports: list[dict[str, Any]]) -> str:
+    s = summary
+    lines = [
+        f"# {s['task']} ({'with' if s['obstacles'] else 'without'} obstacles), mode `{s['mode']}`",
+        "",
+        "| metric | value |",
+        "|---|---|",
+        f"| episodes | {s['episodes']} |",
+        f"| success rate | {s['success_rate']:.0%} ({s['successes']}/{s['episodes']}) |",
+        f"| collision episodes | {s['collision_episodes']} |",
+        f"| disturbed-obstacle episodes | {s['disturbed_episodes']} |",
+        f"| limit-violation episodes | {s['violation_episodes']} |",
+        f"| interventions | {s['interventions']} |",
+        f"| gripper closings, median TCP distance to the nearest object (first per episode) | "
+        f"{_mm(s['closing_distance_m']['median'])} ({_mm(s['closing_distance_m']['median_first'])}), "
+        f"{s['closing_distance_m']['closings']} closings |",
+        f"| control steps per wall second | {s['mean_step_hz']:.0f} |",
+        "",
+        "| seed | success | verdict | failure | min clearance [m] | max qd use | sim time [s] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in reports:
+        o, p, e = r["outcome"], r["plan"], r["execution"]
+        lines.append(
+            f"| {r['run']['seed']} | {'yes' if o['success'] else 'no'} | {o['verdict']} | {o['failure_category'] or '-'} "
+            f"| {p.get('min_clearance_m', 'n/a')} | {p.get('limit_fraction', {}).get('qd', 'n/a')} "
+            f"| {e.get('duration_s', 'n/a')} |")
+    return "\n".join(lines) + "\n"
