@@ -41,7 +41,7 @@ from models.vit import PatchEncoder
 
 SELECT_OBJECT, SELECT_GRASP, SELECT_SPATIAL, SELECT_MOVEMENT = range(4)
 #: weight of the locator's cross-entropy (the cell of each point) in the chain loss
-LOCATE_WEIGHT = 0.1
+LOCATE_WEIGHT = 0.1  # (models.losses)
 #: the modules (and parameter) that condition and run the action head
 HEAD_PARTS = ("head", "text_tokens", "kind_emb", "overlay_vision", "fusion", "state_encoder")
 #: dynamic selection's patterns (`PolicyConfig.select_patterns`): row p selects affordance k
@@ -174,15 +174,6 @@ class CoAPolicy(nn.Module):
             return SELECT_PATTERNS[logits.argmax(1)]
         return logits > 0
 
-    def selection_loss(self, logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Against the labels' (B, 4) bool selection: "select", the BCE of the bits or the
-        cross-entropy of the pattern; "select_error", the share of bits the selection gets wrong."""
-        if self.cfg.select_patterns:
-            loss = nn.functional.cross_entropy(logits, pattern_index(target))
-        else:
-            loss = nn.functional.binary_cross_entropy_with_logits(logits, target.float())
-        return {"select": loss, "select_error": (self.selection(logits) != target).float().mean()}
-
     def predict_chain(self, context: Context, track: tuple[torch.Tensor, int] | None = None) -> ChainTensors:
         """Selection first (dynamic affordance selection), then the geometry of the affordances.
         `track` = (points (B, 1 + n_grasp, 2), radius [cells]): the box centre and grasp points are
@@ -252,82 +243,6 @@ class CoAPolicy(nn.Module):
         return torch.cat([own, fused[:, 0]], dim=1)
 
     # ---- training and inference -----------------------------------------------------------------
-    def loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Diffusion loss on the action chunk plus, with affordances, the chain loss (selection BCE,
-        L1 on the geometry that is present, the locator's cross-entropy on each point's cell, BCE
-        on which placement points exist). The action head is conditioned on the
-        ground-truth chain and overlay (teacher forcing)."""
-        context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        out, chain = {}, None
-        if self.cfg.uses_affordances:
-            pred = self.predict_chain(context)
-            out.update(self._chain_terms(pred, batch))
-            chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
-                                 batch["movement"], embedding=pred.embedding)
-        cond = self.condition(context, chain, batch.get("overlay"), batch.get("head_state"))
-        out["diffusion"] = self.head.loss(batch["actions"], cond, generator)
-        out["total"] = out["diffusion"] + sum(out.get(k, 0.0) for k in ("select", "geometry", "locate", "spatial_valid"))
-        return out
-
-    def _chain_terms(self, pred: ChainTensors, batch: dict) -> dict[str, torch.Tensor]:
-        """The chain loss against the labels: selection BCE, L1 on the geometry that is present,
-        the locator's cross-entropy on each point's cell, BCE on which placement points exist."""
-        sel, sp_valid = batch["select_mask"].bool(), batch["spatial_valid"]
-        out = {"select": self.selection_loss(pred.select_logits, sel)["select"]}
-        geo = 0.0
-        for p, g, valid in [
-                (pred.box, batch["box"], sel[:, 0:1]),
-                (pred.grasp.flatten(1), batch["grasp"].flatten(1), sel[:, 1:2]),
-                (pred.spatial.flatten(1), batch["spatial"].flatten(1), sp_valid.repeat_interleave(2, 1)),
-                (pred.movement.flatten(1), batch["movement"].flatten(1), sel[:, 3:4])]:
-            w = valid.float().expand_as(p)
-            geo = geo + (torch.abs(p - g) * w).sum() / w.sum().clamp(min=1.0)
-        out["geometry"] = geo
-        # the locator's cells: each point's ground-truth cell, where that point exists
-        box = batch["box"]
-        gt_points = torch.cat([(0.5 * (box[:, :2] + box[:, 2:])).unsqueeze(1), batch["grasp"], batch["spatial"],
-                               batch["movement"]], dim=1)
-        exists = torch.cat([sel[:, 0:1], sel[:, 1:2].expand(-1, self.cfg.n_grasp), sp_valid,
-                            sel[:, 3:4].expand(-1, self.cfg.n_movement)], dim=1).float()
-        ce = nn.functional.cross_entropy(pred.point_logits.flatten(0, 1), self.locator.cell_index(gt_points).flatten(),
-                                         reduction="none").view_as(exists)
-        out["locate"] = LOCATE_WEIGHT * (ce * exists).sum() / exists.sum().clamp(min=1.0)
-        out["spatial_valid"] = nn.functional.binary_cross_entropy_with_logits(pred.spatial_logits, sp_valid.float())
-        return out
-
-    def chain_loss(self, batch: dict) -> dict[str, torch.Tensor]:
-        """The chain loss alone, for `train --stage chain`: the backbone and chain head trained on
-        the chain labels (of states the first stage never saw: DAgger demos, another expert's
-        margin) without the action head, which the checkpoint keeps as it is."""
-        if not self.cfg.uses_affordances:
-            raise ValueError(f"a {self.cfg.variant!r} policy predicts no chain")
-        out = self._chain_terms(self.predict_chain(self.encode(batch["rgb"], batch["proprio"], batch["words"],
-                                                               batch["words_pad"])), batch)
-        out["total"] = sum(out.values())
-        return out
-
-    def head_loss(self, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """The diffusion loss alone, for head_condition "chain": the head conditioned on the
-        ground-truth chain, its overlay and `head_state`, without running the backbone (which
-        the head does not see)."""
-        if self.cfg.head_condition != "chain":
-            raise ValueError("head_loss trains a head that does not see the scene (head_condition 'chain')")
-        chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
-                             batch["movement"], batch["spatial_valid"].bool())
-        cond = self.condition(None, chain, batch.get("overlay"), batch["head_state"])
-        diffusion = self.head.loss(batch["actions"], cond, generator)
-        return {"diffusion": diffusion, "total": diffusion}
-
-    def select_loss(self, batch: dict) -> dict[str, torch.Tensor]:
-        """Dynamic affordance selection alone, for `train --stage select`: the selection BCE on the
-        backbone's context (encoded without gradients: only the selection MLP learns), and the
-        share of selection bits it gets wrong (reported, not trained on)."""
-        with torch.no_grad():
-            context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        out = self.selection_loss(self.select_logits(context), batch["select_mask"].bool())
-        out["total"] = out["select"]
-        return out
-
     def is_select_parameter(self, name: str) -> bool:
         """Whether a parameter (by its state-dict name) is dynamic selection's (what `select_loss` trains)."""
         return name.split(".")[0] == "select_head"

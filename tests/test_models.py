@@ -5,6 +5,8 @@ import json
 import numpy as np
 import pytest
 import torch
+
+from models import losses
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -69,7 +71,7 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
     batch = _batch(cfg)
 
     def loss():
-        return policy.loss(batch, torch.Generator().manual_seed(7))["total"]
+        return losses.policy_loss(policy, batch, torch.Generator().manual_seed(7))["total"]
 
     before = float(loss().detach())
     for _ in range(5):
@@ -84,7 +86,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path):
     cfg = PolicyConfig(**SMALL)
     policy = CoAPolicy(cfg).eval()
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-    policy.loss(_batch(cfg))["total"].backward()
+    losses.policy_loss(policy, _batch(cfg))["total"].backward()
     opt.step()
     save_checkpoint(tmp_path / "ck", policy, optimizer=opt, extra={"step": 1})
     loaded, state, optim = load_checkpoint(tmp_path / "ck")
@@ -249,7 +251,7 @@ def test_a_chain_conditioned_head_does_not_see_the_scene(variant):
     head_batch = {k: v for k, v in batch.items() if k not in ("rgb", "proprio", "words", "words_pad")}
     head_batch["head_state"] = state
     policy.train()
-    loss = policy.head_loss(head_batch, torch.Generator().manual_seed(0))["total"]
+    loss = losses.head_loss(policy, head_batch, torch.Generator().manual_seed(0))["total"]
     loss.backward()
     for name, p in policy.named_parameters():
         assert p.grad is None or policy.is_head_parameter(name), name
@@ -257,7 +259,7 @@ def test_a_chain_conditioned_head_does_not_see_the_scene(variant):
     assert not any(p.grad is not None for n, p in policy.named_parameters() if n.startswith(("vision", "backbone",
                                                                                             "locator")))
     with pytest.raises(ValueError, match="does not see the scene"):
-        CoAPolicy(PolicyConfig(**SMALL)).head_loss(head_batch)
+        losses.head_loss(CoAPolicy(PolicyConfig(**SMALL)), head_batch)
 
 
 def test_a_chain_conditioned_head_drops_unselected_tokens_like_it_masks_them():
@@ -282,7 +284,7 @@ def test_the_selection_loss_trains_the_selection_alone_and_learns_a_fixed_batch(
     trainable = [p for n, p in policy.named_parameters() if policy.is_select_parameter(n)]
     assert trainable and all(n.startswith("select_head.") for n, _ in policy.named_parameters()
                              if policy.is_select_parameter(n))
-    out = policy.select_loss(batch)
+    out = losses.select_loss(policy, batch)
     out["total"].backward()
     # the backbone is encoded without gradients: nothing but the selection MLP gets one
     assert all(p.grad is None for n, p in policy.named_parameters() if not policy.is_select_parameter(n))
@@ -290,9 +292,9 @@ def test_the_selection_loss_trains_the_selection_alone_and_learns_a_fixed_batch(
     before = float(out["select"].detach())
     for _ in range(30):
         opt.zero_grad()
-        policy.select_loss(batch)["total"].backward()
+        losses.select_loss(policy, batch)["total"].backward()
         opt.step()
-    after = policy.select_loss(batch)
+    after = losses.select_loss(policy, batch)
     assert float(after["select"].detach()) < 0.5 * before and float(after["select_error"]) == 0.0
 
 
@@ -300,7 +302,7 @@ def test_the_chain_loss_trains_backbone_and_chain_head_not_the_action_head():
     torch.manual_seed(0)
     policy = CoAPolicy(PolicyConfig(head_condition="chain", **SMALL))
     batch = _batch(policy.cfg)
-    out = policy.chain_loss(batch)
+    out = losses.chain_loss(policy, batch)
     assert set(out) == {"select", "geometry", "locate", "spatial_valid", "total"}
     out["total"].backward()
     for n, p in policy.named_parameters():
@@ -313,17 +315,17 @@ def test_the_chain_loss_trains_backbone_and_chain_head_not_the_action_head():
     before = {k: float(v.detach()) for k, v in out.items()}
     for _ in range(40):
         opt.zero_grad()
-        policy.chain_loss(batch)["total"].backward()
+        losses.chain_loss(policy, batch)["total"].backward()
         opt.step()
-    after = policy.chain_loss(batch)
+    after = losses.chain_loss(policy, batch)
     assert float(after["total"].detach()) < 0.5 * before["total"]
     assert float(after["geometry"].detach()) < before["geometry"]
     # the full loss is the same chain terms plus the diffusion loss
-    full = policy.loss({**batch, "head_state": torch.randn(4, HEAD_STATE_DIM)}, torch.Generator().manual_seed(0))
+    full = losses.policy_loss(policy, {**batch, "head_state": torch.randn(4, HEAD_STATE_DIM)}, torch.Generator().manual_seed(0))
     for k in ("select", "geometry", "locate", "spatial_valid"):
         torch.testing.assert_close(full[k], after[k])
     with pytest.raises(ValueError, match="predicts no chain"):
-        CoAPolicy(PolicyConfig(variant="dp", **SMALL)).chain_loss(batch)
+        losses.chain_loss(CoAPolicy(PolicyConfig(variant="dp", **SMALL)), batch)
 
 
 @given(st.lists(st.floats(0.0, 1.0, allow_nan=False, width=32), min_size=12, max_size=12))
@@ -436,7 +438,7 @@ def test_a_selection_over_patterns_starts_as_the_bits_and_learns_whole_patterns(
         lb, lp = bits.select_head(v), patterns.select_head(v)
     assert torch.equal(bits.selection(lb), patterns.selection(lp))
     target = torch.rand(500, 4) > 0.5
-    torch.testing.assert_close(patterns.selection_loss(lp, target)["select"], 4 * bits.selection_loss(lb, target)["select"])
+    torch.testing.assert_close(losses.selection_loss(patterns, lp, target)["select"], 4 * losses.selection_loss(bits, lb, target)["select"])
     assert torch.equal(SELECT_PATTERNS[pattern_index(target)], target)
     # labels from the three common patterns (all, holding, placing): learned as patterns
     batch = _batch(patterns.cfg, b=6)
@@ -446,10 +448,10 @@ def test_a_selection_over_patterns_starts_as_the_bits_and_learns_whole_patterns(
     patterns.train()
     for _ in range(40):
         opt.zero_grad()
-        patterns.select_loss(batch)["total"].backward()
+        losses.select_loss(patterns, batch)["total"].backward()
         opt.step()
     patterns.eval()
-    out = patterns.select_loss(batch)
+    out = losses.select_loss(patterns, batch)
     assert float(out["select_error"]) == 0.0 and float(out["select"].detach()) < 0.1
     with torch.no_grad():
         chain = patterns.predict_chain(patterns.encode(batch["rgb"], batch["proprio"], batch["words"],

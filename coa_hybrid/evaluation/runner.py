@@ -27,7 +27,8 @@ from coa_hybrid.evaluation.video import RolloutRecorder
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, LoadedPolicy, load_policy
 from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add_command_check, write_json
-from coa_hybrid.sim.env import FATAL_WARNINGS, EnvConfig, Environment
+from coa_hybrid.sim.env import EnvConfig, Environment
+from coa_hybrid.sim.monitor import FATAL_WARNINGS
 from coa_hybrid.tasks import make_task
 from planners.path import CHECK_RESOLUTION
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda

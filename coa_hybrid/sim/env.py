@@ -20,7 +20,8 @@ import numpy as np
 
 from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM, gripper_closed
 from coa_hybrid.errors import CoaError, ConfigError, UnsafeCommandError, UserInputError
-from coa_hybrid.sim.scene import TABLE, build_base_spec, object_of_geom
+from coa_hybrid.sim.monitor import ContactScene, ExecutionMonitor
+from coa_hybrid.sim.scene import build_base_spec, object_of_geom
 from coa_hybrid.tasks.base import Task
 from robots.cameras import CAMERAS, PinholeCamera, intrinsics_matrix, mujoco_to_opencv
 from robots.description import TCP_FRAME
@@ -29,9 +30,6 @@ from robots.mujoco_panda import FINGER_PAD_HALF, ROBOT_CONTYPE, SERVO_LEAD
 
 #: Finger speed of the Franka Hand [m/s]: the gripper moves its fingers at this rate towards the command.
 GRIPPER_SPEED = 0.05
-_WARNINGS = {int(v): k for k, v in mujoco.mjtWarning.__members__.items() if k != "mjNWARNING"}
-#: Warnings that make a rollout invalid (the physics diverged or was reset).
-FATAL_WARNINGS = ("mjWARN_BADQACC", "mjWARN_BADQPOS", "mjWARN_BADQVEL")
 
 
 @dataclass(frozen=True)
@@ -106,24 +104,6 @@ class Observation:
         return float(self.proprio[7] + self.proprio[8])
 
 
-@dataclass
-class ExecutionMonitor:
-    """What happened during execution, accumulated over the episode."""
-
-    steps: int = 0
-    contacts: dict[str, float] = field(default_factory=dict)  # object -> max penetration [m]
-    first_contacts: dict[str, tuple[float, str]] = field(default_factory=dict)  # object -> (t [s], robot body)
-    protected_contacts: set[str] = field(default_factory=set)
-    warnings: dict[str, int] = field(default_factory=dict)
-    commanded: list[np.ndarray] = field(default_factory=list)
-    max_qd_fraction: float = 0.0
-    max_qd_joint: str = ""
-    clamped_controls: int = 0
-    # each time the gripper is commanded closed: when, the nearest manipuland, and how far the TCP
-    # was from its centre (how well the grasp was aimed; the expert's are within a millimetre)
-    closings: list[dict] = field(default_factory=list)
-
-
 class Environment:
     """One task in MuJoCo. Build with a task and a config; `reset(seed)` builds the episode's scene."""
 
@@ -168,8 +148,8 @@ class Environment:
         self._seg_lut = np.array([SEG_BACKGROUND] + [
             self.object_names.index(o) if o is not None else (SEG_ROBOT if self._robot_geom[g] else SEG_BACKGROUND)
             for g, o in enumerate(self._geom_object)], dtype=np.int32)
-        self._allowed = set(self.task.manipulands(self.layout))
-        self._protected = set(self.task.protected(self.layout))
+        self._contacts = ContactScene(self._robot_geom, self._geom_object, frozenset(self.task.manipulands(self.layout)),
+                                      frozenset(self.task.protected(self.layout)), m)
         d.qpos[self._arm_qpos] = HOME_Q
         d.qpos[self._finger_qpos] = FINGER_MAX
         d.ctrl[self._arm_act] = HOME_Q
@@ -180,7 +160,7 @@ class Environment:
         for _ in range(int(round(self.config.settle_time / self.config.physics_dt))):
             mujoco.mj_step(m, d)
         d.time = 0.0
-        self._baseline = {o: self.object_position(o) for o in self._protected}
+        self._baseline = {o: self.object_position(o) for o in self._contacts.protected}
         self.monitor = ExecutionMonitor()
         self.monitor.commanded.append(HOME_Q.copy())
         return self.observe()
@@ -225,9 +205,10 @@ class Environment:
             d.ctrl[self._arm_act] = clamped
             d.ctrl[self._grip_act] = grip_from + grip_step * (k / n)
             mujoco.mj_step(m, d)
-            self._watch()
+            self.monitor.watch(d, self._contacts)
         if gripper_closed(a[7]) and not gripper_closed(self._gripper):
-            self._record_closing()
+            self.monitor.record_closing(self.t, d.site_xpos[self._tcp_site], self.object_position,
+                                        self._contacts.allowed)
         self._target, self._gripper = target.copy(), float(a[7])
         self.monitor.steps += 1
         self.monitor.commanded.append(target.copy())
@@ -236,36 +217,6 @@ class Environment:
         if frac[j] > self.monitor.max_qd_fraction:
             self.monitor.max_qd_fraction, self.monitor.max_qd_joint = float(frac[j]), JOINT_NAMES[j]
         return self.observe()
-
-    def _record_closing(self) -> None:
-        tcp = self.data.site_xpos[self._tcp_site]
-        dist, obj = min(((float(np.linalg.norm(self.object_position(o) - tcp)), o) for o in self._allowed),
-                        default=(None, None))
-        self.monitor.closings.append({"t": round(self.t, 4), "object": obj, "tcp_distance_m": dist})
-
-    def _watch(self) -> None:
-        d, mon = self.data, self.monitor
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            r1, r2 = self._robot_geom[g1], self._robot_geom[g2]
-            if r1 == r2:
-                continue
-            other = self._geom_object[g2 if r1 else g1]
-            if other is None or other in self._allowed:
-                continue
-            if other == TABLE and c.dist > 0:
-                continue
-            mon.contacts[other] = max(mon.contacts.get(other, 0.0), float(-c.dist))
-            if other not in mon.first_contacts:
-                link = int(self.model.geom_bodyid[g1 if r1 else g2])
-                mon.first_contacts[other] = (round(float(d.time), 4), self.model.body(link).name)
-            if other in self._protected:
-                mon.protected_contacts.add(other)
-        for w, name in _WARNINGS.items():
-            count = int(d.warning[w].number)
-            if count:
-                mon.warnings[name] = count
 
     # ---- state -------------------------------------------------------------------------------
     @property

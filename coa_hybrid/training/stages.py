@@ -32,6 +32,7 @@ from coa_hybrid.training.config import DEFAULT_HEAD_FEATURES, TrainConfig
 from coa_hybrid.tasks import TASKS
 from coa_hybrid.data.windows import DemoWindows, HeadSamples, Normalizer
 from models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_sha256
+from models import losses
 from models.optimization import LoopConfig, TrainingRun, fit
 from models.config import ACTION_SPACES, PolicyConfig
 from models.policy import CoAPolicy
@@ -120,7 +121,7 @@ def _full_stage(cfg: TrainConfig) -> StageRun:
              "image_wh": train_ds.image_wh.tolist(), "record_every": train_ds.record_every}
     run = TrainingRun(policy, ema, optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
                       lambda idx: _batch(train_ds, idx, tok), (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None,
-                      lambda model, batch, g: model.loss(batch, g))
+                      losses.policy_loss)
     return StageRun(run, extra, len(train_idx), len(val_idx))
 
 
@@ -182,17 +183,17 @@ def _head_stage(cfg: TrainConfig) -> StageRun:
         if cfg.variant == "dp":
             raise UserInputError("--stage head conditions on the chain: choose a variant with affordances, not dp")
         is_head = base.cfg.head_condition == "chain"
-        features = cfg.head.head_features or (base.cfg.head.head_features if is_head else DEFAULT_HEAD_FEATURES)
-        space = cfg.head.action_space or (base.cfg.head.action_space if is_head else "joints")
+        features = cfg.head.head_features or (base.cfg.head_features if is_head else DEFAULT_HEAD_FEATURES)
+        space = cfg.head.action_space or (base.cfg.action_space if is_head else "joints")
         policy = CoAPolicy(replace(base.cfg, head_condition="chain", variant=cfg.variant,  # a new head, seeded
                                    dynamic_selection=cfg.dynamic_selection, symmetric_grasp=cfg.head.symmetric_grasp,
                                    head_features=features, action_space=space, action_dim=ACTION_SPACES[space]))
         # a head-stage policy of the same variant and action space passes on its head too (a
         # fine-tune, e.g. a DAgger round); onto a larger feature set, its added inputs start at zero weight
-        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head.head_features <= features and \
-            base.cfg.head.action_space == space
+        warm = is_head and base.cfg.variant == cfg.variant and base.cfg.head_features <= features and \
+            base.cfg.action_space == space
         kept = {k: v for k, v in base.state_dict().items() if warm or not policy.is_head_parameter(k)}
-        if warm and base.cfg.head.head_features < features:
+        if warm and base.cfg.head_features < features:
             kept = policy.widened_state(kept)
         missing, unexpected = policy.load_state_dict(kept, strict=False)
         assert not unexpected and all(policy.is_head_parameter(k) for k in missing), (missing, unexpected)
@@ -205,8 +206,8 @@ def _head_stage(cfg: TrainConfig) -> StageRun:
                           stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
                           overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
                           chain_policy=base if cfg.head.predicted_chain else None, predicted_fraction=cfg.head.predicted_chain,
-                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head.head_features,
-                          action_space=policy.cfg.head.action_space)
+                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features,
+                          action_space=policy.cfg.action_space)
     is_val = np.isin(samples.demo_index, val_idx)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
@@ -216,7 +217,7 @@ def _head_stage(cfg: TrainConfig) -> StageRun:
                  predicted_chain_steps=int(samples.predicted.sum()))
     run = TrainingRun(policy, ema, optim, step0, log, len(tr), len(va), lambda idx: samples.batch(tr[idx]),
                       (lambda idx: samples.batch(va[idx])) if len(va) else None,
-                      lambda model, batch, g: model.head_loss(batch, g))
+                      losses.head_loss)
     return StageRun(run, extra, len(train_idx), len(val_idx))
 
 
@@ -241,8 +242,8 @@ def _window_stage(cfg: TrainConfig) -> StageRun:
     if not select and policy.cfg.head_condition != "chain":
         raise UserInputError(f"{st.source}'s action head reads the backbone's scene features, so --stage chain "
                              "(which keeps that head) would move its input: start from a --stage head checkpoint")
-    wider_cfg = replace(policy.cfg, select_fingers=policy.cfg.select.select_fingers or cfg.select.select_fingers,
-                        select_patterns=policy.cfg.select.select_patterns or cfg.select.select_patterns)
+    wider_cfg = replace(policy.cfg, select_fingers=policy.cfg.select_fingers or cfg.select.select_fingers,
+                        select_patterns=policy.cfg.select_patterns or cfg.select.select_patterns)
     if select and wider_cfg != policy.cfg:  # (a resumed run has it already)
         wider = CoAPolicy(wider_cfg)
         wider.load_state_dict(wider.widened_state(policy.state_dict()))
@@ -277,8 +278,8 @@ def _window_stage(cfg: TrainConfig) -> StageRun:
                  contradicting_windows=int((groups < 0).sum()))
     if not select and "head_warm_start" in state:  # what a head-stage checkpoint records of its head
         extra["head_warm_start"] = state["head_warm_start"]
-    loss = (lambda model, batch, g: model.select_loss(batch)) if select else \
-        (lambda model, batch, g: model.chain_loss(batch))
+    loss = (lambda model, batch, g: losses.select_loss(model, batch)) if select else \
+        (lambda model, batch, g: losses.chain_loss(model, batch))
     run = TrainingRun(policy, st.ema, st.optim, step0, log, len(train_ds), len(val_ds) if val_ds else 0,
                       lambda idx: _batch(train_ds, drawn(idx), tok),
                       (lambda idx: _batch(val_ds, idx, tok)) if val_ds else None, loss)
