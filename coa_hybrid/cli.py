@@ -296,7 +296,7 @@ def _cmd_dataset(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from coa_hybrid.evaluation.show import load_demo, overlay_frames, record_live, write_overlays
+    from coa_hybrid.data.show import load_demo, overlay_frames, record_live, write_overlays
 
     if args.data is not None:
         rgb, texts, camera = load_demo(args.data, args.demo)

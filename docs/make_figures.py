@@ -92,7 +92,7 @@ def affordance_figure(seed: int) -> None:
     """One frame per affordance type (and the whole chain) from a labelled live rollout."""
     from coa_hybrid.affordances.text import parse
     from coa_hybrid.affordances.overlay import caption, draw_chain
-    from coa_hybrid.evaluation.show import record_live
+    from coa_hybrid.data.show import record_live
     import cv2
 
     rgb, texts, camera = record_live("CleanTrash", True, seed)

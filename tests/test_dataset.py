@@ -482,7 +482,9 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
     with pytest.raises(ConfigError, match="--travel-height must be 0 .off. or in"):
         CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(travel_height=0.1))
     with pytest.raises(ConfigError, match=r"--wrist-margin must be in \[0, 1\) rad"):
-        CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(wrist_margin=-0.1))
+        CollectConfig(task="CleanTrash", out=path, episodes=1, expert=ExpertConfig(wrist_margin=1.5))
+    with pytest.raises(ConfigError, match="wrist_margin must be a finite value >= 0"):
+        ExpertConfig(wrist_margin=-0.1)
 
 
 def test_head_samples_lift_the_chain_onto_the_objects(data):

@@ -24,9 +24,9 @@ from coa_hybrid.agents.base import EpisodeEnd, decision_loop
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.agents.planner.config import FINGERS_SETTLED
-from coa_hybrid.agents.supervision import VERIFIED_KINDS, HybridConfig, Supervisor
+from coa_hybrid.agents.supervision import VERIFIED_KINDS, HybridConfig, Supervisor, supervised
 from coa_hybrid.constants import GRASP_MIN_WIDTH, HANDOVER_SALT, gripper_closed, gripper_command
-from coa_hybrid.errors import ConfigError, EpisodeAborted, UnsafeCommandError
+from coa_hybrid.errors import ConfigError
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import FailureCategory, SafetyReport, add_command_check
@@ -42,8 +42,7 @@ class DaggerConfig:
     """handover_max [s]: the latest hand-over (simulated time); handover_min [s]: the earliest;
     stop_margin [rad]: hand over when a wrist joint's target comes this close to its stop (planner
     demos keep joints 5-7 at least 0.67 rad from their stops; the base and the elbow come closer);
-    miss_handover: hand over when the fingers have shut on nothing (off by default: rounds
-    collected before it reproduce); approach_handover [m]: from the drawn time on, hand over
+    miss_handover: hand over when the fingers have shut on nothing; approach_handover [m]: from the drawn time on, hand over
     when the empty, open hand comes this close to its target's grasp point, and let the planner
     grasp straight from there (0: off, hand over at the drawn time)."""
 
@@ -135,6 +134,7 @@ class DaggerAgent:
         self.supervisor = Supervisor(self.policy, panda, self.hybrid, expert_config)
         self.supervisor.on_takeover = self._takeover
         self.expert, self.filter = self.supervisor.expert, self.supervisor.filter
+        self.stats, self.interventions = self.expert.stats, self.supervisor.interventions
         self.handover_at = float(handover_at)
         self.recording = False
         self.handover: dict | None = None
@@ -142,6 +142,10 @@ class DaggerAgent:
         self.chain_width = self.policy.chain_width
 
     # ---- what the recorder and the episode runner read: the expert's intent --------------------
+    preview_tcp = supervised("preview_tcp")
+    preview_points = supervised("preview_points")
+    intervention_total = supervised("intervention_total")
+
     @property
     def target(self) -> str | None:
         return self.expert.target
@@ -157,26 +161,6 @@ class DaggerAgent:
     @property
     def grasp_points(self) -> dict[str, np.ndarray]:
         return self.expert.grasp_points
-
-    @property
-    def stats(self):
-        return self.expert.stats
-
-    @property
-    def preview_tcp(self):
-        return self.supervisor.preview_tcp
-
-    @property
-    def preview_points(self):
-        return self.supervisor.preview_points
-
-    @property
-    def interventions(self):
-        return self.supervisor.interventions
-
-    @property
-    def intervention_total(self) -> int:
-        return self.supervisor.intervention_total
 
     def finish(self, report: SafetyReport) -> None:
         """The supervisor's tallies (the policy's part is neither verified nor filtered: all zero)."""
@@ -233,14 +217,8 @@ class DaggerAgent:
         return float(np.linalg.norm(gap)) < self.cfg.approach_handover
 
     def run(self) -> FailureCategory | None:
-        self.filter.reset(self.env.commanded_q)
-        try:
-            return self._act()
-        except EpisodeAborted as e:
-            return e.category
-        except UnsafeCommandError as exc:
-            self.log.add({"step": self.log.decisions, "rejected_command": str(exc)})
-            return FailureCategory.UNSAFE_COMMAND
+        """The policy until the hand-over, then the planner."""
+        return self.supervisor.run(self._act)
 
     def _act(self) -> FailureCategory | None:
         """The decision loop (raises what `run` turns into a failure category)."""

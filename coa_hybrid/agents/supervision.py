@@ -14,8 +14,8 @@ from coa_hybrid.agents.planner import ExpertConfig, PlannerExpert
 from coa_hybrid.agents.planner.config import FINGERS_SETTLED, HOLD_TOLERANCE
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, gripper_closed, gripper_open
-from coa_hybrid.errors import ConfigError
-from coa_hybrid.report import Check, SafetyReport
+from coa_hybrid.errors import ConfigError, EpisodeAborted, UnsafeCommandError
+from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
 from planners.path import check_path
@@ -46,6 +46,11 @@ class HybridConfig:
     def __post_init__(self) -> None:
         if self.patience <= 0 or self.progress_step <= 0 or self.max_rejections < 1:
             raise ConfigError("need patience > 0 s, progress_step > 0 m and max_rejections >= 1")
+
+
+def supervised(name: str) -> property:
+    """A property of a supervised agent that its supervisor holds."""
+    return property(lambda agent: getattr(agent.supervisor, name), doc=f"the supervisor's {name}")
 
 
 @dataclass
@@ -218,6 +223,18 @@ class Supervisor:
             f"{fc['chunks']} chunks: {fc['accepted']} sent ({fc['smoothed']} smoothed by Ruckig), {fc['rejected']} "
             f"rejected; {self.interventions['fallback_segments']} segments fell back to the planner",
             value=float(fc["rejected"]), threshold=float(fc["chunks"]), unit="chunks rejected"))
+
+    def run(self, act: Callable[[], FailureCategory | None]) -> FailureCategory | None:
+        """Run a policy-driven episode's loop `act` from rest; a planner abort or a command the
+        environment refuses ends it with its failure (and is reported)."""
+        self.filter.reset(self.env.commanded_q)
+        try:
+            return act()
+        except EpisodeAborted as e:
+            return e.category
+        except UnsafeCommandError as exc:
+            self.log.add({"step": self.log.decisions, "rejected_command": str(exc)})
+            return FailureCategory.UNSAFE_COMMAND
 
     @property
     def intervention_total(self) -> int:

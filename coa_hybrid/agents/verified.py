@@ -26,9 +26,8 @@ from coa_hybrid.affordances.types import AffordanceChain, GraspAffordance, Movem
 from coa_hybrid.agents.base import EpisodeEnd, decision_loop
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.agents.planner import ExpertConfig
-from coa_hybrid.agents.supervision import VERIFIED_KINDS, HybridConfig, Supervisor
+from coa_hybrid.agents.supervision import VERIFIED_KINDS, HybridConfig, Supervisor, supervised
 from coa_hybrid.constants import gripper_command
-from coa_hybrid.errors import EpisodeAborted, UnsafeCommandError
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import FailureCategory, SafetyReport
@@ -64,6 +63,7 @@ class VerifiedAgent:
         self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, self.policy.time_limit
         self.supervisor = Supervisor(self.policy, panda, config, expert_config)
         self.expert, self.filter = self.supervisor.expert, self.supervisor.filter
+        self.stats, self.interventions = self.expert.stats, self.supervisor.interventions
         self.verifier = ChainVerifier(panda, self.supervisor.world, config.verifier)
         self.verdict_counts: dict[str, Counter] = {k: Counter() for k in VERIFIED_KINDS}
         self.last_chain: AffordanceChain | None = None
@@ -71,25 +71,9 @@ class VerifiedAgent:
         self.chain_width = self.policy.chain_width
 
     # ---- what observers and the episode runner read --------------------------------------------
-    @property
-    def stats(self):
-        return self.expert.stats
-
-    @property
-    def preview_tcp(self):
-        return self.supervisor.preview_tcp
-
-    @property
-    def preview_points(self):
-        return self.supervisor.preview_points
-
-    @property
-    def interventions(self) -> Counter:
-        return self.supervisor.interventions
-
-    @property
-    def intervention_total(self) -> int:
-        return self.supervisor.intervention_total
+    preview_tcp = supervised("preview_tcp")
+    preview_points = supervised("preview_points")
+    intervention_total = supervised("intervention_total")
 
     def finish(self, report: SafetyReport) -> None:
         self.supervisor.summary_checks(report, self.verdict_counts)
@@ -200,16 +184,8 @@ class VerifiedAgent:
         self.log.add(base)
 
     def run(self) -> FailureCategory | None:
-        """Decide, verify, filter and send until the task succeeds or the time is up; a planner
-        abort or a command the environment refuses ends the episode (and is reported)."""
-        self.filter.reset(self.env.commanded_q)
-        try:
-            return self._act()
-        except EpisodeAborted as e:
-            return e.category
-        except UnsafeCommandError as exc:
-            self.log.add({"step": self.log.decisions, "rejected_command": str(exc)})
-            return FailureCategory.UNSAFE_COMMAND
+        """Decide, verify, filter and send until the task succeeds or the time is up."""
+        return self.supervisor.run(self._act)
 
     def _act(self) -> FailureCategory | None:
         """The decision loop (raises what `run` turns into a failure category)."""

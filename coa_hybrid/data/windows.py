@@ -15,7 +15,7 @@ Each item is one decision step t of one demo:
     camera's image (0 where absent), spatial_valid (k_s,) bool  the chain's geometry
 
 Histories repeat the first frame before a demo starts; chunks repeat the last action
-after it ends (the robot holds still). Normalization statistics live in the file.
+after it ends (the robot holds still). Normalization comes from the demos (`Normalizer.relative_from_demos`).
 
 `HeadSamples` is the view for training a head that does not see the scene (`train --stage
 head`): every step's chain, action chunk, overlay and `head_state` (the robot's state with the

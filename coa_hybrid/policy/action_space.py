@@ -18,10 +18,8 @@ precision at the grasp is the chain's. Height stays absolute: the table and the 
 do not move, while a grasp point lifted from the pads' pixels reads the table's depth or the
 wad's by a few pixels' difference. The orientation's frame depends on where the TCP is, not on
 how the wrist is turned: a head's small bias in the turn does not add up over the decisions.
-(The first version of this space took the turn relative to the TCP's own orientation; its head
-turned the wrist on and on, through the quarter turn to the symmetric gripper's other branch
-and on to joint 7's stop.) The planner's demos stay near the natural orientation: half their
-targets within 0.34 rad of it, 90% within 1.3 rad.
+The planner's demos stay near the natural orientation: half their targets within 0.34 rad of
+it, 90% within 1.3 rad.
 
 The chunk is turned back into joint targets by resolved-rate IK from the joints at the decision
 step (`planners.ik.follow_poses`), without bounds: a pose past the joint range gives targets
@@ -46,11 +44,7 @@ REACH_TOL = 2e-3
 #: the largest remaining IK orientation error [rad] of a TCP target that still counts as reached
 TURN_TOL = 0.05
 #: the posture the IK's null-space pull tends to (the agent's `decode(rest=...)`): the home
-#: posture, the branch the expert's IK seeds on. The demos' mean joints, used before, average the
-#: base's turn to either side (and joint 3's with it) into a posture the expert never takes: in a
-#: kinematic replay of the demos that keep the home branch they leave the elbow and forearm 3x
-#: farther off the expert's (`benchmarks/replay_redundancy.py`). Neither pull follows the demos
-#: where the expert swung the elbow over to clear the pot.
+#: posture, the branch the expert's IK seeds on (`benchmarks/replay_redundancy.py` measures it)
 REST = HOME_Q
 
 

@@ -18,27 +18,14 @@ from coa_hybrid.errors import ConfigError, UserInputError
 class Decoding:
     """How the agent turns the policy's chunks into commands.
 
-    execute: actions of each chunk executed before the next decision (1..the horizon).
-    samples: chunks drawn per decision (one batch through the diffusion head). With more than
-    one, the agent keeps the chunk most coherent with what the previous chunk planned for the
-    same steps (backward coherence, as in Bidirectional Decoding, Liu et al. 2024): the
-    smallest squared distance, in normalized action units, over the steps the two share. At
-    the first decision, or when the last chunk was not executed to the end (a verified
-    rejection, a planner hand-over), it keeps the medoid of the samples (the one nearest the
-    others): the dominant mode rather than an outlier.
-
-    in_range: with samples > 1, only chunks whose every joint target lies inside the joint range
-    are candidates (`in_range_mask`; for a policy with TCP actions, also every target reached by
-    the IK, within `action_space.REACH_TOL` and `TURN_TOL`); the others are never sent. Where
-    none is, all are, and the one chosen ends the episode as without it (nothing is clamped).
-    The gripper is symmetric, so a grasp can be taken with the wrist turned either way, and the
-    policy's samples cover both; where one way lies past joint 7's stop, this keeps the other.
-
-    track: with a policy that predicts a chain, the object box's centre and the grasp points are
-    located within `track` locator cells (each axis; 4 pixels of the 128-pixel front frame) of
-    where the previous decision put them, as long as that decision selected the object and the
-    grasp (`CoAPolicy.predict_chain`); 0: each decision locates them afresh. Once the chain
-    drops them (the object is held), the next target is found anywhere again."""
+    execute: actions of each chunk executed before the next decision (1..the horizon); samples:
+    chunks drawn a decision in one batch, the one kept being the most coherent with what the last
+    chunk planned for the same steps (backward coherence, Bidirectional Decoding, Liu et al. 2024),
+    or the medoid at the first decision and after a rejection or hand-over; in_range: with
+    samples > 1, choose only among chunks whose every joint target lies inside the joint range
+    (and, for TCP actions, is reached by the IK), all of them when none is; track: locate the
+    object and grasp within this many locator cells of the last decision's while the chain
+    selects them (0: off)."""
 
     execute: int = 4
     samples: int = 1

@@ -21,11 +21,13 @@ from robots.cameras import PinholeCamera
 #: lifted points relative to the TCP [m] are scaled by this (to about unit size) for the head
 LIFT_SCALE = 5.0
 
+
 #: feature set 2's grasp offset is tanh(offset / FINE_SCALE) [m]: about linear within 2 cm, where
 #: the gripper closes, and saturated beyond 5 cm, where LIFT_SCALE's features already resolve it
 FINE_SCALE = 0.02
 
 @dataclass(frozen=True)
+
 class Normalizer:
     """Actions to [-1, 1] by their min/max; proprioception standardized by mean/std.
 
@@ -98,15 +100,24 @@ class Normalizer:
         return cls(*(np.asarray(d[k], dtype=np.float64) for k in
                      ("action_min", "action_max", "proprio_mean", "proprio_std")), space=space)
 
-#: how train_state.json names each action space's actions ("anchored_tcp" was the TCP space's first
-#: version, its turn relative to the TCP's: such a checkpoint is refused, not decoded in the new frame)
+
+#: how train_state.json names each action space's actions (any other tag is refused, not decoded)
 _SPACE_TAGS = {"joints": "relative_joints", "tcp": "anchored_tcp_natural_yaw"}
+
 
 def relative_joints(actions: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Unnormalized joint-space actions: targets + gripper (H, 8) with the joints q (7,) subtracted."""
     rel = np.array(actions, dtype=np.float64)
     rel[:, :7] -= q
     return rel
+
+
+#: where each head state feature lies (feature set 1: up to "placement"; 2 adds "grasp_fine" and
+#: "has_points"; 3 adds "natural_turn"; models.config.HEAD_STATE_DIMS)
+HEAD_FEATURES = {"joints_fingers": slice(0, 9), "tcp_position": slice(9, 12), "tcp_x": slice(12, 15),
+                 "tcp_y": slice(15, 18), "grasp": slice(18, 21), "placement": slice(21, 24),
+                 "grasp_fine": slice(24, 29), "has_points": slice(29, 31), "natural_turn": slice(31, 33)}
+
 
 def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: AffordanceChain, camera: PinholeCamera,
                         depth: np.ndarray, features: int = 1) -> np.ndarray:
@@ -130,21 +141,23 @@ def head_state_features(proprio: np.ndarray, normalizer: "Normalizer", chain: Af
     if features not in HEAD_STATE_DIMS:
         raise ValueError(f"head features must be one of {sorted(HEAD_STATE_DIMS)}, got {features}")
     out = np.zeros(HEAD_STATE_DIMS[features], dtype=np.float32)
-    out[:9] = normalizer.normalize_proprio(proprio)[:9]
+    f = HEAD_FEATURES
+    out[f["joints_fingers"]] = normalizer.normalize_proprio(proprio)[:9]
     T = arm().fk(np.asarray(proprio[:7], dtype=float))
     p, R = T.translation, T.rotation
-    out[9:12], out[12:15], out[15:18] = p, R[:, 0], R[:, 1]
+    out[f["tcp_position"]], out[f["tcp_x"]], out[f["tcp_y"]] = p, R[:, 0], R[:, 1]
     lifted = lift_targets(chain, camera, depth)
-    for k, a in ((0, lifted.grasp), (1, lifted.spatial)):
+    for key, a in (("grasp", lifted.grasp), ("placement", lifted.spatial)):
         if a is not None:
-            out[18 + 3 * k: 21 + 3 * k] = LIFT_SCALE * (np.mean(a.world, axis=0) - p)
+            out[f[key]] = LIFT_SCALE * (np.mean(a.world, axis=0) - p)
     if features >= 2:
         if lifted.grasp is not None:
             g = grasp_features(lifted.grasp, camera, p, R[:, 1], turn=features >= 3)
-            out[24:29] = g[:5]
-            out[31:33] = g[5:]
-        out[29:31] = lifted.grasp is not None, lifted.spatial is not None
+            out[f["grasp_fine"]] = g[:5]
+            out[f["natural_turn"]] = g[5:]
+        out[f["has_points"]] = lifted.grasp is not None, lifted.spatial is not None
     return out
+
 
 def chain_anchor(chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray, tcp: np.ndarray) -> np.ndarray:
     """(2,) the TCP action space's anchor (`coa_hybrid.policy.action_space`): the x-y of the mean of the
@@ -152,6 +165,7 @@ def chain_anchor(chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarra
     lifted = lift_targets(chain, camera, depth)
     return anchor_point(*(None if a is None else np.mean(a.world, axis=0) for a in (lifted.grasp, lifted.spatial)),
                         tcp)
+
 
 def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarray, closing_axis: np.ndarray,
                    turn: bool = False) -> np.ndarray:
@@ -179,6 +193,7 @@ def grasp_features(grasp: GraspAffordance, camera: PinholeCamera, tcp: np.ndarra
                     d = natural_turn(axis, closing_yaw(closing_axis[:2]), world[0])
                     out[5:7] = np.cos(d), np.sin(d)
     return out
+
 
 def natural_turn(pads_axis: np.ndarray, yaw: float, grasp_xyz: np.ndarray) -> float:
     """The turn [rad, -pi..pi) from the TCP yaw `yaw` to the grasp yaw that closes along the

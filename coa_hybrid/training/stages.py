@@ -1,20 +1,8 @@
-"""`coa-hybrid train`: fit the CoA policy (any ablation variant) on a demonstration dataset.
-
-Batches are drawn statelessly: the indices of step k come from a generator seeded with
-(seed, k), so a resumed run continues with exactly the batches it would have seen.
-
-Four stages. "full" trains every part of the policy from scratch on image windows. "head"
-starts from a trained checkpoint (`init_from`), freezes its backbone and chain head, and trains
-a new action head that does not see the scene (head_condition "chain": the robot's state, the
-chain and its overlay, the chain's points lifted to 3D) on every step held in memory. Started
-from a head-stage checkpoint of the same variant, it fine-tunes that head instead (a DAgger
-round on aggregated data). "select" starts from any checkpoint with affordances and fine-tunes
-dynamic affordance selection alone (the selection MLP on the frozen backbone's context) on
-image windows: the states the first stage never saw (a hand closed on nothing, from DAgger
-demos) without touching the chain's geometry or the action head. "chain" fine-tunes the
-backbone and the whole chain head (selection and geometry) the same way, the action head kept:
-the chain a head-stage policy reads, learned from the demos that head was trained on.
-"""
+"""`coa-hybrid train`'s stages: "full" trains the whole policy from scratch on image windows;
+"head" trains a new action head on the chain (the robot's state, the chain and its drawing, the
+chain lifted to 3D) with the backbone and chain head frozen, or fine-tunes a head-stage
+checkpoint's head; "select" fine-tunes dynamic selection alone; "chain" the backbone and chain
+head with the action head kept. The optimisation loop is `models.optimization.fit`."""
 
 from __future__ import annotations
 

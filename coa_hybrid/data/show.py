@@ -58,7 +58,7 @@ def write_overlays(frames: list[np.ndarray], out: Path, *, every: int = 10, vide
 
 def record_live(task: str, obstacles: bool, seed: int) -> tuple[np.ndarray, list[str], str]:
     """Roll out one planner-only episode and label it, as `collect` would."""
-    from coa_hybrid.data.collect import LABEL_CAMERA, DemoRecorder
+    from coa_hybrid.data.recorder import LABEL_CAMERA, DemoRecorder
     from coa_hybrid.sim.env import Environment
     from coa_hybrid.evaluation.runner import RunConfig, environment_info, run_episode
     from coa_hybrid.tasks import make_task
