@@ -6,7 +6,8 @@
 `record` runs, through the command line only (so the record does not depend on the code's
 layout): `run` in planner, learned and verified mode (CleanTrash with the pot) on each seed,
 `collect` of planner demos and of DAgger demos, and a short `train` on those demos. `compare`
-checks that the episode reports are identical apart from `run.git_sha`, that the datasets hold
+checks that the episode reports are identical byte for byte apart from `run.git_sha` (and the
+folder of the checkout in the checkpoint's path), that the datasets hold
 identical arrays and attributes (apart from the git sha, the command and the wall-clock fields),
 and that the checkpoints' weights are identical. Exit 0 when all match.
 """
@@ -48,13 +49,10 @@ def record(out: Path, seeds: list[int], time_limit: float | None) -> None:
          "--quiet")
 
 
-def _report(path: Path) -> dict:
-    """The report without what names the checkout: its git sha and the folder it lies in."""
-    doc = json.loads(path.read_text())
-    doc["run"].pop("git_sha", None)
-    for check in doc["checks"]:
-        check["message"] = re.sub(r"\S*/(checkpoints/)", r"\1", check["message"])
-    return doc
+def _report(path: Path) -> bytes:
+    """The report's bytes without what names the checkout: its git sha and the folder it lies in."""
+    text = re.sub(r'"git_sha": "[^"]*"', '"git_sha": ""', path.read_text())
+    return re.sub(r"from \S*/(checkpoints/)", r"from \1", text).encode()
 
 
 def _h5_digest(path: Path) -> dict[str, str]:

@@ -35,7 +35,7 @@ import ruckig
 
 from planners.errors import ConfigError
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.path import CHECK_RESOLUTION, PathCheck, check_path, densify
+from planners.path import CHECK_RESOLUTION, PathCheck, check_path, densify, interpolate_chunk
 from planners.timing import LimitCheck, check_limits
 from robots.limits import FRANKA_LIMITS, JOINT_NAMES, PLANNING_INSET, JointLimits
 
@@ -175,13 +175,8 @@ class SafetyFilter:
             return self._reject("E_ACTION_DISCONTINUOUS", f"first target is {jump:.3f} rad from the commanded "
                                 f"{JOINT_NAMES[j]} (tolerance {self.cfg.start_tolerance} rad)")
         # the chunk at the control rate: each target reached linearly over one policy period
-        ref, grip, prev = [], [], p0
-        for row in a:
-            for k in range(1, self.n + 1):
-                ref.append(prev + (row[:7] - prev) * (k / self.n))
-                grip.append(row[7])
-            prev = row[:7]
-        ref = np.array(ref)
+        ref = interpolate_chunk(p0, a, self.n)
+        grip = np.repeat(a[:, 7], self.n)
         hist = np.array(self._history)
         raw = check_limits(np.vstack([hist, ref]), self.dt, limits=self.limits)
         smoothed, sent, lim = False, ref, raw

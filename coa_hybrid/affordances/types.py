@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from robots.cameras import PinholeCamera
+from robots.cameras import PinholeCamera, depth_at
 
 KINDS = ("object", "grasp", "spatial", "movement")
 
@@ -155,18 +155,12 @@ class AffordanceChain:
     def lifted(self, camera: PinholeCamera, depth_image: np.ndarray) -> "AffordanceChain":
         """Lift every affordance to 3D by reading `depth_image` (H, W) [m] at its (rounded) pixels;
         the object is lifted at its box centre."""
-        h, w = depth_image.shape
-
-        def depth_at(uv: np.ndarray) -> np.ndarray:
-            ij = np.clip(np.rint(uv).astype(int), 0, [w - 1, h - 1])
-            return depth_image[ij[:, 1], ij[:, 0]].astype(float)
-
         out = {}
         for k in ("grasp", "spatial", "movement"):
             a = getattr(self, k)
-            out[k] = None if a is None else a.lifted(camera, depth_at(a.uv))
+            out[k] = None if a is None else a.lifted(camera, depth_at(depth_image, a.uv))
         obj = self.object
         if obj is not None:
             c = np.array([obj.centre])
-            obj = replace(obj, world=tuple(camera.unproject(c, depth_at(c))[0]))
+            obj = replace(obj, world=tuple(camera.unproject(c, depth_at(depth_image, c))[0]))
         return replace(self, object=obj, **out)

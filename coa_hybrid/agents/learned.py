@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -35,6 +35,16 @@ from coa_hybrid.sim.env import Environment
 from models.policy import ChainTensors
 from planners.path import interpolate_chunk
 from robots.limits import FRANKA_LIMITS
+
+
+class Decision(NamedTuple):
+    """What a decision gives: the actions to execute (execute, 8) in robot units, the chain that
+    conditioned them and the chain the policy predicted (label-camera pixels; the same unless
+    refined; None for a policy without a chain)."""
+
+    actions: np.ndarray
+    chain: AffordanceChain | None
+    predicted: AffordanceChain | None
 
 
 @dataclass
@@ -167,10 +177,9 @@ class PolicyAgent:
         return absolute[k] if absolute is not None else self._absolute(d, chunks[k])[0]
 
     def decide(self, refine: Callable[[AffordanceChain], AffordanceChain] | None = None,
-               depth: np.ndarray | None = None) -> tuple[np.ndarray, AffordanceChain | None, AffordanceChain | None]:
-        """(execute, 8) actions in robot units, the chain that conditioned them and the chain the
-        policy predicted (label-camera pixels; the same unless `refine` replaced it). `depth` (H, W)
-        [m]: the label camera's depth now, if the caller has rendered it already."""
+               depth: np.ndarray | None = None) -> Decision:
+        """One decision; `refine` replaces the predicted chain before it conditions the head, and
+        `depth` (H, W) [m] is the label camera's depth now, if the caller has rendered it already."""
         frame = self._observe()
         batch = self._batch()
         d = _Decision(frame, self.history[-1][1][:7].astype(float), depth, refine)
@@ -187,7 +196,7 @@ class PolicyAgent:
         period = self.lp.record_every * self.env.config.control_dt
         n = self.decoding.execute
         self._planned = (self.env.t + n * period, acts[n:]) if n < len(acts) else None
-        return acts[:n], used, (d.predicted[0] if d.predicted else used)
+        return Decision(acts[:n], used, d.predicted[0] if d.predicted else used)
 
     # ---- the learned mode ----------------------------------------------------------------------
     def run(self) -> FailureCategory | None:
