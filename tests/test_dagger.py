@@ -186,7 +186,7 @@ def test_a_hand_shut_on_nothing_hands_over_with_miss_handover(ck, panda):
         hold_closed = lambda: (np.tile(np.r_[env.commanded_q, 0.0], (4, 1)), None, None)  # stay, close
         agent.policy.decide = hold_closed
         agent._handover = lambda target, why: EpisodeEnd(why)
-        return agent._act(), env.t
+        return agent.run(), env.t
 
     why, t = episode(True)
     assert why == "missed_grasp" and t < 2.0
@@ -251,7 +251,7 @@ def test_an_approach_hands_over_and_the_planner_grasps_straight_from_there(ck, p
     agent.policy.decide = towards_the_wad
     assert not agent._approaching(target)  # at home, far above
     agent.expert.run = lambda: None  # the rest of the task is the planner's usual run
-    assert agent._act() is None
+    assert agent.run() is None
     assert agent.handover["reason"] == "approach"
     ids = [c.id for c in report.checks]
     assert f"ik[grasp[{target}]]" in ids and f"collision[transit_to_pregrasp[{target}]]" not in ids

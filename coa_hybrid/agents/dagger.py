@@ -218,11 +218,7 @@ class DaggerAgent:
 
     def run(self) -> FailureCategory | None:
         """The policy until the hand-over, then the planner."""
-        return self.supervisor.run(self._act)
-
-    def _act(self) -> FailureCategory | None:
-        """The decision loop (raises what `run` turns into a failure category)."""
-        return decision_loop(self.env, self.time_limit, self._step)
+        return self.supervisor.run(lambda: decision_loop(self.env, self.time_limit, self._step))
 
     def _step(self) -> EpisodeEnd | None:
         env, sup = self.env, self.supervisor

@@ -185,11 +185,7 @@ class VerifiedAgent:
 
     def run(self) -> FailureCategory | None:
         """Decide, verify, filter and send until the task succeeds or the time is up."""
-        return self.supervisor.run(self._act)
-
-    def _act(self) -> FailureCategory | None:
-        """The decision loop (raises what `run` turns into a failure category)."""
-        return decision_loop(self.env, self.time_limit, self._step)
+        return self.supervisor.run(lambda: decision_loop(self.env, self.time_limit, self._step))
 
     def _step(self) -> EpisodeEnd | None:
         env, sup = self.env, self.supervisor
