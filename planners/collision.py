@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
+import coal
 import numpy as np
 import pinocchio as pin
 
@@ -87,6 +88,7 @@ class CollisionWorld:
         self._obstacles: list[Shape] = []
         self._held: list[tuple[str, pin.SE3]] = []  # (name, T_joint7_shape)
         self._held_shapes: list[Shape] = []
+        self._clouds: dict[str, coal.OcTree] = {}
         self._data = panda.model.createData()
         self._rebuild()
 
@@ -102,6 +104,15 @@ class CollisionWorld:
     def set_obstacles(self, shapes: Iterable[Shape]) -> None:
         self._obstacles = list(shapes)
         self._rebuild()
+
+    def set_clouds(self, clouds: dict[str, coal.OcTree | None]) -> None:
+        """Obstacles perceived as octrees (world frame), by name (None or absent: none)."""
+        self._clouds = {name: tree for name, tree in clouds.items() if tree is not None}
+        self._rebuild()
+
+    @property
+    def cloud_names(self) -> list[str]:
+        return sorted(self._clouds)
 
     def attach(self, shapes: Sequence[Shape], q: np.ndarray) -> None:
         """Attach an object (its world shapes at configuration q) to the hand; its own name is
@@ -137,6 +148,9 @@ class CollisionWorld:
         for k, shape in enumerate(self._obstacles):
             obj = pin.GeometryObject(f"{shape.name}#{k}", 0, 0, pin.SE3(shape.T_world_shape), shape.coal_geometry())
             obstacle_ids.append((gm.addGeometryObject(obj), shape.name))
+        for name, tree in self._clouds.items():
+            obj = pin.GeometryObject(f"{name}#cloud", 0, 0, pin.SE3.Identity(), tree)
+            obstacle_ids.append((gm.addGeometryObject(obj), name))
         j7 = self.panda.model.njoints - 1
         held_ids = []
         for k, ((name, T_j7_s), shape) in enumerate(zip(self._held, self._held_shapes)):

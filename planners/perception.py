@@ -1,0 +1,200 @@
+"""A collision world perceived from depth: the points of depth images, the robot's own points
+removed by its collision geometry at the measured joints (inflated, as MoveIt's self filter
+does), the table (the static workspace model) left to its plane, the rest fused over recent views
+in a voxel map and handed to coal as an OcTree.
+
+Fusion keeps what the arm hides now: a voxel seen once stays until a later view sees through it
+(its pixel's depth lies beyond it) or the robot's geometry comes to hold it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from planners.errors import ConfigError
+from robots.cameras import PinholeCamera
+from robots.limits import FINGER_MAX
+from robots.pinocchio_panda import PinocchioPanda
+
+FINGER_LINKS = ("panda_leftfinger", "panda_rightfinger")
+#: padding [m] added to the self filter's margin per link: link 5's mesh bulges up to 4 cm past
+#: its two capsules (measured on depth renders at random postures)
+LINK_PADDING = {"panda_link5": 0.04}
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """resolution: the voxel (octree leaf) size [m]; self_margin: the robot's geometry inflated by
+    this for its self filter [m]; table_z: the table plane's height [m] and table_margin: points
+    this close above it are the table's [m]; max_depth: depth beyond this is not used [m];
+    see_through: a stored voxel is dropped when a view sees this far beyond it [m]."""
+
+    resolution: float = 0.01
+    self_margin: float = 0.01
+    table_z: float = 0.0
+    table_margin: float = 0.005
+    max_depth: float = 2.5
+    see_through: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("resolution", "self_margin", "table_margin", "max_depth", "see_through"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ConfigError(f"{name} must be a finite value > 0, got {v}")
+
+
+def depth_points(camera: PinholeCamera, depth: np.ndarray, max_depth: float = np.inf) -> np.ndarray:
+    """World points (N, 3) [m] of every pixel of a depth image (H, W) [m] with a finite depth in
+    (0, max_depth)."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    z = depth.reshape(-1).astype(float)
+    ok = np.isfinite(z) & (z > 0) & (z < max_depth)
+    uv = np.column_stack([u.reshape(-1), v.reshape(-1)]).astype(float)[ok] + 0.5  # pixel centres
+    return camera.unproject(uv, z[ok])
+
+
+class SelfFilter:
+    """Which points lie inside the robot's collision geometry (capsules and boxes) at given joints
+    and finger openings, the geometry inflated by `margin` [m]."""
+
+    def __init__(self, panda: PinocchioPanda, margin: float):
+        self.panda, self.margin = panda, float(margin)
+        self._data = panda.model.createData()
+        self._gdata = pin.GeometryData(panda.geom_model)
+        self._objects = list(panda.geom_model.geometryObjects)
+        self._padding = [LINK_PADDING.get(panda.model.frames[o.parentFrame].name, 0.0) for o in self._objects]
+        self._finger = [next((k for k, name in enumerate(FINGER_LINKS)
+                              if panda.model.frames[o.parentFrame].name == name), None) for o in self._objects]
+
+    def placements(self, q: np.ndarray, fingers: np.ndarray | None = None) -> list[tuple[object, np.ndarray]]:
+        """(coal geometry, T_world_geom (4, 4)) of each collision body at joints q (7,) [rad], the
+        fingers (2,) [m] each at its measured opening (None: the model's, fully open)."""
+        pin.updateGeometryPlacements(self.panda.model, self._data, self.panda.geom_model, self._gdata,
+                                     np.asarray(q, float))
+        poses = [self._gdata.oMg[i].homogeneous for i in range(len(self._objects))]
+        if fingers is not None:
+            centres = [np.mean([poses[i][:3, 3] for i, f in enumerate(self._finger) if f == k], axis=0)
+                       for k in range(2)]
+            inward = centres[1] - centres[0]
+            inward /= max(np.linalg.norm(inward), 1e-9)
+            for i, f in enumerate(self._finger):
+                if f is not None:  # the model's fingers stand fully open: move each in to its opening
+                    shift = (FINGER_MAX - float(fingers[f])) * (inward if f == 0 else -inward)
+                    poses[i] = poses[i].copy()
+                    poses[i][:3, 3] += shift
+        return [(o.geometry, T) for o, T in zip(self._objects, poses)]
+
+    def inside(self, points: np.ndarray, q: np.ndarray, fingers: np.ndarray | None = None) -> np.ndarray:
+        """(N,) bool: which points (N, 3) [m] lie inside the inflated robot."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        out = np.zeros(len(pts), bool)
+        for (geo, T), pad in zip(self.placements(q, fingers), self._padding):
+            local = (pts - T[:3, 3]) @ T[:3, :3]
+            m = self.margin + pad
+            if isinstance(geo, coal.Capsule):
+                on_axis = np.zeros_like(local)
+                on_axis[:, 2] = np.clip(local[:, 2], -geo.halfLength, geo.halfLength)
+                out |= np.linalg.norm(local - on_axis, axis=1) <= geo.radius + m
+            elif isinstance(geo, coal.Box):
+                out |= np.all(np.abs(local) <= np.asarray(geo.halfSide) + m, axis=1)
+            elif isinstance(geo, coal.Sphere):
+                out |= np.linalg.norm(local, axis=1) <= geo.radius + m
+            else:  # pragma: no cover - the Panda's collision model holds capsules and boxes only
+                raise TypeError(f"self filter: no rule for {type(geo).__name__}")
+        return out
+
+
+class VoxelMap:
+    """Occupied voxels (of `resolution` [m]) fused over views; world frame."""
+
+    def __init__(self, config: PerceptionConfig):
+        self.cfg = config
+        self._keys = np.empty((0, 3), np.int64)
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    @property
+    def centres(self) -> np.ndarray:
+        """(N, 3) [m] the occupied voxels' centres."""
+        return (self._keys + 0.5) * self.cfg.resolution
+
+    def clear(self) -> None:
+        self._keys = np.empty((0, 3), np.int64)
+
+    def add(self, points: np.ndarray) -> None:
+        keys = np.floor(np.asarray(points, float).reshape(-1, 3) / self.cfg.resolution).astype(np.int64)
+        self._keys = np.unique(np.vstack([self._keys, keys]), axis=0)
+
+    def drop(self, mask: np.ndarray) -> None:
+        """Forget the voxels where mask (N,) is True."""
+        self._keys = self._keys[~np.asarray(mask, bool)]
+
+    def seen_through(self, camera: PinholeCamera, depth: np.ndarray) -> np.ndarray:
+        """(N,) bool: the voxels this view sees past: their pixel's depth lies `see_through` beyond
+        them, or beyond them on the table."""
+        if not len(self._keys):
+            return np.zeros(0, bool)
+        centres = self.centres
+        uv, z = camera.project(centres)
+        h, w = depth.shape
+        idx = np.flatnonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
+        ij = np.floor(uv[idx]).astype(int)
+        seen = depth[ij[:, 1], ij[:, 0]].astype(float)
+        valid = np.isfinite(seen) & (seen > 0) & (seen < self.cfg.max_depth)
+        idx, uv_in, seen, z_in = idx[valid], uv[idx][valid], seen[valid], z[idx][valid]
+        on_table = camera.unproject(uv_in, seen)[:, 2] <= self.cfg.table_z + self.cfg.table_margin
+        out = np.zeros(len(z), bool)
+        out[idx] = (seen > z_in + self.cfg.see_through) | (on_table & (seen > z_in))
+        return out
+
+    def octree(self, keep: np.ndarray | None = None) -> coal.OcTree | None:
+        """The voxels (where `keep` (N,) is True, all by default) as a coal OcTree, None when empty."""
+        pts = self.centres if keep is None else self.centres[np.asarray(keep, bool)]
+        return coal.makeOctree(pts, self.cfg.resolution) if len(pts) else None
+
+
+class PerceivedScene:
+    """The scene as the robot's cameras show it: `integrate` each view with the joints and finger
+    openings it was taken at; `occupied` are the fused voxel centres (N, 3) [m]."""
+
+    def __init__(self, panda: PinocchioPanda, config: PerceptionConfig = PerceptionConfig()):
+        self.cfg = config
+        self.robot = SelfFilter(panda, config.self_margin)
+        self.voxels = VoxelMap(config)
+
+    @property
+    def occupied(self) -> np.ndarray:
+        return self.voxels.centres
+
+    def view_points(self, camera: PinholeCamera, depth: np.ndarray, q: np.ndarray,
+                    fingers: np.ndarray | None = None) -> np.ndarray:
+        """The points (N, 3) of one view that are neither the robot's nor the table's."""
+        pts = depth_points(camera, depth, self.cfg.max_depth)
+        pts = pts[pts[:, 2] > self.cfg.table_z + self.cfg.table_margin]
+        return pts[~self.robot.inside(pts, q, fingers)]
+
+    def integrate(self, camera: PinholeCamera, depth: np.ndarray, q: np.ndarray,
+                  fingers: np.ndarray | None = None, held: "np.ndarray | None" = None) -> None:
+        """Fuse a view taken at joints q (7,) and finger openings (2,) [m]; `held` (2, 3): the
+        corners (lo, hi) of the box the held object fills, whose points are the robot's now."""
+        self.voxels.drop(self.voxels.seen_through(camera, depth))
+        stored = self.voxels.centres
+        gone = self.robot.inside(stored, q, fingers)
+        if held is not None:
+            gone |= _in_box(stored, held)
+        self.voxels.drop(gone)
+        pts = self.view_points(camera, depth, q, fingers)
+        if held is not None:
+            pts = pts[~_in_box(pts, held)]
+        self.voxels.add(pts)
+
+
+def _in_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    lo, hi = np.asarray(box, float)
+    return np.all((points >= lo) & (points <= hi), axis=1)
