@@ -22,6 +22,7 @@ import torch
 from coa_hybrid.agents.learned import LoadedPolicy, PolicyAgent
 from coa_hybrid.policy.loading import load_policy, INFERENCE_THREADS
 from coa_hybrid.policy.decoding import Decoding
+from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.tasks import make_task
@@ -64,7 +65,8 @@ def main() -> None:
     def rate(on: bool, dec: Decoding) -> float:
         env.reset(0)
         # tracking follows the selection: without selection there is nothing to let go of, so it is off
-        agent = PolicyAgent(env, SafetyReport(run={}), with_selection(lp, on), instruction="clean the table",
+        agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), with_selection(lp, on),
+                            instruction="clean the table", label="trash", time_limit=90.0,
                             decoding=dec if on else dataclasses.replace(dec, track=0))
         agent.decide()  # warm-up
         t = time.perf_counter()

@@ -19,6 +19,7 @@ import numpy as np
 
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.policy.loading import load_policy, BUNDLED_CHECKPOINT
+from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.agents.verified import HybridConfig, VerifiedAgent
 from coa_hybrid.report import SafetyReport
@@ -94,7 +95,8 @@ def loop_rate(env: Environment, panda, lp, verified: bool, sim_seconds: float) -
         agent = VerifiedAgent(env, rep, lp, panda=panda, instruction="clean the table", time_limit=sim_seconds,
                               config=HybridConfig(patience=1e9, max_rejections=10 ** 9))
     else:
-        agent = PolicyAgent(env, rep, lp, instruction="clean the table", time_limit=sim_seconds)
+        agent = PolicyAgent(Cell(env, env.success), rep, lp, instruction="clean the table", label="trash",
+                            time_limit=sim_seconds)
     t0 = time.perf_counter()
     agent.run()
     wall = time.perf_counter() - t0

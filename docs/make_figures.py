@@ -8,6 +8,7 @@ import imageio.v2 as imageio
 import numpy as np
 
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT
+from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.agents.planner.expert import PlannerExpert
 from coa_hybrid.report import SafetyReport
@@ -52,7 +53,8 @@ def learned_figure(seeds: tuple[int, ...]) -> None:
     shots = []
     for seed in seeds:
         env.reset(seed)
-        agent = PolicyAgent(env, SafetyReport(run={}), lp, instruction=env.instruction, time_limit=0.1)
+        agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), lp, instruction=env.instruction, label="trash",
+                            time_limit=0.1)
         rec = RolloutRecorder(env, camera="front", width=384, height=384, fps=5, label=f"seed {seed}")
         agent.actuator.on_step = lambda: rec.on_step(agent)
         agent.run()

@@ -190,6 +190,7 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
     import coa_hybrid.agents.learned as agent
     from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.policy.decoding import Decoding
+    from coa_hybrid.sim.cell import Cell
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
@@ -214,7 +215,8 @@ def test_the_head_stage_trains_a_tcp_head_that_the_learned_mode_runs(data, ck, t
             return agent.torch.from_numpy(lp.normalizer.normalize_actions(chunk))[None], chain
 
         monkeypatch.setattr(lp.policy, "predict", planned)
-        bot = agent.PolicyAgent(env, SafetyReport(run={}), lp, decoding=Decoding(), instruction=env.instruction)
+        bot = agent.PolicyAgent(Cell(env, env.success), SafetyReport(run={}), lp, decoding=Decoding(),
+                                instruction=env.instruction, label="trash", time_limit=90.0)
         q0 = env.proprio()[:7].astype(float)
         acts, _, _ = bot.decide()
         p0 = action_space.tcp_poses(q0)[0][0]

@@ -299,6 +299,7 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     import coa_hybrid.agents.learned as agent
     from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.policy.decoding import Decoding
+    from coa_hybrid.sim.cell import Cell
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.report import SafetyReport
     from coa_hybrid.tasks import make_task
@@ -319,7 +320,8 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
     env.reset(4)
     lp = load_policy(ck)
-    bot = agent.PolicyAgent(env, SafetyReport(run={}), lp, decoding=Decoding(track=1), instruction=env.instruction)
+    bot = agent.PolicyAgent(Cell(env, env.success), SafetyReport(run={}), lp, decoding=Decoding(track=1),
+                            instruction=env.instruction, label="trash", time_limit=90.0)
     g, window, wh = lp.policy.locator.grid, lp.policy.cfg.locator_window, np.array(lp.image_wh, float)
     cells = lambda p: np.floor(np.clip(p, 0, 1 - 1e-6) * g)  # noqa: E731
     tracked = released = 0

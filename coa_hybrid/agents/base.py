@@ -8,19 +8,38 @@ from typing import Any, Callable, NamedTuple, Protocol
 import numpy as np
 
 from coa_hybrid.report import FailureCategory, SafetyReport
+from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import Environment
 
 
-class Actuator:
-    """Sends one control step to the environment, then tells the episode's observers (`on_step`)."""
+class Robot(Protocol):
+    """What the planner's parts need of the robot: the simulator's `Environment` or a `Cell`."""
 
-    def __init__(self, env: Environment):
-        self.env = env
+    seed: int
+
+    @property
+    def control_dt(self) -> float: ...
+
+    @property
+    def q(self) -> np.ndarray: ...
+
+    @property
+    def commanded_q(self) -> np.ndarray: ...
+
+    def step(self, action: np.ndarray) -> Any: ...
+
+
+class Actuator:
+    """Sends one control step to the robot (a `Cell`, or the `Environment` for the planner's
+    oracle), then tells the episode's observers (`on_step`)."""
+
+    def __init__(self, robot: Cell | Environment):
+        self.robot = robot
         self.on_step: Callable[[], None] | None = None
 
     def send(self, q: np.ndarray, gripper: float) -> None:
         """Joint targets q (7,) [rad] and the gripper width [m] for one control step."""
-        self.env.step(np.concatenate([q, [gripper]]))
+        self.robot.step(np.concatenate([q, [gripper]]))
         if self.on_step is not None:
             self.on_step()
 
@@ -43,11 +62,11 @@ class EpisodeEnd(NamedTuple):
     failure: FailureCategory | None
 
 
-def decision_loop(env: Environment, time_limit: float, decide: Callable[[], EpisodeEnd | None]
+def decision_loop(cell: Cell, time_limit: float, decide: Callable[[], EpisodeEnd | None]
                   ) -> FailureCategory | None:
-    """Call `decide` until the task succeeds, it ends the episode, or the time [s] is up."""
-    while not env.success():
-        if env.t >= time_limit:
+    """Call `decide` until the harness ends the episode, a decision does, or the time [s] is up."""
+    while not cell.done():
+        if cell.t >= time_limit:
             return FailureCategory.TIMEOUT
         end = decide()
         if end is not None:

@@ -30,6 +30,7 @@ from coa_hybrid.errors import ConfigError
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import FailureCategory, SafetyReport, add_command_check
+from coa_hybrid.sim.cell import Cell, object_word
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import mirror_shapes
 from planners.collision import CollisionQuery
@@ -127,11 +128,12 @@ class DaggerAgent:
                  expert_config: ExpertConfig = ExpertConfig(), decoding: Decoding = Decoding(),
                  time_limit: float | None = None):
         self.env, self.report, self.cfg = env, report, config
-        self.policy = PolicyAgent(env, report, loaded, decoding=decoding, instruction=instruction,
-                                  time_limit=time_limit)
+        self.policy = PolicyAgent(Cell(env, env.success), report, loaded, decoding=decoding, instruction=instruction,
+                                  label=object_word(env), time_limit=env.task.time_limit if time_limit is None
+                                  else time_limit)
         self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, self.policy.time_limit
         self.hybrid = HybridConfig()
-        self.supervisor = Supervisor(self.policy, panda, self.hybrid, expert_config)
+        self.supervisor = Supervisor(env, self.policy, panda, self.hybrid, expert_config)
         self.supervisor.on_takeover = self._takeover
         self.expert, self.filter = self.supervisor.expert, self.supervisor.filter
         self.stats, self.interventions = self.expert.stats, self.supervisor.interventions
@@ -218,7 +220,7 @@ class DaggerAgent:
 
     def run(self) -> FailureCategory | None:
         """The policy until the hand-over, then the planner."""
-        return self.supervisor.run(lambda: decision_loop(self.env, self.time_limit, self._step))
+        return self.supervisor.run(lambda: decision_loop(self.policy.cell, self.time_limit, self._step))
 
     def _step(self) -> EpisodeEnd | None:
         env, sup = self.env, self.supervisor

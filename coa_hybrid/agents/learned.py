@@ -31,7 +31,7 @@ from coa_hybrid.policy.decoding import Decoding, choose_chunk, in_range_mask
 from coa_hybrid.policy.features import chain_anchor, head_state_features
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import FailureCategory, SafetyReport
-from coa_hybrid.sim.env import Environment
+from coa_hybrid.sim.cell import Cell
 from models.policy import ChainTensors
 from planners.path import interpolate_chunk
 from robots.limits import FRANKA_LIMITS
@@ -64,12 +64,13 @@ class _Decision:
 class PolicyAgent:
     """A policy deciding in closed loop; as the learned mode's agent, `run` sends its chunks as they are."""
 
-    def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *,
-                 decoding: Decoding = Decoding(), instruction: str, time_limit: float | None = None,
-                 actuator: Actuator | None = None, log: DecisionLog | None = None):
-        if env.config.width != loaded.image_wh[0] or env.config.height != loaded.image_wh[1]:
+    def __init__(self, cell: Cell, report: SafetyReport, loaded: LoadedPolicy, *, instruction: str, label: str,
+                 time_limit: float, decoding: Decoding = Decoding(), actuator: Actuator | None = None,
+                 log: DecisionLog | None = None):
+        """label: the word the chain names its object by; time_limit: the episode's [s]."""
+        if tuple(cell.image_wh) != tuple(loaded.image_wh):
             raise UserInputError(f"the policy was trained on {loaded.image_wh} images, the environment renders "
-                                 f"{env.config.width}x{env.config.height}")
+                                 f"{cell.image_wh[0]}x{cell.image_wh[1]}")
         horizon = loaded.policy.cfg.horizon
         if decoding.execute > horizon:
             raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {horizon} actions; "
@@ -79,21 +80,20 @@ class PolicyAgent:
                                  f"affordances and dynamic selection, not {loaded.path} (variant "
                                  f"{loaded.policy.cfg.variant}, selection "
                                  f"{'on' if loaded.policy.cfg.dynamic_selection else 'off'}); use --track 0")
-        self.env, self.report, self.lp = env, report, loaded
+        self.cell, self.report, self.lp = cell, report, loaded
         self.decoding = decoding
         # the previous chunk's unexecuted actions (absolute) and the time they start at, for
         # Decoding.samples > 1
         self._planned: tuple[float, np.ndarray] | None = None
         # Decoding.track: the previous chain's object and grasp points (model units), while it selected them
         self._tracked: torch.Tensor | None = None
-        self.time_limit = env.task.time_limit if time_limit is None else time_limit
+        self.time_limit = time_limit
         self.instruction = instruction
-        self.actuator = actuator or Actuator(env)
+        self.actuator = actuator or Actuator(cell)
         self.log = log or DecisionLog(report)
-        self.generator = torch.Generator().manual_seed(int(env.seed))
+        self.generator = torch.Generator().manual_seed(cell.seed)
         self.history: deque = deque(maxlen=loaded.policy.cfg.n_obs)
-        self.label = env.task.object_label(env.task.manipulands(env.layout)[0]) if env.task.manipulands(env.layout) \
-            else "object"
+        self.label = label
         self.out_of_range = 0  # with Decoding.in_range: chunks drawn with a target past the joint range
         # what an episode observer may draw: the latest chain (label-camera pixels)
         self.last_chain: AffordanceChain | None = None
@@ -105,12 +105,12 @@ class PolicyAgent:
         self.intervention_total = 0
 
     def _observe(self) -> np.ndarray:
-        frames = [self.env.render(c, rgb=True).rgb for c in self.lp.cameras]
-        self.history.append((np.stack(frames), self.env.proprio().astype(np.float32)))
+        frames = [self.cell.render(c, rgb=True).rgb for c in self.lp.cameras]
+        self.history.append((np.stack(frames), self.cell.proprio().astype(np.float32)))
         while len(self.history) < self.history.maxlen:
             self.history.appendleft(self.history[0])
         return frames[self.lp.cameras.index(self.lp.label_camera)] if self.lp.label_camera in self.lp.cameras else \
-            self.env.render(self.lp.label_camera).rgb
+            self.cell.render(self.lp.label_camera).rgb
 
     def _batch(self) -> dict[str, Any]:
         rgb = np.stack([h[0] for h in self.history])  # (n_obs, n_cam, H, W, 3)
@@ -138,12 +138,12 @@ class PolicyAgent:
         """The robot's state and the chain lifted by the label camera's depth (a head that does not
         see the scene); for TCP actions, also the chain's anchor."""
         cam = self.lp.label_camera
-        depth = d.depth if d.depth is not None else self.env.render(cam, rgb=False, depth=True).depth
+        depth = d.depth if d.depth is not None else self.cell.render(cam, rgb=False, depth=True).depth
         pixels = self._pixels(chain)
-        f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.env.camera(cam), depth,
+        f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.cell.camera(cam), depth,
                                 self.lp.policy.cfg.head_features)
         if self.lp.policy.cfg.action_space == "tcp":
-            d.anchor = chain_anchor(pixels, self.env.camera(cam), depth, action_space.tcp_poses(d.q)[0][0])
+            d.anchor = chain_anchor(pixels, self.cell.camera(cam), depth, action_space.tcp_poses(d.q)[0][0])
         return torch.from_numpy(f).unsqueeze(0)
 
     def _absolute(self, d: _Decision, a: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -164,7 +164,7 @@ class PolicyAgent:
     def _choose(self, d: _Decision, chunks: np.ndarray) -> np.ndarray:
         """The chunk (H, 8) to execute among the samples (K, H, A), in robot units (`Decoding`)."""
         planned = None
-        if self._planned is not None and abs(self._planned[0] - self.env.t) < 1e-6:
+        if self._planned is not None and abs(self._planned[0] - self.cell.t) < 1e-6:
             planned = self._normalized(d, self._planned[1])
         allowed = absolute = None
         if self.decoding.in_range:
@@ -193,22 +193,22 @@ class PolicyAgent:
             self._tracked = self.lp.policy.tracked_points(chain).detach() if keep else None
         used = self._pixels(chain) if chain is not None else None
         acts = self._choose(d, actions.numpy())
-        period = self.lp.record_every * self.env.config.control_dt
+        period = self.lp.record_every * self.cell.control_dt
         n = self.decoding.execute
-        self._planned = (self.env.t + n * period, acts[n:]) if n < len(acts) else None
+        self._planned = (self.cell.t + n * period, acts[n:]) if n < len(acts) else None
         return Decision(acts[:n], used, d.predicted[0] if d.predicted else used)
 
     # ---- the learned mode ----------------------------------------------------------------------
     def run(self) -> FailureCategory | None:
         """Decide and send until the task succeeds, the time is up, or a command is refused."""
-        return decision_loop(self.env, self.time_limit, self._step)
+        return decision_loop(self.cell, self.time_limit, self._step)
 
     def _step(self) -> EpisodeEnd | None:
-        env = self.env
+        cell = self.cell
         acts, chain, _ = self.decide()
         self.last_chain = chain
         entry = self.log.add({
-            "step": self.log.decisions, "t": round(env.t, 4),
+            "step": self.log.decisions, "t": round(cell.t, 4),
             "predicted": serialize(chain) if chain is not None else None,
             "select": list(chain.select_mask) if chain is not None else None,
             "verdict": "used as predicted (learned mode: not verified)",
@@ -223,7 +223,7 @@ class PolicyAgent:
 
     def chunk_motion(self, acts: np.ndarray) -> np.ndarray:
         """The joint commands (k * record_every, 7) that `send_chunk` sends."""
-        return interpolate_chunk(self.env.commanded_q, acts, self.lp.record_every)
+        return interpolate_chunk(self.cell.commanded_q, acts, self.lp.record_every)
 
     def send_chunk(self, acts: np.ndarray) -> None:
         """Send the actions (k, 8) as they are; the environment refuses (UnsafeCommandError) a

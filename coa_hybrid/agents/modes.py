@@ -13,6 +13,7 @@ from coa_hybrid.agents.verified import VerifiedAgent
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import Check, SafetyReport
+from coa_hybrid.sim.cell import Cell, object_word
 from coa_hybrid.sim.env import Environment
 from robots.pinocchio_panda import PinocchioPanda
 
@@ -43,8 +44,9 @@ def _planner(ep: Episode) -> PlannerExpert:
 def _learned(ep: Episode) -> PolicyAgent:
     ep.report.add(Check("perception", "perception", "skipped", "OK",
                         "learned mode: the policy's chain is used as predicted, not verified"))
-    return PolicyAgent(ep.env, ep.report, ep.policy, instruction=ep.instruction, time_limit=ep.time_limit,
-                       decoding=ep.decoding)
+    return PolicyAgent(Cell(ep.env, ep.env.success), ep.report, ep.policy, instruction=ep.instruction,
+                       label=object_word(ep.env), time_limit=ep.env.task.time_limit if ep.time_limit is None
+                       else ep.time_limit, decoding=ep.decoding)
 
 
 def _verified(ep: Episode) -> VerifiedAgent:

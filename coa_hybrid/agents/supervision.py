@@ -16,6 +16,7 @@ from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, gripper_closed, gripper_open
 from coa_hybrid.errors import ConfigError, EpisodeAborted, UnsafeCommandError
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
 from planners.path import check_path
@@ -66,9 +67,8 @@ class Supervisor:
     """The planner (`expert`, sharing the policy's actuator), the safety filter, and the tallies of
     interventions; `gripper` is the width [m] last commanded by the policy's side."""
 
-    def __init__(self, policy: PolicyAgent, panda: PinocchioPanda, config: HybridConfig,
+    def __init__(self, env: Environment, policy: PolicyAgent, panda: PinocchioPanda, config: HybridConfig,
                  expert_config: ExpertConfig):
-        env = policy.env
         self.env, self.report, self.policy, self.cfg = env, policy.report, policy, config
         self.log = policy.log
         self.expert = PlannerExpert(env, policy.report, expert_config, panda=panda, actuator=policy.actuator,

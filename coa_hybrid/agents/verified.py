@@ -31,6 +31,7 @@ from coa_hybrid.constants import gripper_command
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import FailureCategory, SafetyReport
+from coa_hybrid.sim.cell import Cell, object_word
 from coa_hybrid.sim.env import SEG_ROBOT, Environment
 from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, mirror_shapes
 from planners.collision import CollisionQuery
@@ -58,10 +59,11 @@ class VerifiedAgent:
                  instruction: str, config: HybridConfig = HybridConfig(), expert_config: ExpertConfig = ExpertConfig(),
                  decoding: Decoding = Decoding(), time_limit: float | None = None):
         self.env, self.report, self.cfg = env, report, config
-        self.policy = PolicyAgent(env, report, loaded, decoding=decoding, instruction=instruction,
-                                  time_limit=time_limit)
+        self.policy = PolicyAgent(Cell(env, env.success), report, loaded, decoding=decoding, instruction=instruction,
+                                  label=object_word(env), time_limit=env.task.time_limit if time_limit is None
+                                  else time_limit)
         self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, self.policy.time_limit
-        self.supervisor = Supervisor(self.policy, panda, config, expert_config)
+        self.supervisor = Supervisor(env, self.policy, panda, config, expert_config)
         self.expert, self.filter = self.supervisor.expert, self.supervisor.filter
         self.stats, self.interventions = self.expert.stats, self.supervisor.interventions
         self.verifier = ChainVerifier(panda, self.supervisor.world, config.verifier)
@@ -185,7 +187,7 @@ class VerifiedAgent:
 
     def run(self) -> FailureCategory | None:
         """Decide, verify, filter and send until the task succeeds or the time is up."""
-        return self.supervisor.run(lambda: decision_loop(self.env, self.time_limit, self._step))
+        return self.supervisor.run(lambda: decision_loop(self.policy.cell, self.time_limit, self._step))
 
     def _step(self) -> EpisodeEnd | None:
         env, sup = self.env, self.supervisor

@@ -228,6 +228,11 @@ class Environment:
         return self.data.qpos[self._arm_qpos].copy()
 
     @property
+    def control_dt(self) -> float:
+        """The control step [s]."""
+        return self.config.control_dt
+
+    @property
     def commanded_q(self) -> np.ndarray:
         return self._target.copy()
 

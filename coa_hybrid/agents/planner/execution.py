@@ -7,12 +7,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coa_hybrid.agents.base import Actuator
+from coa_hybrid.agents.base import Actuator, Robot
 from coa_hybrid.agents.planner.config import ExpertConfig
 from coa_hybrid.constants import PERTURBATION_SALT
 from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
-from coa_hybrid.sim.env import Environment
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
 from planners.timing import LIMIT_UNITS, JointTrajectory, check_limits, jerk_limited_segment
@@ -55,14 +54,14 @@ class Executor:
     TCP path of the running segment (`preview_tcp`, (N, 3)) and the target the planner intends
     at this control step (`intended_q`, the clean plan also under perturbation)."""
 
-    def __init__(self, env: Environment, report: SafetyReport, world: CollisionWorld, panda: PinocchioPanda,
+    def __init__(self, robot: Robot, report: SafetyReport, world: CollisionWorld, panda: PinocchioPanda,
                  config: ExpertConfig, actuator: Actuator):
-        self.env, self.report, self.world, self.panda, self.cfg = env, report, world, panda, config
+        self.robot, self.report, self.world, self.panda, self.cfg = robot, report, world, panda, config
         self.actuator = actuator
         self.stats = PlanStats()
         self.preview_tcp: np.ndarray | None = None
-        self.intended_q: np.ndarray = env.commanded_q
-        self._perturb_rng = np.random.default_rng([int(env.seed), PERTURBATION_SALT])
+        self.intended_q: np.ndarray = robot.commanded_q
+        self._perturb_rng = np.random.default_rng([int(robot.seed), PERTURBATION_SALT])
 
     @property
     def limits(self) -> JointLimits:
@@ -76,7 +75,7 @@ class Executor:
 
     def straight(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, gripper: float) -> None:
         """A jerk-limited straight joint-space move (Ruckig, phase-synchronized), checked, executed."""
-        traj = jerk_limited_segment(self.env.commanded_q, q_goal, dt=self.env.config.control_dt, limits=self.limits)
+        traj = jerk_limited_segment(self.robot.commanded_q, q_goal, dt=self.robot.control_dt, limits=self.limits)
         self.execute(traj, name, query, gripper)
 
     def execute(self, traj: JointTrajectory, name: str, query: CollisionQuery, gripper: float) -> None:
@@ -88,7 +87,7 @@ class Executor:
             f"{chk.states_checked} states at {chk.resolution} rad; closest {chk.closest_pair[0]}-{chk.closest_pair[1]}",
             value=chk.min_clearance, threshold=margin_needed, unit="m", margin=chk.min_clearance - margin_needed,
             worst_index=chk.first_invalid if not chk.ok else None))
-        lim = check_limits(traj.q, traj.dt, limits=FRANKA_LIMITS, q_prev=self.env.commanded_q)
+        lim = check_limits(traj.q, traj.dt, limits=FRANKA_LIMITS, q_prev=self.robot.commanded_q)
         self.report.add(Check(
             f"limits[{name}]", "pre_exec", "pass" if lim.ok else "fail",
             "OK" if lim.ok else f"E_LIMIT_{lim.worst_kind.upper()}",
@@ -130,14 +129,14 @@ class Executor:
 
     def settle(self, gripper: float, max_time: float = 1.0) -> None:
         """Hold the last target until the arm has caught up (or max_time [s] passed)."""
-        target = self.env.commanded_q
-        for _ in range(int(max_time / self.env.config.control_dt)):
-            if np.max(np.abs(self.env.q - target)) < self.cfg.settle_tolerance:
+        target = self.robot.commanded_q
+        for _ in range(int(max_time / self.robot.control_dt)):
+            if np.max(np.abs(self.robot.q - target)) < self.cfg.settle_tolerance:
                 break
             self.step(target, gripper)
 
     def hold(self, gripper: float, duration: float) -> None:
         """Keep the arm still and command the gripper for `duration` [s]."""
-        target = self.env.commanded_q
-        for _ in range(int(round(duration / self.env.config.control_dt))):
+        target = self.robot.commanded_q
+        for _ in range(int(round(duration / self.robot.control_dt))):
             self.step(target, gripper)

@@ -7,11 +7,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from coa_hybrid.agents.base import Robot
 from coa_hybrid.agents.planner.config import DIRECT_CONE, DIRECT_NUDGE, ExpertConfig
 from coa_hybrid.agents.planner.solver import PoseSolver
 from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
-from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE_TOP_Z
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
@@ -42,8 +42,10 @@ def direct_reach(tcp: np.ndarray, grasp_xyz: np.ndarray) -> str | None:
 class Grasps:
     """Grasp and release configurations for the task's objects, each reported as checks."""
 
-    def __init__(self, env: Environment, report: SafetyReport, solver: PoseSolver, config: ExpertConfig):
-        self.env, self.report, self.solver, self.cfg = env, report, solver, config
+    def __init__(self, robot: Robot, report: SafetyReport, solver: PoseSolver, config: ExpertConfig):
+        """robot: the simulator's `Environment` for the grasps from the objects' poses (`grasp_point`,
+        `object_yaw`, `direct`), or a `Cell` for the others."""
+        self.robot, self.report, self.solver, self.cfg = robot, report, solver, config
         self._home_yaw = home_yaw(solver.panda)
 
     def natural_yaw(self, xyz: np.ndarray) -> float:
@@ -52,12 +54,12 @@ class Grasps:
 
     def grasp_point(self, obj: str) -> np.ndarray:
         """Where the TCP closes on obj (world, (3,)): its centre, no lower than the fingers may go."""
-        p_obj = self.env.object_position(obj)
+        p_obj = self.robot.object_position(obj)
         return np.array([p_obj[0], p_obj[1], max(p_obj[2], TABLE_TOP_Z + self.cfg.grasp.min_finger_height)])
 
     def object_yaw(self, obj: str) -> float:
         """obj's yaw [rad] in the world: its faces lie at this angle plus multiples of pi / 2."""
-        R = self.env.data.xmat[self.env.model.body(obj).id].reshape(3, 3)
+        R = self.robot.data.xmat[self.robot.model.body(obj).id].reshape(3, 3)
         return float(np.arctan2(R[1, 0], R[0, 0]))
 
     def wrist_near_stop(self, plan: GraspPlan) -> str | None:
@@ -82,7 +84,7 @@ class Grasps:
         object's faces (nearest the natural yaw first), upright first, then tilted; the straight
         approach and lift free too. With `wrist_margin`, a grasp with joint 7 near its stop is kept
         only if none of the others works."""
-        env, solver = self.env, self.solver
+        env, solver = self.robot, self.solver
         nat = self.natural_yaw(grasp_xyz)
         stages = (
             lambda pose, _: solver.solve(pose.pre, env.q, self.cfg.transit_query()),
@@ -108,7 +110,7 @@ class Grasps:
         above or just beside the object (`direct_reach`), at the face yaw nearest the hand's own,
         upright first, then tilted; the grasp within `max_straight_jump`, the straight approach and
         lift free. A refusal is reported as a skipped `direct_grasp[obj]` check."""
-        env, solver = self.env, self.solver
+        env, solver = self.robot, self.solver
         q0 = env.commanded_q
         T0 = solver.panda.fk(q0).homogeneous
         grasp_xyz = self.grasp_point(obj)
@@ -151,7 +153,7 @@ class Grasps:
         sol = PoseSolution(None, "", float("nan"))
         for k in (0, 1, -1, 2):
             T = top_down_pose(p, nat + k * np.pi / 2)
-            sol = self.solver.solve(T, self.env.q, self.cfg.transit_query())
+            sol = self.solver.solve(T, self.robot.q, self.cfg.transit_query())
             if sol.q is not None:
                 self.solver.check(f"release[{goal.obj}]", T, sol.q,
                                   f"wrist yaw {90 * k:+d} deg from natural: {sol.reason}", 0.0)

@@ -9,13 +9,13 @@ from typing import Callable
 
 import numpy as np
 
+from coa_hybrid.agents.base import Robot
 from coa_hybrid.agents.planner.config import ExpertConfig
 from coa_hybrid.agents.planner.execution import Executor, max_speed
 from coa_hybrid.agents.planner.solver import PoseSolver
 from coa_hybrid.constants import GRIPPER_WIDTH_MAX
 from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
-from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE_TOP_Z
 from planners.collision import CollisionQuery
 from planners.ik import IKProblem, solve_ik
@@ -32,17 +32,17 @@ HighRoute = tuple["np.ndarray | None", "np.ndarray | None"]
 class Motions:
     """Plans, times and executes the moves of one episode (OMPL seeded per query from the seed)."""
 
-    def __init__(self, env: Environment, report: SafetyReport, executor: Executor, solver: PoseSolver,
+    def __init__(self, robot: Robot, report: SafetyReport, executor: Executor, solver: PoseSolver,
                  config: ExpertConfig, sync: Callable[[], None]):
-        """sync: mirrors the scene into the collision world before each plan."""
-        self.env, self.report, self.executor, self.solver, self.cfg = env, report, executor, solver, config
+        """sync: brings the collision world up to date before each plan."""
+        self.robot, self.report, self.executor, self.solver, self.cfg = robot, report, executor, solver, config
         self.sync = sync
         self.world, self.panda = executor.world, executor.panda
         self._n_plans = 0
 
     def _seed(self) -> int:
         self._n_plans += 1
-        return zlib.crc32(f"{self.env.seed}:{self._n_plans}".encode())
+        return zlib.crc32(f"{self.robot.seed}:{self._n_plans}".encode())
 
     def _direct(self, q_start: np.ndarray, q_goal: np.ndarray, query: CollisionQuery) -> tuple[np.ndarray | None, str]:
         """The simplest free path, before any sampling: the straight joint line, else straight lines
@@ -90,7 +90,7 @@ class Motions:
                 ) -> None:
         """Plan from the commanded state to q_goal, time it, re-check it densely, execute it."""
         self.sync()
-        q_start = self.env.commanded_q
+        q_start = self.robot.commanded_q
         path, how = self._direct(q_start, q_goal, query)
         if path is not None:
             res = PlanResult(path, "exact", 0.0, 0)
@@ -110,7 +110,7 @@ class Motions:
             traj = None  # the spline strayed off the checked path: exact straight segments instead
         if traj is None:
             limits = self.executor.limits
-            parts = [jerk_limited_segment(a, b, dt=self.env.config.control_dt, limits=limits)
+            parts = [jerk_limited_segment(a, b, dt=self.robot.control_dt, limits=limits)
                      for a, b in zip(res.path[:-1], res.path[1:])]
             traj = JointTrajectory(np.vstack([parts[0].q] + [p.q[1:] for p in parts[1:]]), parts[0].dt, "ruckig")
         self.executor.execute(traj, name, query, gripper)
@@ -154,7 +154,7 @@ class Motions:
                     ) -> tuple[HighRoute | None, str]:
         """`travel`'s route and what it is, or None and why not."""
         z = TABLE_TOP_Z + height
-        ends = [(q, self.panda.fk(q).homogeneous, what) for q, what in ((self.env.commanded_q, "rise"),
+        ends = [(q, self.panda.fk(q).homogeneous, what) for q, what in ((self.robot.commanded_q, "rise"),
                                                                           (q_goal, "descent"))]
         below = [bool(T[2, 3] < z - 1e-3) for _, T, _ in ends]
         if not any(below):
@@ -170,7 +170,7 @@ class Motions:
     def _time_path(self, path: np.ndarray) -> JointTrajectory | None:
         """TOPP-RA within the joint limits, slowed down (up to 4 times) until the TCP stays under
         the configured Cartesian speed."""
-        dt, limits = self.env.config.control_dt, self.executor.limits
+        dt, limits = self.robot.control_dt, self.executor.limits
         v_cap = self.cfg.timing.cartesian_speed
         traj = None
         for _ in range(5):
