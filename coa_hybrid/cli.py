@@ -11,7 +11,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS
+from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS, WORLDS
 from coa_hybrid.errors import ConfigError, UserInputError
 
 
@@ -92,6 +92,9 @@ def _add_run(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
                    help="policy for --mode learned/verified (default: the bundled checkpoints/coa_cleantrash)")
     r.add_argument("--time-limit", type=float, default=None, help="simulated seconds an episode may take "
                    "(default: the task's)")
+    r.add_argument("--world", default=None, choices=WORLDS,
+                   help="--mode verified: check against what depth shows (perceived, the default) or the "
+                        "simulator's geometry (oracle)")
     _decoding_arguments(r)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -202,6 +205,8 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     a.add_argument("--checkpoint", type=Path, default=None, help="the coa checkpoint (default: the bundled one)")
     a.add_argument("--checkpoint-dir", type=Path, default=None, help="other variants' checkpoints: DIR/<variant>")
     a.add_argument("--time-limit", type=float, default=None, help="simulated seconds per episode (default: the task's)")
+    a.add_argument("--worlds", type=_csv(WORLDS), default=("perceived",),
+                   help=f"the verified rows' worlds, comma-separated, from {','.join(WORLDS)} (default perceived)")
     _decoding_arguments(a)
     a.add_argument("--quiet", action="store_true")
     k = sub.add_parser("checkpoint", help="describe a policy checkpoint; with decoding flags, keep them as its decoding")
@@ -234,12 +239,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes,
                     seed=args.seed, out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
-                    checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args))
+                    checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args), world=args.world)
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
           f"collisions {s['collision_episodes']}, disturbed {s['disturbed_episodes']}, "
-          f"limit violations {s['violation_episodes']}; reports in {out}")
+          f"limit violations {s['violation_episodes']}"
+          + (f", segments by the policy {s['policy_segments']} / by the fallback {s['fallback_segments']}"
+             if "policy_segments" in s else "") + f"; reports in {out}")
     return 0
 
 
@@ -249,7 +256,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
                        checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
-                       decoding=_decoding(args))
+                       decoding=_decoding(args), worlds=args.worlds)
     out, doc = ablate(cfg)
     print((out / "ablation.md").read_text().rstrip())
     print(f"tables and plot in {out}")

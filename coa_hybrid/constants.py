@@ -45,6 +45,10 @@ RGB, DEPTH, SEG = "rgb", "depth", "seg"
 #: Finger opening after closing above which something is between the fingers [m].
 GRASP_MIN_WIDTH = 0.004
 
+#: the worlds a verified agent checks against: what depth and the joints show, or the simulator's
+#: true geometry and object poses (`--world`)
+WORLDS = ("perceived", "oracle")
+
 #: `coa-hybrid train --stage`: the whole policy, a new action head, the selection alone, the
 #: backbone and chain head (see coa_hybrid.training.stages).
 TRAIN_STAGES = ("full", "head", "select", "chain")

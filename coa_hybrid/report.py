@@ -64,6 +64,7 @@ class FailureCategory(StrEnum):
     DISTURBED_OBSTACLE = "disturbed_obstacle"
     COLLISION = "collision"
     TASK_INCOMPLETE = "task_incomplete"
+    NO_VERIFIED_CHAIN = "no_verified_chain"
 
 
 STAGES = tuple(Stage)

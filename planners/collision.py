@@ -134,6 +134,14 @@ class CollisionWorld:
         self._held, self._held_shapes = [], []
         self._rebuild()
 
+    def held_pose(self, q: np.ndarray) -> np.ndarray:
+        """T_world_shape (4, 4) of the held object's first shape at joints q (7,)."""
+        if not self._held:
+            raise ValueError("nothing is held")
+        model = self.panda.model
+        pin.forwardKinematics(model, self._data, np.asarray(q, float))
+        return (self._data.oMi[model.njoints - 1] * self._held[0][1]).homogeneous
+
     def _rebuild(self) -> None:
         gm = pin.GeometryModel()
         for obj in self._robot_geoms:

@@ -8,8 +8,10 @@ from typing import Callable
 from coa_hybrid.agents.base import Agent
 from coa_hybrid.agents.dagger import DaggerAgent, DaggerConfig, handover_time
 from coa_hybrid.agents.learned import PolicyAgent
+from coa_hybrid.agents.perceived import PerceivedAgent
 from coa_hybrid.agents.planner import ExpertConfig, PlannerExpert
 from coa_hybrid.agents.verified import VerifiedAgent
+from coa_hybrid.constants import WORLDS
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import Check, SafetyReport
@@ -33,6 +35,7 @@ class Episode:
     dagger: DaggerConfig
     policy: LoadedPolicy | None
     decoding: Decoding
+    world: str = "oracle"
 
 
 def _planner(ep: Episode) -> PlannerExpert:
@@ -49,9 +52,14 @@ def _learned(ep: Episode) -> PolicyAgent:
                        else ep.time_limit, decoding=ep.decoding)
 
 
-def _verified(ep: Episode) -> VerifiedAgent:
-    return VerifiedAgent(ep.env, ep.report, ep.policy, panda=ep.panda, instruction=ep.instruction,
-                         time_limit=ep.time_limit, decoding=ep.decoding, expert_config=ep.expert)
+def _verified(ep: Episode) -> VerifiedAgent | PerceivedAgent:
+    if ep.world == "oracle":
+        return VerifiedAgent(ep.env, ep.report, ep.policy, panda=ep.panda, instruction=ep.instruction,
+                             time_limit=ep.time_limit, decoding=ep.decoding, expert_config=ep.expert)
+    return PerceivedAgent(Cell(ep.env, ep.env.success), ep.report, ep.policy, panda=ep.panda,
+                          instruction=ep.instruction, label=object_word(ep.env),
+                          time_limit=ep.env.task.time_limit if ep.time_limit is None else ep.time_limit,
+                          decoding=ep.decoding, expert_config=ep.expert)
 
 
 def _dagger(ep: Episode) -> DaggerAgent:
@@ -66,25 +74,28 @@ def _dagger(ep: Episode) -> DaggerAgent:
                        config=ep.dagger, decoding=ep.decoding, time_limit=handover + budget, expert_config=ep.expert)
 
 
+
 @dataclass(frozen=True)
 class Mode:
     """name; build: the agent of an episode; policy: it needs a checkpoint; plans: the planner's
-    settings go into the report's plan block; public: offered by `run --mode` (DAgger is
-    `collect --dagger`'s); perturbs: the expert may take DART offsets (collect --perturb)."""
+    settings go into the report's plan block; worlds: those it may run in, its default first;
+    public: offered by `run --mode` (DAgger is `collect --dagger`'s); perturbs: the expert may
+    take DART offsets (collect --perturb)."""
 
     name: str
     build: Callable[[Episode], Agent]
     policy: bool
     plans: bool
+    worlds: tuple[str, ...]
     public: bool = True
     perturbs: bool = False
 
 
 MODES: dict[str, Mode] = {m.name: m for m in (
-    Mode("planner", _planner, policy=False, plans=True, perturbs=True),
-    Mode("learned", _learned, policy=True, plans=False),
-    Mode("verified", _verified, policy=True, plans=True),
-    Mode("dagger", _dagger, policy=True, plans=True, public=False),
+    Mode("planner", _planner, policy=False, plans=True, worlds=("oracle",), perturbs=True),
+    Mode("learned", _learned, policy=True, plans=False, worlds=("perceived",)),
+    Mode("verified", _verified, policy=True, plans=True, worlds=WORLDS),
+    Mode("dagger", _dagger, policy=True, plans=True, worlds=("oracle",), public=False),
 )}
 #: the modes `coa-hybrid run` and `ablate` offer
 RUN_MODES = tuple(name for name, m in MODES.items() if m.public)

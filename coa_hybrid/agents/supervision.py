@@ -12,6 +12,7 @@ import numpy as np
 
 from coa_hybrid.agents.planner import ExpertConfig, PlannerExpert
 from coa_hybrid.agents.planner.config import FINGERS_SETTLED, HOLD_TOLERANCE
+from coa_hybrid.agents.base import DecisionLog
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, gripper_closed, gripper_open
 from coa_hybrid.errors import ConfigError, EpisodeAborted, UnsafeCommandError
@@ -54,13 +55,102 @@ def supervised(name: str) -> property:
     return property(lambda agent: getattr(agent.supervisor, name), doc=f"the supervisor's {name}")
 
 
-@dataclass
-class _Progress:
-    """Best distance to the segment's goal so far [m], and when it last improved [s]."""
+class ProgressWatch:
+    """Whether a segment progresses: the best distance to its goal so far [m] and when it last
+    improved [s]; a new segment (`key`) starts afresh."""
 
-    key: tuple = ()
-    best: float = float("inf")
-    since: float = 0.0
+    def __init__(self, config: HybridConfig):
+        self.cfg = config
+        self.reset()
+
+    def reset(self) -> None:
+        self.key: tuple = ()
+        self.best, self.since = float("inf"), 0.0
+
+    def stalled(self, key: tuple, distance: float, t: float) -> bool:
+        """Whether segment `key`, now `distance` [m] from its goal at time t [s], has made no
+        `progress_step` of progress in `patience` seconds."""
+        if key != self.key:
+            self.key, self.best, self.since = key, distance, t
+            return False
+        if distance < self.best - self.cfg.progress_step:
+            self.best, self.since = distance, t
+            return False
+        return t - self.since > self.cfg.patience
+
+
+class SegmentLog:
+    """Who finished each segment of an episode: a pick (until the hand holds its object) or a
+    place (until it lets go), by the policy or the planner's fallback (`execution.segments`)."""
+
+    def __init__(self):
+        self.segments: list[dict] = []
+        self._open: dict | None = None
+
+    def begin(self, kind: str, target: str | None, t: float) -> None:
+        """A segment of `kind` starts, unless one is open already (one of another kind ends unfinished)."""
+        if self._open is not None and self._open["kind"] == kind:
+            return
+        self.close(t, "superseded")
+        self._open = {"kind": kind, "target": target, "finished_by": "none", "start_s": round(t, 4)}
+
+    def finish(self, by: str, t: float, reason: str) -> None:
+        """The open segment is done, by "policy" or "fallback"."""
+        if self._open is not None:
+            self.segments.append({**self._open, "finished_by": by, "end_s": round(t, 4), "reason": reason})
+            self._open = None
+
+    def close(self, t: float, reason: str) -> None:
+        """The open segment ends unfinished."""
+        if self._open is not None:
+            self.segments.append({**self._open, "end_s": round(t, 4), "reason": reason})
+            self._open = None
+
+    def discard(self) -> None:
+        """The open segment had nothing to do (the task was done before it)."""
+        self._open = None
+
+    def counts(self) -> dict[str, int]:
+        by = [s["finished_by"] for s in self.segments]
+        return {"policy_segments": by.count("policy"), "fallback_segments": by.count("fallback")}
+
+
+def supervised_run(filter: SafetyFilter, q0: np.ndarray, log: DecisionLog,
+                   act: Callable[[], FailureCategory | None]) -> FailureCategory | None:
+    """Run a policy-driven episode's loop `act` from rest at q0 (7,); a planner abort or a command
+    the robot refuses ends it with its failure (and is logged)."""
+    filter.reset(q0)
+    try:
+        return act()
+    except EpisodeAborted as e:
+        return e.category
+    except UnsafeCommandError as exc:
+        log.add({"step": log.decisions, "rejected_command": str(exc)})
+        return FailureCategory.UNSAFE_COMMAND
+
+
+def summary_checks(report: SafetyReport, verdict_counts: dict[str, Counter], filter_counts: dict[str, int],
+                   fallbacks: int) -> None:
+    """The verifier's verdict counts and the filter's tallies, as checks."""
+    for kind in VERIFIED_KINDS:
+        c = verdict_counts[kind]
+        n = sum(c.values())
+        report.add(Check(
+            f"verify[{kind}]", "perception" if kind == "object" else ("ik" if kind == "grasp" else "plan"),
+            "pass" if n else "skipped", "OK",
+            f"{kind} affordances over {n} decisions: " + (", ".join(f"{s} {c[s]}" for s in sorted(c)) or "none"),
+            value=float(c["rejected"]), threshold=float(n), unit="rejected"))
+    fc = filter_counts
+    report.add(Check(
+        "runtime_filter", "pre_exec", "pass", "OK",
+        f"{fc['chunks']} chunks: {fc['accepted']} sent ({fc['smoothed']} smoothed by Ruckig), {fc['rejected']} "
+        f"rejected; {fallbacks} segments fell back to the planner",
+        value=float(fc["rejected"]), threshold=float(fc["chunks"]), unit="chunks rejected"))
+
+
+def intervention_total(interventions: Counter) -> int:
+    """Smoothed chunks, rejected chunks and fallback segments together."""
+    return int(interventions["smoothed_chunks"] + interventions["rejected_chunks"] + interventions["fallback_segments"])
 
 
 class Supervisor:
@@ -82,7 +172,8 @@ class Supervisor:
         self.rejections = 0  # consecutive chunks the filter rejected
         self.goal_rejections = 0  # consecutive decisions whose goal affordance was rejected
         self.on_takeover: Callable[[], None] | None = None  # called when the planner starts a segment
-        self._progress = _Progress()
+        self._progress = ProgressWatch(config)
+        self.segments = SegmentLog()
 
     # ---- the segment -------------------------------------------------------------------------
     def goal(self, obj: str | None = None) -> PickPlace | None:
@@ -116,15 +207,7 @@ class Supervisor:
 
     def stalled(self, target: str | None) -> bool:
         """Whether the segment has made no `progress_step` of progress in `patience` seconds."""
-        key, d = self._progress_distance(target)
-        p = self._progress
-        if key != p.key:
-            self._progress = _Progress(key, d, self.env.t)
-            return False
-        if d < p.best - self.cfg.progress_step:
-            p.best, p.since = d, self.env.t
-            return False
-        return self.env.t - p.since > self.cfg.patience
+        return self._progress.stalled(*self._progress_distance(target), self.env.t)
 
     def update_holding(self) -> None:
         """After a chunk: a grasp counts (the planner's world attaches the object) once the fingers,
@@ -135,6 +218,10 @@ class Supervisor:
         width = env.observe().gripper_width
         if ex.holding and (gripper_open(self.gripper) or (settled and width < GRASP_MIN_WIDTH)):
             ex.detach()
+            if gripper_open(self.gripper):
+                self.segments.finish("policy", env.t, "released")
+            else:
+                self.segments.close(env.t, "the object slipped out")
         elif not ex.holding and gripper_closed(self.gripper) and settled and width > GRASP_MIN_WIDTH:
             tcp = env.tcp_pose()[:3, 3]
             names = list(env.task.manipulands(env.layout))
@@ -142,6 +229,14 @@ class Supervisor:
             near = min(d, key=d.get) if d else None
             if near is not None and d[near] < HOLD_TOLERANCE:
                 ex.attach(near)
+                self.segments.finish("policy", env.t, "grasped")
+        self.begin_segment()
+
+    def begin_segment(self) -> None:
+        """The segment the episode is in now: a pick of the target, or a place of the held object."""
+        ex = self.expert
+        self.segments.begin("place" if ex.holding else "pick", ex.target if ex.holding else self.target(None),
+                            self.env.t)
 
     # ---- the planner takes over --------------------------------------------------------------
     def fallback(self, target: str | None, why: str, *, direct: bool = False) -> None:
@@ -170,14 +265,16 @@ class Supervisor:
                 self.retreat()
             if ex.holding:
                 ex.place(goal)
-            else:
-                ex.pick(goal, plan)
+                self.segments.finish("fallback", self.env.t, "released")
+            elif ex.pick(goal, plan):
+                self.segments.finish("fallback", self.env.t, "grasped")
         finally:
             self.in_fallback = False
             self.gripper = GRIPPER_WIDTH_MAX if not ex.holding else 0.0
         self.filter.reset(self.env.commanded_q)
-        self._progress = _Progress()
+        self._progress.reset()
         self.rejections = self.goal_rejections = 0
+        self.begin_segment()
 
     def left_behind(self, q: np.ndarray) -> frozenset[str]:
         """What the arm (or its held object) touches at q that a retreat straight up may leave
@@ -209,37 +306,20 @@ class Supervisor:
     # ---- the report ----------------------------------------------------------------------------
     def summary_checks(self, report: SafetyReport, verdict_counts: dict[str, Counter]) -> None:
         """The verifier's verdict counts and the filter's tallies, as checks."""
-        for kind in VERIFIED_KINDS:
-            c = verdict_counts[kind]
-            n = sum(c.values())
-            report.add(Check(
-                f"verify[{kind}]", "perception" if kind == "object" else ("ik" if kind == "grasp" else "plan"),
-                "pass" if n else "skipped", "OK",
-                f"{kind} affordances over {n} decisions: " + (", ".join(f"{s} {c[s]}" for s in sorted(c)) or "none"),
-                value=float(c["rejected"]), threshold=float(n), unit="rejected"))
-        fc = self.filter.counts
-        report.add(Check(
-            "runtime_filter", "pre_exec", "pass", "OK",
-            f"{fc['chunks']} chunks: {fc['accepted']} sent ({fc['smoothed']} smoothed by Ruckig), {fc['rejected']} "
-            f"rejected; {self.interventions['fallback_segments']} segments fell back to the planner",
-            value=float(fc["rejected"]), threshold=float(fc["chunks"]), unit="chunks rejected"))
+        summary_checks(report, verdict_counts, self.filter.counts, self.interventions["fallback_segments"])
 
     def run(self, act: Callable[[], FailureCategory | None]) -> FailureCategory | None:
-        """Run a policy-driven episode's loop `act` from rest; a planner abort or a command the
-        environment refuses ends it with its failure (and is reported)."""
-        self.filter.reset(self.env.commanded_q)
-        try:
-            return act()
-        except EpisodeAborted as e:
-            return e.category
-        except UnsafeCommandError as exc:
-            self.log.add({"step": self.log.decisions, "rejected_command": str(exc)})
-            return FailureCategory.UNSAFE_COMMAND
+        """Run a policy-driven episode's loop `act` (`supervised_run`), its segments logged."""
+        self.begin_segment()
+        failure = supervised_run(self.filter, self.env.commanded_q, self.log, act)
+        if self.env.success():
+            self.segments.discard()
+        self.segments.close(self.env.t, failure or "episode ended")
+        return failure
 
     @property
     def intervention_total(self) -> int:
-        return int(self.interventions["smoothed_chunks"] + self.interventions["rejected_chunks"]
-                   + self.interventions["fallback_segments"])
+        return intervention_total(self.interventions)
 
     @property
     def preview_tcp(self) -> np.ndarray | None:

@@ -52,6 +52,21 @@ class VerifiedChain:
     verdicts: dict[str, Verdict] = field(default_factory=dict)
 
 
+def refined_chain(chain: AffordanceChain, verdicts: dict[str, Verdict], camera: PinholeCamera) -> AffordanceChain:
+    """The chain that conditions the head: accepted affordances as predicted, refined ones
+    projected from their verified 3D form, rejected ones removed."""
+    out = {"object": chain.object if verdicts["object"].status == "accepted" else None}
+    for kind, cls in (("grasp", GraspAffordance), ("spatial", SpatialAffordance), ("movement", MovementAffordance)):
+        vd, a = verdicts[kind], getattr(chain, kind)
+        if vd.status == "accepted" and kind != "movement":
+            out[kind] = a
+        elif vd.usable and vd.world is not None:
+            out[kind] = cls.from_world(camera, vd.world)
+        else:
+            out[kind] = None
+    return AffordanceChain(chain.camera, **out)
+
+
 class VerifiedAgent:
     """The policy (`policy`), its chains verified (`verifier`), supervised by the planner (`supervisor`)."""
 
@@ -84,7 +99,7 @@ class VerifiedAgent:
         """No commands beyond those the runner checks."""
 
     def execution(self) -> dict[str, Any]:
-        return self.policy.execution()
+        return {"segments": self.supervisor.segments.segments, **self.policy.execution()}
 
     def _query(self, target: str | None) -> CollisionQuery:
         return self.verifier.near_query(None if self.expert.holding else target)
@@ -151,23 +166,7 @@ class VerifiedAgent:
             self.verdict_counts[k][vd.status] += 1
         if chain.empty:  # nothing to condition on: the goal counts as rejected (fallback after two)
             verdicts["chain"] = Verdict("chain", "rejected", "E_EMPTY_CHAIN", "the policy's chain is empty")
-        return VerifiedChain(chain, self._refined_chain(chain, verdicts, camera), verdicts)
-
-    @staticmethod
-    def _refined_chain(chain: AffordanceChain, verdicts: dict[str, Verdict], camera: PinholeCamera) -> AffordanceChain:
-        """The chain that conditions the head: accepted affordances as predicted, refined ones
-        projected from their verified 3D form, rejected ones removed."""
-        out = {"object": chain.object if verdicts["object"].status == "accepted" else None}
-        for kind, cls in (("grasp", GraspAffordance), ("spatial", SpatialAffordance),
-                          ("movement", MovementAffordance)):
-            vd, a = verdicts[kind], getattr(chain, kind)
-            if vd.status == "accepted" and kind != "movement":
-                out[kind] = a
-            elif vd.usable and vd.world is not None:
-                out[kind] = cls.from_world(camera, vd.world)
-            else:
-                out[kind] = None
-        return AffordanceChain(chain.camera, **out)
+        return VerifiedChain(chain, refined_chain(chain, verdicts, camera), verdicts)
 
     # ---- the loop ------------------------------------------------------------------------------
     def _record(self, vc: VerifiedChain | None, entry: dict) -> None:

@@ -26,10 +26,10 @@ import numpy as np
 from tqdm import tqdm
 
 from coa_hybrid.policy.decoding import Decoding
-from coa_hybrid.agents.modes import RUN_MODES
+from coa_hybrid.agents.modes import MODES, RUN_MODES, WORLDS
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
-from coa_hybrid.evaluation.summary import summarize, summary_markdown
+from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, summarize, summary_markdown
 from coa_hybrid.report import write_json
 
 ABLATION_VARIANTS = ("coa", "dp", "text", "visual", "noselect")
@@ -50,8 +50,12 @@ class AblateConfig:
     quiet: bool = False
     time_limit: float | None = None
     decoding: Decoding | None = None  # the policy rows' decoding (the same for all); None: each checkpoint's own
+    worlds: tuple[str, ...] = ("perceived",)  # the worlds of the verified rows (agents.modes.WORLDS)
 
     def __post_init__(self) -> None:
+        bad = [w for w in self.worlds if w not in WORLDS]
+        if bad or not self.worlds:
+            raise ConfigError(f"unknown worlds {bad}; valid worlds: {', '.join(WORLDS)}")
         bad = [m for m in self.modes if m not in RUN_MODES]
         if bad or not self.modes:
             raise ConfigError(f"unknown modes {bad}; valid modes: {', '.join(RUN_MODES)}")
@@ -61,10 +65,13 @@ class AblateConfig:
         if self.episodes < 1 or self.workers < 1 or self.seed < 0:
             raise ConfigError("--episodes and --workers must be >= 1 and --seed >= 0")
 
-    def rows(self) -> list[tuple[str, str]]:
-        """(mode, variant) of every row, planner first."""
-        out = [("planner", "-")] if "planner" in self.modes else []
-        out += [(m, v) for m in self.modes if m != "planner" for v in self.variants]
+    def rows(self) -> list[tuple[str, str, str]]:
+        """(mode, variant, world) of every row, planner first; a verified row per world."""
+        out = [("planner", "-", "oracle")] if "planner" in self.modes else []
+        for m in self.modes:
+            if m != "planner":
+                worlds = self.worlds if m == "verified" else MODES[m].worlds[:1]
+                out += [(m, v, w) for v in self.variants for w in worlds]
         return out
 
     def checkpoint_for(self, variant: str) -> Path:
@@ -88,7 +95,7 @@ _CACHE: dict = {}
 
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
-    row, mode, variant, seed, ckpt, task, obstacles, time_limit, decoding = job
+    row, mode, variant, world, seed, ckpt, task, obstacles, time_limit, decoding = job
     from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
@@ -108,7 +115,8 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
                 lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
             _CACHE[key] = lp
         policy = _CACHE[key]
-    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit, decoding=decoding)
+    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit, decoding=decoding,
+                    world=world)
     t0 = time.perf_counter()
     rep = run_episode(_CACHE["env"], seed, cfg, panda=_CACHE["panda"], sha=_CACHE["sha"], env_info=_CACHE["info"],
                       policy=policy)
@@ -116,93 +124,123 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
     return row, rep, time.perf_counter() - t0
 
 
-def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
-    """Run every row on the same seeds; write each row's run directory, ablation.json/.md/.png."""
-    from coa_hybrid.evaluation.runner import environment_info, prepare_out
-
-    rows = cfg.rows()
-    ckpts = {v: str(cfg.checkpoint_for(v)) for m, v in rows if m != "planner"}
-    out = prepare_out(cfg.out if cfg.out is not None else Path("runs") / f"ablate-{cfg.task}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if (out / "ablation.json").exists():
-        raise UserInputError(f"output directory {out} already holds an ablation; choose another --out")
-    seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    jobs = [(r, m, v, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding)
-            for r, (m, v) in enumerate(rows) for s in seeds]
-    results: dict[int, dict[int, dict]] = {r: {} for r in range(len(rows))}
-    walls: dict[int, float] = {r: 0.0 for r in range(len(rows))}
+def _run_jobs(cfg: AblateConfig, jobs: list[tuple]) -> tuple[dict[int, dict[int, dict]], dict[int, float]]:
+    """Every job's report by row and seed, and each row's wall time [s]."""
+    results: dict[int, dict[int, dict]] = {}
+    walls: dict[int, float] = {}
     bar = tqdm(total=len(jobs), desc=f"ablate {cfg.task}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
-    if cfg.workers == 1:
-        it = map(_episode, jobs)
-        pool = None
-    else:
-        pool = mp.get_context("spawn").Pool(cfg.workers)
-        it = pool.imap_unordered(_episode, jobs)
+    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 else None
+    it = pool.imap_unordered(_episode, jobs) if pool is not None else map(_episode, jobs)
     try:
         for row, rep, wall in it:
-            results[row][rep["run"]["seed"]] = rep
-            walls[row] += wall
+            results.setdefault(row, {})[rep["run"]["seed"]] = rep
+            walls[row] = walls.get(row, 0.0) + wall
             bar.update(1)
     finally:
         bar.close()
         if pool is not None:
             pool.close()
             pool.join()
-    info = environment_info()
-    table, outcomes = [], {}
-    for r, (mode, variant) in enumerate(rows):
-        reports = [results[r][s] for s in seeds]
-        run_dir = out / (mode if mode == "planner" else f"{mode}-{variant}")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        for i, rep in enumerate(reports):
-            write_json(run_dir / f"episode_{i:04d}.json", rep)
-        steps = sum(rep["execution"]["steps"] for rep in reports)
-        summary = summarize(reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles, seeds=seeds,
-                            mean_step_hz=steps / walls[r] if walls[r] > 0 else 0.0, env=info)
-        write_json(run_dir / "summary.json", summary)
-        (run_dir / "summary.md").write_text(summary_markdown(summary, reports))
-        lo, hi = wilson_interval(summary["successes"], len(reports))
-        row = {"mode": mode, "variant": variant, "episodes": len(reports), "successes": summary["successes"],
-               "success_rate": summary["success_rate"], "ci_low": lo, "ci_high": hi,
-               "disturbed_episodes": summary["disturbed_episodes"],
-               "collision_episodes": summary["collision_episodes"],
-               "violation_episodes": summary["violation_episodes"], "interventions": summary["interventions"],
-               "steps_per_s": summary["mean_step_hz"],
-               "first_closing_distance_m": summary["closing_distance_m"]["median_first"],
-               "failure_categories": summary["failure_categories"]}
-        if mode == "verified":
-            row.update(movement_metrics(reports))
-        table.append(row)
-        outcomes[(mode, variant)] = [bool(rep["outcome"]["success"]) for rep in reports]
-    paired = []
-    keys = list(outcomes)
+    return results, walls
+
+
+def row_name(mode: str, variant: str, world: str) -> str:
+    """A row's run directory and its name in the paired tests."""
+    if mode == "planner":
+        return mode
+    return f"{mode}-{variant}" + ("-oracle" if mode == "verified" and world == "oracle" else "")
+
+
+def _table_row(cfg: AblateConfig, key: tuple[str, str, str], reports: list[dict], wall: float, run_dir: Path,
+               info: dict) -> dict[str, Any]:
+    """Write a row's run directory; its line of the table."""
+    mode, variant, world = key
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for i, rep in enumerate(reports):
+        write_json(run_dir / f"episode_{i:04d}.json", rep)
+    steps = sum(rep["execution"]["steps"] for rep in reports)
+    summary = summarize(reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles,
+                        seeds=[r["run"]["seed"] for r in reports], mean_step_hz=steps / wall if wall > 0 else 0.0,
+                        env=info)
+    write_json(run_dir / "summary.json", summary)
+    (run_dir / "summary.md").write_text(summary_markdown(summary, reports))
+    lo, hi = wilson_interval(summary["successes"], len(reports))
+    row = {"mode": mode, "variant": variant, "world": world, "episodes": len(reports),
+           "successes": summary["successes"], "success_rate": summary["success_rate"], "ci_low": lo, "ci_high": hi,
+           "disturbed_episodes": summary["disturbed_episodes"], "collision_episodes": summary["collision_episodes"],
+           "violation_episodes": summary["violation_episodes"], "interventions": summary["interventions"],
+           "steps_per_s": summary["mean_step_hz"],
+           "first_closing_distance_m": summary["closing_distance_m"]["median_first"],
+           "failure_categories": summary["failure_categories"]}
+    if mode == "verified":
+        row.update(movement_metrics(reports))
+        row.update({k: summary[k] for k in SEGMENT_FIELDS})
+    return row
+
+
+def _paired(outcomes: dict[tuple[str, str, str], list[bool]]) -> list[dict[str, Any]]:
+    """McNemar's test between the rows of one variant, and of every row against the planner."""
+    paired, keys = [], list(outcomes)
     for i, a in enumerate(keys):
         for b in keys[i + 1:]:
-            same_variant = a[1] == b[1]
-            if a[0] == "planner" or same_variant:
-                paired.append({"a": f"{a[0]}-{a[1]}", "b": f"{b[0]}-{b[1]}", **mcnemar_exact(outcomes[a], outcomes[b])})
+            if a[0] == "planner" or a[1] == b[1]:
+                paired.append({"a": row_name(*a), "b": row_name(*b), **mcnemar_exact(outcomes[a], outcomes[b])})
+    return paired
+
+
+def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
+    """Run every row on the same seeds; write each row's run directory, ablation.json/.md/.png."""
+    from coa_hybrid.evaluation.runner import environment_info, prepare_out
+
+    rows = cfg.rows()
+    ckpts = {v: str(cfg.checkpoint_for(v)) for m, v, _ in rows if m != "planner"}
+    out = prepare_out(cfg.out if cfg.out is not None else Path("runs") / f"ablate-{cfg.task}-{time.strftime('%Y%m%d-%H%M%S')}")
+    if (out / "ablation.json").exists():
+        raise UserInputError(f"output directory {out} already holds an ablation; choose another --out")
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding)
+            for r, (m, v, w) in enumerate(rows) for s in seeds]
+    results, walls = _run_jobs(cfg, jobs)
+    info = environment_info()
+    table, outcomes = [], {}
+    for r, key in enumerate(rows):
+        reports = [results[r][s] for s in seeds]
+        table.append(_table_row(cfg, key, reports, walls[r], out / row_name(*key), info))
+        outcomes[key] = [bool(rep["outcome"]["success"]) for rep in reports]
     doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": cfg.episodes, "seeds": seeds, "rows": table,
-           "paired": paired, "checkpoints": ckpts, "workers": cfg.workers, "env": info}
+           "paired": _paired(outcomes), "checkpoints": ckpts, "workers": cfg.workers, "env": info}
     write_json(out / "ablation.json", doc)
     (out / "ablation.md").write_text(ablation_markdown(doc))
     plot_ablation(doc, out / "ablation.png")
     return out, doc
 
 
+def _segments(row: dict) -> str:
+    """The policy's and the fallback's segments, and the policy's share."""
+    if "policy_segments" not in row:
+        return "-"
+    p, f = row["policy_segments"], row["fallback_segments"]
+    return f"{p} / {f} ({p / (p + f):.0%} policy)" if p + f else "0 / 0"
+
+
 def ablation_markdown(doc: dict) -> str:
     lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles), "
              f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}", "",
-             "| mode | variant | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "
-             "interventions | steps/s | first closing [mm] | Fréchet [m] | waypoints repaired | grasps unreachable |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| mode | variant | world | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "
+             "interventions | segments: policy / fallback | episodes without fallback | steps/s | first closing [mm] | "
+             "Fréchet [m] | waypoints repaired | grasps unreachable |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
 
     for r in doc["rows"]:
         lines.append(
-            f"| {r['mode']} | {r['variant']} | {r['success_rate']:.0%} ({r['successes']}/{r['episodes']}) | "
+            f"| {r['mode']} | {r['variant']} | {r.get('world', '-')} | {r['success_rate']:.0%} "
+            f"({r['successes']}/{r['episodes']}) | "
             f"{r['ci_low']:.0%}-{r['ci_high']:.0%} | {r['disturbed_episodes']} | {r['collision_episodes']} | "
-            f"{r['violation_episodes']} | {r['interventions']} | {r['steps_per_s']:.0f} | "
+            f"{r['violation_episodes']} | {r['interventions']} | {_segments(r)} | "
+            f"{r.get('episodes_without_fallback', '-')} | {r['steps_per_s']:.0f} | "
             f"{f(None if r.get('first_closing_distance_m') is None else 1000 * r['first_closing_distance_m'], '.1f')} | "
             f"{f(r.get('mean_frechet_m'), '.3f')} | {f(r.get('repaired_share'), '.0%')} | "
             f"{f(r.get('grasp_unreachable_share'), '.0%')} |")
@@ -221,7 +259,8 @@ def plot_ablation(doc: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = doc["rows"]
-    names = [r["mode"] if r["variant"] == "-" else f"{r['mode']}\n{r['variant']}" for r in rows]
+    names = [r["mode"] if r["variant"] == "-" else f"{r['mode']}\n{r['variant']}" + (
+        f"\n{r['world']}" if r["mode"] == "verified" else "") for r in rows]
     x = np.arange(len(rows))
     succ = np.array([r["success_rate"] for r in rows])
     err = np.clip([[r["success_rate"] - r["ci_low"] for r in rows], [r["ci_high"] - r["success_rate"] for r in rows]],

@@ -63,6 +63,7 @@ class RunConfig:
     expert: ExpertConfig = ExpertConfig()
     dagger: DaggerConfig = DaggerConfig()
     decoding: Decoding | None = None
+    world: str | None = None  # the world the agent checks against (agents.modes.WORLDS); None: the mode's
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
@@ -75,6 +76,14 @@ class RunConfig:
             raise ConfigError(f"--seed must be >= 0, got {self.seed}")
         if self.instruction is not None and not self.instruction.strip():
             raise ConfigError("--instruction must not be empty")
+        worlds = MODES[self.mode].worlds
+        if self.world is not None and self.world not in worlds:
+            raise ConfigError(f"--world {self.world} is not one of {self.mode} mode's: {', '.join(worlds)}")
+
+    @property
+    def world_name(self) -> str:
+        """The world the episode's agent checks against."""
+        return self.world or MODES[self.mode].worlds[0]
 
     def decoding_for(self, policy: LoadedPolicy | None) -> tuple[Decoding, str]:
         """The decoding a policy runs with and where it comes from: "command line", "checkpoint"
@@ -131,7 +140,7 @@ def _start_report(env: Environment, seed: int, cfg: RunConfig, instruction: str,
     """The report's run block and its input checks."""
     report = SafetyReport(run={
         "task": cfg.task, "variant": env.task.variant, "mode": cfg.mode, "obstacles": cfg.obstacles, "seed": seed,
-        "instruction": instruction, "git_sha": sha,
+        "instruction": instruction, "world": cfg.world_name, "git_sha": sha,
         "checkpoint_sha256": policy.sha256 if policy is not None else None,
         "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
         "physics_dt_s": env.config.physics_dt,
@@ -249,7 +258,7 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda: Pinocchio
     instruction = cfg.instruction if cfg.instruction is not None else env.instruction
     report = _start_report(env, seed, cfg, instruction, policy, sha, env_info)
     agent = mode.build(Episode(env, report, panda, seed, instruction, cfg.time_limit, cfg.expert_config(),
-                               cfg.dagger, policy, cfg.decoding_for(policy)[0]))
+                               cfg.dagger, policy, cfg.decoding_for(policy)[0], cfg.world_name))
     failure = _act(agent, env, report, observers)
     mon, dt = env.monitor, env.config.control_dt
     commanded = add_command_check(report, "exec_commands", "every command sent", mon.commanded, dt)

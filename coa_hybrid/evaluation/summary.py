@@ -8,6 +8,20 @@ from typing import Any
 from coa_hybrid.report import clean
 
 
+#: the summary's and the ablation row's counts of who finished the segments (verified mode)
+SEGMENT_FIELDS = ("policy_segments", "fallback_segments", "episodes_without_fallback")
+
+
+def segment_counts(reports: list[dict[str, Any]]) -> dict[str, int]:
+    """Segments the policy and the fallback finished, and the successful episodes in which no
+    segment fell back (the policy did it all)."""
+    segs = [(r["outcome"]["success"], r.get("execution", {}).get("segments")) for r in reports]
+    done = [s["finished_by"] for _, ss in segs if ss is not None for s in ss]
+    return {"policy_segments": done.count("policy"), "fallback_segments": done.count("fallback"),
+            "episodes_without_fallback": sum(1 for ok, ss in segs if ok and ss is not None
+                                             and not any(s["finished_by"] == "fallback" for s in ss))}
+
+
 def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles: bool, seeds: list[int],
               mean_step_hz: float, env: dict[str, Any]) -> dict[str, Any]:
     """summary.json of a run, from its episode reports."""
@@ -25,6 +39,7 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
         "disturbed_episodes": sum(bool(r["outcome"].get("disturbed")) for r in reports),
         "interventions": sum(int(r["outcome"]["intervened"]) for r in reports),
         "closing_distance_m": _closing_distances(reports),
+        **(segment_counts(reports) if mode == "verified" else {}),
         "mean_step_hz": mean_step_hz,
         "seeds": seeds,
         "failure_categories": _count(r["outcome"]["failure_category"] for r in reports if r["outcome"]["failure_category"]),
@@ -65,6 +80,9 @@ def summary_markdown(summary: dict[str, Any], reports: list[dict[str, Any]]) -> 
         f"| gripper closings, median TCP distance to the nearest object (first per episode) | "
         f"{_mm(s['closing_distance_m']['median'])} ({_mm(s['closing_distance_m']['median_first'])}), "
         f"{s['closing_distance_m']['closings']} closings |",
+        *([f"| segments finished by the policy / by the fallback | {s['policy_segments']} / "
+           f"{s['fallback_segments']} |", f"| successful episodes without a fallback | {s['episodes_without_fallback']} |"]
+          if "policy_segments" in s else []),
         f"| control steps per wall second | {s['mean_step_hz']:.0f} |",
         "",
         "| seed | success | verdict | failure | min clearance [m] | max qd use | sim time [s] |",

@@ -3,7 +3,7 @@ cell would read them from perception), through the one grasp search (`planners.g
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -79,18 +79,20 @@ class Grasps:
             self.solver.check(f"{name}[{obj}]", T, q, msg, 0.0)
         return plan
 
-    def configurations(self, obj: str, grasp_xyz: np.ndarray, near: CollisionQuery) -> GraspPlan:
+    def configurations(self, obj: str, grasp_xyz: np.ndarray, near: CollisionQuery,
+                       yaws: Sequence[float] | None = None) -> GraspPlan:
         """Pre-grasp, grasp and lift for the first grasp that works: the four yaws that close on the
-        object's faces (nearest the natural yaw first), upright first, then tilted; the straight
-        approach and lift free too. With `wrist_margin`, a grasp with joint 7 near its stop is kept
-        only if none of the others works."""
+        object's faces (nearest the natural yaw first; or the `yaws` [rad] given), upright first,
+        then tilted; the straight approach and lift free too. With `wrist_margin`, a grasp with
+        joint 7 near its stop is kept only if none of the others works."""
         env, solver = self.robot, self.solver
         nat = self.natural_yaw(grasp_xyz)
+        yaws = face_yaws(self.object_yaw(obj), nat) if yaws is None else list(yaws)
         stages = (
             lambda pose, _: solver.solve(pose.pre, env.q, self.cfg.transit_query()),
             lambda pose, q: solver.straight(pose.grasp, q, near, "the straight approach collides"),
             lambda pose, q: solver.straight(pose.lift, q, near, "the straight lift collides"))
-        found = search_grasps(grasp_poses(grasp_xyz, face_yaws(self.object_yaw(obj), nat), self.cfg.grasp), stages,
+        found = search_grasps(grasp_poses(grasp_xyz, yaws, self.cfg.grasp), stages,
                               accept=lambda pose, q: self.wrist_near_stop(GraspPlan(*q)))
         if found.pose is not None:
             passed = len(found.deferred)
@@ -147,16 +149,19 @@ class Grasps:
         return p
 
     def release_configuration(self, goal: PickPlace) -> np.ndarray:
-        """IK for the release pose: the natural yaw, else the other three wrist yaws in turn."""
-        p = self.release_point(goal)
+        """IK for the release pose of a goal (`release_point`)."""
+        return self.release_at(self.release_point(goal), goal.obj)
+
+    def release_at(self, p: np.ndarray, obj: str) -> np.ndarray:
+        """IK for the TCP opening at p (3,) [m]: the natural yaw, else the other three wrist yaws."""
         nat = self.natural_yaw(p)
         sol = PoseSolution(None, "", float("nan"))
         for k in (0, 1, -1, 2):
             T = top_down_pose(p, nat + k * np.pi / 2)
             sol = self.solver.solve(T, self.robot.q, self.cfg.transit_query())
             if sol.q is not None:
-                self.solver.check(f"release[{goal.obj}]", T, sol.q,
+                self.solver.check(f"release[{obj}]", T, sol.q,
                                   f"wrist yaw {90 * k:+d} deg from natural: {sol.reason}", 0.0)
                 return sol.q
-        self.solver.check(f"release[{goal.obj}]", top_down_pose(p, nat), None, sol.reason, sol.error)
+        self.solver.check(f"release[{obj}]", top_down_pose(p, nat), None, sol.reason, sol.error)
         raise EpisodeAborted(FailureCategory.IK_FAILED)
