@@ -12,6 +12,7 @@ import traceback
 from pathlib import Path
 
 from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS, WORLDS
+from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
 
 
@@ -95,6 +96,8 @@ def _add_run(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     r.add_argument("--world", default=None, choices=WORLDS,
                    help="--mode verified: check against what depth shows (perceived, the default) or the "
                         "simulator's geometry (oracle)")
+    r.add_argument("--depth-noise", default="none", choices=DEPTH_NOISES,
+                   help="what the depth cameras add: none (exact, the default) or realsense (docs/cli.md)")
     _decoding_arguments(r)
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -207,6 +210,7 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     a.add_argument("--time-limit", type=float, default=None, help="simulated seconds per episode (default: the task's)")
     a.add_argument("--worlds", type=_csv(WORLDS), default=("perceived",),
                    help=f"the verified rows' worlds, comma-separated, from {','.join(WORLDS)} (default perceived)")
+    a.add_argument("--depth-noise", default="none", choices=DEPTH_NOISES, help="as for `run`")
     _decoding_arguments(a)
     a.add_argument("--quiet", action="store_true")
     k = sub.add_parser("checkpoint", help="describe a policy checkpoint; with decoding flags, keep them as its decoding")
@@ -239,7 +243,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes,
                     seed=args.seed, out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
-                    checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args), world=args.world)
+                    checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args), world=args.world,
+                    depth_noise=args.depth_noise)
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
@@ -256,7 +261,7 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
                        checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
-                       decoding=_decoding(args), worlds=args.worlds)
+                       decoding=_decoding(args), worlds=args.worlds, depth_noise=args.depth_noise)
     out, doc = ablate(cfg)
     print((out / "ablation.md").read_text().rstrip())
     print(f"tables and plot in {out}")

@@ -136,6 +136,19 @@ class SafetyFilter:
     def commanded(self) -> np.ndarray:
         return self._history[-1].copy()
 
+    @property
+    def history(self) -> np.ndarray:
+        """(3, 7) the last three commands sent [rad]."""
+        return np.array(self._history)
+
+    def proposed_motion(self, chunk: np.ndarray, history: np.ndarray) -> np.ndarray:
+        """What a chunk (k, 8) asks for after the commands `history` (3, 7): its targets at the
+        control rate as they would be sent unsmoothed, then the jerk-limited stop from their end
+        (N, 7); the first row is the last command."""
+        motion = interpolate_chunk(history[-1], np.asarray(chunk, float), self.n)
+        brake = self._brake(*self._fd_state(np.vstack([history, motion])[-3:]))
+        return np.vstack([history[-1:], motion] + ([brake] if len(brake) else []))
+
     def _fd_state(self, last: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p, v, a) at the newest of the last three commands (3, 7), by finite differences."""
         p, v = last[-1], (last[-1] - last[-2]) / self.dt

@@ -30,10 +30,12 @@ def test_ablation_runs_every_row_on_the_same_seeds(ck, tmp_path, capsys):
     out = tmp_path / "abl"
     assert main(["ablate", "--task", "CleanTrash", "--episodes", "2", "--seed", "7", "--workers", "2",
                  "--modes", "planner,learned,verified", "--variants", "coa,noselect", "--checkpoint", str(ck),
-                 "--time-limit", "3", "--out", str(out), "--quiet"]) == 0
+                 "--worlds", "perceived,oracle", "--time-limit", "3", "--out", str(out), "--quiet"]) == 0
     doc = json.loads((out / "ablation.json").read_text())
-    assert [(r["mode"], r["variant"]) for r in doc["rows"]] == [
-        ("planner", "-"), ("learned", "coa"), ("learned", "noselect"), ("verified", "coa"), ("verified", "noselect")]
+    assert [(r["mode"], r["variant"], r["world"]) for r in doc["rows"]] == [
+        ("planner", "-", "oracle"), ("learned", "coa", "perceived"), ("learned", "noselect", "perceived"),
+        ("verified", "coa", "perceived"), ("verified", "coa", "oracle"), ("verified", "noselect", "perceived"),
+        ("verified", "noselect", "oracle")]
     assert doc["seeds"] == [7, 8]
     for r in doc["rows"]:
         assert 0.0 <= r["ci_low"] <= r["success_rate"] <= r["ci_high"] <= 1.0
@@ -42,16 +44,21 @@ def test_ablation_runs_every_row_on_the_same_seeds(ck, tmp_path, capsys):
     verified = doc["rows"][3]
     assert "mean_frechet_m" in verified and "grasp_unreachable_share" in verified
     # every row's episodes are in its own run directory, with the run's summary
-    for name in ("planner", "learned-coa", "verified-noselect"):
+    for name in ("planner", "learned-coa", "verified-noselect", "verified-coa-oracle"):
         reps = [json.loads((out / name / f"episode_{i:04d}.json").read_text()) for i in range(2)]
         assert [r["run"]["seed"] for r in reps] == [7, 8]
+        assert all(r["run"]["world"] == ("oracle" if name in ("planner", "verified-coa-oracle") else "perceived")
+                   for r in reps)
         assert (out / name / "summary.json").exists()
     # the selection-off variant predicted every affordance at every decision
     noselect = json.loads((out / "learned-noselect" / "episode_0000.json").read_text())
     assert all(all(a["select"]) for a in noselect["affordances"] if a.get("select") is not None)
-    assert {p["a"] for p in doc["paired"]} >= {"planner--"}
+    assert {p["a"] for p in doc["paired"]} >= {"planner", "verified-coa"}
+    for row in doc["rows"][3:]:  # who finished the segments, in every verified row
+        assert {"policy_segments", "fallback_segments", "episodes_without_fallback"} <= set(row)
     assert (out / "ablation.png").stat().st_size > 1000 and "McNemar" in (out / "ablation.md").read_text()
     assert "| verified | coa |" in capsys.readouterr().out
     assert main(["ablate", "--task", "CleanTrash", "--episodes", "1", "--variants", "gpt"]) == 2
+    assert main(["ablate", "--task", "CleanTrash", "--episodes", "1", "--worlds", "dream"]) == 2
     assert main(["ablate", "--task", "CleanTrash", "--episodes", "1", "--modes", "learned", "--variants", "dp",
                  "--checkpoint", str(ck)]) == 2

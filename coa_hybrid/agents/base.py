@@ -74,6 +74,11 @@ def decision_loop(cell: Cell, time_limit: float, decide: Callable[[], EpisodeEnd
     return None
 
 
+#: the evaluator's check of a decision: (its report entry, the commands sent before it (3, 7), the
+#: chunk proposed (k, 8), the lifted movement (m, 3) or None) -> None; it writes into the entry
+Audit = Callable[[dict, np.ndarray, np.ndarray, "np.ndarray | None"], None]
+
+
 class Agent(Protocol):
     """What the episode runner needs of an agent (`coa_hybrid.agents.modes.MODES` builds them).
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-from coa_hybrid.agents.base import Agent
+from coa_hybrid.agents.base import Agent, Audit
 from coa_hybrid.agents.dagger import DaggerAgent, DaggerConfig, handover_time
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.agents.perceived import PerceivedAgent
@@ -16,6 +16,7 @@ from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.sim.cell import Cell, object_word
+from coa_hybrid.sim.noise import DepthNoise
 from coa_hybrid.sim.env import Environment
 from robots.pinocchio_panda import PinocchioPanda
 
@@ -36,6 +37,13 @@ class Episode:
     policy: LoadedPolicy | None
     decoding: Decoding
     world: str = "oracle"
+    audit: Audit | None = None
+    depth_noise: str = "none"
+
+    def cell(self) -> Cell:
+        """The robot cell the episode's agent acts in (its depth with the sensor's noise)."""
+        noise = DepthNoise(self.seed) if self.depth_noise == "realsense" else None
+        return Cell(self.env, self.env.success, noise)
 
 
 def _planner(ep: Episode) -> PlannerExpert:
@@ -47,7 +55,7 @@ def _planner(ep: Episode) -> PlannerExpert:
 def _learned(ep: Episode) -> PolicyAgent:
     ep.report.add(Check("perception", "perception", "skipped", "OK",
                         "learned mode: the policy's chain is used as predicted, not verified"))
-    return PolicyAgent(Cell(ep.env, ep.env.success), ep.report, ep.policy, instruction=ep.instruction,
+    return PolicyAgent(ep.cell(), ep.report, ep.policy, instruction=ep.instruction,
                        label=object_word(ep.env), time_limit=ep.env.task.time_limit if ep.time_limit is None
                        else ep.time_limit, decoding=ep.decoding)
 
@@ -55,11 +63,11 @@ def _learned(ep: Episode) -> PolicyAgent:
 def _verified(ep: Episode) -> VerifiedAgent | PerceivedAgent:
     if ep.world == "oracle":
         return VerifiedAgent(ep.env, ep.report, ep.policy, panda=ep.panda, instruction=ep.instruction,
-                             time_limit=ep.time_limit, decoding=ep.decoding, expert_config=ep.expert)
-    return PerceivedAgent(Cell(ep.env, ep.env.success), ep.report, ep.policy, panda=ep.panda,
+                             time_limit=ep.time_limit, decoding=ep.decoding, expert_config=ep.expert, audit=ep.audit)
+    return PerceivedAgent(ep.cell(), ep.report, ep.policy, panda=ep.panda,
                           instruction=ep.instruction, label=object_word(ep.env),
                           time_limit=ep.env.task.time_limit if ep.time_limit is None else ep.time_limit,
-                          decoding=ep.decoding, expert_config=ep.expert)
+                          decoding=ep.decoding, expert_config=ep.expert, audit=ep.audit)
 
 
 def _dagger(ep: Episode) -> DaggerAgent:

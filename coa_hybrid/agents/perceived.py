@@ -18,10 +18,10 @@ from typing import Any
 import coal
 import numpy as np
 
-from coa_hybrid.affordances.lifting import lift_grasp, lift_surface
+from coa_hybrid.affordances.lifting import lift_grasp, lift_movement, lift_surface
 from coa_hybrid.affordances.text import serialize
 from coa_hybrid.affordances.types import AffordanceChain
-from coa_hybrid.agents.base import EpisodeEnd, decision_loop
+from coa_hybrid.agents.base import Audit, EpisodeEnd, decision_loop
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.agents.planner.chain import ChainPlanner, GraspTarget, cluster_grasp, grasp_target
@@ -48,12 +48,25 @@ from robots.pinocchio_panda import PinocchioPanda
 #: the hand opens this high [m] above the highest perceived point within RELEASE_RADIUS of the placement
 RELEASE_CLEARANCE = 0.09
 RELEASE_RADIUS = 0.12
-#: a placement is checked for the held object resting there, lifted this much off its support [m]
-REST_LIFT = 0.006
+#: the hand may open its held object only this near [m] (horizontally) the verified release point
+RELEASE_REACH = 0.05
+#: a placement is checked for the held object resting there, lifted this much off its support [m],
+#: searched along the pixel's ray up to REST_REACH beyond the surface it shows
+REST_LIFT, REST_REACH = 0.006, 0.3
 #: a verified grasp this close [m] to the target's cluster (horizontally) is taken onto the cluster
 CLUSTER_REACH = 0.04
 #: decisions the agent asks the policy again when a fallback has no verified chain to execute
 MAX_CHAINLESS = 20
+
+
+def _box_collides(scene: coal.OcTree | None, centre: np.ndarray, half: np.ndarray) -> bool:
+    """Whether a box (centre (3,), half extents (3,) [m]) meets the scene's octree."""
+    if scene is None:
+        return False
+    req, res = coal.CollisionRequest(), coal.CollisionResult()
+    coal.collide(box_shape("rest", centre, half).coal_geometry(), coal.Transform3s(np.eye(3), centre), scene,
+                 coal.Transform3s(), req, res)
+    return res.isCollision()
 
 
 class PerceivedAgent:
@@ -62,8 +75,12 @@ class PerceivedAgent:
 
     def __init__(self, cell: Cell, report: SafetyReport, loaded: LoadedPolicy, *, panda: PinocchioPanda,
                  instruction: str, label: str, time_limit: float, config: HybridConfig = HybridConfig(),
-                 expert_config: ExpertConfig = ExpertConfig(), decoding: Decoding = Decoding()):
-        self.cell, self.report, self.cfg = cell, report, config
+                 expert_config: ExpertConfig = ExpertConfig(), decoding: Decoding = Decoding(),
+                 audit: Audit | None = None):
+        """audit: the evaluator's check of each decision's proposal (it writes into the report's
+        entry; the agent never reads what it wrote)."""
+        self.cell, self.report, self.cfg, self.audit = cell, report, config, audit
+        self._movement: np.ndarray | None = None  # this decision's lifted movement, for the audit
         self.policy = PolicyAgent(cell, report, loaded, decoding=decoding, instruction=instruction, label=label,
                                   time_limit=time_limit)
         self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, time_limit
@@ -135,17 +152,19 @@ class PerceivedAgent:
 
     def _verify_spatial(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray
                         ) -> tuple[Verdict, np.ndarray | None]:
-        """Each placement pixel lifted onto the surface it shows; kept where the held object rests
-        there clear of the perceived scene and the release above it is reachable."""
+        """Each placement pixel's ray, from the surface it shows on: the first place along it where
+        the held object rests on perceived support, clear of the perceived scene (a pixel that shows
+        a bin's near wall rests beyond it, on the floor the other views show)."""
         pts, on = lift_surface(camera, chain.spatial.uv, depth, support_z=self.cell.workspace.table_z)
         held = self.world.held
         half = np.asarray(held.size) if held is not None else np.full(3, 0.02)
+        occupied, scene = self.world.scene.occupied, self.world.scene.voxels.octree()
         keep, dropped, why = [], [], []
         for i, (p, seen) in enumerate(zip(pts, on)):
-            rest = p + [0.0, 0.0, half[2] + REST_LIFT]
+            rest = self._rest_on_ray(camera, p, half, occupied, scene) if seen else None
             if not seen:
                 dropped.append(i), why.append(f"point {i} shows no surface")
-            elif self._box_collides(rest, half):
+            elif rest is None:
                 dropped.append(i), why.append(f"point {i} {np.round(p, 3).tolist()}: no room for the object")
             else:
                 keep.append(rest)
@@ -158,14 +177,22 @@ class PerceivedAgent:
                        + (f"; dropped: {'; '.join(why)}" if why else ""),
                        world=np.array(keep), dropped=tuple(dropped)), release
 
-    def _box_collides(self, centre: np.ndarray, half: np.ndarray) -> bool:
-        scene = self.world.scene.voxels.octree()
-        if scene is None:
-            return False
-        box = box_shape("rest", centre, half)
-        req, res = coal.CollisionRequest(), coal.CollisionResult()
-        coal.collide(box.coal_geometry(), coal.Transform3s(np.eye(3), centre), scene, coal.Transform3s(), req, res)
-        return res.isCollision()
+    def _rest_on_ray(self, camera: PinholeCamera, surface: np.ndarray, half: np.ndarray, occupied: np.ndarray,
+                     scene: coal.OcTree | None) -> np.ndarray | None:
+        """The centre (3,) of the object (half extents (3,) [m]) resting on the ray through
+        `surface` (3,), at or beyond it: free of the scene, on support; None within REST_REACH."""
+        ray = surface - camera.T_world_cam[:3, 3]
+        ray /= np.linalg.norm(ray)
+        res = self.world.scene.cfg.resolution
+        for s in np.arange(0.0, REST_REACH, res):
+            p = surface + s * ray
+            centre = np.array([p[0], p[1], p[2] + half[2] + REST_LIFT])
+            bottom = centre[2] - half[2]
+            under = np.all(np.abs(occupied[:, :2] - centre[:2]) <= half[:2] + res / 2, axis=1) & \
+                (occupied[:, 2] >= bottom - 2 * res) & (occupied[:, 2] <= bottom + res / 2)
+            if under.any() and not _box_collides(scene, centre, half):
+                return centre
+        return None
 
     def verify(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray) -> VerifiedChain:
         v, q = self.verifier, self.cell.commanded_q
@@ -214,8 +241,6 @@ class PerceivedAgent:
 
     def _verify_movement(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray,
                          verdicts: dict[str, Verdict]) -> Verdict:
-        from coa_hybrid.affordances.lifting import lift_movement
-
         tcp = self.cell.tcp_pose()[:3, 3]
         if self.holding and self.release is not None:
             z_goal = float(self.release[2])
@@ -225,6 +250,7 @@ class PerceivedAgent:
             z_goal = float(tcp[2])
         pts = lift_movement(camera, chain.movement.uv, depth, float(tcp[2]), z_goal, floor=0.01)
         pts[0] = tcp
+        self._movement = pts
         return self.verifier.verify_movement(pts, self.cell.commanded_q, self._query(),
                                              seed=self.cell.seed * 1000 + self.log.decisions)
 
@@ -271,6 +297,19 @@ class PerceivedAgent:
             self.segments.finish(by, self.cell.t, "grasped")
         self._begin_segment()
 
+    def _keep_hold(self, acts: np.ndarray) -> np.ndarray:
+        """A chunk (k, 8) that opens the hand while it holds an object away from the verified
+        release point (RELEASE_REACH horizontally) keeps the hand closed (an intervention)."""
+        if not self.holding or not any(gripper_open(g) for g in acts[:, 7]):
+            return acts
+        tcp = self.cell.tcp_pose()[:3, 3]
+        if self.release is not None and np.linalg.norm(tcp[:2] - self.release[:2]) < RELEASE_REACH:
+            return acts
+        self.interventions["kept_hold"] += 1
+        kept = acts.copy()
+        kept[:, 7] = 0.0
+        return kept
+
     # ---- the planner takes over ----------------------------------------------------------------
     def _fallback(self, why: str) -> EpisodeEnd | None:
         """Execute the verified chain: place the held object at the verified release, or pick the
@@ -283,6 +322,11 @@ class PerceivedAgent:
             if self.chainless > MAX_CHAINLESS:
                 self.segments.close(self.cell.t, f"no verified chain to execute ({why})")
                 return EpisodeEnd(FailureCategory.NO_VERIFIED_CHAIN)
+            for q in self.filter.stop().q:
+                self.actuator.send(q, self.gripper)
+            self._retreat()  # out of the clearance margin, so that the policy's next chunks can pass
+            self.filter.reset(self.cell.commanded_q)
+            self.rejections = 0
             return None
         self.chainless = 0
         self.interventions["fallback_segments"] += 1
@@ -333,7 +377,7 @@ class PerceivedAgent:
                 return
 
     # ---- the loop ------------------------------------------------------------------------------
-    def _record(self, vc: VerifiedChain | None, entry: dict) -> None:
+    def _record(self, vc: VerifiedChain | None, entry: dict) -> dict:
         base = {"step": self.log.decisions, "t": round(self.cell.t, 4)}
         if vc is not None:
             mv = vc.verdicts.get("movement")
@@ -346,7 +390,7 @@ class PerceivedAgent:
                 "grasp_unreachable": vc.verdicts["grasp"].code in ("E_GRASP_UNREACHABLE", "E_GRASP_OUT_OF_REACH"),
             })
         base.update(entry)
-        self.log.add(base)
+        return self.log.add(base)
 
     def run(self) -> FailureCategory | None:
         """Perceive, decide, verify, filter and send until the harness ends the episode or the time is up."""
@@ -367,6 +411,7 @@ class PerceivedAgent:
             holder["vc"] = self.verify(chain, frame.camera, frame.depth)
             return holder["vc"].verified
 
+        self._movement = None
         acts, used, predicted = self.policy.decide(refine=refine, depth=frame.depth)
         vc = holder.get("vc")
         self.last_chain, self.last_learned_chain = used, predicted
@@ -375,9 +420,13 @@ class PerceivedAgent:
             self.goal_rejections += 1
         elif vc is not None and vc.verdicts[goal_kind].usable:
             self.goal_rejections = 0
+        acts = self._keep_hold(acts)
+        history = self.filter.history
         res = self.filter.filter(acts, self._filter_query())
-        self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
-                                     "deviation_rad": round(res.deviation, 4)}, "actor": "policy"})
+        entry = self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
+                                             "deviation_rad": round(res.deviation, 4)}, "actor": "policy"})
+        if self.audit is not None:
+            self.audit(entry, history, acts, self._movement)
         self.log.decisions += 1
         if res.ok:
             self.rejections = 0

@@ -23,7 +23,7 @@ from coa_hybrid.affordances.labels import mask_box
 from coa_hybrid.affordances.lifting import lift_grasp, lift_movement
 from coa_hybrid.affordances.text import serialize
 from coa_hybrid.affordances.types import AffordanceChain, GraspAffordance, MovementAffordance, SpatialAffordance
-from coa_hybrid.agents.base import EpisodeEnd, decision_loop
+from coa_hybrid.agents.base import Audit, EpisodeEnd, decision_loop
 from coa_hybrid.agents.learned import PolicyAgent
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.agents.supervision import VERIFIED_KINDS, HybridConfig, Supervisor, supervised
@@ -72,8 +72,9 @@ class VerifiedAgent:
 
     def __init__(self, env: Environment, report: SafetyReport, loaded: LoadedPolicy, *, panda: PinocchioPanda,
                  instruction: str, config: HybridConfig = HybridConfig(), expert_config: ExpertConfig = ExpertConfig(),
-                 decoding: Decoding = Decoding(), time_limit: float | None = None):
-        self.env, self.report, self.cfg = env, report, config
+                 decoding: Decoding = Decoding(), time_limit: float | None = None, audit: Audit | None = None):
+        self.env, self.report, self.cfg, self.audit = env, report, config, audit
+        self._movement: np.ndarray | None = None  # this decision's lifted movement, for the audit
         self.policy = PolicyAgent(Cell(env, env.success), report, loaded, decoding=decoding, instruction=instruction,
                                   label=object_word(env), time_limit=env.task.time_limit if time_limit is None
                                   else time_limit)
@@ -161,6 +162,7 @@ class VerifiedAgent:
                 z_goal = z_now
             pts = lift_movement(camera, chain.movement.uv, depth, z_now, z_goal, floor=0.01)
             pts[0] = env.tcp_pose()[:3, 3]  # the movement starts at the gripper
+            self._movement = pts
             verdicts["movement"] = v.verify_movement(pts, q, self._query(target), seed=env.seed * 1000 + self.log.decisions)
         for k, vd in verdicts.items():
             self.verdict_counts[k][vd.status] += 1
@@ -169,7 +171,7 @@ class VerifiedAgent:
         return VerifiedChain(chain, refined_chain(chain, verdicts, camera), verdicts)
 
     # ---- the loop ------------------------------------------------------------------------------
-    def _record(self, vc: VerifiedChain | None, entry: dict) -> None:
+    def _record(self, vc: VerifiedChain | None, entry: dict) -> dict:
         base = {"step": self.log.decisions, "t": round(self.env.t, 4)}
         if vc is not None:
             mv = vc.verdicts.get("movement")
@@ -182,7 +184,7 @@ class VerifiedAgent:
                 "grasp_unreachable": vc.verdicts["grasp"].code in ("E_GRASP_UNREACHABLE", "E_GRASP_OUT_OF_REACH"),
             })
         base.update(entry)
-        self.log.add(base)
+        return self.log.add(base)
 
     def run(self) -> FailureCategory | None:
         """Decide, verify, filter and send until the task succeeds or the time is up."""
@@ -197,6 +199,7 @@ class VerifiedAgent:
             holder["vc"] = self.verify(chain, frame.camera, frame.depth, frame.seg)
             return holder["vc"].verified
 
+        self._movement = None
         acts, used, predicted = self.policy.decide(refine=refine, depth=frame.depth)
         vc = holder.get("vc")
         self.last_chain, self.last_learned_chain = used, predicted
@@ -206,9 +209,12 @@ class VerifiedAgent:
             sup.goal_rejections += 1
         elif vc is not None and vc.verdicts[goal_kind].usable:
             sup.goal_rejections = 0
+        history = self.filter.history
         res = self.filter.filter(acts, self._filter_query(target))
-        self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
-                                     "deviation_rad": round(res.deviation, 4)}, "actor": "policy"})
+        entry = self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
+                                             "deviation_rad": round(res.deviation, 4)}, "actor": "policy"})
+        if self.audit is not None:
+            self.audit(entry, history, acts, self._movement)
         self.log.decisions += 1
         if res.ok:
             sup.rejections = 0

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.agents.modes import MODES, RUN_MODES, WORLDS
+from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
 from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, summarize, summary_markdown
@@ -51,11 +52,16 @@ class AblateConfig:
     time_limit: float | None = None
     decoding: Decoding | None = None  # the policy rows' decoding (the same for all); None: each checkpoint's own
     worlds: tuple[str, ...] = ("perceived",)  # the worlds of the verified rows (agents.modes.WORLDS)
+    depth_noise: str = "none"  # what every row's depth cameras add (sim.noise.DEPTH_NOISES)
 
     def __post_init__(self) -> None:
         bad = [w for w in self.worlds if w not in WORLDS]
         if bad or not self.worlds:
             raise ConfigError(f"unknown worlds {bad}; valid worlds: {', '.join(WORLDS)}")
+        if self.depth_noise not in DEPTH_NOISES:
+            raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ConfigError(f"--time-limit must be > 0 s, got {self.time_limit}")
         bad = [m for m in self.modes if m not in RUN_MODES]
         if bad or not self.modes:
             raise ConfigError(f"unknown modes {bad}; valid modes: {', '.join(RUN_MODES)}")
@@ -95,7 +101,7 @@ _CACHE: dict = {}
 
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
-    row, mode, variant, world, seed, ckpt, task, obstacles, time_limit, decoding = job
+    row, mode, variant, world, seed, ckpt, task, obstacles, time_limit, decoding, depth_noise = job
     from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.sim.env import EnvConfig, Environment
     from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
@@ -116,7 +122,7 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
             _CACHE[key] = lp
         policy = _CACHE[key]
     cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit, decoding=decoding,
-                    world=world)
+                    world=world, depth_noise=depth_noise)
     t0 = time.perf_counter()
     rep = run_episode(_CACHE["env"], seed, cfg, panda=_CACHE["panda"], sha=_CACHE["sha"], env_info=_CACHE["info"],
                       policy=policy)
@@ -198,7 +204,7 @@ def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
     if (out / "ablation.json").exists():
         raise UserInputError(f"output directory {out} already holds an ablation; choose another --out")
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding)
+    jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding, cfg.depth_noise)
             for r, (m, v, w) in enumerate(rows) for s in seeds]
     results, walls = _run_jobs(cfg, jobs)
     info = environment_info()
@@ -207,12 +213,20 @@ def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
         reports = [results[r][s] for s in seeds]
         table.append(_table_row(cfg, key, reports, walls[r], out / row_name(*key), info))
         outcomes[key] = [bool(rep["outcome"]["success"]) for rep in reports]
-    doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": cfg.episodes, "seeds": seeds, "rows": table,
+    doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": cfg.episodes, "seeds": seeds,
+           "depth_noise": cfg.depth_noise, "rows": table,
            "paired": _paired(outcomes), "checkpoints": ckpts, "workers": cfg.workers, "env": info}
     write_json(out / "ablation.json", doc)
     (out / "ablation.md").write_text(ablation_markdown(doc))
     plot_ablation(doc, out / "ablation.png")
     return out, doc
+
+
+def _share(row: dict, part: str, whole: str) -> str:
+    if whole not in row:
+        return "-"
+    n, k = row[whole], row[part]
+    return f"{k}/{n} ({k / n:.1%})" if n else "0/0"
 
 
 def _segments(row: dict) -> str:
@@ -227,9 +241,10 @@ def ablation_markdown(doc: dict) -> str:
     lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles), "
              f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}", "",
              "| mode | variant | world | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "
-             "interventions | segments: policy / fallback | episodes without fallback | steps/s | first closing [mm] | "
-             "Fréchet [m] | waypoints repaired | grasps unreachable |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "interventions | segments: policy / fallback | episodes without fallback | unsafe proposals caught | "
+             "safe proposals rejected | steps/s | first closing [mm] | Fréchet [m] | waypoints repaired | "
+             "grasps unreachable |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, fmt):
         return "-" if v is None else format(v, fmt)
@@ -240,7 +255,8 @@ def ablation_markdown(doc: dict) -> str:
             f"({r['successes']}/{r['episodes']}) | "
             f"{r['ci_low']:.0%}-{r['ci_high']:.0%} | {r['disturbed_episodes']} | {r['collision_episodes']} | "
             f"{r['violation_episodes']} | {r['interventions']} | {_segments(r)} | "
-            f"{r.get('episodes_without_fallback', '-')} | {r['steps_per_s']:.0f} | "
+            f"{r.get('episodes_without_fallback', '-')} | {_share(r, 'caught', 'unsafe_proposals')} | "
+            f"{_share(r, 'false_rejections', 'safe_proposals')} | {r['steps_per_s']:.0f} | "
             f"{f(None if r.get('first_closing_distance_m') is None else 1000 * r['first_closing_distance_m'], '.1f')} | "
             f"{f(r.get('mean_frechet_m'), '.3f')} | {f(r.get('repaired_share'), '.0%')} | "
             f"{f(r.get('grasp_unreachable_share'), '.0%')} |")

@@ -23,12 +23,14 @@ from coa_hybrid.agents.modes import MODES, Episode, Mode
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.summary import summarize, summary_markdown
+from coa_hybrid.evaluation.truth import ProposalAudit
 from coa_hybrid.evaluation.video import RolloutRecorder
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, LoadedPolicy, load_policy
 from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add_command_check, write_json
 from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.sim.monitor import FATAL_WARNINGS
+from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.tasks import make_task
 from planners.path import CHECK_RESOLUTION
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
@@ -64,6 +66,7 @@ class RunConfig:
     dagger: DaggerConfig = DaggerConfig()
     decoding: Decoding | None = None
     world: str | None = None  # the world the agent checks against (agents.modes.WORLDS); None: the mode's
+    depth_noise: str = "none"  # what the depth sensor adds (sim.noise.DEPTH_NOISES)
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
@@ -76,6 +79,8 @@ class RunConfig:
             raise ConfigError(f"--seed must be >= 0, got {self.seed}")
         if self.instruction is not None and not self.instruction.strip():
             raise ConfigError("--instruction must not be empty")
+        if self.depth_noise not in DEPTH_NOISES:
+            raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
         worlds = MODES[self.mode].worlds
         if self.world is not None and self.world not in worlds:
             raise ConfigError(f"--world {self.world} is not one of {self.mode} mode's: {', '.join(worlds)}")
@@ -140,7 +145,7 @@ def _start_report(env: Environment, seed: int, cfg: RunConfig, instruction: str,
     """The report's run block and its input checks."""
     report = SafetyReport(run={
         "task": cfg.task, "variant": env.task.variant, "mode": cfg.mode, "obstacles": cfg.obstacles, "seed": seed,
-        "instruction": instruction, "world": cfg.world_name, "git_sha": sha,
+        "instruction": instruction, "world": cfg.world_name, "depth_noise": cfg.depth_noise, "git_sha": sha,
         "checkpoint_sha256": policy.sha256 if policy is not None else None,
         "versions": env_info["versions"], "control_dt_s": env.config.control_dt,
         "physics_dt_s": env.config.physics_dt,
@@ -257,8 +262,10 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda: Pinocchio
     mode = MODES[cfg.mode]
     instruction = cfg.instruction if cfg.instruction is not None else env.instruction
     report = _start_report(env, seed, cfg, instruction, policy, sha, env_info)
+    audit = ProposalAudit(env, panda, policy.record_every) if cfg.mode == "verified" else None
     agent = mode.build(Episode(env, report, panda, seed, instruction, cfg.time_limit, cfg.expert_config(),
-                               cfg.dagger, policy, cfg.decoding_for(policy)[0], cfg.world_name))
+                               cfg.dagger, policy, cfg.decoding_for(policy)[0], cfg.world_name, audit,
+                               cfg.depth_noise))
     failure = _act(agent, env, report, observers)
     mon, dt = env.monitor, env.config.control_dt
     commanded = add_command_check(report, "exec_commands", "every command sent", mon.commanded, dt)

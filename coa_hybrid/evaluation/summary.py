@@ -5,11 +5,13 @@ from __future__ import annotations
 import statistics
 from typing import Any
 
+from coa_hybrid.evaluation.truth import audit_counts
 from coa_hybrid.report import clean
 
 
 #: the summary's and the ablation row's counts of who finished the segments (verified mode)
-SEGMENT_FIELDS = ("policy_segments", "fallback_segments", "episodes_without_fallback")
+SEGMENT_FIELDS = ("policy_segments", "fallback_segments", "episodes_without_fallback", "unsafe_proposals",
+                  "caught", "catch_rate", "safe_proposals", "false_rejections", "false_reject_rate")
 
 
 def segment_counts(reports: list[dict[str, Any]]) -> dict[str, int]:
@@ -39,7 +41,7 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
         "disturbed_episodes": sum(bool(r["outcome"].get("disturbed")) for r in reports),
         "interventions": sum(int(r["outcome"]["intervened"]) for r in reports),
         "closing_distance_m": _closing_distances(reports),
-        **(segment_counts(reports) if mode == "verified" else {}),
+        **({**segment_counts(reports), **audit_counts(reports)} if mode == "verified" else {}),
         "mean_step_hz": mean_step_hz,
         "seeds": seeds,
         "failure_categories": _count(r["outcome"]["failure_category"] for r in reports if r["outcome"]["failure_category"]),

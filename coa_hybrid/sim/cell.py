@@ -6,12 +6,13 @@ model, data, object poses, contacts and task state stay behind it."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 
 from coa_hybrid.sim.env import CameraFrame, Environment, Observation
+from coa_hybrid.sim.noise import DepthNoise
 from coa_hybrid.sim.scene import TABLE, TABLE_CENTER_XY, TABLE_HALF, TABLE_TOP_Z
 from planners.shapes import Shape, box_shape
 from robots.cameras import PinholeCamera
@@ -41,8 +42,9 @@ def object_word(env: Environment) -> str:
 class Cell:
     """The robot cell an agent acts in, over the simulated environment of one episode."""
 
-    def __init__(self, env: Environment, done: Callable[[], bool]):
-        self._env, self._done = env, done
+    def __init__(self, env: Environment, done: Callable[[], bool], noise: DepthNoise | None = None):
+        """noise: what the depth sensor adds to every depth image (None: exact depth)."""
+        self._env, self._done, self._noise = env, done, noise
         self.seed = int(env.seed)
         self.control_dt = env.config.control_dt
         self.image_wh = (env.config.width, env.config.height)
@@ -59,14 +61,20 @@ class Cell:
 
     def render(self, camera: str, *, rgb: bool = True, depth: bool = False) -> CameraFrame:
         """One camera's images now, with its calibration (no segmentation: no real camera has it)."""
-        return self._env.render(camera, rgb=rgb, depth=depth)
+        return self._sensed(self._env.render(camera, rgb=rgb, depth=depth))
+
+    def _sensed(self, frame: CameraFrame) -> CameraFrame:
+        if self._noise is None or frame.depth is None:
+            return frame
+        return replace(frame, depth=self._noise(frame.depth))
 
     def camera(self, name: str) -> PinholeCamera:
         """A camera's calibration now (the wrist camera's pose follows the joints)."""
         return self._env.camera(name)
 
     def observe(self, cameras: tuple[str, ...] = (), *, rgb: bool = True, depth: bool = False) -> Observation:
-        return self._env.observe(cameras, rgb=rgb, depth=depth)
+        obs = self._env.observe(cameras, rgb=rgb, depth=depth)
+        return replace(obs, cameras={name: self._sensed(f) for name, f in obs.cameras.items()})
 
     def proprio(self) -> np.ndarray:
         """(16,) joints (7) [rad], finger openings (2) [m], joint speeds (7) [rad/s], measured."""

@@ -1,0 +1,107 @@
+"""The verified mode in the perceived world: it reads only what a robot cell gives (the test fails
+if it touches the simulator's model, data, objects or task state), its fallback executes a
+verified chain, and the report says who finished each segment."""
+
+import sys
+
+import coa_hybrid  # noqa: F401  (MUJOCO_GL before mujoco)
+import numpy as np
+import pytest
+
+from coa_hybrid.affordances.labels import mask_box
+from coa_hybrid.affordances.types import AffordanceChain, GraspAffordance, ObjectAffordance, SpatialAffordance
+from coa_hybrid.agents.perceived import PerceivedAgent
+from coa_hybrid.evaluation.runner import RunConfig, environment_info, run_episode
+from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, load_policy
+from coa_hybrid.report import SafetyReport
+from coa_hybrid.sim.cell import Cell
+from coa_hybrid.sim.env import EnvConfig, Environment
+from coa_hybrid.tasks import make_task
+
+#: what only the simulator knows
+PRIVILEGED = frozenset({"model", "data", "layout", "task", "object_position", "object_names", "success", "disturbed",
+                        "displacements", "monitor", "finger_pad_positions"})
+#: who may read it: the simulator itself, the episode's harness (runner, observers), the mode's
+#: builder (it hands the agent its cell), and this test
+TRUSTED = ("coa_hybrid.sim.", "coa_hybrid.evaluation.", "coa_hybrid.agents.modes", __name__)
+
+
+class GuardedEnvironment(Environment):
+    """An environment whose privileged state raises when code outside TRUSTED reads it."""
+
+    def __getattribute__(self, name):
+        if name in PRIVILEGED:
+            caller = sys._getframe(1).f_globals.get("__name__", "")
+            if not caller.startswith(TRUSTED):
+                raise PermissionError(f"{caller} read the simulator's {name}")
+        return object.__getattribute__(self, name)
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    return load_policy(BUNDLED_CHECKPOINT)
+
+
+def test_the_perceived_agent_reads_nothing_but_the_cell(panda, bundled):
+    env = GuardedEnvironment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    kw = dict(panda=panda, sha="test", env_info=environment_info(), policy=bundled)
+    rep = run_episode(env, 3, RunConfig(task="CleanTrash", obstacles=True, mode="verified", time_limit=12.0), **kw)
+    assert rep["run"]["world"] == "perceived" and rep["execution"]["steps"] > 300
+    assert rep["execution"]["segments"] and any("verdicts" in a for a in rep["affordances"])
+    # the guard bites: the oracle world reads the simulator's geometry from inside the agent
+    with pytest.raises(PermissionError, match="coa_hybrid.agents"):
+        run_episode(env, 3, RunConfig(task="CleanTrash", obstacles=True, mode="verified", world="oracle",
+                                      time_limit=2.0), **kw)
+    env.close()
+
+
+def test_the_fallback_executes_a_hand_made_chain(panda, bundled):
+    """A chain made by hand (the wad's box, a grasp across it, a placement in the bin) is verified
+    and executed by the fallback alone: the planner grasps the wad, carries it, and drops it in
+    the bin; both segments are the fallback's."""
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(3)
+    report = SafetyReport(run={})
+    agent = PerceivedAgent(Cell(env, env.success), report, bundled, panda=panda, instruction="clean the table",
+                           label="trash", time_limit=60.0)
+    agent.filter.reset(env.commanded_q)
+    agent.segments.begin("pick", "trash_0", env.t)
+    f = env.render("front", rgb=False, depth=True, seg=True)
+    cam = f.camera
+    wad = env.object_position("trash_0")
+    region = env.task.placement_region(env.layout, "trash_0")
+    chain = AffordanceChain(
+        "front", ObjectAffordance("trash", mask_box(f.seg, env.object_names.index("trash_0"))),
+        GraspAffordance.from_world(cam, np.vstack([wad, wad + [0, -0.02, 0], wad + [0, 0.02, 0]])))
+    agent.world.perceive()
+    vc = agent.verify(chain, cam, f.depth)
+    assert vc.verdicts["object"].status == "accepted" and vc.verdicts["grasp"].usable
+    assert agent.grasp is not None and np.linalg.norm(agent.grasp.point[:2] - wad[:2]) < 0.015
+    assert agent._fallback("stalled") is None and agent.holding
+    assert next(c for c in report.checks if c.id.startswith("grasp[")).status == "pass"
+    f = env.render("front", rgb=False, depth=True)
+    bin_pt = np.array([*region.centre_xy, region.z])
+    vc = agent.verify(AffordanceChain("front", spatial=SpatialAffordance.from_world(f.camera, bin_pt[None])),
+                      f.camera, f.depth)
+    assert vc.verdicts["spatial"].usable and agent.release is not None
+    assert np.linalg.norm(agent.release[:2] - bin_pt[:2]) < 0.03 and agent.release[2] > 0.15  # above the walls
+    assert agent._fallback("stalled") is None and not agent.holding
+    for _ in range(50):  # the wad falls into the bin
+        env.step(np.concatenate([env.commanded_q, [0.08]]))
+    assert env.task.in_bin(env.model, env.data, env.layout, "trash_0")
+    assert [(s["kind"], s["finished_by"]) for s in agent.segments.segments] == [("pick", "fallback"),
+                                                                                   ("place", "fallback")]
+    assert not env.disturbed() and not env.monitor.contacts
+    env.close()
+
+
+def test_a_fallback_without_a_verified_chain_asks_again_then_fails(panda, bundled):
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(3)
+    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
+                           instruction="clean the table", label="trash", time_limit=60.0)
+    agent.filter.reset(env.commanded_q)
+    ends = [agent._fallback("stalled") for _ in range(25)]
+    assert ends[:20] == [None] * 20 and ends[-1].failure == "no_verified_chain"
+    assert agent.interventions["fallback_without_chain"] == 25 and env.monitor.steps == 0  # nothing moved
+    env.close()
