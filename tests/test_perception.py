@@ -123,3 +123,24 @@ def test_fusion_keeps_what_is_hidden_and_drops_what_a_view_sees_through(env, pan
     box = np.array([wad - 0.2, wad + 0.2])
     scene.integrate(front.camera, front.depth, q, fingers, held=box)
     assert not np.all((scene.occupied >= box[0]) & (scene.occupied <= box[1]), axis=1).any()
+
+
+def test_the_depth_noise_model(env):
+    from coa_hybrid.sim.noise import AXIAL, DROPOUT, DepthNoise
+
+    env.reset(3)
+    depth = env.render("front", rgb=False, depth=True).depth
+    a, b = DepthNoise(5)(depth), DepthNoise(5)(depth)
+    assert np.array_equal(a, b) and not np.array_equal(a, DepthNoise(6)(depth))  # seeded per episode
+    holes = (a == 0) & (depth > 0)
+    assert 0.5 * DROPOUT < holes.mean() < 2 * DROPOUT
+    kept = ~holes
+    err, z = (a - depth)[kept], depth[kept]
+    mad = lambda x: 1.4826 * np.median(np.abs(x))  # robust std: the flying pixels aside
+    spread = []
+    for lo, hi in ((0.7, 1.0), (1.0, 1.5)):  # the table and the scene in front of the camera
+        band = (z >= lo) & (z < hi)
+        assert band.sum() > 1000
+        spread.append(mad(err[band]))
+        assert spread[-1] == pytest.approx(AXIAL * np.median(z[band]) ** 2, rel=0.3)
+    assert spread[1] > spread[0]  # grows with depth

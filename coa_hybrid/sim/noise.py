@@ -28,21 +28,22 @@ class DepthNoise:
         self.rng = np.random.default_rng([int(seed), DEPTH_NOISE_SALT])
 
     def __call__(self, depth: np.ndarray) -> np.ndarray:
-        d = np.asarray(depth, np.float64).copy()
+        clean = np.asarray(depth, np.float64)
+        d = clean.copy()
         h, w = d.shape
-        valid = d > 0
-        d[valid] += self.rng.normal(0.0, 1.0, int(valid.sum())) * AXIAL * d[valid] ** 2
-        # flying pixels: at a depth step to the right or below, mix the two sides
+        # flying pixels: at a true depth step to the right or below, mix the two sides
         for axis in (0, 1):
-            near = np.roll(d, -1, axis=axis)
-            step = np.abs(near - d) > EDGE
+            near = np.roll(clean, -1, axis=axis)
+            step = np.abs(near - clean) > EDGE
             if axis == 0:
                 step[-1, :] = False
             else:
                 step[:, -1] = False
             fly = step & (self.rng.random((h, w)) < FLYING)
             mix = self.rng.random(int(fly.sum()))
-            d[fly] = d[fly] + mix * (near[fly] - d[fly])
+            d[fly] = clean[fly] + mix * (near[fly] - clean[fly])
+        valid = d > 0
+        d[valid] += self.rng.normal(0.0, 1.0, int(valid.sum())) * AXIAL * d[valid] ** 2
         # dropout in small holes
         seeds = self.rng.random((h, w)) < DROPOUT / HOLE ** 2
         holes = np.zeros((h, w), bool)
