@@ -3,7 +3,11 @@
 1. one chain verified without refinement (object, grasp, two placements, an 8-point movement
    that is already safe): aim <= 5 ms;
 2. one chain whose movement cuts through the flower pot, re-planned by OMPL: median aim <= 50 ms;
-3. the verified control loop (verification + safety filter, planner fallback off so only the
+3. perception + verification per decision of the verified agent in the perceived world (three
+   depth views fused, the octree rebuilt, the chain verified against it) and in the oracle world
+   (the chain verified against the simulator's shapes), on the same policy and seeds: aim
+   perceived <= 20 ms median;
+4. the verified control loop (verification + safety filter, planner fallback off so only the
    loop itself is timed) against the learned-only loop, on the same policy and seed.
 
     python benchmarks/bench_verify.py [--checkpoint checkpoints/coa_cleantrash] [--layouts 20]
@@ -18,11 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from coa_hybrid.agents.learned import PolicyAgent
-from coa_hybrid.policy.loading import load_policy, BUNDLED_CHECKPOINT
-from coa_hybrid.sim.cell import Cell
-from coa_hybrid.sim.env import Environment
+from coa_hybrid.agents.perceived import PerceivedAgent
 from coa_hybrid.agents.verified import HybridConfig, VerifiedAgent
+from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, load_policy
 from coa_hybrid.report import SafetyReport
+from coa_hybrid.sim.cell import Cell, object_word
+from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE, mirror_shapes
 from coa_hybrid.tasks import make_task
 from planners.collision import CollisionQuery, CollisionWorld
@@ -87,6 +92,42 @@ def chain_timings(env: Environment, panda, layouts: int) -> dict[str, list[float
     return out
 
 
+def _timed(obj, name: str, into: list[float]) -> None:
+    """Wrap obj.name so that each call's wall time [s] is appended to `into`."""
+    inner = getattr(obj, name)
+
+    def call(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return inner(*a, **k)
+        finally:
+            into.append(time.perf_counter() - t0)
+
+    setattr(obj, name, call)
+
+
+def decision_cost(env: Environment, panda, lp, world: str, seeds: range, sim_seconds: float) -> dict[str, list]:
+    """Per decision [s]: perception (perceived world only) and chain verification, as the agent runs."""
+    out: dict[str, list] = {"perceive": [], "verify": [], "total": []}
+    for seed in seeds:
+        env.reset(seed)
+        rep = SafetyReport(run={})
+        cfg = HybridConfig(patience=1e9, max_rejections=10 ** 9)  # the policy decides throughout
+        if world == "oracle":
+            agent = VerifiedAgent(env, rep, lp, panda=panda, instruction="clean the table", time_limit=sim_seconds,
+                                  config=cfg)
+        else:
+            agent = PerceivedAgent(Cell(env, env.success), rep, lp, panda=panda, instruction="clean the table",
+                                   label=object_word(env), time_limit=sim_seconds, config=cfg)
+            _timed(agent.world, "perceive", out["perceive"])
+        _timed(agent, "verify", out["verify"])
+        n = len(out["verify"])
+        agent.run()
+        per = out["perceive"][n:] if world == "perceived" else []
+        out["total"] += [v + (per[i] if per else 0.0) for i, v in enumerate(out["verify"][n:])]
+    return out
+
+
 def loop_rate(env: Environment, panda, lp, verified: bool, sim_seconds: float) -> tuple[float, float]:
     """(control steps per wall second, decisions per wall second)."""
     env.reset(0)
@@ -108,6 +149,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=None)
     ap.add_argument("--layouts", type=int, default=20)
     ap.add_argument("--sim-seconds", type=float, default=6.0)
+    ap.add_argument("--episodes", type=int, default=3, help="episodes per world for the per-decision cost")
     args = ap.parse_args()
     panda = load_pinocchio_panda()
     env = Environment(make_task("CleanTrash", obstacles=True))
@@ -124,6 +166,16 @@ def main() -> None:
         print("control loop: no checkpoint (train one, or pass --checkpoint) -- skipped")
         return
     lp = load_policy(ckpt)
+    seeds = range(1000, 1000 + args.episodes)
+    cost = {w: decision_cost(env, panda, lp, w, seeds, args.sim_seconds) for w in ("oracle", "perceived")}
+    o, pc = (1e3 * np.array(cost[w]["total"]) for w in ("oracle", "perceived"))
+    per = 1e3 * np.array(cost["perceived"]["perceive"])
+    ver = 1e3 * np.array(cost["perceived"]["verify"])
+    print(f"per decision ({len(seeds)} episodes x {args.sim_seconds} s): oracle verification median "
+          f"{np.median(o):.1f} ms (p95 {np.percentile(o, 95):.1f}, {len(o)} decisions); perceived perception + "
+          f"verification median {np.median(pc):.1f} ms (p95 {np.percentile(pc, 95):.1f}, {len(pc)} decisions: "
+          f"perception {np.median(per):.1f}, verification {np.median(ver):.1f}) (aim <= 20 ms); "
+          f"perceived / oracle {np.median(pc) / np.median(o):.2f}x")
     learned = loop_rate(env, panda, lp, False, args.sim_seconds)
     verified = loop_rate(env, panda, lp, True, args.sim_seconds)
     print(f"control loop ({ckpt}, {args.sim_seconds} s simulated each): learned {learned[0]:.0f} steps/s "

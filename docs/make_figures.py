@@ -39,7 +39,8 @@ def main(seed: int = 2) -> None:
     if (BUNDLED_CHECKPOINT / "model.safetensors").exists():
         verified_figure(seed)
         learned_figure((1000, 1001, 1002, 1003))
-        print(f"wrote {OUT / 'verified.png'} and {OUT / 'learned.png'}")
+        perceived_figure(seed)
+        print(f"wrote {OUT / 'verified.png'}, {OUT / 'learned.png'} and {OUT / 'perceived.png'}")
 
 
 def learned_figure(seeds: tuple[int, ...]) -> None:
@@ -88,6 +89,83 @@ def verified_figure(seed: int, decisions: tuple[int, ...] = (1, 3)) -> None:
     agent.run()
     env.close()
     imageio.imwrite(OUT / "verified.png", np.vstack([shots[d] for d in decisions if d in shots]))
+
+
+class _Snapshot(Exception):
+    """Ends a figure's rollout once its picture is taken."""
+
+
+def perceived_figure(seed: int, decision: int = 8, size: tuple[int, int] = (1280, 960)) -> None:
+    """The true scene (left) and what the perceived verified agent knows of it at one decision
+    (right, the same camera): the fused voxels of its OcTree coloured by height, the segment's
+    target in orange; the robot is not in the map (its own points are filtered out). Taken at
+    the first decision from `decision` on with a target."""
+    import cv2
+
+    from coa_hybrid.agents.perceived import PerceivedAgent
+    from coa_hybrid.policy.loading import load_policy
+    from coa_hybrid.sim.cell import object_word
+    from robots.pinocchio_panda import load_pinocchio_panda
+
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    env.reset(seed)
+    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), load_policy(BUNDLED_CHECKPOINT),
+                           panda=load_pinocchio_panda(), instruction=env.instruction, label=object_word(env),
+                           time_limit=60.0)
+    shot: dict[str, np.ndarray] = {}
+
+    def on_step() -> None:
+        if agent.log.decisions >= decision and agent.world.target is not None and not shot:
+            world = agent.world
+            shot["scene"] = world.scene.occupied.copy()
+            box = None if world.target is None else world.target.box(floor=agent.cell.workspace.table_z)
+            shot["target"] = (np.zeros(len(shot["scene"]), bool) if box is None else
+                              np.all((shot["scene"] >= box[0]) & (shot["scene"] <= box[1]), axis=1))
+            frame = env.render("overview", width=size[0], height=size[1], shadows=True)
+            shot["rgb"], shot["camera"], shot["decision"] = frame.rgb, frame.camera, agent.log.decisions
+            raise _Snapshot
+
+    agent.actuator.on_step = on_step
+    try:
+        agent.run()
+    except _Snapshot:
+        pass
+    env.close()
+    pts, target, camera = shot["scene"], shot["target"], shot["camera"]
+    uv, z = camera.project(pts)
+    h, w = size[1], size[0]
+    canvas = np.full((h, w, 3), 30, np.uint8)
+    table = agent.cell.workspace.table  # the calibrated table top, for context
+    cx, cy, hx, hy = table.T_world_shape[0, 3], table.T_world_shape[1, 3], table.size[0], table.size[1]
+    corners = np.array([[cx - hx, cy - hy], [cx + hx, cy - hy], [cx + hx, cy + hy], [cx - hx, cy + hy]])
+    quad, _ = camera.project(np.column_stack([corners, np.full(4, agent.cell.workspace.table_z)]))
+    cv2.fillPoly(canvas, [np.round(quad).astype(np.int32)], (70, 70, 70))
+    f = camera.K[0, 0]
+    heights = np.clip((pts[:, 2] - agent.cell.workspace.table_z) / 0.25, 0, 1)
+    colours = cv2.applyColorMap((40 + 215 * heights).astype(np.uint8)[:, None], cv2.COLORMAP_VIRIDIS)[:, 0]
+    for i in np.argsort(-z):  # far voxels first
+        if z[i] <= 0:
+            continue
+        r = max(1, int(round(0.5 * 0.01 * f / z[i])))
+        c = (0, 140, 255) if target[i] else tuple(int(v) for v in colours[i])
+        u, v = int(round(uv[i, 0])), int(round(uv[i, 1]))
+        cv2.rectangle(canvas, (u - r, v - r), (u + r, v + r), c, -1)
+        if r >= 3:
+            cv2.rectangle(canvas, (u - r, v - r), (u + r, v + r), (20, 20, 20), 1)
+    canvas = cv2.cvtColor(canvas, cv2.COLOR_BGR2RGB)
+    # crop both to the voxels (with a margin), then scale to the figure's width
+    inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    (u0, v0), (u1, v1) = uv[inside].min(axis=0), uv[inside].max(axis=0)
+    m = 0.15 * max(u1 - u0, v1 - v0)
+    u0, v0 = int(max(0, u0 - m)), int(max(0, v0 - 2 * m))
+    u1, v1 = int(min(w, u1 + m)), int(min(h, v1 + m))
+    panels = []
+    for img, text in ((shot["rgb"], "the true scene"), (canvas, f"perceived OcTree, decision {shot['decision']}")):
+        crop = cv2.resize(np.ascontiguousarray(img[v0:v1, u0:u1]), (480, int(480 * (v1 - v0) / (u1 - u0))),
+                          interpolation=cv2.INTER_AREA)
+        cv2.putText(crop, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+        panels.append(crop)
+    imageio.imwrite(OUT / "perceived.png", np.hstack(panels))
 
 
 def affordance_figure(seed: int) -> None:
