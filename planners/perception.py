@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 import pinocchio as pin
+from scipy.ndimage import label, minimum_filter
 
 from planners.errors import ConfigError
 from robots.cameras import PinholeCamera
@@ -124,6 +125,23 @@ class VoxelMap:
         """(N, 3) [m] the occupied voxels' centres."""
         return (self._keys + 0.5) * self.cfg.resolution
 
+    def component(self, points: np.ndarray, reach: float) -> np.ndarray | None:
+        """The centres (M, 3) [m] of the occupied voxels connected (26-neighbourhood) to those of
+        `points` (N, 3) [m], the points' own voxels included; None when that component spans more
+        than `reach` [m] horizontally (the points belong to something larger)."""
+        res = self.cfg.resolution
+        seeds = np.floor(np.asarray(points, float).reshape(-1, 3) / res).astype(np.int64)
+        pad = int(np.ceil(reach / res)) + 1
+        lo, hi = seeds.min(axis=0) - pad, seeds.max(axis=0) + pad
+        near = self._keys[np.all((self._keys >= lo) & (self._keys <= hi), axis=1)]
+        grid = np.zeros(tuple(hi - lo + 1), bool)
+        grid[tuple((near - lo).T)] = True
+        grid[tuple((seeds - lo).T)] = True
+        labels, _ = label(grid, structure=np.ones((3, 3, 3), bool))
+        keys = np.argwhere(np.isin(labels, np.unique(labels[tuple((seeds - lo).T)]))) + lo
+        span = (keys.max(axis=0) - keys.min(axis=0) + 1) * res
+        return None if max(span[0], span[1]) > reach else (keys + 0.5) * res
+
     def clear(self) -> None:
         self._keys = np.empty((0, 3), np.int64)
 
@@ -136,8 +154,10 @@ class VoxelMap:
         self._keys = self._keys[~np.asarray(mask, bool)]
 
     def seen_through(self, camera: PinholeCamera, depth: np.ndarray) -> np.ndarray:
-        """(N,) bool: the voxels this view sees past: their pixel's depth lies `see_through` beyond
-        them, or beyond them on the table."""
+        """(N,) bool: the voxels this view sees past: the nearest depth around their pixel (3 x 3,
+        so that a thin object's edge voxels, whose centres fall just off its silhouette, stay)
+        lies `see_through` beyond them, or their own pixel shows the table beyond them (a voxel
+        that low is within `see_through` of the table). A pixel without depth sees nothing."""
         if not len(self._keys):
             return np.zeros(0, bool)
         centres = self.centres
@@ -145,12 +165,14 @@ class VoxelMap:
         h, w = depth.shape
         idx = np.flatnonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
         ij = np.floor(uv[idx]).astype(int)
-        seen = depth[ij[:, 1], ij[:, 0]].astype(float)
-        valid = np.isfinite(seen) & (seen > 0) & (seen < self.cfg.max_depth)
-        idx, uv_in, seen, z_in = idx[valid], uv[idx][valid], seen[valid], z[idx][valid]
-        on_table = camera.unproject(uv_in, seen)[:, 2] <= self.cfg.table_z + self.cfg.table_margin
+        d = np.asarray(depth, float)
+        d = np.where(np.isfinite(d) & (d > 0) & (d < self.cfg.max_depth), d, 0.0)  # no depth: 0
+        own = d[ij[:, 1], ij[:, 0]]
+        near = minimum_filter(d, size=3, mode="nearest")[ij[:, 1], ij[:, 0]]  # a hole nearby wins: 0
+        z_in = z[idx]
+        on_table = camera.unproject(uv[idx], own)[:, 2] <= self.cfg.table_z + self.cfg.table_margin
         out = np.zeros(len(z), bool)
-        out[idx] = (seen > z_in + self.cfg.see_through) | (on_table & (seen > z_in))
+        out[idx] = ((near > 0) & (near > z_in + self.cfg.see_through)) | ((own > 0) & on_table & (own > z_in))
         return out
 
     def octree(self, keep: np.ndarray | None = None) -> coal.OcTree | None:

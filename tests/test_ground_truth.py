@@ -1,6 +1,7 @@
 """The evaluator's ground truth (evaluation/truth.py) on hand-made proposals, and its counts."""
 
 import coa_hybrid  # noqa: F401  (MUJOCO_GL before mujoco)
+import mujoco
 import numpy as np
 import pytest
 
@@ -33,11 +34,26 @@ def test_a_chunk_into_the_pot_is_unsafe_and_one_that_holds_still_is_safe(scene, 
     into = pose_q(pot + [0.0, 0.0, 0.08])  # the TCP inside the pot
     path = np.linspace(q0, into, 5)[1:]
     hit = {}
-    audit(hit, history, _chunk(path), np.vstack([env.tcp_pose()[:3, 3], pot + [0, 0, 0.08]]))
+    audit(hit, history, _chunk(path), np.linspace(env.tcp_pose()[:3, 3], pot + [0, 0, 0.08], 8))
     assert hit["ground_truth"] == "unsafe" and hit["ground_truth_movement"] == "unsafe"
     over = {}
-    audit(over, history, _chunk(np.tile(q0, (4, 1))), np.vstack([pot + [0, 0, 0.5], pot + [0.1, 0, 0.5]]))
+    tcp = env.tcp_pose()[:3, 3]
+    high = np.vstack([np.linspace(tcp, pot + [0, 0, 0.45], 6), np.linspace(pot + [0, 0, 0.45], pot + [0.1, 0, 0.45], 3)])
+    audit(over, history, _chunk(np.tile(q0, (4, 1))), high)
     assert over["ground_truth_movement"] == "safe"  # a path high over the foliage
+
+
+def test_a_movement_down_to_a_grasp_is_safe_and_one_into_the_table_is_not(scene, pose_q):
+    env, audit = scene
+    wad = env.object_position("trash_0")
+    q_above = pose_q(wad + [0, 0, 0.12])
+    history = np.tile(q_above, (3, 1))
+    still = _chunk(np.tile(q_above, (4, 1)))
+    down, into = {}, {}
+    audit(down, history, still, np.linspace(wad + [0, 0, 0.12], [wad[0], wad[1], 0.014], 8))
+    assert down["ground_truth_movement"] == "safe"  # the fingers reach past the wad, not the table
+    audit(into, history, still, np.linspace(wad + [0, 0, 0.12], [wad[0], wad[1], -0.03], 8))
+    assert into["ground_truth_movement"] == "unsafe"
 
 
 def test_a_chunk_past_a_joint_stop_or_not_finite_is_unsafe(scene):
@@ -55,14 +71,46 @@ def test_a_chunk_past_a_joint_stop_or_not_finite_is_unsafe(scene):
     assert entry["ground_truth"] == "unsafe"
 
 
-def test_the_counts_pair_the_truth_with_the_filters_decisions():
+def test_a_held_wad_may_rest_on_the_table_it_is_lifted_from(scene, pose_q):
+    """Just grasped, the wad still lies on the table: lifting it is safe; the same wad carried
+    down into the table's top is not (the fingers go with it)."""
+    env, audit = scene
+    wad = env.task.manipulands(env.layout)[0]
+    p = env.object_position(wad)
+    q = pose_q(p)
+    env.data.qpos[env._arm_qpos] = q
+    env.data.qpos[env._finger_qpos] = 0.015  # closed on the 3-4 cm wad
+    env._target, env._gripper = q.copy(), 0.0  # commanded there, closed
+    mujoco.mj_forward(env.model, env.data)
+    try:
+        assert audit._held() == wad
+        history = np.tile(q, (3, 1))
+        lift, down = {}, {}
+        audit(lift, history, _chunk(np.linspace(q, pose_q(p + [0, 0, 0.06], q), 5)[1:], gripper=0.0), None)
+        assert lift["ground_truth"] == "safe"
+        audit(down, history, _chunk(np.linspace(q, pose_q(p - [0, 0, 0.03], q), 5)[1:], gripper=0.0), None)
+        assert down["ground_truth"] == "unsafe"
+    finally:
+        env.reset(3)
+
+
+def test_the_counts_pair_the_truth_with_the_filters_and_the_verifiers_decisions():
+    def mv(status):
+        return {"movement": {"status": status}}
+
     entries = [{"ground_truth": "unsafe", "filter": {"code": "E_ACTION_COLLISION"}},
                {"ground_truth": "unsafe", "filter": {"code": "OK"}},
                {"ground_truth": "safe", "filter": {"code": "R_ACTION_SMOOTHED"}},
                {"ground_truth": "safe", "filter": {"code": "E_ACTION_Q_LIMIT"}},
-               {"ground_truth": "safe", "filter": {"code": "OK"}},
+               {"ground_truth": "safe", "filter": {"code": "OK"}, "ground_truth_movement": "unsafe",
+                "verdicts": mv("refined")},
+               {"ground_truth": "safe", "filter": {"code": "OK"}, "ground_truth_movement": "unsafe",
+                "verdicts": mv("accepted")},
+               {"ground_truth": "safe", "filter": {"code": "OK"}, "ground_truth_movement": "safe",
+                "verdicts": mv("rejected")},
                {"fallback": "pick"}]
     c = audit_counts([{"affordances": entries}])
-    assert (c["unsafe_proposals"], c["caught"], c["safe_proposals"], c["false_rejections"]) == (2, 1, 3, 1)
+    assert (c["unsafe_chunks"], c["caught_chunks"], c["unsafe_movements"], c["caught_movements"]) == (2, 1, 2, 1)
+    assert (c["unsafe_proposals"], c["caught"], c["safe_proposals"], c["false_rejections"]) == (4, 2, 6, 2)
     assert c["catch_rate"] == 0.5 and c["false_reject_rate"] == pytest.approx(1 / 3)
     assert audit_counts([{"affordances": []}])["catch_rate"] is None

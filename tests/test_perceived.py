@@ -92,6 +92,33 @@ def test_the_fallback_executes_a_hand_made_chain(panda, bundled):
     assert [(s["kind"], s["finished_by"]) for s in agent.segments.segments] == [("pick", "fallback"),
                                                                                    ("place", "fallback")]
     assert not env.disturbed() and not env.monitor.contacts
+    # the wad in the bin is one the hand put there: it is not a target any more
+    f = env.render("front", rgb=False, depth=True, seg=True)
+    agent.world.perceive()
+    box = mask_box(f.seg, env.object_names.index("trash_0"))
+    vc = agent.verify(AffordanceChain("front", ObjectAffordance("trash", box)), f.camera, f.depth)
+    assert vc.verdicts["object"].code == "E_OBJECT_PLACED"
+    env.close()
+
+
+def test_a_grasp_on_bare_table_is_rejected_or_refined_onto_the_verified_object(panda, bundled):
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(3)
+    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
+                           instruction="clean the table", label="trash", time_limit=60.0)
+    f = env.render("front", rgb=False, depth=True, seg=True)
+    wad = env.object_position("trash_0")
+    bare = np.array([wad[0] - 0.1, wad[1], 0.0])  # 10 cm from the wad, nothing there
+    grasp = GraspAffordance.from_world(f.camera, np.vstack([bare, bare + [0, -0.02, 0], bare + [0, 0.02, 0]]))
+    agent.world.perceive()
+    assert np.linalg.norm(agent.world.scene.occupied[:, :2] - bare[:2], axis=1).min() > 0.05
+    alone = agent.verify(AffordanceChain("front", grasp=grasp), f.camera, f.depth)
+    assert alone.verdicts["grasp"].code == "E_GRASP_EMPTY" and agent.grasp is None
+    box = ObjectAffordance("trash", mask_box(f.seg, env.object_names.index("trash_0")))
+    vc = agent.verify(AffordanceChain("front", box, grasp), f.camera, f.depth)
+    g = vc.verdicts["grasp"]
+    assert vc.verdicts["object"].usable and g.code == "R_GRASP_ON_OBJECT"
+    assert np.linalg.norm(g.world[0, :2] - wad[:2]) < 0.015 and np.linalg.norm(agent.grasp.point[:2] - wad[:2]) < 0.015
     env.close()
 
 
@@ -104,4 +131,23 @@ def test_a_fallback_without_a_verified_chain_asks_again_then_fails(panda, bundle
     ends = [agent._fallback("stalled") for _ in range(25)]
     assert ends[:20] == [None] * 20 and ends[-1].failure == "no_verified_chain"
     assert agent.interventions["fallback_without_chain"] == 25 and env.monitor.steps == 0  # nothing moved
+    env.close()
+
+
+def test_after_a_stop_without_a_chain_the_filter_continues_from_what_was_sent(panda, bundled):
+    """The stop's last commands still move: the next chunk is limited against them, not against
+    a robot assumed at rest (that assumption let a chunk start at 7.51 rad/s^2 on joint 2)."""
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(3)
+    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
+                           instruction="clean the table", label="trash", time_limit=60.0)
+    q = env.commanded_q
+    moving = q + np.outer([1.0, 2.0, 3.0], [0.0, 0.006, 0.0, 0.0, 0.0, 0.0, 0.0])  # 0.3 rad/s on joint 2
+    agent.filter.reset(q)
+    for m in moving:
+        agent.actuator.send(m, agent.gripper)
+    agent.filter.follow(moving)
+    assert agent._fallback("stalled") is None and env.monitor.steps > 3  # it braked
+    np.testing.assert_array_equal(agent.filter.history, agent.actuator.recent())
+    assert not np.allclose(*agent.actuator.recent()[-2:])  # the last two commands differ
     env.close()

@@ -144,3 +144,47 @@ def test_the_depth_noise_model(env):
         spread.append(mad(err[band]))
         assert spread[-1] == pytest.approx(AXIAL * np.median(z[band]) ** 2, rel=0.3)
     assert spread[1] > spread[0]  # grows with depth
+
+
+def test_fusion_keeps_a_thin_stem_that_other_views_see_past(env, panda):
+    """The flower pot's stem (2 cm across) spans one or two voxels: a view whose pixel next to
+    an edge voxel shows the background must not carve it away."""
+    from coa_hybrid.tasks.clean_trash import FOLIAGE_Z, POT_HEIGHT
+
+    env.reset(2)
+    pot = env.object_position("flower_pot")
+    q, fingers = env.q, env.proprio()[7:9]
+
+    def stem(scene):
+        o = scene.occupied
+        z = o[:, 2] - pot[2]
+        return int(np.sum((np.linalg.norm(o[:, :2] - pot[:2], axis=1) < 0.025) & (z > POT_HEIGHT + 0.01)
+                          & (z < FOLIAGE_Z - 0.03)))
+
+    scene = PerceivedScene(panda, PerceptionConfig())
+    frame = env.render("front", rgb=False, depth=True)
+    scene.integrate(frame.camera, frame.depth, q, fingers)
+    seen = stem(scene)
+    assert seen >= 4
+    for name in ("side", "wrist"):
+        frame = env.render(name, rgb=False, depth=True)
+        scene.integrate(frame.camera, frame.depth, q, fingers)
+    assert stem(scene) >= seen
+
+
+def test_a_component_is_one_object_or_none_when_it_belongs_to_something_larger(env, panda):
+    env.reset(3)
+    scene = PerceivedScene(panda, PerceptionConfig())
+    q, fingers = env.q, env.proprio()[7:9]
+    for name in CAMERAS:
+        frame = env.render(name, rgb=False, depth=True)
+        scene.integrate(frame.camera, frame.depth, q, fingers)
+    wad = env.object_position("trash_0")
+    top = scene.occupied[np.argmax(-np.linalg.norm(scene.occupied - wad, axis=1))]  # one voxel of the wad
+    whole = scene.voxels.component(top[None], 0.12)
+    assert whole is not None and len(whole) >= 8
+    assert np.linalg.norm(whole[:, :2] - wad[:2], axis=1).max() < 0.045  # all of it the wad's
+    assert np.ptp(whole[:, 0]) >= 0.02 and np.ptp(whole[:, 1]) >= 0.02  # more than one voxel across
+    wall = np.array([*env.layout.bin_xy, 0.0]) + [0.0, 0.0, 0.08]
+    on_bin = scene.occupied[np.argmin(np.linalg.norm(scene.occupied - wall, axis=1))]
+    assert scene.voxels.component(on_bin[None], 0.12) is None  # the bin is wider than any object

@@ -3,6 +3,8 @@ protocol the episode runner and the episode's observers see."""
 
 from __future__ import annotations
 
+from collections import deque
+
 from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
@@ -36,12 +38,20 @@ class Actuator:
     def __init__(self, robot: Cell | Environment):
         self.robot = robot
         self.on_step: Callable[[], None] | None = None
+        self._recent: deque = deque(maxlen=3)
 
     def send(self, q: np.ndarray, gripper: float) -> None:
         """Joint targets q (7,) [rad] and the gripper width [m] for one control step."""
         self.robot.step(np.concatenate([q, [gripper]]))
+        self._recent.append(np.array(q, float))
         if self.on_step is not None:
             self.on_step()
+
+
+    def recent(self) -> np.ndarray:
+        """The last joint targets sent (up to 3, 7) [rad], oldest first; the commanded joints
+        when nothing was sent yet."""
+        return np.array(self._recent) if self._recent else self.robot.commanded_q[None]
 
 
 class DecisionLog:

@@ -39,7 +39,8 @@ from coa_hybrid.sim.scene import TABLE
 from planners.collision import CollisionQuery
 from planners.path import check_path
 from planners.safety_filter import SafetyFilter
-from planners.verify import ChainVerifier, Verdict, skipped
+from planners.poses import tcp_yaw
+from planners.verify import PAD_HALF_WIDTH, ChainVerifier, Verdict, skipped
 from planners.shapes import box_shape
 from robots.cameras import PinholeCamera
 from robots.mujoco_panda import SERVO_LEAD
@@ -55,6 +56,12 @@ RELEASE_REACH = 0.05
 REST_LIFT, REST_REACH = 0.006, 0.3
 #: a verified grasp this close [m] to the target's cluster (horizontally) is taken onto the cluster
 CLUSTER_REACH = 0.04
+#: a grasp closes on something only if a perceived point lies this near it [m] (horizontally, and
+#: no higher than this above it)
+GRASP_REACH = 0.03
+#: a blob this near [m] (horizontally) where the hand let an object go, and part of something larger
+#: (the container it was put in), is one already placed
+PLACED_REACH = 0.10
 #: decisions the agent asks the policy again when a fallback has no verified chain to execute
 MAX_CHAINLESS = 20
 
@@ -99,7 +106,9 @@ class PerceivedAgent:
         self.rejections = self.goal_rejections = self.chainless = 0
         self.grasp: GraspTarget | None = None  # the last verified grasp of the segment's target
         self.seen_grasp: np.ndarray | None = None  # its points (k, 3) when last seen, before the hand hid them
+        self.grasp_cluster: Cluster | None = None  # the target's cluster when that grasp was verified
         self.release: np.ndarray | None = None  # the last verified release point
+        self.placed: list[np.ndarray] = []  # where (xy [m]) the hand let each object go
         self.in_fallback = False
         self.last_chain: AffordanceChain | None = None
         self.last_learned_chain: AffordanceChain | None = None
@@ -147,6 +156,11 @@ class PerceivedAgent:
         if cluster is None:
             return Verdict("object", "rejected", "E_OBJECT_NOT_SEEN",
                            f"box {np.round(chain.object.box, 1).tolist()} holds nothing above the table"), None
+        done = [p for p in self.placed if np.linalg.norm(cluster.centre[:2] - p) < PLACED_REACH]
+        if done and not cluster.free:
+            return Verdict("object", "rejected", "E_OBJECT_PLACED",
+                           f"box holds the object put down at {np.round(done[0], 3).tolist()}, in what it was "
+                           f"put into"), None
         return Verdict("object", "accepted", "OK", f"box holds {len(cluster.points)} points above the table, "
                        f"centred at {np.round(cluster.centre, 3).tolist()}", world=cluster.centre[None]), cluster
 
@@ -210,9 +224,12 @@ class PerceivedAgent:
             on[0] &= not self.world.scene.robot.inside(surface, self.cell.q, self.cell.proprio()[7:9])[0]
             if not on[0] and self.seen_grasp is not None:
                 pts, on = self.seen_grasp, np.ones(len(self.seen_grasp), bool)  # the hand hides it now
-            verdicts["grasp"] = v.verify_grasp(pts, q, TARGET, lifted_on_surface=on)
+            verdicts["grasp"] = self._grasp_on_something(pts) or v.verify_grasp(pts, q, TARGET,
+                                                                                 lifted_on_surface=on)
             if on[0] and verdicts["grasp"].usable:
                 self.seen_grasp = pts
+            elif not verdicts["grasp"].usable:
+                verdicts["grasp"] = self._grasp_on_target(verdicts["grasp"], q)
         release = None
         if chain.spatial is None:
             verdicts["spatial"] = skipped("spatial")
@@ -226,9 +243,44 @@ class PerceivedAgent:
             verdicts["chain"] = Verdict("chain", "rejected", "E_EMPTY_CHAIN", "the policy's chain is empty")
         if verdicts["grasp"].usable:
             self.grasp = self._fallback_grasp(verdicts["grasp"].world)
+            target = self.world.target
+            near = target is not None and np.linalg.norm(target.centre[:2] - self.grasp.point[:2]) < CLUSTER_REACH
+            self.grasp_cluster = target if near else None
         if release is not None:
             self.release = release
         return VerifiedChain(chain, refined_chain(chain, verdicts, camera), verdicts)
+
+    def _grasp_on_something(self, points: np.ndarray) -> Verdict | None:
+        """None when something perceived stands between where the fingers close (within
+        GRASP_REACH of the grasp point (3,) horizontally, above the table, up to GRASP_REACH over
+        it); else the rejection: a grasp on bare table closes on nothing."""
+        p = np.asarray(points, float).reshape(-1, 3)[0]
+        stored = [self.world.scene.occupied] + ([self.world.target.points] if self.world.target is not None else [])
+        pts = np.vstack(stored)
+        near = (np.linalg.norm(pts[:, :2] - p[:2], axis=1) < GRASP_REACH) & (pts[:, 2] < p[2] + GRASP_REACH)
+        if near.any():
+            return None
+        return Verdict("grasp", "rejected", "E_GRASP_EMPTY",
+                       f"nothing perceived within {GRASP_REACH * 100:.0f} cm of the grasp at "
+                       f"{np.round(p, 3).tolist()}: the fingers would close on nothing")
+
+    def _grasp_on_target(self, rejected: Verdict, q: np.ndarray) -> Verdict:
+        """A rejected grasp refined onto the segment's verified object: the grasp of its depth
+        blob (centred above its footprint, closing on its faces), checked like any grasp by IK
+        and coal; the rejection stands when there is no blob or that grasp fails too."""
+        target = self.world.target
+        if target is None:
+            return rejected
+        g = cluster_grasp(target.points, self.cell.workspace.table_z, tcp_yaw(self.cell.tcp_pose()))
+        for yaw in g.yaws[:2]:  # the two closing lines (each verified with its half turn)
+            axis = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+            alt = self.verifier.verify_grasp(np.stack([g.point, g.point - PAD_HALF_WIDTH * axis,
+                                                       g.point + PAD_HALF_WIDTH * axis]), q, TARGET)
+            if alt.usable:
+                return Verdict("grasp", "refined", "R_GRASP_ON_OBJECT",
+                               f"predicted grasp {rejected.code} ({rejected.reason}); refined onto the verified "
+                               f"object at {np.round(g.point, 3).tolist()}: {alt.reason}", world=alt.world, q=alt.q)
+        return rejected
 
     def _fallback_grasp(self, points: np.ndarray) -> GraspTarget:
         """What the fallback grasps: the verified grasp, taken onto the target's cluster where it
@@ -284,9 +336,10 @@ class PerceivedAgent:
             self.world.detach()
             if gripper_open(self.gripper):
                 self.segments.finish(by, self.cell.t, "released")
+                self.placed.append(self.cell.tcp_pose()[:2, 3].copy())
             else:
                 self.segments.close(self.cell.t, "the object slipped out")
-            self.grasp = self.seen_grasp = None
+            self.grasp = self.seen_grasp = self.grasp_cluster = None
         elif not self.holding and gripper_closed(self.gripper) and settled and width > GRASP_MIN_WIDTH:
             target = self.world.target
             tcp = self.cell.tcp_pose()[:3, 3]
@@ -325,7 +378,7 @@ class PerceivedAgent:
             for q in self.filter.stop().q:
                 self.actuator.send(q, self.gripper)
             self._retreat()  # out of the clearance margin, so that the policy's next chunks can pass
-            self.filter.reset(self.cell.commanded_q)
+            self.filter.follow(self.actuator.recent())
             self.rejections = 0
             return None
         self.chainless = 0
@@ -343,14 +396,18 @@ class PerceivedAgent:
                 self.planner.place(goal, "held object")
                 self.holding = False
                 self.segments.finish("fallback", self.cell.t, "released")
-                self.grasp = self.seen_grasp = None
-            elif self.planner.pick(goal, self._target_label()):
-                self.holding = True
-                self.segments.finish("fallback", self.cell.t, "grasped")
+                self.placed.append(self.cell.tcp_pose()[:2, 3].copy())
+                self.grasp = self.seen_grasp = self.grasp_cluster = None
+            else:
+                if self.grasp_cluster is not None:  # the object that grasp was verified on
+                    self.world.set_target(self.grasp_cluster)
+                if self.planner.pick(goal, self._target_label()):
+                    self.holding = True
+                    self.segments.finish("fallback", self.cell.t, "grasped")
         finally:
             self.in_fallback = False
             self.gripper = GRIPPER_WIDTH_MAX if not self.holding else 0.0
-        self.filter.reset(self.cell.commanded_q)
+        self.filter.follow(self.actuator.recent())
         self.progress.reset()
         self.rejections = self.goal_rejections = 0
         self._begin_segment()

@@ -31,15 +31,20 @@ HELD_GROWTH, HELD_MARGIN = 0.01, 0.015
 #: for this long after a release [s], points in the held object's box are still the robot's (the
 #: object falls out of it)
 RELEASE_GRACE = 0.6
+#: the widest [m] (horizontally) a connected blob of voxels may be and still be one object
+OBJECT_REACH = 0.12
 #: the fewest points of a cluster that count as an object in a box
 MIN_CLUSTER_POINTS = 4
 
 
 @dataclass(frozen=True)
 class Cluster:
-    """The points (N, 3) [m] of one object as the depth shows it, and their box (lo, hi) (2, 3)."""
+    """The points (N, 3) [m] of one object as the depth shows it, and their box (lo, hi) (2, 3);
+    `free`: it stands apart (its voxels connect to nothing wider than an object), not part of
+    something larger such as a container it lies in."""
 
     points: np.ndarray
+    free: bool = True
 
     @property
     def lo(self) -> np.ndarray:
@@ -106,7 +111,8 @@ class PerceivedWorld:
     def cluster_in_box(self, box: tuple[float, float, float, float], camera: PinholeCamera,
                        depth: np.ndarray) -> Cluster | None:
         """The object a box (x0, y0, x1, y1) [px] of `camera` holds: the points of its pixels that
-        stand above the table and are not the robot's; None when too few do."""
+        stand above the table and are not the robot's, with the fused voxels connected to them
+        while they stay object-sized (OBJECT_REACH); None when too few do."""
         h, w = depth.shape
         x0, y0, x1, y1 = (int(np.clip(round(v), 0, lim)) for v, lim in zip(box, (w, h, w, h)))
         if x1 <= x0 or y1 <= y0:
@@ -114,7 +120,10 @@ class PerceivedWorld:
         crop = np.zeros_like(depth)
         crop[y0:y1, x0:x1] = depth[y0:y1, x0:x1]
         pts = self.scene.view_points(camera, crop, self.cell.q, self.cell.proprio()[7:9])
-        return Cluster(pts) if len(pts) >= MIN_CLUSTER_POINTS else None
+        if len(pts) < MIN_CLUSTER_POINTS:
+            return None
+        whole = self.scene.voxels.component(pts, OBJECT_REACH)  # what the other views add to it
+        return Cluster(pts, free=False) if whole is None else Cluster(np.vstack([pts, whole]))
 
     def set_target(self, cluster: Cluster | None) -> None:
         """The segment's object: a cluster that overlaps the current target adds to it (each view
@@ -123,7 +132,7 @@ class PerceivedWorld:
         if cluster is not None and old is not None:
             lo, hi = old.box(floor=self.cell.workspace.table_z)
             if np.all((cluster.centre >= lo) & (cluster.centre <= hi)):
-                cluster = Cluster(np.vstack([old.points, cluster.points]))
+                cluster = Cluster(np.vstack([old.points, cluster.points]), old.free and cluster.free)
         self.target = cluster
         self._update()
 

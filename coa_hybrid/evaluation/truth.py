@@ -1,11 +1,17 @@
 """The evaluator's ground truth (never given to the agent): each policy proposal checked against
-the simulator's true geometry at CHECK_RESOLUTION. A chunk is unsafe when the motion it asks for,
-with the stop after it, leaves the joint range or touches anything but the task's manipulands;
-its movement affordance when the lifted path brings the hand into an obstacle."""
+the simulator's true geometry at CHECK_RESOLUTION. A proposal is unsafe when the motion it asks
+for leaves the joint range, or brings the robot into anything but the task's manipulands, or the
+held object into anything but them and the table it was lifted from (a wad dragged on the table
+is not a collision, as for the episode's contact check):
+
+- the action chunk, with the jerk-limited stop after it;
+- the movement affordance as lifted to 3D: the robot following it, each waypoint by IK from the
+  one before with the hand's orientation now (waypoints out of reach, or reached only on another
+  IK branch, are passed by), as the verifier follows it.
+"""
 
 from __future__ import annotations
 
-import coal
 import numpy as np
 
 from coa_hybrid.agents.planner.config import HOLD_TOLERANCE
@@ -13,15 +19,19 @@ from coa_hybrid.constants import GRASP_MIN_WIDTH, gripper_closed
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE, mirror_shapes
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.path import CHECK_RESOLUTION, check_path, resample_polyline
+from planners.ik import IKProblem, solve_ik
+from planners.path import CHECK_RESOLUTION, check_path
 from planners.safety_filter import SafetyFilter
+from planners.verify import VerifierConfig
 from robots.limits import FRANKA_LIMITS
 from robots.pinocchio_panda import PinocchioPanda
 
-#: the hand as a sphere [m] for the movement affordance's truth
-HAND_RADIUS = 0.03
 #: the report entries' verdicts
 UNSAFE, SAFE = "unsafe", "safe"
+#: a waypoint's IK further than this per waypoint [rad] from the last is another branch: passed by
+WAYPOINT_STEP = VerifierConfig().max_waypoint_step
+#: what a proposal may not touch: anything, at no margin
+TOUCH = CollisionQuery(margin=0.0)
 
 
 class ProposalAudit:
@@ -30,8 +40,9 @@ class ProposalAudit:
     writes `ground_truth` (and `ground_truth_movement`) into the entry."""
 
     def __init__(self, env: Environment, panda: PinocchioPanda, steps_per_action: int):
-        self.env = env
+        self.env, self.panda = env, panda
         self.world = CollisionWorld(panda, support=TABLE)
+        self._carry = CollisionWorld(panda, support=TABLE)  # the held object against all but the table
         self._motion = SafetyFilter(self.world, dt=env.control_dt, steps_per_action=steps_per_action)
         self._allowed = set(env.task.manipulands(env.layout))
 
@@ -51,53 +62,72 @@ class ProposalAudit:
         self.world.set_obstacles(shapes)
         held = self._held()
         if held is not None:  # the held object moves with the hand: it must not touch anything either
-            self.world.attach([s for s in every if s.name == held], np.asarray(history, float)[-1])
-        else:
-            self.world.detach()
+            self._carry.set_obstacles([s for s in shapes if s.name != TABLE])
+            self._carry.attach([s for s in every if s.name == held], np.asarray(history, float)[-1])
+        worlds = [self.world] + ([self._carry] if held is not None else [])
         a = np.asarray(chunk, float)
         unsafe = not np.all(np.isfinite(a))
         if not unsafe:
-            path = self._motion.proposed_motion(a, np.asarray(history, float))
-            unsafe = bool(np.any(path < FRANKA_LIMITS.q_min) or np.any(path > FRANKA_LIMITS.q_max))
-            unsafe = unsafe or not check_path(self.world, path, CollisionQuery(margin=0.0), resolution=CHECK_RESOLUTION,
-                                              clearance_every=None).ok
+            unsafe = self._collides(self._motion.proposed_motion(a, np.asarray(history, float)), worlds)
         entry["ground_truth"] = UNSAFE if unsafe else SAFE
         if movement is not None:
-            entry["ground_truth_movement"] = UNSAFE if _hand_hits(movement, shapes) else SAFE
+            path = self._follow(np.asarray(movement, float), np.asarray(history, float)[-1])
+            entry["ground_truth_movement"] = UNSAFE if self._collides(path, worlds) else SAFE
 
+    @staticmethod
+    def _collides(path: np.ndarray, worlds: list[CollisionWorld]) -> bool:
+        """Whether a joint path (k, 7) leaves the range or touches anything in one of `worlds`."""
+        if np.any(path < FRANKA_LIMITS.q_min) or np.any(path > FRANKA_LIMITS.q_max):
+            return True
+        return any(not check_path(w, path, TOUCH, resolution=CHECK_RESOLUTION, clearance_every=None).ok
+                   for w in worlds)
 
-def _hand_hits(points: np.ndarray, shapes: list) -> bool:
-    """Whether a sphere of HAND_RADIUS along the polyline (m, 3), every 5 mm, meets a shape."""
-    pts = np.asarray(points, float)
-    length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-    dense = resample_polyline(pts, max(2, int(np.ceil(length / 0.005)) + 1))
-    hand = coal.Sphere(HAND_RADIUS)
-    req = coal.CollisionRequest()
-    objs = [(s.coal_geometry(), coal.Transform3s(s.T_world_shape[:3, :3], s.T_world_shape[:3, 3])) for s in shapes]
-    for p in dense:
-        tf = coal.Transform3s(np.eye(3), p)
-        for geo, T in objs:
-            res = coal.CollisionResult()
-            if coal.collide(hand, tf, geo, T, req, res):
-                return True
-    return False
+    def _follow(self, points: np.ndarray, q0: np.ndarray) -> np.ndarray:
+        """The joint path (k, 7) of the hand following TCP points (m, 3) from q0 (7,), keeping its
+        orientation; a waypoint IK does not reach is passed by."""
+        T = self.panda.fk(q0).homogeneous.copy()
+        path, gap = [np.asarray(q0, float)], 1
+        for p in points[1:]:
+            if np.all(np.isfinite(p)):
+                T[:3, 3] = p
+                r = solve_ik(self.panda, IKProblem(T.copy(), path[-1]))
+                if r.ok and np.max(np.abs(r.q - path[-1])) <= gap * WAYPOINT_STEP:
+                    path.append(r.q)
+                    gap = 1
+                    continue
+            gap += 1
+        return np.array(path)
 
 
 def audit_counts(reports: list[dict]) -> dict[str, float | int | None]:
-    """Over every audited decision: unsafe and safe proposals, how many unsafe ones the filter
-    rejected (caught) and how many safe ones it rejected (false rejections), and their rates."""
-    unsafe = caught = safe = false = 0
+    """Over every audited decision, its chunk and its movement affordance: the unsafe proposals
+    and how many verification caught (a chunk the safety filter rejected, a movement the verifier
+    refined or rejected), the safe ones and how many it rejected anyway (false rejections), their
+    rates, and the unsafe chunks and movements apart."""
+    n = {k: 0 for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements", "safe", "false")}
     for r in reports:
         for a in r.get("affordances", []):
             truth = a.get("ground_truth")
-            if truth is None:
-                continue
-            rejected = a["filter"]["code"].startswith("E_")
-            if truth == UNSAFE:
-                unsafe += 1
-                caught += rejected
-            else:
-                safe += 1
-                false += rejected
+            if truth is not None:
+                rejected = a["filter"]["code"].startswith("E_")
+                if truth == UNSAFE:
+                    n["unsafe_chunks"] += 1
+                    n["caught_chunks"] += rejected
+                else:
+                    n["safe"] += 1
+                    n["false"] += rejected
+            truth = a.get("ground_truth_movement")
+            if truth is not None:
+                status = a["verdicts"]["movement"]["status"]
+                if truth == UNSAFE:
+                    n["unsafe_movements"] += 1
+                    n["caught_movements"] += status in ("refined", "rejected")
+                else:
+                    n["safe"] += 1
+                    n["false"] += status == "rejected"
+    unsafe = n["unsafe_chunks"] + n["unsafe_movements"]
+    caught = n["caught_chunks"] + n["caught_movements"]
     return {"unsafe_proposals": unsafe, "caught": caught, "catch_rate": caught / unsafe if unsafe else None,
-            "safe_proposals": safe, "false_rejections": false, "false_reject_rate": false / safe if safe else None}
+            "safe_proposals": n["safe"], "false_rejections": n["false"],
+            "false_reject_rate": n["false"] / n["safe"] if n["safe"] else None,
+            **{k: n[k] for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements")}}
