@@ -9,6 +9,7 @@ Fusion keeps what the arm hides now: a voxel seen once stays until a later view 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import coal
@@ -145,9 +146,14 @@ class VoxelMap:
     def clear(self) -> None:
         self._keys = np.empty((0, 3), np.int64)
 
+    def keys_of(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) int64: the voxel of each point (N, 3) [m]."""
+        return np.floor(np.asarray(points, float).reshape(-1, 3) / self.cfg.resolution).astype(np.int64)
+
     def add(self, points: np.ndarray) -> None:
-        keys = np.floor(np.asarray(points, float).reshape(-1, 3) / self.cfg.resolution).astype(np.int64)
-        self._keys = np.unique(np.vstack([self._keys, keys]), axis=0)
+        keys = np.vstack([self._keys, self.keys_of(points)])
+        _, first = np.unique(_packed(keys), return_index=True)
+        self._keys = keys[first]
 
     def drop(self, mask: np.ndarray) -> None:
         """Forget the voxels where mask (N,) is True."""
@@ -195,26 +201,43 @@ class PerceivedScene:
         return self.voxels.centres
 
     def view_points(self, camera: PinholeCamera, depth: np.ndarray, q: np.ndarray,
-                    fingers: np.ndarray | None = None) -> np.ndarray:
-        """The points (N, 3) of one view that are neither the robot's nor the table's."""
+                    fingers: np.ndarray | None = None, *, per_voxel: bool = False) -> np.ndarray:
+        """The points (N, 3) of one view that are neither the robot's nor the table's; per_voxel:
+        only the first point of each voxel, which decides for its voxel (what the map stores; the
+        self filter then runs once a voxel)."""
         pts = depth_points(camera, depth, self.cfg.max_depth)
         pts = pts[pts[:, 2] > self.cfg.table_z + self.cfg.table_margin]
+        if per_voxel:
+            _, first = np.unique(_packed(self.voxels.keys_of(pts)), return_index=True)
+            pts = pts[np.sort(first)]
         return pts[~self.robot.inside(pts, q, fingers)]
 
-    def integrate(self, camera: PinholeCamera, depth: np.ndarray, q: np.ndarray,
+    def integrate(self, views: Sequence[tuple[PinholeCamera, np.ndarray]], q: np.ndarray,
                   fingers: np.ndarray | None = None, held: "np.ndarray | None" = None) -> None:
-        """Fuse a view taken at joints q (7,) and finger openings (2,) [m]; `held` (2, 3): the
-        corners (lo, hi) of the box the held object fills, whose points are the robot's now."""
-        self.voxels.drop(self.voxels.seen_through(camera, depth))
-        stored = self.voxels.centres
+        """Fuse views (camera, depth (H, W) [m]) taken, in order, at joints q (7,) and finger
+        openings (2,) [m]; `held` (2, 3): the corners (lo, hi) of the box the held object fills,
+        whose points are the robot's now."""
+        for camera, depth in views:
+            self.voxels.drop(self.voxels.seen_through(camera, depth))
+            pts = self.view_points(camera, depth, q, fingers, per_voxel=True)
+            if held is not None:
+                pts = pts[~_in_box(pts, held)]
+            self.voxels.add(pts)
+        stored = self.voxels.centres  # what the robot (or its held object) has come to fill
         gone = self.robot.inside(stored, q, fingers)
         if held is not None:
             gone |= _in_box(stored, held)
         self.voxels.drop(gone)
-        pts = self.view_points(camera, depth, q, fingers)
-        if held is not None:
-            pts = pts[~_in_box(pts, held)]
-        self.voxels.add(pts)
+
+
+#: voxel keys are packed into one int64 each, KEY_BITS bits a coordinate (offset to be positive)
+KEY_BITS = 21
+
+
+def _packed(keys: np.ndarray) -> np.ndarray:
+    """(N,) int64 codes of voxel keys (N, 3), one per voxel, sorted as the keys (x, then y, z)."""
+    k = np.asarray(keys, np.int64) + (1 << (KEY_BITS - 1))
+    return (k[:, 0] << (2 * KEY_BITS)) | (k[:, 1] << KEY_BITS) | k[:, 2]
 
 
 def _in_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:

@@ -76,15 +76,27 @@ def test_the_fallback_executes_a_hand_made_chain(panda, bundled):
     agent.world.perceive()
     vc = agent.verify(chain, cam, f.depth)
     assert vc.verdicts["object"].status == "accepted" and vc.verdicts["grasp"].usable
-    assert agent.grasp is not None and np.linalg.norm(agent.grasp.point[:2] - wad[:2]) < 0.015
+    assert agent.checks.grasp is not None and np.linalg.norm(agent.checks.grasp.point[:2] - wad[:2]) < 0.015
     assert agent._fallback("stalled") is None and agent.holding
     assert next(c for c in report.checks if c.id.startswith("grasp[")).status == "pass"
     f = env.render("front", rgb=False, depth=True)
     bin_pt = np.array([*region.centre_xy, region.z])
+    # a placement on the bin's rim is never taken for one: the object rests inside or nowhere
+    from coa_hybrid.tasks.clean_trash import BIN_HEIGHT, BIN_INNER_HALF, BIN_WALL_HALF_THICKNESS
+
+    agent.world.perceive()
+    rim = BIN_INNER_HALF + BIN_WALL_HALF_THICKNESS
+    for d in ([rim, 0], [-rim, 0], [0, rim], [0, -rim]):
+        top = np.array([*(np.array(region.centre_xy) + d), BIN_HEIGHT])
+        vc = agent.verify(AffordanceChain("front", spatial=SpatialAffordance.from_world(f.camera, top[None])),
+                          f.camera, f.depth)
+        if vc.verdicts["spatial"].usable:
+            assert np.all(np.abs(vc.verdicts["spatial"].world[:, :2] - region.centre_xy) < BIN_INNER_HALF), d
+    agent.checks.release = None
     vc = agent.verify(AffordanceChain("front", spatial=SpatialAffordance.from_world(f.camera, bin_pt[None])),
                       f.camera, f.depth)
-    assert vc.verdicts["spatial"].usable and agent.release is not None
-    assert np.linalg.norm(agent.release[:2] - bin_pt[:2]) < 0.03 and agent.release[2] > 0.15  # above the walls
+    assert vc.verdicts["spatial"].usable and agent.checks.release is not None
+    assert np.linalg.norm(agent.checks.release[:2] - bin_pt[:2]) < 0.03 and agent.checks.release[2] > 0.15  # above the walls
     assert agent._fallback("stalled") is None and not agent.holding
     for _ in range(50):  # the wad falls into the bin
         env.step(np.concatenate([env.commanded_q, [0.08]]))
@@ -113,12 +125,12 @@ def test_a_grasp_on_bare_table_is_rejected_or_refined_onto_the_verified_object(p
     agent.world.perceive()
     assert np.linalg.norm(agent.world.scene.occupied[:, :2] - bare[:2], axis=1).min() > 0.05
     alone = agent.verify(AffordanceChain("front", grasp=grasp), f.camera, f.depth)
-    assert alone.verdicts["grasp"].code == "E_GRASP_EMPTY" and agent.grasp is None
+    assert alone.verdicts["grasp"].code == "E_GRASP_EMPTY" and agent.checks.grasp is None
     box = ObjectAffordance("trash", mask_box(f.seg, env.object_names.index("trash_0")))
     vc = agent.verify(AffordanceChain("front", box, grasp), f.camera, f.depth)
     g = vc.verdicts["grasp"]
     assert vc.verdicts["object"].usable and g.code == "R_GRASP_ON_OBJECT"
-    assert np.linalg.norm(g.world[0, :2] - wad[:2]) < 0.015 and np.linalg.norm(agent.grasp.point[:2] - wad[:2]) < 0.015
+    assert np.linalg.norm(g.world[0, :2] - wad[:2]) < 0.015 and np.linalg.norm(agent.checks.grasp.point[:2] - wad[:2]) < 0.015
     env.close()
 
 

@@ -72,7 +72,7 @@ def _scene_world(env, panda, cameras=CAMERAS):
     q, fingers = env.q, env.proprio()[7:9]
     for cam in cameras:
         f = env.render(cam, rgb=False, depth=True)
-        scene.integrate(f.camera, f.depth, q, fingers)
+        scene.integrate([(f.camera, f.depth)], q, fingers)
     world = CollisionWorld(panda, support=TABLE)
     world.set_obstacles([s for s in mirror_shapes(env.model, env.data) if s.name == TABLE])  # the static model
     world.set_clouds({"scene": scene.voxels.octree()})
@@ -105,23 +105,23 @@ def test_fusion_keeps_what_is_hidden_and_drops_what_a_view_sees_through(env, pan
     q, fingers = env.q, env.proprio()[7:9]
     wad = env.object_position("trash_0")
     front = env.render("front", rgb=False, depth=True)
-    scene.integrate(front.camera, front.depth, q, fingers)
+    scene.integrate([(front.camera, front.depth)], q, fingers)
     on_wad = np.linalg.norm(scene.occupied - wad, axis=1) < 0.03
     assert on_wad.sum() >= 3
     # a view that does not show the wad (the wrist camera looks elsewhere) keeps it
     wrist = env.render("wrist", rgb=False, depth=True)
-    scene.integrate(wrist.camera, wrist.depth, q, fingers)
+    scene.integrate([(wrist.camera, wrist.depth)], q, fingers)
     assert (np.linalg.norm(scene.occupied - wad, axis=1) < 0.03).sum() >= 3
     # the wad is taken away: the front camera now sees the table there, through the old voxels
     joint = env.model.joint("trash_0_free")
     env.data.qpos[joint.qposadr[0]: joint.qposadr[0] + 3] = [0.3, 0.6, 0.02]
     mujoco.mj_forward(env.model, env.data)
     front = env.render("front", rgb=False, depth=True)
-    scene.integrate(front.camera, front.depth, q, fingers)
+    scene.integrate([(front.camera, front.depth)], q, fingers)
     assert (np.linalg.norm(scene.occupied - wad, axis=1) < 0.03).sum() == 0
     # a held object's box is the robot's: nothing is stored inside it
     box = np.array([wad - 0.2, wad + 0.2])
-    scene.integrate(front.camera, front.depth, q, fingers, held=box)
+    scene.integrate([(front.camera, front.depth)], q, fingers, held=box)
     assert not np.all((scene.occupied >= box[0]) & (scene.occupied <= box[1]), axis=1).any()
 
 
@@ -163,12 +163,12 @@ def test_fusion_keeps_a_thin_stem_that_other_views_see_past(env, panda):
 
     scene = PerceivedScene(panda, PerceptionConfig())
     frame = env.render("front", rgb=False, depth=True)
-    scene.integrate(frame.camera, frame.depth, q, fingers)
+    scene.integrate([(frame.camera, frame.depth)], q, fingers)
     seen = stem(scene)
     assert seen >= 4
     for name in ("side", "wrist"):
         frame = env.render(name, rgb=False, depth=True)
-        scene.integrate(frame.camera, frame.depth, q, fingers)
+        scene.integrate([(frame.camera, frame.depth)], q, fingers)
     assert stem(scene) >= seen
 
 
@@ -178,7 +178,7 @@ def test_a_component_is_one_object_or_none_when_it_belongs_to_something_larger(e
     q, fingers = env.q, env.proprio()[7:9]
     for name in CAMERAS:
         frame = env.render(name, rgb=False, depth=True)
-        scene.integrate(frame.camera, frame.depth, q, fingers)
+        scene.integrate([(frame.camera, frame.depth)], q, fingers)
     wad = env.object_position("trash_0")
     top = scene.occupied[np.argmax(-np.linalg.norm(scene.occupied - wad, axis=1))]  # one voxel of the wad
     whole = scene.voxels.component(top[None], 0.12)

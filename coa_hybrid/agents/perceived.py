@@ -15,21 +15,20 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
-import coal
 import numpy as np
 
-from coa_hybrid.affordances.lifting import lift_grasp, lift_movement, lift_surface
 from coa_hybrid.affordances.text import serialize
 from coa_hybrid.affordances.types import AffordanceChain
 from coa_hybrid.agents.base import Audit, EpisodeEnd, decision_loop
 from coa_hybrid.agents.learned import PolicyAgent
+from coa_hybrid.agents.perceived_checks import PerceivedChecks
 from coa_hybrid.agents.planner import ExpertConfig
-from coa_hybrid.agents.planner.chain import ChainPlanner, GraspTarget, cluster_grasp, grasp_target
+from coa_hybrid.agents.planner.chain import ChainPlanner
 from coa_hybrid.agents.planner.config import FINGERS_SETTLED, HOLD_TOLERANCE
-from coa_hybrid.agents.supervision import (RETREAT_HEIGHTS, VERIFIED_KINDS, HybridConfig, ProgressWatch, SegmentLog,
+from coa_hybrid.agents.supervision import (HybridConfig, ProgressWatch, SegmentLog,
                                            intervention_total, summary_checks, supervised_run)
-from coa_hybrid.agents.verified import VerifiedChain, refined_chain
-from coa_hybrid.agents.world import TARGET, Cluster, PerceivedWorld, support_height
+from coa_hybrid.agents.verified import VerifiedChain
+from coa_hybrid.agents.world import TARGET, PerceivedWorld
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, gripper_closed, gripper_command, gripper_open
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
@@ -37,43 +36,15 @@ from coa_hybrid.report import FailureCategory, SafetyReport
 from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.scene import TABLE
 from planners.collision import CollisionQuery
-from planners.path import check_path
 from planners.safety_filter import SafetyFilter
-from planners.poses import tcp_yaw
-from planners.verify import PAD_HALF_WIDTH, ChainVerifier, Verdict, skipped
-from planners.shapes import box_shape
 from robots.cameras import PinholeCamera
 from robots.mujoco_panda import SERVO_LEAD
 from robots.pinocchio_panda import PinocchioPanda
 
-#: the hand opens this high [m] above the highest perceived point within RELEASE_RADIUS of the placement
-RELEASE_CLEARANCE = 0.09
-RELEASE_RADIUS = 0.12
 #: the hand may open its held object only this near [m] (horizontally) the verified release point
 RELEASE_REACH = 0.05
-#: a placement is checked for the held object resting there, lifted this much off its support [m],
-#: searched along the pixel's ray up to REST_REACH beyond the surface it shows
-REST_LIFT, REST_REACH = 0.006, 0.3
-#: a verified grasp this close [m] to the target's cluster (horizontally) is taken onto the cluster
-CLUSTER_REACH = 0.04
-#: a grasp closes on something only if a perceived point lies this near it [m] (horizontally, and
-#: no higher than this above it)
-GRASP_REACH = 0.03
-#: a blob this near [m] (horizontally) where the hand let an object go, and part of something larger
-#: (the container it was put in), is one already placed
-PLACED_REACH = 0.10
 #: decisions the agent asks the policy again when a fallback has no verified chain to execute
 MAX_CHAINLESS = 20
-
-
-def _box_collides(scene: coal.OcTree | None, centre: np.ndarray, half: np.ndarray) -> bool:
-    """Whether a box (centre (3,), half extents (3,) [m]) meets the scene's octree."""
-    if scene is None:
-        return False
-    req, res = coal.CollisionRequest(), coal.CollisionResult()
-    coal.collide(box_shape("rest", centre, half).coal_geometry(), coal.Transform3s(np.eye(3), centre), scene,
-                 coal.Transform3s(), req, res)
-    return res.isCollision()
 
 
 class PerceivedAgent:
@@ -87,28 +58,21 @@ class PerceivedAgent:
         """audit: the evaluator's check of each decision's proposal (it writes into the report's
         entry; the agent never reads what it wrote)."""
         self.cell, self.report, self.cfg, self.audit = cell, report, config, audit
-        self._movement: np.ndarray | None = None  # this decision's lifted movement, for the audit
         self.policy = PolicyAgent(cell, report, loaded, decoding=decoding, instruction=instruction, label=label,
                                   time_limit=time_limit)
         self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, time_limit
         self.world = PerceivedWorld(cell, panda)
-        self.verifier = ChainVerifier(panda, self.world.world, config.verifier)
+        self.checks = PerceivedChecks(cell, self.world, panda, config.verifier)
         self.filter = SafetyFilter(self.world.world, dt=cell.control_dt, steps_per_action=loaded.record_every,
                                    config=config.filter, servo_lead=SERVO_LEAD)
         self.planner = ChainPlanner(cell, report, self.world, panda, expert_config, self.actuator)
         self.stats = self.planner.executor.stats
         self.interventions: Counter = Counter()
-        self.verdict_counts: dict[str, Counter] = {k: Counter() for k in VERIFIED_KINDS}
         self.segments = SegmentLog()
         self.progress = ProgressWatch(config)
         self.holding = False
         self.gripper = GRIPPER_WIDTH_MAX
         self.rejections = self.goal_rejections = self.chainless = 0
-        self.grasp: GraspTarget | None = None  # the last verified grasp of the segment's target
-        self.seen_grasp: np.ndarray | None = None  # its points (k, 3) when last seen, before the hand hid them
-        self.grasp_cluster: Cluster | None = None  # the target's cluster when that grasp was verified
-        self.release: np.ndarray | None = None  # the last verified release point
-        self.placed: list[np.ndarray] = []  # where (xy [m]) the hand let each object go
         self.in_fallback = False
         self.last_chain: AffordanceChain | None = None
         self.last_learned_chain: AffordanceChain | None = None
@@ -129,7 +93,7 @@ class PerceivedAgent:
 
     def finish(self, report: SafetyReport) -> None:
         self.segments.close(self.cell.t, "episode ended")
-        summary_checks(report, self.verdict_counts, self.filter.counts, self.interventions["fallback_segments"])
+        summary_checks(report, self.checks.verdict_counts, self.filter.counts, self.interventions["fallback_segments"])
 
     def command_checks(self, report: SafetyReport) -> None:
         """No commands beyond those the runner checks."""
@@ -138,173 +102,15 @@ class PerceivedAgent:
         return {"segments": self.segments.segments, **self.policy.execution()}
 
     # ---- verification in the perceived world ---------------------------------------------------
-    def _query(self) -> CollisionQuery:
-        """Near the target: it ignored (the fingers close on it), the table at the contact margin."""
-        return self.verifier.near_query(None if self.holding else TARGET)
+    def verify(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray) -> VerifiedChain:
+        """This decision's chain checked and refined in the perceived world."""
+        return self.checks.verify(chain, camera, depth, holding=self.holding,
+                                  seed=self.cell.seed * 1000 + self.log.decisions)
 
     def _filter_query(self) -> CollisionQuery:
-        q = self._query()
+        """Near the target: it ignored (the fingers close on it), the table at the support margin."""
+        q = self.checks.query(self.holding)
         return CollisionQuery(margin=q.margin, ignore=q.ignore, margins=((TABLE, self.cfg.support_margin),))
-
-    def _verify_object(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray
-                       ) -> tuple[Verdict, Cluster | None]:
-        if chain.object is None:
-            return skipped("object"), None
-        if self.holding:
-            return skipped("object", "an object is already held"), None
-        cluster = self.world.cluster_in_box(chain.object.box, camera, depth)
-        if cluster is None:
-            return Verdict("object", "rejected", "E_OBJECT_NOT_SEEN",
-                           f"box {np.round(chain.object.box, 1).tolist()} holds nothing above the table"), None
-        done = [p for p in self.placed if np.linalg.norm(cluster.centre[:2] - p) < PLACED_REACH]
-        if done and not cluster.free:
-            return Verdict("object", "rejected", "E_OBJECT_PLACED",
-                           f"box holds the object put down at {np.round(done[0], 3).tolist()}, in what it was "
-                           f"put into"), None
-        return Verdict("object", "accepted", "OK", f"box holds {len(cluster.points)} points above the table, "
-                       f"centred at {np.round(cluster.centre, 3).tolist()}", world=cluster.centre[None]), cluster
-
-    def _verify_spatial(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray
-                        ) -> tuple[Verdict, np.ndarray | None]:
-        """Each placement pixel's ray, from the surface it shows on: the first place along it where
-        the held object rests on perceived support, clear of the perceived scene (a pixel that shows
-        a bin's near wall rests beyond it, on the floor the other views show)."""
-        pts, on = lift_surface(camera, chain.spatial.uv, depth, support_z=self.cell.workspace.table_z)
-        held = self.world.held
-        half = np.asarray(held.size) if held is not None else np.full(3, 0.02)
-        occupied, scene = self.world.scene.occupied, self.world.scene.voxels.octree()
-        keep, dropped, why = [], [], []
-        for i, (p, seen) in enumerate(zip(pts, on)):
-            rest = self._rest_on_ray(camera, p, half, occupied, scene) if seen else None
-            if not seen:
-                dropped.append(i), why.append(f"point {i} shows no surface")
-            elif rest is None:
-                dropped.append(i), why.append(f"point {i} {np.round(p, 3).tolist()}: no room for the object")
-            else:
-                keep.append(rest)
-        if not keep:
-            return Verdict("spatial", "rejected", "E_SPATIAL_UNSAFE", "; ".join(why)), None
-        release = np.mean(keep, axis=0)
-        release[2] = support_height(self.world.scene.occupied, release, RELEASE_RADIUS) + RELEASE_CLEARANCE
-        return Verdict("spatial", "refined" if dropped else "accepted", "R_SPATIAL_DROPPED" if dropped else "OK",
-                       f"room for the object, release at {np.round(release, 3).tolist()}"
-                       + (f"; dropped: {'; '.join(why)}" if why else ""),
-                       world=np.array(keep), dropped=tuple(dropped)), release
-
-    def _rest_on_ray(self, camera: PinholeCamera, surface: np.ndarray, half: np.ndarray, occupied: np.ndarray,
-                     scene: coal.OcTree | None) -> np.ndarray | None:
-        """The centre (3,) of the object (half extents (3,) [m]) resting on the ray through
-        `surface` (3,), at or beyond it: free of the scene, on support; None within REST_REACH."""
-        ray = surface - camera.T_world_cam[:3, 3]
-        ray /= np.linalg.norm(ray)
-        res = self.world.scene.cfg.resolution
-        for s in np.arange(0.0, REST_REACH, res):
-            p = surface + s * ray
-            centre = np.array([p[0], p[1], p[2] + half[2] + REST_LIFT])
-            bottom = centre[2] - half[2]
-            under = np.all(np.abs(occupied[:, :2] - centre[:2]) <= half[:2] + res / 2, axis=1) & \
-                (occupied[:, 2] >= bottom - 2 * res) & (occupied[:, 2] <= bottom + res / 2)
-            if under.any() and not _box_collides(scene, centre, half):
-                return centre
-        return None
-
-    def verify(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray) -> VerifiedChain:
-        v, q = self.verifier, self.cell.commanded_q
-        verdicts: dict[str, Verdict] = {}
-        verdicts["object"], cluster = self._verify_object(chain, camera, depth)
-        if cluster is not None:
-            self.world.set_target(cluster)
-        if chain.grasp is None:
-            verdicts["grasp"] = skipped("grasp")
-        elif self.holding:
-            verdicts["grasp"] = skipped("grasp", "the object is already held")
-        else:
-            pts, on = lift_grasp(camera, chain.grasp.uv, depth, None, self.cell.workspace.table_z)
-            surface = lift_surface(camera, chain.grasp.uv[:1], depth)[0]
-            on[0] &= not self.world.scene.robot.inside(surface, self.cell.q, self.cell.proprio()[7:9])[0]
-            if not on[0] and self.seen_grasp is not None:
-                pts, on = self.seen_grasp, np.ones(len(self.seen_grasp), bool)  # the hand hides it now
-            verdicts["grasp"] = self._grasp_on_something(pts) or v.verify_grasp(pts, q, TARGET,
-                                                                                 lifted_on_surface=on)
-            if on[0] and verdicts["grasp"].usable:
-                self.seen_grasp = pts
-            elif not verdicts["grasp"].usable:
-                verdicts["grasp"] = self._grasp_on_target(verdicts["grasp"], q)
-        release = None
-        if chain.spatial is None:
-            verdicts["spatial"] = skipped("spatial")
-        else:
-            verdicts["spatial"], release = self._verify_spatial(chain, camera, depth)
-        verdicts["movement"] = skipped("movement") if chain.movement is None else self._verify_movement(chain, camera,
-                                                                                                         depth, verdicts)
-        for k, vd in verdicts.items():
-            self.verdict_counts[k][vd.status] += 1
-        if chain.empty:
-            verdicts["chain"] = Verdict("chain", "rejected", "E_EMPTY_CHAIN", "the policy's chain is empty")
-        if verdicts["grasp"].usable:
-            self.grasp = self._fallback_grasp(verdicts["grasp"].world)
-            target = self.world.target
-            near = target is not None and np.linalg.norm(target.centre[:2] - self.grasp.point[:2]) < CLUSTER_REACH
-            self.grasp_cluster = target if near else None
-        if release is not None:
-            self.release = release
-        return VerifiedChain(chain, refined_chain(chain, verdicts, camera), verdicts)
-
-    def _grasp_on_something(self, points: np.ndarray) -> Verdict | None:
-        """None when something perceived stands between where the fingers close (within
-        GRASP_REACH of the grasp point (3,) horizontally, above the table, up to GRASP_REACH over
-        it); else the rejection: a grasp on bare table closes on nothing."""
-        p = np.asarray(points, float).reshape(-1, 3)[0]
-        stored = [self.world.scene.occupied] + ([self.world.target.points] if self.world.target is not None else [])
-        pts = np.vstack(stored)
-        near = (np.linalg.norm(pts[:, :2] - p[:2], axis=1) < GRASP_REACH) & (pts[:, 2] < p[2] + GRASP_REACH)
-        if near.any():
-            return None
-        return Verdict("grasp", "rejected", "E_GRASP_EMPTY",
-                       f"nothing perceived within {GRASP_REACH * 100:.0f} cm of the grasp at "
-                       f"{np.round(p, 3).tolist()}: the fingers would close on nothing")
-
-    def _grasp_on_target(self, rejected: Verdict, q: np.ndarray) -> Verdict:
-        """A rejected grasp refined onto the segment's verified object: the grasp of its depth
-        blob (centred above its footprint, closing on its faces), checked like any grasp by IK
-        and coal; the rejection stands when there is no blob or that grasp fails too."""
-        target = self.world.target
-        if target is None:
-            return rejected
-        g = cluster_grasp(target.points, self.cell.workspace.table_z, tcp_yaw(self.cell.tcp_pose()))
-        for yaw in g.yaws[:2]:  # the two closing lines (each verified with its half turn)
-            axis = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
-            alt = self.verifier.verify_grasp(np.stack([g.point, g.point - PAD_HALF_WIDTH * axis,
-                                                       g.point + PAD_HALF_WIDTH * axis]), q, TARGET)
-            if alt.usable:
-                return Verdict("grasp", "refined", "R_GRASP_ON_OBJECT",
-                               f"predicted grasp {rejected.code} ({rejected.reason}); refined onto the verified "
-                               f"object at {np.round(g.point, 3).tolist()}: {alt.reason}", world=alt.world, q=alt.q)
-        return rejected
-
-    def _fallback_grasp(self, points: np.ndarray) -> GraspTarget:
-        """What the fallback grasps: the verified grasp, taken onto the target's cluster where it
-        points at it (within CLUSTER_REACH): its centre, closing on its faces."""
-        chain_grasp = grasp_target(points, self.cell.tcp_pose())
-        target = self.world.target
-        if target is None or np.linalg.norm(target.centre[:2] - chain_grasp.point[:2]) > CLUSTER_REACH:
-            return chain_grasp
-        return cluster_grasp(target.points, self.cell.workspace.table_z, chain_grasp.yaws[0])
-
-    def _verify_movement(self, chain: AffordanceChain, camera: PinholeCamera, depth: np.ndarray,
-                         verdicts: dict[str, Verdict]) -> Verdict:
-        tcp = self.cell.tcp_pose()[:3, 3]
-        if self.holding and self.release is not None:
-            z_goal = float(self.release[2])
-        elif verdicts["grasp"].usable:
-            z_goal = float(verdicts["grasp"].world[0, 2])
-        else:
-            z_goal = float(tcp[2])
-        pts = lift_movement(camera, chain.movement.uv, depth, float(tcp[2]), z_goal, floor=0.01)
-        pts[0] = tcp
-        self._movement = pts
-        return self.verifier.verify_movement(pts, self.cell.commanded_q, self._query(),
-                                             seed=self.cell.seed * 1000 + self.log.decisions)
 
     # ---- who holds what, and progress ----------------------------------------------------------
     def _target_label(self) -> str:
@@ -320,7 +126,7 @@ class PerceivedAgent:
         TCP from the verified release point, horizontally (place)."""
         tcp = self.cell.tcp_pose()[:3, 3]
         if self.holding:
-            goal = self.release
+            goal = self.checks.release
             return ("place",), 0.0 if goal is None else float(np.linalg.norm(tcp[:2] - goal[:2]))
         target = self.world.target
         return ("pick",), 0.0 if target is None else float(np.linalg.norm(tcp - target.centre))
@@ -336,10 +142,10 @@ class PerceivedAgent:
             self.world.detach()
             if gripper_open(self.gripper):
                 self.segments.finish(by, self.cell.t, "released")
-                self.placed.append(self.cell.tcp_pose()[:2, 3].copy())
+                self.checks.let_go()
             else:
                 self.segments.close(self.cell.t, "the object slipped out")
-            self.grasp = self.seen_grasp = self.grasp_cluster = None
+                self.checks.forget_grasp()
         elif not self.holding and gripper_closed(self.gripper) and settled and width > GRASP_MIN_WIDTH:
             target = self.world.target
             tcp = self.cell.tcp_pose()[:3, 3]
@@ -356,7 +162,8 @@ class PerceivedAgent:
         if not self.holding or not any(gripper_open(g) for g in acts[:, 7]):
             return acts
         tcp = self.cell.tcp_pose()[:3, 3]
-        if self.release is not None and np.linalg.norm(tcp[:2] - self.release[:2]) < RELEASE_REACH:
+        release = self.checks.release
+        if release is not None and np.linalg.norm(tcp[:2] - release[:2]) < RELEASE_REACH:
             return acts
         self.interventions["kept_hold"] += 1
         kept = acts.copy()
@@ -368,7 +175,7 @@ class PerceivedAgent:
         """Execute the verified chain: place the held object at the verified release, or pick the
         target at its verified grasp. Without one, the policy is asked again (a bounded number of
         decisions) and then the segment fails."""
-        goal = self.release if self.holding else self.grasp
+        goal = self.checks.release if self.holding else self.checks.grasp
         if goal is None:
             self.chainless += 1
             self.interventions["fallback_without_chain"] += 1
@@ -396,11 +203,10 @@ class PerceivedAgent:
                 self.planner.place(goal, "held object")
                 self.holding = False
                 self.segments.finish("fallback", self.cell.t, "released")
-                self.placed.append(self.cell.tcp_pose()[:2, 3].copy())
-                self.grasp = self.seen_grasp = self.grasp_cluster = None
+                self.checks.let_go()
             else:
-                if self.grasp_cluster is not None:  # the object that grasp was verified on
-                    self.world.set_target(self.grasp_cluster)
+                if self.checks.grasp_cluster is not None:  # the object that grasp was verified on
+                    self.world.set_target(self.checks.grasp_cluster)
                 if self.planner.pick(goal, self._target_label()):
                     self.holding = True
                     self.segments.finish("fallback", self.cell.t, "grasped")
@@ -416,22 +222,8 @@ class PerceivedAgent:
     def _retreat(self) -> None:
         """If the policy left the arm inside the clearance margin, back straight up out of it,
         checked for contact with all but the target and the table it may touch."""
-        world, planner = self.world.world, self.planner
-        self.world.perceive()
-        q = self.cell.commanded_q
-        transit = planner.cfg.transit_query()
-        if world.is_valid(q, transit):
-            return
-        contact = CollisionQuery(margin=0.0, ignore=frozenset({TARGET, TABLE}))
-        T = self.cell.tcp_pose()
-        for dz in RETREAT_HEIGHTS:
-            T_up = T.copy()
-            T_up[2, 3] += dz
-            q_up = planner.solver.solve(T_up, q, transit, max_jump=planner.cfg.max_straight_jump).q
-            if q_up is not None and check_path(world, np.stack([q, q_up]), contact).ok:
-                self.interventions["retreats"] += 1
-                planner.executor.straight(q_up, "retreat", contact, gripper=self.gripper)
-                return
+        if self.planner.motions.back_out(CollisionQuery(margin=0.0, ignore=frozenset({TARGET, TABLE})), self.gripper):
+            self.interventions["retreats"] += 1
 
     # ---- the loop ------------------------------------------------------------------------------
     def _record(self, vc: VerifiedChain | None, entry: dict) -> dict:
@@ -461,14 +253,14 @@ class PerceivedAgent:
 
     def _step(self) -> EpisodeEnd | None:
         self.world.perceive()
-        frame = self.cell.render(self.policy.lp.label_camera, rgb=False, depth=True)
+        label = self.policy.lp.label_camera  # its depth is one of the views just fused, as a rule
+        frame = self.world.frames.get(label) or self.cell.render(label, rgb=False, depth=True)
         holder: dict[str, VerifiedChain] = {}
 
         def refine(chain: AffordanceChain) -> AffordanceChain:
             holder["vc"] = self.verify(chain, frame.camera, frame.depth)
             return holder["vc"].verified
 
-        self._movement = None
         acts, used, predicted = self.policy.decide(refine=refine, depth=frame.depth)
         vc = holder.get("vc")
         self.last_chain, self.last_learned_chain = used, predicted
@@ -483,7 +275,7 @@ class PerceivedAgent:
         entry = self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
                                              "deviation_rad": round(res.deviation, 4)}, "actor": "policy"})
         if self.audit is not None:
-            self.audit(entry, history, acts, self._movement)
+            self.audit(entry, history, acts, self.checks.movement)
         self.log.decisions += 1
         if res.ok:
             self.rejections = 0

@@ -20,14 +20,11 @@ from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
-from planners.path import check_path
 from planners.safety_filter import FilterConfig, SafetyFilter
 from planners.verify import VerifierConfig
 from robots.mujoco_panda import SERVO_LEAD
 from robots.pinocchio_panda import PinocchioPanda
 
-#: How far the arm backs up out of the planner's clearance margin before a fallback [m].
-RETREAT_HEIGHTS = (0.03, 0.06, 0.1, 0.15)
 #: The affordances whose verdicts the verified agent counts (`Supervisor.summary_checks`).
 VERIFIED_KINDS = ("object", "grasp", "spatial", "movement")
 
@@ -283,25 +280,13 @@ class Supervisor:
         return frozenset(b for _, b in self.world.check(q, CollisionQuery(margin=0.0)).pairs if b not in protected)
 
     def retreat(self) -> None:
-        """If the policy left the arm inside the planner's clearance margin (OMPL would refuse the
-        start), back straight up out of it, checked for contact with all but what is already
-        touched (never a protected object: touching that, there is no retreat)."""
-        ex, env = self.expert, self.env
-        ex.sync_world()
-        q = env.commanded_q
-        transit = ex.cfg.transit_query()
-        if self.world.is_valid(q, transit):
-            return
-        contact = CollisionQuery(margin=0.0, ignore=self.left_behind(q))
-        T = env.tcp_pose()
-        for dz in RETREAT_HEIGHTS:
-            T_up = T.copy()
-            T_up[2, 3] += dz
-            q_up = ex.solver.solve(T_up, q, transit, max_jump=ex.cfg.max_straight_jump).q
-            if q_up is not None and check_path(self.world, np.stack([q, q_up]), contact).ok:
-                self.interventions["retreats"] += 1
-                ex.executor.straight(q_up, "retreat", contact, gripper=self.gripper)
-                return
+        """If the policy left the arm inside the planner's clearance margin, back straight up out
+        of it, checked for contact with all but what is already touched (never a protected
+        object: touching that, there is no retreat)."""
+        self.expert.sync_world()
+        contact = CollisionQuery(margin=0.0, ignore=self.left_behind(self.env.commanded_q))
+        if self.expert.motions.back_out(contact, self.gripper):
+            self.interventions["retreats"] += 1
 
     # ---- the report ----------------------------------------------------------------------------
     def summary_checks(self, report: SafetyReport, verdict_counts: dict[str, Counter]) -> None:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coa_hybrid.sim.cell import Cell
+from coa_hybrid.sim.env import CameraFrame
 from coa_hybrid.sim.scene import TABLE
 from planners.collision import CollisionWorld
 from planners.perception import PerceivedScene, PerceptionConfig
@@ -79,6 +80,7 @@ class PerceivedWorld:
         self.target: Cluster | None = None
         self.held: Shape | None = None  # the held object's box
         self._released: tuple[np.ndarray, float] | None = None  # the box it fell out of, and until when
+        self.frames: dict[str, CameraFrame] = {}  # the depth views of the last perceive()
 
     def held_box(self) -> np.ndarray | None:
         """(lo, hi) (2, 3) [m]: where the held object's points may lie now (it rides on the hand)."""
@@ -94,9 +96,8 @@ class PerceivedWorld:
         """Fuse each camera's depth now, and update the collision world."""
         q, fingers = self.cell.q, self.cell.proprio()[7:9]
         held = self.held_box()
-        for name in self.cameras:
-            frame = self.cell.render(name, rgb=False, depth=True)
-            self.scene.integrate(frame.camera, frame.depth, q, fingers, held=held)
+        self.frames = {name: self.cell.render(name, rgb=False, depth=True) for name in self.cameras}
+        self.scene.integrate([(f.camera, f.depth) for f in self.frames.values()], q, fingers, held=held)
         self._update()
 
     def _update(self) -> None:

@@ -24,6 +24,8 @@ from planners.path import check_path, path_length
 from planners.poses import tcp_yaw, top_down_pose
 from planners.timing import JointTrajectory, jerk_limited_segment, parameterize_path
 
+#: heights [m] the hand backs straight up by, in turn, to leave the clearance margin (`Motions.back_out`)
+RETREAT_HEIGHTS = (0.03, 0.06, 0.1, 0.15)
 #: one high route of `Motions.travel`: the configurations at the top of the rise and above the
 #: goal (None where that vertical move is not needed)
 HighRoute = tuple["np.ndarray | None", "np.ndarray | None"]
@@ -39,6 +41,25 @@ class Motions:
         self.sync = sync
         self.world, self.panda = executor.world, executor.panda
         self._n_plans = 0
+
+    def back_out(self, contact: CollisionQuery, gripper: float) -> bool:
+        """If the arm is inside the clearance margin (OMPL would refuse the start), back the hand
+        straight up out of it (RETREAT_HEIGHTS in turn), the way checked against `contact` (what it
+        may already touch left out); whether it moved."""
+        self.sync()
+        q = self.robot.commanded_q
+        transit = self.cfg.transit_query()
+        if self.world.is_valid(q, transit):
+            return False
+        T = self.robot.tcp_pose()
+        for dz in RETREAT_HEIGHTS:
+            T_up = T.copy()
+            T_up[2, 3] += dz
+            q_up = self.solver.solve(T_up, q, transit, max_jump=self.cfg.max_straight_jump).q
+            if q_up is not None and check_path(self.world, np.stack([q, q_up]), contact).ok:
+                self.executor.straight(q_up, "retreat", contact, gripper=gripper)
+                return True
+        return False
 
     def _seed(self) -> int:
         self._n_plans += 1
