@@ -143,6 +143,7 @@ def test_a_fallback_without_a_verified_chain_asks_again_then_fails(panda, bundle
     ends = [agent._fallback("stalled") for _ in range(25)]
     assert ends[:20] == [None] * 20 and ends[-1].failure == "no_verified_chain"
     assert agent.interventions["fallback_without_chain"] == 25 and env.monitor.steps == 0  # nothing moved
+    assert agent.interventions["looked_again"] == 1  # once, from home (where it already was)
     env.close()
 
 
@@ -162,4 +163,28 @@ def test_after_a_stop_without_a_chain_the_filter_continues_from_what_was_sent(pa
     assert agent._fallback("stalled") is None and env.monitor.steps > 3  # it braked
     np.testing.assert_array_equal(agent.filter.history, agent.actuator.recent())
     assert not np.allclose(*agent.actuator.recent()[-2:])  # the last two commands differ
+    env.close()
+
+
+def test_a_fallback_pick_that_finds_no_grasp_looks_again_then_fails(panda, bundled):
+    """A verified grasp the planner cannot reach (the view may be at fault): the hand opens, the
+    robot goes home and the policy is asked again, twice; the third failure ends the episode."""
+    from coa_hybrid.agents.planner.chain import GraspTarget
+    from coa_hybrid.errors import EpisodeAborted
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(3)
+    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
+                           instruction="clean the table", label="trash", time_limit=60.0)
+    agent.filter.reset(env.commanded_q)
+    agent.segments.begin("pick", "object", env.t)
+    for k in range(2):
+        agent.checks.grasp = GraspTarget(np.array([0.95, 0.6, 0.02]), (0.0, np.pi))  # out of reach
+        assert agent._fallback("stalled") is None and not agent.holding
+        assert agent.checks.grasp is None and agent.interventions["failed_picks"] == k + 1
+    assert agent.segments.segments[0]["reason"] == "ik_failed: asked again from home"
+    assert agent.interventions["looked_again"] == 2 and agent.interventions["looked_again_failed"] == 0
+    agent.checks.grasp = GraspTarget(np.array([0.95, 0.6, 0.02]), (0.0, np.pi))
+    with pytest.raises(EpisodeAborted, match="ik_failed"):
+        agent._fallback("stalled")
     env.close()

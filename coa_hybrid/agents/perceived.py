@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from coa_hybrid.affordances.text import serialize
 from coa_hybrid.affordances.types import AffordanceChain
 from coa_hybrid.agents.base import Audit, EpisodeEnd, decision_loop
 from coa_hybrid.agents.learned import PolicyAgent
@@ -27,8 +26,9 @@ from coa_hybrid.agents.planner.chain import ChainPlanner
 from coa_hybrid.agents.planner.config import FINGERS_SETTLED, HOLD_TOLERANCE
 from coa_hybrid.agents.supervision import (HybridConfig, ProgressWatch, SegmentLog,
                                            intervention_total, summary_checks, supervised_run)
-from coa_hybrid.agents.verified import VerifiedChain
-from coa_hybrid.agents.world import TARGET, PerceivedWorld
+from coa_hybrid.agents.verified import VerifiedChain, decision_entry
+from coa_hybrid.agents.world import PerceivedWorld
+from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX, gripper_closed, gripper_command, gripper_open
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import LoadedPolicy
@@ -41,10 +41,11 @@ from robots.cameras import PinholeCamera
 from robots.mujoco_panda import SERVO_LEAD
 from robots.pinocchio_panda import PinocchioPanda
 
-#: the hand may open its held object only this near [m] (horizontally) the verified release point
-RELEASE_REACH = 0.05
-#: decisions the agent asks the policy again when a fallback has no verified chain to execute
-MAX_CHAINLESS = 20
+#: decisions the agent asks the policy again when a fallback has no verified chain to execute;
+#: after LOOK_AGAIN_AFTER of them (picking) it goes home first and asks from there
+MAX_CHAINLESS, LOOK_AGAIN_AFTER = 20, 3
+#: the fallback pick failures (no grasp, no path) an episode survives, asking the policy again
+RETRIED, MAX_FAILED_PICKS = (FailureCategory.IK_FAILED, FailureCategory.PLAN_FAILED), 2
 
 
 class PerceivedAgent:
@@ -121,16 +122,6 @@ class PerceivedAgent:
         self.segments.begin("place" if self.holding else "pick", self._target_label() if not self.holding else
                             "held object", self.cell.t)
 
-    def _progress(self) -> tuple[tuple, float]:
-        """The segment and how far it is from its goal [m]: the TCP from the target (pick), the
-        TCP from the verified release point, horizontally (place)."""
-        tcp = self.cell.tcp_pose()[:3, 3]
-        if self.holding:
-            goal = self.checks.release
-            return ("place",), 0.0 if goal is None else float(np.linalg.norm(tcp[:2] - goal[:2]))
-        target = self.world.target
-        return ("pick",), 0.0 if target is None else float(np.linalg.norm(tcp - target.centre))
-
     def _update_holding(self, by: str) -> None:
         """After a chunk: the hand holds an object once the fingers, commanded closed, have stopped
         with something between them; an open command, or fingers shut on nothing, let go."""
@@ -156,20 +147,6 @@ class PerceivedAgent:
             self.segments.finish(by, self.cell.t, "grasped")
         self._begin_segment()
 
-    def _keep_hold(self, acts: np.ndarray) -> np.ndarray:
-        """A chunk (k, 8) that opens the hand while it holds an object away from the verified
-        release point (RELEASE_REACH horizontally) keeps the hand closed (an intervention)."""
-        if not self.holding or not any(gripper_open(g) for g in acts[:, 7]):
-            return acts
-        tcp = self.cell.tcp_pose()[:3, 3]
-        release = self.checks.release
-        if release is not None and np.linalg.norm(tcp[:2] - release[:2]) < RELEASE_REACH:
-            return acts
-        self.interventions["kept_hold"] += 1
-        kept = acts.copy()
-        kept[:, 7] = 0.0
-        return kept
-
     # ---- the planner takes over ----------------------------------------------------------------
     def _fallback(self, why: str) -> EpisodeEnd | None:
         """Execute the verified chain: place the held object at the verified release, or pick the
@@ -185,6 +162,8 @@ class PerceivedAgent:
             for q in self.filter.stop().q:
                 self.actuator.send(q, self.gripper)
             self._retreat()  # out of the clearance margin, so that the policy's next chunks can pass
+            if self.chainless == LOOK_AGAIN_AFTER and not self.holding:
+                self._look_again()
             self.filter.follow(self.actuator.recent())
             self.rejections = 0
             return None
@@ -207,7 +186,13 @@ class PerceivedAgent:
             else:
                 if self.checks.grasp_cluster is not None:  # the object that grasp was verified on
                     self.world.set_target(self.checks.grasp_cluster)
-                if self.planner.pick(goal, self._target_label()):
+                try:
+                    picked = self.planner.pick(goal, self._target_label())
+                except EpisodeAborted as e:
+                    if e.category not in RETRIED or self.interventions["failed_picks"] >= MAX_FAILED_PICKS:
+                        raise
+                    picked = self._pick_failed(e.category)
+                if picked:
                     self.holding = True
                     self.segments.finish("fallback", self.cell.t, "grasped")
         finally:
@@ -219,27 +204,39 @@ class PerceivedAgent:
         self._begin_segment()
         return None
 
+    def _pick_failed(self, category: FailureCategory) -> bool:
+        """A fallback pick found no grasp or no path (in a world seen from depth, the view may be
+        at fault): open the hand, forget the target, look again from home; the policy is asked
+        anew. False: nothing picked."""
+        self.interventions["failed_picks"] += 1
+        self.segments.close(self.cell.t, f"{category}: asked again from home")
+        self.planner.executor.hold(GRIPPER_WIDTH_MAX, self.planner.cfg.release_time)
+        self.gripper = GRIPPER_WIDTH_MAX
+        self.checks.forget_grasp()
+        self._retreat()  # clear of the target while it is still known as one
+        self.world.set_target(None)
+        self._look_again()
+        return False
+
+    def _look_again(self) -> None:
+        """Back to the home posture, where the policy's view of the table is the one it starts
+        from, to be asked again from there (from where it is, where no path home is found)."""
+        self.interventions["looked_again"] += 1
+        self.in_fallback = True
+        try:
+            self.interventions["retreats"] += self.planner.back_out(self.gripper)
+            self.interventions["looked_again_failed"] += not self.planner.go_home(self.gripper)
+        finally:
+            self.in_fallback = False
+        self.progress.reset()
+
     def _retreat(self) -> None:
-        """If the policy left the arm inside the clearance margin, back straight up out of it,
-        checked for contact with all but the target and the table it may touch."""
-        if self.planner.motions.back_out(CollisionQuery(margin=0.0, ignore=frozenset({TARGET, TABLE})), self.gripper):
-            self.interventions["retreats"] += 1
+        """If the policy left the arm inside the clearance margin, back straight up out of it."""
+        self.interventions["retreats"] += self.planner.back_out(self.gripper)
 
     # ---- the loop ------------------------------------------------------------------------------
     def _record(self, vc: VerifiedChain | None, entry: dict) -> dict:
-        base = {"step": self.log.decisions, "t": round(self.cell.t, 4)}
-        if vc is not None:
-            mv = vc.verdicts.get("movement")
-            base.update({
-                "predicted": serialize(vc.predicted), "verified": serialize(vc.verified),
-                "select": list(vc.predicted.select_mask),
-                "verdicts": {k: d.to_dict() for k, d in vc.verdicts.items()},
-                "frechet_m": None if mv is None or mv.frechet is None else round(mv.frechet, 5),
-                "repaired_share": None if mv is None or mv.status in ("skipped", "rejected") else round(mv.repaired, 4),
-                "grasp_unreachable": vc.verdicts["grasp"].code in ("E_GRASP_UNREACHABLE", "E_GRASP_OUT_OF_REACH"),
-            })
-        base.update(entry)
-        return self.log.add(base)
+        return self.log.add(decision_entry(self.log.decisions, self.cell.t, vc, entry))
 
     def run(self) -> FailureCategory | None:
         """Perceive, decide, verify, filter and send until the harness ends the episode or the time is up."""
@@ -269,7 +266,10 @@ class PerceivedAgent:
             self.goal_rejections += 1
         elif vc is not None and vc.verdicts[goal_kind].usable:
             self.goal_rejections = 0
-        acts = self._keep_hold(acts)
+        if self.holding and self.checks.opens_too_early(acts):  # an intervention: the hand stays closed
+            self.interventions["kept_hold"] += 1
+            acts = acts.copy()
+            acts[:, 7] = 0.0
         history = self.filter.history
         res = self.filter.filter(acts, self._filter_query())
         entry = self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
@@ -293,6 +293,6 @@ class PerceivedAgent:
             return self._fallback("rejected_chunks")
         if self.goal_rejections >= self.cfg.max_rejections:
             return self._fallback(f"rejected_{goal_kind}")
-        if self.progress.stalled(*self._progress(), self.cell.t):
+        if self.progress.stalled(*self.checks.progress(self.holding), self.cell.t):
             return self._fallback("stalled")
         return None

@@ -26,6 +26,7 @@ from coa_hybrid.agents.planner.chain import GraspTarget, cluster_grasp, grasp_ta
 from coa_hybrid.agents.supervision import VERIFIED_KINDS
 from coa_hybrid.agents.verified import VerifiedChain, refined_chain
 from coa_hybrid.agents.world import TARGET, Cluster, PerceivedWorld, support_height
+from coa_hybrid.constants import gripper_open
 from coa_hybrid.sim.cell import Cell
 from planners.poses import tcp_yaw
 from planners.shapes import box_shape
@@ -36,6 +37,8 @@ from robots.pinocchio_panda import PinocchioPanda
 #: the hand opens this high [m] above the highest perceived point within RELEASE_RADIUS of the placement
 RELEASE_CLEARANCE = 0.09
 RELEASE_RADIUS = 0.12
+#: the hand may open its held object only this near [m] (horizontally) the verified release point
+RELEASE_REACH = 0.05
 #: a placement is checked for the held object resting there, lifted this much off its support [m],
 #: searched along the pixel's ray up to REST_REACH beyond the surface it shows
 REST_LIFT, REST_REACH = 0.006, 0.3
@@ -79,6 +82,24 @@ class PerceivedChecks:
     def query(self, holding: bool):
         """Near the target: it ignored (the fingers close on it), the table at the contact margin."""
         return self.verifier.near_query(None if holding else TARGET)
+
+    def progress(self, holding: bool) -> tuple[tuple, float]:
+        """The segment and how far it is from its goal [m]: the TCP from the target (pick), the
+        TCP from the verified release point, horizontally (place)."""
+        tcp = self.cell.tcp_pose()[:3, 3]
+        if holding:
+            goal = self.release
+            return ("place",), 0.0 if goal is None else float(np.linalg.norm(tcp[:2] - goal[:2]))
+        target = self.world.target
+        return ("pick",), 0.0 if target is None else float(np.linalg.norm(tcp - target.centre))
+
+    def opens_too_early(self, acts: np.ndarray) -> bool:
+        """Whether a chunk (k, 8) would open the hand holding its object away from the verified
+        release point (further than RELEASE_REACH horizontally, or with none verified)."""
+        if not any(gripper_open(g) for g in acts[:, 7]):
+            return False
+        tcp = self.cell.tcp_pose()[:3, 3]
+        return self.release is None or np.linalg.norm(tcp[:2] - self.release[:2]) >= RELEASE_REACH
 
     def forget_grasp(self) -> None:
         """The segment's grasp is done with (the object was let go of)."""

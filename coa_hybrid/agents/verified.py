@@ -67,6 +67,24 @@ def refined_chain(chain: AffordanceChain, verdicts: dict[str, Verdict], camera: 
     return AffordanceChain(chain.camera, **out)
 
 
+def decision_entry(step: int, t: float, vc: VerifiedChain | None, entry: dict) -> dict:
+    """A verified decision's report entry: the step and time, the predicted and verified chains
+    with their verdicts and movement measures (when a chain was verified), then `entry`."""
+    base = {"step": step, "t": round(t, 4)}
+    if vc is not None:
+        mv = vc.verdicts.get("movement")
+        base.update({
+            "predicted": serialize(vc.predicted), "verified": serialize(vc.verified),
+            "select": list(vc.predicted.select_mask),
+            "verdicts": {k: d.to_dict() for k, d in vc.verdicts.items()},
+            "frechet_m": None if mv is None or mv.frechet is None else round(mv.frechet, 5),
+            "repaired_share": None if mv is None or mv.status in ("skipped", "rejected") else round(mv.repaired, 4),
+            "grasp_unreachable": vc.verdicts["grasp"].code in ("E_GRASP_UNREACHABLE", "E_GRASP_OUT_OF_REACH"),
+        })
+    base.update(entry)
+    return base
+
+
 class VerifiedAgent:
     """The policy (`policy`), its chains verified (`verifier`), supervised by the planner (`supervisor`)."""
 
@@ -172,19 +190,7 @@ class VerifiedAgent:
 
     # ---- the loop ------------------------------------------------------------------------------
     def _record(self, vc: VerifiedChain | None, entry: dict) -> dict:
-        base = {"step": self.log.decisions, "t": round(self.env.t, 4)}
-        if vc is not None:
-            mv = vc.verdicts.get("movement")
-            base.update({
-                "predicted": serialize(vc.predicted), "verified": serialize(vc.verified),
-                "select": list(vc.predicted.select_mask),
-                "verdicts": {k: d.to_dict() for k, d in vc.verdicts.items()},
-                "frechet_m": None if mv is None or mv.frechet is None else round(mv.frechet, 5),
-                "repaired_share": None if mv is None or mv.status in ("skipped", "rejected") else round(mv.repaired, 4),
-                "grasp_unreachable": vc.verdicts["grasp"].code in ("E_GRASP_UNREACHABLE", "E_GRASP_OUT_OF_REACH"),
-            })
-        base.update(entry)
-        return self.log.add(base)
+        return self.log.add(decision_entry(self.log.decisions, self.env.t, vc, entry))
 
     def run(self) -> FailureCategory | None:
         """Decide, verify, filter and send until the task succeeds or the time is up."""

@@ -11,16 +11,20 @@ import numpy as np
 
 from coa_hybrid.agents.base import Actuator
 from coa_hybrid.agents.planner.config import ExpertConfig
-from coa_hybrid.agents.planner.execution import Executor
+from coa_hybrid.agents.planner.execution import Executor, grasp_check
 from coa_hybrid.agents.planner.grasps import Grasps
 from coa_hybrid.agents.planner.motion import Motions
 from coa_hybrid.agents.planner.solver import PoseSolver
 from coa_hybrid.agents.world import TARGET, PerceivedWorld, face_yaw
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
+from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, SafetyReport
 from coa_hybrid.sim.cell import Cell
+from coa_hybrid.sim.scene import TABLE
+from planners.collision import CollisionQuery
 from planners.grasp import face_yaws
 from planners.poses import closing_yaw, tcp_yaw
+from robots.limits import HOME_Q
 from robots.pinocchio_panda import PinocchioPanda
 
 
@@ -74,6 +78,19 @@ class ChainPlanner:
         fingers = self.cell.proprio()[7:9]
         return float(fingers[0] + fingers[1])
 
+    def back_out(self, gripper: float) -> bool:
+        """If the arm is inside the clearance margin, back straight up out of it, checked for
+        contact with all but the target and the table it may touch; whether it moved."""
+        return self.motions.back_out(CollisionQuery(margin=0.0, ignore=frozenset({TARGET, TABLE})), gripper)
+
+    def go_home(self, gripper: float) -> bool:
+        """Plan home in the perceived world and go there; False where no safe path is found."""
+        try:
+            self.motions.move_to(HOME_Q, "return_home", self.cfg.transit_query(), gripper=gripper)
+        except EpisodeAborted:
+            return False
+        return True
+
     def pick(self, target: GraspTarget, label: str) -> bool:
         """Transit to the grasp's pre-grasp, come straight down, close, lift; whether the fingers
         closed on something (then the target rides on the hand)."""
@@ -87,10 +104,7 @@ class ChainPlanner:
         ex.hold(0.0, cfg.close_time)
         width = self._width()
         grasped = width > GRASP_MIN_WIDTH
-        self.report.add(Check(
-            f"grasp[{label}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
-            f"finger opening after closing on {label}", value=width, threshold=GRASP_MIN_WIDTH, unit="m",
-            margin=width - GRASP_MIN_WIDTH))
+        self.report.add(grasp_check(label, width))
         ex.straight(g.q_lift, f"lift[{label}]", near, gripper=0.0)
         if not grasped:
             ex.hold(GRIPPER_WIDTH_MAX, cfg.release_time)

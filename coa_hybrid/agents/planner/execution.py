@@ -9,7 +9,7 @@ import numpy as np
 
 from coa_hybrid.agents.base import Actuator, Robot
 from coa_hybrid.agents.planner.config import ExpertConfig
-from coa_hybrid.constants import PERTURBATION_SALT
+from coa_hybrid.constants import GRASP_MIN_WIDTH, PERTURBATION_SALT
 from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from planners.collision import CollisionQuery, CollisionWorld
@@ -47,6 +47,14 @@ def max_speed(points: np.ndarray, dt: float) -> float:
     if len(points) < 2:
         return 0.0
     return float(np.max(np.linalg.norm(np.diff(points, axis=0), axis=1)) / dt)
+
+
+def grasp_check(label: str, width: float) -> Check:
+    """The check that the fingers closed on something: their opening `width` [m] after closing."""
+    grasped = width > GRASP_MIN_WIDTH
+    return Check(f"grasp[{label}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
+                 f"finger opening after closing on {label}", value=width, threshold=GRASP_MIN_WIDTH, unit="m",
+                 margin=width - GRASP_MIN_WIDTH)
 
 
 class Executor:

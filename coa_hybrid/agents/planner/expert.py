@@ -16,7 +16,7 @@ import numpy as np
 
 from coa_hybrid.agents.base import Actuator
 from coa_hybrid.agents.planner.config import HOLD_TOLERANCE, ExpertConfig
-from coa_hybrid.agents.planner.execution import Executor, PlanStats
+from coa_hybrid.agents.planner.execution import Executor, grasp_check, PlanStats
 from coa_hybrid.agents.planner.grasps import GraspPlan, Grasps
 from coa_hybrid.agents.planner.motion import Motions
 from coa_hybrid.agents.planner.solver import PoseSolver
@@ -133,10 +133,7 @@ class PlannerExpert:
         grasped = width > GRASP_MIN_WIDTH
         if grasped:
             self.grasp_points[goal.obj] = np.vstack([env.tcp_pose()[:3, 3], env.finger_pad_positions()])
-        self.report.add(Check(
-            f"grasp[{goal.obj}]", "exec", "pass" if grasped else "fail", "OK" if grasped else "E_GRASP_MISSED",
-            f"finger opening after closing on {goal.obj}", value=width, threshold=GRASP_MIN_WIDTH, unit="m",
-            margin=width - GRASP_MIN_WIDTH))
+        self.report.add(grasp_check(goal.obj, width))
         ex.straight(g.q_lift, f"lift[{goal.obj}]", near, gripper=0.0)
         if not grasped:
             ex.hold(GRIPPER_WIDTH_MAX, cfg.release_time)
