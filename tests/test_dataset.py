@@ -363,10 +363,10 @@ def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_
     import imageio.v2 as imageio
 
     out = tmp_path / "run"
-    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "verified", "--checkpoint", str(ck),
-                 "--seed", "4", "--out", str(out), "--quiet", "--video"]) == 0
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "verified", "--world", "oracle",
+                 "--checkpoint", str(ck), "--seed", "4", "--out", str(out), "--quiet", "--video"]) == 0
     rep = json.loads((out / "episode_0000.json").read_text())
-    assert rep["run"]["mode"] == "verified"
+    assert rep["run"]["mode"] == "verified" and rep["run"]["world"] == "oracle"
     decisions = [a for a in rep["affordances"] if "filter" in a]
     assert decisions and all(set(a["verdicts"]) >= {"object", "grasp", "spatial", "movement"} for a in decisions)
     assert all(a["filter"]["code"] in ("OK", "R_ACTION_SMOOTHED") or a["filter"]["code"].startswith("E_ACTION")
@@ -383,6 +383,16 @@ def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_
     assert rep["outcome"]["success"] and not rep["outcome"]["violations"]
     # learned and verified chains side by side
     assert imageio.get_reader(str(out / "episode_0000.mp4")).get_data(0).shape == (512, 1024, 3)
+    # in the perceived world nothing of the noise policy's chain verifies: the planner has nothing to
+    # execute, the policy is asked again, and the episode fails honestly, without touching anything
+    out = tmp_path / "perceived"
+    assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "verified", "--checkpoint", str(ck),
+                 "--seed", "4", "--out", str(out), "--quiet"]) == 0
+    rep = json.loads((out / "episode_0000.json").read_text())
+    assert rep["run"]["world"] == "perceived" and rep["outcome"]["failure_category"] == "no_verified_chain"
+    assert not rep["outcome"]["collision"] and not rep["outcome"]["violations"] and not rep["outcome"]["disturbed"]
+    assert rep["execution"]["interventions"]["fallback_without_chain"] == 21
+    assert [s["finished_by"] for s in rep["execution"]["segments"]] == ["none"]
 
 
 def test_perturbed_demonstrations_record_the_clean_plan(data, tmp_path):
