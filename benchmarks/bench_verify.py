@@ -92,8 +92,9 @@ def chain_timings(env: Environment, panda, layouts: int) -> dict[str, list[float
     return out
 
 
-def _timed(obj, name: str, into: list[float]) -> None:
-    """Wrap obj.name so that each call's wall time [s] is appended to `into`."""
+def _timed(obj, name: str, into: dict[int, float], key) -> None:
+    """Wrap obj.name so that each call's wall time [s] is recorded under key() (the first call for
+    a key only: the planner's own perceptions in a fallback are not a decision's)."""
     inner = getattr(obj, name)
 
     def call(*a, **k):
@@ -101,30 +102,34 @@ def _timed(obj, name: str, into: list[float]) -> None:
         try:
             return inner(*a, **k)
         finally:
-            into.append(time.perf_counter() - t0)
+            into.setdefault(key(), time.perf_counter() - t0)
 
     setattr(obj, name, call)
 
 
 def decision_cost(env: Environment, panda, lp, world: str, seeds: range, sim_seconds: float) -> dict[str, list]:
-    """Per decision [s]: perception (perceived world only) and chain verification, as the agent runs."""
+    """Per decision [s]: perception (perceived world only: the views fused, the octrees rebuilt)
+    and chain verification, as the agent runs its episodes (with its fallbacks)."""
     out: dict[str, list] = {"perceive": [], "verify": [], "total": []}
     for seed in seeds:
         env.reset(seed)
         rep = SafetyReport(run={})
-        cfg = HybridConfig(patience=1e9, max_rejections=10 ** 9)  # the policy decides throughout
+        perceive: dict[int, float] = {}
+        verify: dict[int, float] = {}
         if world == "oracle":
-            agent = VerifiedAgent(env, rep, lp, panda=panda, instruction="clean the table", time_limit=sim_seconds,
-                                  config=cfg)
+            agent = VerifiedAgent(env, rep, lp, panda=panda, instruction="clean the table", time_limit=sim_seconds)
         else:
             agent = PerceivedAgent(Cell(env, env.success), rep, lp, panda=panda, instruction="clean the table",
-                                   label=object_word(env), time_limit=sim_seconds, config=cfg)
-            _timed(agent.world, "perceive", out["perceive"])
-        _timed(agent, "verify", out["verify"])
-        n = len(out["verify"])
+                                   label=object_word(env), time_limit=sim_seconds)
+            _timed(agent.world, "perceive", perceive, lambda: (agent.log.decisions, agent.in_fallback))
+        _timed(agent, "verify", verify, lambda: agent.log.decisions)
         agent.run()
-        per = out["perceive"][n:] if world == "perceived" else []
-        out["total"] += [v + (per[i] if per else 0.0) for i, v in enumerate(out["verify"][n:])]
+        for d, v in sorted(verify.items()):
+            p = perceive.get((d, False), 0.0)
+            out["verify"].append(v)
+            out["total"].append(v + p)
+            if world == "perceived":
+                out["perceive"].append(p)
     return out
 
 

@@ -83,7 +83,9 @@ def check_path(
     clearance_every: int | None = 4,
 ) -> PathCheck:
     """Re-check `path` (k, 7) at `resolution`, computing clearance on every `clearance_every`-th
-    state and on the first and last (None: on those two only)."""
+    state and on the first and last (None: on those two only; 0: on none, min_clearance nan, for
+    callers that only ask whether the path is free: a distance query to a point-cloud octree costs
+    ~2 ms)."""
     dense = densify(path, resolution)
     first_invalid = -1
     for i, q in enumerate(dense):
@@ -91,8 +93,8 @@ def check_path(
             first_invalid = i
             break
     every = len(dense) if clearance_every is None else max(1, clearance_every)
-    idx = sorted(set(range(0, len(dense), every)) | {len(dense) - 1})
-    best, pair = float("inf"), ("", "")
+    idx = [] if clearance_every == 0 else sorted(set(range(0, len(dense), every)) | {len(dense) - 1})
+    best, pair = (float("nan") if clearance_every == 0 else float("inf")), ("", "")
     for i in idx:
         d, p = world.clearance(dense[i], query)
         if d < best:

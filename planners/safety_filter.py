@@ -130,7 +130,7 @@ class SafetyFilter:
     def lookahead(self, p0: np.ndarray, motion: np.ndarray, query: CollisionQuery) -> PathCheck:
         """The collision check of a motion (N, 7) from p0 at the look-ahead margin."""
         return check_path(self.world, np.vstack([p0, motion]), _with_margin(query, self.cfg.lookahead_margin),
-                          resolution=self.cfg.resolution, clearance_every=None)
+                          resolution=self.cfg.resolution, clearance_every=0)
 
     @property
     def commanded(self) -> np.ndarray:
@@ -282,7 +282,7 @@ class SafetyFilter:
         self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
         lim = check_limits(np.vstack([p, sent]), self.dt, limits=self.limits)
         look = check_path(self.world, np.vstack([p, sent]), query, resolution=self.cfg.resolution,
-                          clearance_every=None) if query is not None else None
+                          clearance_every=0) if query is not None else None
         ok = look is None or look.ok
         return FilterResult(ok, "OK" if ok else "E_STOP_COLLISION", f"braking over {len(sent) * self.dt:.2f} s",
                             sent, np.empty(0), True, 0.0, lim, look)

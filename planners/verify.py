@@ -241,7 +241,8 @@ class ChainVerifier:
             g = solve_ik(self.panda, IKProblem(pose.grasp, q_pre), solver=cfg.ik_solver)
             if not g.ok:
                 return PoseSolution(None, "grasp unreachable")
-            chk = check_path(self.world, np.stack([q_pre, g.q]), near, resolution=cfg.resolution)
+            chk = check_path(self.world, np.stack([q_pre, g.q]), near, resolution=cfg.resolution,
+                             clearance_every=0)
             if not chk.ok:
                 return PoseSolution(None, f"approach collides near {chk.closest_pair[0]}-{chk.closest_pair[1]}")
             return PoseSolution(g.q, "")
@@ -354,7 +355,7 @@ class ChainVerifier:
         i = 1
         while i < len(qs):
             if qs[i] is not None and check_path(self.world, np.stack([path[-1], qs[i]]), query,
-                                                resolution=cfg.resolution, clearance_every=None).ok:
+                                                resolution=cfg.resolution, clearance_every=0).ok:
                 path.append(qs[i])
                 i += 1
                 continue
@@ -381,19 +382,15 @@ class ChainVerifier:
                            "no safe waypoint after the start: " + "; ".join(reasons), repaired=1.0)
         # the dense re-check of a re-planned path (OMPL checked its motions at its own resolution);
         # without re-planning every segment was already checked at this resolution
-        if replanned:
-            chk = check_path(self.world, q_path, query, resolution=cfg.resolution, clearance_every=16)
-            if not chk.ok:
-                return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
-                               repaired=1.0)
-            clearance = chk.min_clearance
-        else:
-            clearance = min(self.world.clearance(q, query)[0] for q in q_path)
+        if replanned and not check_path(self.world, q_path, query, resolution=cfg.resolution, clearance_every=0).ok:
+            return Verdict("movement", "rejected", "E_MOVEMENT_UNSAFE", "the refined path fails the dense re-check",
+                           repaired=1.0)
         tcp = np.array([self.panda.fk(q).translation for q in q_path])
         verified = resample_polyline(tcp, len(pts))
         frechet = discrete_frechet(pts, verified)
         share = float(np.mean(repaired[1:]))
         if not np.any(repaired):
+            clearance = min(self.world.clearance(q, query)[0] for q in q_path)
             return Verdict("movement", "accepted", "OK",
                            f"collision-free at {cfg.resolution} rad, clearance at the waypoints "
                            f"{clearance * 1000:.1f} mm", world=verified, q=q_path, repaired=0.0,

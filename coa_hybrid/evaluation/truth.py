@@ -79,7 +79,7 @@ class ProposalAudit:
         """Whether a joint path (k, 7) leaves the range or touches anything in one of `worlds`."""
         if np.any(path < FRANKA_LIMITS.q_min) or np.any(path > FRANKA_LIMITS.q_max):
             return True
-        return any(not check_path(w, path, TOUCH, resolution=CHECK_RESOLUTION, clearance_every=None).ok
+        return any(not check_path(w, path, TOUCH, resolution=CHECK_RESOLUTION, clearance_every=0).ok
                    for w in worlds)
 
     def _follow(self, points: np.ndarray, q0: np.ndarray) -> np.ndarray:

@@ -56,7 +56,7 @@ class Motions:
             T_up = T.copy()
             T_up[2, 3] += dz
             q_up = self.solver.solve(T_up, q, transit, max_jump=self.cfg.max_straight_jump).q
-            if q_up is not None and check_path(self.world, np.stack([q, q_up]), contact).ok:
+            if q_up is not None and check_path(self.world, np.stack([q, q_up]), contact, clearance_every=0).ok:
                 self.executor.straight(q_up, "retreat", contact, gripper=gripper)
                 return True
         return False
@@ -70,7 +70,7 @@ class Motions:
         through one waypoint with the TCP at one of `via_heights` above the midpoint of the two TCP
         positions. The same query gives the same path (OMPL's trees sweep differently each time)."""
         line = np.stack([q_start, q_goal])
-        if check_path(self.world, line, query, clearance_every=None).ok:
+        if check_path(self.world, line, query, clearance_every=0).ok:
             return line, "straight joint line"
         a, b = self.panda.fk(q_start), self.panda.fk(q_goal)
         yaw = tcp_yaw(b.homogeneous)
@@ -84,7 +84,7 @@ class Motions:
             if not (res.ok and self.world.is_valid(res.q, query)):
                 continue
             via = np.stack([q_start, res.q, q_goal])
-            if path_length(via) <= longest and check_path(self.world, via, query, clearance_every=None).ok:
+            if path_length(via) <= longest and check_path(self.world, via, query, clearance_every=0).ok:
                 return via, f"via the waypoint {np.round(mid, 3).tolist()}"
         return None, ""
 
@@ -127,7 +127,7 @@ class Motions:
         self.report.add(Check(f"plan[{name}]", "plan", "pass", "OK", how, value=float(len(res.path)),
                               unit="waypoints"))
         traj = self._time_path(res.path)
-        if traj is not None and not check_path(self.world, traj.q, query).ok:
+        if traj is not None and not check_path(self.world, traj.q, query, clearance_every=0).ok:
             traj = None  # the spline strayed off the checked path: exact straight segments instead
         if traj is None:
             limits = self.executor.limits

@@ -74,7 +74,7 @@ class PoseSolver:
         """`solve` for a short straight move from q_from: within `max_straight_jump` (times `scale`)
         of it, and its straight joint line free under `query` (else the reason `collides`)."""
         q, reason, err = self.solve(T_world_tcp, q_from, query, max_jump=scale * self.cfg.max_straight_jump)
-        if q is not None and not check_path(self.world, np.stack([q_from, q]), query).ok:
+        if q is not None and not check_path(self.world, np.stack([q_from, q]), query, clearance_every=0).ok:
             return PoseSolution(None, collides, err)
         return PoseSolution(q, reason, err)
 
