@@ -7,7 +7,9 @@ input (one line naming the valid choices, no traceback), 1 for an internal error
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import traceback
 from pathlib import Path
 
@@ -99,6 +101,8 @@ def _add_run(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     r.add_argument("--depth-noise", default="none", choices=DEPTH_NOISES,
                    help="what the depth cameras add: none (exact, the default) or realsense (docs/cli.md)")
     _decoding_arguments(r)
+    r.add_argument("--resume", action="store_true",
+                   help="complete the run in --out (the same command; only the episodes it lacks are run)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -211,6 +215,8 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     a.add_argument("--worlds", type=_csv(WORLDS), default=("perceived",),
                    help=f"the verified rows' worlds, comma-separated, from {','.join(WORLDS)} (default perceived)")
     a.add_argument("--depth-noise", default="none", choices=DEPTH_NOISES, help="as for `run`")
+    a.add_argument("--resume", action="store_true",
+                   help="complete the ablation in --out (the same command; only the episodes it lacks are run)")
     _decoding_arguments(a)
     a.add_argument("--quiet", action="store_true")
     k = sub.add_parser("checkpoint", help="describe a policy checkpoint; with decoding flags, keep them as its decoding")
@@ -244,7 +250,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes,
                     seed=args.seed, out=args.out, video=args.video, quiet=args.quiet, instruction=args.instruction,
                     checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args), world=args.world,
-                    depth_noise=args.depth_noise)
+                    depth_noise=args.depth_noise, resume=args.resume)
     out, s = run(cfg)
     print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
@@ -261,7 +267,8 @@ def _cmd_ablate(args: argparse.Namespace) -> int:
     cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
                        checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
-                       decoding=_decoding(args), worlds=args.worlds, depth_noise=args.depth_noise)
+                       decoding=_decoding(args), worlds=args.worlds, depth_noise=args.depth_noise,
+                       resume=args.resume)
     out, doc = ablate(cfg)
     print((out / "ablation.md").read_text().rstrip())
     print(f"tables and plot in {out}")
@@ -350,9 +357,12 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
         _, state, _ = load_checkpoint(args.path)
     except CheckpointError as exc:
         raise UserInputError(str(exc)) from None
+    lp = load_policy(args.path)
+    if named is not None:
+        lp.check_decoding(named)  # never keep a decoding every later run would refuse
     if named is not None or args.default_decoding:
         save_decoding(args.path, named or Decoding())
-    lp = load_policy(args.path)
+        lp = load_policy(args.path)
     cfg = lp.policy.cfg
     val = next((e["val_total"] for e in reversed(state.get("log", [])) if e.get("val_total") is not None), None)
     decoding = lp.decoding or Decoding()
@@ -378,7 +388,14 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
+def _interrupt(signum, frame) -> None:
+    """SIGTERM is handled as SIGINT: what was finished is kept and summarised."""
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
         args = build_parser().parse_args(argv)
         commands = {"run": _cmd_run, "collect": _cmd_collect, "dataset": _cmd_dataset, "show": _cmd_show,
@@ -389,11 +406,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"coa-hybrid: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("coa-hybrid: interrupted", file=sys.stderr)
+        print("coa-hybrid: interrupted; the episodes finished are kept and summarised (`run` and `ablate`: "
+              "the same command with --resume completes them)", file=sys.stderr)
         return 130
     except Exception:  # noqa: BLE001 - the one place that turns a bug into exit code 1
         traceback.print_exc()
         return 1
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def entry() -> None:

@@ -21,6 +21,11 @@ class UnsafeCommandError(CoaError):
     """A command that would leave the robot's limits or is not finite; never clamped silently."""
 
 
+class TimeUp(CoaError):
+    """The episode's time limit came before a control step; the episode ends with `timeout`
+    wherever the agent is (checked by the `Actuator`, so it holds in every mode)."""
+
+
 class EpisodeAborted(CoaError):
     """A check failed inside an agent; the episode ends with verdict `aborted` and this category."""
 
@@ -36,6 +41,7 @@ __all__ = [
     "InvalidFrame",
     "PlanningError",
     "RobotDescriptionError",
+    "TimeUp",
     "UnknownTaskError",
     "UnsafeCommandError",
     "UserInputError",

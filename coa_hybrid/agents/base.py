@@ -9,6 +9,7 @@ from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
+from coa_hybrid.errors import TimeUp
 from coa_hybrid.report import FailureCategory, SafetyReport
 from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import Environment
@@ -18,6 +19,9 @@ class Robot(Protocol):
     """What the planner's parts need of the robot: the simulator's `Environment` or a `Cell`."""
 
     seed: int
+
+    @property
+    def t(self) -> float: ...
 
     @property
     def control_dt(self) -> float: ...
@@ -33,15 +37,19 @@ class Robot(Protocol):
 
 class Actuator:
     """Sends one control step to the robot (a `Cell`, or the `Environment` for the planner's
-    oracle), then tells the episode's observers (`on_step`)."""
+    oracle), then tells the episode's observers (`on_step`). No step starts at or after the
+    `deadline` [s] of the episode's clock (None: no limit): `send` raises `TimeUp` instead."""
 
     def __init__(self, robot: Cell | Environment):
         self.robot = robot
         self.on_step: Callable[[], None] | None = None
+        self.deadline: float | None = None
         self._recent: deque = deque(maxlen=3)
 
     def send(self, q: np.ndarray, gripper: float) -> None:
         """Joint targets q (7,) [rad] and the gripper width [m] for one control step."""
+        if self.deadline is not None and self.robot.t >= self.deadline - 1e-9:  # t sums control_dt steps
+            raise TimeUp(f"the time limit of {self.deadline:g} s is reached")
         self.robot.step(np.concatenate([q, [gripper]]))
         self._recent.append(np.array(q, float))
         if self.on_step is not None:
@@ -74,13 +82,17 @@ class EpisodeEnd(NamedTuple):
 
 def decision_loop(cell: Cell, time_limit: float, decide: Callable[[], EpisodeEnd | None]
                   ) -> FailureCategory | None:
-    """Call `decide` until the harness ends the episode, a decision does, or the time [s] is up."""
-    while not cell.done():
-        if cell.t >= time_limit:
-            return FailureCategory.TIMEOUT
-        end = decide()
-        if end is not None:
-            return end.failure
+    """Call `decide` until the harness ends the episode, a decision does, or the time [s] is up
+    (between decisions, or within one at the actuator's deadline)."""
+    try:
+        while not cell.done():
+            if cell.t >= time_limit:
+                return FailureCategory.TIMEOUT
+            end = decide()
+            if end is not None:
+                return end.failure
+    except TimeUp:
+        return FailureCategory.TIMEOUT
     return None
 
 
@@ -98,6 +110,7 @@ class Agent(Protocol):
     `holding`, `intended_q` (7,), `grasp_points` (object -> (3, 3)) and `recording`."""
 
     actuator: Actuator
+    time_limit: float  # the episode's [s] (the runner sets it as the actuator's deadline)
     stats: Any  # PlanStats of the segments the planner executed
     interventions: dict[str, int]
     intervention_total: int

@@ -71,15 +71,7 @@ class PolicyAgent:
         if tuple(cell.image_wh) != tuple(loaded.image_wh):
             raise UserInputError(f"the policy was trained on {loaded.image_wh} images, the environment renders "
                                  f"{cell.image_wh[0]}x{cell.image_wh[1]}")
-        horizon = loaded.policy.cfg.horizon
-        if decoding.execute > horizon:
-            raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {horizon} actions; "
-                                 f"valid: 1..{horizon}")
-        if decoding.track and not (loaded.policy.cfg.uses_affordances and loaded.policy.cfg.dynamic_selection):
-            raise UserInputError(f"--track follows the object while the chain selects it: it needs a policy with "
-                                 f"affordances and dynamic selection, not {loaded.path} (variant "
-                                 f"{loaded.policy.cfg.variant}, selection "
-                                 f"{'on' if loaded.policy.cfg.dynamic_selection else 'off'}); use --track 0")
+        loaded.check_decoding(decoding)
         self.cell, self.report, self.lp = cell, report, loaded
         self.decoding = decoding
         # the previous chunk's unexecuted actions (absolute) and the time they start at, for

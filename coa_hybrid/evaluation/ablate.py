@@ -53,6 +53,7 @@ class AblateConfig:
     decoding: Decoding | None = None  # the policy rows' decoding (the same for all); None: each checkpoint's own
     worlds: tuple[str, ...] = ("perceived",)  # the worlds of the verified rows (agents.modes.WORLDS)
     depth_noise: str = "none"  # what every row's depth cameras add (sim.noise.DEPTH_NOISES)
+    resume: bool = False  # complete the ablation in `out` (the same settings; the missing episodes only)
 
     def __post_init__(self) -> None:
         bad = [w for w in self.worlds if w not in WORLDS]
@@ -130,24 +131,29 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
     return row, rep, time.perf_counter() - t0
 
 
-def _run_jobs(cfg: AblateConfig, jobs: list[tuple]) -> tuple[dict[int, dict[int, dict]], dict[int, float]]:
-    """Every job's report by row and seed, and each row's wall time [s]."""
-    results: dict[int, dict[int, dict]] = {}
+def _run_jobs(cfg: AblateConfig, jobs: list[tuple], write) -> dict[int, float]:
+    """Run the jobs; `write(row, report)` as each finishes. Each row's wall time [s]."""
     walls: dict[int, float] = {}
     bar = tqdm(total=len(jobs), desc=f"ablate {cfg.task}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
-    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 else None
+    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 and jobs else None
     it = pool.imap_unordered(_episode, jobs) if pool is not None else map(_episode, jobs)
     try:
         for row, rep, wall in it:
-            results.setdefault(row, {})[rep["run"]["seed"]] = rep
+            write(row, rep)
             walls[row] = walls.get(row, 0.0) + wall
             bar.update(1)
+    except BaseException:
+        if pool is not None:
+            pool.terminate()  # an interruption stops the workers too
+            pool.join()
+            pool = None
+        raise
     finally:
         bar.close()
         if pool is not None:
             pool.close()
             pool.join()
-    return results, walls
+    return walls
 
 
 def row_name(mode: str, variant: str, world: str) -> str:
@@ -158,16 +164,15 @@ def row_name(mode: str, variant: str, world: str) -> str:
 
 
 def _table_row(cfg: AblateConfig, key: tuple[str, str, str], reports: list[dict], wall: float, run_dir: Path,
-               info: dict) -> dict[str, Any]:
-    """Write a row's run directory; its line of the table."""
+               info: dict, interrupted: bool) -> dict[str, Any]:
+    """Write a row's summary; its line of the table."""
     mode, variant, world = key
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for i, rep in enumerate(reports):
-        write_json(run_dir / f"episode_{i:04d}.json", rep)
     steps = sum(rep["execution"]["steps"] for rep in reports)
     summary = summarize(reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles,
                         seeds=[r["run"]["seed"] for r in reports], mean_step_hz=steps / wall if wall > 0 else 0.0,
                         env=info)
+    if interrupted:
+        summary["interrupted"] = True
     write_json(run_dir / "summary.json", summary)
     (run_dir / "summary.md").write_text(summary_markdown(summary, reports))
     lo, hi = wilson_interval(summary["successes"], len(reports))
@@ -195,31 +200,63 @@ def _paired(outcomes: dict[tuple[str, str, str], list[bool]]) -> list[dict[str, 
 
 
 def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
-    """Run every row on the same seeds; write each row's run directory, ablation.json/.md/.png."""
-    from coa_hybrid.evaluation.runner import environment_info, prepare_out
+    """Run every row on the same seeds; write each row's run directory, ablation.json/.md/.png.
+
+    The output directory is owned by this process (`RunDirectory`); each episode's report is
+    written as it finishes, so `cfg.resume` runs only the missing ones. Interrupted, the tables are
+    written over the seeds every row finished, marked `interrupted`, before the interruption goes on."""
+    from coa_hybrid.evaluation.rundir import RunDirectory, settings_json
 
     rows = cfg.rows()
     ckpts = {v: str(cfg.checkpoint_for(v)) for m, v, _ in rows if m != "planner"}
-    out = prepare_out(cfg.out if cfg.out is not None else Path("runs") / f"ablate-{cfg.task}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if (out / "ablation.json").exists():
-        raise UserInputError(f"output directory {out} already holds an ablation; choose another --out")
+    out = Path(cfg.out if cfg.out is not None else Path("runs") / f"ablate-{cfg.task}-{time.strftime('%Y%m%d-%H%M%S')}")
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding, cfg.depth_noise)
-            for r, (m, v, w) in enumerate(rows) for s in seeds]
-    results, walls = _run_jobs(cfg, jobs)
+    index = {s: i for i, s in enumerate(seeds)}
+    with RunDirectory(out, settings_json(cfg), resume=cfg.resume, kind="ablation") as rd:
+        results = {r: {seeds[i]: rep for i, rep in rd.finished(seeds, row_name(*key)).items()}
+                   for r, key in enumerate(rows)}
+        jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding, cfg.depth_noise)
+                for r, (m, v, w) in enumerate(rows) for s in seeds if s not in results[r]]
+
+        def write(r: int, rep: dict) -> None:
+            seed = rep["run"]["seed"]
+            folder = out / row_name(*rows[r])
+            folder.mkdir(exist_ok=True)
+            write_json(folder / f"episode_{index[seed]:04d}.json", rep)
+            results[r][seed] = rep
+
+        try:
+            walls = _run_jobs(cfg, jobs, write)
+        except KeyboardInterrupt:
+            complete = [s for s in seeds if all(s in results[r] for r in range(len(rows)))]
+            if complete:
+                _write_tables(cfg, rows, results, {}, complete, ckpts, out, interrupted=True)
+            raise
+        doc = _write_tables(cfg, rows, results, walls, seeds, ckpts, out)
+    return out, doc
+
+
+def _write_tables(cfg: AblateConfig, rows: list[tuple[str, str, str]], results: dict[int, dict[int, dict]],
+                  walls: dict[int, float], seeds: list[int], ckpts: dict[str, str], out: Path,
+                  interrupted: bool = False) -> dict[str, Any]:
+    """Each row's summary, ablation.json/.md/.png over `seeds`."""
+    from coa_hybrid.evaluation.runner import environment_info
+
     info = environment_info()
     table, outcomes = [], {}
     for r, key in enumerate(rows):
         reports = [results[r][s] for s in seeds]
-        table.append(_table_row(cfg, key, reports, walls[r], out / row_name(*key), info))
+        table.append(_table_row(cfg, key, reports, walls.get(r, 0.0), out / row_name(*key), info, interrupted))
         outcomes[key] = [bool(rep["outcome"]["success"]) for rep in reports]
-    doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": cfg.episodes, "seeds": seeds,
+    doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": len(seeds), "seeds": seeds,
            "depth_noise": cfg.depth_noise, "rows": table,
            "paired": _paired(outcomes), "checkpoints": ckpts, "workers": cfg.workers, "env": info}
+    if interrupted:
+        doc["interrupted"] = True
     write_json(out / "ablation.json", doc)
     (out / "ablation.md").write_text(ablation_markdown(doc))
     plot_ablation(doc, out / "ablation.png")
-    return out, doc
+    return doc
 
 
 def _share(row: dict, part: str, whole: str) -> str:
@@ -239,7 +276,8 @@ def _segments(row: dict) -> str:
 
 def ablation_markdown(doc: dict) -> str:
     lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles), "
-             f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}", "",
+             f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}"
+             + (" (interrupted: the seeds every row finished)" if doc.get("interrupted") else ""), "",
              "| mode | variant | world | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "
              "interventions | segments: policy / fallback | episodes without fallback | unsafe proposals caught | "
              "safe proposals rejected | steps/s | first closing [mm] | Fréchet [m] | waypoints repaired | "

@@ -22,6 +22,7 @@ from coa_hybrid.agents.dagger import DaggerConfig
 from coa_hybrid.agents.modes import MODES, Episode, Mode
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.errors import ConfigError, UserInputError
+from coa_hybrid.evaluation.rundir import RunDirectory, settings_json
 from coa_hybrid.evaluation.summary import summarize, summary_markdown
 from coa_hybrid.evaluation.truth import ProposalAudit
 from coa_hybrid.evaluation.video import RolloutRecorder
@@ -67,6 +68,7 @@ class RunConfig:
     decoding: Decoding | None = None
     world: str | None = None  # the world the agent checks against (agents.modes.WORLDS); None: the mode's
     depth_noise: str = "none"  # what the depth sensor adds (sim.noise.DEPTH_NOISES)
+    resume: bool = False  # complete the run in `out` (the same settings; the missing episodes only)
 
     def __post_init__(self) -> None:
         if self.time_limit is not None and not self.time_limit > 0:
@@ -131,15 +133,6 @@ def _default_out(cfg: RunConfig) -> Path:
     return Path("runs") / f"{cfg.task}-{cfg.mode}-{stamp}"
 
 
-def prepare_out(out: Path) -> Path:
-    """Create the run directory; refuse one that already holds a run (never overwrite data)."""
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.glob("episode_*.json")) or (out / "summary.json").exists()):
-        raise UserInputError(f"output directory {out} already holds a run; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
 def _start_report(env: Environment, seed: int, cfg: RunConfig, instruction: str, policy: LoadedPolicy | None,
                   sha: str, env_info: dict) -> SafetyReport:
     """The report's run block and its input checks."""
@@ -157,7 +150,8 @@ def _start_report(env: Environment, seed: int, cfg: RunConfig, instruction: str,
     if policy is None:
         report.add(Check("checkpoint", "input", "skipped", "OK", f"{cfg.mode} mode uses no learned model"))
     else:
-        report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.path}"))
+        report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.name} "
+                           f"(weights sha256 {policy.sha256[:12]})"))
     return report
 
 
@@ -266,6 +260,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda: Pinocchio
     agent = mode.build(Episode(env, report, panda, seed, instruction, cfg.time_limit, cfg.expert_config(),
                                cfg.dagger, policy, cfg.decoding_for(policy)[0], cfg.world_name, audit,
                                cfg.depth_noise))
+    agent.actuator.deadline = agent.time_limit
+    report.run["time_limit_s"] = agent.time_limit
     failure = _act(agent, env, report, observers)
     mon, dt = env.monitor, env.config.control_dt
     commanded = add_command_check(report, "exec_commands", "every command sent", mon.commanded, dt)
@@ -292,47 +288,86 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda: Pinocchio
     return report.to_dict()
 
 
-def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
-    """Run `cfg.episodes` rollouts; write episode reports, summary.json and summary.md. Returns (out, summary)."""
-    task = make_task(cfg.task, obstacles=cfg.obstacles)
-    out = prepare_out(cfg.out if cfg.out is not None else _default_out(cfg))
-    env = Environment(task, EnvConfig())
-    panda = load_pinocchio_panda()
-    policy = None
-    if MODES[cfg.mode].policy:
-        ckpt = cfg.checkpoint if cfg.checkpoint is not None else BUNDLED_CHECKPOINT
-        if not Path(ckpt).exists():
-            raise UserInputError(f"--mode {cfg.mode} needs a checkpoint: none at {ckpt}; train one with "
-                                 "`coa-hybrid train` and pass --checkpoint PATH")
-        policy = load_policy(Path(ckpt))
-    sha, info = git_sha(), environment_info()
-    reports, steps, wall = [], 0, 0.0
-    seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    bar = tqdm(seeds, desc=f"{cfg.task} {cfg.mode}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
-    for i, seed in enumerate(bar):
-        t0 = time.perf_counter()
-        observers = []
-        if cfg.video:
-            video = out / f"episode_{i:04d}.mp4"
-            # learned mode: the policy's label camera, at a multiple of its image size, so the
-            # predicted chain (in that camera's pixels) lands where the policy put it
-            view = dict(camera="overview") if cfg.mode == "planner" else dict(
-                camera=policy.label_camera, width=4 * policy.image_wh[0], height=4 * policy.image_wh[1])
-            observers.append(lambda e, video=video, seed=seed, view=view: RolloutRecorder(
-                e, label=f"{cfg.task} {cfg.mode} seed {seed}", path=video, **view))
-        rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers, policy=policy)
-        wall += time.perf_counter() - t0
-        steps += rep["execution"]["steps"]
-        write_json(out / f"episode_{i:04d}.json", rep)
-        reports.append(rep)
-        bar.set_postfix(success=f"{sum(r['outcome']['success'] for r in reports)}/{len(reports)}")
-    env.close()
+def _load_run_policy(cfg: RunConfig) -> LoadedPolicy | None:
+    """The policy of a policy mode (the bundled checkpoint unless --checkpoint), with its decoding
+    checked; None in planner mode."""
+    if not MODES[cfg.mode].policy:
+        return None
+    ckpt = cfg.checkpoint if cfg.checkpoint is not None else BUNDLED_CHECKPOINT
+    if not Path(ckpt).exists():
+        raise UserInputError(f"--mode {cfg.mode} needs a checkpoint: none at {ckpt}; train one with "
+                             "`coa-hybrid train` and pass --checkpoint PATH")
+    policy = load_policy(Path(ckpt))
+    policy.check_decoding(cfg.decoding_for(policy)[0])
+    return policy
+
+
+def write_summary(out: Path, cfg: RunConfig, reports: list[dict], seeds: list[int], steps: int, wall: float,
+                  info: dict, interrupted: bool = False) -> dict[str, Any]:
+    """summary.json and summary.md over the episodes finished (`interrupted`: not all of them)."""
     summary = summarize(reports, task=cfg.task, mode=cfg.mode, obstacles=cfg.obstacles, seeds=seeds,
                         mean_step_hz=steps / wall if wall > 0 else 0.0, env=info)
     summary["wall_time_s"] = round(wall, 3)
     summary["simulated_time_s"] = round(sum(r["execution"]["duration_s"] for r in reports), 3)
+    if interrupted:
+        summary["interrupted"] = True
     write_json(out / "summary.json", summary)
     (out / "summary.md").write_text(summary_markdown(summary, reports))
+    return summary
+
+
+def _video_observer(cfg: RunConfig, policy: LoadedPolicy | None, path: Path, seed: int) -> Observer:
+    """An observer that writes the episode's video with the overlays drawn in."""
+    # learned mode: the policy's label camera, at a multiple of its image size, so the
+    # predicted chain (in that camera's pixels) lands where the policy put it
+    view = dict(camera="overview") if policy is None else dict(
+        camera=policy.label_camera, width=4 * policy.image_wh[0], height=4 * policy.image_wh[1])
+    return lambda e: RolloutRecorder(e, label=f"{cfg.task} {cfg.mode} seed {seed}", path=path, **view)
+
+
+def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
+    """Run `cfg.episodes` rollouts; write episode reports, summary.json and summary.md. Returns (out, summary).
+
+    The run directory is owned by this process (`RunDirectory`); `cfg.resume` runs only the
+    episodes it lacks. Interrupted (SIGINT, or SIGTERM as the command line maps it), the summary is
+    written over the episodes finished, marked `interrupted`, before the interruption goes on."""
+    task = make_task(cfg.task, obstacles=cfg.obstacles)
+    policy = _load_run_policy(cfg)
+    out = Path(cfg.out if cfg.out is not None else _default_out(cfg))
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    with RunDirectory(out, settings_json(cfg), resume=cfg.resume) as rd:
+        done = rd.finished(seeds)
+        env = Environment(task, EnvConfig())
+        panda = load_pinocchio_panda()
+        sha, info = git_sha(), environment_info()
+        reports, steps, wall = dict(done), 0, 0.0
+
+        def finished() -> tuple[list[dict], list[int]]:
+            keys = sorted(reports)
+            return [reports[i] for i in keys], [seeds[i] for i in keys]
+
+        bar = tqdm(total=len(seeds), initial=len(done), desc=f"{cfg.task} {cfg.mode}", unit="ep",
+                   disable=cfg.quiet, dynamic_ncols=True)
+        try:
+            for i, seed in enumerate(seeds):
+                if i in done:
+                    continue
+                t0 = time.perf_counter()
+                observers = [_video_observer(cfg, policy, out / f"episode_{i:04d}.mp4", seed)] if cfg.video else []
+                rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers,
+                                  policy=policy)
+                wall += time.perf_counter() - t0
+                steps += rep["execution"]["steps"]
+                write_json(out / f"episode_{i:04d}.json", rep)
+                reports[i] = rep
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r['outcome']['success'] for r in reports.values())}/{len(reports)}")
+        except KeyboardInterrupt:
+            if reports:
+                write_summary(out, cfg, *finished(), steps, wall, info, interrupted=True)
+            raise
+        finally:
+            bar.close()
+            env.close()
+        summary = write_summary(out, cfg, *finished(), steps, wall, info)
     return out, summary
-
-

@@ -33,6 +33,28 @@ class LoadedPolicy:
     sha256: str  # of the weights file, for the reports
     decoding: Decoding | None = None  # the one the checkpoint keeps (decoding.DECODING_FILE), if any
 
+    @property
+    def name(self) -> str:
+        """The checkpoint as the reports name it: its path inside the checkout, else its folder's
+        name (a report's bytes do not depend on where the project lives)."""
+        root = BUNDLED_CHECKPOINT.parents[1]
+        try:
+            return self.path.resolve().relative_to(root).as_posix()
+        except ValueError:
+            return self.path.resolve().name
+
+    def check_decoding(self, decoding: Decoding) -> None:
+        """A one-line error for a decoding this policy cannot run (a chunk executed past its end,
+        tracking without the chain that selects the object)."""
+        cfg = self.policy.cfg
+        if decoding.execute > cfg.horizon:
+            raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {cfg.horizon} "
+                                 f"actions; valid: 1..{cfg.horizon}")
+        if decoding.track and not (cfg.uses_affordances and cfg.dynamic_selection):
+            raise UserInputError(f"--track follows the object while the chain selects it: it needs a policy with "
+                                 f"affordances and dynamic selection, not {self.name} (variant {cfg.variant}, "
+                                 f"selection {'on' if cfg.dynamic_selection else 'off'}); use --track 0")
+
 def load_policy(path: Path) -> LoadedPolicy:
     """A checkpoint written by `coa-hybrid train`, ready to act; one-line errors for bad folders."""
     try:

@@ -21,7 +21,7 @@ from coa_hybrid.agents.planner.grasps import GraspPlan, Grasps
 from coa_hybrid.agents.planner.motion import Motions
 from coa_hybrid.agents.planner.solver import PoseSolver
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
-from coa_hybrid.errors import EpisodeAborted
+from coa_hybrid.errors import EpisodeAborted, TimeUp
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE, mirror_shapes
@@ -99,14 +99,14 @@ class PlannerExpert:
                 attempts[goal.obj] = attempts.get(goal.obj, 0) + 1
                 if attempts[goal.obj] > self.cfg.max_attempts:
                     raise EpisodeAborted(FailureCategory.PICK_FAILED)
-                if env.t > self.time_limit:
-                    raise EpisodeAborted(FailureCategory.TIMEOUT)
                 if self.pick(goal):
                     self.place(goal)
             self.target = None
             self.motions.move_to(HOME_Q, "return_home", self.cfg.transit_query())
         except EpisodeAborted as e:
             return e.category
+        except TimeUp:
+            return FailureCategory.TIMEOUT
         return None
 
     def direct_grasp(self, obj: str) -> GraspPlan | None:
