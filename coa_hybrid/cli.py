@@ -345,7 +345,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_checkpoint(args: argparse.Namespace) -> int:
-    from coa_hybrid.policy.loading import load_policy
+    from coa_hybrid.policy.loading import check_decoding, load_policy
     from coa_hybrid.policy.decoding import Decoding, save_decoding
     from models.checkpoint import CheckpointError, load_checkpoint
 
@@ -354,15 +354,14 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
         raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples, "
                              "--in-range and --track")
     try:  # a folder that is not a checkpoint gets nothing written (a malformed decoding file may be replaced)
-        _, state, _ = load_checkpoint(args.path)
+        policy, state, _ = load_checkpoint(args.path)
     except CheckpointError as exc:
         raise UserInputError(str(exc)) from None
-    lp = load_policy(args.path)
     if named is not None:
-        lp.check_decoding(named)  # never keep a decoding every later run would refuse
+        check_decoding(policy.cfg, named, str(args.path))  # never keep a decoding every later run would refuse
     if named is not None or args.default_decoding:
         save_decoding(args.path, named or Decoding())
-        lp = load_policy(args.path)
+    lp = load_policy(args.path)
     cfg = lp.policy.cfg
     val = next((e["val_total"] for e in reversed(state.get("log", [])) if e.get("val_total") is not None), None)
     decoding = lp.decoding or Decoding()

@@ -33,7 +33,14 @@ class PerceptionConfig:
     """resolution: the voxel (octree leaf) size [m]; self_margin: the robot's geometry inflated by
     this for its self filter [m]; table_z: the table plane's height [m] and table_margin: points
     this close above it are the table's [m]; max_depth: depth beyond this is not used [m];
-    see_through: a stored voxel is dropped when a view sees this far beyond it [m]."""
+    see_through: a stored voxel is dropped when a view sees this far beyond it [m].
+
+    For a noisy sensor, depth_sigma is its stated axial noise (standard deviation depth_sigma * z^2
+    [m] at depth z, from its datasheet; 0: exact depth). Then a pixel whose depth differs from each
+    of its four neighbours by more than max(speckle_jump, 4 sigma) is a speckle or a flying pixel
+    (mixed between a foreground and a background) and is not used; the table claims the points
+    within table_margin + 3 sigma of its plane, and the robot's self filter grows by 3 sigma and
+    removes the robot's shadow (`SelfFilter.shadowed`)."""
 
     resolution: float = 0.01
     self_margin: float = 0.01
@@ -41,23 +48,52 @@ class PerceptionConfig:
     table_margin: float = 0.005
     max_depth: float = 2.5
     see_through: float = 0.02
+    depth_sigma: float = 0.0
+    speckle_jump: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("resolution", "self_margin", "table_margin", "max_depth", "see_through"):
+        for name in ("resolution", "self_margin", "table_margin", "max_depth", "see_through", "speckle_jump"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ConfigError(f"{name} must be a finite value > 0, got {v}")
+        if not (np.isfinite(self.depth_sigma) and self.depth_sigma >= 0):
+            raise ConfigError(f"depth_sigma must be a finite value >= 0 (0: exact depth), got {self.depth_sigma}")
+
+    def sigma(self, z: np.ndarray) -> np.ndarray:
+        """The sensor's axial noise [m] at depths z [m]."""
+        return self.depth_sigma * np.asarray(z, float) ** 2
+
+    def table_claims(self, heights: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """(N,) bool: which points, at heights [m] seen at depths z [m], the table's plane explains."""
+        return np.asarray(heights) <= self.table_z + self.table_margin + 3.0 * self.sigma(z)
 
 
-def depth_points(camera: PinholeCamera, depth: np.ndarray, max_depth: float = np.inf) -> np.ndarray:
+def depth_points(camera: PinholeCamera, depth: np.ndarray, max_depth: float = np.inf,
+                 keep: np.ndarray | None = None) -> np.ndarray:
     """World points (N, 3) [m] of every pixel of a depth image (H, W) [m] with a finite depth in
-    (0, max_depth)."""
+    (0, max_depth) (and where `keep` (H, W) is True)."""
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w]
     z = depth.reshape(-1).astype(float)
     ok = np.isfinite(z) & (z > 0) & (z < max_depth)
+    if keep is not None:
+        ok &= np.asarray(keep, bool).reshape(-1)
     uv = np.column_stack([u.reshape(-1), v.reshape(-1)]).astype(float)[ok] + 0.5  # pixel centres
     return camera.unproject(uv, z[ok])
+
+
+def speckle_free(depth: np.ndarray, config: PerceptionConfig) -> np.ndarray:
+    """(H, W) bool: the pixels whose depth some 4-neighbour confirms (within max(speckle_jump,
+    4 sigma)); a speckle or a flying pixel between a foreground and a background matches none."""
+    d = np.where(np.isfinite(depth) & (depth > 0), np.asarray(depth, float), np.nan)
+    jump = np.maximum(config.speckle_jump, 4.0 * config.sigma(np.nan_to_num(d)))
+    padded = np.pad(d, 1, constant_values=np.nan)
+    confirmed = np.zeros(d.shape, bool)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        n = padded[dy:dy + d.shape[0], dx:dx + d.shape[1]]
+        with np.errstate(invalid="ignore"):
+            confirmed |= np.abs(n - d) <= jump
+    return confirmed
 
 
 class SelfFilter:
@@ -91,24 +127,70 @@ class SelfFilter:
                     poses[i][:3, 3] += shift
         return [(o.geometry, T) for o, T in zip(self._objects, poses)]
 
-    def inside(self, points: np.ndarray, q: np.ndarray, fingers: np.ndarray | None = None) -> np.ndarray:
-        """(N,) bool: which points (N, 3) [m] lie inside the inflated robot."""
+    def inside(self, points: np.ndarray, q: np.ndarray, fingers: np.ndarray | None = None,
+               extra: np.ndarray | float = 0.0) -> np.ndarray:
+        """(N,) bool: which points (N, 3) [m] lie inside the inflated robot, each point's inflation
+        grown by `extra` (N,) [m] (a noisy point's uncertainty)."""
         pts = np.asarray(points, float).reshape(-1, 3)
         out = np.zeros(len(pts), bool)
         for (geo, T), pad in zip(self.placements(q, fingers), self._padding):
             local = (pts - T[:3, 3]) @ T[:3, :3]
-            m = self.margin + pad
+            m = self.margin + pad + np.broadcast_to(np.asarray(extra, float), (len(pts),))
             if isinstance(geo, coal.Capsule):
                 on_axis = np.zeros_like(local)
                 on_axis[:, 2] = np.clip(local[:, 2], -geo.halfLength, geo.halfLength)
                 out |= np.linalg.norm(local - on_axis, axis=1) <= geo.radius + m
             elif isinstance(geo, coal.Box):
-                out |= np.all(np.abs(local) <= np.asarray(geo.halfSide) + m, axis=1)
+                out |= np.all(np.abs(local) <= np.asarray(geo.halfSide) + m[:, None], axis=1)
             elif isinstance(geo, coal.Sphere):
                 out |= np.linalg.norm(local, axis=1) <= geo.radius + m
             else:  # pragma: no cover - the Panda's collision model holds capsules and boxes only
                 raise TypeError(f"self filter: no rule for {type(geo).__name__}")
         return out
+
+
+    def shadowed(self, points: np.ndarray, origin: np.ndarray, q: np.ndarray, fingers: np.ndarray | None = None,
+                 extra: np.ndarray | float = 0.0) -> np.ndarray:
+        """(N,) bool: which points (N, 3) [m] the camera at `origin` (3,) sees past the inflated
+        robot: the ray to them grazes it (as MoveIt's self filter removes the robot's shadow). A
+        noisy sensor's pixels at the robot's silhouette mix the robot's depth with what lies
+        behind it; these are such points. Boxes are taken as their circumscribed spheres; a body
+        the camera is on (within its inflation) casts no shadow."""
+        pts = np.asarray(points, float).reshape(-1, 3)
+        c = np.asarray(origin, float)
+        out = np.zeros(len(pts), bool)
+        for (geo, T), pad in zip(self.placements(q, fingers), self._padding):
+            m = self.margin + pad + np.broadcast_to(np.asarray(extra, float), (len(pts),))
+            if isinstance(geo, coal.Capsule):
+                axis = T[:3, 2] * geo.halfLength
+                a, b, r = T[:3, 3] - axis, T[:3, 3] + axis, geo.radius
+            else:
+                half = np.asarray(geo.halfSide) if isinstance(geo, coal.Box) else np.zeros(3)
+                a = b = T[:3, 3]
+                r = float(np.linalg.norm(half)) + (geo.radius if isinstance(geo, coal.Sphere) else 0.0)
+            if _segment_distance(c, c[None], a, b)[0] <= r + self.margin + pad:
+                continue  # the camera rides on this body (the wrist camera): its rays start beside it
+            out |= _segment_distance(c, pts, a, b) <= r + m
+        return out
+
+
+def _segment_distance(c: np.ndarray, p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) distances [m] between the segments c-p (c (3,), p (N, 3)) and a-b (3,) each."""
+    d1, d2, r = p - c, b - a, c - a
+    aa = np.einsum("ij,ij->i", d1, d1)
+    ee = float(d2 @ d2)
+    ff = float(d2 @ r)
+    bb = d1 @ d2
+    cc = d1 @ r
+    denom = aa * ee - bb * bb
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > 1e-12, np.clip((bb * ff - cc * ee) / denom, 0.0, 1.0), 0.0)
+        t = (bb * s + ff) / ee if ee > 1e-12 else np.zeros_like(s)
+    t = np.clip(t, 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(aa > 1e-12, np.clip((t * bb - cc) / aa, 0.0, 1.0), 0.0)
+    closest = c + s[:, None] * d1 - (a + t[:, None] * d2)
+    return np.linalg.norm(closest, axis=1)
 
 
 class VoxelMap:
@@ -176,7 +258,7 @@ class VoxelMap:
         own = d[ij[:, 1], ij[:, 0]]
         near = minimum_filter(d, size=3, mode="nearest")[ij[:, 1], ij[:, 0]]  # a hole nearby wins: 0
         z_in = z[idx]
-        on_table = camera.unproject(uv[idx], own)[:, 2] <= self.cfg.table_z + self.cfg.table_margin
+        on_table = self.cfg.table_claims(camera.unproject(uv[idx], own)[:, 2], own)
         out = np.zeros(len(z), bool)
         out[idx] = ((near > 0) & (near > z_in + self.cfg.see_through)) | ((own > 0) & on_table & (own > z_in))
         return out
@@ -205,12 +287,21 @@ class PerceivedScene:
         """The points (N, 3) of one view that are neither the robot's nor the table's; per_voxel:
         only the first point of each voxel, which decides for its voxel (what the map stores; the
         self filter then runs once a voxel)."""
-        pts = depth_points(camera, depth, self.cfg.max_depth)
-        pts = pts[pts[:, 2] > self.cfg.table_z + self.cfg.table_margin]
+        cfg = self.cfg
+        noisy = cfg.depth_sigma > 0
+        pts = depth_points(camera, depth, cfg.max_depth, speckle_free(depth, cfg) if noisy else None)
+        z = camera.project(pts)[1] if noisy else np.zeros(len(pts))
+        kept = ~cfg.table_claims(pts[:, 2], z)
+        pts, z = pts[kept], z[kept]
         if per_voxel:
             _, first = np.unique(_packed(self.voxels.keys_of(pts)), return_index=True)
-            pts = pts[np.sort(first)]
-        return pts[~self.robot.inside(pts, q, fingers)]
+            first = np.sort(first)
+            pts, z = pts[first], z[first]
+        extra = 3.0 * cfg.sigma(z)
+        robot = self.robot.inside(pts, q, fingers, extra)
+        if noisy:
+            robot |= self.robot.shadowed(pts, camera.T_world_cam[:3, 3], q, fingers, extra)
+        return pts[~robot]
 
     def integrate(self, views: Sequence[tuple[PinholeCamera, np.ndarray]], q: np.ndarray,
                   fingers: np.ndarray | None = None, held: "np.ndarray | None" = None) -> None:

@@ -477,7 +477,7 @@ def test_over_the_top_demonstrations_carry_high_past_the_pot(tmp_path):
         name = k[len("travel["):-1]
         assert checks[k]["message"].endswith("up, across") and f"collision[rise[{name}]]" in checks
         release = checks[f"ik[release[{name[len('transfer['):-1]}]]"]
-        assert release["status"] == "pass" and f", 0.36]" in release["message"]  # opens at the height
+        assert release["status"] == "pass" and ", 0.36]" in release["message"]  # opens at the height
     assert report["outcome"]["success"]  # each wad dropped from there lands in the bin
     # the recorded carries: joint positions while held, by forward kinematics
     from robots.pinocchio_panda import load_pinocchio_panda

@@ -188,3 +188,62 @@ def test_a_component_is_one_object_or_none_when_it_belongs_to_something_larger(e
     wall = np.array([*env.layout.bin_xy, 0.0]) + [0.0, 0.0, 0.08]
     on_bin = scene.occupied[np.argmin(np.linalg.norm(scene.occupied - wall, axis=1))]
     assert scene.voxels.component(on_bin[None], 0.12) is None  # the bin is wider than any object
+
+
+def test_a_flying_pixel_between_a_foreground_and_its_background_is_not_used():
+    from planners.perception import speckle_free
+
+    cfg = PerceptionConfig(depth_sigma=0.002)
+    depth = np.full((20, 20), 1.2)
+    depth[5:15, 5:10] = 0.9  # a box in front of a wall
+    depth[0:20, 10] = np.linspace(0.95, 1.15, 20)  # its right edge: each pixel mixed at another depth
+    depth[2, 2] = 1.0  # a lone speckle on the wall
+    ok = speckle_free(depth, cfg)
+    assert not ok[5:15, 10].any() and not ok[2, 2]
+    assert ok[5:15, 5:10].all() and ok[16:, :10].all() and ok[:, 12:].all()  # surfaces kept to their edges
+
+
+def test_the_robots_shadow_is_the_points_whose_ray_grazes_it(panda):
+    from planners.perception import SelfFilter
+
+    sf = SelfFilter(panda, 0.01)
+    placements = sf.placements(HOME_Q)
+    capsule = next(T for geo, T in placements if isinstance(geo, __import__("coal").Capsule))
+    centre = capsule[:3, 3]
+    camera = centre + np.array([1.0, 0.0, 0.0])
+    behind = centre - np.array([0.3, 0.0, 0.0])  # on the ray past the link
+    beside = centre - np.array([0.3, 0.0, 0.0]) + np.array([0.0, 0.6, 0.0])
+    shadow = sf.shadowed(np.array([behind, beside]), camera, HOME_Q)
+    assert shadow.tolist() == [True, False]
+    assert not sf.shadowed(np.array([beside]), centre, HOME_Q).any()  # a camera on a body: no shadow of it
+
+
+def test_with_realsense_noise_the_robot_at_home_is_free_and_the_scene_is_kept(env, panda):
+    """Fused from noisy depth (speckle and flying pixels dropped, the table and the self filter
+    grown by 3 sigma, the robot's shadow removed), the map keeps 95% of what exact depth shows,
+    adds little beside it, and leaves the robot at home clear by the margin."""
+    from scipy.spatial import cKDTree
+
+    from coa_hybrid.agents.world import PerceivedWorld
+    from coa_hybrid.sim.cell import Cell
+    from coa_hybrid.sim.noise import DepthNoise
+
+    for seed in (1000, 1001):
+        maps = []
+        for noise in (None, DepthNoise(seed)):
+            env.reset(seed)
+            cell = Cell(env, env.success, noise)
+            w = PerceivedWorld(cell, panda, PerceptionConfig(depth_sigma=cell.depth_sigma))
+            for _ in range(3):
+                w.perceive()
+            maps.append(w.scene.occupied)
+            if noise is not None:
+                assert not w.world.check(cell.q, CollisionQuery(margin=0.01)).in_collision
+        exact, noisy = maps
+        assert (cKDTree(noisy).query(exact)[0] <= 0.0175).mean() >= 0.95  # recall
+        assert (cKDTree(exact).query(noisy)[0] <= 0.0175).mean() >= 0.95  # precision
+    unfiltered = PerceivedWorld(Cell(env, env.success, DepthNoise(1001)), panda)  # told nothing of the noise
+    env.reset(1001)
+    for _ in range(3):
+        unfiltered.perceive()
+    assert unfiltered.world.check(env.q, CollisionQuery(margin=0.01)).in_collision  # what the filters are for

@@ -36,6 +36,7 @@ from coa_hybrid.report import FailureCategory, SafetyReport
 from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.scene import TABLE
 from planners.collision import CollisionQuery
+from planners.perception import PerceptionConfig
 from planners.safety_filter import SafetyFilter
 from robots.cameras import PinholeCamera
 from robots.mujoco_panda import SERVO_LEAD
@@ -62,7 +63,7 @@ class PerceivedAgent:
         self.policy = PolicyAgent(cell, report, loaded, decoding=decoding, instruction=instruction, label=label,
                                   time_limit=time_limit)
         self.actuator, self.log, self.time_limit = self.policy.actuator, self.policy.log, time_limit
-        self.world = PerceivedWorld(cell, panda)
+        self.world = PerceivedWorld(cell, panda, PerceptionConfig(depth_sigma=cell.depth_sigma))
         self.checks = PerceivedChecks(cell, self.world, panda, config.verifier)
         self.filter = SafetyFilter(self.world.world, dt=cell.control_dt, steps_per_action=loaded.record_every,
                                    config=config.filter, servo_lead=SERVO_LEAD)

@@ -44,16 +44,22 @@ class LoadedPolicy:
             return self.path.resolve().name
 
     def check_decoding(self, decoding: Decoding) -> None:
-        """A one-line error for a decoding this policy cannot run (a chunk executed past its end,
-        tracking without the chain that selects the object)."""
-        cfg = self.policy.cfg
-        if decoding.execute > cfg.horizon:
-            raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {cfg.horizon} "
-                                 f"actions; valid: 1..{cfg.horizon}")
-        if decoding.track and not (cfg.uses_affordances and cfg.dynamic_selection):
-            raise UserInputError(f"--track follows the object while the chain selects it: it needs a policy with "
-                                 f"affordances and dynamic selection, not {self.name} (variant {cfg.variant}, "
-                                 f"selection {'on' if cfg.dynamic_selection else 'off'}); use --track 0")
+        """`check_decoding` for this policy."""
+        check_decoding(self.policy.cfg, decoding, self.name)
+
+
+def check_decoding(cfg, decoding: Decoding, name: str) -> None:
+    """A one-line error for a decoding the policy of config `cfg` (models.config.PolicyConfig),
+    named `name`, cannot run: a chunk executed past its end, tracking without the chain that
+    selects the object."""
+    if decoding.execute > cfg.horizon:
+        raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {cfg.horizon} "
+                             f"actions; valid: 1..{cfg.horizon}")
+    if decoding.track and not (cfg.uses_affordances and cfg.dynamic_selection):
+        raise UserInputError(f"--track follows the object while the chain selects it: it needs a policy with "
+                             f"affordances and dynamic selection, not {name} (variant {cfg.variant}, "
+                             f"selection {'on' if cfg.dynamic_selection else 'off'}); use --track 0")
+
 
 def load_policy(path: Path) -> LoadedPolicy:
     """A checkpoint written by `coa-hybrid train`, ready to act; one-line errors for bad folders."""

@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from coa_hybrid.sim.env import CameraFrame, Environment, Observation
-from coa_hybrid.sim.noise import DepthNoise
+from coa_hybrid.sim.noise import AXIAL, DepthNoise
 from coa_hybrid.sim.scene import TABLE, TABLE_CENTER_XY, TABLE_HALF, TABLE_TOP_Z
 from planners.shapes import Shape, box_shape
 from robots.cameras import PinholeCamera
@@ -49,6 +49,12 @@ class Cell:
         self.control_dt = env.config.control_dt
         self.image_wh = (env.config.width, env.config.height)
         self.workspace = calibrated_workspace()
+
+    @property
+    def depth_sigma(self) -> float:
+        """The depth sensor's stated axial noise coefficient (sigma = depth_sigma * z^2 [m] at depth
+        z [m]; its datasheet's, 0 for exact depth): what a perception pipeline is configured with."""
+        return 0.0 if self._noise is None else AXIAL
 
     @property
     def t(self) -> float:
