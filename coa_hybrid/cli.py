@@ -13,7 +13,8 @@ import threading
 import traceback
 from pathlib import Path
 
-from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS, WORLDS
+from coa_hybrid.constants import MAX_SEED, MAX_WORKERS, TRAIN_STAGES, WINDOW_DRAWS, WORLDS
+from coa_hybrid.policy.decoding import MAX_SAMPLES
 from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
 
@@ -25,15 +26,15 @@ class _Parser(argparse.ArgumentParser):
         raise UserInputError(message)
 
 
-def _int_at_least(minimum: int, what: str):
-    """An argparse type: an integer >= minimum, with a message naming what is valid."""
+def _int_at_least(minimum: int, what: str, maximum: int | None = None):
+    """An argparse type: an integer >= minimum (and <= maximum), with a message naming what is valid."""
 
     def parse(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
-        if v < minimum:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text[:40]!r}") from None
+        if v < minimum or (maximum is not None and v > maximum):
             raise argparse.ArgumentTypeError(f"must be {what}, got {v}")
         return v
 
@@ -54,7 +55,7 @@ def _csv(valid: tuple[str, ...]):
 
 
 _positive_int = _int_at_least(1, "a positive integer")
-_seed = _int_at_least(0, "an integer >= 0")
+_seed = _int_at_least(0, f"an integer in 0..{MAX_SEED}", MAX_SEED)
 
 
 def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
@@ -63,7 +64,7 @@ def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
     use = "kept as the checkpoint's decoding: " if keep else ""
     p.add_argument("--execute", type=_positive_int, default=None,
                    help=f"{use}actions of each chunk executed before the next decision (default 4)")
-    p.add_argument("--samples", type=_positive_int, default=None,
+    p.add_argument("--samples", type=_int_at_least(1, f"an integer in 1..{MAX_SAMPLES}", MAX_SAMPLES), default=None,
                    help=f"{use}chunks drawn a decision; the one most coherent with the last is executed (default 1)")
     p.add_argument("--in-range", action="store_true", default=None,
                    help=f"{use}with --samples >= 2: choose only among chunks inside the joint range")
@@ -204,7 +205,8 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     a.add_argument("--episodes", type=_positive_int, required=True)
     a.add_argument("--seed", type=_seed, default=0)
     a.add_argument("--out", type=Path, default=None, help="output directory (default runs/ablate-<task>-<time>)")
-    a.add_argument("--workers", type=_positive_int, default=1, help="parallel worker processes")
+    a.add_argument("--workers", type=_int_at_least(1, f"an integer in 1..{MAX_WORKERS} (this machine's cores)",
+                                                   MAX_WORKERS), default=1, help="parallel worker processes")
     a.add_argument("--modes", type=_csv(modes), default=("planner", "learned", "verified"),
                    help=f"comma-separated, from {','.join(modes)}")
     a.add_argument("--variants", type=_csv(ABLATION_VARIANTS), default=("coa",),

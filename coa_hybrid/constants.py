@@ -1,5 +1,7 @@
 """Keys, shapes and rates shared across the project (one place, like lerobot's constants)."""
 
+import os
+
 from models.config import FINGERS
 
 #: Action: 7 joint position targets [rad] + gripper opening width [m] (0 closed .. 0.08 open).
@@ -48,6 +50,11 @@ GRASP_MIN_WIDTH = 0.004
 #: the worlds a verified agent checks against: what depth and the joints show, or the simulator's
 #: true geometry and object poses (`--world`)
 WORLDS = ("perceived", "oracle")
+
+#: the largest seed an episode may have (every random stream is seeded from it)
+MAX_SEED = 2**32 - 1
+#: the most worker processes `ablate` runs: one a core of this machine
+MAX_WORKERS = os.cpu_count() or 1
 
 #: `coa-hybrid train --stage`: the whole policy, a new action head, the selection alone, the
 #: backbone and chain head (see coa_hybrid.training.stages).

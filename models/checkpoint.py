@@ -95,10 +95,19 @@ def load_checkpoint(folder: Path) -> tuple[CoAPolicy, dict, dict[str, torch.Tens
             raise CheckpointError(f"{folder / OPTIMIZER} is not a readable safetensors file: {exc}") from None
     optim = {k: v for k, v in tensors.items() if k.startswith(("__optim__.", "__train__."))}
     weights = {k: v for k, v in tensors.items() if not k.startswith(("__optim__.", "__train__."))}
-    policy = CoAPolicy(cfg)
-    missing, unexpected = policy.load_state_dict(weights, strict=False)
+    try:
+        policy = CoAPolicy(cfg)
+        missing, unexpected = policy.load_state_dict(weights, strict=False)
+    except (RuntimeError, ValueError, TypeError, AssertionError) as exc:  # shapes the config does not give
+        detail = " ".join(str(exc).split())[:200]
+        raise CheckpointError(f"{folder} does not match its config ({CONFIG}): {detail}") from None
     if missing or unexpected:
         raise CheckpointError(f"{folder} does not match its config: missing {sorted(missing)[:3]}, "
                               f"unexpected {sorted(unexpected)[:3]}")
-    state = json.loads((folder / STATE).read_text()) if (folder / STATE).is_file() else {}
+    try:
+        state = json.loads((folder / STATE).read_text()) if (folder / STATE).is_file() else {}
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{folder / STATE} is not readable JSON: {exc}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{folder / STATE} is not a JSON object")
     return policy.eval(), state, optim

@@ -190,3 +190,88 @@ def test_a_decoding_no_run_could_use_is_not_kept(tmp_path, capsys):
     before = {p.name: p.read_bytes() for p in ck.iterdir()}
     assert "more than the policy's chunk" in _one_line_exit_2(["checkpoint", str(ck), "--execute", "99"], capsys)
     assert {p.name: p.read_bytes() for p in ck.iterdir()} == before
+
+
+# ---- every user mistake: one line, exit 2, nothing written -----------------------------------------
+@pytest.mark.parametrize("args,says", [
+    (["run", "--task", "CleanTrash", "--mode", "learned", "--seed", "18446744073709551616"], "integer in 0..4294967295"),
+    (["run", "--task", "CleanTrash", "--seed", "4294967295", "--episodes", "2", "--mode", "planner"],
+     "must lie in 0..4294967295"),
+    (["run", "--task", "CleanTrash", "--mode", "learned", "--samples", "100000000"], "integer in 1..256"),
+    (["ablate", "--task", "CleanTrash", "--episodes", "1", "--workers", "999"], "this machine's cores"),
+    (["run", "--task", "CleanTrash", "--mode", "planner", "--samples", "4"], "planner mode runs none"),
+    (["run", "--task", "CleanTrash", "--mode", "planner", "--instruction", "clean \udcff"], "must be UTF-8 text"),
+])
+def test_out_of_range_and_meaningless_flags_are_refused(args, says, tmp_path, capsys):
+    assert says in _one_line_exit_2(args + ["--out", str(tmp_path / "r")], capsys)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.fixture()
+def broken_checkpoints(tmp_path):
+    """The bundled checkpoint with its config.json disagreeing with its weights: d_model changed, a key gone."""
+    out = {}
+    for name, edit in (("wider", lambda c: {**c, "d_model": c["d_model"] * 2}),
+                       ("keyless", lambda c: {k: v for k, v in c.items() if k != "vocab"})):
+        ck = tmp_path / name
+        shutil.copytree(BUNDLED_CHECKPOINT, ck)
+        cfg = json.loads((ck / "config.json").read_text())
+        (ck / "config.json").write_text(json.dumps(edit(cfg)))
+        out[name] = ck
+    return out
+
+
+def test_a_checkpoint_whose_config_disagrees_with_its_weights_is_one_line(broken_checkpoints, data, tmp_path, capsys):
+    for ck in broken_checkpoints.values():
+        for args in (["checkpoint", str(ck)],
+                     ["run", "--task", "CleanTrash", "--mode", "learned", "--checkpoint", str(ck), "--out",
+                      str(tmp_path / "r")],
+                     ["train", "--data", str(data), "--stage", "head", "--init-from", str(ck), "--out",
+                      str(tmp_path / "t"), "--steps", "1"]):
+            assert "does not match its config" in _one_line_exit_2(args, capsys)
+    assert not (tmp_path / "r").exists() and not (tmp_path / "t").exists()
+
+
+def _edited_copy(data, tmp_path, edit):
+    import h5py
+
+    path = tmp_path / "edited.h5"
+    shutil.copy(data, path)
+    with h5py.File(path, "a") as f:
+        edit(f["data"]["demo_1"])
+    return path
+
+
+def test_a_demo_without_actions_or_with_nan_is_named_and_nothing_is_trained(data, tmp_path, capsys):
+    def no_actions(demo):
+        del demo["actions"]
+
+    def nan_action(demo):
+        a = demo["actions"][()]
+        a[7, 2] = np.nan
+        demo["actions"][...] = a
+
+    import numpy as np
+
+    path = _edited_copy(data, tmp_path, no_actions)
+    assert "demo_1 has no actions" in _one_line_exit_2(["dataset", "info", str(path)], capsys)
+    assert "demo_1 has no actions" in _one_line_exit_2(
+        ["train", "--data", str(path), "--out", str(tmp_path / "t"), "--steps", "2"], capsys)
+    path.unlink()
+    path = _edited_copy(data, tmp_path, nan_action)
+    msg = _one_line_exit_2(["train", "--data", str(path), "--out", str(tmp_path / "t"), "--steps", "2"], capsys)
+    assert "demo_1 has a value that is not finite in actions at step 7" in msg
+    assert not (tmp_path / "t").exists()
+
+
+def test_resuming_nothing_or_with_another_expert_is_refused(data, tmp_path, capsys):
+    msg = _one_line_exit_2(["train", "--data", str(data), "--out", str(tmp_path / "t"), "--steps", "2", "--resume"],
+                           capsys)
+    assert "no checkpoint to resume" in msg and not (tmp_path / "t").exists()
+    copy = tmp_path / "more.h5"
+    shutil.copy(data, copy)
+    before = copy.read_bytes()
+    msg = _one_line_exit_2(["collect", "--task", "CleanTrash", "--obstacles", "--episodes", "3", "--out", str(copy),
+                            "--clearance", "0.02", "--quiet"], capsys)
+    assert "recorded with --clearance 0.01, not 0.02" in msg
+    assert copy.read_bytes() == before

@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from coa_hybrid.agents.dagger import DaggerConfig
@@ -17,7 +18,7 @@ from coa_hybrid.agents.modes import DAGGER
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.data.recorder import LABEL_CAMERA, POLICY_CAMERAS, DemoRecorder, RecordConfig
 from coa_hybrid.data.store import demo_names, open_for_collection, update_stats, write_demo
-from coa_hybrid.errors import ConfigError
+from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import load_policy
@@ -95,6 +96,22 @@ def keep_demo(report: dict) -> bool:
     return bool(o["success"] and not report["execution"]["invalid"] and expert_ok)
 
 
+#: the expert's settings each demo records (its attributes), by CollectConfig.expert field
+EXPERT_ATTRS = ("clearance", "perturbation", "travel_height", "wrist_margin")
+
+
+def _same_expert(f, cfg: CollectConfig) -> None:
+    """A resumed file keeps one expert: refuse settings other than those its demos were recorded with."""
+    for name in demo_names(f):
+        attrs = f["data"][name].attrs
+        for key in EXPERT_ATTRS:
+            flag = "--" + ("perturb" if key == "perturbation" else key.replace("_", "-"))
+            if key in attrs and not np.isclose(float(attrs[key]), getattr(cfg.expert, key)):
+                raise UserInputError(f"{cfg.out} holds demos recorded with {flag} {float(attrs[key]):g}, not "
+                                     f"{getattr(cfg.expert, key):g}: resume it with the same settings, or collect "
+                                     "into another --out")
+
+
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:
     """Run episodes until `cfg.episodes` demos are kept; resumes an existing file."""
     task = make_task(cfg.task, obstacles=cfg.obstacles)
@@ -106,6 +123,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         meta = f["meta"].attrs
         done = len(demo_names(f))
         resumed = done
+        _same_expert(f, cfg)
         seed = int(meta["next_seed"]) if int(meta["next_seed"]) >= 0 else cfg.seed
         attempted, rejected = int(meta["attempted"]), int(meta["rejected"])
         cap = (4 if cfg.policy else 2) * cfg.episodes + 10

@@ -143,7 +143,33 @@ def open_dataset(path: Path) -> h5py.File:
     if "meta" not in f or f["meta"].attrs.get("schema_version") != SCHEMA_VERSION:
         f.close()
         raise UserInputError(f"{path} is not a coa-hybrid dataset of schema version {SCHEMA_VERSION}")
+    try:
+        _check_demos(f, path)
+    except BaseException:
+        f.close()
+        raise
     return f
+
+
+#: what every demo must hold; the first two must be finite throughout
+DEMO_KEYS = ("actions", "obs/proprio", "affordance/select_mask")
+
+
+def _check_demos(f: h5py.File, path: Path) -> None:
+    """A one-line error naming the demo (and the step) that lacks a required array or holds a
+    value that is not finite: nothing is trained on a broken demo."""
+    for name in demo_names(f):
+        demo = f["data"][name]
+        for key in DEMO_KEYS:
+            if key not in demo:
+                raise UserInputError(f"{path}: {name} has no {key}; every demo holds {', '.join(DEMO_KEYS)} "
+                                     "(re-collect it with `coa-hybrid collect`)")
+        for key in STAT_KEYS:
+            x = demo[key][()]
+            bad = ~np.isfinite(x.reshape(len(x), -1)).all(axis=1)
+            if bad.any():
+                raise UserInputError(f"{path}: {name} has a value that is not finite in {key} at step "
+                                     f"{int(np.argmax(bad))}; nothing is trained on it (re-collect the demo)")
 
 
 def _attr(group: h5py.Group, key: str) -> float | None:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from coa_hybrid.constants import MAX_SEED, MAX_WORKERS
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.agents.modes import MODES, RUN_MODES, WORLDS
 from coa_hybrid.sim.noise import DEPTH_NOISES
@@ -69,8 +70,10 @@ class AblateConfig:
         bad = [v for v in self.variants if v not in ABLATION_VARIANTS]
         if bad or not self.variants:
             raise ConfigError(f"unknown variants {bad}; valid variants: {', '.join(ABLATION_VARIANTS)}")
-        if self.episodes < 1 or self.workers < 1 or self.seed < 0:
-            raise ConfigError("--episodes and --workers must be >= 1 and --seed >= 0")
+        if self.episodes < 1 or self.seed < 0 or self.seed + self.episodes - 1 > MAX_SEED:
+            raise ConfigError(f"--episodes must be >= 1 and the seeds --seed .. --seed + --episodes - 1 in 0..{MAX_SEED}")
+        if not 1 <= self.workers <= MAX_WORKERS:
+            raise ConfigError(f"--workers must be 1..{MAX_WORKERS} (this machine's cores), got {self.workers}")
 
     def rows(self) -> list[tuple[str, str, str]]:
         """(mode, variant, world) of every row, planner first; a verified row per world."""
@@ -122,7 +125,8 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
                 lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
             _CACHE[key] = lp
         policy = _CACHE[key]
-    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit, decoding=decoding,
+    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit,
+                    decoding=decoding if MODES[mode].policy else None,
                     world=world, depth_noise=depth_noise)
     t0 = time.perf_counter()
     rep = run_episode(_CACHE["env"], seed, cfg, panda=_CACHE["panda"], sha=_CACHE["sha"], env_info=_CACHE["info"],
@@ -135,7 +139,8 @@ def _run_jobs(cfg: AblateConfig, jobs: list[tuple], write) -> dict[int, float]:
     """Run the jobs; `write(row, report)` as each finishes. Each row's wall time [s]."""
     walls: dict[int, float] = {}
     bar = tqdm(total=len(jobs), desc=f"ablate {cfg.task}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
-    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 and jobs else None
+    workers = min(cfg.workers, len(jobs))  # never more processes than episodes to run
+    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
     it = pool.imap_unordered(_episode, jobs) if pool is not None else map(_episode, jobs)
     try:
         for row, rep, wall in it:

@@ -21,6 +21,7 @@ from coa_hybrid.agents.base import Agent
 from coa_hybrid.agents.dagger import DaggerConfig
 from coa_hybrid.agents.modes import MODES, Episode, Mode
 from coa_hybrid.agents.planner import ExpertConfig
+from coa_hybrid.constants import MAX_SEED
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.rundir import RunDirectory, settings_json
 from coa_hybrid.evaluation.summary import summarize, summary_markdown
@@ -77,10 +78,19 @@ class RunConfig:
             raise ConfigError(f"unknown mode {self.mode!r}; valid modes: {', '.join(m for m in MODES if MODES[m].public)}")
         if self.episodes < 1:
             raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {self.seed}")
+        if self.seed < 0 or self.seed + self.episodes - 1 > MAX_SEED:
+            raise ConfigError(f"the seeds --seed .. --seed + --episodes - 1 must lie in 0..{MAX_SEED}, got "
+                              f"{self.seed}..{self.seed + self.episodes - 1}")
         if self.instruction is not None and not self.instruction.strip():
             raise ConfigError("--instruction must not be empty")
+        if self.instruction is not None:
+            try:
+                self.instruction.encode("utf-8")
+            except UnicodeEncodeError:
+                raise ConfigError("--instruction must be UTF-8 text (it holds bytes that are not)") from None
+        if self.decoding is not None and not MODES[self.mode].policy:
+            raise ConfigError(f"--execute, --samples, --in-range and --track set how a policy decodes; {self.mode} "
+                              f"mode runs none (use them with --mode {', '.join(m for m in MODES if MODES[m].policy and MODES[m].public)})")
         if self.depth_noise not in DEPTH_NOISES:
             raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
         worlds = MODES[self.mode].worlds

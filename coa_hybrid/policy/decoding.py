@@ -14,6 +14,11 @@ import numpy as np
 from coa_hybrid.errors import ConfigError, UserInputError
 
 
+#: the most chunks a decision may draw: each is one diffusion sample in one batch, so this bounds
+#: the memory and the time of a decision (256 take about 2 s and 0.3 GB here)
+MAX_SAMPLES = 256
+
+
 @dataclass(frozen=True)
 class Decoding:
     """How the agent turns the policy's chunks into commands.
@@ -35,8 +40,8 @@ class Decoding:
     def __post_init__(self) -> None:
         if self.execute < 1:
             raise ConfigError(f"--execute must be >= 1 action a decision, got {self.execute}")
-        if self.samples < 1:
-            raise ConfigError(f"--samples must be >= 1 chunk a decision, got {self.samples}")
+        if not 1 <= self.samples <= MAX_SAMPLES:
+            raise ConfigError(f"--samples must be 1..{MAX_SAMPLES} chunks a decision, got {self.samples}")
         if self.in_range and self.samples < 2:
             raise ConfigError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
         if self.track < 0:

@@ -280,6 +280,8 @@ def train(cfg: TrainConfig) -> dict:
     out = Path(cfg.out)
     if not cfg.resume and out.exists() and any(out.iterdir()):
         raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
+    if cfg.resume and not (out / "config.json").is_file():
+        raise UserInputError(f"--resume: there is no checkpoint to resume in {out}; train without --resume to start one")
     stage = {"full": _full_stage, "head": _head_stage}.get(cfg.stage, _window_stage)(cfg)
     run = stage.run
     loop = LoopConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup=cfg.warmup,
