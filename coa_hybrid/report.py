@@ -162,11 +162,16 @@ def add_command_check(report: SafetyReport, check_id: str, what: str, commands: 
     return c
 
 
-def write_json(path: Path, doc: dict[str, Any]) -> None:
-    """Write atomically (temp file + rename): a crash never leaves half a report."""
+def write_text(path: Path, text: str) -> None:
+    """Write atomically (temp file + rename): a crash never leaves half a file."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(clean(doc), indent=2, sort_keys=False) + "\n")
+    tmp.write_text(text)
     tmp.replace(path)
+
+
+def write_json(path: Path, doc: dict[str, Any]) -> None:
+    """`write_text` of a JSON document (`clean`ed)."""
+    write_text(path, json.dumps(clean(doc), indent=2, sort_keys=False) + "\n")
 
 

@@ -201,6 +201,8 @@ def test_a_decoding_no_run_could_use_is_not_kept(tmp_path, capsys):
     (["ablate", "--task", "CleanTrash", "--episodes", "1", "--workers", "999"], "this machine's cores"),
     (["run", "--task", "CleanTrash", "--mode", "planner", "--samples", "4"], "planner mode runs none"),
     (["run", "--task", "CleanTrash", "--mode", "planner", "--instruction", "clean \udcff"], "must be UTF-8 text"),
+    (["run", "--task", "CleanTrash", "--mode", "planner", "--time-limit", "inf"], "finite number of seconds"),
+    (["ablate", "--task", "CleanTrash", "--episodes", "1", "--time-limit", "nan"], "finite number of seconds"),
 ])
 def test_out_of_range_and_meaningless_flags_are_refused(args, says, tmp_path, capsys):
     assert says in _one_line_exit_2(args + ["--out", str(tmp_path / "r")], capsys)
@@ -275,3 +277,24 @@ def test_resuming_nothing_or_with_another_expert_is_refused(data, tmp_path, caps
                             "--clearance", "0.02", "--quiet"], capsys)
     assert "recorded with --clearance 0.01, not 0.02" in msg
     assert copy.read_bytes() == before
+
+
+def test_ablate_never_starts_more_workers_than_episodes(tmp_path, monkeypatch):
+    from coa_hybrid.evaluation import ablate as ab
+
+    started = []
+
+    class Context:
+        def Pool(self, n):
+            started.append(n)
+            raise KeyboardInterrupt  # enough: the size is what is asked
+
+    monkeypatch.setattr(ab.mp, "get_context", lambda method: Context())
+    cfg = ab.AblateConfig(task="CleanTrash", episodes=1, modes=("planner",), workers=2, quiet=True, out=tmp_path / "a",
+                          time_limit=3.0)
+    _, doc = ab.ablate(cfg)
+    assert started == [] and doc["rows"][0]["episodes"] == 1  # one episode: no pool, it ran in this process
+    cfg = ab.AblateConfig(task="CleanTrash", episodes=2, modes=("planner",), workers=2, quiet=True, out=tmp_path / "b")
+    with pytest.raises(KeyboardInterrupt):
+        ab.ablate(cfg)
+    assert started == [2]

@@ -32,7 +32,7 @@ from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
 from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, summarize, summary_markdown
-from coa_hybrid.report import write_json
+from coa_hybrid.report import write_json, write_text
 
 ABLATION_VARIANTS = ("coa", "dp", "text", "visual", "noselect")
 
@@ -62,8 +62,8 @@ class AblateConfig:
             raise ConfigError(f"unknown worlds {bad}; valid worlds: {', '.join(WORLDS)}")
         if self.depth_noise not in DEPTH_NOISES:
             raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
-        if self.time_limit is not None and not self.time_limit > 0:
-            raise ConfigError(f"--time-limit must be > 0 s, got {self.time_limit}")
+        if self.time_limit is not None and not 0 < self.time_limit < float("inf"):
+            raise ConfigError(f"--time-limit must be a finite number of seconds > 0, got {self.time_limit}")
         bad = [m for m in self.modes if m not in RUN_MODES]
         if bad or not self.modes:
             raise ConfigError(f"unknown modes {bad}; valid modes: {', '.join(RUN_MODES)}")
@@ -179,7 +179,7 @@ def _table_row(cfg: AblateConfig, key: tuple[str, str, str], reports: list[dict]
     if interrupted:
         summary["interrupted"] = True
     write_json(run_dir / "summary.json", summary)
-    (run_dir / "summary.md").write_text(summary_markdown(summary, reports))
+    write_text(run_dir / "summary.md", summary_markdown(summary, reports))
     lo, hi = wilson_interval(summary["successes"], len(reports))
     row = {"mode": mode, "variant": variant, "world": world, "episodes": len(reports),
            "successes": summary["successes"], "success_rate": summary["success_rate"], "ci_low": lo, "ci_high": hi,
@@ -259,7 +259,7 @@ def _write_tables(cfg: AblateConfig, rows: list[tuple[str, str, str]], results: 
     if interrupted:
         doc["interrupted"] = True
     write_json(out / "ablation.json", doc)
-    (out / "ablation.md").write_text(ablation_markdown(doc))
+    write_text(out / "ablation.md", ablation_markdown(doc))
     plot_ablation(doc, out / "ablation.png")
     return doc
 

@@ -29,7 +29,7 @@ from coa_hybrid.evaluation.truth import ProposalAudit
 from coa_hybrid.evaluation.video import RolloutRecorder
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, LoadedPolicy, load_policy
-from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add_command_check, write_json
+from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add_command_check, write_json, write_text
 from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.sim.monitor import FATAL_WARNINGS
 from coa_hybrid.sim.noise import DEPTH_NOISES
@@ -72,8 +72,8 @@ class RunConfig:
     resume: bool = False  # complete the run in `out` (the same settings; the missing episodes only)
 
     def __post_init__(self) -> None:
-        if self.time_limit is not None and not self.time_limit > 0:
-            raise ConfigError(f"--time-limit must be > 0 s, got {self.time_limit}")
+        if self.time_limit is not None and not 0 < self.time_limit < float("inf"):
+            raise ConfigError(f"--time-limit must be a finite number of seconds > 0, got {self.time_limit}")
         if self.mode not in MODES:
             raise ConfigError(f"unknown mode {self.mode!r}; valid modes: {', '.join(m for m in MODES if MODES[m].public)}")
         if self.episodes < 1:
@@ -322,7 +322,7 @@ def write_summary(out: Path, cfg: RunConfig, reports: list[dict], seeds: list[in
     if interrupted:
         summary["interrupted"] = True
     write_json(out / "summary.json", summary)
-    (out / "summary.md").write_text(summary_markdown(summary, reports))
+    write_text(out / "summary.md", summary_markdown(summary, reports))
     return summary
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from coa_hybrid.errors import ConfigError, UserInputError
+from coa_hybrid.report import write_text
 
 
 #: the most chunks a decision may draw: each is one diffusion sample in one batch, so this bounds
@@ -86,7 +87,7 @@ def save_decoding(folder: Path, decoding: Decoding) -> Path | None:
     if decoding == Decoding():
         path.unlink(missing_ok=True)
         return None
-    path.write_text(json.dumps(decoding.to_json(), indent=2) + "\n")
+    write_text(path, json.dumps(decoding.to_json(), indent=2) + "\n")
     return path
 
 
