@@ -15,7 +15,7 @@ def _run_cli(*args):
     (["run", "--task", "NoSuchTask"], "choose from 'CleanTrash'"),
     (["run", "--task", "CleanTrash", "--episodes", "0"], "positive integer"),
     (["run", "--task", "CleanTrash", "--mode", "dreaming"], "choose from 'planner'"),
-    (["run", "--task", "CleanTrash", "--seed", "-1"], "integer >= 0"),
+    (["run", "--task", "CleanTrash", "--seed", "-1"], "integer in 0..4294967295"),
     (["fly"], "invalid choice"),
     (["collect", "--task", "CleanTrash", "--episodes", "1", "--out", "x.h5", "--travel-height", "0.1"],
      "--travel-height must be 0 (off) or in [0.25, 0.5] m, got 0.1"),

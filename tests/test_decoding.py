@@ -60,7 +60,8 @@ def test_a_decoding_file_round_trips_and_a_bad_one_is_a_one_line_error(tmp_path)
     for text, says in (("{", "not readable JSON"), ('[4, 16]', "must be a JSON object"),
                        ('{"samples": 16, "temperature": 1}', "must be a JSON object"),
                        ('{"samples": true}', "must be a JSON object"), ('{"in_range": 1, "samples": 4}', "must be"),
-                       ('{"samples": 0}', "--samples must be >= 1"), ('{"in_range": true}', "--in-range chooses"),
+                       ('{"samples": 0}', r"--samples must be 1\.\.256"), ('{"samples": 257}', r"--samples must be 1\.\.256"),
+                       ('{"in_range": true}', "--in-range chooses"),
                        ('{"track": -2}', "--track must be >= 0"), ('{"track": 1.5}', "must be a JSON object")):
         (tmp_path / DECODING_FILE).write_text(text)
         with pytest.raises(UserInputError, match=says) as exc:
