@@ -96,7 +96,10 @@ class SafetyFilter:
         self.world, self.dt, self.n, self.limits, self.cfg = world, dt, steps_per_action, limits, config
         self.servo_lead = np.zeros(7) if servo_lead is None else np.asarray(servo_lead, float)
         self._history: deque = deque(maxlen=3)
-        self.counts = {"chunks": 0, "accepted": 0, "smoothed": 0, "rejected": 0}
+        self._at_rest = False  # a stop ran to its end: the robot is at rest whatever the last samples' differences
+        self.counts = {"chunks": 0, "accepted": 0, "smoothed": 0, "rejected": 0, "stops": 0, "stops_in_margin": 0,
+                       "stops_over_limits": 0}
+        self.worst_stop: LimitCheck | None = None  # the stop that went furthest past the limits, if any
 
     def reset(self, q: np.ndarray) -> None:
         """The robot is at rest at q (7,) (after a reset or a motion the filter did not send)."""
@@ -106,6 +109,7 @@ class SafetyFilter:
         """Commands were sent without the filter: its state (for continuity, limits and the stop)
         comes from the last of them, (N >= 1, 7) at the control rate."""
         recent = np.atleast_2d(np.asarray(recent, float))[-3:]
+        self._at_rest = False
         self._history.clear()
         self._history.extend([recent[0].copy()] * (3 - len(recent)) + [r.copy() for r in recent])
 
@@ -156,6 +160,10 @@ class SafetyFilter:
         return p, v, a
 
     def _state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p, v, a) of the robot as commanded: at rest after a stop that ran to its end (Ruckig
+        ends it at zero velocity and acceleration; the differences of its last samples do not)."""
+        if self._at_rest:
+            return self._history[-1].copy(), np.zeros(7), np.zeros(7)
         return self._fd_state(np.array(self._history))
 
     def _reject(self, code: str, reason: str, **kw) -> FilterResult:
@@ -218,6 +226,7 @@ class SafetyFilter:
                                 f"of an obstacle: {list(pair)}", smoothed=smoothed, deviation=deviation, limits=lim,
                                 lookahead=look)
         self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
+        self._at_rest = False
         self.counts["accepted"] += 1
         self.counts["smoothed"] += int(smoothed)
         reason = "within the limits and collision-free" if not smoothed else \
@@ -279,11 +288,19 @@ class SafetyFilter:
         sent = self._brake(p, v, a)
         if not len(sent):
             return FilterResult(True, "OK", "at rest", np.empty((0, 7)), np.empty(0))
+        hist = np.array(self._history)
         self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
-        lim = check_limits(np.vstack([p, sent]), self.dt, limits=self.limits)
+        self._at_rest = len(sent) < int(1.0 / self.dt)  # the brake finished before its cap
+        lim = check_limits(np.vstack([hist, sent]), self.dt, limits=self.limits)
         look = check_path(self.world, np.vstack([p, sent]), query, resolution=self.cfg.resolution,
                           clearance_every=0) if query is not None else None
         ok = look is None or look.ok
+        self.counts["stops"] += 1
+        self.counts["stops_in_margin"] += int(not ok)
+        if not lim.ok:
+            self.counts["stops_over_limits"] += 1
+            if self.worst_stop is None or lim.value / lim.threshold > self.worst_stop.value / self.worst_stop.threshold:
+                self.worst_stop = lim
         return FilterResult(ok, "OK" if ok else "E_STOP_COLLISION", f"braking over {len(sent) * self.dt:.2f} s",
                             sent, np.empty(0), True, 0.0, lim, look)
 

@@ -99,9 +99,11 @@ def test_no_unsafe_command_is_ever_sent(cell, pose_q):
             rejected += 1
             assert len(r.q) == 0  # a rejected chunk sends nothing of its own ...
             stop = filt.stop(query)
-            sent.append(stop.q)  # ... only the braking stop (checked below for contact, like all)
+            assert stop.ok, f"chunk {i}: {stop.reason}"  # the stop keeps the look-ahead margin
+            sent.append(stop.q)  # ... only the braking stop
         if i % 500 == 499 or i == CHUNKS - 1:
             stream = np.vstack(sent)
             assert (why := _unsafe(stream, true_world)) is None, f"episode {episodes}: {why}"
             sent = []
     assert accepted > 1000 and rejected > 1000  # both sides were exercised
+    assert filt.counts["stops_in_margin"] == 0 and filt.counts["stops_over_limits"] == 0

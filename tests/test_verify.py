@@ -388,3 +388,32 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
         agent.supervisor.update_holding()
     assert not agent.expert.holding and env.observe().gripper_width < GRASP_MIN_WIDTH
     env.close()
+
+
+def test_the_runtime_filter_check_fails_when_a_stop_entered_the_margin(scene, pose_q):
+    """The report's runtime_filter check is computed from the stops the filter sent: pass while
+    every stop keeps the look-ahead margin, fail (E_STOP_COLLISION) once one does not."""
+    from collections import Counter
+
+    from coa_hybrid.agents.supervision import VERIFIED_KINDS, summary_checks
+    from coa_hybrid.report import SafetyReport
+
+    env, world, _ = scene
+    pot = np.array([*env.layout.pot_xy, 0.3])
+    q_above = pose_q(pot + [0, 0, 0.035])
+    assert world.is_valid(q_above, CollisionQuery())  # 3.5 cm above the pot: clear of the margin
+    q_in = pose_q(pot - [0, 0, 0.1], q_above)
+    f = SafetyFilter(world, dt=0.02, steps_per_action=5)
+
+    def runtime_filter():
+        report = SafetyReport(run={})
+        summary_checks(report, {k: Counter() for k in VERIFIED_KINDS}, f.counts, 0)
+        return next(c for c in report.checks if c.id == "runtime_filter")
+
+    f.reset(q_above)
+    assert f.stop(CollisionQuery()).ok and runtime_filter().status == "pass"
+    step = 0.04 * (q_in - q_above) / np.max(np.abs(q_in - q_above))  # 2 rad/s straight down at the pot
+    f.follow(np.array([q_above - 2 * step, q_above - step, q_above]))  # sent by someone else
+    assert not f.stop(CollisionQuery()).ok  # braking from there carries the hand into the margin
+    check = runtime_filter()
+    assert check.status == "fail" and check.code == "E_STOP_COLLISION" and check.value == 1.0
