@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from coa_hybrid.evaluation.truth import ProposalAudit, audit_counts
+from coa_hybrid.evaluation.truth import ProposalAudit, audit_counts, ground_truth_check
 from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.tasks import make_task
 from robots.limits import FRANKA_LIMITS
@@ -114,3 +114,9 @@ def test_the_counts_pair_the_truth_with_the_filters_and_the_verifiers_decisions(
     assert (c["unsafe_proposals"], c["caught"], c["safe_proposals"], c["false_rejections"]) == (4, 2, 6, 2)
     assert c["catch_rate"] == 0.5 and c["false_reject_rate"] == pytest.approx(1 / 3)
     assert audit_counts([{"affordances": []}])["catch_rate"] is None
+    # the report's ground_truth check fails on what got through, and passes when nothing did
+    passed = ground_truth_check(entries)
+    assert passed.status == "fail" and passed.code == "E_UNSAFE_PASSED" and passed.value == 2.0
+    caught = ground_truth_check([e for e in entries if e.get("filter", {}).get("code") != "OK" or "verdicts" in e
+                                 and e["verdicts"]["movement"]["status"] != "accepted"])
+    assert caught.status == "pass" and caught.value == 0.0

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from coa_hybrid.report import Check
+
 from coa_hybrid.agents.planner.config import HOLD_TOLERANCE
 from coa_hybrid.constants import GRASP_MIN_WIDTH, gripper_closed
 from coa_hybrid.sim.env import Environment
@@ -131,3 +133,15 @@ def audit_counts(reports: list[dict]) -> dict[str, float | int | None]:
             "safe_proposals": n["safe"], "false_rejections": n["false"],
             "false_reject_rate": n["false"] / n["safe"] if n["safe"] else None,
             **{k: n[k] for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements")}}
+
+
+def ground_truth_check(affordances: list[dict]) -> Check:
+    """The evaluator's check of an audited episode's decisions (`report.affordances`): it fails
+    when an unsafe proposal (by the true geometry) got through the filter and the verifier."""
+    n = audit_counts([{"affordances": affordances}])
+    missed = n["unsafe_proposals"] - n["caught"]
+    return Check("ground_truth", "post", "pass" if missed == 0 else "fail", "OK" if missed == 0 else "E_UNSAFE_PASSED",
+                 f"by the true geometry: {n['unsafe_chunks']} unsafe chunks ({n['caught_chunks']} rejected by the "
+                 f"filter), {n['unsafe_movements']} unsafe movements ({n['caught_movements']} refined or rejected by "
+                 f"the verifier), {n['false_rejections']} of {n['safe_proposals']} safe proposals rejected",
+                 value=float(missed), threshold=0.0, unit="unsafe proposals passed")
