@@ -136,7 +136,9 @@ def test_a_command_the_servo_must_clamp_is_counted(env, panda, monkeypatch):
     assert rep["execution"]["clamped_controls"] > 0 and rep["outcome"]["violations"] is True
 
 
-def test_a_broken_physics_state_is_an_error_not_a_result(env, panda, monkeypatch):
+def test_a_broken_physics_state_is_an_error_not_a_result(env, panda, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # MuJoCo logs its warning to MUJOCO_LOG.TXT in the working directory
+
     def kick(e, i):
         if i == 10:
             e.data.qvel[0] = 1e12  # past MuJoCo's bound on velocities
