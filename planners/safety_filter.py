@@ -98,7 +98,7 @@ class SafetyFilter:
         self._history: deque = deque(maxlen=3)
         self._at_rest = False  # a stop ran to its end: the robot is at rest whatever the last samples' differences
         self.counts = {"chunks": 0, "accepted": 0, "smoothed": 0, "rejected": 0, "stops": 0, "stops_in_margin": 0,
-                       "stops_over_limits": 0}
+                       "stops_in_contact": 0, "stops_over_limits": 0}
         self.worst_stop: LimitCheck | None = None  # the stop that went furthest past the limits, if any
 
     def reset(self, q: np.ndarray) -> None:
@@ -296,7 +296,11 @@ class SafetyFilter:
                           clearance_every=0) if query is not None else None
         ok = look is None or look.ok
         self.counts["stops"] += 1
-        self.counts["stops_in_margin"] += int(not ok)
+        if not ok:  # within the margin (the world may have changed since the motion was checked): touching?
+            self.counts["stops_in_margin"] += 1
+            self.counts["stops_in_contact"] += int(not check_path(
+                self.world, np.vstack([p, sent]), _with_margin(query, 0.0), resolution=self.cfg.resolution,
+                clearance_every=0).ok)
         if not lim.ok:
             self.counts["stops_over_limits"] += 1
             if self.worst_stop is None or lim.value / lim.threshold > self.worst_stop.value / self.worst_stop.threshold:

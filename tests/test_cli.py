@@ -76,3 +76,23 @@ def test_the_default_mode_is_verified_with_the_bundled_checkpoint_and_replays_ex
         reports.append(json.loads((tmp_path / name / "episode_0000.json").read_text()))
     assert reports[0]["run"]["mode"] == "verified" and reports[0]["run"]["checkpoint_sha256"] == lp.sha256
     assert reports[0] == reports[1]  # same seed, same rollout, same report
+
+
+@pytest.mark.slow
+def test_the_shipped_configuration_clears_a_seed_safely(tmp_path):
+    """The bundled checkpoint in the default mode (verified, perceived world) on an unseen layout:
+    success, no contact, no disturbance, no limit violation, and every check that sums up the
+    safety layers passing (the filter's stops, the evaluator's ground truth)."""
+    from coa_hybrid.evaluation.runner import RunConfig, default_mode, run
+
+    _, summary = run(RunConfig(task="CleanTrash", obstacles=True, mode=default_mode(), seed=1049, quiet=True,
+                               out=tmp_path / "r", time_limit=30.0))
+    rep = json.loads((tmp_path / "r" / "episode_0000.json").read_text())
+    assert rep["run"]["mode"] == "verified" and rep["run"]["world"] == "perceived"
+    out = rep["outcome"]
+    assert out["success"] and not out["collision"] and not out["disturbed"] and not out["violations"]
+    checks = {c["id"]: c for c in rep["checks"]}
+    for cid in ("runtime_filter", "ground_truth", "exec_commands", "exec_contacts", "exec_velocity",
+                "clamped_controls", "undisturbed[flower_pot]", "task_success"):
+        assert checks[cid]["status"] == "pass", checks[cid]
+    assert summary["policy_segments"] >= 1  # the policy's own chain finished a segment

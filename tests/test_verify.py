@@ -392,7 +392,7 @@ def test_a_grasp_counts_only_once_the_fingers_have_stopped_on_the_object(ck, pan
 
 def test_the_runtime_filter_check_fails_when_a_stop_entered_the_margin(scene, pose_q):
     """The report's runtime_filter check is computed from the stops the filter sent: pass while
-    every stop keeps the look-ahead margin, fail (E_STOP_COLLISION) once one does not."""
+    no stop touches anything, fail (E_STOP_COLLISION) once one does."""
     from collections import Counter
 
     from coa_hybrid.agents.supervision import VERIFIED_KINDS, summary_checks
@@ -412,8 +412,8 @@ def test_the_runtime_filter_check_fails_when_a_stop_entered_the_margin(scene, po
 
     f.reset(q_above)
     assert f.stop(CollisionQuery()).ok and runtime_filter().status == "pass"
-    step = 0.04 * (q_in - q_above) / np.max(np.abs(q_in - q_above))  # 2 rad/s straight down at the pot
+    step = 0.05 * (q_in - q_above) / np.max(np.abs(q_in - q_above))  # 2.5 rad/s straight down at the pot
     f.follow(np.array([q_above - 2 * step, q_above - step, q_above]))  # sent by someone else
-    assert not f.stop(CollisionQuery()).ok  # braking from there carries the hand into the margin
+    assert not f.stop(CollisionQuery()).ok  # braking from there carries the hand into the pot
     check = runtime_filter()
     assert check.status == "fail" and check.code == "E_STOP_COLLISION" and check.value == 1.0

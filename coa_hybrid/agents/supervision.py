@@ -138,14 +138,15 @@ def summary_checks(report: SafetyReport, verdict_counts: dict[str, Counter], fil
             f"{kind} affordances over {n} decisions: " + (", ".join(f"{s} {c[s]}" for s in sorted(c)) or "none"),
             value=float(c["rejected"]), threshold=float(n), unit="rejected"))
     fc = filter_counts
-    ok = fc["stops_in_margin"] == 0 and fc["stops_over_limits"] == 0
-    code = "OK" if ok else ("E_STOP_COLLISION" if fc["stops_in_margin"] else "E_STOP_LIMITS")
+    ok = fc["stops_in_contact"] == 0 and fc["stops_over_limits"] == 0
+    code = "OK" if ok else ("E_STOP_COLLISION" if fc["stops_in_contact"] else "E_STOP_LIMITS")
     report.add(Check(
         "runtime_filter", "pre_exec", "pass" if ok else "fail", code,
         f"{fc['chunks']} chunks: {fc['accepted']} sent ({fc['smoothed']} smoothed by Ruckig), {fc['rejected']} "
-        f"rejected; {fc['stops']} stops sent, {fc['stops_in_margin']} of them into the look-ahead margin and "
-        f"{fc['stops_over_limits']} past the Franka limits; {fallbacks} segments fell back to the planner",
-        value=float(fc["stops_in_margin"] + fc["stops_over_limits"]), threshold=0.0, unit="unsafe stops"))
+        f"rejected; {fc['stops']} stops sent: {fc['stops_in_margin']} came into the look-ahead margin of the world "
+        f"as it is now, {fc['stops_in_contact']} into contact, {fc['stops_over_limits']} past the Franka limits; "
+        f"{fallbacks} segments fell back to the planner",
+        value=float(fc["stops_in_contact"] + fc["stops_over_limits"]), threshold=0.0, unit="unsafe stops"))
 
 
 def intervention_total(interventions: Counter) -> int:
