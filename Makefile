@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install run test bench clean
+.PHONY: install run test bench mutants clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,9 @@ bench: install
 	$(PY) benchmarks/bench_planners.py
 	$(PY) benchmarks/bench_policy.py --checkpoint checkpoints/coa_cleantrash
 	$(PY) benchmarks/bench_verify.py
+
+mutants: install  # outside CI: each safety mechanism turned off must make a test fail
+	$(PY) -m tests.mutants
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -61,3 +61,12 @@ settings.register_profile("explore", max_examples=2000)
 import os  # noqa: E402
 
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def pytest_configure(config):
+    """`make mutants`: COA_MUTANT names a safety mechanism to turn off in this run (tests/mutants.py)."""
+    if os.environ.get("COA_MUTANT"):
+        import coa_hybrid.evaluation.runner  # noqa: F401  (load what the mutant rebinds)
+        from tests.mutants import apply
+
+        apply(os.environ["COA_MUTANT"])

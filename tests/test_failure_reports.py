@@ -155,3 +155,27 @@ def test_running_out_of_time_is_a_timeout_at_the_limit(env, panda, monkeypatch):
     assert rep["outcome"]["failure_category"] == "timeout" and rep["outcome"]["verdict"] == "aborted"
     assert rep["execution"]["duration_s"] == pytest.approx(1.0) and rep["run"]["time_limit_s"] == 1.0
     assert _check(rep, "task_success")["status"] == "fail"
+
+
+def test_the_planner_sends_nothing_its_dense_recheck_finds_in_collision(env, panda, pose_q):
+    """A trajectory into the pot is refused before its first command: E_PATH_COLLISION in the
+    report, the segment aborted as an unsafe plan, the robot where it was."""
+    from coa_hybrid.agents.planner import ExpertConfig
+    from coa_hybrid.agents.planner.execution import Executor
+    from coa_hybrid.errors import EpisodeAborted
+    from coa_hybrid.report import SafetyReport
+    from coa_hybrid.sim.scene import TABLE, mirror_shapes
+    from planners.collision import CollisionQuery, CollisionWorld
+
+    env.reset(0)
+    world = CollisionWorld(panda, support=TABLE)
+    world.set_obstacles(mirror_shapes(env.model, env.data))
+    report = SafetyReport(run={})
+    ex = Executor(env, report, world, panda, ExpertConfig(), Actuator(env))
+    pot = np.array([*env.layout.pot_xy, 0.06])
+    steps = env.monitor.steps
+    with pytest.raises(EpisodeAborted) as e:
+        ex.straight(pose_q(pot, pose_q(pot + [0, 0, 0.3])), "into_pot", CollisionQuery(), gripper=0.08)
+    assert e.value.category == FailureCategory.UNSAFE_PLAN and env.monitor.steps == steps
+    check = next(c for c in report.checks if c.id == "collision[into_pot]")
+    assert check.status == "fail" and check.code == "E_PATH_COLLISION" and check.worst_index is not None

@@ -76,6 +76,7 @@ def _unsafe(sent: np.ndarray, world: CollisionWorld) -> str | None:
     return None
 
 
+@pytest.mark.slow
 def test_no_unsafe_command_is_ever_sent(cell, pose_q):
     env, filt_world, true_world = cell
     pot = np.array([*env.layout.pot_xy, 0.3])
