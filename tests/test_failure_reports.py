@@ -109,18 +109,26 @@ def test_pressed_into_the_table_the_report_says_contact(env, panda, pose_q, monk
 
 
 def test_too_fast_for_the_limits_the_report_says_which_limit(env, panda, monkeypatch):
-    def fast(e):
-        q1 = HOME_Q.copy()
-        q1[0] += 0.6
-        return _line(HOME_Q, q1, speed=4.0)  # joint 1's limit is 2.175 rad/s
+    def fast(e):  # a smooth swing of joint 1 peaking at 3.4 rad/s (its limit: 2.175), under its acceleration limit
+        s = (1 - np.cos(np.linspace(0.0, np.pi, 60))) / 2
+        return HOME_Q + np.outer(s, np.eye(7)[0] * -2.6)
 
     rep = _episode(env, panda, monkeypatch, fast)
     assert rep["outcome"]["violations"] is True
     commands = _check(rep, "exec_commands")
-    assert commands["status"] == "fail" and commands["code"].startswith("E_LIMIT_")
+    assert commands["status"] == "fail" and commands["code"] == "E_LIMIT_QD" and commands["unit"] == "rad/s"
     assert commands["value"] > commands["threshold"] and commands["worst_joint"] == "panda_joint1"
     measured = _check(rep, "exec_velocity")
     assert measured["code"] == "E_EXEC_LIMIT_QD" and measured["value"] > 1.0 and measured["unit"] == "fraction"
+
+
+def test_a_start_at_speed_breaks_the_acceleration_limit(env, panda, monkeypatch):
+    def jolt(e):  # from rest straight to 1.5 rad/s on joint 1: under its speed limit, 75 rad/s^2 at once
+        return HOME_Q + np.outer(np.arange(1, 30) * 0.03, np.eye(7)[0])
+
+    rep = _episode(env, panda, monkeypatch, jolt)
+    commands = _check(rep, "exec_commands")
+    assert commands["code"] == "E_LIMIT_QDD" and commands["unit"] == "rad/s^2" and rep["outcome"]["violations"]
 
 
 def test_a_command_the_servo_must_clamp_is_counted(env, panda, monkeypatch):

@@ -200,6 +200,7 @@ def test_filter_smooths_a_fast_chunk_into_the_limits(filt):
     (_chunk([0.6, 0.6, 0.6, 0.6]), "E_ACTION_DISCONTINUOUS"),
     (_chunk([0.2, -0.2, 0.2, -0.2]), "E_ACTION_INFEASIBLE"),
     (np.zeros((4, 7)), "E_ACTION_SHAPE"),
+    (_chunk([0.0, 0.0, 0.0, 0.0], gripper=0.09), "E_ACTION_GRIPPER"),
 ])
 def test_filter_rejects_unsafe_chunks_and_sends_nothing(filt, chunk, code):
     r = filt.filter(chunk, CollisionQuery())
@@ -417,3 +418,23 @@ def test_the_runtime_filter_check_fails_when_a_stop_entered_the_margin(scene, po
     assert not f.stop(CollisionQuery()).ok  # braking from there carries the hand into the pot
     check = runtime_filter()
     assert check.status == "fail" and check.code == "E_STOP_COLLISION" and check.value == 1.0
+
+
+def test_the_runtime_filter_check_fails_when_a_stop_went_past_the_limits(filt):
+    """Commands sent without the filter at twice joint 1's speed limit: the stop from there (Ruckig
+    starts from the state clipped into its limits) breaks the acceleration limit against what was
+    really sent, and the check says so."""
+    from collections import Counter
+
+    from coa_hybrid.agents.supervision import VERIFIED_KINDS, summary_checks
+    from coa_hybrid.report import SafetyReport
+
+    moving = np.tile(HOME_Q, (3, 1))
+    moving[:, 0] += [0.0, 0.09, 0.18]  # 4.5 rad/s on joint 1 (limit 2.175)
+    filt.follow(moving)
+    filt.stop(CollisionQuery())
+    assert filt.counts["stops_over_limits"] == 1 and filt.worst_stop is not None
+    report = SafetyReport(run={})
+    summary_checks(report, {k: Counter() for k in VERIFIED_KINDS}, filt.counts, 0)
+    check = next(c for c in report.checks if c.id == "runtime_filter")
+    assert check.status == "fail" and check.code == "E_STOP_LIMITS"

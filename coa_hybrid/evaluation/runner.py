@@ -276,7 +276,10 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda: Pinocchio
     if audit is not None:
         report.add(ground_truth_check(report.affordances))
     mon, dt = env.monitor, env.config.control_dt
-    commanded = add_command_check(report, "exec_commands", "every command sent", mon.commanded, dt)
+    # from rest: the robot stood still at the first target (after the reset's settling), so the
+    # first commands' acceleration is checked too
+    commanded = add_command_check(report, "exec_commands", "every command sent, from rest",
+                                  [mon.commanded[0]] + list(mon.commanded), dt)
     agent.command_checks(report)
     limit_fail = not commanded.ok or any(c.id.startswith("limits[") and c.status == "fail" for c in report.checks)
     seen = _execution_checks(report, env, cfg.task)

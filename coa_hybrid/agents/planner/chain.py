@@ -101,7 +101,7 @@ class ChainPlanner:
         g = self.grasps.configurations(label, target.point, near, yaws=target.yaws)
         self.motions.travel(g.q_pre, f"transit_to_pregrasp[{label}]", cfg.transit_query(), vertical=near)
         ex.straight(g.q_grasp, f"approach[{label}]", near, gripper=GRIPPER_WIDTH_MAX)
-        ex.hold(0.0, cfg.close_time)
+        ex.close(cfg.close_time)
         width = self._width()
         grasped = width > GRASP_MIN_WIDTH
         self.report.add(grasp_check(label, width))

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coa_hybrid.agents.base import Actuator, Robot
-from coa_hybrid.agents.planner.config import ExpertConfig
+from coa_hybrid.agents.planner.config import FINGERS_SETTLED, ExpertConfig
 from coa_hybrid.constants import GRASP_MIN_WIDTH, PERTURBATION_SALT
 from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
@@ -142,6 +142,16 @@ class Executor:
             if np.max(np.abs(self.robot.q - target)) < self.cfg.settle_tolerance:
                 break
             self.step(target, gripper)
+
+    def close(self, duration: float, max_more: float = 1.0) -> None:
+        """Close the gripper for `duration` [s], then on until the fingers have stopped (on the
+        object, or on nothing: from fully open that takes longer), at most `max_more` [s] more;
+        only then does the width tell whether something is held."""
+        self.hold(0.0, duration)
+        for _ in range(int(round(max_more / self.robot.control_dt))):
+            if self.robot.finger_speed() < FINGERS_SETTLED:
+                break
+            self.step(self.robot.commanded_q, 0.0)
 
     def hold(self, gripper: float, duration: float) -> None:
         """Keep the arm still and command the gripper for `duration` [s]."""

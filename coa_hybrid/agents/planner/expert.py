@@ -128,7 +128,7 @@ class PlannerExpert:
             g = self.grasps.configurations(goal.obj, grasp_xyz, near)
             self.motions.travel(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", cfg.transit_query(), vertical=near)
         ex.straight(g.q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_WIDTH_MAX)
-        ex.hold(0.0, cfg.close_time)
+        ex.close(cfg.close_time)
         width = env.observe().gripper_width
         grasped = width > GRASP_MIN_WIDTH
         if grasped:
