@@ -163,13 +163,12 @@ def test_learned_mode_runs_a_checkpoint_in_closed_loop_and_reports_it(ck, tmp_pa
     assert rep["run"]["mode"] == "learned" and len(rep["run"]["checkpoint_sha256"]) == 64
     # the predicted chain of every decision is in the report
     assert rep["affordances"] and all("predicted" in a for a in rep["affordances"])
-    # an untrained policy: it runs out of time (one decision every 4 policy steps, 0.4 s), or the
-    # environment refuses a command past a joint stop (and the report says which)
-    assert rep["outcome"]["failure_category"] in {"timeout", "unsafe_command"}
-    if rep["outcome"]["failure_category"] == "timeout":
-        assert rep["execution"]["duration_s"] >= 2.0 and len(rep["affordances"]) >= 5
-    else:
-        assert "outside" in rep["affordances"][-1]["rejected_command"]
+    # a barely trained policy, used as predicted, asks for a target past a joint stop: the
+    # environment refuses it (nothing past the stop is sent) and the report says which and where
+    assert rep["outcome"]["failure_category"] == "unsafe_command" and rep["outcome"]["verdict"] == "aborted"
+    refused = rep["affordances"][-1]["rejected_command"]
+    assert "outside" in refused and "panda_joint" in refused
+    assert next(c for c in rep["checks"] if c["id"] == "exec_commands")["code"] != "E_LIMIT_Q"
     ids = {c["id"] for c in rep["checks"]}
     assert {"exec_commands", "exec_contacts", "task_success"} <= ids
     # the video shows the policy's camera at the policy image's aspect, so its chain lands right
@@ -190,8 +189,8 @@ def test_decoding_options_decide_more_often_from_several_samples(ck, tmp_path, c
                  "--samples", "3"]) == 0
     rep = json.loads((out / "episode_0000.json").read_text())
     assert rep["run"]["decoding"] == {"execute": 2, "samples": 3, "source": "command line"}
-    if rep["outcome"]["failure_category"] == "timeout":  # a decision every 2 policy steps: 0.2 s
-        assert len(rep["affordances"]) == round(rep["execution"]["duration_s"] / 0.2)
+    assert rep["outcome"]["failure_category"] == "unsafe_command"  # as above: a target past a stop, refused
+    assert "outside" in rep["affordances"][-1]["rejected_command"]
     # the same seed and options give the same report
     again = tmp_path / "again"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(ck),
@@ -230,9 +229,8 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
 
     d, rep = decoding("a")
     assert d == {"execute": 2, "samples": 3, "in_range": True, "source": "checkpoint"}
-    if rep["outcome"]["failure_category"] == "timeout":  # a decision every 2 policy steps: 0.2 s
-        assert len(rep["affordances"]) == round(rep["execution"]["duration_s"] / 0.2)
-    assert "out_of_range_chunks" in rep["execution"]
+    assert rep["outcome"]["failure_category"] == "unsafe_command"  # in range asked for, none drawn was
+    assert rep["execution"]["out_of_range_chunks"] > 0
     # naming any decoding flag sets the whole decoding: the unnamed ones at their defaults
     d, rep = decoding("b", "--samples", "2")
     assert d == {"execute": 4, "samples": 2, "source": "command line"} and "out_of_range_chunks" not in rep["execution"]
