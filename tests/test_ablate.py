@@ -26,6 +26,7 @@ def test_mcnemar_exact():
         mcnemar_exact(a, b[:3])
 
 
+@pytest.mark.slow
 def test_ablation_runs_every_row_on_the_same_seeds(ck, tmp_path, capsys):
     out = tmp_path / "abl"
     assert main(["ablate", "--task", "CleanTrash", "--episodes", "2", "--seed", "7", "--workers", "2",

@@ -31,6 +31,7 @@ def test_tasks_lists_clean_trash(capsys):
     assert "CleanTrash" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_run_writes_reports_summary_and_video_and_replays(tmp_path):
     out = tmp_path / "run"
     res = _run_cli("run", "--task", "CleanTrash", "--obstacles", "--episodes", "2", "--seed", "5", "--out", str(out),
@@ -62,6 +63,7 @@ def test_run_writes_reports_summary_and_video_and_replays(tmp_path):
     assert res.returncode == 2 and "already holds a run" in res.stderr
 
 
+@pytest.mark.slow
 def test_the_default_mode_is_verified_with_the_bundled_checkpoint_and_replays_exactly(tmp_path):
     from coa_hybrid.policy.loading import load_policy, BUNDLED_CHECKPOINT
 

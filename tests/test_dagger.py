@@ -62,6 +62,7 @@ def dagger_demo(ck, tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_only_the_experts_part_is_recorded(dagger_demo, ck):
     with open_dataset(dagger_demo) as f:
         g = f["data"]["demo_0"]
@@ -70,7 +71,8 @@ def test_only_the_experts_part_is_recorded(dagger_demo, ck):
         assert rep["run"]["mode"] == "dagger" and keep_demo(rep)
         assert rep["run"]["decoding"] == {"execute": 4, "samples": 2, "source": "command line"}  # the policy's part decoded as asked
         assert g.attrs["handover_reason"] == ho["reason"] and g.attrs["handover_t"] == ho["t"]
-        assert ho["reason"] in ("time", "stalled", "collision", "q_limit", "near_stop") and 0.0 < ho["t"] <= 1.5 + 0.4
+        # the barely trained policy asks for a target past a joint stop before the drawn time: it hands over
+        assert ho["reason"] == "q_limit" and 0.0 < ho["t"] <= 1.5 + 0.4
         from models.checkpoint import weights_sha256
         assert g.attrs["dagger_checkpoint_sha256"] == weights_sha256(ck)
         T = len(g["actions"])

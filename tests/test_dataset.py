@@ -44,6 +44,7 @@ def test_info_reports_coverage(data, capsys):
     assert "2 demos" in out and "expert: clearance 0.01 m, perturbation 0 rad, travel height 0 m, wrist margin 0 rad" in out
 
 
+@pytest.mark.slow
 def test_interrupted_demo_is_dropped_and_collection_resumes(data, tmp_path):
     path = tmp_path / "copy.h5"
     path.write_bytes(data.read_bytes())
@@ -355,6 +356,7 @@ def test_tracking_locates_the_object_and_grasp_near_where_the_last_decision_put_
     assert main(run + ["--track", "-1", "--out", str(tmp_path / "c")]) == 2
 
 
+@pytest.mark.slow
 def test_verified_mode_checks_every_chunk_and_falls_back_to_the_planner(ck, tmp_path):
     import json
 
@@ -539,6 +541,7 @@ def test_head_samples_lift_the_chain_onto_the_objects(data):
     assert np.array_equal(HeadSamples(data, wide, quiet=True).normalizer.action_max, hs.normalizer.action_max)
 
 
+@pytest.mark.slow
 def test_head_samples_can_condition_on_the_chain_the_policy_predicts(data, ck, tmp_path, capsys):
     """--predicted-chain: at a share of the steps the head reads the chain the init's backbone and
     chain head predict from that step's observation history (as in closed loop), not the label;

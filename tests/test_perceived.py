@@ -42,6 +42,7 @@ def bundled():
     return load_policy(BUNDLED_CHECKPOINT)
 
 
+@pytest.mark.slow
 def test_the_perceived_agent_reads_nothing_but_the_cell(panda, bundled):
     env = GuardedEnvironment(make_task("CleanTrash", obstacles=True), EnvConfig())
     kw = dict(panda=panda, sha="test", env_info=environment_info(), policy=bundled)
@@ -188,3 +189,48 @@ def test_a_fallback_pick_that_finds_no_grasp_looks_again_then_fails(panda, bundl
     with pytest.raises(EpisodeAborted, match="ik_failed"):
         agent._fallback("stalled")
     env.close()
+
+
+@pytest.mark.slow
+def test_a_rejected_chunk_sends_only_the_braking_stop(panda, bundled, monkeypatch):
+    """Every third chunk the filter passes is turned into a rejection while the arm moves: what
+    the agent sends next is exactly the filter's stop, nothing of the chunk."""
+    from coa_hybrid.agents.base import Actuator
+    from planners.safety_filter import SafetyFilter
+
+    events = []
+    real_filter, real_stop, real_send = SafetyFilter.filter, SafetyFilter.stop, Actuator.send
+
+    def filter_(self, chunk, query):
+        r = real_filter(self, chunk, query)
+        events.append(("filter", None))
+        if r.ok and len([e for e in events if e[0] == "filter"]) % 3 == 0:
+            self.counts["accepted"] -= 1
+            return self._reject("E_ACTION_COLLISION", "test: rejected")  # its state untouched, as a rejection
+        return r
+
+    def stop(self, query=None):
+        r = real_stop(self, query)
+        events.append(("stop", r.q.copy()))
+        return r
+
+    def send(self, q, gripper):
+        events.append(("send", np.array(q, float)))
+        return real_send(self, q, gripper)
+
+    monkeypatch.setattr(SafetyFilter, "filter", filter_)
+    monkeypatch.setattr(SafetyFilter, "stop", stop)
+    monkeypatch.setattr(Actuator, "send", send)
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    run_episode(env, 1049, RunConfig(task="CleanTrash", obstacles=True, mode="verified", time_limit=4.0),
+                panda=panda, sha="test", env_info=environment_info(), policy=bundled)
+    env.close()
+    braked = 0
+    for i, (kind, _) in enumerate(events):
+        if kind != "filter" or i + 1 >= len(events) or events[i + 1][0] != "stop":
+            continue
+        stop_q = events[i + 1][1]
+        sent = [q for k, q in events[i + 2:i + 2 + len(stop_q)] if k == "send"]
+        assert len(sent) == len(stop_q) and all(np.array_equal(a, b) for a, b in zip(sent, stop_q))
+        braked += len(stop_q) > 0
+    assert braked >= 2  # rejections while moving, each answered by a real stop
