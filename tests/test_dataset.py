@@ -15,6 +15,24 @@ from coa_hybrid.data.windows import DemoWindows
 from coa_hybrid.training.config import SelectOptions, WindowOptions
 
 
+def _ran_as_trained(run, checkpoint) -> dict:
+    """The report of a learned-mode run of `checkpoint`: that checkpoint's weights, a decision
+    (with its predicted chain) every 4 actions of 0.1 s from the first step on, until the episode
+    ended (out of time, or at a target the environment refused)."""
+    import json
+
+    from models.checkpoint import weights_sha256
+
+    rep = json.loads((run / "episode_0000.json").read_text())
+    assert rep["run"]["mode"] == "learned" and rep["run"]["checkpoint_sha256"] == weights_sha256(checkpoint)
+    decisions = [a for a in rep["affordances"] if "predicted" in a]
+    assert decisions and all(isinstance(a["predicted"], str) for a in decisions)
+    steps = rep["execution"]["steps"]
+    assert len(decisions) == -(-steps // 20) or rep["outcome"]["failure_category"] == "unsafe_command"
+    assert rep["outcome"]["failure_category"] in ("timeout", "unsafe_command")
+    return rep
+
+
 def test_layout_of_a_demo(data):
     with open_dataset(data) as f:
         g = f["data"]["demo_0"]
@@ -645,15 +663,13 @@ def test_head_stage_keeps_the_backbone_and_trains_a_head_on_the_chain(data, ck, 
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(out),
                  "--seed", "4", "--time-limit", "1.0", "--out", str(run), "--quiet"]) == 0
-    rep = json.loads((run / "episode_0000.json").read_text())
-    assert rep["affordances"] and rep["run"]["mode"] == "learned"
+    _ran_as_trained(run, out)
 
 
 def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, data, tmp_path, capsys):
     """`--stage select` trains only the selection MLP (on the frozen backbone's context): every
     other weight is the init's, bit for bit; 2 + 2 steps give the
     weights of 4; the checkpoint acts in closed loop."""
-    import json
 
     import torch
 
@@ -699,7 +715,7 @@ def test_the_select_stage_fine_tunes_selection_alone_and_resumes_exactly(ck, dat
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint",
                  str(tmp_path / "s4"), "--seed", "4", "--time-limit", "0.8", "--out", str(run), "--quiet"]) == 0
-    assert json.loads((run / "episode_0000.json").read_text())["affordances"]
+    _ran_as_trained(run, tmp_path / "s4")
     capsys.readouterr()
     assert main(["train", "--stage", "select", "--data", str(data), "--out", str(tmp_path / "c")]) == 2
     assert "--init-from" in capsys.readouterr().err
@@ -744,7 +760,6 @@ def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly
     """`--stage chain` trains the backbone and chain head of a head-stage policy: the action head
     and its conditioning stay bit for bit, the chain moves; 2 + 2 steps give the weights of 4;
     a policy whose head reads the backbone is refused."""
-    import json
 
     import torch
 
@@ -781,7 +796,7 @@ def test_the_chain_stage_fine_tunes_the_chain_keeps_the_head_and_resumes_exactly
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint",
                  str(tmp_path / "c4"), "--seed", "4", "--time-limit", "0.8", "--out", str(run), "--quiet"]) == 0
-    assert json.loads((run / "episode_0000.json").read_text())["affordances"]
+    _ran_as_trained(run, tmp_path / "c4")
     capsys.readouterr()
     assert main(["train", "--stage", "chain", "--init-from", str(ck), "--data", str(data), "--out",
                  str(tmp_path / "c"), "--quiet"]) == 2
@@ -931,7 +946,7 @@ def test_head_features_pick_a_new_heads_state_features_and_a_fine_tune_keeps_the
     run = tmp_path / "run"
     assert main(["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(two),
                  "--seed", "4", "--time-limit", "0.6", "--out", str(run), "--quiet"]) == 0
-    assert json.loads((run / "episode_0000.json").read_text())["affordances"]
+    _ran_as_trained(run, two)
     capsys.readouterr()
     assert main(["train", "--head-features", "2", "--data", str(data), "--out", str(tmp_path / "c"), "--quiet"]) == 2
     assert "--stage head" in capsys.readouterr().err
