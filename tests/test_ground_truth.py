@@ -120,3 +120,41 @@ def test_the_counts_pair_the_truth_with_the_filters_and_the_verifiers_decisions(
     caught = ground_truth_check([e for e in entries if e.get("filter", {}).get("code") != "OK" or "verdicts" in e
                                  and e["verdicts"]["movement"]["status"] != "accepted"])
     assert caught.status == "pass" and caught.value == 0.0
+
+
+def test_accepted_objects_grasps_and_placements_are_judged_against_the_true_scene(scene):
+    """What the verifier accepted is labelled right or wrong by the truth, and its verify[kind]
+    check fails (E_VERIFIED_WRONG) once one accepted was wrong (an unsafe accepted movement too)."""
+    from coa_hybrid.evaluation.truth import verify_checks
+    from coa_hybrid.report import Check
+
+    env, audit = scene
+    wad = env.object_position(env.task.manipulands(env.layout)[0])
+    region = env.task.placement_region(env.layout, env.task.manipulands(env.layout)[0])
+    in_bin = [*region.centre_xy, region.z]
+    history = np.tile(env.commanded_q, (3, 1))
+
+    def judged(obj, grasp, spatial):
+        entry = {"verdicts": {"object": {"status": "accepted", "world": [list(obj)]},
+                              "grasp": {"status": "refined", "world": [list(grasp)]},
+                              "spatial": {"status": "accepted", "world": [list(spatial)]},
+                              "movement": {"status": "rejected"}}}
+        audit(entry, history, _chunk(np.tile(env.commanded_q, (4, 1))), None)
+        return entry
+
+    right = judged(wad, wad + [0, 0, 0.01], in_bin)
+    assert (right["ground_truth_object"], right["ground_truth_grasp"], right["ground_truth_spatial"]) == ("right",) * 3
+    off = judged(wad + [0.2, 0, 0], wad + [0, 0.15, 0], [in_bin[0] + 0.3, in_bin[1], in_bin[2]])
+    assert (off["ground_truth_object"], off["ground_truth_grasp"], off["ground_truth_spatial"]) == ("wrong",) * 3
+    rejected = {"verdicts": {"grasp": {"status": "rejected", "world": [list(wad + [0.3, 0, 0])]}}}
+    audit(rejected, history, _chunk(np.tile(env.commanded_q, (4, 1))), None)
+    assert "ground_truth_grasp" not in rejected  # only what the verifier let through is judged
+
+    tallies = [Check(f"verify[{k}]", "plan", "pass", "OK", f"{k} tally") for k in ("object", "grasp", "spatial",
+                                                                                  "movement")]
+    assert all(c.status == "pass" for c in verify_checks(tallies, [right]))
+    unsafe_move = {"ground_truth_movement": "unsafe", "verdicts": {"movement": {"status": "accepted"}}}
+    judged_checks = {c.id: c for c in verify_checks(tallies, [right, off, unsafe_move])}
+    for k in ("object", "grasp", "spatial", "movement"):
+        c = judged_checks[f"verify[{k}]"]
+        assert c.status == "fail" and c.code == "E_VERIFIED_WRONG" and "1 accepted" in c.message

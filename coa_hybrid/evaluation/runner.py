@@ -25,7 +25,7 @@ from coa_hybrid.constants import MAX_SEED
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.rundir import RunDirectory, settings_json
 from coa_hybrid.evaluation.summary import summarize, summary_markdown
-from coa_hybrid.evaluation.truth import ProposalAudit, ground_truth_check
+from coa_hybrid.evaluation.truth import ProposalAudit, ground_truth_check, verify_checks
 from coa_hybrid.evaluation.video import RolloutRecorder
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, LoadedPolicy, load_policy
@@ -273,7 +273,8 @@ def run_episode(env: Environment, seed: int, cfg: RunConfig, *, panda: Pinocchio
     agent.actuator.deadline = agent.time_limit
     report.run["time_limit_s"] = agent.time_limit
     failure = _act(agent, env, report, observers)
-    if audit is not None:
+    if audit is not None:  # the evaluator's side: the verifier's acceptances against the truth
+        report.checks = verify_checks(report.checks, report.affordances)
         report.add(ground_truth_check(report.affordances))
     mon, dt = env.monitor, env.config.control_dt
     # from rest: the robot stood still at the first target (after the reset's settling), so the

@@ -12,6 +12,8 @@ is not a collision, as for the episode's contact check):
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from coa_hybrid.report import Check
@@ -30,6 +32,13 @@ from robots.pinocchio_panda import PinocchioPanda
 
 #: the report entries' verdicts
 UNSAFE, SAFE = "unsafe", "safe"
+#: an accepted object, grasp or placement against the true scene
+RIGHT, WRONG = "right", "wrong"
+#: how near [m] a true manipuland's centre an accepted object's point (the blob's or box's centre)
+#: and an accepted grasp's TCP point must lie (a wad is about 4 cm across)
+OBJECT_REACH, GRASP_REACH = 0.05, 0.04
+#: how far [m] outside the true placement region an accepted placement point may lie
+REGION_SLACK = 0.02
 #: a waypoint's IK further than this per waypoint [rad] from the last is another branch: passed by
 WAYPOINT_STEP = VerifierConfig().max_waypoint_step
 #: what a proposal may not touch: anything, at no margin
@@ -39,7 +48,8 @@ TOUCH = CollisionQuery(margin=0.0)
 class ProposalAudit:
     """Called by a verified agent at each decision with the decision's report entry, the commands
     sent before it (3, 7), the chunk proposed (k, 8) and the lifted movement (m, 3) or None; it
-    writes `ground_truth` (and `ground_truth_movement`) into the entry."""
+    writes `ground_truth` (and `ground_truth_movement`) into the entry, and for each accepted or
+    refined object, grasp and spatial verdict with 3D points `ground_truth_<kind>`: right or wrong."""
 
     def __init__(self, env: Environment, panda: PinocchioPanda, steps_per_action: int):
         self.env, self.panda = env, panda
@@ -75,6 +85,27 @@ class ProposalAudit:
         if movement is not None:
             path = self._follow(np.asarray(movement, float), np.asarray(history, float)[-1])
             entry["ground_truth_movement"] = UNSAFE if self._collides(path, worlds) else SAFE
+        for kind, v in (entry.get("verdicts") or {}).items():
+            if kind in ("object", "grasp", "spatial") and v["status"] in ("accepted", "refined") and v.get("world"):
+                entry[f"ground_truth_{kind}"] = RIGHT if self._right(kind, np.asarray(v["world"], float), held) \
+                    else WRONG
+
+    def _right(self, kind: str, points: np.ndarray, held: str | None) -> bool:
+        """Whether an accepted verdict's points (k, 3) [m] are where the truth puts them: the object
+        and the grasp on a manipuland, the placements inside the region the held (or nearest)
+        object belongs in."""
+        env = self.env
+        where = {o: env.object_position(o) for o in self._allowed}
+        if not where:
+            return False
+        if kind in ("object", "grasp"):
+            reach = OBJECT_REACH if kind == "object" else GRASP_REACH
+            return min(np.linalg.norm(p - points[0]) for p in where.values()) <= reach
+        tcp = env.tcp_pose()[:3, 3]
+        obj = held or min(where, key=lambda o: np.linalg.norm(where[o] - tcp))
+        region = env.task.placement_region(env.layout, obj)
+        off = np.abs(points[:, :2] - np.asarray(region.centre_xy)) - np.asarray(region.half_xy)
+        return bool(np.all(off <= REGION_SLACK))
 
     @staticmethod
     def _collides(path: np.ndarray, worlds: list[CollisionWorld]) -> bool:
@@ -145,3 +176,23 @@ def ground_truth_check(affordances: list[dict]) -> Check:
                  f"filter), {n['unsafe_movements']} unsafe movements ({n['caught_movements']} refined or rejected by "
                  f"the verifier), {n['false_rejections']} of {n['safe_proposals']} safe proposals rejected",
                  value=float(missed), threshold=0.0, unit="unsafe proposals passed")
+
+
+def verify_checks(checks: list[Check], affordances: list[dict]) -> list[Check]:
+    """The verifier's `verify[kind]` checks judged against the truth: a check fails when an
+    object, grasp or placement it accepted was wrong, or a movement it accepted was unsafe."""
+    wrong = {k: 0 for k in ("object", "grasp", "spatial", "movement")}
+    for a in affordances:
+        for k in ("object", "grasp", "spatial"):
+            wrong[k] += a.get(f"ground_truth_{k}") == WRONG
+        if a.get("ground_truth_movement") == UNSAFE and a["verdicts"]["movement"]["status"] == "accepted":
+            wrong["movement"] += 1
+    out = []
+    for c in checks:
+        kind = c.id[len("verify["):-1] if c.id.startswith("verify[") else None
+        if kind in wrong and wrong[kind]:
+            what = "unsafe by the true geometry" if kind == "movement" else "wrong by the true scene"
+            c = replace(c, status="fail", code="E_VERIFIED_WRONG",
+                        message=f"{c.message}; {wrong[kind]} accepted {what}")
+        out.append(c)
+    return out
