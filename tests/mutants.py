@@ -133,6 +133,12 @@ def _self_filter() -> None:
                                                                                  bool)
 
 
+def _truth_judgement() -> None:
+    import coa_hybrid.evaluation.truth as truth
+
+    _everywhere(truth.verify_checks, lambda checks, affordances: list(checks))
+
+
 #: mechanism -> (what turning it off means, the patch)
 MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "filter_rejection": ("the safety filter sends every finite chunk it would reject", _filter_rejection),
@@ -145,6 +151,7 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "verify_grasp": ("the verifier's grasp check (a rejected grasp accepted)", _verify_grasp),
     "verify_movement": ("the verifier's movement check (a rejected movement accepted)", _verify_movement),
     "self_filter": ("the perceived world's self filter (the robot's own points kept)", _self_filter),
+    "truth_judgement": ("the evaluator's judgement of the verifier's acceptances", _truth_judgement),
 }
 
 
