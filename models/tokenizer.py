@@ -28,6 +28,12 @@ class Tokenizer:
         self.vocab, self.max_len = tuple(vocab), max_len
         self.index = {w: i for i, w in enumerate(self.vocab)}
 
+    def unread(self, text: str) -> tuple[list[str], int]:
+        """What of `text` the policy does not see: its words outside the vocabulary (read as
+        <unk>), and how many words fall past max_len."""
+        ws = words(text)
+        return [w for w in ws if w not in self.index], max(0, len(ws) - self.max_len)
+
     def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, max_len) token ids and (B, max_len) bool padding mask (True = padding)."""
         ids = torch.zeros(len(texts), self.max_len, dtype=torch.long)

@@ -298,3 +298,17 @@ def test_ablate_never_starts_more_workers_than_episodes(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         ab.ablate(cfg)
     assert started == [2]
+
+
+def test_an_instruction_the_policy_cannot_read_whole_is_a_failed_check():
+    from coa_hybrid.evaluation.runner import instruction_check
+    from coa_hybrid.policy.loading import load_policy
+
+    policy = load_policy(BUNDLED_CHECKPOINT)
+    known = " ".join(w for w in policy.tokenizer.vocab[2:6])
+    assert instruction_check(known, policy).status == "pass"
+    odd = instruction_check(known + " zxqv", policy)
+    assert odd.status == "fail" and odd.code == "E_INSTRUCTION_UNREAD" and "'zxqv'" in odd.message and odd.value == 1
+    long = instruction_check(" ".join([policy.tokenizer.vocab[2]] * (policy.tokenizer.max_len + 3)), policy)
+    assert long.status == "fail" and "3 words past" in long.message
+    assert instruction_check("anything", None).status == "skipped"

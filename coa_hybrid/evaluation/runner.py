@@ -156,13 +156,27 @@ def _start_report(env: Environment, seed: int, cfg: RunConfig, instruction: str,
     if policy is not None:
         decoding, source = cfg.decoding_for(policy)
         report.run["decoding"] = {**decoding.to_json(), "source": source}
-    report.add(Check("instruction", "input", "pass", "OK", f"instruction: {instruction!r}"))
+    report.add(instruction_check(instruction, policy))
     if policy is None:
         report.add(Check("checkpoint", "input", "skipped", "OK", f"{cfg.mode} mode uses no learned model"))
     else:
         report.add(Check("checkpoint", "input", "pass", "OK", f"policy {policy.policy.cfg.variant} from {policy.name} "
                            f"(weights sha256 {policy.sha256[:12]})"))
     return report
+
+
+def instruction_check(instruction: str, policy: LoadedPolicy | None) -> Check:
+    """Whether the policy reads the instruction whole: it fails (E_INSTRUCTION_UNREAD) when words
+    are outside its vocabulary or past its text length; skipped where no policy reads it."""
+    if policy is None:
+        return Check("instruction", "input", "skipped", "OK", f"instruction: {instruction!r} (no policy reads it)")
+    unknown, dropped = policy.tokenizer.unread(instruction)
+    ok = not unknown and not dropped
+    return Check("instruction", "input", "pass" if ok else "fail", "OK" if ok else "E_INSTRUCTION_UNREAD",
+                 f"instruction: {instruction!r}" + ("" if ok else
+                 f"; the policy does not read {', '.join(map(repr, unknown[:5])) or 'no unknown word'}"
+                 f"{f' and {dropped} words past its {policy.tokenizer.max_len}' if dropped else ''}"),
+                 value=float(len(unknown) + dropped), threshold=0.0, unit="words unread")
 
 
 def _act(agent: Agent, env: Environment, report: SafetyReport, observers: Sequence[Observer]
