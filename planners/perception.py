@@ -127,15 +127,21 @@ class SelfFilter:
                     poses[i][:3, 3] += shift
         return [(o.geometry, T) for o, T in zip(self._objects, poses)]
 
+    def _inflated(self, n: int, q: np.ndarray, fingers: np.ndarray | None, extra: np.ndarray | float):
+        """(geometry, T_world_geom (4, 4), its own inflation [m], each of n points' inflation (n,) [m])
+        of each collision body: the margin, the link's padding, and the point's `extra`."""
+        e = np.broadcast_to(np.asarray(extra, float), (n,))
+        for (geo, T), pad in zip(self.placements(q, fingers), self._padding):
+            yield geo, T, self.margin + pad, self.margin + pad + e
+
     def inside(self, points: np.ndarray, q: np.ndarray, fingers: np.ndarray | None = None,
                extra: np.ndarray | float = 0.0) -> np.ndarray:
         """(N,) bool: which points (N, 3) [m] lie inside the inflated robot, each point's inflation
         grown by `extra` (N,) [m] (a noisy point's uncertainty)."""
         pts = np.asarray(points, float).reshape(-1, 3)
         out = np.zeros(len(pts), bool)
-        for (geo, T), pad in zip(self.placements(q, fingers), self._padding):
+        for geo, T, _, m in self._inflated(len(pts), q, fingers, extra):
             local = (pts - T[:3, 3]) @ T[:3, :3]
-            m = self.margin + pad + np.broadcast_to(np.asarray(extra, float), (len(pts),))
             if isinstance(geo, coal.Capsule):
                 on_axis = np.zeros_like(local)
                 on_axis[:, 2] = np.clip(local[:, 2], -geo.halfLength, geo.halfLength)
@@ -148,7 +154,6 @@ class SelfFilter:
                 raise TypeError(f"self filter: no rule for {type(geo).__name__}")
         return out
 
-
     def shadowed(self, points: np.ndarray, origin: np.ndarray, q: np.ndarray, fingers: np.ndarray | None = None,
                  extra: np.ndarray | float = 0.0) -> np.ndarray:
         """(N,) bool: which points (N, 3) [m] the camera at `origin` (3,) sees past the inflated
@@ -159,8 +164,7 @@ class SelfFilter:
         pts = np.asarray(points, float).reshape(-1, 3)
         c = np.asarray(origin, float)
         out = np.zeros(len(pts), bool)
-        for (geo, T), pad in zip(self.placements(q, fingers), self._padding):
-            m = self.margin + pad + np.broadcast_to(np.asarray(extra, float), (len(pts),))
+        for geo, T, own, m in self._inflated(len(pts), q, fingers, extra):
             if isinstance(geo, coal.Capsule):
                 axis = T[:3, 2] * geo.halfLength
                 a, b, r = T[:3, 3] - axis, T[:3, 3] + axis, geo.radius
@@ -168,7 +172,7 @@ class SelfFilter:
                 half = np.asarray(geo.halfSide) if isinstance(geo, coal.Box) else np.zeros(3)
                 a = b = T[:3, 3]
                 r = float(np.linalg.norm(half)) + (geo.radius if isinstance(geo, coal.Sphere) else 0.0)
-            if _segment_distance(c, c[None], a, b)[0] <= r + self.margin + pad:
+            if _segment_distance(c, c[None], a, b)[0] <= r + own:
                 continue  # the camera rides on this body (the wrist camera): its rays start beside it
             out |= _segment_distance(c, pts, a, b) <= r + m
         return out
@@ -213,7 +217,7 @@ class VoxelMap:
         `points` (N, 3) [m], the points' own voxels included; None when that component spans more
         than `reach` [m] horizontally (the points belong to something larger)."""
         res = self.cfg.resolution
-        seeds = np.floor(np.asarray(points, float).reshape(-1, 3) / res).astype(np.int64)
+        seeds = self.keys_of(points)
         pad = int(np.ceil(reach / res)) + 1
         lo, hi = seeds.min(axis=0) - pad, seeds.max(axis=0) + pad
         near = self._keys[np.all((self._keys >= lo) & (self._keys <= hi), axis=1)]

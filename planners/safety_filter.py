@@ -41,6 +41,8 @@ from robots.limits import FRANKA_LIMITS, JOINT_NAMES, PLANNING_INSET, JointLimit
 
 #: Ruckig tracks within this share of the limits, so finite differences of its samples stay inside them.
 SMOOTHING_SCALE = 0.9
+#: the longest stop the filter plans [s]; one that ends sooner has come to rest
+BRAKE_MAX_TIME = 1.0
 
 
 @dataclass(frozen=True)
@@ -265,7 +267,7 @@ class SafetyFilter:
             out.pass_to_input(inp)
         return np.array(sent)
 
-    def _brake(self, p: np.ndarray, v: np.ndarray, a: np.ndarray, max_time: float = 1.0) -> np.ndarray:
+    def _brake(self, p: np.ndarray, v: np.ndarray, a: np.ndarray, max_time: float = BRAKE_MAX_TIME) -> np.ndarray:
         """Positions (N, 7) of the jerk-limited stop from state (p, v, a) (velocity interface, target rest)."""
         if np.max(np.abs(v)) < 1e-9 and np.max(np.abs(a)) < 1e-9:
             return np.empty((0, 7))
@@ -290,7 +292,7 @@ class SafetyFilter:
             return FilterResult(True, "OK", "at rest", np.empty((0, 7)), np.empty(0))
         hist = np.array(self._history)
         self._history.extend(sent[-3:] if len(sent) >= 3 else sent)
-        self._at_rest = len(sent) < int(1.0 / self.dt)  # the brake finished before its cap
+        self._at_rest = len(sent) < int(BRAKE_MAX_TIME / self.dt)  # the brake finished before its cap
         lim = check_limits(np.vstack([hist, sent]), self.dt, limits=self.limits)
         look = check_path(self.world, np.vstack([p, sent]), query, resolution=self.cfg.resolution,
                           clearance_every=0) if query is not None else None

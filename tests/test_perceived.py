@@ -42,6 +42,16 @@ def bundled():
     return load_policy(BUNDLED_CHECKPOINT)
 
 
+def _perceived_agent(panda, bundled, seed: int = 3) -> tuple[Environment, PerceivedAgent]:
+    """A CleanTrash scene with the pot reset to `seed`, and a perceived agent on its cell (the
+    test closes the environment)."""
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(seed)
+    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
+                           instruction="clean the table", label="trash", time_limit=60.0)
+    return env, agent
+
+
 @pytest.mark.slow
 def test_the_perceived_agent_reads_nothing_but_the_cell(panda, bundled):
     env = GuardedEnvironment(make_task("CleanTrash", obstacles=True), EnvConfig())
@@ -60,11 +70,8 @@ def test_the_fallback_executes_a_hand_made_chain(panda, bundled):
     """A chain made by hand (the wad's box, a grasp across it, a placement in the bin) is verified
     and executed by the fallback alone: the planner grasps the wad, carries it, and drops it in
     the bin; both segments are the fallback's."""
-    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
-    env.reset(3)
-    report = SafetyReport(run={})
-    agent = PerceivedAgent(Cell(env, env.success), report, bundled, panda=panda, instruction="clean the table",
-                           label="trash", time_limit=60.0)
+    env, agent = _perceived_agent(panda, bundled)
+    report = agent.report
     agent.filter.reset(env.commanded_q)
     agent.segments.begin("pick", "trash_0", env.t)
     f = env.render("front", rgb=False, depth=True, seg=True)
@@ -115,10 +122,7 @@ def test_the_fallback_executes_a_hand_made_chain(panda, bundled):
 
 
 def test_a_grasp_on_bare_table_is_rejected_or_refined_onto_the_verified_object(panda, bundled):
-    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
-    env.reset(3)
-    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
-                           instruction="clean the table", label="trash", time_limit=60.0)
+    env, agent = _perceived_agent(panda, bundled)
     f = env.render("front", rgb=False, depth=True, seg=True)
     wad = env.object_position("trash_0")
     bare = np.array([wad[0] - 0.1, wad[1], 0.0])  # 10 cm from the wad, nothing there
@@ -136,10 +140,7 @@ def test_a_grasp_on_bare_table_is_rejected_or_refined_onto_the_verified_object(p
 
 
 def test_a_fallback_without_a_verified_chain_asks_again_then_fails(panda, bundled):
-    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
-    env.reset(3)
-    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
-                           instruction="clean the table", label="trash", time_limit=60.0)
+    env, agent = _perceived_agent(panda, bundled)
     agent.filter.reset(env.commanded_q)
     ends = [agent._fallback("stalled") for _ in range(25)]
     assert ends[:20] == [None] * 20 and ends[-1].failure == "no_verified_chain"
@@ -151,10 +152,7 @@ def test_a_fallback_without_a_verified_chain_asks_again_then_fails(panda, bundle
 def test_after_a_stop_without_a_chain_the_filter_continues_from_what_was_sent(panda, bundled):
     """The stop's last commands still move: the next chunk is limited against them, not against
     a robot assumed at rest (that assumption let a chunk start at 7.51 rad/s^2 on joint 2)."""
-    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
-    env.reset(3)
-    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
-                           instruction="clean the table", label="trash", time_limit=60.0)
+    env, agent = _perceived_agent(panda, bundled)
     q = env.commanded_q
     moving = q + np.outer([1.0, 2.0, 3.0], [0.0, 0.006, 0.0, 0.0, 0.0, 0.0, 0.0])  # 0.3 rad/s on joint 2
     agent.filter.reset(q)
@@ -173,10 +171,7 @@ def test_a_fallback_pick_that_finds_no_grasp_looks_again_then_fails(panda, bundl
     from coa_hybrid.agents.planner.chain import GraspTarget
     from coa_hybrid.errors import EpisodeAborted
 
-    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
-    env.reset(3)
-    agent = PerceivedAgent(Cell(env, env.success), SafetyReport(run={}), bundled, panda=panda,
-                           instruction="clean the table", label="trash", time_limit=60.0)
+    env, agent = _perceived_agent(panda, bundled)
     agent.filter.reset(env.commanded_q)
     agent.segments.begin("pick", "object", env.t)
     for k in range(2):

@@ -57,7 +57,6 @@ class Actuator:
         if self.on_step is not None:
             self.on_step()
 
-
     def recent(self) -> np.ndarray:
         """The last joint targets sent (up to 3, 7) [rad], oldest first; the commanded joints
         when nothing was sent yet."""

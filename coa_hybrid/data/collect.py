@@ -17,7 +17,7 @@ from coa_hybrid.agents.dagger import DaggerConfig
 from coa_hybrid.agents.modes import DAGGER
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.data.recorder import LABEL_CAMERA, POLICY_CAMERAS, DemoRecorder, RecordConfig
-from coa_hybrid.data.store import demo_names, open_for_collection, update_stats, write_demo
+from coa_hybrid.data.store import EXPERT_ATTRS, demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
 from coa_hybrid.policy.decoding import Decoding
@@ -96,10 +96,6 @@ def keep_demo(report: dict) -> bool:
     return bool(o["success"] and not report["execution"]["invalid"] and expert_ok)
 
 
-#: the expert's settings each demo records (its attributes), by CollectConfig.expert field
-EXPERT_ATTRS = ("clearance", "perturbation", "travel_height", "wrist_margin")
-
-
 def _same_expert(f, cfg: CollectConfig) -> None:
     """A resumed file keeps one expert: refuse settings other than those its demos were recorded with."""
     for name in demo_names(f):
@@ -155,8 +151,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
                     "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
                     "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
                     "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
-                    "perturbation": cfg.expert.perturbation, "clearance": cfg.expert.clearance,
-                    "travel_height": cfg.expert.travel_height, "wrist_margin": cfg.expert.wrist_margin,
+                    **{k: getattr(cfg.expert, k) for k in EXPERT_ATTRS},
                     "report": json.dumps(report), **cams, **dagger})
                 done += 1
                 bar.update(1)

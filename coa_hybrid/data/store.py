@@ -151,6 +151,8 @@ def open_dataset(path: Path) -> h5py.File:
     return f
 
 
+#: the expert's settings each demo records as attributes (named as ExpertConfig's fields)
+EXPERT_ATTRS = ("clearance", "perturbation", "travel_height", "wrist_margin")
 #: what every demo must hold; the first two must be finite throughout
 DEMO_KEYS = ("actions", "obs/proprio", "affordance/select_mask")
 
@@ -202,6 +204,6 @@ def dataset_info(path: Path) -> dict[str, Any]:
                                for i, k in enumerate(("object", "grasp", "spatial", "movement"))},
             # how the expert was set when each demo was recorded (None: the demo predates the setting)
             "expert": {k: sorted({_attr(f["data"][n], k) for n in names}, key=lambda v: (v is None, v))
-                       for k in ("clearance", "perturbation", "travel_height", "wrist_margin")},
+                       for k in EXPERT_ATTRS},
             "file_mb": round(Path(path).stat().st_size / 2**20, 2),
         }

@@ -25,13 +25,14 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.constants import MAX_SEED, MAX_WORKERS
+from coa_hybrid.constants import MAX_WORKERS
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.agents.modes import MODES, RUN_MODES, WORLDS
 from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
-from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, summarize, summary_markdown
+from coa_hybrid.evaluation.runner import check_episodes
+from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, write_summary
 from coa_hybrid.report import write_json, write_text
 
 ABLATION_VARIANTS = ("coa", "dp", "text", "visual", "noselect")
@@ -62,16 +63,13 @@ class AblateConfig:
             raise ConfigError(f"unknown worlds {bad}; valid worlds: {', '.join(WORLDS)}")
         if self.depth_noise not in DEPTH_NOISES:
             raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
-        if self.time_limit is not None and not 0 < self.time_limit < float("inf"):
-            raise ConfigError(f"--time-limit must be a finite number of seconds > 0, got {self.time_limit}")
+        check_episodes(self.seed, self.episodes, self.time_limit)
         bad = [m for m in self.modes if m not in RUN_MODES]
         if bad or not self.modes:
             raise ConfigError(f"unknown modes {bad}; valid modes: {', '.join(RUN_MODES)}")
         bad = [v for v in self.variants if v not in ABLATION_VARIANTS]
         if bad or not self.variants:
             raise ConfigError(f"unknown variants {bad}; valid variants: {', '.join(ABLATION_VARIANTS)}")
-        if self.episodes < 1 or self.seed < 0 or self.seed + self.episodes - 1 > MAX_SEED:
-            raise ConfigError(f"--episodes must be >= 1 and the seeds --seed .. --seed + --episodes - 1 in 0..{MAX_SEED}")
         if not 1 <= self.workers <= MAX_WORKERS:
             raise ConfigError(f"--workers must be 1..{MAX_WORKERS} (this machine's cores), got {self.workers}")
 
@@ -172,14 +170,9 @@ def _table_row(cfg: AblateConfig, key: tuple[str, str, str], reports: list[dict]
                info: dict, interrupted: bool) -> dict[str, Any]:
     """Write a row's summary; its line of the table."""
     mode, variant, world = key
-    steps = sum(rep["execution"]["steps"] for rep in reports)
-    summary = summarize(reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles,
-                        seeds=[r["run"]["seed"] for r in reports], mean_step_hz=steps / wall if wall > 0 else 0.0,
-                        env=info)
-    if interrupted:
-        summary["interrupted"] = True
-    write_json(run_dir / "summary.json", summary)
-    write_text(run_dir / "summary.md", summary_markdown(summary, reports))
+    summary = write_summary(run_dir, reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles,
+                            steps=sum(rep["execution"]["steps"] for rep in reports), wall=wall, env=info,
+                            interrupted=interrupted)
     lo, hi = wilson_interval(summary["successes"], len(reports))
     row = {"mode": mode, "variant": variant, "world": world, "episodes": len(reports),
            "successes": summary["successes"], "success_rate": summary["success_rate"], "ci_low": lo, "ci_high": hi,

@@ -24,12 +24,12 @@ from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.constants import MAX_SEED
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.rundir import RunDirectory, settings_json
-from coa_hybrid.evaluation.summary import summarize, summary_markdown
+from coa_hybrid.evaluation.summary import write_summary
 from coa_hybrid.evaluation.truth import ProposalAudit, ground_truth_check, verify_checks
 from coa_hybrid.evaluation.video import RolloutRecorder
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT, LoadedPolicy, load_policy
-from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add_command_check, write_json, write_text
+from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add_command_check, write_json
 from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.sim.monitor import FATAL_WARNINGS
 from coa_hybrid.sim.noise import DEPTH_NOISES
@@ -40,6 +40,18 @@ from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
 #: an episode observer's factory, called once the episode is reset: `on_step(agent)` after every
 #: control step, `finish(report)` at the end (videos, demonstration recording)
 Observer = Callable[[Environment], Any]
+
+
+def check_episodes(seed: int, episodes: int, time_limit: float | None) -> None:
+    """The settings `run` and `ablate` share: --episodes >= 1 with every seed --seed ..
+    --seed + --episodes - 1 in 0..MAX_SEED, and a time limit (None: the task's) finite and > 0."""
+    if time_limit is not None and not 0 < time_limit < float("inf"):
+        raise ConfigError(f"--time-limit must be a finite number of seconds > 0, got {time_limit}")
+    if episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {episodes}")
+    if seed < 0 or seed + episodes - 1 > MAX_SEED:
+        raise ConfigError(f"the seeds --seed .. --seed + --episodes - 1 must lie in 0..{MAX_SEED}, got "
+                          f"{seed}..{seed + episodes - 1}")
 
 
 def default_mode() -> str:
@@ -72,15 +84,9 @@ class RunConfig:
     resume: bool = False  # complete the run in `out` (the same settings; the missing episodes only)
 
     def __post_init__(self) -> None:
-        if self.time_limit is not None and not 0 < self.time_limit < float("inf"):
-            raise ConfigError(f"--time-limit must be a finite number of seconds > 0, got {self.time_limit}")
+        check_episodes(self.seed, self.episodes, self.time_limit)
         if self.mode not in MODES:
             raise ConfigError(f"unknown mode {self.mode!r}; valid modes: {', '.join(m for m in MODES if MODES[m].public)}")
-        if self.episodes < 1:
-            raise ConfigError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.seed < 0 or self.seed + self.episodes - 1 > MAX_SEED:
-            raise ConfigError(f"the seeds --seed .. --seed + --episodes - 1 must lie in 0..{MAX_SEED}, got "
-                              f"{self.seed}..{self.seed + self.episodes - 1}")
         if self.instruction is not None and not self.instruction.strip():
             raise ConfigError("--instruction must not be empty")
         if self.instruction is not None:
@@ -332,20 +338,6 @@ def _load_run_policy(cfg: RunConfig) -> LoadedPolicy | None:
     return policy
 
 
-def write_summary(out: Path, cfg: RunConfig, reports: list[dict], seeds: list[int], steps: int, wall: float,
-                  info: dict, interrupted: bool = False) -> dict[str, Any]:
-    """summary.json and summary.md over the episodes finished (`interrupted`: not all of them)."""
-    summary = summarize(reports, task=cfg.task, mode=cfg.mode, obstacles=cfg.obstacles, seeds=seeds,
-                        mean_step_hz=steps / wall if wall > 0 else 0.0, env=info)
-    summary["wall_time_s"] = round(wall, 3)
-    summary["simulated_time_s"] = round(sum(r["execution"]["duration_s"] for r in reports), 3)
-    if interrupted:
-        summary["interrupted"] = True
-    write_json(out / "summary.json", summary)
-    write_text(out / "summary.md", summary_markdown(summary, reports))
-    return summary
-
-
 def _video_observer(cfg: RunConfig, policy: LoadedPolicy | None, path: Path, seed: int) -> Observer:
     """An observer that writes the episode's video with the overlays drawn in."""
     # learned mode: the policy's label camera, at a multiple of its image size, so the
@@ -372,9 +364,13 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
         sha, info = git_sha(), environment_info()
         reports, steps, wall = dict(done), 0, 0.0
 
-        def finished() -> tuple[list[dict], list[int]]:
-            keys = sorted(reports)
-            return [reports[i] for i in keys], [seeds[i] for i in keys]
+        def summary(interrupted: bool = False) -> dict[str, Any]:
+            """summary.json and summary.md over the episodes finished."""
+            done_reports = [reports[i] for i in sorted(reports)]
+            timing = {"wall_time_s": round(wall, 3),
+                      "simulated_time_s": round(sum(r["execution"]["duration_s"] for r in done_reports), 3)}
+            return write_summary(out, done_reports, task=cfg.task, mode=cfg.mode, obstacles=cfg.obstacles, steps=steps,
+                                 wall=wall, env=info, extra=timing, interrupted=interrupted)
 
         bar = tqdm(total=len(seeds), initial=len(done), desc=f"{cfg.task} {cfg.mode}", unit="ep",
                    disable=cfg.quiet, dynamic_ncols=True)
@@ -394,10 +390,10 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
                 bar.set_postfix(success=f"{sum(r['outcome']['success'] for r in reports.values())}/{len(reports)}")
         except KeyboardInterrupt:
             if reports:
-                write_summary(out, cfg, *finished(), steps, wall, info, interrupted=True)
+                summary(interrupted=True)
             raise
         finally:
             bar.close()
             env.close()
-        summary = write_summary(out, cfg, *finished(), steps, wall, info)
-    return out, summary
+        result = summary()
+    return out, result

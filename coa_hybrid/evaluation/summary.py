@@ -5,8 +5,10 @@ from __future__ import annotations
 import statistics
 from typing import Any
 
+from pathlib import Path
+
 from coa_hybrid.evaluation.truth import audit_counts
-from coa_hybrid.report import clean
+from coa_hybrid.report import clean, write_json, write_text
 
 
 #: the summary's and the ablation row's counts of who finished the segments (verified mode)
@@ -48,6 +50,24 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
         "failure_categories": _count(r["outcome"]["failure_category"] for r in reports if r["outcome"]["failure_category"]),
         "env": env,
     })
+
+
+def write_summary(folder: Path, reports: list[dict[str, Any]], *, task: str, mode: str, obstacles: bool,
+                  steps: int, wall: float, env: dict[str, Any], extra: dict[str, Any] | None = None,
+                  interrupted: bool = False) -> dict[str, Any]:
+    """`summarize` the reports (their seeds, `steps` control steps over `wall` seconds), add
+    `extra`, mark it `interrupted` where not every episode finished; write summary.json and
+    summary.md into `folder`; the summary."""
+    summary = summarize(reports, task=task, mode=mode, obstacles=obstacles,
+                        seeds=[r["run"]["seed"] for r in reports], mean_step_hz=steps / wall if wall > 0 else 0.0,
+                        env=env)
+    summary.update(extra or {})
+    if interrupted:
+        summary["interrupted"] = True
+    write_json(folder / "summary.json", summary)
+    write_text(folder / "summary.md", summary_markdown(summary, reports))
+    return summary
+
 
 def _closing_distances(reports: list[dict[str, Any]]) -> dict[str, Any]:
     """How far from the nearest manipuland the TCP was when the gripper was commanded closed:

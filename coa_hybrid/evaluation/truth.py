@@ -34,6 +34,8 @@ from robots.pinocchio_panda import PinocchioPanda
 UNSAFE, SAFE = "unsafe", "safe"
 #: an accepted object, grasp or placement against the true scene
 RIGHT, WRONG = "right", "wrong"
+#: the verdicts judged right or wrong (movements are judged safe or unsafe)
+JUDGED_KINDS = ("object", "grasp", "spatial")
 #: how near [m] a true manipuland's centre an accepted object's point (the blob's or box's centre)
 #: and an accepted grasp's TCP point must lie (a wad is about 4 cm across)
 OBJECT_REACH, GRASP_REACH = 0.05, 0.04
@@ -85,17 +87,17 @@ class ProposalAudit:
         if movement is not None:
             path = self._follow(np.asarray(movement, float), np.asarray(history, float)[-1])
             entry["ground_truth_movement"] = UNSAFE if self._collides(path, worlds) else SAFE
-        for kind, v in (entry.get("verdicts") or {}).items():
-            if kind in ("object", "grasp", "spatial") and v["status"] in ("accepted", "refined") and v.get("world"):
-                entry[f"ground_truth_{kind}"] = RIGHT if self._right(kind, np.asarray(v["world"], float), held) \
-                    else WRONG
-
-    def _right(self, kind: str, points: np.ndarray, held: str | None) -> bool:
-        """Whether an accepted verdict's points (k, 3) [m] are where the truth puts them: the object
-        and the grasp on a manipuland, the placements inside the region the held (or nearest)
-        object belongs in."""
-        env = self.env
         where = {o: env.object_position(o) for o in self._allowed}
+        for kind, v in (entry.get("verdicts") or {}).items():
+            if kind in JUDGED_KINDS and v["status"] in ("accepted", "refined") and v.get("world"):
+                right = self._right(kind, np.asarray(v["world"], float), held, where)
+                entry[f"ground_truth_{kind}"] = RIGHT if right else WRONG
+
+    def _right(self, kind: str, points: np.ndarray, held: str | None, where: dict[str, np.ndarray]) -> bool:
+        """Whether an accepted verdict's points (k, 3) [m] are where the truth puts them (`where`:
+        each manipuland's true position): the object and the grasp on a manipuland, the placements
+        inside the region the held (or nearest) object belongs in."""
+        env = self.env
         if not where:
             return False
         if kind in ("object", "grasp"):
@@ -181,9 +183,9 @@ def ground_truth_check(affordances: list[dict]) -> Check:
 def verify_checks(checks: list[Check], affordances: list[dict]) -> list[Check]:
     """The verifier's `verify[kind]` checks judged against the truth: a check fails when an
     object, grasp or placement it accepted was wrong, or a movement it accepted was unsafe."""
-    wrong = {k: 0 for k in ("object", "grasp", "spatial", "movement")}
+    wrong = {k: 0 for k in (*JUDGED_KINDS, "movement")}
     for a in affordances:
-        for k in ("object", "grasp", "spatial"):
+        for k in JUDGED_KINDS:
             wrong[k] += a.get(f"ground_truth_{k}") == WRONG
         if a.get("ground_truth_movement") == UNSAFE and a["verdicts"]["movement"]["status"] == "accepted":
             wrong["movement"] += 1
