@@ -198,6 +198,7 @@ def _add_train(sub) -> None:
 
 def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     from coa_hybrid.evaluation.ablate import ABLATION_VARIANTS
+    from robots.pinocchio_panda import GEOMETRY_KINDS
 
     a = sub.add_parser("ablate", help="every mode (and variant) on the same seeds: table, paired tests, plot")
     a.add_argument("--task", required=True, choices=tasks, help="task name (see `coa-hybrid tasks`)")
@@ -233,6 +234,9 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     pl.add_argument("--out", type=Path, default=None, help="output directory (default runs/plan-<request>-<time>)")
     pl.add_argument("--seed", type=_seed, default=0, help="the planner's seed")
     pl.add_argument("--video", action="store_true", help="also write trajectory.mp4 (the arm among the obstacles)")
+    pl.add_argument("--geometry", choices=GEOMETRY_KINDS, default="mesh",
+                    help="the Panda's collision model: its link meshes (MoveIt's, the simulator's; default) or the "
+                         "project's capsules (coarser, faster)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -397,11 +401,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from robots.limits import JOINT_NAMES
 
     scene, request = load_scene(args.scene), load_request(args.request)
-    world, query = problem_world(scene, request.fingers)
+    world, query = problem_world(scene, request.fingers, geometry=args.geometry)
     res = plan_problem(world, query, request, seed=args.seed)
     out = args.out or Path("runs") / f"plan-{request.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     report = SafetyReport(run={"scene": str(args.scene), "request": str(args.request), "seed": args.seed,
+                               "geometry": args.geometry,
                                "obstacles": len(scene.shapes), "allowed_pairs": len(scene.allowed),
                                "fingers_m": world.panda.finger_opening, "git_sha": git_sha(),
                                "versions": environment_info()["versions"]})

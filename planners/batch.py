@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import coal
+import numba
 import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
@@ -32,6 +33,15 @@ SPACING = 0.3
 BOX_SPACING = 0.012
 #: What a certificate clears beyond the margin [m], for coal's own tolerance
 TOLERANCE = 1e-6
+#: A mesh's cover: its triangles cut into patches of at most this edge [m], grouped into balls
+#: until each ball reaches at most MESH_BULGE [m] past the surface nearest its centre (or a mesh
+#: has MESH_SPHERES balls)
+MESH_PATCH = 0.02
+MESH_BULGE = 0.004
+MESH_SPHERES = 48
+
+
+_MESH_COVERS: dict[tuple[bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}
 
 
 def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
@@ -54,32 +64,228 @@ def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
         return centres, np.full(len(centres), 0.5 * float(np.linalg.norm(cell)))
     if isinstance(geometry, coal.Ellipsoid):
         return np.zeros((1, 3)), np.array([float(np.max(geometry.radii))])
+    if isinstance(geometry, coal.BVHModelBase):
+        vertices = np.asarray(geometry.vertices(), float)
+        triangles = np.array([[t[0], t[1], t[2]] for t in (geometry.tri_indices(i) for i in range(geometry.num_tris))],
+                             int).reshape(-1, 3)
+        key = (vertices.tobytes(), triangles.tobytes())  # a robot's meshes are covered once a process
+        if key not in _MESH_COVERS:
+            _MESH_COVERS[key] = mesh_cover(vertices, triangles)
+        return tuple(a.copy() for a in _MESH_COVERS[key])
     raise TypeError(f"no sphere cover for {type(geometry).__name__}; covered: Sphere, Capsule, Cylinder, Box, "
-                    "Ellipsoid")
+                    "Ellipsoid, a mesh (BVHModel)")
+
+
+def _patches(vertices: np.ndarray, triangles: np.ndarray, edge: float) -> np.ndarray:
+    """(P, 3, 3) triangles whose union is the mesh's, none with an edge over `edge` (each triangle cut
+    into m * m by a barycentric grid, m from its longest edge)."""
+    tri = vertices[triangles]  # (T, 3, 3)
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    out = []
+    for m in np.unique(np.maximum(1, np.ceil(longest / edge).astype(int))):
+        a, b, c = (tri[longest_m := (np.maximum(1, np.ceil(longest / edge).astype(int)) == m)][:, k] for k in range(3))
+        del longest_m
+        i, j = (g.ravel() for g in np.meshgrid(np.arange(m), np.arange(m), indexing="ij"))
+        up, down = i + j < m, i + j < m - 1  # the grid's upright and inverted cells
+        corners = [np.stack([np.c_[i, j], np.c_[i + 1, j], np.c_[i, j + 1]], 1)[up],
+                   np.stack([np.c_[i + 1, j], np.c_[i + 1, j + 1], np.c_[i, j + 1]], 1)[down]]
+        uv = np.concatenate(corners) / m  # (C, 3, 2) barycentric (u along ab, v along ac)
+        out.append(a[:, None, None] + (b - a)[:, None, None] * uv[None, ..., :1]
+                   + (c - a)[:, None, None] * uv[None, ..., 1:])
+    return np.concatenate([o.reshape(-1, 3, 3) for o in out])
+
+
+@numba.njit(cache=True)
+def _ball(points: np.ndarray) -> tuple[np.ndarray, float]:  # pragma: no cover - compiled
+    """A small ball holding every point (Badoiu-Clarkson: near the smallest): centre, radius."""
+    c = np.empty(3)
+    for i in range(3):
+        c[i] = 0.5 * (points[:, i].min() + points[:, i].max())
+    for k in range(1, 100):
+        far, best = 0, -1.0
+        for p in range(points.shape[0]):
+            d = (points[p, 0] - c[0]) ** 2 + (points[p, 1] - c[1]) ** 2 + (points[p, 2] - c[2]) ** 2
+            if d > best:
+                far, best = p, d
+        c += (points[far] - c) / (k + 1)
+    r = 0.0
+    for p in range(points.shape[0]):
+        r = max(r, (points[p, 0] - c[0]) ** 2 + (points[p, 1] - c[1]) ** 2 + (points[p, 2] - c[2]) ** 2)
+    return c, np.sqrt(r)
+
+
+def mesh_cover(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Spheres (centres (k, 3), radii (k,)) whose union holds every point of the triangle mesh: its
+    triangles cut into patches, each patch wholly in one ball (the ball holds its corners, and so
+    the patch). The groups are split, the one whose ball bulges most past the mesh first (radius
+    less its centre's distance to the group's nearest patch), along whichever principal axis
+    shrinks that most, until MESH_BULGE or MESH_SPHERES. Like coal, this covers the surface: a
+    mesh is its triangles."""
+    patches = _patches(np.asarray(vertices, float), np.asarray(triangles, int), MESH_PATCH)
+    mid = patches.mean(axis=1)
+
+    def group(idx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
+        c, r = _ball(np.ascontiguousarray(patches[idx].reshape(-1, 3)))
+        return r - float(np.min(np.linalg.norm(mid[idx] - c, axis=1))), idx, c, r
+
+    groups = [group(np.arange(len(patches)))]
+    while len(groups) < MESH_SPHERES:
+        worst = max(range(len(groups)), key=lambda g: groups[g][0])
+        bulge, idx = groups[worst][:2]
+        if bulge <= MESH_BULGE or len(idx) < 2:
+            break
+        pts = mid[idx] - mid[idx].mean(0)
+        best = None
+        for axis in np.linalg.svd(pts, full_matrices=False)[2]:
+            t = pts @ axis
+            left = t <= np.median(t)
+            if left.all():
+                continue
+            halves = (group(idx[left]), group(idx[~left]))
+            if best is None or max(h[0] for h in halves) < max(h[0] for h in best):
+                best = halves
+        if best is None:
+            break
+        groups[worst:worst + 1] = best
+    return np.array([g[2] for g in groups]), np.array([g[3] for g in groups])
 
 
 def _transform(M: pin.SE3, points: np.ndarray) -> np.ndarray:
     return points @ M.rotation.T + M.translation
 
 
+#: The obstacle kinds the compiled kernel bounds, by their index in it
+KINDS = ("box", "point", "cylinder", "capsule")
+
+
+@numba.njit(cache=True, inline="always")
+def _bound(k: int, kind: np.ndarray, R: np.ndarray, t: np.ndarray, size: np.ndarray, x: float, y: float, z: float
+           ) -> float:  # pragma: no cover - compiled
+    """A lower bound of the distance from the world point (x, y, z) to obstacle k (`Obstacles`)."""
+    px, py, pz = x - t[k, 0], y - t[k, 1], z - t[k, 2]
+    lx = R[k, 0, 0] * px + R[k, 0, 1] * py + R[k, 0, 2] * pz
+    ly = R[k, 1, 0] * px + R[k, 1, 1] * py + R[k, 1, 2] * pz
+    lz = R[k, 2, 0] * px + R[k, 2, 1] * py + R[k, 2, 2] * pz
+    if kind[k] == 0:
+        dx, dy, dz = max(abs(lx) - size[k, 0], 0.0), max(abs(ly) - size[k, 1], 0.0), max(abs(lz) - size[k, 2], 0.0)
+        return np.sqrt(dx * dx + dy * dy + dz * dz)
+    if kind[k] == 1:
+        return np.sqrt(lx * lx + ly * ly + lz * lz) - size[k, 0]
+    radial = np.sqrt(lx * lx + ly * ly)
+    axial = max(abs(lz) - size[k, 1], 0.0)
+    if kind[k] == 2:
+        d = max(radial - size[k, 0], 0.0)
+        return np.sqrt(d * d + axial * axial)
+    return np.sqrt(radial * radial + axial * axial) - size[k, 0]
+
+
+@numba.njit(cache=True)
+def _points(T: np.ndarray, local: np.ndarray, first: int, n: int, out: np.ndarray) -> None:
+    """out[:n] = the points local[first:first + n] moved by T (4, 4)."""
+    for i in range(n):
+        p = local[first + i]
+        for r in range(3):
+            out[i, r] = T[r, 0] * p[0] + T[r, 1] * p[1] + T[r, 2] * p[2] + T[r, 3]
+
+
+@numba.njit(cache=True)
+def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, s_centre, s_radius,
+                  kind, R, t, size, need, pair_a, pair_b, pair_margin, out):  # pragma: no cover - compiled
+    """`BatchModel.slack`'s primitives and self pairs, state by state: out (N, G + M) (the G
+    columns only when `need` has obstacles)."""
+    n_joints, n_geoms, n_obst = placements.shape[0], joint.shape[0], kind.shape[0]
+    T = np.empty((n_joints, 4, 4))
+    world = np.empty((n_geoms, 3))
+    pa, pb = np.empty((count.max(), 3)), np.empty((count.max(), 3))
+    close = np.empty(n_obst, np.int64)
+    first_pair = n_geoms if n_obst > 0 else 0
+    for n in range(qs.shape[0]):
+        T[0] = placements[0]
+        for j in range(1, n_joints):  # T[j] = T[parent] @ placements[j] @ Rz(q[j - 1]), written out
+            c, s = np.cos(qs[n, j - 1]), np.sin(qs[n, j - 1])
+            A, P = T[parents[j]], placements[j]
+            for r in range(3):
+                m0 = A[r, 0] * P[0, 0] + A[r, 1] * P[1, 0] + A[r, 2] * P[2, 0]
+                m1 = A[r, 0] * P[0, 1] + A[r, 1] * P[1, 1] + A[r, 2] * P[2, 1]
+                T[j, r, 0] = c * m0 + s * m1
+                T[j, r, 1] = c * m1 - s * m0
+                T[j, r, 2] = A[r, 0] * P[0, 2] + A[r, 1] * P[1, 2] + A[r, 2] * P[2, 2]
+                T[j, r, 3] = A[r, 0] * P[0, 3] + A[r, 1] * P[1, 3] + A[r, 2] * P[2, 3] + A[r, 3]
+            T[j, 3, 0], T[j, 3, 1], T[j, 3, 2], T[j, 3, 3] = 0.0, 0.0, 0.0, 1.0
+        for g in range(n_geoms):
+            Tj = T[joint[g]]
+            for i in range(3):
+                world[g, i] = Tj[i, 0] * centre[g, 0] + Tj[i, 1] * centre[g, 1] + Tj[i, 2] * centre[g, 2] + Tj[i, 3]
+        for g in range(n_obst and n_geoms):
+            best, near = np.inf, 0
+            for k in range(n_obst):
+                if kind[k] >= 0 and need[g, k] > -np.inf:
+                    d = _bound(k, kind, R, t, size, world[g, 0], world[g, 1], world[g, 2]) \
+                        - radius[g] - need[g, k]
+                    if d > 0:  # bounds each of g's spheres too: they lie in its bounding sphere
+                        best = min(best, d)
+                    else:
+                        close[near] = k
+                        near += 1
+            if near:  # sphere by sphere against the obstacles the bounding sphere does not clear
+                _points(T[joint[g]], s_centre, start[g], count[g], pa)
+                for i in range(count[g]):
+                    for c in range(near):
+                        k = close[c]
+                        best = min(best, _bound(k, kind, R, t, size, pa[i, 0], pa[i, 1], pa[i, 2])
+                                   - s_radius[start[g] + i] - need[g, k])
+            out[n, g] = best
+        for m in range(pair_a.shape[0]):
+            a, b = pair_a[m], pair_b[m]
+            dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
+            d = np.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] - pair_margin[m]
+            if d <= 0:  # sphere against sphere
+                _points(T[joint[a]], s_centre, start[a], count[a], pa)
+                _points(T[joint[b]], s_centre, start[b], count[b], pb)
+                d = np.inf
+                for i in range(count[a]):
+                    # b's spheres lie in its bounding sphere: their distance to sphere i is at least this
+                    dx, dy, dz = pa[i, 0] - world[b, 0], pa[i, 1] - world[b, 1], pa[i, 2] - world[b, 2]
+                    di = np.sqrt(dx * dx + dy * dy + dz * dz) - s_radius[start[a] + i] - radius[b] - pair_margin[m]
+                    if di <= 0:
+                        di = np.inf
+                        for j in range(count[b]):
+                            dx, dy, dz = pa[i, 0] - pb[j, 0], pa[i, 1] - pb[j, 1], pa[i, 2] - pb[j, 2]
+                            di = min(di, np.sqrt(dx * dx + dy * dy + dz * dz) - s_radius[start[a] + i]
+                                     - s_radius[start[b] + j] - pair_margin[m])
+                    d = min(d, di)
+            out[n, first_pair + m] = d
+
+
+@numba.njit(cache=True)
+def _bounds_kernel(points, kind, R, t, size, out):  # pragma: no cover - compiled
+    for p in range(points.shape[0]):
+        for k in range(kind.shape[0]):
+            if kind[k] >= 0:
+                out[p, k] = _bound(k, kind, R, t, size, points[p, 0], points[p, 1], points[p, 2])
+
+
 class Obstacles:
     """Static obstacles (coal geometries posed in the world) and lower bounds of a point's distance
-    to each: `lower_bound(points (..., 3))` -> (..., K) [m] (0 inside)."""
+    to each: `lower_bound(points (..., 3))` -> (..., K) [m] (0 inside). Primitives are bounded by
+    the compiled `_bound` (kind, world -> local rotation R, origin t, size as arrays), octrees
+    by a k-d tree of their voxels' centres."""
 
     def __init__(self, geometries: list[tuple[coal.CollisionGeometry, pin.SE3]]):
         self.n = len(geometries)
-        groups: dict[str, list] = {"box": [], "point": [], "cylinder": [], "capsule": []}
+        self.kind = np.full(self.n, -1, np.int64)  # -1: an octree (self.trees)
+        self.R, self.t, self.size = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros((self.n, 3))
         self.trees: list[tuple[int, cKDTree | None, float]] = []
         for k, (g, M) in enumerate(geometries):
-            R, t = M.rotation.T, M.translation  # world -> local: local = R @ (p - t)
+            self.R[k], self.t[k] = M.rotation.T, M.translation  # world -> local: local = R @ (p - t)
             if isinstance(g, coal.Box):
-                groups["box"].append((k, R, t, np.asarray(g.halfSide, float)))
+                self.kind[k], self.size[k] = KINDS.index("box"), g.halfSide
             elif isinstance(g, (coal.Sphere, coal.Ellipsoid)):
-                r = g.radius if isinstance(g, coal.Sphere) else float(np.max(g.radii))
-                groups["point"].append((k, R, t, np.array([r, 0.0, 0.0])))
+                self.kind[k] = KINDS.index("point")
+                self.size[k, 0] = g.radius if isinstance(g, coal.Sphere) else float(np.max(g.radii))
             elif isinstance(g, (coal.Cylinder, coal.Capsule)):
-                groups["cylinder" if isinstance(g, coal.Cylinder) else "capsule"].append(
-                    (k, R, t, np.array([g.radius, g.halfLength, 0.0])))
+                self.kind[k] = KINDS.index("cylinder" if isinstance(g, coal.Cylinder) else "capsule")
+                self.size[k, :2] = g.radius, g.halfLength
             elif isinstance(g, coal.OcTree):
                 boxes = np.asarray(g.toBoxes(), float).reshape(-1, 6)
                 if len(boxes):
@@ -89,30 +295,14 @@ class Obstacles:
                     self.trees.append((k, None, 0.0))
             else:
                 raise TypeError(f"no distance bound for an obstacle of type {type(g).__name__}")
-        self.groups = {kind: (np.array([m[0] for m in ms], int), np.array([m[1] for m in ms]),
-                              np.array([m[2] for m in ms]), np.array([m[3] for m in ms]))
-                       for kind, ms in groups.items() if ms}
 
     def lower_bound(self, points: np.ndarray) -> np.ndarray:
-        out = np.empty(points.shape[:-1] + (self.n,))
-        for kind, (ks, R, t, size) in self.groups.items():
-            # local = R @ (p - t) in every obstacle's frame at once: (..., k, 3)
-            local = (points.reshape(-1, 3) @ R.reshape(-1, 3).T).reshape(points.shape[:-1] + R.shape[:2]) \
-                - np.einsum("kij,kj->ki", R, t)
-            if kind == "box":
-                d = np.linalg.norm(np.maximum(np.abs(local) - size, 0.0), axis=-1)
-            elif kind == "point":
-                d = np.linalg.norm(local, axis=-1) - size[:, 0]
-            else:
-                radial = np.hypot(local[..., 0], local[..., 1])
-                axial = np.maximum(np.abs(local[..., 2]) - size[:, 1], 0.0)
-                d = np.hypot(np.maximum(radial - size[:, 0], 0.0), axial) if kind == "cylinder" else \
-                    np.hypot(radial, axial) - size[:, 0]
-            out[..., ks] = d
+        flat = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
+        out = np.empty((len(flat), self.n))
+        _bounds_kernel(flat, self.kind, self.R, self.t, self.size, out)
         for k, tree, half_diagonal in self.trees:
-            out[..., k] = np.inf if tree is None else tree.query(points.reshape(-1, 3))[0].reshape(points.shape[:-1]) \
-                - half_diagonal
-        return out
+            out[:, k] = np.inf if tree is None else tree.query(flat)[0] - half_diagonal
+        return out.reshape(np.shape(points)[:-1] + (self.n,))
 
 
 @dataclass(frozen=True)
@@ -139,6 +329,8 @@ class BatchModel:
             raise ValueError("batched checks need an arm of revolute-z joints (the Panda's)")
         self.placements = np.array([model.jointPlacements[j].homogeneous for j in range(model.njoints)])
         self.parents = [int(model.parents[j]) for j in range(model.njoints)]
+        self._parents = np.array(self.parents, np.int64)
+        self._queries: dict[tuple[bytes, bytes], tuple[np.ndarray, ...]] = {}
         objs = list(geom_model.geometryObjects)
         index = {gid: i for i, gid in enumerate(moving)}
         joint, centre, radius, owner, s_centre, s_radius = [], [], [], [], [], []
@@ -210,46 +402,66 @@ class BatchModel:
         margin, and each unit's lever arms (X, 7) [m/rad]: a move dq of the joints moves a unit's
         points by at most |dq| @ lever.T (a point's distance to joint j's axis is at most
         lever[., j]), so the certificate holds along any motion that moves each unit less than its
-        slack. A configuration is certified when every slack is positive."""
-        qs = np.atleast_2d(np.asarray(qs, float))
-        n, cv = len(qs), self.covers
+        slack. A configuration is certified when every slack is positive. Each geometry is first
+        bounded by its bounding sphere, sphere by sphere only where that does not clear; the
+        primitives and the self pairs in the compiled `_slack_kernel`, octrees after it."""
+        qs = np.ascontiguousarray(np.atleast_2d(np.asarray(qs, float)))
+        cv, obstacles = self.covers, self.obstacles
+        need, pair_a, pair_b, pair_margin, lever = self._query(active, margin)
+        n_obstacle = len(cv.joint) if obstacles.n else 0
+        if not len(lever):
+            return np.full((len(qs), 1), np.inf), np.zeros((1, 7))
+        out = np.empty((len(qs), len(lever)))
+        _slack_kernel(qs, self.placements, self._parents, cv.joint, cv.centre, cv.radius, self._sphere_start,
+                      self._sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R,
+                      obstacles.t, obstacles.size, need, pair_a, pair_b, pair_margin, out)
+        if obstacles.trees:
+            out[:, :n_obstacle] = np.minimum(out[:, :n_obstacle], self._tree_slack(qs, need))
+        return out, lever
+
+    def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The kernel's arrays for a query's pairs (kept for its next call): need (G, K) [m] (the
+        margin a moving geometry keeps from each obstacle, -inf where unchecked), the self pairs
+        under check (a, b, margin), and the units' lever arms (X, 7)."""
+        key = (active.tobytes(), margin.tobytes())
+        if self._queries.get(key) is None:
+            need = np.full((len(self.covers.joint), self.obstacles.n), -np.inf)
+            op = self.obstacle_pairs[active[self.obstacle_pairs[:, 0]]]
+            need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
+            mp = self.moving_pairs[active[self.moving_pairs[:, 0]]]
+            # a self pair's two geometries move apart at most by both their lever arms
+            levers = ([self.lever.T] if self.obstacles.n else []) + [self.lever.T[mp[:, 1]] + self.lever.T[mp[:, 2]]]
+            units = ([op[op[:, 1] == g, 0] for g in range(len(self.covers.joint))] if self.obstacles.n else []) \
+                + [mp[i:i + 1, 0] for i in range(len(mp))]
+            self._queries = {key: (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
+                                   np.vstack(levers), units)}
+        return self._queries[key][:5]
+
+    def pairs_of(self, units: np.ndarray, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """The world's pairs (indices) under check in the units `units` (X,) bool of `slack`'s columns."""
+        self._query(active, margin)
+        pairs = next(iter(self._queries.values()))[5]
+        chosen = [pairs[u] for u in np.flatnonzero(units)]
+        return np.concatenate(chosen) if chosen else np.zeros(0, int)
+
+    def _tree_slack(self, qs: np.ndarray, need: np.ndarray) -> np.ndarray:
+        """(N, G): the slack of each moving geometry against the octrees (their k-d trees)."""
+        cv = self.covers
+        trees = np.array([k for k, _, _ in self.obstacles.trees])
+        need = np.where(self.obstacles.kind[None, :] < 0, need, -np.inf)  # the octrees' columns only
         T = self.joint_transforms(qs)
         Tg = T[:, cv.joint]  # (N, G, 4, 4)
         centres = (Tg[..., :3, :3] @ cv.centre[:, :, None])[..., 0] + Tg[..., :3, 3]
-        slacks, levers = [], []
-        if self.obstacles.n:
-            need = np.full((len(cv.joint), self.obstacles.n), -np.inf)  # a slack at or under 0 fails
-            op = self.obstacle_pairs[active[self.obstacle_pairs[:, 0]]]
-            need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
-            slack = (self.obstacles.lower_bound(centres) - cv.radius[:, None] - need).min(axis=2)  # (N, G)
-            rows, gs = np.nonzero(slack <= 0)  # sphere by sphere where the bounding one fails, all at once
-            if len(rows):
-                counts = self._sphere_count[gs]
-                first = np.cumsum(counts) - counts  # where each (state, geometry) pair's spheres start
-                pair = np.repeat(np.arange(len(rows)), counts)
-                sph = self._sphere_start[gs][pair] + np.arange(len(pair)) - first[pair]
-                Tj = T[rows[pair], cv.joint[gs[pair]]]  # (P, 4, 4)
-                pts = (Tj[:, :3, :3] @ cv.sphere_centre[sph][:, :, None])[..., 0] + Tj[:, :3, 3]
-                lb = self.obstacles.lower_bound(pts) - cv.sphere_radius[sph][:, None] - need[gs[pair]]  # (P, K)
-                slack[rows, gs] = np.minimum.reduceat(lb.min(axis=1), first)
-            slacks.append(slack)
-            levers.append(self.lever.T)
-        mp = self.moving_pairs[active[self.moving_pairs[:, 0]]]
-        if len(mp):
-            m = margin[mp[:, 0]] + TOLERANCE
-            slack = np.linalg.norm(centres[:, mp[:, 1]] - centres[:, mp[:, 2]], axis=2) \
-                - cv.radius[mp[:, 1]] - cv.radius[mp[:, 2]] - m  # (N, pairs)
-            for p in np.flatnonzero((slack <= 0).any(axis=0)):  # few pairs are ever this close
-                at = np.flatnonzero(slack[:, p] <= 0)
-                a, b = self._spheres_of[mp[p, 1]], self._spheres_of[mp[p, 2]]
-                Ta, Tb = T[at, cv.joint[mp[p, 1]]], T[at, cv.joint[mp[p, 2]]]
-                pa = cv.sphere_centre[a] @ Ta[:, :3, :3].transpose(0, 2, 1) + Ta[:, None, :3, 3]
-                pb = cv.sphere_centre[b] @ Tb[:, :3, :3].transpose(0, 2, 1) + Tb[:, None, :3, 3]
-                d = np.linalg.norm(pa[:, :, None] - pb[:, None], axis=3) \
-                    - cv.sphere_radius[a][:, None] - cv.sphere_radius[b][None]
-                slack[at, p] = d.min(axis=(1, 2)) - m[p]
-            slacks.append(slack)
-            levers.append(self.lever.T[mp[:, 1]] + self.lever.T[mp[:, 2]])  # the two move apart at most by both
-        if not slacks:
-            return np.full((n, 1), np.inf), np.zeros((1, 7))
-        return np.hstack(slacks), np.vstack(levers)
+        slack = (self.obstacles.lower_bound(centres)[..., trees] - cv.radius[:, None]
+                 - need[:, trees]).min(axis=2)  # (N, G)
+        rows, gs = np.nonzero(slack <= 0)  # sphere by sphere where the bounding one fails, all at once
+        if len(rows):
+            counts = self._sphere_count[gs]
+            first = np.cumsum(counts) - counts  # where each (state, geometry) pair's spheres start
+            pair = np.repeat(np.arange(len(rows)), counts)
+            sph = self._sphere_start[gs][pair] + np.arange(len(pair)) - first[pair]
+            Tj = T[rows[pair], cv.joint[gs[pair]]]  # (P, 4, 4)
+            pts = (Tj[:, :3, :3] @ cv.sphere_centre[sph][:, :, None])[..., 0] + Tj[:, :3, 3]
+            lb = self.obstacles.lower_bound(pts)[:, trees] - cv.sphere_radius[sph][:, None] - need[gs[pair]][:, trees]
+            slack[rows, gs] = np.minimum.reduceat(lb.min(axis=1), first)
+        return slack

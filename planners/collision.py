@@ -238,18 +238,26 @@ class CollisionWorld:
         slack, lever = batch.slack(qs[sample], *arrays)
         ok = (slack > 0).all(axis=1)
         covered = _covered(qs, sample[ok], slack[ok], lever)
-        first = self._first_refused(qs, sample[~ok], query, covered)
+        first = self._first_refused(qs, sample[~ok], slack[~ok] <= 0, query, covered)
         rest = np.flatnonzero(~covered[:first])  # every state left before it is asked itself
         if len(rest):
-            ok = (batch.slack(qs[rest], *arrays)[0] > 0).all(axis=1)
-            first = min(first, self._first_refused(qs, rest[~ok], query, covered))
+            open_ = batch.slack(qs[rest], *arrays)[0] <= 0
+            ok = ~open_.any(axis=1)
+            first = min(first, self._first_refused(qs, rest[~ok], open_[~ok], query, covered))
         return -1 if first == n else first
 
-    def _first_refused(self, qs: np.ndarray, ks: np.ndarray, query: CollisionQuery, covered: np.ndarray) -> int:
+    def _first_refused(self, qs: np.ndarray, ks: np.ndarray, open_: np.ndarray, query: CollisionQuery,
+                       covered: np.ndarray) -> int:
         """The first of the indices ks (ascending) whose configuration coal refuses, len(qs) when
-        none; those it accepts before it are marked in `covered`."""
-        for k in ks:
-            if not self.is_valid(qs[k], query):
+        none; those it accepts before it are marked in `covered`. open_ (len(ks), X): the units
+        the certificate left open at each; coal is asked about their pairs only (the rest cannot
+        collide), so the verdict is coal's for the whole configuration."""
+        batch, arrays = self._batch_model(query)
+        self._apply(self._gd_check, query, with_self=True)
+        model, gm, gd = self.panda.model, self.geom_model, self._gd_check
+        for k, units in zip(ks, open_):
+            pin.updateGeometryPlacements(model, self._data, gm, gd, qs[k])
+            if any(pin.computeCollision(gm, gd, int(p)) for p in batch.pairs_of(units, *arrays)):
                 return int(k)
             covered[k] = True
         return len(qs)

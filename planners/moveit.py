@@ -238,15 +238,17 @@ class ProblemPlan:
         return self.status == "exact" and self.recheck.ok and self.limits.ok
 
 
-def problem_world(scene: PlanningScene, fingers: float | None, panda: PinocchioPanda | None = None
-                  ) -> tuple[CollisionWorld, CollisionQuery]:
+def problem_world(scene: PlanningScene, fingers: float | None, panda: PinocchioPanda | None = None, *,
+                  geometry: str = "mesh") -> tuple[CollisionWorld, CollisionQuery]:
     """(CollisionWorld, CollisionQuery) of a MoveIt problem: the scene's primitives, no support
     surface, no margin (MoveIt keeps none), the ACM's pairs unchecked; the fingers at `fingers`
     [m, each] within the Panda's travel (the model's, not a command: wider is held at FINGER_MAX).
-    `panda` is reused when its fingers are at that opening."""
+    `panda` is reused when its fingers are at that opening and its geometry is `geometry`: "mesh"
+    (the link meshes MoveIt and the simulator use; MotionBenchMaker's problems were made with
+    them) or "capsule" (the project's own, coarser model)."""
     opening = FINGER_MAX if fingers is None else float(np.clip(fingers, 0.0, FINGER_MAX))
-    if panda is None or abs(panda.finger_opening - opening) > 1e-9:
-        panda = load_pinocchio_panda(finger_opening=opening)
+    if panda is None or abs(panda.finger_opening - opening) > 1e-9 or panda.geometry != geometry:
+        panda = load_pinocchio_panda(geometry=geometry, finger_opening=opening)
     world = CollisionWorld(panda, support=None)
     world.set_obstacles(scene.shapes)
     return world, CollisionQuery(margin=0.0, allowed=scene.allowed)

@@ -30,6 +30,7 @@ class PinocchioPanda:
     geom_model: pin.GeometryModel
     tcp_frame_id: int
     finger_opening: float  # each finger [m], as locked in the model
+    geometry: str = "capsule"  # which of GEOMETRY_KINDS the collision geometry is
 
     def frame_id(self, name: str) -> int:
         if not self.model.existFrame(name):
@@ -108,4 +109,4 @@ def load_pinocchio_panda(
         lock.append(jid)
     model, (geom_reduced,) = pin.buildReducedModel(full, [geom], lock, q0)
     assert tuple(model.names[1:]) == JOINT_NAMES, model.names
-    return PinocchioPanda(model, geom_reduced, model.getFrameId(TCP_FRAME), finger_opening)
+    return PinocchioPanda(model, geom_reduced, model.getFrameId(TCP_FRAME), finger_opening, geometry)

@@ -9,13 +9,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planners.batch import Obstacles, cover
+from planners.batch import Obstacles, cover, mesh_cover
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import PlannerConfig, plan_joint_path
 from planners.path import check_path, path_length
 from planners.shapes import Shape, box_shape
 from robots.limits import FRANKA_LIMITS, HOME_Q
+from robots.pinocchio_panda import load_pinocchio_panda
 
 TABLE = box_shape("table", [0.35, 0.0, -0.02], [0.65, 0.75, 0.02])
 
@@ -65,6 +66,51 @@ def test_every_point_of_a_geometry_is_in_its_sphere_cover(which, seed):
     assert np.all(d.min(axis=1) <= 1e-5)  # coal counts a probe within its tolerance as touching
 
 
+@pytest.fixture(scope="module")
+def mesh_panda():
+    return load_pinocchio_panda(geometry="mesh")
+
+
+def _on_the_surface(vertices: np.ndarray, triangles: np.ndarray, rng, n: int) -> np.ndarray:
+    """n points on each triangle (uniform in barycentric coordinates), its corners and edges included."""
+    w = np.vstack([np.eye(3), [[0.5, 0.5, 0.0], [0.0, 0.5, 0.5]], rng.dirichlet([1, 1, 1], n)])
+    return np.einsum("sk,tkd->tsd", w, vertices[triangles]).reshape(-1, 3)
+
+
+def _mesh(g: coal.BVHModelBase) -> tuple[np.ndarray, np.ndarray]:
+    return (np.asarray(g.vertices(), float),
+            np.array([[g.tri_indices(i)[k] for k in range(3)] for i in range(g.num_tris)], int))
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31))
+def test_every_point_of_the_pandas_link_meshes_is_in_their_sphere_cover(mesh_panda, seed):
+    rng = np.random.default_rng(seed)
+    meshes = [o.geometry for o in mesh_panda.geom_model.geometryObjects if isinstance(o.geometry, coal.BVHModelBase)]
+    assert len(meshes) == 9  # link0-7 and the hand
+    for g in meshes:
+        vertices, triangles = _mesh(g)
+        centres, radii = cover(g)
+        assert len(radii) <= 48
+        pts = _on_the_surface(vertices, triangles, rng, 20)
+        d = np.linalg.norm(pts[:, None] - centres[None], axis=2) - radii[None]
+        assert np.all(d.min(axis=1) <= 1e-12)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31))
+def test_any_triangle_mesh_is_covered(seed):
+    """A random mesh (random triangles of all sizes and shapes, slivers included), not only the Panda's."""
+    rng = np.random.default_rng(seed)
+    vertices = rng.normal(scale=rng.uniform(0.01, 0.3), size=(30, 3))
+    triangles = np.array([rng.choice(30, 3, replace=False) for _ in range(40)])
+    centres, radii = mesh_cover(vertices, triangles)
+    pts = _on_the_surface(vertices, triangles, rng, 30)
+    d = np.linalg.norm(pts[:, None] - centres[None], axis=2) - radii[None]
+    assert np.all(d.min(axis=1) <= 1e-12)
+    assert np.all(radii <= 0.5 * np.linalg.norm(np.ptp(vertices, axis=0)) * 1.02)  # no ball wider than the mesh
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**31))
 def test_the_distance_bounds_never_exceed_coals_distance(seed):
@@ -103,12 +149,13 @@ def _queries(names):
             CollisionQuery(margin=0.02, ignore=frozenset(names[1:3]), margins=((names[3], 0.0),))]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_batched_verdicts_are_coals_with_every_primitive_a_held_object_and_a_cloud(panda, pose_q, seed):
+@pytest.mark.parametrize("seed, geometry", [(0, "capsule"), (1, "capsule"), (2, "capsule"), (0, "mesh")])
+def test_batched_verdicts_are_coals_with_every_primitive_a_held_object_and_a_cloud(panda, mesh_panda, pose_q, seed,
+                                                                                   geometry):
     """The same verdict as is_valid for every configuration, under several queries; never a
-    certificate for a configuration coal finds in collision."""
+    certificate for a configuration coal finds in collision. The capsule model and the link meshes."""
     rng = np.random.default_rng(seed)
-    world = CollisionWorld(panda)
+    world = CollisionWorld(panda if geometry == "capsule" else mesh_panda)
     shapes = _scene(rng)
     world.set_obstacles(shapes)
     names = [s.name for s in shapes]

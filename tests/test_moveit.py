@@ -133,7 +133,7 @@ def test_a_problem_around_a_wall_is_planned_checked_and_written(scene_file, tmp_
     world, query = problem_world(scene, req.fingers)
     res = plan_problem(world, query, req, seed=1)
     assert res.ok and len(res.path) > 2 and res.recheck.ok and res.limits.ok  # around the wall, not through
-    assert world.first_invalid(res.trajectory.q, CollisionQuery(margin=0.0)) == -1
+    assert world.first_invalid(res.trajectory.q, query) == -1  # (the ACM lets the fingers touch the wall)
     out = tmp_path / "out"
     assert main(["plan", "--scene", str(scene_file), "--request", str(request), "--out", str(out), "--seed", "1"]) == 0
     report = json.loads((out / "report.json").read_text())
@@ -186,3 +186,29 @@ def test_a_trajectory_the_recheck_refuses_is_planned_again_at_its_resolution(sce
     res = plan_problem(world, query, req, seed=1)
     assert len(calls) == 2 and res.ok and res.how.endswith("at 0.005 rad")
     assert world.first_invalid(through.q, query) >= 0  # what was refused did go through the wall
+
+
+def test_the_link_meshes_are_the_default_model_and_the_capsules_a_choice(scene_file, tmp_path, pose_q, capsys):
+    """MoveIt (and MotionBenchMaker, and the simulator) use the Panda's link meshes; the project's
+    capsules are coarser: a hand 2-4 cm from the wall is free in the meshes and touches in the capsules."""
+    a = pose_q([0.40, -0.32, 0.25])
+    near = pose_q([0.27, 0.0, 0.45])
+    request = _request(tmp_path, a.round(6), near.round(6))
+    scene, req = load_scene(scene_file), load_request(request)
+    meshes, query = problem_world(scene, req.fingers)
+    capsules, _ = problem_world(scene, req.fingers, geometry="capsule")
+    assert meshes.panda.geometry == "mesh" and capsules.panda.geometry == "capsule"
+    assert meshes.is_valid(req.goal, query) and not capsules.is_valid(req.goal, query)
+    res = plan_problem(meshes, query, req, seed=0)
+    assert res.ok and meshes.first_invalid(res.trajectory.q, query) == -1
+    for geometry, success in (("mesh", True), ("capsule", False)):
+        out = tmp_path / geometry
+        assert main(["plan", "--scene", str(scene_file), "--request", str(request), "--out", str(out),
+                     "--geometry", geometry]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["outcome"]["success"] == success and report["run"]["geometry"] == geometry
+    assert report["checks"][1]["code"] == "E_GOAL_IN_COLLISION" and "panda_hand" in report["checks"][1]["message"]
+    capsys.readouterr()
+    assert main(["plan", "--scene", str(scene_file), "--request", str(request), "--geometry", "spheres"]) == 2
+    err = capsys.readouterr().err
+    assert "spheres" in err and "mesh" in err and "capsule" in err and "Traceback" not in err
