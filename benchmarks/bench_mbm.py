@@ -1,17 +1,18 @@
 """MotionBenchMaker (MoveIt scenes and joint-goal requests) through the project's planner, and
 through mplib on the same problems in the same run.
 
-    python benchmarks/bench_mbm.py DIR... [--limit N] [--without-mplib]
+    python benchmarks/bench_mbm.py DIR... [--limit N] [--without-mplib] [--geometry mesh|capsule]
 
 Each DIR holds `sceneNNNN.yaml` / `requestNNNN.yaml` pairs (one family). A problem is valid when
-its start and goal are collision-free in the project's model of the Panda (the capsule links and
-box fingers, the fingers at the request's width within the Panda's 0.04 m travel, no margin, the
-scene's allowed collision matrix); invalid ones are counted and listed, not planned. Each
+its start and goal are collision-free in the project's model of the Panda (by default its link
+meshes, MoveIt's and MBM's, and box fingers; `--geometry capsule`: the project's coarser capsules;
+the fingers at the request's width within the Panda's 0.04 m travel, no margin, the scene's
+allowed collision matrix); invalid ones are counted and listed, not planned. Each
 solution is the planner expert's: the straight line when free, else OMPL with batched checks,
 timed, re-checked at 0.005 rad (`planners.moveit.plan_problem`); cost = joint-space path length of
 the planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on the same
-geometry (`benchmarks/bench_peers.py`); both trajectories are re-checked by the project's exact
-checker. VAMP's published figure is printed beside them as the reference it is.
+geometry (`benchmarks/bench_peers.py`: the same URDF's meshes or capsules); both trajectories
+are re-checked by the project's exact checker. VAMP's published figure is printed beside them as the reference it is.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def main() -> None:
     ap.add_argument("dirs", nargs="+", type=Path)
     ap.add_argument("--limit", type=int, default=None, help="the first N problems of each family")
     ap.add_argument("--without-mplib", action="store_true", help="the project only")
+    ap.add_argument("--geometry", choices=("mesh", "capsule"), default="mesh", help="the Panda's collision model")
     args = ap.parse_args()
     peer = None
     tmp = tempfile.TemporaryDirectory()
@@ -64,7 +66,7 @@ def main() -> None:
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from bench_peers import Peer, panda_urdf
 
-        peer = Peer(panda_urdf(Path(tmp.name) / "panda_primitives.urdf"))
+        peer = Peer(panda_urdf(Path(tmp.name) / "panda.urdf", args.geometry))
     total = {k: [] for k in ("ok", "t", "cost", "unsafe", "mok", "mt", "mcost", "munsafe")}
     n_all = valid_all = 0
     panda = None
@@ -74,7 +76,7 @@ def main() -> None:
         invalid, unsolved = [], []
         for i, (scene_path, request_path) in enumerate(pairs):
             scene, request = load_scene(scene_path), load_request(request_path)
-            world, query = problem_world(scene, request.fingers, panda)
+            world, query = problem_world(scene, request.fingers, panda, geometry=args.geometry)
             panda = world.panda
             if not (world.is_valid(request.start, query) and world.is_valid(request.goal, query)):
                 end = "start" if not world.is_valid(request.start, query) else "goal"

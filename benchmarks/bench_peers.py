@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -57,9 +58,19 @@ DT = 0.02  # the control period the trajectories are timed at [s]
 FINGERS = 0.04  # each finger [m], as in the project's model
 
 
-def panda_urdf(out: Path) -> Path:
-    """The project's collision model as one URDF of primitives: the capsule URDF's links, the mesh
-    URDF's finger boxes, no visuals (no mesh files to find)."""
+def panda_urdf(out: Path, geometry: str = "capsule") -> Path:
+    """The project's collision model of the Panda as one URDF without visuals: "capsule" is the
+    capsule URDF's links and the mesh URDF's finger boxes (primitives only), "mesh" the mesh URDF's
+    link meshes (their files by a path relative to `out`, as mplib reads them) and finger boxes."""
+    if geometry == "mesh":
+        urdf = ET.parse(PANDA.urdf_path)
+        for link in urdf.getroot().iter("link"):
+            for v in link.findall("visual"):
+                link.remove(v)
+        for m in urdf.getroot().iter("mesh"):
+            m.set("filename", os.path.relpath(PANDA.collision_mesh_dir / Path(m.get("filename")).name, out.parent))
+        urdf.write(out)
+        return out
     caps = ET.parse(PANDA.capsule_urdf_path)
     mesh = ET.parse(PANDA.urdf_path)
     fingers = {link.get("name"): link.findall("collision") for link in mesh.getroot().iter("link")

@@ -137,7 +137,8 @@ def _batch_certificate() -> None:
     from planners.batch import BatchModel
     import numpy as np
 
-    BatchModel.certified = lambda self, qs, active, margin: np.ones(len(np.atleast_2d(qs)), bool)
+    # every configuration certified free with room to spare (what certified and first_invalid read)
+    BatchModel.slack = lambda self, qs, active, margin: (np.ones((len(np.atleast_2d(qs)), 1)), np.zeros((1, 7)))
 
 
 def _truth_judgement() -> None:
