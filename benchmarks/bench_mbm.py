@@ -7,7 +7,8 @@ Each DIR holds `sceneNNNN.yaml` / `requestNNNN.yaml` pairs (one family). A probl
 its start and goal are collision-free in the project's model of the Panda (by default its link
 meshes, MoveIt's and MBM's, and box fingers; `--geometry capsule`: the project's coarser capsules;
 the fingers at the request's width within the Panda's 0.04 m travel, no margin, the scene's
-allowed collision matrix); invalid ones are counted and listed, not planned. Each
+allowed collision matrix) and within the Franka joint limits; invalid ones are counted and listed,
+not planned. Each
 solution is the planner expert's: the straight line when free, else OMPL with batched checks,
 timed, re-checked at 0.005 rad (`planners.moveit.plan_problem`); cost = joint-space path length of
 the planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on the same
@@ -27,7 +28,7 @@ import numpy as np
 
 from planners.moveit import load_request, load_scene, plan_problem, problem_world
 from planners.path import check_path, path_length
-from robots.limits import FINGER_MAX
+from robots.limits import FINGER_MAX, FRANKA_LIMITS, JOINT_NAMES
 
 #: VAMP's README, all seven MBM Panda families, AMD Ryzen 9 7950X, one core (not re-run here)
 VAMP = "VAMP (published: 7 families, Ryzen 9 7950X, 1 core): solved 699/700, median 0.099 ms, p95 0.442 ms, cost 4.90"
@@ -78,6 +79,12 @@ def main() -> None:
             scene, request = load_scene(scene_path), load_request(request_path)
             world, query = problem_world(scene, request.fingers, panda, geometry=args.geometry)
             panda = world.panda
+            beyond = [(end, JOINT_NAMES[j]) for end in ("start", "goal") for j in
+                      np.flatnonzero((getattr(request, end) < FRANKA_LIMITS.q_min - 1e-9)
+                                     | (getattr(request, end) > FRANKA_LIMITS.q_max + 1e-9))]
+            if beyond:  # the Panda cannot be there
+                invalid.append(f"{scene_path.stem} ({beyond[0][0]}: {beyond[0][1]} beyond its limit)")
+                continue
             if not (world.is_valid(request.start, query) and world.is_valid(request.goal, query)):
                 end = "start" if not world.is_valid(request.start, query) else "goal"
                 invalid.append(f"{scene_path.stem} ({end}: {world.check(getattr(request, end), query).pairs[:2]})")
