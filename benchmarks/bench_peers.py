@@ -58,26 +58,28 @@ DT = 0.02  # the control period the trajectories are timed at [s]
 FINGERS = 0.04  # each finger [m], as in the project's model
 
 
+def _without_visuals(urdf: ET.ElementTree) -> ET.ElementTree:
+    for link in urdf.getroot().iter("link"):
+        for v in link.findall("visual"):
+            link.remove(v)
+    return urdf
+
+
 def panda_urdf(out: Path, geometry: str = "capsule") -> Path:
     """The project's collision model of the Panda as one URDF without visuals: "capsule" is the
     capsule URDF's links and the mesh URDF's finger boxes (primitives only), "mesh" the mesh URDF's
     link meshes (their files by a path relative to `out`, as mplib reads them) and finger boxes."""
     if geometry == "mesh":
-        urdf = ET.parse(PANDA.urdf_path)
-        for link in urdf.getroot().iter("link"):
-            for v in link.findall("visual"):
-                link.remove(v)
+        urdf = _without_visuals(ET.parse(PANDA.urdf_path))
         for m in urdf.getroot().iter("mesh"):
             m.set("filename", os.path.relpath(PANDA.collision_mesh_dir / Path(m.get("filename")).name, out.parent))
         urdf.write(out)
         return out
-    caps = ET.parse(PANDA.capsule_urdf_path)
+    caps = _without_visuals(ET.parse(PANDA.capsule_urdf_path))
     mesh = ET.parse(PANDA.urdf_path)
     fingers = {link.get("name"): link.findall("collision") for link in mesh.getroot().iter("link")
                if link.get("name") in ("panda_leftfinger", "panda_rightfinger")}
     for link in caps.getroot().iter("link"):
-        for v in link.findall("visual"):
-            link.remove(v)
         if link.get("name") in fingers:
             for c in link.findall("collision"):
                 link.remove(c)

@@ -1,13 +1,13 @@
-"""Collision checks of many configurations in one numpy pass, with coal's verdicts.
+"""Collision checks of many configurations at once (compiled by numba), with coal's verdicts.
 
 `CollisionWorld.first_invalid(path, query)` asks this module first. Every robot geometry (capsules,
-the fingers' boxes) and every held shape is covered by spheres (`cover`): each point of the
-geometry lies in one of them, so a sphere centre's distance to an obstacle, less its radius, is
-a lower bound of the geometry's distance to it. A configuration whose every checked pair clears
-its margin by that bound is free for certain (`BatchModel.certified`), and stays so while the
-joints move its points less than that slack (`BatchModel.slack`: lever arms along the chain);
-the rest are asked of coal one by one, so the verdicts are coal's, state for state, and a
-planner that checks with either gets the same paths.
+the fingers' boxes, link meshes) and every held shape is covered by spheres (`cover`): each point
+of the geometry lies in one of them, so a sphere centre's distance to an obstacle, less its
+radius, is a lower bound of the geometry's distance to it. A configuration whose every checked
+pair clears its margin by that bound is free for certain (`BatchModel.certified`), and stays so
+while the joints move its points less than that slack (`BatchModel.slack`: lever arms along the
+chain); the rest are asked of coal one by one (the pairs left open), so the verdicts are coal's,
+state for state, and a planner that checks with either gets the same paths.
 
 Lower bounds to obstacles: exact point distances to boxes, spheres, cylinders and capsules, to an
 ellipsoid's bounding sphere, and to an octree the nearest occupied voxel's centre less the
@@ -46,7 +46,7 @@ _MESH_COVERS: dict[tuple[bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}
 
 def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
     """Spheres (centres (k, 3) in the geometry's frame, radii (k,)) whose union holds every point of
-    `geometry` (a coal Sphere, Capsule, Cylinder, Box or Ellipsoid)."""
+    `geometry` (a coal Sphere, Capsule, Cylinder, Box, Ellipsoid or triangle mesh)."""
     if isinstance(geometry, coal.Sphere):
         return np.zeros((1, 3)), np.array([geometry.radius])
     if isinstance(geometry, (coal.Capsule, coal.Cylinder)):
@@ -81,10 +81,10 @@ def _patches(vertices: np.ndarray, triangles: np.ndarray, edge: float) -> np.nda
     into m * m by a barycentric grid, m from its longest edge)."""
     tri = vertices[triangles]  # (T, 3, 3)
     longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+    cuts = np.maximum(1, np.ceil(longest / edge).astype(int))
     out = []
-    for m in np.unique(np.maximum(1, np.ceil(longest / edge).astype(int))):
-        a, b, c = (tri[longest_m := (np.maximum(1, np.ceil(longest / edge).astype(int)) == m)][:, k] for k in range(3))
-        del longest_m
+    for m in np.unique(cuts):
+        a, b, c = (tri[cuts == m][:, k] for k in range(3))
         i, j = (g.ravel() for g in np.meshgrid(np.arange(m), np.arange(m), indexing="ij"))
         up, down = i + j < m, i + j < m - 1  # the grid's upright and inverted cells
         corners = [np.stack([np.c_[i, j], np.c_[i + 1, j], np.c_[i, j + 1]], 1)[up],
@@ -198,7 +198,7 @@ def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, 
     world = np.empty((n_geoms, 3))
     pa, pb = np.empty((count.max(), 3)), np.empty((count.max(), 3))
     close = np.empty(n_obst, np.int64)
-    first_pair = n_geoms if n_obst > 0 else 0
+    first_pair = n_geoms if n_obst > 0 else 0  # the obstacle columns, one a geometry, when there are obstacles
     for n in range(qs.shape[0]):
         T[0] = placements[0]
         for j in range(1, n_joints):  # T[j] = T[parent] @ placements[j] @ Rz(q[j - 1]), written out
@@ -216,7 +216,7 @@ def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, 
             Tj = T[joint[g]]
             for i in range(3):
                 world[g, i] = Tj[i, 0] * centre[g, 0] + Tj[i, 1] * centre[g, 1] + Tj[i, 2] * centre[g, 2] + Tj[i, 3]
-        for g in range(n_obst and n_geoms):
+        for g in range(first_pair):
             best, near = np.inf, 0
             for k in range(n_obst):
                 if kind[k] >= 0 and need[g, k] > -np.inf:
@@ -330,7 +330,7 @@ class BatchModel:
         self.placements = np.array([model.jointPlacements[j].homogeneous for j in range(model.njoints)])
         self.parents = [int(model.parents[j]) for j in range(model.njoints)]
         self._parents = np.array(self.parents, np.int64)
-        self._queries: dict[tuple[bytes, bytes], tuple[np.ndarray, ...]] = {}
+        self._query_arrays: tuple[tuple[bytes, bytes], tuple] | None = None  # the last query's (key, arrays)
         objs = list(geom_model.geometryObjects)
         index = {gid: i for i, gid in enumerate(moving)}
         joint, centre, radius, owner, s_centre, s_radius = [], [], [], [], [], []
@@ -407,7 +407,7 @@ class BatchModel:
         primitives and the self pairs in the compiled `_slack_kernel`, octrees after it."""
         qs = np.ascontiguousarray(np.atleast_2d(np.asarray(qs, float)))
         cv, obstacles = self.covers, self.obstacles
-        need, pair_a, pair_b, pair_margin, lever = self._query(active, margin)
+        need, pair_a, pair_b, pair_margin, lever, _ = self._query(active, margin)
         n_obstacle = len(cv.joint) if obstacles.n else 0
         if not len(lever):
             return np.full((len(qs), 1), np.inf), np.zeros((1, 7))
@@ -419,12 +419,13 @@ class BatchModel:
             out[:, :n_obstacle] = np.minimum(out[:, :n_obstacle], self._tree_slack(qs, need))
         return out, lever
 
-    def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
         """The kernel's arrays for a query's pairs (kept for its next call): need (G, K) [m] (the
         margin a moving geometry keeps from each obstacle, -inf where unchecked), the self pairs
-        under check (a, b, margin), and the units' lever arms (X, 7)."""
+        under check (a, b, margin), the units' lever arms (X, 7) and each unit's pairs (the world's
+        pair indices)."""
         key = (active.tobytes(), margin.tobytes())
-        if self._queries.get(key) is None:
+        if self._query_arrays is None or self._query_arrays[0] != key:
             need = np.full((len(self.covers.joint), self.obstacles.n), -np.inf)
             op = self.obstacle_pairs[active[self.obstacle_pairs[:, 0]]]
             need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
@@ -433,22 +434,20 @@ class BatchModel:
             levers = ([self.lever.T] if self.obstacles.n else []) + [self.lever.T[mp[:, 1]] + self.lever.T[mp[:, 2]]]
             units = ([op[op[:, 1] == g, 0] for g in range(len(self.covers.joint))] if self.obstacles.n else []) \
                 + [mp[i:i + 1, 0] for i in range(len(mp))]
-            self._queries = {key: (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
-                                   np.vstack(levers), units)}
-        return self._queries[key][:5]
+            self._query_arrays = key, (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
+                                       np.vstack(levers), units)
+        return self._query_arrays[1]
 
     def pairs_of(self, units: np.ndarray, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
         """The world's pairs (indices) under check in the units `units` (X,) bool of `slack`'s columns."""
-        self._query(active, margin)
-        pairs = next(iter(self._queries.values()))[5]
+        pairs = self._query(active, margin)[5]
         chosen = [pairs[u] for u in np.flatnonzero(units)]
         return np.concatenate(chosen) if chosen else np.zeros(0, int)
 
     def _tree_slack(self, qs: np.ndarray, need: np.ndarray) -> np.ndarray:
         """(N, G): the slack of each moving geometry against the octrees (their k-d trees)."""
         cv = self.covers
-        trees = np.array([k for k, _, _ in self.obstacles.trees])
-        need = np.where(self.obstacles.kind[None, :] < 0, need, -np.inf)  # the octrees' columns only
+        trees = np.array([k for k, _, _ in self.obstacles.trees])  # the octrees' columns
         T = self.joint_transforms(qs)
         Tg = T[:, cv.joint]  # (N, G, 4, 4)
         centres = (Tg[..., :3, :3] @ cv.centre[:, :, None])[..., 0] + Tg[..., :3, 3]
