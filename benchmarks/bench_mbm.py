@@ -2,6 +2,7 @@
 through mplib on the same problems in the same run.
 
     python benchmarks/bench_mbm.py DIR... [--limit N] [--without-mplib] [--geometry mesh|capsule]
+        [--planner BatchRRTConnect|RRTConnect]
 
 Each DIR holds `sceneNNNN.yaml` / `requestNNNN.yaml` pairs (one family). A problem is valid when
 its start and goal are collision-free in the project's model of the Panda (by default its link
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from planners.moveit import load_request, load_scene, plan_problem, problem_world
+from planners.ompl_planner import COMPILED, PlannerConfig
 from planners.path import check_path, path_length
 from robots.limits import FINGER_MAX, FRANKA_LIMITS, JOINT_NAMES
 
@@ -60,6 +62,8 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None, help="the first N problems of each family")
     ap.add_argument("--without-mplib", action="store_true", help="the project only")
     ap.add_argument("--geometry", choices=("mesh", "capsule"), default="mesh", help="the Panda's collision model")
+    ap.add_argument("--planner", choices=(COMPILED, "RRTConnect"), default=COMPILED,
+                    help="the project's planner: RRT-Connect compiled on the batched checks, or OMPL's")
     args = ap.parse_args()
     peer = None
     tmp = tempfile.TemporaryDirectory()
@@ -91,7 +95,8 @@ def main() -> None:
                 continue
 
             def ours():
-                res = plan_problem(world, query, request, seed=i)
+                res = plan_problem(world, query, request, seed=i,
+                                   config=PlannerConfig(args.planner, limit_inset=0.0))
                 if not res.ok:
                     unsolved.append(f"{scene_path.stem} ({res.status})")
                 fam["ok"].append(res.ok)

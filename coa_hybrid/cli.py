@@ -198,6 +198,7 @@ def _add_train(sub) -> None:
 
 def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     from coa_hybrid.evaluation.ablate import ABLATION_VARIANTS
+    from planners.ompl_planner import COMPILED, PLANNERS
     from robots.pinocchio_panda import GEOMETRY_KINDS
 
     a = sub.add_parser("ablate", help="every mode (and variant) on the same seeds: table, paired tests, plot")
@@ -237,6 +238,8 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     pl.add_argument("--geometry", choices=GEOMETRY_KINDS, default="mesh",
                     help="the Panda's collision model: its link meshes (MoveIt's, the simulator's; default) or the "
                          "project's capsules (coarser, faster)")
+    pl.add_argument("--planner", choices=(COMPILED, *sorted(PLANNERS)), default=COMPILED,
+                    help="RRT-Connect compiled on the batched checks (default) or one of OMPL's planners")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -398,15 +401,16 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from coa_hybrid.evaluation.runner import environment_info, git_sha
     from coa_hybrid.report import Check, SafetyReport, limit_check, path_check, write_json
     from planners.moveit import load_request, load_scene, plan_problem, problem_world
+    from planners.ompl_planner import PlannerConfig
     from robots.limits import JOINT_NAMES
 
     scene, request = load_scene(args.scene), load_request(args.request)
     world, query = problem_world(scene, request.fingers, geometry=args.geometry)
-    res = plan_problem(world, query, request, seed=args.seed)
+    res = plan_problem(world, query, request, seed=args.seed, config=PlannerConfig(args.planner, limit_inset=0.0))
     out = args.out or Path("runs") / f"plan-{request.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     report = SafetyReport(run={"scene": str(args.scene), "request": str(args.request), "seed": args.seed,
-                               "geometry": args.geometry,
+                               "geometry": args.geometry, "planner": args.planner,
                                "obstacles": len(scene.shapes), "allowed_pairs": len(scene.allowed),
                                "fingers_m": world.panda.finger_opening, "git_sha": git_sha(),
                                "versions": environment_info()["versions"]})

@@ -193,68 +193,81 @@ def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, 
                   kind, R, t, size, need, pair_a, pair_b, pair_margin, out):  # pragma: no cover - compiled
     """`BatchModel.slack`'s primitives and self pairs, state by state: out (N, G + M) (the G
     columns only when `need` has obstacles)."""
-    n_joints, n_geoms, n_obst = placements.shape[0], joint.shape[0], kind.shape[0]
-    T = np.empty((n_joints, 4, 4))
-    world = np.empty((n_geoms, 3))
-    pa, pb = np.empty((count.max(), 3)), np.empty((count.max(), 3))
-    close = np.empty(n_obst, np.int64)
-    first_pair = n_geoms if n_obst > 0 else 0  # the obstacle columns, one a geometry, when there are obstacles
+    scratch = _scratch(placements, joint, count, kind)
     for n in range(qs.shape[0]):
-        T[0] = placements[0]
-        for j in range(1, n_joints):  # T[j] = T[parent] @ placements[j] @ Rz(q[j - 1]), written out
-            c, s = np.cos(qs[n, j - 1]), np.sin(qs[n, j - 1])
-            A, P = T[parents[j]], placements[j]
-            for r in range(3):
-                m0 = A[r, 0] * P[0, 0] + A[r, 1] * P[1, 0] + A[r, 2] * P[2, 0]
-                m1 = A[r, 0] * P[0, 1] + A[r, 1] * P[1, 1] + A[r, 2] * P[2, 1]
-                T[j, r, 0] = c * m0 + s * m1
-                T[j, r, 1] = c * m1 - s * m0
-                T[j, r, 2] = A[r, 0] * P[0, 2] + A[r, 1] * P[1, 2] + A[r, 2] * P[2, 2]
-                T[j, r, 3] = A[r, 0] * P[0, 3] + A[r, 1] * P[1, 3] + A[r, 2] * P[2, 3] + A[r, 3]
-            T[j, 3, 0], T[j, 3, 1], T[j, 3, 2], T[j, 3, 3] = 0.0, 0.0, 0.0, 1.0
-        for g in range(n_geoms):
-            Tj = T[joint[g]]
-            for i in range(3):
-                world[g, i] = Tj[i, 0] * centre[g, 0] + Tj[i, 1] * centre[g, 1] + Tj[i, 2] * centre[g, 2] + Tj[i, 3]
-        for g in range(first_pair):
-            best, near = np.inf, 0
-            for k in range(n_obst):
-                if kind[k] >= 0 and need[g, k] > -np.inf:
-                    d = _bound(k, kind, R, t, size, world[g, 0], world[g, 1], world[g, 2]) \
-                        - radius[g] - need[g, k]
-                    if d > 0:  # bounds each of g's spheres too: they lie in its bounding sphere
-                        best = min(best, d)
-                    else:
-                        close[near] = k
-                        near += 1
-            if near:  # sphere by sphere against the obstacles the bounding sphere does not clear
-                _points(T[joint[g]], s_centre, start[g], count[g], pa)
-                for i in range(count[g]):
-                    for c in range(near):
-                        k = close[c]
-                        best = min(best, _bound(k, kind, R, t, size, pa[i, 0], pa[i, 1], pa[i, 2])
-                                   - s_radius[start[g] + i] - need[g, k])
-            out[n, g] = best
-        for m in range(pair_a.shape[0]):
-            a, b = pair_a[m], pair_b[m]
-            dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
-            d = np.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] - pair_margin[m]
-            if d <= 0:  # sphere against sphere
-                _points(T[joint[a]], s_centre, start[a], count[a], pa)
-                _points(T[joint[b]], s_centre, start[b], count[b], pb)
-                d = np.inf
-                for i in range(count[a]):
-                    # b's spheres lie in its bounding sphere: their distance to sphere i is at least this
-                    dx, dy, dz = pa[i, 0] - world[b, 0], pa[i, 1] - world[b, 1], pa[i, 2] - world[b, 2]
-                    di = np.sqrt(dx * dx + dy * dy + dz * dz) - s_radius[start[a] + i] - radius[b] - pair_margin[m]
-                    if di <= 0:
-                        di = np.inf
-                        for j in range(count[b]):
-                            dx, dy, dz = pa[i, 0] - pb[j, 0], pa[i, 1] - pb[j, 1], pa[i, 2] - pb[j, 2]
-                            di = min(di, np.sqrt(dx * dx + dy * dy + dz * dz) - s_radius[start[a] + i]
-                                     - s_radius[start[b] + j] - pair_margin[m])
-                    d = min(d, di)
-            out[n, first_pair + m] = d
+        _slack_state(qs[n], placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R,
+                     t, size, need, pair_a, pair_b, pair_margin, scratch, out[n])
+
+
+@numba.njit(cache=True)
+def _scratch(placements, joint, count, kind):  # pragma: no cover - compiled
+    """The work arrays of `_slack_state`: joint poses, geometry centres, two geometries' spheres, close obstacles."""
+    return (np.empty((placements.shape[0], 4, 4)), np.empty((joint.shape[0], 3)), np.empty((count.max(), 3)),
+            np.empty((count.max(), 3)), np.empty(kind.shape[0], np.int64))
+
+
+@numba.njit(cache=True)
+def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R, t, size,
+                 need, pair_a, pair_b, pair_margin, scratch, out):  # pragma: no cover - compiled
+    """One configuration q (7,)'s slack of each unit into out (G + M,) (`_slack_kernel`)."""
+    T, world, pa, pb, close = scratch
+    n_joints, n_geoms, n_obst = placements.shape[0], joint.shape[0], kind.shape[0]
+    first_pair = n_geoms if n_obst > 0 else 0  # the obstacle columns, one a geometry, when there are obstacles
+    T[0] = placements[0]
+    for j in range(1, n_joints):  # T[j] = T[parent] @ placements[j] @ Rz(q[j - 1]), written out
+        c, s = np.cos(q[j - 1]), np.sin(q[j - 1])
+        A, P = T[parents[j]], placements[j]
+        for r in range(3):
+            m0 = A[r, 0] * P[0, 0] + A[r, 1] * P[1, 0] + A[r, 2] * P[2, 0]
+            m1 = A[r, 0] * P[0, 1] + A[r, 1] * P[1, 1] + A[r, 2] * P[2, 1]
+            T[j, r, 0] = c * m0 + s * m1
+            T[j, r, 1] = c * m1 - s * m0
+            T[j, r, 2] = A[r, 0] * P[0, 2] + A[r, 1] * P[1, 2] + A[r, 2] * P[2, 2]
+            T[j, r, 3] = A[r, 0] * P[0, 3] + A[r, 1] * P[1, 3] + A[r, 2] * P[2, 3] + A[r, 3]
+        T[j, 3, 0], T[j, 3, 1], T[j, 3, 2], T[j, 3, 3] = 0.0, 0.0, 0.0, 1.0
+    for g in range(n_geoms):
+        Tj = T[joint[g]]
+        for i in range(3):
+            world[g, i] = Tj[i, 0] * centre[g, 0] + Tj[i, 1] * centre[g, 1] + Tj[i, 2] * centre[g, 2] + Tj[i, 3]
+    for g in range(first_pair):
+        best, near = np.inf, 0
+        for k in range(n_obst):
+            if kind[k] >= 0 and need[g, k] > -np.inf:
+                d = _bound(k, kind, R, t, size, world[g, 0], world[g, 1], world[g, 2]) \
+                    - radius[g] - need[g, k]
+                if d > 0:  # bounds each of g's spheres too: they lie in its bounding sphere
+                    best = min(best, d)
+                else:
+                    close[near] = k
+                    near += 1
+        if near:  # sphere by sphere against the obstacles the bounding sphere does not clear
+            _points(T[joint[g]], s_centre, start[g], count[g], pa)
+            for i in range(count[g]):
+                for c in range(near):
+                    k = close[c]
+                    best = min(best, _bound(k, kind, R, t, size, pa[i, 0], pa[i, 1], pa[i, 2])
+                               - s_radius[start[g] + i] - need[g, k])
+        out[g] = best
+    for m in range(pair_a.shape[0]):
+        a, b = pair_a[m], pair_b[m]
+        dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
+        d = np.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] - pair_margin[m]
+        if d <= 0:  # sphere against sphere
+            _points(T[joint[a]], s_centre, start[a], count[a], pa)
+            _points(T[joint[b]], s_centre, start[b], count[b], pb)
+            d = np.inf
+            for i in range(count[a]):
+                # b's spheres lie in its bounding sphere: their distance to sphere i is at least this
+                dx, dy, dz = pa[i, 0] - world[b, 0], pa[i, 1] - world[b, 1], pa[i, 2] - world[b, 2]
+                di = np.sqrt(dx * dx + dy * dy + dz * dz) - s_radius[start[a] + i] - radius[b] - pair_margin[m]
+                if di <= 0:
+                    di = np.inf
+                    for j in range(count[b]):
+                        dx, dy, dz = pa[i, 0] - pb[j, 0], pa[i, 1] - pb[j, 1], pa[i, 2] - pb[j, 2]
+                        di = min(di, np.sqrt(dx * dx + dy * dy + dz * dz) - s_radius[start[a] + i]
+                                 - s_radius[start[b] + j] - pair_margin[m])
+                d = min(d, di)
+        out[first_pair + m] = d
 
 
 @numba.njit(cache=True)
@@ -406,18 +419,24 @@ class BatchModel:
         bounded by its bounding sphere, sphere by sphere only where that does not clear; the
         primitives and the self pairs in the compiled `_slack_kernel`, octrees after it."""
         qs = np.ascontiguousarray(np.atleast_2d(np.asarray(qs, float)))
-        cv, obstacles = self.covers, self.obstacles
-        need, pair_a, pair_b, pair_margin, lever, _ = self._query(active, margin)
-        n_obstacle = len(cv.joint) if obstacles.n else 0
+        args, lever = self.kernel_args(active, margin)
         if not len(lever):
             return np.full((len(qs), 1), np.inf), np.zeros((1, 7))
         out = np.empty((len(qs), len(lever)))
-        _slack_kernel(qs, self.placements, self._parents, cv.joint, cv.centre, cv.radius, self._sphere_start,
-                      self._sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R,
-                      obstacles.t, obstacles.size, need, pair_a, pair_b, pair_margin, out)
-        if obstacles.trees:
-            out[:, :n_obstacle] = np.minimum(out[:, :n_obstacle], self._tree_slack(qs, need))
+        _slack_kernel(qs, *args, out)
+        if self.obstacles.trees:
+            n_obstacle = len(self.covers.joint)
+            out[:, :n_obstacle] = np.minimum(out[:, :n_obstacle], self._tree_slack(qs, self._query(active, margin)[0]))
         return out, lever
+
+    def kernel_args(self, active: np.ndarray, margin: np.ndarray) -> tuple[tuple, np.ndarray]:
+        """The compiled `_slack_state`'s model and query arrays (after q, before its scratch), and the
+        units' lever arms (X, 7); octrees are not in them (`slack` bounds those after the kernel)."""
+        cv, obstacles = self.covers, self.obstacles
+        need, pair_a, pair_b, pair_margin, lever, _ = self._query(active, margin)
+        return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, self._sphere_start,
+                self._sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
+                obstacles.size, need, pair_a, pair_b, pair_margin), lever
 
     def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
         """The kernel's arrays for a query's pairs (kept for its next call): need (G, K) [m] (the

@@ -252,15 +252,20 @@ class CollisionWorld:
         none; those it accepts before it are marked in `covered`. open_ (len(ks), X): the units
         the certificate left open at each; coal is asked about their pairs only (the rest cannot
         collide), so the verdict is coal's for the whole configuration."""
-        batch, arrays = self._batch_model(query)
-        self._apply(self._gd_check, query, with_self=True)
-        model, gm, gd = self.panda.model, self.geom_model, self._gd_check
         for k, units in zip(ks, open_):
-            pin.updateGeometryPlacements(model, self._data, gm, gd, qs[k])
-            if any(pin.computeCollision(gm, gd, int(p)) for p in batch.pairs_of(units, *arrays)):
+            if self.refuses(qs[k], units, query):
                 return int(k)
             covered[k] = True
         return len(qs)
+
+    def refuses(self, q: np.ndarray, units: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
+        """Coal's verdict on q (7,) where the certificate (`BatchModel.slack`) left the units `units`
+        (X,) bool open: True when one of their pairs collides (the other pairs cannot)."""
+        batch, arrays = self._batch_model(query)
+        self._apply(self._gd_check, query, with_self=True)
+        model, gm, gd = self.panda.model, self.geom_model, self._gd_check
+        pin.updateGeometryPlacements(model, self._data, gm, gd, q)
+        return any(pin.computeCollision(gm, gd, int(p)) for p in batch.pairs_of(units, *arrays))
 
     def motion_valid(self, a: np.ndarray, b: np.ndarray, n: int, query: CollisionQuery = CollisionQuery()) -> bool:
         """Whether the n configurations a + (b - a) * k / n, k = 1..n, are all valid (`first_invalid`)."""

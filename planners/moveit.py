@@ -25,8 +25,9 @@ import yaml
 
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
-from planners.ompl_planner import PlannerConfig, plan_joint_path
+from planners.ompl_planner import COMPILED, PlannerConfig
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
+from planners.rrt import plan_in_world
 from planners.shapes import Shape
 from planners.timing import (JointTrajectory, LimitCheck, TimingConfig, check_limits, jerk_limited_segment,
                              on_the_path, parameterize_path)
@@ -257,12 +258,13 @@ def problem_world(scene: PlanningScene, fingers: float | None, panda: PinocchioP
 def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRequest, *, dt: float = 0.02,
                  seed: int = 0, config: PlannerConfig | None = None) -> ProblemPlan:
     """Plan `request` in `world` as the planner expert plans a segment: the straight joint line
-    when its dense check is free (timed by Ruckig on the line), else OMPL with batched motion
-    checks (TOPP-RA, or exact straight segments where the spline strays); then the trajectory
+    when its dense check is free (timed by Ruckig on the line), else `plan_in_world` (by default
+    the compiled RRT-Connect; TOPP-RA, or exact straight segments where the spline strays or
+    passes a joint's stop); then the trajectory
     re-checked at 0.005 rad and against the Franka limits (a trajectory the re-check refuses is
-    planned once more with OMPL's motions checked at 0.005 rad too). The planner may use the whole
+    planned once more with the motions checked at 0.005 rad). The planner may use the whole
     joint range by default (no inset: MoveIt plans to the URDF's limits)."""
-    config = config or PlannerConfig(limit_inset=0.0)  # MoveIt's goals may lie at the joints' stops
+    config = config or PlannerConfig(COMPILED, limit_inset=0.0)  # MoveIt's goals may lie at the joints' stops
     limits = TimingConfig().limits()
     t0 = time.perf_counter()
     for end, status in ((request.start, "invalid_start"), (request.goal, "invalid_goal")):
@@ -276,18 +278,19 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
         traj = jerk_limited_segment(request.start, request.goal, dt=dt, limits=limits)
         recheck = check_path(world, traj.q, query, clearance_every=None)
     else:
-        # OMPL checks its motions every `resolution`; where the dense re-check finds something
+        # the planner checks its motions every `resolution`; where the dense re-check finds something
         # between two of those states, the problem is planned again at the re-check's resolution
         for cfg in (config, replace(config, resolution=min(config.resolution, CHECK_RESOLUTION))):
-            res = plan_joint_path(request.start, request.goal, lambda q: world.is_valid(q, query), config=cfg,
-                                  seed=seed, motion_valid=lambda a, b, n: world.motion_valid(a, b, n, query))
+            res = plan_in_world(world, query, request.start, request.goal, config=cfg, seed=seed)
             plan_s = time.perf_counter() - t0
             if not res.ok:
                 return ProblemPlan(res.status, None, None, cfg.planner, plan_s, time.perf_counter() - t0, None,
                                    None, ())
             path, how = res.path, f"{cfg.planner}: {len(res.path)} waypoints at {cfg.resolution} rad"
-            traj, recheck = on_the_path(world, path, query, parameterize_path(path, dt=dt, limits=limits), dt=dt,
-                                        limits=limits, clearance_every=None)
+            spline = parameterize_path(path, dt=dt, limits=limits)
+            if not check_limits(spline.q, dt).ok:  # a spline past a stop the path touches: the straight segments
+                spline = None
+            traj, recheck = on_the_path(world, path, query, spline, dt=dt, limits=limits, clearance_every=None)
             if recheck is None:  # the straight segments, not checked yet
                 recheck = check_path(world, traj.q, query, clearance_every=None)
             if recheck.ok:

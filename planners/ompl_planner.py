@@ -31,6 +31,10 @@ for _name in ("PRM", "KPIECE1", "BKPIECE1", "LBKPIECE1", "EST", "BiEST", "SBL", 
 
 ou.setLogLevel(ou.LogLevel.LOG_WARN)
 
+#: RRT-Connect compiled on the batched certificates (`planners.rrt`: it plans in a CollisionWorld,
+#: `plan_in_world`, not under a Python validity callable)
+COMPILED = "BatchRRTConnect"
+
 #: How a solution is shortened: "rope" pulls it tight like a rope between its ends
 #: (`PathSimplifier.ropeShortcutPath`: on CleanTrash 4x faster than "max" and shorter paths);
 #: "max" is OMPL's `simplifySolution` (vertex reduction, shortcuts, B-spline smoothing, repeated
@@ -40,7 +44,7 @@ SIMPLIFIERS = ("rope", "max", "none")
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """planner: an OMPL geometric planner name (see PLANNERS); resolution: max joint step between
+    """planner: an OMPL geometric planner name (see PLANNERS) or COMPILED; resolution: max joint step between
     motion checks [rad]; timeout: wall-clock cap [s]; max_checks: deterministic budget of state
     checks; simplify: how the solution is shortened (SIMPLIFIERS); limit_inset: kept from joint
     limits [rad]."""
@@ -53,8 +57,9 @@ class PlannerConfig:
     limit_inset: float = PLANNING_INSET
 
     def __post_init__(self) -> None:
-        if self.planner not in PLANNERS:
-            raise ConfigError(f"planner must be one of {sorted(PLANNERS)}, got {self.planner!r}")
+        if self.planner not in PLANNERS and self.planner != COMPILED:
+            raise ConfigError(f"planner must be one of {', '.join([COMPILED, *sorted(PLANNERS)])}, "
+                              f"got {self.planner!r}")
         if self.simplify not in SIMPLIFIERS:
             raise ConfigError(f"simplify must be one of {', '.join(SIMPLIFIERS)}, got {self.simplify!r}")
         if not 0 < self.resolution <= 0.01:
@@ -118,6 +123,8 @@ def plan_joint_path(
     with `motion_valid(a, b, n) -> bool` (whether is_valid holds at a + (b - a) * k / n for
     k = 1..n: `CollisionWorld.motion_valid`) each motion is checked in one call, with the same
     verdicts."""
+    if config.planner == COMPILED:
+        raise ConfigError(f"{COMPILED} plans in a CollisionWorld: planners.rrt.plan_in_world")
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     if start.shape != (7,) or goal.shape != (7,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
         raise PlanningError(f"start and goal must be finite (7,) arrays, got {start.shape} and {goal.shape}")

@@ -10,6 +10,12 @@ def panda():
 
 
 @pytest.fixture(scope="session")
+def mesh_panda():
+    """The Panda with its link meshes as collision geometry (MoveIt's model)."""
+    return load_pinocchio_panda(geometry="mesh")
+
+
+@pytest.fixture(scope="session")
 def pose_q(panda):
     """pose_q(xyz, q0=HOME_Q): joints that put the TCP at xyz (3,) with the home orientation,
     solved by IK from q0 (the solve must succeed)."""

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the tests that exercise the safety layers directly (in process, a few minutes in all; the
 #: filter's fuzz last, as it is the longest); a run stops at its first failure
 FAST_SUBSET = ("tests/test_batch.py", "tests/test_verify.py", "tests/test_failure_reports.py", "tests/test_perception.py",
-               "tests/test_ground_truth.py", "tests/test_timing.py", "tests/test_planning.py",
+               "tests/test_ground_truth.py", "tests/test_timing.py", "tests/test_planning.py", "tests/test_rrt.py",
                "tests/test_filter_fuzz.py")
 
 
@@ -141,6 +141,13 @@ def _batch_certificate() -> None:
     BatchModel.slack = lambda self, qs, active, margin: (np.ones((len(np.atleast_2d(qs)), 1)), np.zeros((1, 7)))
 
 
+def _compiled_exact() -> None:
+    import planners.rrt as rrt
+
+    # the compiled planner's states the certificates leave open: never refused (coal not asked)
+    rrt._refused = lambda q, units: False
+
+
 def _truth_judgement() -> None:
     import coa_hybrid.evaluation.truth as truth
 
@@ -162,6 +169,7 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "truth_judgement": ("the evaluator's judgement of the verifier's acceptances", _truth_judgement),
     "batch_certificate": ("the batched checks' sphere bounds (every configuration certified free)",
                           _batch_certificate),
+    "compiled_exact": ("the compiled planner's coal verdicts (an uncertified state taken as free)", _compiled_exact),
 }
 
 

@@ -16,7 +16,6 @@ from planners.ompl_planner import PlannerConfig, plan_joint_path
 from planners.path import check_path, path_length
 from planners.shapes import Shape, box_shape
 from robots.limits import FRANKA_LIMITS, HOME_Q
-from robots.pinocchio_panda import load_pinocchio_panda
 
 TABLE = box_shape("table", [0.35, 0.0, -0.02], [0.65, 0.75, 0.02])
 
@@ -64,11 +63,6 @@ def test_every_point_of_a_geometry_is_in_its_sphere_cover(which, seed):
     assert len(inside) > 20
     d = np.linalg.norm(inside[:, None] - centres[None], axis=2) - radii[None]
     assert np.all(d.min(axis=1) <= 1e-5)  # coal counts a probe within its tolerance as touching
-
-
-@pytest.fixture(scope="module")
-def mesh_panda():
-    return load_pinocchio_panda(geometry="mesh")
 
 
 def _on_the_surface(vertices: np.ndarray, triangles: np.ndarray, rng, n: int) -> np.ndarray:

@@ -2,6 +2,7 @@
 pose spellings, an ACM entry, the entries the project does not support, and one problem planned
 through the command line."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,6 +11,8 @@ import pytest
 from coa_hybrid.cli import main
 from planners.collision import CollisionQuery
 from planners.moveit import SceneError, load_request, load_scene, plan_problem, problem_world
+from planners.ompl_planner import COMPILED
+from robots.limits import FRANKA_LIMITS
 
 SCENE = """
 robot_state:
@@ -165,7 +168,7 @@ def test_a_problem_around_a_wall_is_planned_checked_and_written(scene_file, tmp_
 
 def test_a_trajectory_the_recheck_refuses_is_planned_again_at_its_resolution(scene_file, tmp_path, pose_q,
                                                                              monkeypatch):
-    """OMPL checks its motions every 0.01 rad; where the timed trajectory fails the 0.005 rad
+    """The planner checks its motions every 0.01 rad; where the timed trajectory fails the 0.005 rad
     re-check, the problem is planned once more with motions checked at 0.005 rad."""
     import planners.moveit as moveit
     import planners.timing as timing
@@ -186,6 +189,41 @@ def test_a_trajectory_the_recheck_refuses_is_planned_again_at_its_resolution(sce
     res = plan_problem(world, query, req, seed=1)
     assert len(calls) == 2 and res.ok and res.how.endswith("at 0.005 rad")
     assert world.first_invalid(through.q, query) >= 0  # what was refused did go through the wall
+
+
+def test_a_spline_past_a_joints_stop_gives_way_to_the_straight_segments(scene_file, tmp_path, pose_q, monkeypatch):
+    """The path may touch a stop (MoveIt's goals lie at them); TOPP-RA's spline can overshoot it:
+    then the trajectory is the exact straight segments of the checked path, within the limits."""
+    import planners.moveit as moveit
+
+    a = pose_q([0.40, -0.32, 0.25])
+    b = pose_q([0.40, 0.32, 0.25], a)
+    scene, req = load_scene(scene_file), load_request(_request(tmp_path, a.round(6), b.round(6)))
+    world, query = problem_world(scene, req.fingers)
+    original = moveit.parameterize_path
+
+    def past_the_stop(path, **kw):
+        spline = original(path, **kw)
+        q = spline.q.copy()
+        q[len(q) // 2, 0] = FRANKA_LIMITS.q_max[0] + 1e-3
+        return dataclasses.replace(spline, q=q)
+
+    monkeypatch.setattr(moveit, "parameterize_path", past_the_stop)
+    res = plan_problem(world, query, req, seed=1)
+    assert res.ok and res.limits.ok and res.trajectory.method == "ruckig"
+
+
+def test_the_planner_is_a_choice_and_in_the_report(scene_file, tmp_path, pose_q):
+    a = pose_q([0.40, -0.32, 0.25])
+    b = pose_q([0.40, 0.32, 0.25], a)
+    request = _request(tmp_path, a.round(6), b.round(6))
+    for planner in (COMPILED, "RRTConnect"):
+        out = tmp_path / planner
+        assert main(["plan", "--scene", str(scene_file), "--request", str(request), "--out", str(out),
+                     "--planner", planner]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["run"]["planner"] == planner and report["outcome"]["success"]
+        assert report["checks"][2]["message"].startswith(planner)
 
 
 def test_the_link_meshes_are_the_default_model_and_the_capsules_a_choice(scene_file, tmp_path, pose_q, capsys):

@@ -1,0 +1,130 @@
+"""The compiled RRT-Connect (`planners.rrt`): coal's verdicts on every motion, paths the dense
+re-check accepts, seeded, and the statuses and errors of `plan_in_world`."""
+
+import coal
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import planners.rrt as rrt
+from planners.collision import CollisionQuery, CollisionWorld
+from planners.errors import ConfigError
+from planners.ompl_planner import COMPILED, PlannerConfig, plan_joint_path
+from planners.path import check_path
+from planners.shapes import Shape, box_shape
+from robots.limits import FRANKA_LIMITS, HOME_Q
+
+CONFIG = PlannerConfig(COMPILED)
+
+
+def _wall(panda):
+    w = CollisionWorld(panda)
+    w.set_obstacles([box_shape("table", [0.35, 0.0, -0.02], [0.65, 0.75, 0.02]),
+                     box_shape("wall", [0.5, 0.0, 0.15], [0.15, 0.005, 0.15])])
+    return w
+
+
+def _clutter(panda, rng):
+    """A table and eight primitives of every kind (an ellipsoid included), posed at random over it."""
+    w = CollisionWorld(panda, support=None)
+    shapes = [box_shape("table", [0.45, 0.0, -0.02], [0.5, 0.8, 0.02])]
+    kinds = [("box", 3), ("sphere", 1), ("cylinder", 2), ("capsule", 2), ("ellipsoid", 3)]
+    for k in range(8):
+        kind, n = kinds[k % len(kinds)]
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+        T[:3, 3] = [rng.uniform(0.25, 0.7), rng.uniform(-0.5, 0.5), rng.uniform(0.05, 0.7)]
+        shapes.append(Shape(f"{kind}_{k}", kind, tuple(rng.uniform(0.02, 0.1, n)), T))
+    w.set_obstacles(shapes)
+    return w
+
+
+def _motion(world, query, a, b, resolution):
+    batch, arrays = world._batch_model(query)
+    args, lever = batch.kernel_args(*arrays)
+    work = (rrt._scratch(args[0], args[2], args[6], args[9]), np.empty(len(lever)), np.empty(7), np.empty(len(lever)))
+    counter = np.zeros(1, np.int64)
+    rrt._EXACT[0] = (world, query)
+    try:
+        return rrt._motion_free(a, b, resolution, args, lever, work, counter), int(counter[0])
+    finally:
+        rrt._EXACT[0] = None
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31), st.sampled_from(["capsule", "mesh"]))
+def test_a_motion_is_free_exactly_when_coal_accepts_each_of_its_states(panda, mesh_panda, seed, geometry):
+    """The compiled motion check's verdict is coal's on the states a + (b - a) k / n, k = 1..n, of
+    random motions through clutter (certificates deciding runs of them, coal the rest)."""
+    rng = np.random.default_rng(seed)
+    world = _clutter(panda if geometry == "capsule" else mesh_panda, rng)
+    query = CollisionQuery(margin=float(rng.choice([0.0, 0.01])), self_collision=bool(rng.integers(2)))
+    for _ in range(6):
+        a = rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+        b = np.clip(a + rng.normal(scale=0.5, size=7), FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / 0.01)))
+        states = a + (b - a) * (np.arange(1, n + 1) / n)[:, None]
+        assert _motion(world, query, a, b, 0.01)[0] == all(world.is_valid(q, query) for q in states)
+
+
+def test_certificates_decide_a_free_motion_in_a_few_states(panda):
+    """Above the table, away from the wall: 30 states at 0.01 rad, a handful evaluated."""
+    a = HOME_Q.copy()
+    b = a + np.r_[0.0, -0.3, 0, 0, 0, 0, 0]
+    verdict, evaluated = _motion(_wall(panda), CollisionQuery(), a, b, 0.01)
+    assert verdict and evaluated <= 5
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("geometry", ["capsule", "mesh"])
+def test_compiled_paths_pass_the_dense_recheck(panda, mesh_panda, pose_q, seed, geometry):
+    world = _wall(panda if geometry == "capsule" else mesh_panda)
+    rng = np.random.default_rng(seed)
+    a = pose_q([rng.uniform(0.4, 0.6), rng.uniform(-0.3, -0.22), rng.uniform(0.12, 0.2)])
+    b = pose_q([rng.uniform(0.4, 0.6), rng.uniform(0.22, 0.3), rng.uniform(0.12, 0.2)])
+    assert world.is_valid(a) and world.is_valid(b) and not check_path(world, np.stack([a, b])).ok
+    for resolution in (0.01, 0.005):  # the re-check at the planner's resolution asks the states it checked
+        res = rrt.plan_in_world(world, CollisionQuery(), a, b, config=PlannerConfig(COMPILED, resolution=resolution),
+                                seed=seed)
+        assert res.ok and res.states_checked > 0
+        np.testing.assert_array_equal(res.path[0], a)
+        np.testing.assert_array_equal(res.path[-1], b)
+        assert check_path(world, res.path, resolution=resolution).ok
+
+
+def test_same_seed_same_path_and_the_shortcuts_shorten(panda, pose_q):
+    world = _wall(panda)
+    a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
+    p1 = rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=7).path
+    p2 = rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=7).path
+    np.testing.assert_array_equal(p1, p2)
+    raw = rrt.plan_in_world(world, CollisionQuery(), a, b, config=PlannerConfig(COMPILED, simplify="none"), seed=7)
+    length = lambda p: float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))  # noqa: E731
+    assert length(p1) <= length(raw.path) + 1e-9
+
+
+def test_statuses_and_the_check_budget(panda, pose_q):
+    world = _wall(panda)
+    bad = HOME_Q.copy()
+    bad[1] = 1.2  # into the table
+    assert rrt.plan_in_world(world, CollisionQuery(), bad, HOME_Q, config=CONFIG).status == "invalid_start"
+    assert rrt.plan_in_world(world, CollisionQuery(), HOME_Q, bad, config=CONFIG).status == "invalid_goal"
+    a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
+    res = rrt.plan_in_world(world, CollisionQuery(), a, b, config=PlannerConfig(COMPILED, max_checks=20))
+    assert res.status == "no_solution" and res.states_checked < 200
+
+
+def test_the_compiled_planner_is_named_and_asks_for_a_world(panda):
+    with pytest.raises(ConfigError, match=COMPILED):
+        PlannerConfig("AStar")
+    with pytest.raises(ConfigError, match="plan_in_world"):
+        plan_joint_path(HOME_Q, HOME_Q, lambda q: True, config=CONFIG)
+    world = _wall(panda)
+    world.set_clouds({"cloud": coal.makeOctree(np.random.default_rng(0).uniform([0.3, -0.3, 0.0], [0.6, 0.3, 0.3],
+                                                                               size=(200, 3)), 0.01)})
+    with pytest.raises(ConfigError, match="octree"):
+        q = HOME_Q.copy()
+        q[0] += 0.5
+        rrt.plan_in_world(world, CollisionQuery(), HOME_Q, q, config=CONFIG)
