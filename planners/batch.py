@@ -18,7 +18,11 @@ pairs that this does not clear are tried sphere by sphere.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import heapq
 from dataclasses import dataclass
+from pathlib import Path
 
 import coal
 import numba
@@ -33,15 +37,57 @@ SPACING = 0.3
 BOX_SPACING = 0.012
 #: What a certificate clears beyond the margin [m], for coal's own tolerance
 TOLERANCE = 1e-6
-#: A mesh's cover: its triangles cut into patches of at most this edge [m], grouped into balls
-#: until each ball reaches at most MESH_BULGE [m] past the surface nearest its centre (or a mesh
-#: has MESH_SPHERES balls)
-MESH_PATCH = 0.02
-MESH_BULGE = 0.004
-MESH_SPHERES = 48
+#: A mesh's cover: balls centred inside it (on a grid of MESH_GRID [m], or coarser past
+#: MESH_GRID_POINTS points), each a bulge wider than its centre's distance to the surface, chosen
+#: greedily until they hold every patch (its triangles cut to at most MESH_PATCH [m] an edge); the
+#: least bulge of MESH_BULGES [m] that needs at most MESH_SPHERES balls. A mesh no such cover holds
+#: (an open one) is covered patch group by patch group (`_split_cover`, patches of <= SPLIT_PATCH [m])
+MESH_PATCH = 0.01
+MESH_GRID = 0.01
+MESH_GRID_POINTS = 8000
+MESH_BULGES = (0.002, 0.003, 0.004, 0.005, 0.006, 0.008, 0.010, 0.012, 0.016, 0.020, 0.025, 0.032)
+MESH_SPHERES = 64
+SPLIT_PATCH = 0.02
 
 
-_MESH_COVERS: dict[tuple[bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}
+#: The covers of the Panda's link meshes (`mesh_cover`'s, keyed by `mesh_key`): about 40 s to compute
+#: (`python -m planners.batch` writes them again)
+MESH_COVERS_FILE = Path(__file__).parent / "data" / "mesh_covers.npz"
+_MESH_COVERS: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def mesh_key(vertices: np.ndarray, triangles: np.ndarray) -> str:
+    """A mesh's name for its cover: the hash of its vertices (float64) and triangles (int64)."""
+    data = np.asarray(vertices, np.float64).tobytes() + np.asarray(triangles, np.int64).tobytes()
+    return hashlib.sha256(data).hexdigest()[:20]
+
+
+@functools.lru_cache(maxsize=1)
+def _shipped_covers() -> dict[str, np.ndarray]:
+    if not MESH_COVERS_FILE.exists():
+        return {}
+    with np.load(MESH_COVERS_FILE) as f:
+        return {k: f[k] for k in f.files}
+
+
+def write_mesh_covers(meshes: list[coal.BVHModelBase], path: Path = MESH_COVERS_FILE) -> dict[str, int]:
+    """Compute `mesh_cover` for each mesh and write them to `path` (npz, `<mesh_key>/centres`,
+    `<mesh_key>/radii`): {key: balls}."""
+    arrays, sizes = {}, {}
+    for g in meshes:
+        vertices, triangles = _mesh_arrays(g)
+        key = mesh_key(vertices, triangles)
+        arrays[f"{key}/centres"], arrays[f"{key}/radii"] = mesh_cover(vertices, triangles)
+        sizes[key] = len(arrays[f"{key}/radii"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **arrays)
+    return sizes
+
+
+def _mesh_arrays(g: coal.BVHModelBase) -> tuple[np.ndarray, np.ndarray]:
+    vertices = np.asarray(g.vertices(), float)
+    triangles = np.array([[t[0], t[1], t[2]] for t in (g.tri_indices(i) for i in range(g.num_tris))], int)
+    return vertices, triangles.reshape(-1, 3)
 
 
 def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
@@ -65,12 +111,12 @@ def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(geometry, coal.Ellipsoid):
         return np.zeros((1, 3)), np.array([float(np.max(geometry.radii))])
     if isinstance(geometry, coal.BVHModelBase):
-        vertices = np.asarray(geometry.vertices(), float)
-        triangles = np.array([[t[0], t[1], t[2]] for t in (geometry.tri_indices(i) for i in range(geometry.num_tris))],
-                             int).reshape(-1, 3)
-        key = (vertices.tobytes(), triangles.tobytes())  # a robot's meshes are covered once a process
+        vertices, triangles = _mesh_arrays(geometry)
+        key = mesh_key(vertices, triangles)  # a robot's meshes are covered once (shipped, or once a process)
         if key not in _MESH_COVERS:
-            _MESH_COVERS[key] = mesh_cover(vertices, triangles)
+            shipped = _shipped_covers()
+            _MESH_COVERS[key] = ((shipped[f"{key}/centres"], shipped[f"{key}/radii"]) if f"{key}/radii" in shipped
+                                 else mesh_cover(vertices, triangles))
         return tuple(a.copy() for a in _MESH_COVERS[key])
     raise TypeError(f"no sphere cover for {type(geometry).__name__}; covered: Sphere, Capsule, Cylinder, Box, "
                     "Ellipsoid, a mesh (BVHModel)")
@@ -117,11 +163,124 @@ def _ball(points: np.ndarray) -> tuple[np.ndarray, float]:  # pragma: no cover -
 def mesh_cover(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Spheres (centres (k, 3), radii (k,)) whose union holds every point of the triangle mesh: its
     triangles cut into patches, each patch wholly in one ball (the ball holds its corners, and so
-    the patch). The groups are split, the one whose ball bulges most past the mesh first (radius
-    less its centre's distance to the group's nearest patch), along whichever principal axis
-    shrinks that most, until MESH_BULGE or MESH_SPHERES. Like coal, this covers the surface: a
-    mesh is its triangles."""
-    patches = _patches(np.asarray(vertices, float), np.asarray(triangles, int), MESH_PATCH)
+    the patch). Balls centred inside the mesh (a grid's points of winding number > 1/2), each a
+    bulge wider than its centre's distance to the surface, so that none reaches further than the
+    bulge past the surface of a closed mesh, are chosen greedily (the one holding most patches not
+    yet held), with the least bulge of MESH_BULGES that holds every patch in MESH_SPHERES balls
+    (bisected); else (an open mesh, a sliver) `_split_cover`. Like coal, this covers the surface:
+    a mesh is its triangles."""
+    vertices, triangles = np.asarray(vertices, float), np.asarray(triangles, int)
+    patches = _patches(vertices, triangles, MESH_PATCH)
+    lo, hi = vertices.min(0), vertices.max(0)
+    spacing = max(MESH_GRID, float(np.prod(np.maximum(hi - lo, MESH_GRID)) / MESH_GRID_POINTS) ** (1 / 3))
+    axes = [np.arange(lo[i] + 0.5 * spacing, hi[i], spacing) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    depth = _depths(np.ascontiguousarray(grid), np.ascontiguousarray(vertices[triangles])) if len(grid) \
+        else np.zeros(0)
+    centres, depth = grid[depth > 0], depth[depth > 0]
+    best, low, high = None, 0, len(MESH_BULGES) - 1
+    while len(centres) and low <= high:  # the least bulge whose greedy cover fits
+        mid = (low + high) // 2
+        chosen = _greedy_cover(centres, depth + MESH_BULGES[mid], patches)
+        if chosen is not None and len(chosen) <= MESH_SPHERES:
+            best, high = (centres[chosen], depth[chosen] + MESH_BULGES[mid]), mid - 1
+        else:
+            low = mid + 1
+    return best if best is not None else _split_cover(_patches(vertices, triangles, SPLIT_PATCH))
+
+
+def _greedy_cover(centres: np.ndarray, radii: np.ndarray, patches: np.ndarray) -> np.ndarray | None:
+    """The balls (indices into centres (n, 3), radii (n,)) chosen one by one, the one holding most
+    patches (P, 3, 3) not yet held first (lazily re-counted), until
+    every patch is held; None when some patch is in no ball, or past MESH_SPHERES balls."""
+    mid = patches.mean(axis=1)
+    reach = np.linalg.norm(patches - mid[:, None], axis=2).max(axis=1)
+    tree = cKDTree(mid)
+    holds = []
+    for c, r, near in zip(centres, radii, tree.query_ball_point(centres, radii + reach.max())):
+        near = np.asarray(near, int)
+        inside = (np.linalg.norm(patches[near] - c, axis=2) <= r).all(axis=1)
+        holds.append(near[inside])
+    if not holds:
+        return None
+    held_any = np.zeros(len(patches), bool)
+    held_any[np.concatenate(holds)] = True
+    if not held_any.all():
+        return None
+    held = np.zeros(len(patches), bool)
+    heap = [(-len(h), i) for i, h in enumerate(holds)]
+    heapq.heapify(heap)
+    chosen = []
+    while not held.all() and heap and len(chosen) <= MESH_SPHERES:
+        count, i = heapq.heappop(heap)
+        fresh = int(np.count_nonzero(~held[holds[i]]))
+        if fresh == 0:
+            continue
+        if heap and fresh < -heap[0][0]:  # counted again, fewer now: another may hold more
+            heapq.heappush(heap, (-fresh, i))
+            continue
+        chosen.append(i)
+        held[holds[i]] = True
+    return np.array(chosen, int) if held.all() else None
+
+
+@numba.njit(cache=True)
+def _depths(points, tri):  # pragma: no cover - compiled
+    """(N,) each point's distance to the nearest triangle (N, 3, 3) where its winding number is over
+    1/2 (inside a closed mesh), else -1."""
+    out = np.empty(points.shape[0])
+    for n in range(points.shape[0]):
+        p = points[n]
+        winding, nearest = 0.0, np.inf
+        for k in range(tri.shape[0]):
+            a, b, c = tri[k, 0] - p, tri[k, 1] - p, tri[k, 2] - p
+            la, lb, lc = np.sqrt(np.sum(a * a)), np.sqrt(np.sum(b * b)), np.sqrt(np.sum(c * c))
+            det = a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) \
+                + a[2] * (b[0] * c[1] - b[1] * c[0])
+            den = la * lb * lc + np.sum(a * b) * lc + np.sum(a * c) * lb + np.sum(b * c) * la
+            winding += 2.0 * np.arctan2(det, den)  # the triangle's signed solid angle (van Oosterom-Strackee)
+            nearest = min(nearest, _triangle_distance(p, tri[k, 0], tri[k, 1], tri[k, 2]))
+        out[n] = nearest if abs(winding) / (4 * np.pi) > 0.5 else -1.0  # either orientation of the triangles
+    return out
+
+
+@numba.njit(cache=True)
+def _triangle_distance(p, a, b, c):  # pragma: no cover - compiled
+    """The distance from p to the triangle abc (Ericson, Real-Time Collision Detection 5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.sum(ab * ap), np.sum(ac * ap)
+    if d1 <= 0 and d2 <= 0:
+        return np.sqrt(np.sum(ap * ap))
+    bp = p - b
+    d3, d4 = np.sum(ab * bp), np.sum(ac * bp)
+    if d3 >= 0 and d4 <= d3:
+        return np.sqrt(np.sum(bp * bp))
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        x = ap - ab * (d1 / (d1 - d3))
+        return np.sqrt(np.sum(x * x))
+    cp = p - c
+    d5, d6 = np.sum(ab * cp), np.sum(ac * cp)
+    if d6 >= 0 and d5 <= d6:
+        return np.sqrt(np.sum(cp * cp))
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        x = ap - ac * (d2 / (d2 - d6))
+        return np.sqrt(np.sum(x * x))
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        x = bp - (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)))
+        return np.sqrt(np.sum(x * x))
+    den = 1.0 / (va + vb + vc)
+    x = ap - ab * (vb * den) - ac * (vc * den)
+    return np.sqrt(np.sum(x * x))
+
+
+def _split_cover(patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Balls (centres (k, 3), radii (k,)) holding every patch (P, 3, 3), each patch wholly in one:
+    the groups are split, the one whose ball bulges most past the patches (radius less its
+    centre's distance to the group's nearest patch) first, along whichever principal axis shrinks
+    that most, until MESH_BULGES[0] or MESH_SPHERES."""
     mid = patches.mean(axis=1)
 
     def group(idx: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
@@ -132,7 +291,7 @@ def mesh_cover(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
     while len(groups) < MESH_SPHERES:
         worst = max(range(len(groups)), key=lambda g: groups[g][0])
         bulge, idx = groups[worst][:2]
-        if bulge <= MESH_BULGE or len(idx) < 2:
+        if bulge <= MESH_BULGES[0] or len(idx) < 2:
             break
         pts = mid[idx] - mid[idx].mean(0)
         best = None
@@ -457,11 +616,9 @@ class BatchModel:
                                        np.vstack(levers), units)
         return self._query_arrays[1]
 
-    def pairs_of(self, units: np.ndarray, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
-        """The world's pairs (indices) under check in the units `units` (X,) bool of `slack`'s columns."""
-        pairs = self._query(active, margin)[5]
-        chosen = [pairs[u] for u in np.flatnonzero(units)]
-        return np.concatenate(chosen) if chosen else np.zeros(0, int)
+    def unit_pairs(self, active: np.ndarray, margin: np.ndarray) -> list[np.ndarray]:
+        """The world's pairs (indices) under check in each unit (X) of `slack`'s columns."""
+        return self._query(active, margin)[5]
 
     def _tree_slack(self, qs: np.ndarray, need: np.ndarray) -> np.ndarray:
         """(N, G): the slack of each moving geometry against the octrees (their k-d trees)."""
@@ -483,3 +640,12 @@ class BatchModel:
             lb = self.obstacles.lower_bound(pts)[:, trees] - cv.sphere_radius[sph][:, None] - need[gs[pair]][:, trees]
             slack[rows, gs] = np.minimum.reduceat(lb.min(axis=1), first)
         return slack
+
+
+if __name__ == "__main__":  # python -m planners.batch: the Panda's mesh covers written again
+    from robots.pinocchio_panda import load_pinocchio_panda
+
+    panda = load_pinocchio_panda(geometry="mesh")
+    written = write_mesh_covers([o.geometry for o in panda.geom_model.geometryObjects
+                                 if isinstance(o.geometry, coal.BVHModelBase)])
+    print(f"{MESH_COVERS_FILE}: {len(written)} meshes, {sum(written.values())} balls")

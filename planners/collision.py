@@ -9,7 +9,7 @@ A `CollisionQuery` says which obstacles to ignore and what margin to keep.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import coal
 import numpy as np
@@ -252,20 +252,28 @@ class CollisionWorld:
         none; those it accepts before it are marked in `covered`. open_ (len(ks), X): the units
         the certificate left open at each; coal is asked about their pairs only (the rest cannot
         collide), so the verdict is coal's for the whole configuration."""
+        refuses = self.refuser(query)
         for k, units in zip(ks, open_):
-            if self.refuses(qs[k], units, query):
+            if refuses(qs[k], units):
                 return int(k)
             covered[k] = True
         return len(qs)
 
-    def refuses(self, q: np.ndarray, units: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
-        """Coal's verdict on q (7,) where the certificate (`BatchModel.slack`) left the units `units`
-        (X,) bool open: True when one of their pairs collides (the other pairs cannot)."""
+    def refuser(self, query: CollisionQuery = CollisionQuery()) -> Callable[[np.ndarray, np.ndarray], bool]:
+        """`refuses(q, units)`: coal's verdict on q (7,) where the certificate (`BatchModel.slack`)
+        left the units `units` (X,) bool open, True when one of their pairs collides (the others
+        cannot); the query's arrays resolved once, for many calls."""
         batch, arrays = self._batch_model(query)
-        self._apply(self._gd_check, query, with_self=True)
-        model, gm, gd = self.panda.model, self.geom_model, self._gd_check
-        pin.updateGeometryPlacements(model, self._data, gm, gd, q)
-        return any(pin.computeCollision(gm, gd, int(p)) for p in batch.pairs_of(units, *arrays))
+        pairs = [[int(p) for p in unit] for unit in batch.unit_pairs(*arrays)]
+        model, data, gm, gd = self.panda.model, self._data, self.geom_model, self._gd_check
+
+        def refuses(q: np.ndarray, units: np.ndarray) -> bool:
+            if self._applied[id(gd)] is not query:
+                self._apply(gd, query, with_self=True)
+            pin.updateGeometryPlacements(model, data, gm, gd, q)
+            return any(pin.computeCollision(gm, gd, p) for u in np.flatnonzero(units) for p in pairs[u])
+
+        return refuses
 
     def motion_valid(self, a: np.ndarray, b: np.ndarray, n: int, query: CollisionQuery = CollisionQuery()) -> bool:
         """Whether the n configurations a + (b - a) * k / n, k = 1..n, are all valid (`first_invalid`)."""

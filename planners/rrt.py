@@ -10,7 +10,7 @@ here and compiled, which checks its states in the compiled kernel of `planners.b
   from it that moves each unit less than its slack (the lever arms): a motion is checked at
   `resolution` [rad] a joint, like OMPL's discrete motion validator, but a certificate decides
   the run of states it covers in one step.
-- A state the certificate leaves open is asked of coal (`CollisionWorld.refuses`, about the open
+- A state the certificate leaves open is asked of coal (`CollisionWorld.refuser`, about the open
   units' pairs only), from inside the compiled loop: the verdicts are coal's, state for state,
   as `is_valid` gives them.
 
@@ -40,13 +40,12 @@ SHORTCUTS = 64
 
 _TRAPPED, _ADVANCED, _REACHED = 0, 1, 2
 
-#: The (world, query) whose coal decides the states a certificate leaves open, while a plan runs
+#: Coal's verdict on the states a certificate leaves open (`CollisionWorld.refuser`), while a plan runs
 _EXACT: list = [None]
 
 
 def _refused(q: np.ndarray, units: np.ndarray) -> bool:
-    world, query = _EXACT[0]
-    return world.refuses(q, units, query)
+    return _EXACT[0](q, units)
 
 
 def _now() -> float:
@@ -243,7 +242,7 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
     args, lever = batch.kernel_args(*arrays)
     if not len(lever):  # nothing under check
         return PlanResult(np.stack([start, goal]), "exact", time.perf_counter() - t0, 2)
-    _EXACT[0] = (world, query)
+    _EXACT[0] = world.refuser(query)
     try:
         path, checks = _rrt_connect(start, goal, lo, hi, 0.2 * float(np.linalg.norm(hi - lo)), config.resolution,
                                     config.max_checks, t0 + config.timeout, int(seed) % (2**31), args, lever)

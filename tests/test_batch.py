@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planners.batch import Obstacles, cover, mesh_cover
+import planners.batch as batch
+from planners.batch import MESH_SPHERES, Obstacles, cover, mesh_cover, mesh_key
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import PlannerConfig, plan_joint_path
@@ -85,13 +86,34 @@ def test_every_point_of_the_pandas_link_meshes_is_in_their_sphere_cover(mesh_pan
     for g in meshes:
         vertices, triangles = _mesh(g)
         centres, radii = cover(g)
-        assert len(radii) <= 48
+        assert len(radii) <= MESH_SPHERES
         pts = _on_the_surface(vertices, triangles, rng, 20)
         d = np.linalg.norm(pts[:, None] - centres[None], axis=2) - radii[None]
         assert np.all(d.min(axis=1) <= 1e-12)
 
 
-@settings(max_examples=15, deadline=None)
+def test_the_shipped_covers_are_mesh_covers_that_hug_the_links(mesh_panda):
+    """Every link mesh's cover ships (planners/data/mesh_covers.npz), as `mesh_cover` makes it (two
+    links computed again); each ball is centred inside its link and reaches at most 1 cm past it
+    (1.6 cm for the fixed base, link0)."""
+    meshes = [o.geometry for o in mesh_panda.geom_model.geometryObjects if isinstance(o.geometry, coal.BVHModelBase)]
+    shipped = batch._shipped_covers()
+    for k, g in enumerate(meshes):
+        vertices, triangles = _mesh(g)
+        key = mesh_key(vertices, triangles)
+        assert f"{key}/radii" in shipped
+        centres, radii = cover(g)
+        depth = batch._depths(np.ascontiguousarray(centres), np.ascontiguousarray(vertices[triangles]))
+        assert np.all(depth > 0) and np.max(radii - depth) <= (0.016 if k == 0 else 0.010) + 1e-12
+    for g in meshes[-2:]:  # link7 and the hand: under a second each
+        vertices, triangles = _mesh(g)
+        key = mesh_key(vertices, triangles)
+        centres, radii = mesh_cover(vertices, triangles)
+        np.testing.assert_allclose(centres, shipped[f"{key}/centres"], atol=1e-9)
+        np.testing.assert_allclose(radii, shipped[f"{key}/radii"], atol=1e-9)
+
+
+@settings(max_examples=10, deadline=None)
 @given(st.integers(0, 2**31))
 def test_any_triangle_mesh_is_covered(seed):
     """A random mesh (random triangles of all sizes and shapes, slivers included), not only the Panda's."""

@@ -46,7 +46,7 @@ def _motion(world, query, a, b, resolution):
     args, lever = batch.kernel_args(*arrays)
     work = (rrt._scratch(args[0], args[2], args[6], args[9]), np.empty(len(lever)), np.empty(7), np.empty(len(lever)))
     counter = np.zeros(1, np.int64)
-    rrt._EXACT[0] = (world, query)
+    rrt._EXACT[0] = world.refuser(query)
     try:
         return rrt._motion_free(a, b, resolution, args, lever, work, counter), int(counter[0])
     finally:
