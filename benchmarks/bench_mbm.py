@@ -9,9 +9,10 @@ its start and goal are collision-free in the project's model of the Panda (by de
 meshes, MoveIt's and MBM's, and box fingers; `--geometry capsule`: the project's coarser capsules;
 the fingers at the request's width within the Panda's 0.04 m travel, no margin, the scene's
 allowed collision matrix) and within the Franka joint limits; invalid ones are counted and listed,
-not planned. Each solution is the planner expert's: the straight line when free, else OMPL with
-batched checks, timed, re-checked at 0.005 rad (`planners.moveit.plan_problem`); cost = joint-space
-path length of the planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on
+not planned. Each solution is `planners.moveit.plan_problem`'s: the straight line when free, else
+`--planner` (RRT-Connect compiled on the batched checks, or OMPL's with them), timed, re-checked at
+0.005 rad (not the clearance `coa-hybrid plan` reports); cost = joint-space path length of the
+planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on
 the same geometry (`benchmarks/bench_peers.py`: the same URDF's meshes or capsules); both
 trajectories are re-checked by the project's exact checker. VAMP's published figure is printed
 beside them as the reference it is.
@@ -95,7 +96,7 @@ def main() -> None:
                 continue
 
             def ours():
-                res = plan_problem(world, query, request, seed=i,
+                res = plan_problem(world, query, request, seed=i, clearance=False,
                                    config=PlannerConfig(args.planner, limit_inset=0.0))
                 if not res.ok:
                     unsolved.append(f"{scene_path.stem} ({res.status})")

@@ -10,9 +10,10 @@ configurations over the table from IK of random top-down poses. For each, in alt
 
 - project: what the planner expert does before a segment moves (`planners.moveit.plan_problem`
   with the expert's planner settings): the straight joint line when the dense check finds it free
-  (timed by Ruckig on the line), else `plan_joint_path` with batched motion checks, TOPP-RA timing
+  (timed by Ruckig on the line), else `plan_in_world` (the expert's OMPL RRTConnect with batched
+  motion checks, or with `--planner BatchRRTConnect` RRT-Connect compiled on them), TOPP-RA timing
   at 50 Hz (exact straight segments where the spline strays), the dense 0.005 rad re-check and
-  the Franka limits;
+  the Franka limits (the joint inset included; not the clearance `coa-hybrid plan` reports);
 - mplib: its OMPL (`planner.plan`) and `plan_qpos` (OMPL + its TOPP-RA at 50 Hz), both
   RRTConnect with OMPL's own range, as the project's (`plan_qpos` alone would use 0.1 rad), and
   the project's 10 s cap.
@@ -21,7 +22,7 @@ Both timed trajectories are then re-checked by the project's exact checker at 0.
 margin: a trajectory inside an obstacle is unsafe, whoever planned it. mplib runs in its own
 environment (`.venv-peers`: it pins numpy 1.26); `make bench-peers` sets it up.
 
-    python benchmarks/bench_peers.py [--seeds 4] [--pairs 25]
+    python benchmarks/bench_peers.py [--seeds 4] [--pairs 25] [--planner RRTConnect|BatchRRTConnect]
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from coa_hybrid.tasks import make_task
 from planners.collision import BASE_LINKS, TRANSIT_CLEARANCE, CollisionQuery, CollisionWorld
 from planners.ik import IKProblem, solve_ik
 from planners.moveit import MotionRequest, plan_problem
-from planners.ompl_planner import PlannerConfig
+from planners.ompl_planner import COMPILED, PlannerConfig
 from planners.path import check_path, path_length
 from planners.poses import top_down_pose
 from planners.shapes import Shape
@@ -126,6 +127,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=4, help="CleanTrash layouts (seeds 0..S-1)")
     ap.add_argument("--pairs", type=int, default=25, help="queries a layout")
+    ap.add_argument("--planner", choices=("RRTConnect", COMPILED), default="RRTConnect",
+                    help="the project's planner: the expert's (OMPL's RRTConnect) or RRT-Connect compiled")
     args = ap.parse_args()
     panda = load_pinocchio_panda()
     env = Environment(make_task("CleanTrash", obstacles=True))
@@ -160,7 +163,7 @@ def main() -> None:
 
                 def ours():
                     res = plan_problem(world, query, MotionRequest(f"query{k}", a, b, FINGERS, "panda_arm"), dt=DT,
-                                       seed=k, config=PlannerConfig())  # the expert's planner, joint inset included
+                                       seed=k, config=PlannerConfig(args.planner), clearance=False)
                     if res.how == "straight joint line":
                         straight.append(k)
                     return res.ok, res.total_s, None if res.trajectory is None else res.trajectory.q
@@ -185,8 +188,9 @@ def main() -> None:
         peer.close()
     print(file=sys.stderr)
     n = args.seeds * args.pairs
-    print(f"CleanTrash + pot, seeds 0-{args.seeds - 1}, {n} queries collision-free for both "
-          f"({invalid_for_mplib} configurations valid for the project only were drawn again); 2-core CPU, one run")
+    print(f"CleanTrash + pot, seeds 0-{args.seeds - 1}, the project's planner {args.planner}, {n} queries "
+          f"collision-free for both ({invalid_for_mplib} configurations valid for the project only were drawn again); "
+          "2-core CPU, one run")
     blocked = np.setdiff1d(np.arange(n), straight)
     for which, idx in ((f"all {n} queries", np.arange(n)),
                        (f"the {len(blocked)} whose straight joint line is blocked", blocked)):

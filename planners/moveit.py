@@ -256,15 +256,17 @@ def problem_world(scene: PlanningScene, fingers: float | None, panda: PinocchioP
 
 
 def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRequest, *, dt: float = 0.02,
-                 seed: int = 0, config: PlannerConfig | None = None) -> ProblemPlan:
+                 seed: int = 0, config: PlannerConfig | None = None, clearance: bool = True) -> ProblemPlan:
     """Plan `request` in `world` as the planner expert plans a segment: the straight joint line
     when its dense check is free (timed by Ruckig on the line), else `plan_in_world` (by default
     the compiled RRT-Connect; TOPP-RA, or exact straight segments where the spline strays or
     passes a joint's stop); then the trajectory
     re-checked at 0.005 rad and against the Franka limits (a trajectory the re-check refuses is
     planned once more with the motions checked at 0.005 rad). The planner may use the whole
-    joint range by default (no inset: MoveIt plans to the URDF's limits)."""
+    joint range by default (no inset: MoveIt plans to the URDF's limits). clearance=False leaves
+    the re-check's clearance out (nan; two distance queries, about 4 ms with the link meshes)."""
     config = config or PlannerConfig(COMPILED, limit_inset=0.0)  # MoveIt's goals may lie at the joints' stops
+    every = None if clearance else 0  # the re-check's clearance at the two ends (a distance query each), or none
     limits = TimingConfig().limits()
     t0 = time.perf_counter()
     for end, status in ((request.start, "invalid_start"), (request.goal, "invalid_goal")):
@@ -276,7 +278,7 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
         path, how = line, "straight joint line"
         plan_s = time.perf_counter() - t0
         traj = jerk_limited_segment(request.start, request.goal, dt=dt, limits=limits)
-        recheck = check_path(world, traj.q, query, clearance_every=None)
+        recheck = check_path(world, traj.q, query, clearance_every=every)
     else:
         # the planner checks its motions every `resolution`; where the dense re-check finds something
         # between two of those states, the problem is planned again at the re-check's resolution
@@ -290,9 +292,9 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
             spline = parameterize_path(path, dt=dt, limits=limits)
             if not check_limits(spline.q, dt).ok:  # a spline past a stop the path touches: the straight segments
                 spline = None
-            traj, recheck = on_the_path(world, path, query, spline, dt=dt, limits=limits, clearance_every=None)
+            traj, recheck = on_the_path(world, path, query, spline, dt=dt, limits=limits, clearance_every=every)
             if recheck is None:  # the straight segments, not checked yet
-                recheck = check_path(world, traj.q, query, clearance_every=None)
+                recheck = check_path(world, traj.q, query, clearance_every=every)
             if recheck.ok:
                 break
     total = time.perf_counter() - t0
