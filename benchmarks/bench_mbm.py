@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planners.moveit import load_request, load_scene, plan_problem, problem_world
+from planners.moveit import MOVEIT_CHECKS, load_request, load_scene, plan_problem, problem_world
 from planners.ompl_planner import COMPILED, PlannerConfig
 from planners.path import check_path, path_length
 from robots.limits import FINGER_MAX, FRANKA_LIMITS, JOINT_NAMES
@@ -97,7 +97,7 @@ def main() -> None:
 
             def ours():
                 res = plan_problem(world, query, request, seed=i, clearance=False,
-                                   config=PlannerConfig(args.planner, limit_inset=0.0))
+                                   config=PlannerConfig(args.planner, limit_inset=0.0, max_checks=MOVEIT_CHECKS))
                 if not res.ok:
                     unsolved.append(f"{scene_path.stem} ({res.status})")
                 fam["ok"].append(res.ok)

@@ -400,13 +400,14 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
     from coa_hybrid.evaluation.runner import environment_info, git_sha
     from coa_hybrid.report import Check, SafetyReport, limit_check, path_check, write_json
-    from planners.moveit import load_request, load_scene, plan_problem, problem_world
+    from planners.moveit import MOVEIT_CHECKS, load_request, load_scene, plan_problem, problem_world
     from planners.ompl_planner import PlannerConfig
     from robots.limits import JOINT_NAMES
 
     scene, request = load_scene(args.scene), load_request(args.request)
     world, query = problem_world(scene, request.fingers, geometry=args.geometry)
-    res = plan_problem(world, query, request, seed=args.seed, config=PlannerConfig(args.planner, limit_inset=0.0))
+    res = plan_problem(world, query, request, seed=args.seed,
+                       config=PlannerConfig(args.planner, limit_inset=0.0, max_checks=MOVEIT_CHECKS))
     out = args.out or Path("runs") / f"plan-{request.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
     report = SafetyReport(run={"scene": str(args.scene), "request": str(args.request), "seed": args.seed,

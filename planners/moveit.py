@@ -217,6 +217,11 @@ def load_request(path: Path | str) -> MotionRequest:
 
 
 # ---- one problem, planned with the project's stack ----------------------------------------------
+#: The check budget of a MoveIt problem (about 10 s of the compiled planner's states; OMPL's
+#: default 400k stopped 7 of MBM's 100 bookshelf problems short of a solution)
+MOVEIT_CHECKS = 2_000_000
+
+
 @dataclass(frozen=True)
 class ProblemPlan:
     """status: exact | invalid_start | invalid_goal | no_solution; path (k, 7) planned, trajectory
@@ -263,9 +268,11 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
     passes a joint's stop); then the trajectory
     re-checked at 0.005 rad and against the Franka limits (a trajectory the re-check refuses is
     planned once more with the motions checked at 0.005 rad). The planner may use the whole
-    joint range by default (no inset: MoveIt plans to the URDF's limits). clearance=False leaves
+    joint range by default (no inset: MoveIt plans to the URDF's limits) with a budget of
+    MOVEIT_CHECKS state checks. clearance=False leaves
     the re-check's clearance out (nan; two distance queries, about 4 ms with the link meshes)."""
-    config = config or PlannerConfig(COMPILED, limit_inset=0.0)  # MoveIt's goals may lie at the joints' stops
+    # MoveIt's goals may lie at the joints' stops; narrow passages (MBM's bookshelves) take more checks
+    config = config or PlannerConfig(COMPILED, limit_inset=0.0, max_checks=MOVEIT_CHECKS)
     every = None if clearance else 0  # the re-check's clearance at the two ends (a distance query each), or none
     limits = TimingConfig().limits()
     t0 = time.perf_counter()
