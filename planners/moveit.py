@@ -267,7 +267,7 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
     the compiled RRT-Connect; TOPP-RA, or exact straight segments where the spline strays or
     passes a joint's stop); then the trajectory
     re-checked at 0.005 rad and against the Franka limits (a trajectory the re-check refuses is
-    planned once more with the motions checked at 0.005 rad). The planner may use the whole
+    planned again with the motions checked at 0.005 rad, then with the next seed too). The planner may use the whole
     joint range by default (no inset: MoveIt plans to the URDF's limits) with a budget of
     MOVEIT_CHECKS state checks. clearance=False leaves
     the re-check's clearance out (nan; two distance queries, about 4 ms with the link meshes)."""
@@ -288,9 +288,12 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
         recheck = check_path(world, traj.q, query, clearance_every=every)
     else:
         # the planner checks its motions every `resolution`; where the dense re-check finds something
-        # between two of those states, the problem is planned again at the re-check's resolution
-        for cfg in (config, replace(config, resolution=min(config.resolution, CHECK_RESOLUTION))):
-            res = plan_in_world(world, query, request.start, request.goal, config=cfg, seed=seed)
+        # between two of those states, the problem is planned again at the re-check's resolution, and
+        # once more with the next seed (a path that grazes an obstacle between the states both
+        # resolutions check; another search rarely does)
+        fine = replace(config, resolution=min(config.resolution, CHECK_RESOLUTION))
+        for cfg, s in ((config, seed), (fine, seed), (fine, seed + 1)):
+            res = plan_in_world(world, query, request.start, request.goal, config=cfg, seed=s)
             plan_s = time.perf_counter() - t0
             if not res.ok:
                 return ProblemPlan(res.status, None, None, cfg.planner, plan_s, time.perf_counter() - t0, None,

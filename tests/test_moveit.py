@@ -169,7 +169,8 @@ def test_a_problem_around_a_wall_is_planned_checked_and_written(scene_file, tmp_
 def test_a_trajectory_the_recheck_refuses_is_planned_again_at_its_resolution(scene_file, tmp_path, pose_q,
                                                                              monkeypatch):
     """The planner checks its motions every 0.01 rad; where the timed trajectory fails the 0.005 rad
-    re-check, the problem is planned once more with motions checked at 0.005 rad."""
+    re-check, the problem is planned once more with motions checked at 0.005 rad, then with the
+    next seed too."""
     import planners.moveit as moveit
     import planners.timing as timing
 
@@ -189,6 +190,24 @@ def test_a_trajectory_the_recheck_refuses_is_planned_again_at_its_resolution(sce
     res = plan_problem(world, query, req, seed=1)
     assert len(calls) == 2 and res.ok and res.how.endswith("at 0.005 rad")
     assert world.first_invalid(through.q, query) >= 0  # what was refused did go through the wall
+    seeds, planned = [], moveit.plan_in_world
+
+    def twice_through_the_wall(*args, **kw):
+        calls.append(1)
+        return (through, None) if len(calls) <= 4 else original(*args, **kw)
+
+    def seeded(*args, **kw):
+        seeds.append(kw["seed"])
+        return planned(*args, **kw)
+
+    monkeypatch.setattr(moveit, "on_the_path", twice_through_the_wall)
+    monkeypatch.setattr(moveit, "plan_in_world", seeded)
+    res = plan_problem(world, query, req, seed=1)  # refused at 0.01 and at 0.005 rad: the next seed
+    assert seeds == [1, 1, 2] and res.ok and res.recheck.ok
+    calls.clear()
+    monkeypatch.setattr(moveit, "on_the_path", lambda *args, **kw: (through, None))
+    res = plan_problem(world, query, req, seed=1)  # refused every time: not ok, and the report says why
+    assert not res.ok and not res.recheck.ok and res.status == "exact"
 
 
 def test_a_spline_past_a_joints_stop_gives_way_to_the_straight_segments(scene_file, tmp_path, pose_q, monkeypatch):
