@@ -92,6 +92,34 @@ def test_every_point_of_the_pandas_link_meshes_is_in_their_sphere_cover(mesh_pan
         assert np.all(d.min(axis=1) <= 1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31))
+def test_a_points_distance_to_a_triangle_is_exact(seed):
+    """Against the triangle sampled on a barycentric grid of 300 (the nearest sample is within an
+    edge / 300 of the nearest point)."""
+    rng = np.random.default_rng(seed)
+    a, b, c, p = rng.normal(scale=0.1, size=(4, 3))
+    u, v = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
+    inside = u + v <= 1
+    pts = a + np.outer(u[inside], b - a) + np.outer(v[inside], c - a)
+    sampled = np.min(np.linalg.norm(pts - p, axis=1))
+    edge = max(np.linalg.norm(b - a), np.linalg.norm(c - a))
+    d = batch._triangle_distance(p, a, b, c)
+    assert sampled - 2 * edge / 300 - 1e-12 <= d <= sampled + 1e-12
+
+
+def test_depth_is_the_distance_to_the_surface_inside_a_closed_mesh_and_minus_one_outside():
+    """A box of half sides 0.1, 0.2, 0.3 as 12 triangles, either orientation."""
+    half = np.array([0.1, 0.2, 0.3])
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6],
+                      [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    points = np.array([[0.0, 0.0, 0.0], [0.05, 0.1, -0.2], [0.0, 0.0, 0.35], [0.2, 0.0, 0.0]])
+    for tri in (corners[faces], corners[faces[:, ::-1]]):
+        depth = batch._depths(points, np.ascontiguousarray(tri))
+        np.testing.assert_allclose(depth, [0.1, 0.05, -1.0, -1.0], atol=1e-12)
+
+
 def test_the_shipped_covers_are_mesh_covers_that_hug_the_links(mesh_panda):
     """Every link mesh's cover ships (planners/data/mesh_covers.npz), as `mesh_cover` makes it (two
     links computed again); each ball is centred inside its link and reaches at most 1 cm past it
