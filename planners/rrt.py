@@ -94,8 +94,8 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
 
 
 @numba.njit(cache=True)
-def _grow(nodes, parent, size, t, target, max_range, resolution, args, lever, work, counter, new):
-    # pragma: no cover - compiled
+def _grow(nodes, parent, size, t, target, max_range, resolution, args, lever, work, counter,
+          new):  # pragma: no cover - compiled
     """One step of tree t from its nearest node towards target (at most max_range, L2): the new
     node added when the motion there is free. _TRAPPED, _ADVANCED or _REACHED (the target added)."""
     best, near = np.inf, 0
