@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import planners.batch as batch
-from planners.batch import MESH_SPHERES, Obstacles, cover, mesh_cover, mesh_key
+import planners.covers as covers
+from planners.batch import Obstacles
+from planners.covers import MESH_SPHERES, cover, mesh_cover, mesh_key
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import PlannerConfig, plan_joint_path
@@ -104,7 +105,7 @@ def test_a_points_distance_to_a_triangle_is_exact(seed):
     pts = a + np.outer(u[inside], b - a) + np.outer(v[inside], c - a)
     sampled = np.min(np.linalg.norm(pts - p, axis=1))
     edge = max(np.linalg.norm(b - a), np.linalg.norm(c - a))
-    d = batch._triangle_distance(p, a, b, c)
+    d = covers._triangle_distance(p, a, b, c)
     assert sampled - 2 * edge / 300 - 1e-12 <= d <= sampled + 1e-12
 
 
@@ -116,7 +117,7 @@ def test_depth_is_the_distance_to_the_surface_inside_a_closed_mesh_and_minus_one
                       [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
     points = np.array([[0.0, 0.0, 0.0], [0.05, 0.1, -0.2], [0.0, 0.0, 0.35], [0.2, 0.0, 0.0]])
     for tri in (corners[faces], corners[faces[:, ::-1]]):
-        depth = batch._depths(points, np.ascontiguousarray(tri))
+        depth = covers._depths(points, np.ascontiguousarray(tri))
         np.testing.assert_allclose(depth, [0.1, 0.05, -1.0, -1.0], atol=1e-12)
 
 
@@ -125,13 +126,13 @@ def test_the_shipped_covers_are_mesh_covers_that_hug_the_links(mesh_panda):
     links computed again); each ball is centred inside its link and reaches at most 1 cm past it
     (1.6 cm for the fixed base, link0)."""
     meshes = [o.geometry for o in mesh_panda.geom_model.geometryObjects if isinstance(o.geometry, coal.BVHModelBase)]
-    shipped = batch._shipped_covers()
+    shipped = covers._shipped_covers()
     for k, g in enumerate(meshes):
         vertices, triangles = _mesh(g)
         key = mesh_key(vertices, triangles)
         assert f"{key}/radii" in shipped
         centres, radii = cover(g)
-        depth = batch._depths(np.ascontiguousarray(centres), np.ascontiguousarray(vertices[triangles]))
+        depth = covers._depths(np.ascontiguousarray(centres), np.ascontiguousarray(vertices[triangles]))
         assert np.all(depth > 0) and np.max(radii - depth) <= (0.016 if k == 0 else 0.010) + 1e-12
     for g in meshes[-2:]:  # link7 and the hand: under a second each
         vertices, triangles = _mesh(g)
