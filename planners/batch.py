@@ -1,9 +1,9 @@
 """Collision checks of many configurations at once (compiled by numba), with coal's verdicts.
 
 `CollisionWorld.first_invalid(path, query)` asks this module first. Every robot geometry (capsules,
-the fingers' boxes, link meshes) and every held shape is covered by spheres (`planners.covers.cover`): each point
-of the geometry lies in one of them, so a sphere centre's distance to an obstacle, less its
-radius, is a lower bound of the geometry's distance to it. A configuration whose every checked
+the fingers' boxes, link meshes) and every held shape is covered by spheres
+(`planners.covers.cover`): each point of the geometry lies in one of them, so a sphere centre's
+distance to an obstacle, less its radius, is a lower bound of the geometry's distance to it. A configuration whose every checked
 pair clears its margin by that bound is free for certain (`BatchModel.certified`), and stays so
 while the joints move its points less than that slack (`BatchModel.slack`: lever arms along the
 chain); the rest are asked of coal one by one (the pairs left open), so the verdicts are coal's,

@@ -199,6 +199,7 @@ class CollisionWorld:
         self._static = [gid for gid, _ in obstacle_ids]
         self._batch: BatchModel | None = None  # built on the first batched check
         self._pair_arrays: dict[CollisionQuery, tuple[np.ndarray, np.ndarray]] = {}
+        self._refusers: dict[CollisionQuery, Callable[[np.ndarray, np.ndarray], bool]] = {}
         self._gd_check = pin.GeometryData(gm)
         self._gd_dist = pin.GeometryData(gm)
         self._applied: dict[int, CollisionQuery | None] = {id(self._gd_check): None, id(self._gd_dist): None}
@@ -262,7 +263,9 @@ class CollisionWorld:
     def refuser(self, query: CollisionQuery = CollisionQuery()) -> Callable[[np.ndarray, np.ndarray], bool]:
         """`refuses(q, units)`: coal's verdict on q (7,) where the certificate (`BatchModel.slack`)
         left the units `units` (X,) bool open, True when one of their pairs collides (the others
-        cannot); the query's arrays resolved once, for many calls."""
+        cannot); the query's arrays resolved once (kept until the world changes), for many calls."""
+        if query in self._refusers:
+            return self._refusers[query]
         batch, arrays = self._batch_model(query)
         pairs = [[int(p) for p in unit] for unit in batch.unit_pairs(*arrays)]
         model, data, gm, gd = self.panda.model, self._data, self.geom_model, self._gd_check
@@ -273,6 +276,7 @@ class CollisionWorld:
             pin.updateGeometryPlacements(model, data, gm, gd, q)
             return any(pin.computeCollision(gm, gd, p) for u in np.flatnonzero(units) for p in pairs[u])
 
+        self._refusers[query] = refuses
         return refuses
 
     def motion_valid(self, a: np.ndarray, b: np.ndarray, n: int, query: CollisionQuery = CollisionQuery()) -> bool:

@@ -265,12 +265,12 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
     """Plan `request` in `world` as the planner expert plans a segment: the straight joint line
     when its dense check is free (timed by Ruckig on the line), else `plan_in_world` (by default
     the compiled RRT-Connect; TOPP-RA, or exact straight segments where the spline strays or
-    passes a joint's stop); then the trajectory
-    re-checked at 0.005 rad and against the Franka limits (a trajectory the re-check refuses is
-    planned again with the motions checked at 0.005 rad, then with the next seed too). The planner may use the whole
-    joint range by default (no inset: MoveIt plans to the URDF's limits) with a budget of
-    MOVEIT_CHECKS state checks. clearance=False leaves
-    the re-check's clearance out (nan; two distance queries, about 4 ms with the link meshes)."""
+    passes a joint's stop); then the trajectory re-checked at 0.005 rad and against the Franka
+    limits (a trajectory the re-check refuses is planned again with the motions checked at 0.005
+    rad, then with the next seed too). The planner may use the whole joint range by default (no
+    inset: MoveIt plans to the URDF's limits) with a budget of MOVEIT_CHECKS state checks.
+    clearance=False leaves the re-check's clearance out (nan; two distance queries, about 4 ms
+    with the link meshes)."""
     # MoveIt's goals may lie at the joints' stops; narrow passages (MBM's bookshelves) take more checks
     config = config or PlannerConfig(COMPILED, limit_inset=0.0, max_checks=MOVEIT_CHECKS)
     every = None if clearance else 0  # the re-check's clearance at the two ends (a distance query each), or none

@@ -109,6 +109,24 @@ class _BatchedMotions(ob.MotionValidator):
         return bool(self._motion_valid(a, b, nd))
 
 
+def planning_ends(start: np.ndarray, goal: np.ndarray, valid: Callable[[np.ndarray], bool], config: PlannerConfig,
+                  limits: JointLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str | None]:
+    """A query's ends, as every planner takes them: (start clipped into the box, goal, the box's lo
+    and hi: the limits less config.limit_inset, "invalid_start" or "invalid_goal" or None). Raises
+    PlanningError unless both are finite (7,) arrays."""
+    start, goal = np.asarray(start, float), np.asarray(goal, float)
+    if start.shape != (7,) or goal.shape != (7,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
+        raise PlanningError(f"start and goal must be finite (7,) arrays, got {start.shape} and {goal.shape}")
+    lo = limits.q_min + config.limit_inset
+    hi = limits.q_max - config.limit_inset
+    refused = None
+    if np.any(start < lo - 1e-9) or np.any(start > hi + 1e-9) or not valid(start):
+        refused = "invalid_start"
+    elif np.any(goal < lo) or np.any(goal > hi) or not valid(goal):
+        refused = "invalid_goal"
+    return np.clip(start, lo, hi), goal, lo, hi, refused
+
+
 def plan_joint_path(
     start: np.ndarray,
     goal: np.ndarray,
@@ -125,9 +143,6 @@ def plan_joint_path(
     verdicts."""
     if config.planner == COMPILED:
         raise ConfigError(f"{COMPILED} plans in a CollisionWorld: planners.rrt.plan_in_world")
-    start, goal = np.asarray(start, float), np.asarray(goal, float)
-    if start.shape != (7,) or goal.shape != (7,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
-        raise PlanningError(f"start and goal must be finite (7,) arrays, got {start.shape} and {goal.shape}")
     t0 = time.perf_counter()
     n_checks = 0
 
@@ -136,13 +151,9 @@ def plan_joint_path(
         n_checks += 1
         return bool(is_valid(q))
 
-    lo = limits.q_min + config.limit_inset
-    hi = limits.q_max - config.limit_inset
-    if np.any(start < lo - 1e-9) or np.any(start > hi + 1e-9) or not valid(start):
-        return PlanResult(None, "invalid_start", time.perf_counter() - t0, n_checks)
-    if np.any(goal < lo) or np.any(goal > hi) or not valid(goal):
-        return PlanResult(None, "invalid_goal", time.perf_counter() - t0, n_checks)
-    start = np.clip(start, lo, hi)
+    start, goal, lo, hi, refused = planning_ends(start, goal, valid, config, limits)
+    if refused:
+        return PlanResult(None, refused, time.perf_counter() - t0, n_checks)
 
     _seed_ompl(seed)
     space = ob.RealVectorStateSpace(7)

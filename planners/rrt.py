@@ -31,8 +31,8 @@ import numpy as np
 
 from planners.batch import _scratch, _slack_state
 from planners.collision import CollisionQuery, CollisionWorld
-from planners.errors import ConfigError, PlanningError
-from planners.ompl_planner import COMPILED, PlannerConfig, PlanResult, plan_joint_path
+from planners.errors import ConfigError
+from planners.ompl_planner import COMPILED, PlannerConfig, PlanResult, plan_joint_path, planning_ends
 from robots.limits import FRANKA_LIMITS, JointLimits
 
 #: The random shortcuts tried on a solution (after the greedy pass)
@@ -50,6 +50,13 @@ def _refused(q: np.ndarray, units: np.ndarray) -> bool:
 
 def _now() -> float:
     return time.perf_counter()
+
+
+@numba.njit(cache=True)
+def _work(args, lever):  # pragma: no cover - compiled
+    """`_motion_free`'s work arrays: the kernel's scratch, a state's slacks, a state, each unit's motion a step."""
+    return (_scratch(args[0], args[2], args[6], args[9]), np.empty(lever.shape[0]), np.empty(7),
+            np.empty(lever.shape[0]))
 
 
 @numba.njit(cache=True)
@@ -134,8 +141,7 @@ def _rrt_connect(start, goal, lo, hi, max_range, resolution, max_checks, deadlin
                  ):  # pragma: no cover - compiled
     """RRT-Connect from start to goal in the box [lo, hi]: (path (k, 7) or (0, 7), checks)."""
     np.random.seed(seed)
-    work = (_scratch(args[0], args[2], args[6], args[9]), np.empty(lever.shape[0]), np.empty(7),
-            np.empty(lever.shape[0]))
+    work = _work(args, lever)
     counter = np.zeros(1, np.int64)
     cap = 1024
     nodes, parent, size = np.empty((2, cap, 7)), np.zeros((2, cap), np.int64), np.ones(2, np.int64)
@@ -176,8 +182,7 @@ def _shorten(path, tries, resolution, seed, args, lever):  # pragma: no cover - 
     `tries` random shortcuts between two points on the path, kept when free (and the pieces of
     the two segments they cut, checked at their own states). (path, checks)."""
     np.random.seed(seed)
-    work = (_scratch(args[0], args[2], args[6], args[9]), np.empty(lever.shape[0]), np.empty(7),
-            np.empty(lever.shape[0]))
+    work = _work(args, lever)
     counter = np.zeros(1, np.int64)
     keep, i = [0], 0
     while i < path.shape[0] - 1:
@@ -226,16 +231,10 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
     if config.planner != COMPILED:
         return plan_joint_path(start, goal, lambda q: world.is_valid(q, query), config=config, seed=seed,
                                limits=limits, motion_valid=lambda a, b, n: world.motion_valid(a, b, n, query))
-    start, goal = np.asarray(start, float), np.asarray(goal, float)
-    if start.shape != (7,) or goal.shape != (7,) or not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
-        raise PlanningError(f"start and goal must be finite (7,) arrays, got {start.shape} and {goal.shape}")
     t0 = time.perf_counter()
-    lo, hi = limits.q_min + config.limit_inset, limits.q_max - config.limit_inset
-    if np.any(start < lo - 1e-9) or np.any(start > hi + 1e-9) or not world.is_valid(start, query):
-        return PlanResult(None, "invalid_start", time.perf_counter() - t0, 1)
-    if np.any(goal < lo) or np.any(goal > hi) or not world.is_valid(goal, query):
-        return PlanResult(None, "invalid_goal", time.perf_counter() - t0, 2)
-    start = np.clip(start, lo, hi)
+    start, goal, lo, hi, refused = planning_ends(start, goal, lambda q: world.is_valid(q, query), config, limits)
+    if refused:
+        return PlanResult(None, refused, time.perf_counter() - t0, 1 if refused == "invalid_start" else 2)
     batch, arrays = world._batch_model(query)
     if batch.obstacles.trees:
         raise ConfigError(f"{COMPILED} plans among primitives; a world with an octree plans with an OMPL planner")

@@ -44,7 +44,7 @@ def _clutter(panda, rng):
 def _motion(world, query, a, b, resolution):
     batch, arrays = world._batch_model(query)
     args, lever = batch.kernel_args(*arrays)
-    work = (rrt._scratch(args[0], args[2], args[6], args[9]), np.empty(len(lever)), np.empty(7), np.empty(len(lever)))
+    work = rrt._work(args, lever)
     counter = np.zeros(1, np.int64)
     rrt._EXACT[0] = world.refuser(query)
     try:
