@@ -45,20 +45,24 @@ def _ik(panda, xyz, q0):
     return r.q if r.ok else None
 
 
-def chain_timings(env: Environment, panda, layouts: int) -> dict[str, list[float]]:
-    out = {"plain": [], "plain_accepted": [], "refined": [], "refined_ok": []}
+def chains(env: Environment, panda, layouts: int):
+    """The benchmark's chains, layout by layout: (seed, "plain" or "refined", verify) where verify()
+    verifies the chain and gives (seconds, the four verdicts by kind). "plain": object, grasp, two
+    placements and an 8-point movement straight up; "refined" (layouts with a pot): the movement
+    through the pot. One world for every layout, its obstacles set anew before each chain, as an
+    agent's world is for each decision."""
+    world = CollisionWorld(panda, support=TABLE)
+    v = ChainVerifier(panda, world)
     for seed in range(layouts):
         env.reset(seed)
-        world = CollisionWorld(panda, support=TABLE)
-        world.set_obstacles(mirror_shapes(env.model, env.data))
-        v = ChainVerifier(panda, world)
+        shapes = mirror_shapes(env.model, env.data)
+        world.set_obstacles(shapes)
         target = env.task.manipulands(env.layout)[0]
         p = env.object_position(target)
         region = env.task.placement_region(env.layout, target)
         cx, cy = region.centre_xy
         lo = np.array([cx - region.half_xy[0], cy - region.half_xy[1], region.z - 0.01])
         hi = np.array([cx + region.half_xy[0], cy + region.half_xy[1], region.z + 0.01])
-        shapes = mirror_shapes(env.model, env.data)
         obj = [s for s in shapes if s.name == target]
         others = [s for s in shapes if s.name not in (target, TABLE)]
         q_query = CollisionQuery(margin=0.01)
@@ -68,27 +72,34 @@ def chain_timings(env: Environment, panda, layouts: int) -> dict[str, list[float
         z = region.z + PLACEMENT_LIFT
         spatial = np.array([[cx, cy, z], [cx + 0.03, cy - 0.02, z]])
         grasp = np.vstack([p + [0, 0, 0.01], p + [0, -0.02, 0], p + [0, 0.02, 0]])
-        up = np.linspace(p + [0, 0, 0.15], p + [0, 0, 0.3], 8)
 
-        def verify(movement):
+        def verify(movement, seed=seed, target=target, p=p, shapes=shapes, obj=obj, others=others, lo=lo, hi=hi,
+                   region=region, q0=q0, grasp=grasp, spatial=spatial, q_query=q_query):
+            world.set_obstacles(shapes)  # anew, as for each decision: the batched checks' model is rebuilt
             t0 = time.perf_counter()
-            v.verify_object((40.0, 40.0, 50.0, 50.0), (128, 128), {target: (41.0, 41.0, 50.0, 50.0)})
-            v.verify_grasp(grasp, q0, target)
-            v.verify_spatial(spatial, lo, hi, object_shapes=obj, reference=p, obstacles=others, release_height=0.2,
-                             q_current=q0, resting_z=region.z)
-            m = v.verify_movement(movement, q0, q_query, seed=seed)
-            return time.perf_counter() - t0, m
+            verdicts = {
+                "object": v.verify_object((40.0, 40.0, 50.0, 50.0), (128, 128), {target: (41.0, 41.0, 50.0, 50.0)}),
+                "grasp": v.verify_grasp(grasp, q0, target),
+                "spatial": v.verify_spatial(spatial, lo, hi, object_shapes=obj, reference=p, obstacles=others,
+                                            release_height=0.2, q_current=q0, resting_z=region.z),
+                "movement": v.verify_movement(movement, q0, q_query, seed=seed)}
+            return time.perf_counter() - t0, verdicts
 
-        dt, m = verify(up)
-        out["plain"].append(dt)
-        out["plain_accepted"].append(m.status == "accepted")
+        yield seed, "plain", lambda verify=verify, p=p: verify(np.linspace(p + [0, 0, 0.15], p + [0, 0, 0.3], 8))
         if env.layout.pot_xy is not None:
             pot = np.array([*env.layout.pot_xy, 0.08])
             through = np.array([p + [0, 0, 0.15], pot - [0, 0, 0.03], pot, pot + [0, 0, 0.03],
                                 [*env.layout.bin_xy, 0.2]])
-            dt, m = verify(through)
-            out["refined"].append(dt)
-            out["refined_ok"].append(m.status == "refined")
+            yield seed, "refined", lambda verify=verify, through=through: verify(through)
+
+
+def chain_timings(env: Environment, panda, layouts: int) -> dict[str, list[float]]:
+    out = {"plain": [], "plain_accepted": [], "refined": [], "refined_ok": []}
+    for _, kind, verify in chains(env, panda, layouts):
+        dt, verdicts = verify()
+        out[kind].append(dt)
+        want = "accepted" if kind == "plain" else "refined"
+        out[f"{kind}_{'accepted' if kind == 'plain' else 'ok'}"].append(verdicts["movement"].status == want)
     return out
 
 
@@ -158,6 +169,7 @@ def main() -> None:
     args = ap.parse_args()
     panda = load_pinocchio_panda()
     env = Environment(make_task("CleanTrash", obstacles=True))
+    chain_timings(env, panda, 1)  # warm-up: the compiled kernels loaded
     t = chain_timings(env, panda, args.layouts)
     plain, refined = 1e3 * np.array(t["plain"]), 1e3 * np.array(t["refined"])
     print(f"chain verification, no refinement ({len(plain)} layouts, movement accepted in "

@@ -27,6 +27,7 @@ import pinocchio as pin
 from scipy.spatial import cKDTree
 
 from planners.covers import cover
+from planners.kinematics import chain_arrays, joint_poses
 
 #: What a certificate clears beyond the margin [m], for coal's own tolerance
 TOLERANCE = 1e-6
@@ -93,20 +94,9 @@ def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_
                  need, pair_a, pair_b, pair_margin, scratch, out):  # pragma: no cover - compiled
     """One configuration q (7,)'s slack of each unit into out (G + M,) (`_slack_kernel`)."""
     T, world, pa, pb, close = scratch
-    n_joints, n_geoms, n_obst = placements.shape[0], joint.shape[0], kind.shape[0]
+    n_geoms, n_obst = joint.shape[0], kind.shape[0]
     first_pair = n_geoms if n_obst > 0 else 0  # the obstacle columns, one a geometry, when there are obstacles
-    T[0] = placements[0]
-    for j in range(1, n_joints):  # T[j] = T[parent] @ placements[j] @ Rz(q[j - 1]), written out
-        c, s = np.cos(q[j - 1]), np.sin(q[j - 1])
-        A, P = T[parents[j]], placements[j]
-        for r in range(3):
-            m0 = A[r, 0] * P[0, 0] + A[r, 1] * P[1, 0] + A[r, 2] * P[2, 0]
-            m1 = A[r, 0] * P[0, 1] + A[r, 1] * P[1, 1] + A[r, 2] * P[2, 1]
-            T[j, r, 0] = c * m0 + s * m1
-            T[j, r, 1] = c * m1 - s * m0
-            T[j, r, 2] = A[r, 0] * P[0, 2] + A[r, 1] * P[1, 2] + A[r, 2] * P[2, 2]
-            T[j, r, 3] = A[r, 0] * P[0, 3] + A[r, 1] * P[1, 3] + A[r, 2] * P[2, 3] + A[r, 3]
-        T[j, 3, 0], T[j, 3, 1], T[j, 3, 2], T[j, 3, 3] = 0.0, 0.0, 0.0, 1.0
+    joint_poses(q, placements, parents, T)
     for g in range(n_geoms):
         Tj = T[joint[g]]
         for i in range(3):
@@ -201,10 +191,12 @@ class Obstacles:
 
 
 @dataclass(frozen=True)
-class _Covers:
+class MovingCovers:
     """The moving geometries (the arm's and a held object's) as spheres: joint (G,), bounding
     sphere centre (G, 3) in the joint's frame and radius (G,); each sphere's geometry (S,),
-    centre (S, 3) in its joint's frame and radius (S,)."""
+    centre (S, 3) in its joint's frame and radius (S,); where each geometry's spheres start (G,)
+    (they are contiguous) and how many (G,); the lever arms (7, G) (`BatchModel.slack`). They
+    change only with what the arm holds, so a world keeps them while its obstacles change."""
 
     joint: np.ndarray
     centre: np.ndarray
@@ -212,22 +204,15 @@ class _Covers:
     owner: np.ndarray
     sphere_centre: np.ndarray
     sphere_radius: np.ndarray
+    sphere_start: np.ndarray
+    sphere_count: np.ndarray
+    lever: np.ndarray
 
-
-class BatchModel:
-    """A `CollisionWorld`'s geometry and pairs for batched checks (built by the world, rebuilt
-    with it). `pairs` are the world's pairs in its order; obstacle pairs (a moving geometry
-    against a static one) and moving pairs (both on the arm)."""
-
-    def __init__(self, model: pin.Model, geom_model: pin.GeometryModel, moving: list[int], static: list[int]):
-        if not all(model.joints[j].shortname() == "JointModelRZ" for j in range(1, model.njoints)):
-            raise ValueError("batched checks need an arm of revolute-z joints (the Panda's)")
-        self.placements = np.array([model.jointPlacements[j].homogeneous for j in range(model.njoints)])
-        self.parents = [int(model.parents[j]) for j in range(model.njoints)]
-        self._parents = np.array(self.parents, np.int64)
-        self._query_arrays: tuple[tuple[bytes, bytes], tuple] | None = None  # the last query's (key, arrays)
+    @staticmethod
+    def of(model: pin.Model, geom_model: pin.GeometryModel, moving: list[int]) -> "MovingCovers":
+        """The covers of geom_model's geometries `moving` (indices) on the chain of `model`."""
+        placements, parents = chain_arrays(model)
         objs = list(geom_model.geometryObjects)
-        index = {gid: i for i, gid in enumerate(moving)}
         joint, centre, radius, owner, s_centre, s_radius = [], [], [], [], [], []
         for i, gid in enumerate(moving):
             o = objs[gid]
@@ -240,23 +225,41 @@ class BatchModel:
             owner.extend([i] * len(r))
             s_centre.append(c)
             s_radius.append(r)
-        self.covers = _Covers(np.array(joint, int), np.array(centre), np.array(radius), np.array(owner, int),
-                              np.vstack(s_centre), np.concatenate(s_radius))
-        self._spheres_of = [np.flatnonzero(self.covers.owner == i) for i in range(len(moving))]
-        self._sphere_start = np.array([s[0] for s in self._spheres_of])  # a geometry's spheres are contiguous
-        self._sphere_count = np.array([len(s) for s in self._spheres_of])
+        owner_arr, sphere_centre = np.array(owner, int), np.vstack(s_centre)
+        spheres_of = [np.flatnonzero(owner_arr == i) for i in range(len(moving))]
         # lever[j - 1, g]: the most any sphere centre of g can be from joint j's origin (a bound along
         # the chain: the joints' offsets after j, then the centre's offset in its own joint's frame)
-        offset = [float(np.linalg.norm(self.placements[j][:3, 3])) for j in range(model.njoints)]
-        self.lever = np.zeros((model.njoints - 1, len(moving)))
+        offset = [float(np.linalg.norm(placements[j][:3, 3])) for j in range(model.njoints)]
+        lever = np.zeros((model.njoints - 1, len(moving)))
         for g in range(len(moving)):
-            reach = float(np.max(np.linalg.norm(self.covers.sphere_centre[self._spheres_of[g]], axis=1)))
-            reach = max(reach, float(np.linalg.norm(self.covers.centre[g])))
-            j = int(self.covers.joint[g])
+            reach = max(float(np.max(np.linalg.norm(sphere_centre[spheres_of[g]], axis=1))),
+                        float(np.linalg.norm(centre[g])))
+            j = int(joint[g])
             while j > 0:
-                self.lever[j - 1, g] = reach
+                lever[j - 1, g] = reach
                 reach += offset[j]
-                j = self.parents[j]
+                j = int(parents[j])
+        return MovingCovers(np.array(joint, int), np.array(centre), np.array(radius), owner_arr, sphere_centre,
+                            np.concatenate(s_radius), np.array([s[0] for s in spheres_of]),
+                            np.array([len(s) for s in spheres_of]), lever)
+
+
+class BatchModel:
+    """A `CollisionWorld`'s geometry and pairs for batched checks (built by the world, rebuilt
+    with it). `pairs` are the world's pairs in its order; obstacle pairs (a moving geometry
+    against a static one) and moving pairs (both on the arm). `covers`: the moving geometries'
+    (`MovingCovers.of` them when not given)."""
+
+    def __init__(self, model: pin.Model, geom_model: pin.GeometryModel, moving: list[int], static: list[int],
+                 covers: MovingCovers | None = None):
+        self.placements, self._parents = chain_arrays(model)
+        self.parents = [int(p) for p in self._parents]
+        self._query_arrays: tuple[tuple[bytes, bytes], tuple] | None = None  # the last query's (key, arrays)
+        objs = list(geom_model.geometryObjects)
+        index = {gid: i for i, gid in enumerate(moving)}
+        self.covers = covers if covers is not None else MovingCovers.of(model, geom_model, moving)
+        self._sphere_start, self._sphere_count, self.lever = \
+            self.covers.sphere_start, self.covers.sphere_count, self.covers.lever
         s_index = {gid: k for k, gid in enumerate(static)}
         self.obstacles = Obstacles([(objs[gid].geometry, objs[gid].placement) for gid in static])
         obst, mov = [], []

@@ -1,21 +1,22 @@
 """The collision world: the robot's Pinocchio GeometryModel plus the scene's obstacles, in coal.
 
 Build once per scene with `CollisionWorld(panda)`, mirror the obstacles with
-`set_obstacles`, then ask `is_valid(q, query)` (fast, stops at the first
-collision) or `check(q, query)` (names every colliding pair and the clearance).
+`set_obstacles`, then ask `is_valid(q, query)` (fast: the batched certificate first,
+coal on the pairs it leaves open), `first_invalid(path, query)` for many states, or
+`check(q, query)` (names every colliding pair and the clearance).
 A `CollisionQuery` says which obstacles to ignore and what margin to keep.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Iterable, Sequence
 
 import coal
 import numpy as np
 import pinocchio as pin
 
-from planners.batch import BatchModel
+from planners.batch import BatchModel, MovingCovers
 from planners.shapes import Shape
 from robots.pinocchio_panda import PinocchioPanda
 
@@ -27,7 +28,7 @@ CONTACT_MARGIN = 0.002
 BASE_LINKS = ("panda_link0", "panda_link1")
 #: `first_invalid` certifies every this many states of a path first ...
 PATH_STRIDE = 8
-#: ... and asks coal itself about paths of at most this many
+#: ... and certifies every state of paths of at most this many
 FEW_STATES = 8
 #: Links a held object may touch (it is between the fingers).
 GRIPPER_LINKS = ("panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
@@ -105,6 +106,7 @@ class CollisionWorld:
         self._held_shapes: list[Shape] = []
         self._clouds: dict[str, coal.OcTree] = {}
         self._data = panda.model.createData()
+        self._covers: MovingCovers | None = None  # the moving geometries' covers, kept until attach/detach
         self._rebuild()
 
     # ---- scene -------------------------------------------------------------------------------
@@ -143,10 +145,12 @@ class CollisionWorld:
         self._held = [(s.name, T_world_j7.actInv(pin.SE3(s.T_world_shape))) for s in shapes]
         self._held_shapes = list(shapes)
         self._obstacles = [s for s in self._obstacles if s.name not in names]
+        self._covers = None
         self._rebuild()
 
     def detach(self) -> None:
         self._held, self._held_shapes = [], []
+        self._covers = None
         self._rebuild()
 
     def held_pose(self, q: np.ndarray) -> np.ndarray:
@@ -195,6 +199,9 @@ class CollisionWorld:
                     info.append(_PairInfo("obstacle", hname, link_of[r]))
         self.geom_model = gm
         self._pairs = info
+        self._pair_self = np.array([p.kind == "self" for p in info], bool)
+        self._pair_geoms = np.array([sorted((cp.first, cp.second)) for cp in gm.collisionPairs], int).reshape(-1, 2)
+        self._pair_b = np.array([p.b for p in info], str)
         self._moving = list(range(n_robot)) + [hid for hid, _ in held_ids]
         self._static = [gid for gid, _ in obstacle_ids]
         self._batch: BatchModel | None = None  # built on the first batched check
@@ -202,24 +209,32 @@ class CollisionWorld:
         self._refusers: dict[CollisionQuery, Callable[[np.ndarray, np.ndarray], bool]] = {}
         self._gd_check = pin.GeometryData(gm)
         self._gd_dist = pin.GeometryData(gm)
+        # what each GeometryData has applied: the query, and each pair's margin (-1: not checked)
         self._applied: dict[int, CollisionQuery | None] = {id(self._gd_check): None, id(self._gd_dist): None}
+        self._applied_margins: dict[int, np.ndarray] = {}
 
     # ---- queries -----------------------------------------------------------------------------
     def _apply(self, gd: pin.GeometryData, query: CollisionQuery, *, with_self: bool) -> None:
         if self._applied[id(gd)] == query:
             return
-        for k, p in enumerate(self._pairs):
-            active = query.checks(p.kind, p.a, p.b) and (with_self or p.kind != "self")
-            margin = 0.0 if p.kind == "self" else query.margin_for(p.b)
-            if active:
-                gd.activateCollisionPair(k)
-                gd.collisionRequests[k].security_margin = margin
-            else:
-                gd.deactivateCollisionPair(k)
-        self._applied[id(gd)] = query
+        active, margin = self._query_arrays(query)
+        active = active & (with_self | ~self._pair_self)
+        n = self.geom_model.ngeoms
+        on, margins = np.zeros((n, n), bool), np.zeros((n, n))  # by the pairs' geometries (first < second)
+        i, j = self._pair_geoms.T
+        on[i, j], margins[i, j] = active, np.where(active, margin, 0.0)
+        gd.setActiveCollisionPairs(self.geom_model, on, True)
+        gd.setSecurityMargins(self.geom_model, margins, True, False)
+        self._applied[id(gd)], self._applied_margins[id(gd)] = query, np.where(active, margin, -1.0)
 
     def is_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
-        """True when q (7,) is collision-free under the query (stops at the first collision)."""
+        """True when q (7,) is collision-free under the query: coal's verdict, asked only about the
+        pairs the certificate (`BatchModel.slack`) leaves open."""
+        return self.first_invalid(np.asarray(q, float)[None], query) < 0
+
+    def coal_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
+        """`is_valid` by coal alone, every pair under the query asked (no certificate): the reference
+        the certified verdicts are held to."""
         self._apply(self._gd_check, query, with_self=True)
         return not pin.computeCollisions(self.panda.model, self._data, self.geom_model, self._gd_check,
                                          np.asarray(q, float), True)
@@ -232,9 +247,11 @@ class CollisionWorld:
         `PATH_STRIDE`-th first, then those none of these covers; coal decides the uncertified."""
         qs = np.atleast_2d(np.asarray(qs, float))
         n = len(qs)
-        if n <= FEW_STATES:  # a batched call costs what coal does for about this many states
-            return next((i for i, q in enumerate(qs) if not self.is_valid(q, query)), -1)
         batch, arrays = self._batch_model(query)
+        if n <= FEW_STATES:  # every state certified, coal asked about the open ones in turn
+            open_ = batch.slack(qs, *arrays)[0] <= 0
+            refuses = self.refuser(query)
+            return next((i for i in range(n) if open_[i].any() and refuses(qs[i], open_[i])), -1)
         sample = np.unique(np.r_[np.arange(0, n, PATH_STRIDE), n - 1])
         slack, lever = batch.slack(qs[sample], *arrays)
         ok = (slack > 0).all(axis=1)
@@ -292,12 +309,25 @@ class CollisionWorld:
     def _batch_model(self, query: CollisionQuery) -> tuple[BatchModel, tuple[np.ndarray, np.ndarray]]:
         """The batch model of the world as it is, and the query's pair arrays (active, margin) (P,)."""
         if self._batch is None:
-            self._batch = BatchModel(self.panda.model, self.geom_model, self._moving, self._static)
+            if self._covers is None:
+                self._covers = MovingCovers.of(self.panda.model, self.geom_model, self._moving)
+            self._batch = BatchModel(self.panda.model, self.geom_model, self._moving, self._static, self._covers)
+        return self._batch, self._query_arrays(query)
+
+    def _query_arrays(self, query: CollisionQuery) -> tuple[np.ndarray, np.ndarray]:
+        """Which of the world's pairs the query checks (P,) and their margins (P,) [m] (self pairs 0),
+        kept until the world changes: `CollisionQuery.checks` and `margin_for`, pair by pair."""
         if query not in self._pair_arrays:
-            active = np.array([query.checks(p.kind, p.a, p.b) for p in self._pairs], bool)
-            margin = np.array([0.0 if p.kind == "self" else query.margin_for(p.b) for p in self._pairs])
+            self_, b = self._pair_self, self._pair_b
+            active = np.where(self_, query.self_collision, ~np.isin(b, list(query.ignore)))
+            if query.allowed:
+                active &= np.array([tuple(sorted((p.a, p.b))) not in query.allowed for p in self._pairs], bool)
+            margin = np.full(len(b), query.margin)
+            for name, m in reversed(query.margins):  # the first of a name's margins is the one that counts
+                margin[b == name] = m
+            margin[self_] = 0.0
             self._pair_arrays[query] = active, margin
-        return self._batch, self._pair_arrays[query]
+        return self._pair_arrays[query]
 
     def check(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> CollisionResult:
         """Every colliding pair under the query, and the obstacle clearance at q (7,)."""
@@ -315,11 +345,33 @@ class CollisionWorld:
     def clearance(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> tuple[float, tuple[str, str]]:
         """Smallest distance [m] between the robot (or held object) and a checked obstacle, with the pair."""
         self._apply(self._gd_dist, query, with_self=False)
-        if not any(self._gd_dist.activeCollisionPairs):
+        if not (self._applied_margins[id(self._gd_dist)] >= 0).any():
             return float("inf"), ("", "")
         k = pin.computeDistances(self.panda.model, self._data, self.geom_model, self._gd_dist, np.asarray(q, float))
         p = self._pairs[k]
         return float(self._gd_dist.distanceResults[k].min_distance), (p.a, p.b)
+
+
+    def min_clearance(self, qs: np.ndarray, query: CollisionQuery = CollisionQuery()
+                      ) -> tuple[float, tuple[str, str], int]:
+        """The smallest `clearance` over the configurations qs (N, 7), its pair and the first state
+        that has it: what asking each state in turn gives, with coal asked only about the states whose
+        certified lower bound (`BatchModel.slack` at zero margin) could still beat the best so far."""
+        qs = np.atleast_2d(np.asarray(qs, float))
+        batch, arrays = self._batch_model(replace(query, margin=0.0, margins=()))
+        slack, _ = batch.slack(qs, *arrays)
+        units = [u for u, pairs in enumerate(batch.unit_pairs(*arrays)) if (~self._pair_self[pairs]).any()]
+        bound = slack[:, units].min(axis=1) if units else np.full(len(qs), np.inf)
+        best, pair, at = float("inf"), ("", ""), -1
+        for i in np.argsort(bound, kind="stable"):
+            if at >= 0 and bound[i] > 0 and (bound[i] > best or (bound[i] >= best and i > at)):
+                if bound[i] > best:
+                    break  # in ascending order: no state after it can beat the best
+                continue
+            d, p = self.clearance(qs[i], query)
+            if at < 0 or d < best or (d == best and i < at):
+                best, pair, at = d, p, int(i)
+        return best, pair, at
 
 
 def _covered(qs: np.ndarray, at: np.ndarray, slack: np.ndarray, lever: np.ndarray) -> np.ndarray:

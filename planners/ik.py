@@ -16,17 +16,21 @@ from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import daqp
+import numba
 import numpy as np
 import pinocchio as pin
 import qpsolvers
 import scipy.sparse
 
+from planners.kinematics import chain_arrays, joint_poses
 from robots.description import TCP_FRAME
 from robots.limits import FRANKA_LIMITS, PLANNING_INSET, JointLimits
 from robots.pinocchio_panda import PinocchioPanda
 
-IK_SOLVERS = ("daqp", "osqp")
-DEFAULT_IK_SOLVER = "daqp"
+#: "compiled": the whole iteration in numba (`_ik_kernel`, the box QP by an exact active-set
+#: method); "daqp", "osqp": Pinocchio's kinematics and the QP through that solver (the references)
+IK_SOLVERS = ("compiled", "daqp", "osqp")
+DEFAULT_IK_SOLVER = "compiled"
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,8 @@ def solve_ik(panda: PinocchioPanda, problem: IKProblem, *, solver: str = DEFAULT
     """Solve `problem` from its q_init; never leaves the (inset) joint limits."""
     if solver not in IK_SOLVERS:
         raise ValueError(f"IK solver must be one of {IK_SOLVERS}, got {solver!r}")
+    if solver == "compiled":
+        return _solve_compiled(panda, problem)
     model, data = panda.model, panda.model.createData()
     fid = panda.frame_id(problem.frame)
     target = pin.SE3(problem.T_world_target[:3, :3], problem.T_world_target[:3, 3])
@@ -140,6 +146,150 @@ def solve_ik(panda: PinocchioPanda, problem: IKProblem, *, solver: str = DEFAULT
     pe, oe = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
     ok = pe < problem.position_tol and oe < problem.orientation_tol
     return IKResult(q, ok, pe, oe, it)
+
+
+# ---- the compiled solver ---------------------------------------------------------------------
+_CHAINS: dict[tuple[int, int], tuple[pin.Model, tuple]] = {}  # (model, frame) -> its kernel arrays
+
+
+def _frame_chain(panda: PinocchioPanda, frame: str) -> tuple:
+    """(placements, parents, the frame's joint, its placement in that joint (4, 4), which joints move
+    it (J,)) for `_ik_kernel`, built once per model and frame."""
+    model, fid = panda.model, panda.frame_id(frame)
+    key = (id(model), fid)
+    if key not in _CHAINS:  # the model is kept with its arrays, so that its id is not reused
+        placements, parents = chain_arrays(model)
+        f = model.frames[fid]
+        moves = np.zeros(model.njoints, np.bool_)
+        j = int(f.parentJoint)
+        while j > 0:
+            moves[j] = True
+            j = int(parents[j])
+        _CHAINS[key] = model, (placements, parents, int(f.parentJoint), f.placement.homogeneous.copy(), moves)
+    return _CHAINS[key][1]
+
+
+def _solve_compiled(panda: PinocchioPanda, problem: IKProblem) -> IKResult:
+    placements, parents, joint, M, moves = _frame_chain(panda, problem.frame)
+    lo = problem.limits.q_min + problem.limit_inset
+    hi = problem.limits.q_max - problem.limit_inset
+    q_post = np.full(7, np.nan) if problem.q_posture is None else np.asarray(problem.q_posture, float)
+    q = np.empty(7)
+    it, pe, oe = _ik_kernel(problem.q_init, q_post, problem.T_world_target, lo, hi, placements, parents, joint, M,
+                            moves, problem.position_tol, problem.orientation_tol, problem.max_iterations,
+                            problem.max_step, problem.damping, problem.posture, q)
+    return IKResult(q, pe < problem.position_tol and oe < problem.orientation_tol, pe, oe, it)
+
+
+@numba.njit(cache=True)
+def _log3(R):  # pragma: no cover - compiled
+    """The rotation vector (3,) of the rotation R (3, 3): angle times axis, angle in [0, pi]."""
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s2 = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])  # 2 sin(angle)
+    c2 = R[0, 0] + R[1, 1] + R[2, 2] - 1.0  # 2 cos(angle)
+    angle = np.arctan2(s2, c2)
+    if angle < 1e-6:
+        return v * (0.5 * (1.0 + angle * angle / 6.0))
+    if np.pi - angle > 1e-4:
+        return v * (angle / s2)
+    # near a half turn: the axis from the diagonal (R + R^T = 2 cos I + 2 (1 - cos) a a^T), its sign from v
+    k = 0
+    for i in range(1, 3):
+        if R[i, i] > R[k, k]:
+            k = i
+    a = np.empty(3)
+    one_minus = 1.0 - 0.5 * c2
+    a[k] = np.sqrt(max((R[k, k] - 0.5 * c2) / one_minus, 0.0))
+    for i in range(3):
+        if i != k:
+            a[i] = 0.5 * (R[i, k] + R[k, i]) / (one_minus * a[k])
+    if a[0] * v[0] + a[1] * v[1] + a[2] * v[2] < 0:
+        a = -a
+    return a * angle
+
+
+@numba.njit(cache=True)
+def _box_qp(P, c, lb, ub, x):  # pragma: no cover - compiled
+    """x = argmin 1/2 x'Px + c'x subject to lb <= x <= ub (P positive definite, lb <= 0 <= ub):
+    a primal active-set method from x = 0; False when it does not settle (a degenerate cycle)."""
+    n = len(c)
+    state = np.zeros(n, np.int64)  # 0 free, -1 held at lb, +1 held at ub
+    x[:] = 0.0
+    for _ in range(8 * n):
+        free = np.flatnonzero(state == 0)
+        target = x.copy()
+        if len(free):
+            rhs = -(c[free] + P[free] @ np.where(state == 0, 0.0, x))
+            target[free] = np.linalg.solve(P[free][:, free], rhs)
+        alpha, block = 1.0, -1
+        for i in free:  # the longest step towards the working set's optimum that stays in the box
+            d = target[i] - x[i]
+            if d < 0 and x[i] + alpha * d < lb[i]:
+                alpha, block = (lb[i] - x[i]) / d, i
+            elif d > 0 and x[i] + alpha * d > ub[i]:
+                alpha, block = (ub[i] - x[i]) / d, i
+        x += alpha * (target - x)
+        if block >= 0:
+            state[block] = -1 if target[block] < x[block] else 1
+            x[block] = lb[block] if state[block] < 0 else ub[block]
+            continue
+        g = P @ x + c
+        worst, most = -1, 0.0
+        for i in range(n):  # a bound whose multiplier has the wrong sign is let go
+            lam = g[i] * state[i]  # at lb: g >= 0 keeps it; at ub: g <= 0
+            if state[i] != 0 and -lam < most:
+                worst, most = i, -lam
+        if worst < 0:
+            return True
+        state[worst] = 0
+    return False
+
+
+@numba.njit(cache=True)
+def _pose_error_of(T, joint, M, target, e):  # pragma: no cover - compiled
+    """The frame's world pose F = T[joint] @ M (4, 4), and into e (6,) `_pose_error`'s error."""
+    F = T[joint] @ M
+    e[:3] = target[:3, 3] - F[:3, 3]
+    e[3:] = _log3(target[:3, :3] @ F[:3, :3].T)
+    return F
+
+
+@numba.njit(cache=True)
+def _ik_kernel(q_init, q_post, target, lo, hi, placements, parents, joint, M, moves, pos_tol, ori_tol, max_it,
+               max_step, damping, posture, q):  # pragma: no cover - compiled
+    """`solve_ik`'s iteration (the same QP each step) into q (7,); (iterations, position error,
+    orientation error). q_post all NaN: the posture is the (clipped) start."""
+    n = 7
+    for i in range(n):
+        q[i] = min(max(q_init[i], lo[i]), hi[i])
+    post = q.copy() if np.isnan(q_post[0]) else q_post
+    T = np.empty((placements.shape[0], 4, 4))
+    e, J, dq = np.empty(6), np.zeros((6, n)), np.empty(n)
+    w = np.array([1.0, 1.0, 1.0, 0.3, 0.3, 0.3])
+    it = 0
+    for it in range(1, max_it + 1):
+        joint_poses(q, placements, parents, T)
+        F = _pose_error_of(T, joint, M, target, e)
+        if np.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) < pos_tol and np.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2) < ori_tol:
+            break
+        for j in range(1, placements.shape[0]):  # the frame's Jacobian, world axes at the frame's origin
+            if moves[j]:
+                z, r = T[j, :3, 2], F[:3, 3] - T[j, :3, 3]
+                J[0, j - 1], J[1, j - 1], J[2, j - 1] = z[1] * r[2] - z[2] * r[1], z[2] * r[0] - z[0] * r[2], \
+                    z[0] * r[1] - z[1] * r[0]
+                J[3:, j - 1] = z
+        w_post = posture * min(1.0, np.sqrt(np.sum(e * e)))
+        JW = J.T * w
+        P = JW @ J + (damping + w_post) * np.eye(n)
+        c = -(JW @ e) - w_post * (post - q)
+        lb, ub = np.maximum(lo - q, -max_step), np.minimum(hi - q, max_step)
+        if not _box_qp(P, c, lb, ub, dq):
+            break
+        for i in range(n):
+            q[i] = min(max(q[i] + dq[i], lo[i]), hi[i])
+    joint_poses(q, placements, parents, T)
+    _pose_error_of(T, joint, M, target, e)
+    return it, np.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2), np.sqrt(e[3] ** 2 + e[4] ** 2 + e[5] ** 2)
 
 
 def solve_ik_restarts(

@@ -90,11 +90,7 @@ def check_path(
     first_invalid = world.first_invalid(dense, query)  # batched, the same verdicts as is_valid
     every = len(dense) if clearance_every is None else max(1, clearance_every)
     idx = [] if clearance_every == 0 else sorted(set(range(0, len(dense), every)) | {len(dense) - 1})
-    best, pair = (float("nan") if clearance_every == 0 else float("inf")), ("", "")
-    for i in idx:
-        d, p = world.clearance(dense[i], query)
-        if d < best:
-            best, pair = d, p
+    best, pair = (float("nan"), ("", "")) if clearance_every == 0 else world.min_clearance(dense[idx], query)[:2]
     step = float(np.max(np.abs(np.diff(dense, axis=0)))) if len(dense) > 1 else 0.0
     n_checked = len(dense) if first_invalid < 0 else first_invalid + 1
     return PathCheck(first_invalid < 0, n_checked, resolution, best, pair, first_invalid, step)

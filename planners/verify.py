@@ -393,7 +393,7 @@ class ChainVerifier:
         frechet = discrete_frechet(pts, verified)
         share = float(np.mean(repaired[1:]))
         if not np.any(repaired):
-            clearance = min(self.world.clearance(q, query)[0] for q in q_path)
+            clearance = self.world.min_clearance(q_path, query)[0]
             return Verdict("movement", "accepted", "OK",
                            f"collision-free at {cfg.resolution} rad, clearance at the waypoints "
                            f"{clearance * 1000:.1f} mm", world=verified, q=q_path, repaired=0.0,

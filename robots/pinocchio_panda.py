@@ -8,6 +8,7 @@ state) and from the mesh URDF's box fingers (accurate where grasps happen).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import coal
@@ -37,11 +38,14 @@ class PinocchioPanda:
             raise InvalidFrame(name, [f.name for f in self.model.frames])
         return self.model.getFrameId(name)
 
+    @functools.cached_property
+    def _fk_data(self) -> pin.Data:  # fk's work space, made once (cached_property writes past the frozen fields)
+        return self.model.createData()
+
     def fk(self, q: np.ndarray, frame: str = TCP_FRAME) -> pin.SE3:
         """World pose of `frame` at joint positions q (7,): T_world_frame."""
-        data = self.model.createData()
-        pin.framesForwardKinematics(self.model, data, np.asarray(q, dtype=float))
-        return data.oMf[self.frame_id(frame)].copy()
+        pin.framesForwardKinematics(self.model, self._fk_data, np.asarray(q, dtype=float))
+        return self._fk_data.oMf[self.frame_id(frame)].copy()
 
 
 def _merge_capsules(geom: pin.GeometryModel) -> list[pin.GeometryObject]:

@@ -197,7 +197,7 @@ def _queries(names):
 @pytest.mark.parametrize("seed, geometry", [(0, "capsule"), (1, "capsule"), (2, "capsule"), (0, "mesh")])
 def test_batched_verdicts_are_coals_with_every_primitive_a_held_object_and_a_cloud(panda, mesh_panda, pose_q, seed,
                                                                                    geometry):
-    """The same verdict as is_valid for every configuration, under several queries; never a
+    """The same verdict as coal alone for every configuration, under several queries; never a
     certificate for a configuration coal finds in collision. The capsule model and the link meshes."""
     rng = np.random.default_rng(seed)
     world = CollisionWorld(panda if geometry == "capsule" else mesh_panda)
@@ -211,7 +211,8 @@ def test_batched_verdicts_are_coals_with_every_primitive_a_held_object_and_a_clo
         valid = certified = 0
         motions = []
         for query in _queries(names):
-            exact = np.array([world.is_valid(q, query) for q in qs])
+            exact = np.array([world.coal_valid(q, query) for q in qs])
+            assert np.array_equal(exact, [world.is_valid(q, query) for q in qs])
             cert = world._certified(qs, query)
             assert not np.any(cert & ~exact), "a certificate for a configuration in collision"
             assert world.first_invalid(qs, query) == (-1 if exact.all() else int(np.argmin(exact)))
@@ -223,7 +224,7 @@ def test_batched_verdicts_are_coals_with_every_primitive_a_held_object_and_a_clo
                 n = int(np.ceil(np.linalg.norm(b - a) / 0.01))
                 grid = a + (b - a) * (np.arange(1, n + 1) / n)[:, None]
                 verdict = world.motion_valid(a, b, n, query)
-                each = np.array([world.is_valid(q, query) for q in grid])
+                each = np.array([world.coal_valid(q, query) for q in grid])
                 assert verdict == each.all()
                 assert world.first_invalid(grid, query) == (-1 if verdict else int(np.argmin(each)))
                 motions.append(verdict)

@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.path import check_path, densify
@@ -104,3 +106,46 @@ def test_validity_agrees_with_clearance_and_margin(panda):
         assert world.is_valid(q, query) == (d > margin)
 
     prop()
+
+
+_NAMES = ["table", "post", "cup", "bin"]
+_LINKS = ["panda_link5", "panda_hand", "panda_leftfinger"]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 0.05), st.sets(st.sampled_from(_NAMES)), st.lists(st.tuples(st.sampled_from(_NAMES),
+       st.floats(0.0, 0.05)), max_size=3), st.booleans(), st.sets(st.tuples(st.sampled_from(_LINKS), st.sampled_from(_NAMES)),
+       max_size=3), st.booleans())
+def test_each_pair_is_set_as_the_query_says(panda, margin, ignore, margins, self_collision, allowed, holding):
+    """The world turns each of its coal pairs on or off, with its security margin, exactly as
+    `CollisionQuery.checks` and `margin_for` say for that pair (set in one call per query)."""
+    world = CollisionWorld(panda)
+    world.set_obstacles([TABLE, box_shape("post", [0.5, 0.2, 0.1], [0.03, 0.03, 0.1]),
+                         box_shape("bin", [0.3, -0.3, 0.1], [0.1, 0.1, 0.1])])
+    if holding:
+        world.attach([box_shape("cup", [0.3, 0.0, 0.5], [0.02, 0.02, 0.05])], HOME_Q)
+    query = CollisionQuery(margin=margin, ignore=frozenset(ignore), margins=tuple(margins),
+                           self_collision=self_collision, allowed=frozenset(allowed))
+    for gd, with_self in ((world._gd_check, True), (world._gd_dist, False)):
+        world._apply(gd, CollisionQuery(margin=0.3), with_self=True)  # another query first: every pair is set anew
+        world._apply(gd, query, with_self=with_self)
+        for k, p in enumerate(world._pairs):
+            on = query.checks(p.kind, p.a, p.b) and (with_self or p.kind != "self")
+            assert gd.activeCollisionPairs[k] == on, p
+            if on:
+                expect = 0.0 if p.kind == "self" else query.margin_for(p.b)
+                assert gd.collisionRequests[k].security_margin == pytest.approx(expect, abs=1e-15), p
+
+
+def test_min_clearance_is_the_smallest_clearance_of_the_states(world, rng):
+    """`min_clearance` asks coal only about the states whose lower bound could win, and gives what
+    asking every state gives: the distance, its pair and the state that has it."""
+    world.set_obstacles([TABLE, box_shape("post", [0.45, 0.1, 0.25], [0.03, 0.03, 0.25])])
+    for query in (CollisionQuery(), CollisionQuery(margin=0.03, margins=(("table", 0.002),)),
+                  CollisionQuery(ignore=frozenset({"post"}))):
+        qs = HOME_Q + rng.normal(0.0, 0.4, (40, 7))
+        each = [world.clearance(q, query) for q in qs]
+        best = min(range(len(qs)), key=lambda i: each[i][0])
+        d, pair, at = world.min_clearance(qs, query)
+        # coal warm-starts from its last answer: the same state's distance can differ in the last bits
+        assert d == pytest.approx(each[best][0], abs=1e-12) and (pair, at) == (each[best][1], best)

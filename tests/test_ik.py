@@ -15,7 +15,7 @@ def _rotation_error(R_a, R_b):
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+@pytest.mark.parametrize("solver", ["compiled", "daqp", "osqp"])
 def test_reaches_random_reachable_poses(panda, rng, solver):
     n_ok = 0
     for _ in range(25):
@@ -74,3 +74,64 @@ def test_the_direct_daqp_call_is_what_qpsolvers_would_return(rng):
     infeasible = (np.eye(7), np.zeros(7), np.full(7, 0.1), np.full(7, -0.1))  # lb > ub
     assert _solve_qp(*infeasible, "daqp") is None and qpsolvers.solve_qp(*infeasible[:2], lb=infeasible[2],
                                                                             ub=infeasible[3], solver="daqp") is None
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.booleans(), st.booleans())
+def test_the_compiled_solver_takes_the_reference_solvers_steps(panda, seed, at_stops, far):
+    """The compiled IK solves the same QP each iteration as the daqp reference (an exact active-set
+    method for the joint box): the same verdict, and where both converge the same joints, also with
+    joints at their stops and with poses out of reach."""
+    rng = np.random.default_rng(seed)
+    q_true = rng.uniform(LO, HI)
+    if at_stops:
+        m = rng.random(7) < 0.4
+        q_true[m] = np.where(rng.random(m.sum()) < 0.5, LO[m], HI[m])
+    T = panda.fk(q_true).homogeneous.copy()
+    if far:
+        T[:3, 3] += rng.normal(0.0, 0.3, 3)
+    problem = IKProblem(T, np.clip(q_true + rng.normal(0, 0.3, 7), LO, HI), q_posture=HOME_Q if seed % 2 else None)
+    ref, got = solve_ik(panda, problem, solver="daqp"), solve_ik(panda, problem, solver="compiled")
+    assert got.ok == ref.ok
+    assert np.all(got.q >= LO - 1e-12) and np.all(got.q <= HI + 1e-12)
+    if ref.ok:
+        # the same iterates to rounding; at the stops rounding can end the loop one step apart
+        np.testing.assert_allclose(got.q, ref.q, atol=1e-3)
+        assert abs(got.iterations - ref.iterations) <= 2
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_compiled_box_qp_is_the_optimum(seed):
+    """The compiled box QP against daqp on random problems with bounds on both sides of zero."""
+    from planners.ik import _box_qp, _solve_qp
+
+    rng = np.random.default_rng(seed)
+    J = rng.normal(size=(6, 7))
+    P = J.T @ J + rng.uniform(1e-6, 1e-2) * np.eye(7)
+    c = rng.normal(size=7) * rng.uniform(0.01, 10)
+    lb, ub = -rng.uniform(0.0, 0.3, 7), rng.uniform(0.0, 0.3, 7)
+    x = np.empty(7)
+    assert _box_qp(P, c, lb, ub, x)
+    assert np.all(x >= lb) and np.all(x <= ub)
+    ref = _solve_qp(P, c, lb, ub, "daqp")
+    f = lambda v: 0.5 * v @ P @ v + c @ v  # noqa: E731
+    assert f(x) <= f(ref) + 1e-9 * max(1.0, abs(f(ref)))
+    np.testing.assert_allclose(x, ref, atol=1e-6)
+
+
+def test_rotation_log_near_a_half_turn():
+    """The compiled rotation vector of rotations near and at pi (where the axis comes from the diagonal)."""
+    import pinocchio as pin
+
+    from planners.ik import _log3
+
+    rng = np.random.default_rng(3)
+    for angle in (0.0, 1e-9, 1e-5, 0.5, np.pi - 1e-3, np.pi - 1e-6, np.pi):
+        for _ in range(5):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            R = pin.exp3(angle * axis)
+            w = _log3(R)
+            np.testing.assert_allclose(pin.exp3(w), R, atol=1e-9)
+            assert np.linalg.norm(w) == pytest.approx(angle, abs=1e-9)

@@ -66,7 +66,7 @@ def test_a_motion_is_free_exactly_when_coal_accepts_each_of_its_states(panda, me
         b = np.clip(a + rng.normal(scale=0.5, size=7), FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
         n = max(1, int(np.ceil(np.max(np.abs(b - a)) / 0.01)))
         states = a + (b - a) * (np.arange(1, n + 1) / n)[:, None]
-        assert _motion(world, query, a, b, 0.01)[0] == all(world.is_valid(q, query) for q in states)
+        assert _motion(world, query, a, b, 0.01)[0] == all(world.coal_valid(q, query) for q in states)
 
 
 def test_certificates_decide_a_free_motion_in_a_few_states(panda):
