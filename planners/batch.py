@@ -251,30 +251,31 @@ class BatchModel:
     (`MovingCovers.of` them when not given)."""
 
     def __init__(self, model: pin.Model, geom_model: pin.GeometryModel, moving: list[int], static: list[int],
-                 covers: MovingCovers | None = None):
+                 covers: MovingCovers | None = None, pairs: np.ndarray | None = None):
         self.placements, self._parents = chain_arrays(model)
         self.parents = [int(p) for p in self._parents]
-        self._query_arrays: tuple[tuple[bytes, bytes], tuple] | None = None  # the last query's (key, arrays)
+        self._query_arrays: dict[tuple[bytes, bytes], tuple] = {}  # each query's kernel arrays, by its pairs
         objs = list(geom_model.geometryObjects)
-        index = {gid: i for i, gid in enumerate(moving)}
         self.covers = covers if covers is not None else MovingCovers.of(model, geom_model, moving)
         self._sphere_start, self._sphere_count, self.lever = \
             self.covers.sphere_start, self.covers.sphere_count, self.covers.lever
-        s_index = {gid: k for k, gid in enumerate(static)}
         self.obstacles = Obstacles([(objs[gid].geometry, objs[gid].placement) for gid in static])
-        obst, mov = [], []
-        for p, cp in enumerate(geom_model.collisionPairs):
-            a, b = int(cp.first), int(cp.second)
-            if a in index and b in index:
-                mov.append((p, index[a], index[b]))
-            elif a in index and b in s_index:
-                obst.append((p, index[a], s_index[b]))
-            elif b in index and a in s_index:
-                obst.append((p, index[b], s_index[a]))
-            else:
-                raise ValueError(f"pair {p} is between two static geometries")
-        self.obstacle_pairs = np.array(obst, int).reshape(-1, 3)
-        self.moving_pairs = np.array(mov, int).reshape(-1, 3)
+        if pairs is None:
+            pairs = np.array([(cp.first, cp.second) for cp in geom_model.collisionPairs], int).reshape(-1, 2)
+        # each pair classified with lookup tables: a moving geometry's index (-1: not moving), a static one's
+        n_geoms = int(geom_model.ngeoms)
+        mov_of, stat_of = np.full(n_geoms, -1), np.full(n_geoms, -1)
+        mov_of[list(moving)], stat_of[list(static)] = np.arange(len(moving)), np.arange(len(static))
+        a, b = pairs[:, 0], pairs[:, 1]
+        both = (mov_of[a] >= 0) & (mov_of[b] >= 0)
+        a_first = (mov_of[a] >= 0) & (stat_of[b] >= 0)
+        b_first = (mov_of[b] >= 0) & (stat_of[a] >= 0)
+        if not np.all(both | a_first | b_first):
+            raise ValueError(f"pair {int(np.argmin(both | a_first | b_first))} is between two static geometries")
+        p = np.arange(len(pairs))
+        self.obstacle_pairs = np.column_stack([p, np.where(a_first, mov_of[a], mov_of[b]),
+                                               np.where(a_first, stat_of[b], stat_of[a])])[a_first | b_first]
+        self.moving_pairs = np.column_stack([p, mov_of[a], mov_of[b]])[both]
 
     def joint_transforms(self, qs: np.ndarray) -> np.ndarray:
         """World poses (N, njoints, 4, 4) of the joints at configurations qs (N, 7)."""
@@ -324,12 +325,12 @@ class BatchModel:
                 obstacles.size, need, pair_a, pair_b, pair_margin), lever
 
     def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
-        """The kernel's arrays for a query's pairs (kept for its next call): need (G, K) [m] (the
+        """The kernel's arrays for a query's pairs (kept with the model): need (G, K) [m] (the
         margin a moving geometry keeps from each obstacle, -inf where unchecked), the self pairs
         under check (a, b, margin), the units' lever arms (X, 7) and each unit's pairs (the world's
         pair indices)."""
         key = (active.tobytes(), margin.tobytes())
-        if self._query_arrays is None or self._query_arrays[0] != key:
+        if key not in self._query_arrays:
             need = np.full((len(self.covers.joint), self.obstacles.n), -np.inf)
             op = self.obstacle_pairs[active[self.obstacle_pairs[:, 0]]]
             need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
@@ -338,9 +339,9 @@ class BatchModel:
             levers = ([self.lever.T] if self.obstacles.n else []) + [self.lever.T[mp[:, 1]] + self.lever.T[mp[:, 2]]]
             units = ([op[op[:, 1] == g, 0] for g in range(len(self.covers.joint))] if self.obstacles.n else []) \
                 + [mp[i:i + 1, 0] for i in range(len(mp))]
-            self._query_arrays = key, (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
+            self._query_arrays[key] = (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
                                        np.vstack(levers), units)
-        return self._query_arrays[1]
+        return self._query_arrays[key]
 
     def unit_pairs(self, active: np.ndarray, margin: np.ndarray) -> list[np.ndarray]:
         """The world's pairs (indices) under check in each unit (X) of `slack`'s columns."""

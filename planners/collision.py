@@ -92,6 +92,53 @@ class _PairInfo:
     b: str  # obstacle name (or robot link for self pairs)
 
 
+class _Pairs:
+    """A world's coal pairs in its GeometryModel's order (`add` them, then `freeze`): each pair's
+    kind and names (`info`) and its two geometries (`ids` (P, 2)); what a query makes of them."""
+
+    def __init__(self) -> None:
+        self.info: list[_PairInfo] = []
+        self._ij: list[tuple[int, int]] = []
+
+    def add(self, i: int, j: int, kind: str, a: str, b: str) -> None:
+        self._ij.append((i, j))
+        self.info.append(_PairInfo(kind, a, b))
+
+    def freeze(self) -> None:
+        self.ids = np.array(self._ij, int).reshape(-1, 2)
+        self.is_self = np.array([p.kind == "self" for p in self.info], bool)
+        self._b = np.array([p.b for p in self.info], str)
+        self._arrays: dict[CollisionQuery, tuple[np.ndarray, np.ndarray]] = {}
+
+    def arrays(self, query: CollisionQuery) -> tuple[np.ndarray, np.ndarray]:
+        """Which pairs the query checks (P,) and their margins (P,) [m] (self pairs 0), kept:
+        `CollisionQuery.checks` and `margin_for`, pair by pair."""
+        if query not in self._arrays:
+            active = np.where(self.is_self, query.self_collision, ~np.isin(self._b, list(query.ignore)))
+            if query.allowed:
+                active &= np.array([tuple(sorted((p.a, p.b))) not in query.allowed for p in self.info], bool)
+            margin = np.full(len(self._b), query.margin)
+            for name, m in reversed(query.margins):  # the first of a name's margins is the one that counts
+                margin[self._b == name] = m
+            margin[self.is_self] = 0.0
+            self._arrays[query] = active, margin
+        return self._arrays[query]
+
+    def apply(self, gm: pin.GeometryModel, gd: pin.GeometryData, query: CollisionQuery, with_self: bool
+              ) -> np.ndarray:
+        """Turn gd's pairs on (with their margins) or off as the query says, in two calls; each pair's
+        margin (P,), -1 where off."""
+        active, margin = self.arrays(query)
+        active = active & (with_self | ~self.is_self)
+        n = gm.ngeoms
+        on, margins = np.zeros((n, n), bool), np.zeros((n, n))  # by the pairs' geometries (first < second)
+        i, j = np.sort(self.ids, axis=1).T
+        on[i, j], margins[i, j] = active, np.where(active, margin, 0.0)
+        gd.setActiveCollisionPairs(gm, on, True)
+        gd.setSecurityMargins(gm, margins, True, False)
+        return np.where(active, margin, -1.0)
+
+
 class CollisionWorld:
     """Robot + obstacles + an optional held object. The Pinocchio model is shared and immutable;
     the GeometryModel is rebuilt when obstacles or the held object change (a few times an episode)."""
@@ -165,11 +212,10 @@ class CollisionWorld:
         gm = pin.GeometryModel()
         for obj in self._robot_geoms:
             gm.addGeometryObject(obj)
-        info: list[_PairInfo] = []
+        pairs = _Pairs()
         link_of = [self.panda.model.frames[o.parentFrame].name for o in self._robot_geoms]
         for i, j in self._self_pairs:
-            gm.addCollisionPair(pin.CollisionPair(i, j))
-            info.append(_PairInfo("self", link_of[i], link_of[j]))
+            pairs.add(i, j, "self", link_of[i], link_of[j])
         n_robot = len(self._robot_geoms)
         obstacle_ids = []
         for k, shape in enumerate(self._obstacles):
@@ -187,25 +233,21 @@ class CollisionWorld:
             for r in range(n_robot):
                 if self.support is not None and oname == self.support and link_of[r] in BASE_LINKS:
                     continue
-                gm.addCollisionPair(pin.CollisionPair(r, gid))
-                info.append(_PairInfo("obstacle", link_of[r], oname))
+                pairs.add(r, gid, "obstacle", link_of[r], oname)
             for hid, hname in held_ids:
-                gm.addCollisionPair(pin.CollisionPair(hid, gid))
-                info.append(_PairInfo("obstacle", hname, oname))
+                pairs.add(hid, gid, "obstacle", hname, oname)
         for hid, hname in held_ids:
             for r in range(n_robot):
                 if link_of[r] not in GRIPPER_LINKS:
-                    gm.addCollisionPair(pin.CollisionPair(r, hid))
-                    info.append(_PairInfo("obstacle", hname, link_of[r]))
+                    pairs.add(r, hid, "obstacle", hname, link_of[r])
+        pairs.freeze()
+        for i, j in pairs.ids:
+            gm.addCollisionPair(pin.CollisionPair(int(i), int(j)))
         self.geom_model = gm
-        self._pairs = info
-        self._pair_self = np.array([p.kind == "self" for p in info], bool)
-        self._pair_geoms = np.array([sorted((cp.first, cp.second)) for cp in gm.collisionPairs], int).reshape(-1, 2)
-        self._pair_b = np.array([p.b for p in info], str)
+        self._pair_table, self._pairs = pairs, pairs.info
         self._moving = list(range(n_robot)) + [hid for hid, _ in held_ids]
         self._static = [gid for gid, _ in obstacle_ids]
         self._batch: BatchModel | None = None  # built on the first batched check
-        self._pair_arrays: dict[CollisionQuery, tuple[np.ndarray, np.ndarray]] = {}
         self._refusers: dict[CollisionQuery, Callable[[np.ndarray, np.ndarray], bool]] = {}
         self._gd_check = pin.GeometryData(gm)
         self._gd_dist = pin.GeometryData(gm)
@@ -215,17 +257,9 @@ class CollisionWorld:
 
     # ---- queries -----------------------------------------------------------------------------
     def _apply(self, gd: pin.GeometryData, query: CollisionQuery, *, with_self: bool) -> None:
-        if self._applied[id(gd)] == query:
-            return
-        active, margin = self._query_arrays(query)
-        active = active & (with_self | ~self._pair_self)
-        n = self.geom_model.ngeoms
-        on, margins = np.zeros((n, n), bool), np.zeros((n, n))  # by the pairs' geometries (first < second)
-        i, j = self._pair_geoms.T
-        on[i, j], margins[i, j] = active, np.where(active, margin, 0.0)
-        gd.setActiveCollisionPairs(self.geom_model, on, True)
-        gd.setSecurityMargins(self.geom_model, margins, True, False)
-        self._applied[id(gd)], self._applied_margins[id(gd)] = query, np.where(active, margin, -1.0)
+        if self._applied[id(gd)] != query:
+            self._applied_margins[id(gd)] = self._pair_table.apply(self.geom_model, gd, query, with_self)
+            self._applied[id(gd)] = query
 
     def is_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
         """True when q (7,) is collision-free under the query: coal's verdict, asked only about the
@@ -311,23 +345,9 @@ class CollisionWorld:
         if self._batch is None:
             if self._covers is None:
                 self._covers = MovingCovers.of(self.panda.model, self.geom_model, self._moving)
-            self._batch = BatchModel(self.panda.model, self.geom_model, self._moving, self._static, self._covers)
-        return self._batch, self._query_arrays(query)
-
-    def _query_arrays(self, query: CollisionQuery) -> tuple[np.ndarray, np.ndarray]:
-        """Which of the world's pairs the query checks (P,) and their margins (P,) [m] (self pairs 0),
-        kept until the world changes: `CollisionQuery.checks` and `margin_for`, pair by pair."""
-        if query not in self._pair_arrays:
-            self_, b = self._pair_self, self._pair_b
-            active = np.where(self_, query.self_collision, ~np.isin(b, list(query.ignore)))
-            if query.allowed:
-                active &= np.array([tuple(sorted((p.a, p.b))) not in query.allowed for p in self._pairs], bool)
-            margin = np.full(len(b), query.margin)
-            for name, m in reversed(query.margins):  # the first of a name's margins is the one that counts
-                margin[b == name] = m
-            margin[self_] = 0.0
-            self._pair_arrays[query] = active, margin
-        return self._pair_arrays[query]
+            self._batch = BatchModel(self.panda.model, self.geom_model, self._moving, self._static, self._covers,
+                                     self._pair_table.ids)
+        return self._batch, self._pair_table.arrays(query)
 
     def check(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> CollisionResult:
         """Every colliding pair under the query, and the obstacle clearance at q (7,)."""
@@ -360,18 +380,26 @@ class CollisionWorld:
         qs = np.atleast_2d(np.asarray(qs, float))
         batch, arrays = self._batch_model(replace(query, margin=0.0, margins=()))
         slack, _ = batch.slack(qs, *arrays)
-        units = [u for u, pairs in enumerate(batch.unit_pairs(*arrays)) if (~self._pair_self[pairs]).any()]
+        units = [u for u, pairs in enumerate(batch.unit_pairs(*arrays)) if (~self._pair_table.is_self[pairs]).any()]
         bound = slack[:, units].min(axis=1) if units else np.full(len(qs), np.inf)
-        best, pair, at = float("inf"), ("", ""), -1
-        for i in np.argsort(bound, kind="stable"):
-            if at >= 0 and bound[i] > 0 and (bound[i] > best or (bound[i] >= best and i > at)):
-                if bound[i] > best:
-                    break  # in ascending order: no state after it can beat the best
-                continue
-            d, p = self.clearance(qs[i], query)
-            if at < 0 or d < best or (d == best and i < at):
-                best, pair, at = d, p, int(i)
+        best, at, pair = _least(bound, lambda i: self.clearance(qs[i], query))
         return best, pair, at
+
+def _least(bound: np.ndarray, value: Callable[[int], tuple[float, object]]) -> tuple[float, int, object]:
+    """The smallest value(i)[0] over i < N (inf when N = 0), the first i that has it and its value(i)[1];
+    `bound` (N,) bounds each from below where positive, and value is asked only where the bound could
+    still win: in ascending order of the bounds, until one passes the best."""
+    best, at, extra = float("inf"), -1, None
+    for i in np.argsort(bound, kind="stable"):
+        if at >= 0 and bound[i] > 0 and bound[i] >= best:
+            if bound[i] > best:
+                break  # no state after it can beat the best
+            if i > at:
+                continue  # a tie at best at most, and a later state
+        d, e = value(int(i))
+        if at < 0 or d < best or (d == best and i < at):
+            best, at, extra = d, int(i), e
+    return best, at, extra
 
 
 def _covered(qs: np.ndarray, at: np.ndarray, slack: np.ndarray, lever: np.ndarray) -> np.ndarray:

@@ -149,3 +149,21 @@ def test_min_clearance_is_the_smallest_clearance_of_the_states(world, rng):
         d, pair, at = world.min_clearance(qs, query)
         # coal warm-starts from its last answer: the same state's distance can differ in the last bits
         assert d == pytest.approx(each[best][0], abs=1e-12) and (pair, at) == (each[best][1], best)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(-3, 12), st.integers(0, 4)), min_size=0, max_size=30))
+def test_least_finds_the_first_smallest_value_from_lower_bounds(items):
+    """Branch and bound over lower bounds: the same (value, first index) as a scan, ties included,
+    with values asked only where a bound could still win."""
+    from planners.collision import _least
+
+    values = np.array([v for v, _ in items], float)
+    bound = values - np.array([g for _, g in items], float)  # at or under each value, some negative
+    asked = []
+    best, at, extra = _least(bound, lambda i: (asked.append(i), (values[i], f"#{i}"))[1])
+    if not items:
+        assert (best, at, extra) == (float("inf"), -1, None)
+        return
+    assert best == values.min() and at == int(np.argmin(values)) and extra == f"#{at}"
+    assert all(bound[i] <= 0 or bound[i] <= best for i in asked)
