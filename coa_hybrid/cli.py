@@ -71,13 +71,16 @@ def _decoding_arguments(p: argparse.ArgumentParser, keep: bool = False) -> None:
     p.add_argument("--track", type=_int_at_least(0, "an integer >= 0 (locator cells; 0: off)"), default=None,
                    help=f"{use}locate the object and grasp within this many locator cells of the last decision's "
                         "(default 0: off)")
+    p.add_argument("--ddim-steps", type=_int_at_least(0, "an integer >= 0 (DDIM steps; 0: the checkpoint's own)"),
+                   default=None, help=f"{use}DDIM steps a chunk (default 0: the checkpoint's own)")
 
 
 def _decoding(args: argparse.Namespace):
     """The Decoding the command line names, or None where it names none (the checkpoint's own)."""
     from coa_hybrid.policy.decoding import Decoding
 
-    named = {k: getattr(args, k) for k in ("execute", "samples", "in_range", "track") if getattr(args, k) is not None}
+    named = {k: getattr(args, k) for k in ("execute", "samples", "in_range", "track", "ddim_steps")
+             if getattr(args, k) is not None}
     return Decoding(**named) if named else None
 
 
@@ -367,7 +370,7 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
     named = _decoding(args)
     if named is not None and args.default_decoding:
         raise UserInputError("--default-decoding forgets the kept decoding: give it without --execute, --samples, "
-                             "--in-range and --track")
+                             "--in-range, --track and --ddim-steps")
     try:  # a folder that is not a checkpoint gets nothing written (a malformed decoding file may be replaced)
         policy, state, _ = load_checkpoint(args.path)
     except CheckpointError as exc:
@@ -388,7 +391,7 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
           + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
           f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
           f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'}, track "
-          f"{decoding.track or 'off'} "
+          f"{decoding.track or 'off'}, DDIM steps {decoding.ddim_steps or cfg.inference_steps} "
           f"({'kept in the checkpoint' if lp.decoding is not None else 'the default'})")
     return 0
 

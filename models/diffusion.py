@@ -98,11 +98,16 @@ class DiffusionHead(nn.Module):
         return nn.functional.mse_loss(self.net(noisy, t, cond), noise)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM (eta = 0) from noise in `inference_steps` steps: (B, C) -> (B, H, A) in [-1, 1]."""
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None, steps: int | None = None
+               ) -> torch.Tensor:
+        """DDIM (eta = 0) from noise in `steps` steps (default `inference_steps`): (B, C) -> (B, H, A)
+        in [-1, 1]."""
+        steps = self.inference_steps if steps is None else steps
+        if not 1 <= steps <= self.steps:
+            raise ValueError(f"DDIM steps must be in 1..{self.steps}, got {steps}")
         b = cond.shape[0]
         x = torch.randn((b, self.horizon, self.action_dim), generator=generator)
-        ts = torch.linspace(self.steps - 1, 0, self.inference_steps).round().long()
+        ts = torch.linspace(self.steps - 1, 0, steps).round().long()
         for i, t in enumerate(ts):
             ab = self.alphas_cumprod[t]
             eps = self.net(x, t.repeat(b), cond)

@@ -295,13 +295,15 @@ class CoAPolicy(nn.Module):
                 generator: torch.Generator | None = None,
                 refine: Callable[[ChainTensors], ChainTensors] | None = None,
                 head_state: Callable[[ChainTensors], torch.Tensor] | None = None, samples: int = 1,
-                track: tuple[torch.Tensor, int] | None = None) -> tuple[torch.Tensor, ChainTensors | None]:
+                track: tuple[torch.Tensor, int] | None = None, steps: int | None = None
+                ) -> tuple[torch.Tensor, ChainTensors | None]:
         """Action chunks (B * samples, H, A) in [-1, 1] (`samples` consecutive rows per input, drawn
         in one batch) and the chain that conditioned them (None for the dp variant).
         `refine(chain)` replaces the predicted chain before it conditions the head (the
         verified chain); `draw(chain)` renders it onto the current frame for the visual branch;
         `head_state(chain)` gives the robot's state features for head_condition "chain"; `track`
-        (see `predict_chain`) keeps the object and grasp near where they were."""
+        (see `predict_chain`) keeps the object and grasp near where they were; `steps`: DDIM steps
+        (default the config's `inference_steps`)."""
         context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
         chain = self.predict_chain(context, track) if self.cfg.uses_affordances else None
         if chain is not None and refine is not None:
@@ -317,4 +319,4 @@ class CoAPolicy(nn.Module):
                 raise ValueError("head_condition 'chain' needs head_state(chain) for the action head")
             state = head_state(chain)
         cond = self.condition(context, chain, overlay, state)
-        return self.head.sample(cond.repeat_interleave(samples, dim=0), generator), chain
+        return self.head.sample(cond.repeat_interleave(samples, dim=0), generator, steps), chain

@@ -211,34 +211,68 @@ def _log3(R):  # pragma: no cover - compiled
 @numba.njit(cache=True)
 def _box_qp(P, c, lb, ub, x):  # pragma: no cover - compiled
     """x = argmin 1/2 x'Px + c'x subject to lb <= x <= ub (P positive definite, lb <= 0 <= ub):
-    a primal active-set method from x = 0; False when it does not settle (a degenerate cycle)."""
+    a primal active-set method from x = 0, each working set's optimum by Cholesky; False when it
+    does not settle (a degenerate cycle) or P is not positive definite."""
     n = len(c)
     state = np.zeros(n, np.int64)  # 0 free, -1 held at lb, +1 held at ub
+    free, target, rhs, L = np.empty(n, np.int64), np.empty(n), np.empty(n), np.empty((n, n))
     x[:] = 0.0
     for _ in range(8 * n):
-        free = np.flatnonzero(state == 0)
-        target = x.copy()
-        if len(free):
-            rhs = -(c[free] + P[free] @ np.where(state == 0, 0.0, x))
-            target[free] = np.linalg.solve(P[free][:, free], rhs)
+        m = 0
+        for i in range(n):
+            target[i] = x[i]
+            if state[i] == 0:
+                free[m] = i
+                m += 1
+        for a in range(m):  # the free joints' optimum, the held ones where they are: P_FF y = -(c_F + P_FH x_H)
+            i = free[a]
+            r = -c[i]
+            for j in range(n):
+                if state[j] != 0:
+                    r -= P[i, j] * x[j]
+            rhs[a] = r
+            for b in range(a + 1):
+                v = P[i, free[b]]
+                for k in range(b):
+                    v -= L[a, k] * L[b, k]
+                if a == b:
+                    if v <= 0.0:
+                        return False
+                    L[a, a] = np.sqrt(v)
+                else:
+                    L[a, b] = v / L[b, b]
+        for a in range(m):
+            for k in range(a):
+                rhs[a] -= L[a, k] * rhs[k]
+            rhs[a] /= L[a, a]
+        for a in range(m - 1, -1, -1):
+            for k in range(a + 1, m):
+                rhs[a] -= L[k, a] * rhs[k]
+            rhs[a] /= L[a, a]
+            target[free[a]] = rhs[a]
         alpha, block = 1.0, -1
-        for i in free:  # the longest step towards the working set's optimum that stays in the box
+        for a in range(m):  # the longest step towards it that stays in the box
+            i = free[a]
             d = target[i] - x[i]
             if d < 0 and x[i] + alpha * d < lb[i]:
                 alpha, block = (lb[i] - x[i]) / d, i
             elif d > 0 and x[i] + alpha * d > ub[i]:
                 alpha, block = (ub[i] - x[i]) / d, i
-        x += alpha * (target - x)
+        for i in range(n):
+            x[i] += alpha * (target[i] - x[i])
         if block >= 0:
             state[block] = -1 if target[block] < x[block] else 1
             x[block] = lb[block] if state[block] < 0 else ub[block]
             continue
-        g = P @ x + c
         worst, most = -1, 0.0
         for i in range(n):  # a bound whose multiplier has the wrong sign is let go
-            lam = g[i] * state[i]  # at lb: g >= 0 keeps it; at ub: g <= 0
-            if state[i] != 0 and -lam < most:
-                worst, most = i, -lam
+            if state[i] != 0:
+                g = c[i]
+                for j in range(n):
+                    g += P[i, j] * x[j]
+                lam = g * state[i]  # at lb the gradient must be >= 0, at ub <= 0
+                if -lam < most:
+                    worst, most = i, -lam
         if worst < 0:
             return True
         state[worst] = 0

@@ -181,7 +181,8 @@ class PolicyAgent:
                                                 refine=partial(self._refine, d) if refine is not None else None,
                                                 head_state=partial(self._head_state, d), samples=self.decoding.samples,
                                                 track=(self._tracked, self.decoding.track)
-                                                if self._tracked is not None else None)
+                                                if self._tracked is not None else None,
+                                                steps=self.decoding.ddim_steps or None)
         if self.decoding.track and chain is not None:
             keep = bool(chain.select[0, 0]) and bool(chain.select[0, 1])  # object and grasp selected
             self._tracked = self.lp.policy.tracked_points(chain).detach() if keep else None

@@ -31,12 +31,13 @@ class Decoding:
     samples > 1, choose only among chunks whose every joint target lies inside the joint range
     (and, for TCP actions, is reached by the IK), all of them when none is; track: locate the
     object and grasp within this many locator cells of the last decision's while the chain
-    selects them (0: off)."""
+    selects them (0: off); ddim_steps: DDIM steps a chunk (0: the checkpoint's own `inference_steps`)."""
 
     execute: int = 4
     samples: int = 1
     in_range: bool = False
     track: int = 0
+    ddim_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.execute < 1:
@@ -47,11 +48,16 @@ class Decoding:
             raise ConfigError("--in-range chooses among the chunks drawn: it needs --samples 2 or more")
         if self.track < 0:
             raise ConfigError(f"--track must be >= 0 locator cells (0: off), got {self.track}")
+        if self.ddim_steps < 0:
+            raise ConfigError(f"--ddim-steps must be >= 0 DDIM steps a chunk (0: the checkpoint's own), "
+                              f"got {self.ddim_steps}")
 
     def to_json(self) -> dict:
-        """The decoding as the reports and `DECODING_FILE` write it (in_range and track only when on)."""
+        """The decoding as the reports and `DECODING_FILE` write it (in_range, track and ddim_steps only
+        when on)."""
         return {"execute": self.execute, "samples": self.samples, **({"in_range": True} if self.in_range else {}),
-                **({"track": self.track} if self.track else {})}
+                **({"track": self.track} if self.track else {}),
+                **({"ddim_steps": self.ddim_steps} if self.ddim_steps else {})}
 
 
 #: The optional file of a checkpoint folder that names the decoding it is run with by default
@@ -65,8 +71,9 @@ def load_decoding(folder: Path) -> Decoding | None:
     path = Path(folder) / DECODING_FILE
     if not path.is_file():
         return None
-    fields = {"execute": int, "samples": int, "in_range": bool, "track": int}
-    valid = "a JSON object of execute (int >= 1), samples (int >= 1), in_range (true/false) and track (int >= 0)"
+    fields = {"execute": int, "samples": int, "in_range": bool, "track": int, "ddim_steps": int}
+    valid = ("a JSON object of execute (int >= 1), samples (int >= 1), in_range (true/false), track (int >= 0) "
+             "and ddim_steps (int >= 0)")
     try:
         doc = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

@@ -50,11 +50,15 @@ class LoadedPolicy:
 
 def check_decoding(cfg, decoding: Decoding, name: str) -> None:
     """A one-line error for a decoding the policy of config `cfg` (models.config.PolicyConfig),
-    named `name`, cannot run: a chunk executed past its end, tracking without the chain that
-    selects the object."""
+    named `name`, cannot run: a chunk executed past its end, more DDIM steps than its diffusion
+    steps, tracking without the chain that selects the object."""
     if decoding.execute > cfg.horizon:
         raise UserInputError(f"--execute {decoding.execute} is more than the policy's chunk of {cfg.horizon} "
                              f"actions; valid: 1..{cfg.horizon}")
+    if decoding.ddim_steps > cfg.diffusion_steps:
+        raise UserInputError(f"--ddim-steps {decoding.ddim_steps} is more than the policy's {cfg.diffusion_steps} "
+                             f"diffusion "
+                             f"steps; valid: 0..{cfg.diffusion_steps} (0: its own {cfg.inference_steps})")
     if decoding.track and not (cfg.uses_affordances and cfg.dynamic_selection):
         raise UserInputError(f"--track follows the object while the chain selects it: it needs a policy with "
                              f"affordances and dynamic selection, not {name} (variant {cfg.variant}, "
