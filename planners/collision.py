@@ -318,7 +318,7 @@ class CollisionWorld:
         if query in self._refusers:
             return self._refusers[query]
         batch, arrays = self._batch_model(query)
-        pairs = [[int(p) for p in unit] for unit in batch.unit_pairs(*arrays)]
+        pairs = [unit.tolist() for unit in batch.unit_pairs(*arrays)]
         model, data, gm, gd = self.panda.model, self._data, self.geom_model, self._gd_check
 
         def refuses(q: np.ndarray, units: np.ndarray) -> bool:
@@ -382,10 +382,10 @@ class CollisionWorld:
         slack, _ = batch.slack(qs, *arrays)
         units = [u for u, pairs in enumerate(batch.unit_pairs(*arrays)) if (~self._pair_table.is_self[pairs]).any()]
         bound = slack[:, units].min(axis=1) if units else np.full(len(qs), np.inf)
-        best, at, pair = _least(bound, lambda i: self.clearance(qs[i], query))
+        best, at, pair = least(bound, lambda i: self.clearance(qs[i], query))
         return best, pair, at
 
-def _least(bound: np.ndarray, value: Callable[[int], tuple[float, object]]) -> tuple[float, int, object]:
+def least(bound: np.ndarray, value: Callable[[int], tuple[float, object]]) -> tuple[float, int, object]:
     """The smallest value(i)[0] over i < N (inf when N = 0), the first i that has it and its value(i)[1];
     `bound` (N,) bounds each from below where positive, and value is asked only where the bound could
     still win: in ascending order of the bounds, until one passes the best."""

@@ -7,6 +7,7 @@ from typing import Sequence
 import coal
 import numpy as np
 
+from planners.collision import least
 from planners.shapes import Shape
 
 
@@ -26,16 +27,20 @@ def placement_clearance(candidates: np.ndarray, object_shapes: Sequence[Shape], 
     if not object_shapes:
         raise ValueError("placement_clearance needs the object's shapes")
     ref = np.asarray(reference, float)
-    obj = [(s.coal_geometry(), s.T_world_shape) for s in object_shapes]
+    obj = [(s.coal_geometry(), s.T_world_shape, s.bounding_radius) for s in object_shapes]
     obs = [(s.coal_geometry(), _transform(s.T_world_shape)) for s in obstacles]
+    centres = np.array([s.T_world_shape[:3, 3] for s in obstacles]).reshape(-1, 3)
+    radii = np.array([s.bounding_radius for s in obstacles])
     req, out = coal.DistanceRequest(), np.full(len(pts), np.inf)
     for i, p in enumerate(pts):
-        for g, T in obj:
+        for g, T, r in obj:
             T_moved = T.copy()
             T_moved[:3, 3] += p - ref
             tf = _transform(T_moved)
-            for h, T_h in obs:
-                out[i] = min(out[i], coal.distance(g, tf, h, T_h, req, coal.DistanceResult()))
+            # coal asked only where the bounding spheres' distance could still beat the nearest so far
+            bound = np.linalg.norm(centres - T_moved[:3, 3], axis=1) - radii - r
+            out[i] = min(out[i], least(bound, lambda k: (coal.distance(g, tf, *obs[k], req, coal.DistanceResult()),
+                                                         None))[0])
     return out
 
 

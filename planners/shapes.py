@@ -51,6 +51,18 @@ class Shape:
             return coal.Capsule(s[0], 2 * s[1])
         return coal.Ellipsoid(*s)
 
+    @property
+    def bounding_radius(self) -> float:
+        """The radius [m] of a sphere about the shape's origin that holds all of it."""
+        s = self.size
+        if self.kind == "box":
+            return float(np.linalg.norm(s))
+        if self.kind == "cylinder":
+            return float(np.hypot(s[0], s[1]))
+        if self.kind == "capsule":
+            return s[0] + s[1]
+        return max(s)
+
     def moved(self, T_new_old: np.ndarray) -> "Shape":
         """The same shape with its pose premultiplied by T_new_old (4, 4)."""
         return Shape(self.name, self.kind, self.size, T_new_old @ self.T_world_shape)

@@ -14,6 +14,7 @@ from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT
 COMMANDS = ["run", "collect", "dataset", "show", "train", "ablate", "checkpoint", "tasks", "fly"]
 FLAGS = ["--task", "--obstacles", "--mode", "--episodes", "--seed", "--out", "--video", "--instruction",
          "--checkpoint", "--time-limit", "--world", "--depth-noise", "--execute", "--samples", "--in-range", "--track",
+         "--ddim-steps",
          "--resume", "--quiet", "--perturb", "--clearance", "--travel-height", "--wrist-margin", "--dagger",
          "--handover-max", "--handover-min", "--stop-margin", "--approach-handover", "--data", "--variant",
          "--steps", "--batch-size", "--lr", "--val-every", "--ema-decay", "--dropout", "--stage", "--init-from",

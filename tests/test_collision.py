@@ -156,14 +156,55 @@ def test_min_clearance_is_the_smallest_clearance_of_the_states(world, rng):
 def test_least_finds_the_first_smallest_value_from_lower_bounds(items):
     """Branch and bound over lower bounds: the same (value, first index) as a scan, ties included,
     with values asked only where a bound could still win."""
-    from planners.collision import _least
+    from planners.collision import least
 
     values = np.array([v for v, _ in items], float)
     bound = values - np.array([g for _, g in items], float)  # at or under each value, some negative
     asked = []
-    best, at, extra = _least(bound, lambda i: (asked.append(i), (values[i], f"#{i}"))[1])
+    best, at, extra = least(bound, lambda i: (asked.append(i), (values[i], f"#{i}"))[1])
     if not items:
         assert (best, at, extra) == (float("inf"), -1, None)
         return
     assert best == values.min() and at == int(np.argmin(values)) and extra == f"#{at}"
     assert all(bound[i] <= 0 or bound[i] <= best for i in asked)
+
+
+def _random_shape(rng, name):
+    kind = str(rng.choice(["box", "sphere", "cylinder", "capsule", "ellipsoid"]))
+    size = rng.uniform(0.01, 0.1, 3)
+    T = np.eye(4)
+    T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0] * np.array([1, 1, np.sign(rng.normal())])
+    T[:3, :3] *= np.sign(np.linalg.det(T[:3, :3]))
+    T[:3, 3] = rng.uniform(-0.3, 0.3, 3)
+    return Shape(name, kind, tuple(size), T)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_placement_clearance_is_coals_nearest_distance(seed):
+    """Bounding spheres hold their shapes (a far point is at least its distance to the origin less
+    the radius from each), and the placement clearance, which asks coal only where they could
+    matter, is the nearest of coal's distances to every obstacle."""
+    import coal
+
+    from planners.placement import placement_clearance
+
+    rng = np.random.default_rng(seed)
+    obstacles = [_random_shape(rng, f"o{k}") for k in range(int(rng.integers(0, 8)))]
+    obj = [_random_shape(rng, "obj")]
+    probe = coal.Sphere(1e-9)
+    for s in obstacles + obj:
+        far = s.T_world_shape[:3, 3] + 5.0 * rng.normal(size=3)
+        d = coal.distance(s.coal_geometry(), coal.Transform3s(s.T_world_shape[:3, :3], s.T_world_shape[:3, 3]), probe,
+                          coal.Transform3s(np.eye(3), far), coal.DistanceRequest(), coal.DistanceResult())
+        assert d >= np.linalg.norm(far - s.T_world_shape[:3, 3]) - s.bounding_radius - 1e-6
+    ref = obj[0].T_world_shape[:3, 3]
+    pts = rng.uniform(-0.3, 0.3, (5, 3))
+    got = placement_clearance(pts, obj, ref, obstacles)
+    for p, d in zip(pts, got):
+        T = obj[0].T_world_shape.copy()
+        T[:3, 3] += p - ref
+        each = [coal.distance(obj[0].coal_geometry(), coal.Transform3s(T[:3, :3], T[:3, 3]), o.coal_geometry(),
+                              coal.Transform3s(o.T_world_shape[:3, :3], o.T_world_shape[:3, 3]), coal.DistanceRequest(),
+                              coal.DistanceResult()) for o in obstacles]
+        assert d == pytest.approx(min(each, default=np.inf), abs=1e-9)

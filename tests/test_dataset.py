@@ -234,9 +234,11 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     kept = tmp_path / "kept"
     shutil.copytree(ck, kept)
     assert main(["checkpoint", str(kept)]) == 0
-    assert "decoding: execute 4, samples 1, in range off, track off (the default)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "decoding: execute 4, samples 1, in range off, track off, DDIM steps " in out and "(the default)" in out
     assert main(["checkpoint", str(kept), "--execute", "2", "--samples", "3", "--in-range"]) == 0
-    assert "decoding: execute 2, samples 3, in range on, track off (kept in the checkpoint)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "decoding: execute 2, samples 3, in range on, track off, DDIM steps" in out and "(kept in the checkpoint)" in out
     assert json.loads((kept / DECODING_FILE).read_text()) == {"execute": 2, "samples": 3, "in_range": True}
     run = ["run", "--task", "CleanTrash", "--obstacles", "--mode", "learned", "--checkpoint", str(kept), "--seed", "4",
            "--time-limit", "1.0", "--quiet"]
@@ -253,6 +255,8 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     # naming any decoding flag sets the whole decoding: the unnamed ones at their defaults
     d, rep = decoding("b", "--samples", "2")
     assert d == {"execute": 4, "samples": 2, "source": "command line"} and "out_of_range_chunks" not in rep["execution"]
+    d, rep = decoding("s", "--samples", "2", "--ddim-steps", "2")  # fewer DDIM steps a chunk: reported
+    assert d == {"execute": 4, "samples": 2, "ddim_steps": 2, "source": "command line"}
     # ablate runs each checkpoint with its own decoding too
     assert main(["ablate", "--task", "CleanTrash", "--obstacles", "--episodes", "1", "--seed", "4", "--modes", "learned",
                  "--checkpoint", str(kept), "--time-limit", "1.0", "--out", str(tmp_path / "ab"), "--quiet"]) == 0
@@ -265,7 +269,8 @@ def test_a_checkpoint_keeps_the_decoding_it_runs_with_and_the_command_line_overr
     capsys.readouterr()
     # bad input: one line each, and nothing written
     for bad, says in ((["--samples", "1", "--in-range"], "--in-range chooses among the chunks drawn"),
-                      (["--samples", "2", "--default-decoding"], "--default-decoding forgets the kept decoding")):
+                      (["--samples", "2", "--default-decoding"], "--default-decoding forgets the kept decoding"),
+                      (["--ddim-steps", "100000"], "is more than the policy's")):
         assert main(["checkpoint", str(kept), *bad]) == 2 and not (kept / DECODING_FILE).exists()
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and says in err[0]

@@ -47,6 +47,10 @@ def test_decoding_validates():
         Decoding(track=-1)
     assert Decoding(track=2).to_json() == {"execute": 4, "samples": 1, "track": 2}
     assert "track" not in Decoding().to_json()
+    with pytest.raises(ConfigError, match="--ddim-steps must be >= 0"):
+        Decoding(ddim_steps=-1)
+    assert Decoding(ddim_steps=4).to_json() == {"execute": 4, "samples": 1, "ddim_steps": 4}
+    assert "ddim_steps" not in Decoding().to_json()
 
 
 def test_a_decoding_file_round_trips_and_a_bad_one_is_a_one_line_error(tmp_path):
@@ -56,13 +60,16 @@ def test_a_decoding_file_round_trips_and_a_bad_one_is_a_one_line_error(tmp_path)
     assert save_decoding(tmp_path, Decoding(execute=3)) and load_decoding(tmp_path) == Decoding(execute=3)
     d = Decoding(samples=16, in_range=True, track=2)
     assert save_decoding(tmp_path, d) and load_decoding(tmp_path) == d
+    d = Decoding(samples=8, in_range=True, ddim_steps=4)
+    assert save_decoding(tmp_path, d) and load_decoding(tmp_path) == d
     assert save_decoding(tmp_path, Decoding()) is None and load_decoding(tmp_path) is None  # the default: no file
     for text, says in (("{", "not readable JSON"), ('[4, 16]', "must be a JSON object"),
                        ('{"samples": 16, "temperature": 1}', "must be a JSON object"),
                        ('{"samples": true}', "must be a JSON object"), ('{"in_range": 1, "samples": 4}', "must be"),
                        ('{"samples": 0}', r"--samples must be 1\.\.256"), ('{"samples": 257}', r"--samples must be 1\.\.256"),
                        ('{"in_range": true}', "--in-range chooses"),
-                       ('{"track": -2}', "--track must be >= 0"), ('{"track": 1.5}', "must be a JSON object")):
+                       ('{"track": -2}', "--track must be >= 0"), ('{"track": 1.5}', "must be a JSON object"),
+                       ('{"ddim_steps": -1}', "--ddim-steps must be >= 0"), ('{"ddim_steps": 2.0}', "must be a JSON")):
         (tmp_path / DECODING_FILE).write_text(text)
         with pytest.raises(UserInputError, match=says) as exc:
             load_decoding(tmp_path)

@@ -182,6 +182,14 @@ def test_ddim_sampling_denoises_a_known_chunk():
         opt.step()
     sample = head.sample(cond[:2], torch.Generator().manual_seed(0))
     assert float((sample - target[:2]).abs().mean()) < 0.15
+    # fewer DDIM steps at sampling time: from the same noise another path, nearer the target than the noise
+    fewer = head.sample(cond[:2], torch.Generator().manual_seed(0), steps=3)
+    noise = torch.randn(fewer.shape, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(fewer, sample) and float((fewer - target[:2]).abs().mean()) < float((noise - target[:2]).abs().mean())
+    assert torch.equal(head.sample(cond[:2], torch.Generator().manual_seed(0), steps=5), sample)  # its own count
+    for bad in (0, 21):
+        with pytest.raises(ValueError, match=r"DDIM steps must be in 1\.\.20"):
+            head.sample(cond[:2], steps=bad)
     ab = cosine_alphas_cumprod(100)
     assert torch.all(ab[1:] < ab[:-1]) and 0 < float(ab[-1]) < 0.01
 
