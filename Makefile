@@ -20,7 +20,9 @@ run: install
 test: install
 	$(PY) -m pytest -q
 
-bench: install
+# every ratio in one run: planning against mplib, the collision checks and IK, the policy, verification
+bench: install .venv-peers/.installed-stamp
+	$(PY) benchmarks/bench_peers.py
 	$(PY) benchmarks/bench_planners.py
 	$(PY) benchmarks/bench_policy.py --checkpoint checkpoints/coa_cleantrash
 	$(PY) benchmarks/bench_verify.py

@@ -1,8 +1,8 @@
 """Planner-stack timings on the CleanTrash-with-pot scene.
 
-Prints: collision check per state [us] (capsule model, with the mesh model as the
-baseline measured in the same run; a free motion batched and one by one), IK per pose [ms] (daqp vs
-osqp), OMPL solve median / p95 [ms] with a state a check and with a motion a check (the
+Prints: collision check per state [us] (capsule model, with the mesh model and coal alone as the
+baselines measured in the same run; a free motion batched and one by one), IK per pose [ms] (the
+compiled solver against daqp and osqp), OMPL solve median / p95 [ms] with a state a check and with a motion a check (the
 same paths) and success rate over start/goal pairs, TOPP-RA per path [ms], and wall time per
 rollout vs simulated time.
 
@@ -57,13 +57,15 @@ def main() -> None:
     query = CollisionQuery(margin=0.01)
     qs = rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max, size=(2000, 7))
     t_caps = _per_call(lambda q: world.is_valid(q, query), qs) * 1e6
+    t_coal = _per_call(lambda q: world.coal_valid(q, query), qs) * 1e6
     t_mesh = _per_call(lambda q: mesh_world.is_valid(q, query), qs[:500]) * 1e6
     t_dist = _per_call(lambda q: world.clearance(q, query), qs[:1000]) * 1e6
     near = np.linspace(HOME_Q, HOME_Q + 0.8, 100)  # a motion of 100 states through free space
     t_free = _per_call(lambda q: world.first_invalid(q, query), [near] * 20) * 1e4
     t_each = _per_call(lambda q: [world.is_valid(x, query) for x in q], [near] * 5) * 1e4
     print(f"scene: CleanTrash + flower pot, seed {args.seed}, {len(shapes)} obstacle primitives")
-    print(f"collision check / state  capsule {t_caps:8.1f} us   mesh {t_mesh:8.1f} us   (mesh/capsule {t_mesh / t_caps:.1f}x)")
+    print(f"collision check / state  capsule {t_caps:8.1f} us   mesh {t_mesh:8.1f} us   (mesh/capsule {t_mesh / t_caps:.1f}x)   "
+          f"coal alone, capsule {t_coal:.1f} us (certified/coal {t_caps / t_coal:.2f}x)")
     print(f"clearance (distance)     capsule {t_dist:8.1f} us")
     print(f"a 100-state free motion  batched {t_free:8.1f} us a state   one by one {t_each:8.1f} us   "
           f"(one by one/batched {t_each / t_free:.1f}x)")
@@ -72,12 +74,14 @@ def main() -> None:
     poses = [top_down_pose(np.array([rng.uniform(0.3, 0.65), rng.uniform(-0.35, 0.35), rng.uniform(0.05, 0.35)]),
                            rng.uniform(-np.pi, np.pi)) for _ in range(100)]
     ik = {}
-    for solver in ("daqp", "osqp"):
+    solve_ik(panda, IKProblem(poses[0], HOME_Q))  # the compiled solver loaded
+    for solver in ("compiled", "daqp", "osqp"):
         t = time.perf_counter()
         oks = [solve_ik(panda, IKProblem(T, HOME_Q), solver=solver).ok for T in poses]
         ik[solver] = ((time.perf_counter() - t) / len(poses) * 1e3, np.mean(oks))
-    print(f"IK / pose                daqp {ik['daqp'][0]:8.2f} ms ({ik['daqp'][1]:.0%} ok)   "
-          f"osqp {ik['osqp'][0]:8.2f} ms ({ik['osqp'][1]:.0%} ok)   (osqp/daqp {ik['osqp'][0] / ik['daqp'][0]:.1f}x)")
+    print(f"IK / pose                compiled {ik['compiled'][0]:6.3f} ms ({ik['compiled'][1]:.0%} ok)   "
+          f"daqp {ik['daqp'][0]:6.2f} ms ({ik['daqp'][1]:.0%} ok)   osqp {ik['osqp'][0]:6.2f} ms "
+          f"({ik['osqp'][1]:.0%} ok)   (compiled/daqp {ik['compiled'][0] / ik['daqp'][0]:.2f}x)")
 
     # OMPL: valid start/goal pairs from IK of random poses over the table
     def valid_q():

@@ -6,7 +6,8 @@ and off, measured in the same run on the same weights (a checkpoint, or freshly 
 A policy step is one decision: render the policy's cameras, predict the chain and an action
 chunk (DDIM), draw the chain for the visual branch. Decoded as the checkpoint keeps it
 (`coa-hybrid checkpoint`); where that is not the default, the default decoding (one chunk a
-decision) is measured too, with selection on, for the cost of the samples.
+decision) is measured too, with selection on, for the cost of the samples, and the bundle's
+former decoding (16 samples, 10 DDIM steps) for the ratio against it. Aim: 50 ms a decision.
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ from coa_hybrid.data.windows import Normalizer
 from models.config import PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer
+
+
+#: the bundled checkpoint's decoding before the 20 Hz one (docs/experiments.md, 2026-12-18), for the ratio
+FORMER = Decoding(samples=16, in_range=True)
 
 
 def fresh_policy() -> LoadedPolicy:
@@ -74,18 +79,25 @@ def main() -> None:
             agent.decide()
         return args.steps / (time.perf_counter() - t)
 
+    steps = decoding.ddim_steps or lp.policy.cfg.inference_steps
     print(f"decoding: {decoding.samples} sample(s) a decision{', in range' if decoding.in_range else ''}"
-          f"{f', track {decoding.track}' if decoding.track else ''}")
+          f"{f', track {decoding.track}' if decoding.track else ''}, {steps} DDIM steps a chunk")
     rates = {}
     for on in (True, False):
         rates[on] = rate(on, decoding)
-        print(f"dynamic selection {'on ' if on else 'off'}: {rates[on]:6.1f} policy steps/s")
+        print(f"dynamic selection {'on ' if on else 'off'}: {rates[on]:6.1f} policy steps/s "
+              f"({1e3 / rates[on]:.1f} ms a decision{'; aim <= 50 ms, 20 Hz' if on else ''})")
     print(f"on/off ratio: {rates[True] / rates[False]:.2f}x (the paper: 6 Hz vs 1 Hz on an RTX 3090, "
           "from decoding fewer autoregressive tokens)")
     if decoding != Decoding():
         one = rate(True, Decoding())
         print(f"one chunk a decision, selection on: {one:6.1f} policy steps/s; the kept decoding runs at "
               f"{rates[True] / one:.2f}x that rate")
+    if decoding != FORMER:
+        former = rate(True, FORMER)
+        print(f"the bundle's decoding until 2026-12-18 (16 samples in range, the checkpoint's own DDIM steps), "
+              f"selection on: {former:6.1f} policy steps/s ({1e3 / former:.1f} ms); the kept decoding runs at "
+              f"{rates[True] / former:.2f}x that rate")
     env.close()
 
 
