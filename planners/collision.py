@@ -263,7 +263,10 @@ class CollisionWorld:
 
     def is_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
         """True when q (7,) is collision-free under the query: coal's verdict, asked only about the
-        pairs the certificate (`BatchModel.slack`) leaves open."""
+        pairs the certificate (`BatchModel.slack`) leaves open (with octrees, whose bounds are not
+        compiled, coal alone is faster for one state)."""
+        if self._clouds:
+            return self.coal_valid(q, query)
         return self.first_invalid(np.asarray(q, float)[None], query) < 0
 
     def coal_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
@@ -281,6 +284,8 @@ class CollisionWorld:
         `PATH_STRIDE`-th first, then those none of these covers; coal decides the uncertified."""
         qs = np.atleast_2d(np.asarray(qs, float))
         n = len(qs)
+        if n <= FEW_STATES and self._clouds:
+            return next((i for i, q in enumerate(qs) if not self.coal_valid(q, query)), -1)
         batch, arrays = self._batch_model(query)
         if n <= FEW_STATES:  # every state certified, coal asked about the open ones in turn
             open_ = batch.slack(qs, *arrays)[0] <= 0
