@@ -319,7 +319,7 @@ class BatchModel:
         """The compiled `_slack_state`'s model and query arrays (after q, before its scratch), and the
         units' lever arms (X, 7); octrees are not in them (`slack` bounds those after the kernel)."""
         cv, obstacles = self.covers, self.obstacles
-        need, pair_a, pair_b, pair_margin, lever, _ = self._query(active, margin)
+        need, pair_a, pair_b, pair_margin, lever = self._query(active, margin)[:5]
         return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, self._sphere_start,
                 self._sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
                 obstacles.size, need, pair_a, pair_b, pair_margin), lever
@@ -327,8 +327,8 @@ class BatchModel:
     def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
         """The kernel's arrays for a query's pairs (kept with the model): need (G, K) [m] (the
         margin a moving geometry keeps from each obstacle, -inf where unchecked), the self pairs
-        under check (a, b, margin), the units' lever arms (X, 7) and each unit's pairs (the world's
-        pair indices)."""
+        under check (a, b, margin), the units' lever arms (X, 7), each unit's pairs (the world's
+        pair indices) and each unit's first pair (X,) (-1: none)."""
         key = (active.tobytes(), margin.tobytes())
         if key not in self._query_arrays:
             need = np.full((len(self.covers.joint), self.obstacles.n), -np.inf)
@@ -337,15 +337,22 @@ class BatchModel:
             mp = self.moving_pairs[active[self.moving_pairs[:, 0]]]
             # a self pair's two geometries move apart at most by both their lever arms
             levers = ([self.lever.T] if self.obstacles.n else []) + [self.lever.T[mp[:, 1]] + self.lever.T[mp[:, 2]]]
-            units = ([op[op[:, 1] == g, 0] for g in range(len(self.covers.joint))] if self.obstacles.n else []) \
-                + [mp[i:i + 1, 0] for i in range(len(mp))]
+            units = list(mp[:, :1])  # a self pair is a unit; each moving geometry's obstacle pairs are one
+            if self.obstacles.n:
+                by = op[np.argsort(op[:, 1], kind="stable")]
+                units = np.split(by[:, 0], np.searchsorted(by[:, 1], np.arange(1, len(self.covers.joint)))) + units
+            first = np.array([u[0] if len(u) else -1 for u in units], int)
             self._query_arrays[key] = (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
-                                       np.vstack(levers), units)
+                                       np.vstack(levers), units, first)
         return self._query_arrays[key]
 
     def unit_pairs(self, active: np.ndarray, margin: np.ndarray) -> list[np.ndarray]:
         """The world's pairs (indices) under check in each unit (X) of `slack`'s columns."""
         return self._query(active, margin)[5]
+
+    def unit_first_pairs(self, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """(X,) the first of each unit's pairs (`unit_pairs`), -1 for a unit with none."""
+        return self._query(active, margin)[6]
 
     def _tree_slack(self, qs: np.ndarray, need: np.ndarray) -> np.ndarray:
         """(N, G): the slack of each moving geometry against the octrees (their k-d trees)."""

@@ -323,14 +323,14 @@ class CollisionWorld:
         if query in self._refusers:
             return self._refusers[query]
         batch, arrays = self._batch_model(query)
-        pairs = [unit.tolist() for unit in batch.unit_pairs(*arrays)]
+        pairs = batch.unit_pairs(*arrays)
         model, data, gm, gd = self.panda.model, self._data, self.geom_model, self._gd_check
 
         def refuses(q: np.ndarray, units: np.ndarray) -> bool:
             if self._applied[id(gd)] is not query:
                 self._apply(gd, query, with_self=True)
             pin.updateGeometryPlacements(model, data, gm, gd, q)
-            return any(pin.computeCollision(gm, gd, p) for u in np.flatnonzero(units) for p in pairs[u])
+            return any(pin.computeCollision(gm, gd, int(p)) for u in np.flatnonzero(units) for p in pairs[u])
 
         self._refusers[query] = refuses
         return refuses
@@ -385,8 +385,9 @@ class CollisionWorld:
         qs = np.atleast_2d(np.asarray(qs, float))
         batch, arrays = self._batch_model(replace(query, margin=0.0, margins=()))
         slack, _ = batch.slack(qs, *arrays)
-        units = [u for u, pairs in enumerate(batch.unit_pairs(*arrays)) if (~self._pair_table.is_self[pairs]).any()]
-        bound = slack[:, units].min(axis=1) if units else np.full(len(qs), np.inf)
+        first = batch.unit_first_pairs(*arrays)  # a unit's pairs are all of one kind: obstacle or self
+        units = np.flatnonzero((first >= 0) & ~self._pair_table.is_self[first])
+        bound = slack[:, units].min(axis=1) if len(units) else np.full(len(qs), np.inf)
         best, at, pair = least(bound, lambda i: self.clearance(qs[i], query))
         return best, pair, at
 
