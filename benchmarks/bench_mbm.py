@@ -11,8 +11,9 @@ the fingers at the request's width within the Panda's 0.04 m travel, no margin, 
 allowed collision matrix) and within the Franka joint limits; invalid ones are counted and listed,
 not planned. Each solution is `planners.moveit.plan_problem`'s: the straight line when free, else
 `--planner` (RRT-Connect compiled on the batched checks, or OMPL's with them), timed, re-checked at
-0.005 rad (not the clearance `coa-hybrid plan` reports); cost = joint-space path length of the
-planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on
+0.005 rad (not the clearance `coa-hybrid plan` reports); the time is all of it (the planning
+alone, search and shortcuts as VAMP's figure counts, is printed beside it); cost = joint-space
+path length of the planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on
 the same geometry (`benchmarks/bench_peers.py`: the same URDF's meshes or capsules); both
 trajectories are re-checked by the project's exact checker. VAMP's published figure is printed
 beside them as the reference it is.
@@ -50,9 +51,10 @@ def problems(folder: Path) -> list[tuple[Path, Path]]:
 
 
 def _summary(label: str, valid: int, n: int, solved: list[bool], times: list[float], costs: list[float],
-             unsafe: int) -> str:
+             unsafe: int, planning: list[float] | None = None) -> str:
     t = np.array(times) * 1e3 if times else np.array([np.nan])
-    return (f"{label}: solved {sum(solved)}/{valid} valid of {n}, median {np.median(t):.1f} ms, "
+    plan = "" if not planning else f" (planning alone, before timing and the re-check: {1e3 * np.median(planning):.1f} ms)"
+    return (f"{label}: solved {sum(solved)}/{valid} valid of {n}, median {np.median(t):.1f} ms{plan}, "
             f"p95 {np.percentile(t, 95):.1f} ms, median cost {np.median(costs) if costs else float('nan'):.2f}, "
             f"{unsafe} solutions the exact re-check rejects")
 
@@ -73,7 +75,7 @@ def main() -> None:
         from bench_peers import Peer, panda_urdf
 
         peer = Peer(panda_urdf(Path(tmp.name) / "panda.urdf", args.geometry))
-    total = {k: [] for k in ("ok", "t", "cost", "unsafe", "mok", "mt", "mcost", "munsafe")}
+    total = {k: [] for k in ("ok", "t", "plan", "cost", "unsafe", "mok", "mt", "mcost", "munsafe")}
     n_all = valid_all = 0
     panda = None
     for folder in args.dirs:
@@ -102,6 +104,7 @@ def main() -> None:
                     unsolved.append(f"{scene_path.stem} ({res.status})")
                 fam["ok"].append(res.ok)
                 fam["t"].append(res.total_s)
+                fam["plan"].append(res.plan_s)
                 if res.ok:
                     fam["cost"].append(path_length(res.path))
                 fam["unsafe"].append(res.ok and not check_path(world, res.trajectory.q, query, clearance_every=0).ok)
@@ -126,7 +129,7 @@ def main() -> None:
         print(file=sys.stderr)
         valid = len(pairs) - len(invalid)
         print(_summary(f"{folder.name} project", valid, len(pairs), fam["ok"], fam["t"], fam["cost"],
-                       sum(fam["unsafe"])))
+                       sum(fam["unsafe"]), fam["plan"]))
         if peer is not None:
             print(_summary(f"{folder.name} mplib  ", valid, len(pairs), fam["mok"], fam["mt"], fam["mcost"],
                            sum(fam["munsafe"])))
@@ -137,7 +140,8 @@ def main() -> None:
         for k in total:
             total[k] += fam[k]
         n_all, valid_all = n_all + len(pairs), valid_all + valid
-    print(_summary("mbm", valid_all, n_all, total["ok"], total["t"], total["cost"], sum(total["unsafe"])))
+    print(_summary("mbm", valid_all, n_all, total["ok"], total["t"], total["cost"], sum(total["unsafe"]),
+                   total["plan"]))
     if peer is not None:
         print(_summary("mbm mplib", valid_all, n_all, total["mok"], total["mt"], total["mcost"], sum(total["munsafe"])))
         ratio = np.median(np.array(total["t"]) / np.array(total["mt"]))
