@@ -53,7 +53,8 @@ def problems(folder: Path) -> list[tuple[Path, Path]]:
 def _summary(label: str, valid: int, n: int, solved: list[bool], times: list[float], costs: list[float],
              unsafe: int, planning: list[float] | None = None) -> str:
     t = np.array(times) * 1e3 if times else np.array([np.nan])
-    plan = "" if not planning else f" (planning alone, before timing and the re-check: {1e3 * np.median(planning):.1f} ms)"
+    plan = "" if not planning else \
+        f" (planning alone, before timing and the re-check: {1e3 * np.median(planning):.1f} ms)"
     return (f"{label}: solved {sum(solved)}/{valid} valid of {n}, median {np.median(t):.1f} ms{plan}, "
             f"p95 {np.percentile(t, 95):.1f} ms, median cost {np.median(costs) if costs else float('nan'):.2f}, "
             f"{unsafe} solutions the exact re-check rejects")
