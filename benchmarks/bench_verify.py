@@ -2,7 +2,7 @@
 
 1. one chain verified without refinement (object, grasp, two placements, an 8-point movement
    that is already safe): aim <= 5 ms;
-2. one chain whose movement cuts through the flower pot, re-planned by OMPL: median aim <= 50 ms;
+2. one chain whose movement cuts through the flower pot, re-planned by OMPL: median aim <= 20 ms;
 3. perception + verification per decision of the verified agent in the perceived world (three
    depth views fused, the octree rebuilt, the chain verified against it) and in the oracle world
    (the chain verified against the simulator's shapes), on the same policy and seeds: aim
@@ -177,7 +177,7 @@ def main() -> None:
           f"(aim <= 5 ms)")
     print(f"chain verification with OMPL refinement through the pot ({len(refined)} layouts, refined in "
           f"{int(np.sum(t['refined_ok']))}): median {np.median(refined):.1f} ms, p95 {np.percentile(refined, 95):.1f} ms "
-          f"(aim median <= 50 ms); {np.median(refined) / np.median(plain):.1f}x the plain chain")
+          f"(aim median <= 20 ms); {np.median(refined) / np.median(plain):.1f}x the plain chain")
     ckpt = args.checkpoint or (BUNDLED_CHECKPOINT if (BUNDLED_CHECKPOINT / "model.safetensors").exists() else None)
     if ckpt is None:
         print("control loop: no checkpoint (train one, or pass --checkpoint) -- skipped")

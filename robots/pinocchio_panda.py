@@ -45,7 +45,7 @@ class PinocchioPanda:
     def fk(self, q: np.ndarray, frame: str = TCP_FRAME) -> pin.SE3:
         """World pose of `frame` at joint positions q (7,): T_world_frame."""
         pin.framesForwardKinematics(self.model, self._fk_data, np.asarray(q, dtype=float))
-        return self._fk_data.oMf[self.frame_id(frame)].copy()
+        return self._fk_data.oMf[self.tcp_frame_id if frame == TCP_FRAME else self.frame_id(frame)].copy()
 
 
 def _merge_capsules(geom: pin.GeometryModel) -> list[pin.GeometryObject]:
