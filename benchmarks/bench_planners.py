@@ -32,6 +32,8 @@ from robots.pinocchio_panda import load_pinocchio_panda
 
 
 def _per_call(fn, items) -> float:
+    """Mean seconds a call over items, after one call to warm up (compiled kernels loaded, models built)."""
+    fn(items[0])
     t = time.perf_counter()
     for x in items:
         fn(x)
