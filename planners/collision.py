@@ -270,8 +270,7 @@ class CollisionWorld:
         return self.first_invalid(np.asarray(q, float)[None], query) < 0
 
     def coal_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
-        """`is_valid` by coal alone, every pair under the query asked (no certificate): the reference
-        the certified verdicts are held to."""
+        """`is_valid` by coal alone over every pair under the query: what certified verdicts are held to."""
         self._apply(self._gd_check, query, with_self=True)
         return not pin.computeCollisions(self.panda.model, self._data, self.geom_model, self._gd_check,
                                          np.asarray(q, float), True)
