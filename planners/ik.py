@@ -282,9 +282,16 @@ def _box_qp(P, c, lb, ub, x):  # pragma: no cover - compiled
 @numba.njit(cache=True)
 def _pose_error_of(T, joint, M, target, e):  # pragma: no cover - compiled
     """The frame's world pose F = T[joint] @ M (4, 4), and into e (6,) `_pose_error`'s error."""
-    F = T[joint] @ M
+    A, F, R = T[joint], np.zeros((4, 4)), np.empty((3, 3))
+    F[3, 3] = 1.0
+    for r in range(3):
+        for c in range(4):
+            F[r, c] = A[r, 0] * M[0, c] + A[r, 1] * M[1, c] + A[r, 2] * M[2, c] + A[r, 3] * M[3, c]
+    for r in range(3):  # R = R_target @ R_frame^T
+        for c in range(3):
+            R[r, c] = target[r, 0] * F[c, 0] + target[r, 1] * F[c, 1] + target[r, 2] * F[c, 2]
     e[:3] = target[:3, 3] - F[:3, 3]
-    e[3:] = _log3(target[:3, :3] @ F[:3, :3].T)
+    e[3:] = _log3(R)
     return F
 
 
