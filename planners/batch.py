@@ -31,6 +31,9 @@ from planners.kinematics import chain_arrays, joint_poses
 
 #: What a certificate clears beyond the margin [m], for coal's own tolerance
 TOLERANCE = 1e-6
+#: How far an octree's nearest voxel is looked for [m]: a point with none as near is bounded by this
+#: (far more than a state's certificate needs; the k-d tree stops early)
+TREE_REACH = 0.25
 
 
 def _transform(M: pin.SE3, points: np.ndarray) -> np.ndarray:
@@ -185,8 +188,9 @@ class Obstacles:
         flat = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
         out = np.empty((len(flat), self.n))
         _bounds_kernel(flat, self.kind, self.R, self.t, self.size, out)
-        for k, tree, half_diagonal in self.trees:
-            out[:, k] = np.inf if tree is None else tree.query(flat)[0] - half_diagonal
+        for k, tree, half_diagonal in self.trees:  # nothing nearer than TREE_REACH: TREE_REACH bounds it
+            out[:, k] = np.inf if tree is None else \
+                np.minimum(tree.query(flat, distance_upper_bound=TREE_REACH)[0], TREE_REACH) - half_diagonal
         return out.reshape(np.shape(points)[:-1] + (self.n,))
 
 
