@@ -124,6 +124,11 @@ class _Pairs:
             self._arrays[query] = active, margin
         return self._arrays[query]
 
+    def colliding(self, gd: pin.GeometryData) -> tuple[tuple[str, str], ...]:
+        """The (a, b) names of gd's active pairs in collision after its last check, sorted, once each."""
+        return tuple(sorted({(p.a, p.b) for k, p in enumerate(self.info)
+                             if gd.activeCollisionPairs[k] and gd.collisionResults[k].isCollision()}))
+
     def apply(self, gm: pin.GeometryModel, gd: pin.GeometryData, query: CollisionQuery, with_self: bool
               ) -> np.ndarray:
         """Turn gd's pairs on (with their margins) or off as the query says, in two calls; each pair's
@@ -353,18 +358,15 @@ class CollisionWorld:
                                      self._pair_table.ids)
         return self._batch, self._pair_table.arrays(query)
 
-    def check(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> CollisionResult:
-        """Every colliding pair under the query, and the obstacle clearance at q (7,)."""
+    def check(self, q: np.ndarray, query: CollisionQuery = CollisionQuery(), *, clearance: bool = True
+              ) -> CollisionResult:
+        """Every colliding pair under the query, and the obstacle clearance at q (7,) (clearance=False:
+        nan, for a caller that names the pairs only: a distance query to an octree costs ~2 ms)."""
         q = np.asarray(q, float)
         self._apply(self._gd_check, query, with_self=True)
         hit = pin.computeCollisions(self.panda.model, self._data, self.geom_model, self._gd_check, q, False)
-        pairs = []
-        if hit:
-            for k, p in enumerate(self._pairs):
-                if self._gd_check.activeCollisionPairs[k] and self._gd_check.collisionResults[k].isCollision():
-                    pairs.append((p.a, p.b))
-        d, pair = self.clearance(q, query)
-        return CollisionResult(bool(hit), d, pair, tuple(sorted(set(pairs))))
+        d, pair = self.clearance(q, query) if clearance else (float("nan"), ("", ""))
+        return CollisionResult(bool(hit), d, pair, self._pair_table.colliding(self._gd_check) if hit else ())
 
     def clearance(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> tuple[float, tuple[str, str]]:
         """Smallest distance [m] between the robot (or held object) and a checked obstacle, with the pair."""

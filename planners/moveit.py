@@ -279,7 +279,7 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
     for end, status in ((request.start, "invalid_start"), (request.goal, "invalid_goal")):
         if not world.is_valid(end, query):
             return ProblemPlan(status, None, None, "", 0.0, time.perf_counter() - t0, None, None,
-                               world.check(end, query).pairs)
+                               world.check(end, query, clearance=False).pairs)
     line = np.stack([request.start, request.goal])
     if check_path(world, line, query, clearance_every=0).ok:
         path, how = line, "straight joint line"

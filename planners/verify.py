@@ -234,7 +234,7 @@ class ChainVerifier:
             if not pre.ok:
                 return PoseSolution(None, "pre-grasp unreachable")
             if not self.world.is_valid(pre.q, self.transit_query()):
-                return PoseSolution(None, f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query()).pairs)}")
+                return PoseSolution(None, f"pre-grasp collides: {list(self.world.check(pre.q, self.transit_query(), clearance=False).pairs)}")
             return PoseSolution(pre.q, "")
 
         def approach(pose: GraspPose, q_pre: np.ndarray) -> PoseSolution:
@@ -332,7 +332,7 @@ class ChainVerifier:
         cfg = self.cfg
         T_now = self.panda.fk(q_current).homogeneous
         if not self.world.is_valid(q_current, query):
-            pair = self.world.check(q_current, query).pairs
+            pair = self.world.check(q_current, query, clearance=False).pairs
             return _rejected("movement", "E_START_IN_COLLISION", f"the robot is already within the margin: {list(pair)}")
         # waypoints by IK, each from the previous one (the same branch)
         qs: list[np.ndarray | None] = [np.asarray(q_current, float)]

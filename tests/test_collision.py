@@ -31,6 +31,8 @@ def test_colliding_pair_is_named(world, panda):
     assert res.in_collision
     assert any(b == "table" for _, b in res.pairs)
     assert res.min_distance < 0
+    named = world.check(q, clearance=False)  # the pairs only: no distance query
+    assert named.in_collision and named.pairs == res.pairs and np.isnan(named.min_distance)
 
 
 def test_margin_and_ignore(world, pose_q):

@@ -281,7 +281,8 @@ class Supervisor:
         """What the arm (or its held object) touches at q that a retreat straight up may leave
         unchecked: everything but the task's protected objects."""
         protected = set(self.env.task.protected(self.env.layout))
-        return frozenset(b for _, b in self.world.check(q, CollisionQuery(margin=0.0)).pairs if b not in protected)
+        return frozenset(b for _, b in self.world.check(q, CollisionQuery(margin=0.0), clearance=False).pairs
+                         if b not in protected)
 
     def retreat(self) -> None:
         """If the policy left the arm inside the planner's clearance margin, back straight up out

@@ -122,7 +122,8 @@ class Motions:
         if not res.ok:
             code = {"invalid_start": "E_START_IN_COLLISION", "invalid_goal": "E_GOAL_IN_COLLISION"}.get(
                 res.status, "E_PLAN_FAILED")
-            pair = self.world.check(q_start if res.status == "invalid_start" else q_goal, query).pairs
+            pair = self.world.check(q_start if res.status == "invalid_start" else q_goal, query,
+                                    clearance=False).pairs
             self.report.add(Check(f"plan[{name}]", "plan", "fail", code, f"OMPL {res.status}; colliding: {pair}"))
             raise EpisodeAborted(FailureCategory.PLAN_FAILED)
         self.report.add(Check(f"plan[{name}]", "plan", "pass", "OK", how, value=float(len(res.path)),

@@ -57,7 +57,7 @@ class PoseSolver:
                 if len(valid) >= 3:
                     break
             elif res.ok:
-                colliding = self.world.check(res.q, query).pairs
+                colliding = self.world.check(res.q, query, clearance=False).pairs
         if valid:
             q = min(valid, key=lambda v: float(np.max(np.abs(v - q_seed))))
             return PoseSolution(q, f"reachable and collision-free ({len(valid)} branches, nearest kept)", 0.0)
