@@ -261,8 +261,6 @@ class BatchModel:
         self._query_arrays: dict[tuple[bytes, bytes], tuple] = {}  # each query's kernel arrays, by its pairs
         objs = list(geom_model.geometryObjects)
         self.covers = covers if covers is not None else MovingCovers.of(model, geom_model, moving)
-        self._sphere_start, self._sphere_count, self.lever = \
-            self.covers.sphere_start, self.covers.sphere_count, self.covers.lever
         self.obstacles = Obstacles([(objs[gid].geometry, objs[gid].placement) for gid in static])
         if pairs is None:
             pairs = np.array([(cp.first, cp.second) for cp in geom_model.collisionPairs], int).reshape(-1, 2)
@@ -324,8 +322,8 @@ class BatchModel:
         units' lever arms (X, 7); octrees are not in them (`slack` bounds those after the kernel)."""
         cv, obstacles = self.covers, self.obstacles
         need, pair_a, pair_b, pair_margin, lever = self._query(active, margin)[:5]
-        return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, self._sphere_start,
-                self._sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
+        return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, cv.sphere_start,
+                cv.sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
                 obstacles.size, need, pair_a, pair_b, pair_margin), lever
 
     def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
@@ -340,7 +338,8 @@ class BatchModel:
             need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
             mp = self.moving_pairs[active[self.moving_pairs[:, 0]]]
             # a self pair's two geometries move apart at most by both their lever arms
-            levers = ([self.lever.T] if self.obstacles.n else []) + [self.lever.T[mp[:, 1]] + self.lever.T[mp[:, 2]]]
+            lever = self.covers.lever.T
+            levers = ([lever] if self.obstacles.n else []) + [lever[mp[:, 1]] + lever[mp[:, 2]]]
             units = list(mp[:, :1])  # a self pair is a unit; each moving geometry's obstacle pairs are one
             if self.obstacles.n:
                 by = op[np.argsort(op[:, 1], kind="stable")]
@@ -369,10 +368,10 @@ class BatchModel:
                  - need[:, trees]).min(axis=2)  # (N, G)
         rows, gs = np.nonzero(slack <= 0)  # sphere by sphere where the bounding one fails, all at once
         if len(rows):
-            counts = self._sphere_count[gs]
+            counts = cv.sphere_count[gs]
             first = np.cumsum(counts) - counts  # where each (state, geometry) pair's spheres start
             pair = np.repeat(np.arange(len(rows)), counts)
-            sph = self._sphere_start[gs][pair] + np.arange(len(pair)) - first[pair]
+            sph = cv.sphere_start[gs][pair] + np.arange(len(pair)) - first[pair]
             Tj = T[rows[pair], cv.joint[gs[pair]]]  # (P, 4, 4)
             pts = (Tj[:, :3, :3] @ cv.sphere_centre[sph][:, :, None])[..., 0] + Tj[:, :3, 3]
             lb = self.obstacles.lower_bound(pts)[:, trees] - cv.sphere_radius[sph][:, None] - need[gs[pair]][:, trees]

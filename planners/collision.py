@@ -106,6 +106,7 @@ class _Pairs:
 
     def freeze(self) -> None:
         self.ids = np.array(self._ij, int).reshape(-1, 2)
+        self._ordered = np.sort(self.ids, axis=1).T  # each pair's geometries, the first the smaller
         self.is_self = np.array([p.kind == "self" for p in self.info], bool)
         self._b = np.array([p.b for p in self.info], str)
         self._arrays: dict[CollisionQuery, tuple[np.ndarray, np.ndarray]] = {}
@@ -129,19 +130,16 @@ class _Pairs:
         return tuple(sorted({(p.a, p.b) for k, p in enumerate(self.info)
                              if gd.activeCollisionPairs[k] and gd.collisionResults[k].isCollision()}))
 
-    def apply(self, gm: pin.GeometryModel, gd: pin.GeometryData, query: CollisionQuery, with_self: bool
-              ) -> np.ndarray:
-        """Turn gd's pairs on (with their margins) or off as the query says, in two calls; each pair's
-        margin (P,), -1 where off."""
+    def apply(self, gm: pin.GeometryModel, gd: pin.GeometryData, query: CollisionQuery, with_self: bool) -> None:
+        """Turn gd's pairs on (with their margins) or off as the query says, in two calls."""
         active, margin = self.arrays(query)
         active = active & (with_self | ~self.is_self)
         n = gm.ngeoms
         on, margins = np.zeros((n, n), bool), np.zeros((n, n))  # by the pairs' geometries (first < second)
-        i, j = np.sort(self.ids, axis=1).T
+        i, j = self._ordered
         on[i, j], margins[i, j] = active, np.where(active, margin, 0.0)
         gd.setActiveCollisionPairs(gm, on, True)
         gd.setSecurityMargins(gm, margins, True, False)
-        return np.where(active, margin, -1.0)
 
 
 class CollisionWorld:
@@ -256,22 +254,17 @@ class CollisionWorld:
         self._refusers: dict[CollisionQuery, Callable[[np.ndarray, np.ndarray], bool]] = {}
         self._gd_check = pin.GeometryData(gm)
         self._gd_dist = pin.GeometryData(gm)
-        # what each GeometryData has applied: the query, and each pair's margin (-1: not checked)
         self._applied: dict[int, CollisionQuery | None] = {id(self._gd_check): None, id(self._gd_dist): None}
-        self._applied_margins: dict[int, np.ndarray] = {}
 
     # ---- queries -----------------------------------------------------------------------------
     def _apply(self, gd: pin.GeometryData, query: CollisionQuery, *, with_self: bool) -> None:
         if self._applied[id(gd)] != query:
-            self._applied_margins[id(gd)] = self._pair_table.apply(self.geom_model, gd, query, with_self)
+            self._pair_table.apply(self.geom_model, gd, query, with_self)
             self._applied[id(gd)] = query
 
     def is_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
         """True when q (7,) is collision-free under the query: coal's verdict, asked only about the
-        pairs the certificate (`BatchModel.slack`) leaves open (with octrees, whose bounds are not
-        compiled, coal alone is faster for one state)."""
-        if self._clouds:
-            return self.coal_valid(q, query)
+        pairs the certificate (`BatchModel.slack`) leaves open (`first_invalid` of one state)."""
         return self.first_invalid(np.asarray(q, float)[None], query) < 0
 
     def coal_valid(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> bool:
@@ -288,7 +281,7 @@ class CollisionWorld:
         `PATH_STRIDE`-th first, then those none of these covers; coal decides the uncertified."""
         qs = np.atleast_2d(np.asarray(qs, float))
         n = len(qs)
-        if n <= FEW_STATES and self._clouds:
+        if n <= FEW_STATES and self._clouds:  # the octrees' bounds are not compiled: coal alone is faster
             return next((i for i, q in enumerate(qs) if not self.coal_valid(q, query)), -1)
         batch, arrays = self._batch_model(query)
         if n <= FEW_STATES:  # every state certified, coal asked about the open ones in turn
@@ -371,12 +364,11 @@ class CollisionWorld:
     def clearance(self, q: np.ndarray, query: CollisionQuery = CollisionQuery()) -> tuple[float, tuple[str, str]]:
         """Smallest distance [m] between the robot (or held object) and a checked obstacle, with the pair."""
         self._apply(self._gd_dist, query, with_self=False)
-        if not (self._applied_margins[id(self._gd_dist)] >= 0).any():
+        if not (self._pair_table.arrays(query)[0] & ~self._pair_table.is_self).any():  # no obstacle pair checked
             return float("inf"), ("", "")
         k = pin.computeDistances(self.panda.model, self._data, self.geom_model, self._gd_dist, np.asarray(q, float))
         p = self._pairs[k]
         return float(self._gd_dist.distanceResults[k].min_distance), (p.a, p.b)
-
 
     def min_clearance(self, qs: np.ndarray, query: CollisionQuery = CollisionQuery()
                       ) -> tuple[float, tuple[str, str], int]:
@@ -391,6 +383,7 @@ class CollisionWorld:
         bound = slack[:, units].min(axis=1) if len(units) else np.full(len(qs), np.inf)
         best, at, pair = least(bound, lambda i: self.clearance(qs[i], query))
         return best, pair, at
+
 
 def least(bound: np.ndarray, value: Callable[[int], tuple[float, object]]) -> tuple[float, int, object]:
     """The smallest value(i)[0] over i < N (inf when N = 0), the first i that has it and its value(i)[1];
