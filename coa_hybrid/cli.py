@@ -13,6 +13,7 @@ import threading
 import traceback
 from pathlib import Path
 
+from coa_hybrid.data.lerobot import FORMATS
 from coa_hybrid.constants import MAX_SEED, MAX_WORKERS, TRAIN_STAGES, WINDOW_DRAWS, WORLDS
 from coa_hybrid.policy.decoding import MAX_SAMPLES
 from coa_hybrid.sim.noise import DEPTH_NOISES
@@ -142,11 +143,24 @@ def _add_collect(sub, tasks: list[str]) -> None:
 
 
 def _add_dataset_and_show(sub, tasks: list[str]) -> None:
-    d = sub.add_parser("dataset", help="inspect a dataset")
-    dsub = d.add_subparsers(dest="dataset_command", parser_class=_Parser, metavar="{info}")
+    d = sub.add_parser("dataset", help="inspect a dataset, or export / import it as LeRobot v3.0")
+    dsub = d.add_subparsers(dest="dataset_command", parser_class=_Parser, metavar="{info,export,import}")
     dsub.required = True
     di = dsub.add_parser("info", help="demos, steps, mean length, label coverage")
     di.add_argument("path", type=Path)
+    de = dsub.add_parser("export", help="write an HDF5 collection as a LeRobot v3.0 dataset (parquet + mp4)")
+    de.add_argument("path", type=Path, help="a dataset written by `collect`")
+    de.add_argument("--format", required=True, choices=FORMATS)
+    de.add_argument("--out", type=Path, required=True, help="a new folder for the LeRobot dataset")
+    de.add_argument("--quiet", action="store_true")
+    dm = dsub.add_parser("import", help="write a LeRobot v3.0 dataset of the Panda as an HDF5 collection")
+    dm.add_argument("path", type=Path, help="the LeRobot dataset's folder (meta/info.json inside)")
+    dm.add_argument("--format", required=True, choices=FORMATS)
+    dm.add_argument("--out", type=Path, required=True, help="a new HDF5 file")
+    dm.add_argument("--task", choices=tasks, default=None,
+                    help="the task of a dataset another tool wrote (one this project exported names its own)")
+    dm.add_argument("--obstacles", action="store_true", help="with --task: the demos had the task's obstacles")
+    dm.add_argument("--quiet", action="store_true")
     s = sub.add_parser("show", help="draw the affordance chain on the frames of a demo or a live rollout")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", type=Path, help="a dataset written by `collect`")
@@ -321,6 +335,22 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 def _cmd_dataset(args: argparse.Namespace) -> int:
     from coa_hybrid.data.store import dataset_info
 
+    if args.dataset_command == "export":
+        from coa_hybrid.data.lerobot import export_lerobot
+
+        info = export_lerobot(args.path, args.out, progress=not args.quiet)
+        print(f"{args.out}: LeRobot {info['codebase_version']}, {info['total_episodes']} episodes, "
+              f"{info['total_frames']} frames at {info['fps']} fps, {info['total_tasks']} tasks, "
+              f"features {', '.join(info['features'])}")
+        return 0
+    if args.dataset_command == "import":
+        from coa_hybrid.data.lerobot import import_lerobot
+
+        r = import_lerobot(args.path, args.out, task=args.task, obstacles=args.obstacles,
+                           command=" ".join(["coa-hybrid", *sys.argv[1:]]), progress=not args.quiet)
+        print(f"{r['path']}: {r['demos']} demos, {r['steps']} steps imported from {args.path}"
+              + ("" if r["labelled"] else "; no affordance labels: train it with --variant dp"))
+        return 0
     info = dataset_info(args.path)
     cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
     expert = ", ".join(f"{k.replace('_', ' ')} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
@@ -397,53 +427,10 @@ def _cmd_checkpoint(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    import time
+    from coa_hybrid.evaluation.plan import plan_moveit
 
-    import numpy as np
-
-    from coa_hybrid.evaluation.runner import environment_info, git_sha
-    from coa_hybrid.report import Check, SafetyReport, limit_check, path_check, write_json
-    from planners.moveit import MOVEIT_CHECKS, load_request, load_scene, plan_problem, problem_world
-    from planners.ompl_planner import PlannerConfig
-    from robots.limits import JOINT_NAMES
-
-    scene, request = load_scene(args.scene), load_request(args.request)
-    world, query = problem_world(scene, request.fingers, geometry=args.geometry)
-    res = plan_problem(world, query, request, seed=args.seed,
-                       config=PlannerConfig(args.planner, limit_inset=0.0, max_checks=MOVEIT_CHECKS))
-    out = args.out or Path("runs") / f"plan-{request.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    out.mkdir(parents=True, exist_ok=True)
-    report = SafetyReport(run={"scene": str(args.scene), "request": str(args.request), "seed": args.seed,
-                               "geometry": args.geometry, "planner": args.planner,
-                               "obstacles": len(scene.shapes), "allowed_pairs": len(scene.allowed),
-                               "fingers_m": world.panda.finger_opening, "git_sha": git_sha(),
-                               "versions": environment_info()["versions"]})
-    for end, q in (("start", request.start), ("goal", request.goal)):
-        bad = res.status == f"invalid_{end}"
-        report.add(Check(end, "input", "fail" if bad else "pass", "E_START_IN_COLLISION" if bad and end == "start"
-                         else "E_GOAL_IN_COLLISION" if bad else "OK",
-                         f"{end} {np.round(q, 3).tolist()}" + (f"; colliding: {list(res.colliding)}" if bad else "")))
-    if res.status == "exact":
-        report.add(Check("plan", "plan", "pass", "OK", res.how, value=float(len(res.path)), unit="waypoints"))
-        report.add(path_check("collision[trajectory]", res.recheck, 0.0))
-        report.add(limit_check("limits[trajectory]", res.limits))
-        write_json(out / "trajectory.json", {"joint_names": list(JOINT_NAMES), "dt_s": res.trajectory.dt,
-                                             "positions": res.trajectory.q.tolist()})
-        if args.video:
-            from coa_hybrid.evaluation.video import trajectory_video
-
-            trajectory_video(scene.shapes, res.trajectory.q, res.trajectory.dt, out / "trajectory.mp4",
-                             fingers=world.panda.finger_opening, label=request.name)
-    elif not res.status.startswith("invalid"):
-        report.add(Check("plan", "plan", "fail", "E_PLAN_FAILED", f"{res.how}: {res.status}"))
-    report.outcome = {"success": res.ok, "status": res.status,  # wall times are printed, not reported (a report
-                      # is the same for the same seed, byte for byte)
-                      "duration_s": None if res.trajectory is None else (len(res.trajectory.q) - 1) * res.trajectory.dt}
-    report.write(out / "report.json")
-    print(f"{request.name}: {res.status}" + (f", {res.how}, planned in {res.plan_s * 1e3:.1f} ms "
-                                              f"({res.total_s * 1e3:.1f} ms with timing and the re-check), "
-                                              f"{report.outcome['duration_s']:.2f} s of motion" if res.trajectory is not None
-                                              else "") + f"; report in {out}")
+    print(plan_moveit(args.scene, args.request, out=args.out, seed=args.seed, geometry=args.geometry,
+                      planner=args.planner, video=args.video))
     return 0  # the outcome is the report's, as for `run`
 
 
