@@ -19,11 +19,12 @@ FLAGS = ["--task", "--obstacles", "--mode", "--episodes", "--seed", "--out", "--
          "--handover-max", "--handover-min", "--stop-margin", "--approach-handover", "--data", "--variant",
          "--steps", "--batch-size", "--lr", "--val-every", "--ema-decay", "--dropout", "--stage", "--init-from",
          "--head-features", "--action-space", "--predicted-chain", "--draws", "--workers", "--modes",
-         "--variants", "--worlds", "--demo", "--every", "--default-decoding", "info", "-h"]
+         "--variants", "--worlds", "--demo", "--every", "--default-decoding", "info", "-h", "--rerun", "--format",
+         "export", "import"]
 VALUES = ["CleanTrash", "NoSuchTask", "planner", "learned", "verified", "perceived", "oracle", "realsense", "coa",
           "dp", "full", "head", "0", "1", "2", "-1", "3.5", "1e309", "nan", "inf", "-inf", "18446744073709551616",
           "100000000", "", " ", "abc", "\udcff", "x" * 300, "/proc/coa-x", "/nonexistent/dir/x.h5",
-          "ck", "planner,learned", "planner,,", "0.25", "0.6"]
+          "ck", "planner,learned", "planner,,", "0.25", "0.6", "lerobot", "x.rrd", "/proc/coa-x.rrd"]
 
 
 @pytest.fixture()
@@ -46,7 +47,7 @@ def no_heavy_work(monkeypatch, tmp_path):
     monkeypatch.setattr(stages, "train", lambda cfg: {"out": "x", "steps": 0, "train": {"total": 0.0},
                                                       "val_total": None, "train_demos": 0, "val_demos": 0,
                                                       "wall_time_s": 0})
-    monkeypatch.setattr(show, "record_live", lambda *a: (_ for _ in ()).throw(cli.UserInputError("stand-in")))
+    monkeypatch.setattr(show, "live_demo", lambda *a: (_ for _ in ()).throw(cli.UserInputError("stand-in")))
     shutil.copytree(BUNDLED_CHECKPOINT, tmp_path / "ck")  # "ck": a checkpoint `checkpoint` may write into
     monkeypatch.chdir(tmp_path)
 

@@ -27,6 +27,8 @@ LAYERS = (
     ("evaluation",),
     ("data",),
     ("training",),
+    ("recipe",),  # the pipeline of collect, train and ablate commands
+    ("arguments",),  # the command line's parser
     ("cli",),
 )
 MAX_MODULE_LINES, MAX_CLASS_LINES, MAX_FUNCTION_LINES = 500, 250, 80

@@ -280,7 +280,7 @@ def test_resuming_nothing_or_with_another_expert_is_refused(data, tmp_path, caps
 
 
 def test_ablate_never_starts_more_workers_than_episodes(tmp_path, monkeypatch):
-    from coa_hybrid.evaluation import ablate as ab
+    from coa_hybrid.evaluation import ablate as ab, backends
 
     started = []
 
@@ -289,7 +289,7 @@ def test_ablate_never_starts_more_workers_than_episodes(tmp_path, monkeypatch):
             started.append(n)
             raise KeyboardInterrupt  # enough: the size is what is asked
 
-    monkeypatch.setattr(ab.mp, "get_context", lambda method: Context())
+    monkeypatch.setattr(backends.mp, "get_context", lambda method: Context())
     cfg = ab.AblateConfig(task="CleanTrash", episodes=1, modes=("planner",), workers=2, quiet=True, out=tmp_path / "a",
                           time_limit=3.0)
     _, doc = ab.ablate(cfg)

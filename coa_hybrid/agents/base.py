@@ -108,7 +108,9 @@ class Agent(Protocol):
     Observers read, after every control step: `preview_tcp` (N, 3) and `preview_points` (name ->
     (3,)) of a planned motion, `last_chain` and `last_learned_chain` (label-camera pixels, at
     `chain_width` px wide) of a policy's decision, and for demonstration labels `target`,
-    `holding`, `intended_q` (7,), `grasp_points` (object -> (3, 3)) and `recording`."""
+    `holding`, `intended_q` (7,), `grasp_points` (object -> (3, 3)) and `recording`; recordings also
+    read, where an agent has them, `last_verdicts` (kind -> Verdict, its `world` the 3D points used)
+    and `perceived_points` (the perceived world's occupied voxels (N, 3))."""
 
     actuator: Actuator
     time_limit: float  # the episode's [s] (the runner sets it as the actuator's deadline)

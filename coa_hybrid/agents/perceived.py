@@ -76,8 +76,8 @@ class PerceivedAgent:
         self.gripper = GRIPPER_WIDTH_MAX
         self.rejections = self.goal_rejections = self.chainless = 0
         self.in_fallback = False
-        self.last_chain: AffordanceChain | None = None
-        self.last_learned_chain: AffordanceChain | None = None
+        self.last_chain = self.last_learned_chain = None  # AffordanceChain (label-camera pixels)
+        self.last_verdicts: dict = {}  # the last decision's verdicts (their 3D points), for recordings
         self.chain_width = self.policy.chain_width
 
     # ---- what observers and the episode runner read --------------------------------------------
@@ -85,9 +85,9 @@ class PerceivedAgent:
     def preview_tcp(self):
         return self.planner.preview_tcp if self.in_fallback else None
 
-    @property
-    def preview_points(self):
-        return self.planner.preview_points if self.in_fallback else {}
+    preview_points = property(lambda self: self.planner.preview_points if self.in_fallback else {})
+
+    perceived_points = property(lambda self: self.world.scene.occupied, doc="the occupied voxels (N, 3) [m]")
 
     @property
     def intervention_total(self) -> int:
@@ -262,7 +262,7 @@ class PerceivedAgent:
 
         acts, used, predicted = self.policy.decide(refine=refine, depth=frame.depth)
         vc = holder.get("vc")
-        self.last_chain, self.last_learned_chain = used, predicted
+        self.last_chain, self.last_learned_chain, self.last_verdicts = used, predicted, vc.verdicts if vc else {}
         goal_kind = "spatial" if self.holding else "grasp"
         if vc is not None and (vc.verdicts[goal_kind].status == "rejected" or "chain" in vc.verdicts):
             self.goal_rejections += 1

@@ -104,6 +104,7 @@ class VerifiedAgent:
         self.verdict_counts: dict[str, Counter] = {k: Counter() for k in VERIFIED_KINDS}
         self.last_chain: AffordanceChain | None = None
         self.last_learned_chain: AffordanceChain | None = None
+        self.last_verdicts: dict = {}  # the last decision's verdicts (their 3D points), for recordings
         self.chain_width = self.policy.chain_width
 
     # ---- what observers and the episode runner read --------------------------------------------
@@ -210,6 +211,7 @@ class VerifiedAgent:
         acts, used, predicted = self.policy.decide(refine=refine, depth=frame.depth)
         vc = holder.get("vc")
         self.last_chain, self.last_learned_chain = used, predicted
+        self.last_verdicts = vc.verdicts if vc is not None else {}
         target = sup.target(vc.verdicts["object"].match if vc else None)
         goal_kind = "spatial" if self.expert.holding else "grasp"
         if vc is not None and (vc.verdicts[goal_kind].status == "rejected" or "chain" in vc.verdicts):

@@ -19,6 +19,7 @@ from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.data.recorder import LABEL_CAMERA, POLICY_CAMERAS, DemoRecorder, RecordConfig
 from coa_hybrid.data.store import EXPERT_ATTRS, demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.errors import ConfigError, UserInputError
+from coa_hybrid.evaluation.backends import check_backend, imap_unordered
 from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import load_policy
@@ -52,8 +53,12 @@ class CollectConfig:
     policy: Path | None = None
     dagger: DaggerConfig = DaggerConfig()
     decoding: Decoding | None = None
+    workers: int = 1  # attempts at once (local processes, or a local Ray's CPUs)
+    backend: str = "local"  # where they run (evaluation.backends.BACKENDS)
+    address: str | None = None  # with backend "ray": a running cluster
 
     def __post_init__(self) -> None:
+        check_backend(self.backend, self.address, self.workers)
         if self.decoding is not None and self.policy is None:
             raise ConfigError("--execute, --samples, --in-range and --track decode a policy: "
                               "they need --dagger CHECKPOINT")
@@ -108,9 +113,54 @@ def _same_expert(f, cfg: CollectConfig) -> None:
                                      "into another --out")
 
 
+#: what a process keeps between the attempts it runs: the environment, the Panda, the policy
+_WORKER: dict = {}
+
+
+def _attempt(job: tuple) -> tuple[int, dict | None, dict | None]:
+    """One episode of a collection in whichever process the backend chose: (seed, the demo's arrays
+    and attributes, or None twice when the episode is not kept)."""
+    cfg, seed = job
+    if _WORKER.get("cfg") != (cfg.task, cfg.obstacles, cfg.policy):
+        _release()
+        _WORKER.update(cfg=(cfg.task, cfg.obstacles, cfg.policy), task=make_task(cfg.task, obstacles=cfg.obstacles),
+                       panda=load_pinocchio_panda(), info=environment_info(), sha=git_sha(),
+                       policy=load_policy(cfg.policy) if cfg.policy is not None else None)
+        _WORKER["env"] = Environment(_WORKER["task"], EnvConfig())
+    env, task, policy = _WORKER["env"], _WORKER["task"], _WORKER["policy"]
+    run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, expert=cfg.expert,
+                        mode=DAGGER if cfg.policy else "planner", dagger=cfg.dagger, decoding=cfg.decoding)
+    recorders: list[DemoRecorder] = []
+
+    def make(e):
+        recorders.append(DemoRecorder(e, cfg.record, from_start=cfg.policy is None))
+        return recorders[-1]
+
+    report = run_episode(env, seed, run_cfg, panda=_WORKER["panda"], sha=_WORKER["sha"], env_info=_WORKER["info"],
+                         observers=[make], policy=policy)
+    rec = recorders[0]
+    if not (keep_demo(report) and rec.arrays is not None and (cfg.policy is None or len(rec.steps) >= MIN_DAGGER_STEPS)):
+        return seed, None, None
+    dagger = {} if cfg.policy is None else {
+        "dagger_checkpoint_sha256": policy.sha256, "handover_t": report["execution"]["handover"]["t"],
+        "handover_reason": report["execution"]["handover"]["reason"]}
+    cams = {f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}
+    return seed, rec.arrays, {
+        "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
+        "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
+        "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
+        **{k: getattr(cfg.expert, k) for k in EXPERT_ATTRS},
+        "report": json.dumps(report), **cams, **dagger}
+
+
+def _release() -> None:
+    if "env" in _WORKER:
+        _WORKER["env"].close()
+    _WORKER.clear()
+
+
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:
     """Run episodes until `cfg.episodes` demos are kept; resumes an existing file."""
-    task = make_task(cfg.task, obstacles=cfg.obstacles)
     info, sha = environment_info(), git_sha()
     f = open_for_collection(cfg.out, task=cfg.task, obstacles=cfg.obstacles, fingerprint={**info, "git_sha": sha},
                             command=command)
@@ -123,46 +173,38 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         seed = int(meta["next_seed"]) if int(meta["next_seed"]) >= 0 else cfg.seed
         attempted, rejected = int(meta["attempted"]), int(meta["rejected"])
         cap = (4 if cfg.policy else 2) * cfg.episodes + 10
-        env = Environment(task, EnvConfig())
-        panda = load_pinocchio_panda()
-        policy = load_policy(cfg.policy) if cfg.policy is not None else None
-        run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, expert=cfg.expert,
-                            mode=DAGGER if cfg.policy else "planner", dagger=cfg.dagger, decoding=cfg.decoding)
+        if cfg.policy is not None:
+            load_policy(cfg.policy)  # a checkpoint that does not load: an error before anything runs
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:
-            recorders: list[DemoRecorder] = []
-
-            def make(e, recorders=recorders):
-                recorders.append(DemoRecorder(e, cfg.record, from_start=cfg.policy is None))
-                return recorders[-1]
-
-            report = run_episode(env, seed, run_cfg, panda=panda, sha=sha, env_info=info, observers=[make],
-                                 policy=policy)
-            attempted += 1
-            rec = recorders[0]
-            if keep_demo(report) and rec.arrays is not None and (cfg.policy is None or
-                                                                len(rec.steps) >= MIN_DAGGER_STEPS):
-                dagger = {} if cfg.policy is None else {
-                    "dagger_checkpoint_sha256": policy.sha256, "handover_t": report["execution"]["handover"]["t"],
-                    "handover_reason": report["execution"]["handover"]["reason"]}
-                cams = {f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}
-                write_demo(f, done, rec.arrays, {
-                    "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
-                    "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
-                    "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
-                    **{k: getattr(cfg.expert, k) for k in EXPERT_ATTRS},
-                    "report": json.dumps(report), **cams, **dagger})
-                done += 1
-                bar.update(1)
-            else:
-                rejected += 1
-            seed += 1
-            meta.update({"next_seed": seed, "attempted": attempted, "rejected": rejected})
-            f.flush()
-            bar.set_postfix(kept=done, rejected=rejected)
+            # a round of attempts (one at a time on one worker); the results are taken in seed order,
+            # so the file holds the demos a one-worker collection would, and the attempts past the last
+            # demo needed are dropped uncounted
+            n = min(cap - attempted, max(cfg.episodes - done, 1) if cfg.workers > 1 else 1)
+            waiting: dict[int, tuple] = {}
+            results = imap_unordered(_attempt, [(cfg, s) for s in range(seed, seed + n)], backend=cfg.backend,
+                                     workers=cfg.workers, address=cfg.address)
+            for got in results:
+                waiting[got[0]] = got
+                while seed in waiting and done < cfg.episodes:
+                    _, arrays, attrs = waiting.pop(seed)
+                    attempted += 1
+                    if arrays is not None:
+                        write_demo(f, done, arrays, attrs)
+                        done += 1
+                        bar.update(1)
+                    else:
+                        rejected += 1
+                    seed += 1
+                    meta.update({"next_seed": seed, "attempted": attempted, "rejected": rejected})
+                    f.flush()
+                    bar.set_postfix(kept=done, rejected=rejected)
+                if done >= cfg.episodes:
+                    results.close()  # stops the workers still running
+                    break
         bar.close()
-        env.close()
+        _release()
         update_stats(f)
     finally:
         f.close()

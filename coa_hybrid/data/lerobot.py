@@ -258,6 +258,9 @@ def export_lerobot(source: Path, out: Path, *, fps: int = 10, progress: bool = T
         with open_dataset(source) as f:
             info = _export(f, demo_names(f), tmp, fps, (av, pd, pa, pq), tqdm, progress)
         tmp.rename(out)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise UserInputError(f"cannot write {out}: {exc.strerror or exc}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -425,6 +428,9 @@ def import_lerobot(root: Path, out: Path, *, task: str | None = None, obstacles:
             f["meta"].attrs.update({**(meta or {}), "imported_from": str(root)})
             update_stats(f)
         tmp.rename(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise UserInputError(f"cannot write {out}: {exc.strerror or exc}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -26,16 +26,28 @@ def overlay_frames(rgb: np.ndarray, texts: list[str], *, scale: int = 3, camera:
     return out
 
 
-def load_demo(path: Path, demo: int) -> tuple[np.ndarray, list[str], str]:
+def read_demo(path: Path, demo: int) -> tuple[dict, dict]:
+    """A demo's arrays (the HDF5 layout as nested dicts; strings as str) and attributes."""
     with open_dataset(path) as f:
         names = demo_names(f)
         if not 0 <= demo < len(names):
             raise UserInputError(f"--demo must be in [0, {len(names) - 1}] for {path}, got {demo}")
         g = f["data"][names[demo]]
-        camera = str(g.attrs["label_camera"])
-        rgb = g["obs"][f"{camera}_rgb"][()]
-        texts = [t.decode() if isinstance(t, bytes) else str(t) for t in g["affordance"]["text"][()]]
-    return rgb, texts, camera
+        arrays = {"actions": g["actions"][()],
+                  "obs": {k: v[()] for k, v in g["obs"].items()},
+                  "affordance": {k: v.asstr()[()] if v.dtype.kind == "O" else v[()] for k, v in g["affordance"].items()}}
+        return arrays, dict(g.attrs)
+
+
+def label_view(arrays: dict, attrs: dict) -> tuple[np.ndarray, list[str], str]:
+    """The label camera's frames, each step's chain text, and the camera's name."""
+    camera = str(attrs["label_camera"])
+    texts = [t.decode() if isinstance(t, bytes) else str(t) for t in arrays["affordance"]["text"]]
+    return arrays["obs"][f"{camera}_rgb"], texts, camera
+
+
+def load_demo(path: Path, demo: int) -> tuple[np.ndarray, list[str], str]:
+    return label_view(*read_demo(path, demo))
 
 
 def write_overlays(frames: list[np.ndarray], out: Path, *, every: int = 10, video: bool = False, fps: int = 10) -> list[Path]:
@@ -56,9 +68,9 @@ def write_overlays(frames: list[np.ndarray], out: Path, *, every: int = 10, vide
     return written
 
 
-def record_live(task: str, obstacles: bool, seed: int) -> tuple[np.ndarray, list[str], str]:
-    """Roll out one planner-only episode and label it, as `collect` would."""
-    from coa_hybrid.data.recorder import LABEL_CAMERA, DemoRecorder
+def live_demo(task: str, obstacles: bool, seed: int) -> tuple[dict, dict]:
+    """Roll out one planner-only episode and label it, as `collect` would: its arrays and attributes."""
+    from coa_hybrid.data.recorder import LABEL_CAMERA, POLICY_CAMERAS, DemoRecorder
     from coa_hybrid.sim.env import Environment
     from coa_hybrid.evaluation.runner import RunConfig, environment_info, run_episode
     from coa_hybrid.tasks import make_task
@@ -68,6 +80,12 @@ def record_live(task: str, obstacles: bool, seed: int) -> tuple[np.ndarray, list
     recs: list = []
     run_episode(env, seed, RunConfig(task=task, obstacles=obstacles), panda=load_pinocchio_panda(), sha="live",
                 env_info=environment_info(), observers=[lambda e: recs.append(DemoRecorder(e)) or recs[-1]])
+    attrs = {"task": task, "seed": seed, "label_camera": LABEL_CAMERA, "control_dt": env.config.control_dt,
+             "record_every": recs[0].cfg.record_every, **{f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}}
     env.close()
-    arrays = recs[0].arrays
-    return arrays["obs"][f"{LABEL_CAMERA}_rgb"], list(arrays["affordance"]["text"]), LABEL_CAMERA
+    return recs[0].arrays, attrs
+
+
+def record_live(task: str, obstacles: bool, seed: int) -> tuple[np.ndarray, list[str], str]:
+    """Roll out one planner-only episode and label it, as `collect` would."""
+    return label_view(*live_demo(task, obstacles, seed))

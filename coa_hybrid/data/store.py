@@ -207,3 +207,14 @@ def dataset_info(path: Path) -> dict[str, Any]:
                        for k in EXPERT_ATTRS},
             "file_mb": round(Path(path).stat().st_size / 2**20, 2),
         }
+
+
+def info_line(info: dict[str, Any]) -> str:
+    """`coa-hybrid dataset info`'s line."""
+    cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
+    expert = ", ".join(f"{k.replace('_', ' ')} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
+                       for (k, vs), unit in zip(info["expert"].items(), ("m", "rad", "m", "rad")))
+    return (f"{info['path']}: {info['task']} (obstacles={info['obstacles']}), {info['demos']} demos, "
+            f"{info['steps']} steps, mean length {info['mean_length']:.1f}, cameras {', '.join(info['cameras'])} "
+            f"{'x'.join(map(str, info['image_hw']))}, {info['rejected']} of {info['attempted']} episodes rejected, "
+            f"label coverage: {cov}, expert: {expert}, {info['file_mb']} MB")

@@ -16,7 +16,6 @@ repaired, the share of predicted grasps that were unreachable.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,11 +24,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from coa_hybrid.constants import MAX_WORKERS
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.agents.modes import MODES, RUN_MODES, WORLDS
 from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
+from coa_hybrid.evaluation.backends import check_backend, imap_unordered
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
 from coa_hybrid.evaluation.runner import check_episodes
 from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, write_summary
@@ -56,8 +55,11 @@ class AblateConfig:
     worlds: tuple[str, ...] = ("perceived",)  # the worlds of the verified rows (agents.modes.WORLDS)
     depth_noise: str = "none"  # what every row's depth cameras add (sim.noise.DEPTH_NOISES)
     resume: bool = False  # complete the ablation in `out` (the same settings; the missing episodes only)
+    backend: str = "local"  # where the episodes run (evaluation.backends.BACKENDS)
+    address: str | None = None  # with backend "ray": a running cluster (None: a local Ray)
 
     def __post_init__(self) -> None:
+        check_backend(self.backend, self.address, self.workers)
         bad = [w for w in self.worlds if w not in WORLDS]
         if bad or not self.worlds:
             raise ConfigError(f"unknown worlds {bad}; valid worlds: {', '.join(WORLDS)}")
@@ -70,8 +72,6 @@ class AblateConfig:
         bad = [v for v in self.variants if v not in ABLATION_VARIANTS]
         if bad or not self.variants:
             raise ConfigError(f"unknown variants {bad}; valid variants: {', '.join(ABLATION_VARIANTS)}")
-        if not 1 <= self.workers <= MAX_WORKERS:
-            raise ConfigError(f"--workers must be 1..{MAX_WORKERS} (this machine's cores), got {self.workers}")
 
     def rows(self) -> list[tuple[str, str, str]]:
         """(mode, variant, world) of every row, planner first; a verified row per world."""
@@ -134,28 +134,17 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
 
 
 def _run_jobs(cfg: AblateConfig, jobs: list[tuple], write) -> dict[int, float]:
-    """Run the jobs; `write(row, report)` as each finishes. Each row's wall time [s]."""
+    """Run the jobs on the config's backend; `write(row, report)` as each finishes. Each row's wall time [s]."""
     walls: dict[int, float] = {}
     bar = tqdm(total=len(jobs), desc=f"ablate {cfg.task}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
-    workers = min(cfg.workers, len(jobs))  # never more processes than episodes to run
-    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
-    it = pool.imap_unordered(_episode, jobs) if pool is not None else map(_episode, jobs)
     try:
-        for row, rep, wall in it:
+        for row, rep, wall in imap_unordered(_episode, jobs, backend=cfg.backend, workers=cfg.workers,
+                                             address=cfg.address):
             write(row, rep)
             walls[row] = walls.get(row, 0.0) + wall
             bar.update(1)
-    except BaseException:
-        if pool is not None:
-            pool.terminate()  # an interruption stops the workers too
-            pool.join()
-            pool = None
-        raise
     finally:
         bar.close()
-        if pool is not None:
-            pool.close()
-            pool.join()
     return walls
 
 
@@ -248,7 +237,7 @@ def _write_tables(cfg: AblateConfig, rows: list[tuple[str, str, str]], results: 
         outcomes[key] = [bool(rep["outcome"]["success"]) for rep in reports]
     doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": len(seeds), "seeds": seeds,
            "depth_noise": cfg.depth_noise, "rows": table,
-           "paired": _paired(outcomes), "checkpoints": ckpts, "workers": cfg.workers, "env": info}
+           "paired": _paired(outcomes), "checkpoints": ckpts, "workers": cfg.workers, "backend": cfg.backend, "env": info}
     if interrupted:
         doc["interrupted"] = True
     write_json(out / "ablation.json", doc)

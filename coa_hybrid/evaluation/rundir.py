@@ -26,7 +26,7 @@ LOCK = ".lock"
 MANIFEST = "run.json"
 
 
-def settings_json(cfg: Any, skip: tuple[str, ...] = ("out", "quiet", "resume", "workers")) -> dict[str, Any]:
+def settings_json(cfg: Any, skip: tuple[str, ...] = ("out", "quiet", "resume", "workers", "backend", "address")) -> dict[str, Any]:
     """A config dataclass's settings as JSON (paths as text, nested dataclasses as dicts), without
     the fields that do not change what a run computes."""
 

@@ -23,6 +23,7 @@ from coa_hybrid.agents.modes import MODES, Episode, Mode
 from coa_hybrid.agents.planner import ExpertConfig
 from coa_hybrid.constants import MAX_SEED
 from coa_hybrid.errors import ConfigError, UserInputError
+from coa_hybrid.evaluation.backends import check_backend, imap_unordered
 from coa_hybrid.evaluation.rundir import RunDirectory, settings_json
 from coa_hybrid.evaluation.summary import write_summary
 from coa_hybrid.evaluation.truth import ProposalAudit, ground_truth_check, verify_checks
@@ -72,6 +73,7 @@ class RunConfig:
     seed: int = 0
     out: Path | None = None
     video: bool = False
+    rerun: Path | None = None  # a Rerun recording (.rrd) of each episode (several: FILE_<i>.rrd)
     quiet: bool = False
     instruction: str | None = None
     checkpoint: Path | None = None
@@ -82,8 +84,12 @@ class RunConfig:
     world: str | None = None  # the world the agent checks against (agents.modes.WORLDS); None: the mode's
     depth_noise: str = "none"  # what the depth sensor adds (sim.noise.DEPTH_NOISES)
     resume: bool = False  # complete the run in `out` (the same settings; the missing episodes only)
+    workers: int = 1  # episodes at once (local processes, or a local Ray's CPUs)
+    backend: str = "local"  # where they run (evaluation.backends.BACKENDS)
+    address: str | None = None  # with backend "ray": a running cluster (None: a local Ray)
 
     def __post_init__(self) -> None:
+        check_backend(self.backend, self.address, self.workers)
         check_episodes(self.seed, self.episodes, self.time_limit)
         if self.mode not in MODES:
             raise ConfigError(f"unknown mode {self.mode!r}; valid modes: {', '.join(m for m in MODES if MODES[m].public)}")
@@ -97,6 +103,8 @@ class RunConfig:
         if self.decoding is not None and not MODES[self.mode].policy:
             raise ConfigError(f"--execute, --samples, --in-range and --track set how a policy decodes; {self.mode} "
                               f"mode runs none (use them with --mode {', '.join(m for m in MODES if MODES[m].policy and MODES[m].public)})")
+        if self.rerun is not None and Path(self.rerun).suffix != ".rrd":
+            raise ConfigError(f"--rerun names a .rrd file, got {self.rerun}")
         if self.depth_noise not in DEPTH_NOISES:
             raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
         worlds = MODES[self.mode].worlds
@@ -344,21 +352,72 @@ def _video_observer(cfg: RunConfig, policy: LoadedPolicy | None, path: Path, see
     return lambda e: RolloutRecorder(e, label=f"{cfg.task} {cfg.mode} seed {seed}", path=path, **view)
 
 
+def rerun_path(path: Path, index: int, episodes: int) -> Path:
+    """Episode `index`'s recording: `path` itself for a single episode, else path's stem + _<index>."""
+    path = Path(path)
+    return path if episodes == 1 else path.with_name(f"{path.stem}_{index:04d}{path.suffix}")
+
+
+def _rerun_observer(cfg: RunConfig, index: int, seed: int, made: list) -> Observer:
+    """An observer that writes the episode's Rerun recording (kept in `made`: the finished report
+    is logged into it once the episode is over)."""
+    from coa_hybrid.evaluation.rerun import RerunRecorder
+
+    path = rerun_path(cfg.rerun, index, cfg.episodes)
+    return lambda e: made.append(RerunRecorder(e, path, label=f"{cfg.task}-{cfg.mode}-seed{seed}")) or made[-1]
+
+
+#: what a process keeps between the episodes it runs: the environment, the Panda, the policy
+_WORKER: dict[str, Any] = {}
+
+
+def _episode_job(job: tuple[RunConfig, Path, int, int]) -> tuple[int, dict[str, Any], float]:
+    """One episode of a run, in whichever process the backend chose: (index, report, wall seconds)."""
+    cfg, out, i, seed = job
+    if _WORKER.get("key") != (cfg.task, cfg.obstacles):
+        if "env" in _WORKER:
+            _WORKER["env"].close()
+        _WORKER.update(key=(cfg.task, cfg.obstacles), env=Environment(make_task(cfg.task, obstacles=cfg.obstacles),
+                                                                      EnvConfig()),
+                       panda=load_pinocchio_panda(), sha=git_sha(), info=environment_info())
+    if _WORKER.get("policy_of") != (cfg.mode, cfg.checkpoint):
+        _WORKER.update(policy_of=(cfg.mode, cfg.checkpoint), policy=_load_run_policy(cfg))
+    policy = _WORKER["policy"]
+    t0 = time.perf_counter()
+    observers = [_video_observer(cfg, policy, out / f"episode_{i:04d}.mp4", seed)] if cfg.video else []
+    recordings: list = []
+    if cfg.rerun is not None:
+        observers.append(_rerun_observer(cfg, i, seed, recordings))
+    rep = run_episode(_WORKER["env"], seed, cfg, panda=_WORKER["panda"], sha=_WORKER["sha"], env_info=_WORKER["info"],
+                      observers=observers, policy=policy)
+    for r in recordings:
+        r.close(rep)
+    return i, rep, time.perf_counter() - t0
+
+
+def _release() -> None:
+    if "env" in _WORKER:
+        _WORKER["env"].close()
+    _WORKER.clear()
+
+
 def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     """Run `cfg.episodes` rollouts; write episode reports, summary.json and summary.md. Returns (out, summary).
 
-    The run directory is owned by this process (`RunDirectory`); `cfg.resume` runs only the
-    episodes it lacks. Interrupted (SIGINT, or SIGTERM as the command line maps it), the summary is
-    written over the episodes finished, marked `interrupted`, before the interruption goes on."""
-    task = make_task(cfg.task, obstacles=cfg.obstacles)
-    policy = _load_run_policy(cfg)
+    The episodes run on `cfg.backend` (`backends.imap_unordered`: this process, local worker
+    processes or Ray tasks); each report is written here as it arrives. The run directory is owned
+    by this process (`RunDirectory`); `cfg.resume` runs only the episodes it lacks. Interrupted
+    (SIGINT, or SIGTERM as the command line maps it), the summary is written over the episodes
+    finished, marked `interrupted`, before the interruption goes on."""
+    _release()
+    # a missing checkpoint or a decoding it refuses: an error before anything runs (this process's
+    # episodes then use this policy)
+    _WORKER.update(policy_of=(cfg.mode, cfg.checkpoint), policy=_load_run_policy(cfg))
     out = Path(cfg.out if cfg.out is not None else _default_out(cfg))
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     with RunDirectory(out, settings_json(cfg), resume=cfg.resume) as rd:
         done = rd.finished(seeds)
-        env = Environment(task, EnvConfig())
-        panda = load_pinocchio_panda()
-        sha, info = git_sha(), environment_info()
+        info = environment_info()
         reports, steps, wall = dict(done), 0, 0.0
 
         def summary(interrupted: bool = False) -> dict[str, Any]:
@@ -371,15 +430,11 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
 
         bar = tqdm(total=len(seeds), initial=len(done), desc=f"{cfg.task} {cfg.mode}", unit="ep",
                    disable=cfg.quiet, dynamic_ncols=True)
+        jobs = [(cfg, out, i, seed) for i, seed in enumerate(seeds) if i not in done]
         try:
-            for i, seed in enumerate(seeds):
-                if i in done:
-                    continue
-                t0 = time.perf_counter()
-                observers = [_video_observer(cfg, policy, out / f"episode_{i:04d}.mp4", seed)] if cfg.video else []
-                rep = run_episode(env, seed, cfg, panda=panda, sha=sha, env_info=info, observers=observers,
-                                  policy=policy)
-                wall += time.perf_counter() - t0
+            for i, rep, seconds in imap_unordered(_episode_job, jobs, backend=cfg.backend, workers=cfg.workers,
+                                                  address=cfg.address):
+                wall += seconds
                 steps += rep["execution"]["steps"]
                 write_json(out / f"episode_{i:04d}.json", rep)
                 reports[i] = rep
@@ -391,6 +446,6 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
             raise
         finally:
             bar.close()
-            env.close()
+            _release()
         result = summary()
     return out, result

@@ -85,3 +85,21 @@ def load_policy(path: Path) -> LoadedPolicy:
                         Tokenizer(policy.cfg.vocab, policy.cfg.max_text_len), tuple(state["cameras"]),
                         state["label_camera"], tuple(int(v) for v in state["image_wh"]), int(state["record_every"]),
                         Path(path), weights_sha256(Path(path)), load_decoding(Path(path)))
+
+
+def describe_checkpoint(path: Path, state: dict) -> str:
+    """`coa-hybrid checkpoint`'s line: the policy's variant, head, training and decoding."""
+    lp = load_policy(path)
+    cfg = lp.policy.cfg
+    val = next((e["val_total"] for e in reversed(state.get("log", [])) if e.get("val_total") is not None), None)
+    decoding = lp.decoding or Decoding()
+    return (f"{path}: variant {cfg.variant}, selection {'on' if cfg.dynamic_selection else 'off'}, "
+            f"head {cfg.head_condition}" + (f" (features {cfg.head_features}, {cfg.action_space} actions)"
+                                              if cfg.head_condition == "chain" else "")
+            + (", selection reads the fingers" if cfg.select_fingers else "")
+            + (", selection over patterns" if cfg.select_patterns else "")
+            + f", stage {state.get('stage', 'full')}, {state.get('step', 0)} steps, validation loss "
+            f"{'n/a' if val is None else f'{val:.4f}'}, weights sha256 {lp.sha256[:12]}; decoding: execute "
+            f"{decoding.execute}, samples {decoding.samples}, in range {'on' if decoding.in_range else 'off'}, track "
+            f"{decoding.track or 'off'}, DDIM steps {decoding.ddim_steps or cfg.inference_steps} "
+            f"({'kept in the checkpoint' if lp.decoding is not None else 'the default'})")
