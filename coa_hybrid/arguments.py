@@ -221,6 +221,8 @@ def _add_train(sub) -> None:
                    help="with --stage select: the selection predicts one of 16 patterns, not four bits")
     t.add_argument("--draws", default="balanced", choices=WINDOW_DRAWS,
                    help="with --stage select or chain: balanced (rare states more often, the default) or uniform")
+    t.add_argument("--ddp", action="store_true",
+                   help="train across the processes of a torchrun job (gloo): each a share of every batch")
     t.add_argument("--quiet", action="store_true")
 
 

@@ -132,7 +132,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         head=HeadOptions(symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
                          head_features=args.head_features, action_space=args.action_space),
         select=SelectOptions(select_fingers=args.select_fingers, select_patterns=args.select_patterns),
-        windows=WindowOptions(draws=args.draws)))
+        windows=WindowOptions(draws=args.draws), ddp=args.ddp))
+    if r["rank"]:
+        return 0  # one line for the job, from its first process
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
           f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")

@@ -29,7 +29,7 @@ KINDS = ("dataset", "train", "evaluate")
 #: the command each kind of step runs
 COMMANDS = {"dataset": "collect", "train": "train", "evaluate": "ablate"}
 #: keys a step's section holds that are not flags of its command
-REFERENCES = {"dataset": ("dagger", "obstacles"), "train": ("data", "init_from", "decoding"), "evaluate": ()}
+REFERENCES = {"dataset": ("dagger", "obstacles"), "train": ("data", "init_from", "decoding", "nproc"), "evaluate": ()}
 #: seconds per unit a step is estimated at before this run has measured one of its kind (collect:
 #: a demo, a DAgger demo; train: a step at batch 64; ablate: an episode a mode), from the bundle's
 #: own December runs on 2 cores (2,750 demos in about 5 h, 20,000 head steps in 56 min)
@@ -49,7 +49,14 @@ class Step:
     out: Path = Path()
     argv: list[str] = field(default_factory=list)
     then: list[list[str]] = field(default_factory=list)  # commands run after argv, within the step
+    nproc: int = 1  # a train step's processes (> 1: a torchrun job, `train --ddp`)
     state: str = "pending"
+
+    def commands(self) -> str:
+        """The step's command lines as a user would type them."""
+        first = "coa-hybrid " + " ".join(self.argv) if self.nproc == 1 else \
+            f"torchrun --standalone --nproc-per-node {self.nproc} -m coa_hybrid.cli {' '.join(self.argv)}"
+        return " && ".join([first] + ["coa-hybrid " + " ".join(a) for a in self.then])
 
     @property
     def id(self) -> str:
@@ -191,6 +198,11 @@ def plan(cfg: dict[str, Any], path: Path, root: Path, code: str, parse: Callable
                       "--out", str(s.out), *flags]
             if "init_from" in s.section:
                 s.argv += ["--init-from", str(by_id[f"train.{s.section['init_from']}"].out)]
+            s.nproc = s.section.get("nproc", 1)
+            if not isinstance(s.nproc, int) or isinstance(s.nproc, bool) or s.nproc < 1:
+                raise UserInputError(f"{where}: nproc must be an integer >= 1 (processes of the training job)")
+            if s.nproc > 1:
+                s.argv.append("--ddp")
             if "decoding" in s.section:  # the decoding the checkpoint keeps (`coa-hybrid checkpoint`)
                 if not isinstance(s.section["decoding"], dict):
                     raise UserInputError(f"{where}: decoding must be a table, e.g. {{samples = 16, in_range = true}}")
@@ -239,22 +251,21 @@ def run(path: Path, *, out: Path | None, execute: Callable[[list[str]], int], pa
         units, kind = _units(s)
         line = f"[{i}/{len(steps)}] {s.id} ({s.key[:12]}) {s.state}"
         if dry_run or s.state == "done":
-            print(f"{line}: " + " && ".join("coa-hybrid " + " ".join(a) for a in (s.argv, *s.then)) if dry_run
-                  else f"{line}: skipped")
+            print(f"{line}: {s.commands()}" if dry_run else f"{line}: skipped")
             timings.append({"step": s.id, "ran": False, "seconds": _read_marker(root, s).get("seconds", 0.0)
                             if s.state == "done" else None})
             continue
-        print(f"{line}, estimated {units * rate[kind] / 60:.1f} min: coa-hybrid {' '.join(s.argv)}", flush=True)
+        print(f"{line}, estimated {units * rate[kind] / 60:.1f} min: {s.commands()}", flush=True)
         t0 = time.perf_counter()
-        code_ = 0
-        for argv in (s.argv, *s.then):
+        code_ = execute(s.argv) if s.nproc == 1 else _torchrun(s.argv, s.nproc)
+        for argv in s.then:
             code_ = code_ or execute(argv)
         seconds = time.perf_counter() - t0
         if code_ == 130:  # interrupted: what is done is kept, the same command resumes
             raise KeyboardInterrupt
         if code_ != 0:
             raise UserInputError(f"{s.id} failed (exit {code_}); fix it and run the recipe again: the steps done "
-                                 f"are kept. The command: coa-hybrid {' '.join(s.argv)}")
+                                 f"are kept. The command: {s.commands()}")
         rate[kind] = seconds / max(units, 1e-9)  # the next steps of this kind are estimated from this one
         _marker(root, s).parent.mkdir(parents=True, exist_ok=True)
         _marker(root, s).write_text(json.dumps({"key": s.key, "argv": s.argv, "seconds": round(seconds, 3),
@@ -265,6 +276,17 @@ def run(path: Path, *, out: Path | None, execute: Callable[[list[str]], int], pa
     if dry_run:
         return {"steps": [{"id": s.id, "key": s.key, "state": s.state, "argv": s.argv} for s in steps]}
     return _write_record(cfg, path, root, steps, timings, code, environment or {})
+
+
+def _torchrun(argv: list[str], nproc: int) -> int:
+    """A train step as a torchrun job of `nproc` processes on this machine (gloo)."""
+    import os
+    import subprocess
+    import sys
+
+    job = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(nproc),
+           "-m", "coa_hybrid.cli", *argv]
+    return subprocess.call(job, env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")})
 
 
 def _read_marker(root: Path, step: Step) -> dict[str, Any]:
@@ -284,8 +306,7 @@ def _write_record(cfg, path: Path, root: Path, steps: list[Step], timings: list[
         evaluation = json.loads((ev.out / "ablation.json").read_text()).get("rows")
     record = {"config": cfg, "config_file": str(path), "commit": code, "environment": environment,
               "result": str(result.out), "result_weights_sha256": _read_marker(root, result).get("sha256"),
-              "steps": [{"id": s.id, "key": s.key, "command": " && ".join("coa-hybrid " + " ".join(a) for a in (s.argv, *s.then)),
-                         "output": str(s.out),
+              "steps": [{"id": s.id, "key": s.key, "command": s.commands(), "output": str(s.out),
                          **{k: v for k, v in _read_marker(root, s).items() if k in ("seconds", "sha256")}}
                         for s in steps],
               "evaluation": evaluation}

@@ -88,11 +88,17 @@ class DiffusionHead(nn.Module):
         self.net = ConditionalUnet1D(action_dim, cond_dim, channels)
         self.register_buffer("alphas_cumprod", cosine_alphas_cumprod(steps), persistent=False)
 
-    def loss(self, actions: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDPM loss: actions (B, H, A) in [-1, 1], cond (B, C)."""
+    def loss(self, actions: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None,
+             rows: tuple[int, int, int] | None = None) -> torch.Tensor:
+        """DDPM loss: actions (B, H, A) in [-1, 1], cond (B, C). `rows` = (start, stop, total): these
+        B rows are rows start..stop of a batch of `total` (one process's share under DDP), and take
+        the timesteps and noise that batch's rows draw, so the processes together draw what one would."""
         b = actions.shape[0]
-        t = torch.randint(0, self.steps, (b,), generator=generator)
-        noise = torch.randn(actions.shape, generator=generator)
+        start, stop, total = rows if rows is not None else (0, b, b)
+        if stop - start != b:
+            raise ValueError(f"rows {start}..{stop} do not match the {b} actions")
+        t = torch.randint(0, self.steps, (total,), generator=generator)[start:stop]
+        noise = torch.randn((total, *actions.shape[1:]), generator=generator)[start:stop]
         ab = self.alphas_cumprod[t].view(b, 1, 1)
         noisy = ab.sqrt() * actions + (1 - ab).sqrt() * noise
         return nn.functional.mse_loss(self.net(noisy, t, cond), noise)

@@ -32,7 +32,7 @@ def policy_loss(policy: CoAPolicy, batch: dict, generator: torch.Generator | Non
         chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
                              batch["movement"], embedding=pred.embedding)
     cond = policy.condition(context, chain, batch.get("overlay"), batch.get("head_state"))
-    out["diffusion"] = policy.head.loss(batch["actions"], cond, generator)
+    out["diffusion"] = policy.head.loss(batch["actions"], cond, generator, batch.get("rows"))
     out["total"] = out["diffusion"] + sum(out.get(k, 0.0) for k in ("select", "geometry", "locate", "spatial_valid"))
     return out
 
@@ -85,7 +85,7 @@ def head_loss(policy: CoAPolicy, batch: dict, generator: torch.Generator | None 
     chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
                          batch["movement"], batch["spatial_valid"].bool())
     cond = policy.condition(None, chain, batch.get("overlay"), batch["head_state"])
-    diffusion = policy.head.loss(batch["actions"], cond, generator)
+    diffusion = policy.head.loss(batch["actions"], cond, generator, batch.get("rows"))
     return {"diffusion": diffusion, "total": diffusion}
 
 

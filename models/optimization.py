@@ -3,6 +3,13 @@ exponential moving average of the weights (what ships), validated and saved peri
 
 Batches are drawn statelessly: the indices of step k come from a generator seeded with
 (seed, k), so a resumed run continues with exactly the batches it would have seen.
+
+Under torch.distributed (DDP over gloo, `torchrun`), every process draws the same indices, takes
+its contiguous share of the batch (rows r*B/W .. (r+1)*B/W), draws that share's diffusion noise
+from the whole batch's draws, and the gradients are averaged over the processes before the
+update: the same step as one process on the whole batch, up to float rounding (and except loss
+terms that average over the labels present, which each process averages over its own share).
+Process 0 validates, saves and shows the progress bar.
 """
 
 from __future__ import annotations
@@ -69,6 +76,27 @@ class LoopConfig:
     desc: str = "train"
 
 
+def world() -> tuple[int, int]:
+    """(this process's rank, the number of processes) of torch.distributed, or (0, 1)."""
+    d = torch.distributed
+    if d.is_available() and d.is_initialized():
+        return d.get_rank(), d.get_world_size()
+    return 0, 1
+
+
+def _mean_over_processes(tensors: list[torch.Tensor], n: int) -> None:
+    """Average tensors in place over the processes (one all-reduce of them flattened)."""
+    if not tensors:
+        return
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    torch.distributed.all_reduce(flat)
+    flat /= n
+    i = 0
+    for t in tensors:
+        t.copy_(flat[i:i + t.numel()].view_as(t))
+        i += t.numel()
+
+
 def lr_at(step: int, cfg: LoopConfig) -> float:
     """The learning rate of a step: linear warmup, then cosine decay to 0 at `steps`."""
     if step < cfg.warmup:
@@ -104,6 +132,10 @@ def fit(run: TrainingRun, cfg: LoopConfig,
     """Optimise from `run.step0` to `cfg.steps`; at each validation `save(ema, optimizer, policy,
     step, log)`. Returns the last step's losses and the wall time [s]."""
     policy, log = run.policy, run.log
+    rank, n = world()
+    if cfg.batch_size % n:
+        raise ValueError(f"a batch of {cfg.batch_size} does not split over {n} processes")
+    share = cfg.batch_size // n
     policy.train()
     ema = run.ema if run.ema is not None else copy.deepcopy(policy)
     ema.eval()
@@ -114,27 +146,40 @@ def fit(run: TrainingRun, cfg: LoopConfig,
     opt = torch.optim.AdamW(trainable, lr=cfg.lr, weight_decay=WEIGHT_DECAY)
     if run.optim:
         restore_optimizer(opt, run.optim)
-    bar = tqdm(range(run.step0, cfg.steps), initial=run.step0, total=cfg.steps, desc=cfg.desc, disable=cfg.quiet,
-               dynamic_ncols=True)
+    bar = tqdm(range(run.step0, cfg.steps), initial=run.step0, total=cfg.steps, desc=cfg.desc,
+               disable=cfg.quiet or rank > 0, dynamic_ncols=True)
     t0, last = time.perf_counter(), {}
     for step in bar:
         rng = np.random.default_rng([cfg.seed, step])
-        batch = run.train_batch(rng.integers(0, run.n_train, cfg.batch_size))
+        idx = rng.integers(0, run.n_train, cfg.batch_size)
+        batch = run.train_batch(idx[rank * share:(rank + 1) * share])
+        if n > 1:
+            batch["rows"] = (rank * share, (rank + 1) * share, cfg.batch_size)
         torch.manual_seed(cfg.seed * STEP_SEED_STRIDE + step)  # dropout masks: a resumed run draws the same ones
         losses = run.loss(policy, batch, torch.Generator().manual_seed(cfg.seed * STEP_SEED_STRIDE + step))
         opt.zero_grad()
         losses["total"].backward()
+        if n > 1:
+            for p in trainable:
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+            _mean_over_processes([p.grad for p in trainable], n)
         torch.nn.utils.clip_grad_norm_(trainable, GRAD_CLIP)
         for group in opt.param_groups:
             group["lr"] = lr_at(step, cfg)
         opt.step()
         _average(ema, policy, frozen, min(cfg.ema_decay, (1.0 + step) / (10.0 + step)))
-        last = {k: float(v.detach()) for k, v in losses.items()}
-        if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
+        values = [v.detach().clone().reshape(1) for v in losses.values()]
+        if n > 1:
+            _mean_over_processes(values, n)
+        last = {k: float(v) for k, v in zip(losses, values)}
+        if rank == 0 and ((step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps):
             val = _validate(run, ema, cfg)
             entry = {"step": step + 1, "train": last, "val": val, "val_total": val["total"] if val else None}
             log.append(entry)
             save(ema, opt, policy, step + 1, log)
             bar.set_postfix(loss=f"{last['total']:.3f}", val=f"{entry['val_total']:.3f}" if entry["val_total"] else "-")
     bar.close()
+    if n > 1:
+        torch.distributed.barrier()  # process 0's last save is done before any process returns
     return last, time.perf_counter() - t0

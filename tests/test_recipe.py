@@ -108,3 +108,13 @@ def test_a_broken_recipe_is_refused_before_anything_runs(tmp_path, capsys, edit,
     assert main(["recipe", str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_a_train_step_on_several_processes_is_a_torchrun_job(tmp_path):
+    cfg = recipe.load(_write(tmp_path, BASE.replace("steps = 5", "steps = 5\nnproc = 2")))
+    b = recipe.plan(cfg, tmp_path / "r.toml", tmp_path, "sha1", parse=build_parser().parse_args)[-1]
+    assert b.nproc == 2 and b.argv[-1] == "--ddp"
+    assert b.commands().startswith("torchrun --standalone --nproc-per-node 2 -m coa_hybrid.cli train ")
+    bad = recipe.load(_write(tmp_path, BASE.replace("steps = 5", "steps = 5\nnproc = 0")))
+    with pytest.raises(recipe.UserInputError, match="nproc"):
+        recipe.plan(bad, tmp_path / "r.toml", tmp_path, "sha1")

@@ -89,6 +89,7 @@ class TrainConfig:
     head: HeadOptions = HeadOptions()
     select: SelectOptions = SelectOptions()
     windows: WindowOptions = WindowOptions()
+    ddp: bool = False  # one process of a torchrun job: a share of every batch, gradients averaged
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data", (Path(self.data),) if isinstance(self.data, (str, Path))

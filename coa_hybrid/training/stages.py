@@ -21,7 +21,7 @@ from coa_hybrid.tasks import TASKS
 from coa_hybrid.data.windows import DemoWindows, HeadSamples, Normalizer
 from models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_sha256
 from models import losses
-from models.optimization import LoopConfig, TrainingRun, fit
+from models.optimization import LoopConfig, TrainingRun, fit, world
 from models.config import ACTION_SPACES, PolicyConfig
 from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer, build_vocab
@@ -274,8 +274,31 @@ def _window_stage(cfg: TrainConfig) -> StageRun:
     return StageRun(run, extra, len(train_idx), len(val_idx))
 
 
+def _join_processes() -> int:
+    """Join the torchrun job this process belongs to (gloo on the CPU); its rank."""
+    import os
+
+    if "RANK" not in os.environ or "WORLD_SIZE" not in os.environ:
+        raise UserInputError("--ddp trains across the processes torchrun starts: torchrun --nproc-per-node N "
+                             "-m coa_hybrid.cli train ... --ddp")
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("gloo")
+    return torch.distributed.get_rank()
+
+
 def train(cfg: TrainConfig) -> dict:
-    """Train one stage (`cfg.stage`) and save the checkpoint at each validation; a summary."""
+    """Train one stage (`cfg.stage`) and save the checkpoint at each validation; a summary. With
+    `cfg.ddp`, one of the processes of a torchrun job (models.optimization: each takes a share of
+    every batch, the gradients averaged); process 0 writes the checkpoint."""
+    rank = _join_processes() if cfg.ddp else 0
+    try:
+        return _train(cfg, rank)
+    finally:
+        if cfg.ddp:
+            torch.distributed.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, rank: int) -> dict:
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     if not cfg.resume and out.exists() and any(out.iterdir()):
@@ -291,11 +314,12 @@ def train(cfg: TrainConfig) -> dict:
     def save(ema: CoAPolicy, opt: torch.optim.Optimizer, policy: CoAPolicy, step: int, log: list) -> None:
         save_checkpoint(out, ema, optimizer=opt, train_model=policy, extra={
             "step": step, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
-            **stage.extra, "data": [str(p) for p in cfg.data]})
+            **stage.extra, "data": [str(p) for p in cfg.data], "processes": world()[1]})
 
     last, wall = fit(run, loop, save)
     if run.step0 >= cfg.steps:
         raise UserInputError(f"{out} is already trained to step {run.step0} >= --steps {cfg.steps}")
     log = run.log
     return {"out": str(out), "steps": cfg.steps, "train": last, "val_total": log[-1]["val_total"] if log else None,
-            "wall_time_s": round(wall, 1), "train_demos": stage.train_demos, "val_demos": stage.val_demos}
+            "wall_time_s": round(wall, 1), "train_demos": stage.train_demos, "val_demos": stage.val_demos,
+            "rank": rank}
