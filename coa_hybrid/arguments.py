@@ -282,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog="coa-hybrid", description="Chain-of-Affordance manipulation checked by motion planning.")
     sub = p.add_subparsers(dest="command", parser_class=_Parser,
-                           metavar="{run,collect,dataset,show,train,ablate,checkpoint,plan,tasks}")
+                           metavar="{run,collect,dataset,show,train,ablate,checkpoint,plan,recipe,tasks}")
     sub.required = True
     tasks = sorted(TASKS)
     _add_run(sub, RUN_MODES, tasks)

@@ -22,7 +22,9 @@ TINY = ROOT / "configs" / "tiny.toml"
 def test_the_tiny_recipe_survives_a_kill_and_then_skips_every_step(tmp_path, capsys):
     out = tmp_path / "tiny"
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    proc = subprocess.Popen([sys.executable, "-m", "coa_hybrid.cli", "recipe", str(TINY), "--out", str(out), "--quiet"],
+    # the console script, as a user runs it
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "coa-hybrid"), "recipe", str(TINY), "--out", str(out),
+                             "--quiet"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 240
     while not list((out / "steps").glob("dataset.expert-*.json")) and time.time() < deadline and proc.poll() is None:

@@ -2,7 +2,8 @@
 
 A task is configured once (`obstacles`, `variant`), then for every episode:
 
-1. `sample_layout(rng)`: a frozen, seed-determined description of the scene;
+1. `sample_layout(rng)`: a frozen, seed-determined description of the scene (`try_layout`
+   drawn until it holds);
 2. `build_scene(spec, layout)`: adds the task's objects to the MuJoCo spec;
 3. the environment compiles, settles and steps the scene;
 4. `success(...)`, `disturbed(...)` judge the episode; `pick_place_goals(...)` tells the
@@ -35,10 +36,13 @@ class Instructions:
 
 @dataclass(frozen=True)
 class PickPlace:
-    """Move `obj` (a scene object) and release it with the TCP at `release_xyz` (3,) [m] (world)."""
+    """Move `obj` (a scene object) and release it with the TCP at `release_xyz` (3,) [m] (world);
+    then, with `retreat` [m] > 0, rise straight up that far (a hand that set the object down is still
+    around it; a hand that dropped it into a bin is not)."""
 
     obj: str
     release_xyz: tuple[float, float, float]
+    retreat: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -65,9 +69,20 @@ class Task(abc.ABC):
         self.obstacles = bool(obstacles)
         self.variant = variant
 
-    @abc.abstractmethod
+    #: draws of `try_layout` before a layout is given up on
+    layout_tries: ClassVar[int] = 1000
+
     def sample_layout(self, rng: np.random.Generator):
-        """A frozen dataclass describing this episode's scene."""
+        """A frozen dataclass describing this episode's scene: `try_layout` until one holds."""
+        for _ in range(self.layout_tries):
+            layout = self.try_layout(rng)
+            if layout is not None:
+                return layout
+        raise RuntimeError(f"could not sample a {self.name} layout")  # pragma: no cover
+
+    @abc.abstractmethod
+    def try_layout(self, rng: np.random.Generator):
+        """One draw of the scene, or None where it breaks a constraint of the task (then drawn again)."""
 
     @abc.abstractmethod
     def build_scene(self, spec: mujoco.MjSpec, layout) -> None:

@@ -73,14 +73,7 @@ class CleanTrash(Task):
     variants = ("default",)
     time_limit = 90.0
 
-    def sample_layout(self, rng: np.random.Generator) -> CleanTrashLayout:
-        for _ in range(1000):
-            layout = self._try_layout(rng)
-            if layout is not None:
-                return layout
-        raise RuntimeError("could not sample a CleanTrash layout")  # pragma: no cover
-
-    def _try_layout(self, rng: np.random.Generator) -> CleanTrashLayout | None:
+    def try_layout(self, rng: np.random.Generator) -> CleanTrashLayout | None:
         bin_xy = np.array([rng.uniform(*BIN_REGION[0]), rng.uniform(*BIN_REGION[1])])
         n = int(rng.integers(1, 4))
         items: list[TrashItem] = []

@@ -33,12 +33,23 @@ def collate(items: list[dict], tokenizer: Tokenizer) -> dict:
     return batch
 
 
-def task_vocabulary(extra: list[str]) -> tuple[str, ...]:
-    """Every word of every task's instructions (for generalisation to unseen phrasings of
-    the same vocabulary) and of `extra`."""
+def _tasks_of(paths) -> list[str]:
+    """The tasks the datasets hold (each file's /meta task): the vocabulary a policy trained on them reads."""
+    import h5py
+
+    out = []
+    for p in paths:
+        with h5py.File(p, "r") as f:
+            out.append(str(f["meta"].attrs["task"]))
+    return out
+
+
+def task_vocabulary(extra: list[str], tasks: list[str] | None = None) -> tuple[str, ...]:
+    """Every word of the instructions of `tasks` (default: every registered task), for
+    generalisation to unseen phrasings of the same vocabulary, and of `extra`."""
     texts = list(extra)
-    for cls in TASKS.values():
-        task = cls(obstacles=True)
+    for name in sorted(TASKS) if tasks is None else sorted(set(tasks)):
+        task = TASKS[name](obstacles=True)
         for seed in range(20):
             ins = task.instructions(task.sample_layout(np.random.default_rng(seed)))
             texts += list(ins.plain + ins.vague)
@@ -96,7 +107,7 @@ def _full_stage(cfg: TrainConfig) -> StageRun:
         policy, ema, state, optim = _resume(out)
         step0, log = int(state.get("step", 0)), state.get("log", [])
     else:
-        vocab = task_vocabulary(list(probe.instruction.values()))
+        vocab = task_vocabulary(list(probe.instruction.values()), _tasks_of(cfg.data))
         if label not in probe.cameras:
             raise UserInputError(f"the chain's camera {label!r} is not among the trained cameras {probe.cameras}")
         w, h = (int(v) for v in probe.image_wh)

@@ -168,3 +168,17 @@ class PlannerExpert:
             value=gap, threshold=HOLD_TOLERANCE, unit="m", margin=HOLD_TOLERANCE - gap))
         self.executor.hold(GRIPPER_WIDTH_MAX, cfg.release_time)
         self.detach()
+        if goal.retreat > 0:
+            self.retreat(goal)
+
+    def retreat(self, goal: PickPlace) -> None:
+        """Straight up by `goal.retreat` from the object just set down (it ignored, as on the lift)."""
+        self.sync_world()
+        T = self.env.tcp_pose()
+        T[2, 3] += goal.retreat
+        near = self.cfg.near_query(goal.obj)
+        sol = self.solver.straight(T, self.env.q, near, "the straight retreat collides")
+        self.solver.check(f"retreat[{goal.obj}]", T, sol.q, sol.reason, sol.error)
+        if sol.q is None:
+            raise EpisodeAborted(FailureCategory.IK_FAILED)
+        self.executor.straight(sol.q, f"retreat[{goal.obj}]", near, gripper=GRIPPER_WIDTH_MAX)

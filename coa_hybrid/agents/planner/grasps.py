@@ -12,13 +12,20 @@ from coa_hybrid.agents.planner.config import DIRECT_CONE, DIRECT_NUDGE, ExpertCo
 from coa_hybrid.agents.planner.solver import PoseSolver
 from coa_hybrid.errors import EpisodeAborted
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
-from coa_hybrid.sim.scene import TABLE_TOP_Z
+from coa_hybrid.constants import GRIPPER_WIDTH_MAX
+from coa_hybrid.sim.scene import TABLE_TOP_Z, mirror_shapes
 from coa_hybrid.tasks.base import PickPlace
 from planners.collision import CollisionQuery
 from planners.grasp import GraspPose, face_yaws, grasp_poses, search_grasps
 from planners.ik import PoseSolution
 from planners.poses import home_yaw, natural_yaw, tcp_yaw, top_down_pose
 from robots.limits import FRANKA_LIMITS
+
+#: the wrist yaws a release tries, in quarter turns from the natural one
+RELEASE_TURNS = (0, 1, -1, 2, 0.5, -0.5, 1.5, -1.5)
+#: the widest an object may be across the closing fingers for a grasp at that yaw [m] (the open
+#: hand less 5 mm a side)
+FIT_WIDTH = GRIPPER_WIDTH_MAX - 0.01
 
 
 class GraspPlan(NamedTuple):
@@ -62,6 +69,23 @@ class Grasps:
         R = self.robot.data.xmat[self.robot.model.body(obj).id].reshape(3, 3)
         return float(np.arctan2(R[1, 0], R[0, 0]))
 
+    def closing_width(self, obj: str, grasp_xyz: np.ndarray, yaw: float) -> float:
+        """How wide obj is [m] along the direction the fingers close in at this TCP yaw (its shapes
+        in the simulator, projected)."""
+        d = top_down_pose(grasp_xyz, yaw)[:3, 1]
+        lo, hi = np.inf, -np.inf
+        for s in mirror_shapes(self.robot.model, self.robot.data, {obj}):
+            R, c = s.T_world_shape[:3, :3], float(s.T_world_shape[:3, 3] @ d)
+            local = R.T @ d
+            if s.kind == "box":
+                e = float(np.abs(local) @ np.asarray(s.size))
+            elif s.kind == "ellipsoid":
+                e = float(np.sqrt(np.sum((local * np.asarray(s.size)) ** 2)))
+            else:  # sphere, cylinder, capsule: the radius across (upright ones)
+                e = float(s.size[0])
+            lo, hi = min(lo, c - e), max(hi, c + e)
+        return hi - lo
+
     def wrist_near_stop(self, plan: GraspPlan) -> str | None:
         """Why `plan` breaks `wrist_margin` (joint 7 within it of a stop), or None."""
         m = self.cfg.wrist_margin
@@ -87,7 +111,9 @@ class Grasps:
         joint 7 near its stop is kept only if none of the others works."""
         env, solver = self.robot, self.solver
         nat = self.natural_yaw(grasp_xyz)
-        yaws = face_yaws(self.object_yaw(obj), nat) if yaws is None else list(yaws)
+        if yaws is None:  # the face yaws whose closing width the open hand spans (all, if none does)
+            yaws = face_yaws(self.object_yaw(obj), nat)
+            yaws = [y for y in yaws if self.closing_width(obj, grasp_xyz, y) <= FIT_WIDTH] or yaws
         stages = (
             lambda pose, _: solver.solve(pose.pre, env.q, self.cfg.transit_query()),
             lambda pose, q: solver.straight(pose.grasp, q, near, "the straight approach collides"),
@@ -153,15 +179,16 @@ class Grasps:
         return self.release_at(self.release_point(goal), goal.obj)
 
     def release_at(self, p: np.ndarray, obj: str) -> np.ndarray:
-        """IK for the TCP opening at p (3,) [m]: the natural yaw, else the other three wrist yaws."""
+        """IK for the TCP opening at p (3,) [m]: the natural yaw, else the other three wrist yaws, else
+        the four halfway between (a hand setting an object down among others may need them)."""
         nat = self.natural_yaw(p)
         sol = PoseSolution(None, "", float("nan"))
-        for k in (0, 1, -1, 2):
+        for k in RELEASE_TURNS:
             T = top_down_pose(p, nat + k * np.pi / 2)
             sol = self.solver.solve(T, self.robot.q, self.cfg.transit_query())
             if sol.q is not None:
                 self.solver.check(f"release[{obj}]", T, sol.q,
-                                  f"wrist yaw {90 * k:+d} deg from natural: {sol.reason}", 0.0)
+                                  f"wrist yaw {90 * k:+.0f} deg from natural: {sol.reason}", 0.0)
                 return sol.q
         self.solver.check(f"release[{obj}]", top_down_pose(p, nat), None, sol.reason, sol.error)
         raise EpisodeAborted(FailureCategory.IK_FAILED)
