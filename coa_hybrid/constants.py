@@ -44,6 +44,12 @@ PREDICTED_CHAIN_SALT = 0xC4A1
 
 #: Observation keys per camera.
 RGB, DEPTH, SEG = "rgb", "depth", "seg"
+
+
+def cameras_of(obs_keys) -> list[str]:
+    """The cameras an observation group records (its `<camera>_rgb` keys), sorted."""
+    return sorted(k[: -len("_rgb")] for k in obs_keys if k.endswith("_rgb"))
+
 #: Finger opening after closing above which something is between the fingers [m].
 GRASP_MIN_WIDTH = 0.004
 

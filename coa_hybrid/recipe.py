@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from coa_hybrid.errors import UserInputError
+from models.checkpoint import file_sha256, weights_sha256
 
 KINDS = ("dataset", "train", "evaluate")
 #: the command each kind of step runs
@@ -147,18 +148,10 @@ def _flags(section: dict[str, Any], skip: tuple[str, ...], where: str) -> list[s
     return out
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _output_hash(step: Step) -> str:
     if step.kind == "dataset":
-        return _sha256(step.out)
-    return _sha256(step.out / ("model.safetensors" if step.kind == "train" else "ablation.json"))
+        return file_sha256(step.out)
+    return weights_sha256(step.out) if step.kind == "train" else file_sha256(step.out / "ablation.json")
 
 
 def _started(step: Step) -> bool:

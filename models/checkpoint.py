@@ -50,13 +50,18 @@ def save_checkpoint(folder: Path, policy: CoAPolicy, *, extra: dict | None = Non
     return folder
 
 
-def weights_sha256(folder: Path) -> str:
-    """The SHA-256 of a checkpoint's weights file (what reports and derived checkpoints cite)."""
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file, read in 1 MiB blocks."""
     h = hashlib.sha256()
-    with open(Path(folder) / WEIGHTS, "rb") as f:
+    with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def weights_sha256(folder: Path) -> str:
+    """The SHA-256 of a checkpoint's weights file (what reports and derived checkpoints cite)."""
+    return file_sha256(Path(folder) / WEIGHTS)
 
 
 def restore_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:

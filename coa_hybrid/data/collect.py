@@ -20,12 +20,10 @@ from coa_hybrid.data.recorder import LABEL_CAMERA, POLICY_CAMERAS, DemoRecorder,
 from coa_hybrid.data.store import EXPERT_ATTRS, demo_names, open_for_collection, update_stats, write_demo
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.backends import check_backend, imap_unordered
-from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
+from coa_hybrid.evaluation.runner import (RunConfig, environment_info, git_sha, release_worker, run_episode,
+                                          worker_context, worker_policy)
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import load_policy
-from coa_hybrid.sim.env import EnvConfig, Environment
-from coa_hybrid.tasks import make_task
-from robots.pinocchio_panda import load_pinocchio_panda
 
 #: [m] the TCP heights `--travel-height` may take: above the release pose and the pot's foliage
 #: (CleanTrash), within the Panda's comfortable reach over the table
@@ -113,21 +111,17 @@ def _same_expert(f, cfg: CollectConfig) -> None:
                                      "into another --out")
 
 
-#: what a process keeps between the attempts it runs: the environment, the Panda, the policy
-_WORKER: dict = {}
+def _policy(cfg: CollectConfig):
+    """The DAgger policy (None for planner demos), loaded once a process."""
+    return None if cfg.policy is None else worker_policy(("dagger", cfg.policy), lambda: load_policy(cfg.policy))
 
 
 def _attempt(job: tuple) -> tuple[int, dict | None, dict | None]:
     """One episode of a collection in whichever process the backend chose: (seed, the demo's arrays
     and attributes, or None twice when the episode is not kept)."""
     cfg, seed = job
-    if _WORKER.get("cfg") != (cfg.task, cfg.obstacles, cfg.policy):
-        _release()
-        _WORKER.update(cfg=(cfg.task, cfg.obstacles, cfg.policy), task=make_task(cfg.task, obstacles=cfg.obstacles),
-                       panda=load_pinocchio_panda(), info=environment_info(), sha=git_sha(),
-                       policy=load_policy(cfg.policy) if cfg.policy is not None else None)
-        _WORKER["env"] = Environment(_WORKER["task"], EnvConfig())
-    env, task, policy = _WORKER["env"], _WORKER["task"], _WORKER["policy"]
+    ctx = worker_context(cfg.task, cfg.obstacles)
+    env, policy = ctx["env"], _policy(cfg)
     run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, expert=cfg.expert,
                         mode=DAGGER if cfg.policy else "planner", dagger=cfg.dagger, decoding=cfg.decoding)
     recorders: list[DemoRecorder] = []
@@ -136,7 +130,7 @@ def _attempt(job: tuple) -> tuple[int, dict | None, dict | None]:
         recorders.append(DemoRecorder(e, cfg.record, from_start=cfg.policy is None))
         return recorders[-1]
 
-    report = run_episode(env, seed, run_cfg, panda=_WORKER["panda"], sha=_WORKER["sha"], env_info=_WORKER["info"],
+    report = run_episode(env, seed, run_cfg, panda=ctx["panda"], sha=ctx["sha"], env_info=ctx["info"],
                          observers=[make], policy=policy)
     rec = recorders[0]
     if not (keep_demo(report) and rec.arrays is not None and (cfg.policy is None or len(rec.steps) >= MIN_DAGGER_STEPS)):
@@ -146,17 +140,11 @@ def _attempt(job: tuple) -> tuple[int, dict | None, dict | None]:
         "handover_reason": report["execution"]["handover"]["reason"]}
     cams = {f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}
     return seed, rec.arrays, {
-        "task": cfg.task, "variant": task.variant, "obstacles": cfg.obstacles, "seed": seed,
+        "task": cfg.task, "variant": env.task.variant, "obstacles": cfg.obstacles, "seed": seed,
         "instruction": report["run"]["instruction"], "success": True, "label_camera": LABEL_CAMERA,
         "record_every": cfg.record.record_every, "control_dt": env.config.control_dt,
         **{k: getattr(cfg.expert, k) for k in EXPERT_ATTRS},
         "report": json.dumps(report), **cams, **dagger}
-
-
-def _release() -> None:
-    if "env" in _WORKER:
-        _WORKER["env"].close()
-    _WORKER.clear()
 
 
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:
@@ -173,8 +161,8 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
         seed = int(meta["next_seed"]) if int(meta["next_seed"]) >= 0 else cfg.seed
         attempted, rejected = int(meta["attempted"]), int(meta["rejected"])
         cap = (4 if cfg.policy else 2) * cfg.episodes + 10
-        if cfg.policy is not None:
-            load_policy(cfg.policy)  # a checkpoint that does not load: an error before anything runs
+        release_worker()
+        _policy(cfg)  # a checkpoint that does not load: an error before anything runs
         bar = tqdm(total=cfg.episodes, initial=done, desc=f"collect {cfg.task}", unit="demo", disable=cfg.quiet,
                    dynamic_ncols=True)
         while done < cfg.episodes and attempted < cap:
@@ -204,7 +192,7 @@ def collect(cfg: CollectConfig, *, command: str = "") -> dict:
                     results.close()  # stops the workers still running
                     break
         bar.close()
-        _release()
+        release_worker()
         update_stats(f)
     finally:
         f.close()

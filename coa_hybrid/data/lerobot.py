@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from coa_hybrid.constants import cameras_of
 from coa_hybrid.errors import UserInputError
 
 CODEBASE_VERSION = "v3.0"
@@ -79,7 +80,7 @@ def _names() -> dict[str, list[str]]:
 
 def _columns(demo) -> dict[str, np.ndarray]:
     """One demo's frame features (LeRobot name -> (T, ...) array), videos excluded."""
-    cams = _cameras(demo)
+    cams = cameras_of(demo["obs"])
     cols = {STATE: demo["obs/proprio"][()], ACTION: demo["actions"][()]}
     for c in cams:
         cols[f"observation.depth.{c}"] = demo[f"obs/{c}_depth"][()]
@@ -89,10 +90,6 @@ def _columns(demo) -> dict[str, np.ndarray]:
     for k in LABEL_TEXTS:
         cols[f"affordance.{k}"] = demo[f"affordance/{k}"].asstr()[()].astype(object)
     return cols
-
-
-def _cameras(demo) -> list[str]:
-    return sorted(k[: -len("_rgb")] for k in demo["obs"] if k.endswith("_rgb"))
 
 
 def _feature(name: str, x: np.ndarray) -> dict[str, Any]:
@@ -272,7 +269,7 @@ def _export(f, names: list[str], root: Path, fps: int, libs, tqdm, progress: boo
     if not names:
         raise UserInputError(f"{f.filename} holds no complete demo; nothing to export")
     first = f["data"][names[0]]
-    cams = _cameras(first)
+    cams = cameras_of(first["obs"])
     h, w = first[f"obs/{cams[0]}_rgb"].shape[1:3]
     data = _Rolling(root, DATA_PATH, DATA_FILE_MB)
     videos = {c: _Rolling(root, VIDEO_PATH, VIDEO_FILE_MB, video_key=_video_key(c)) for c in cams}
@@ -387,7 +384,7 @@ def _numpy(column, shape: list[int]) -> np.ndarray:
     if str(column.type) == "string":
         return np.array(column.to_pylist(), dtype=object)
     flat = column.combine_chunks()
-    while hasattr(flat, "flatten") and not isinstance(flat, type(None)) and str(flat.type).startswith(("list", "fixed")):
+    while str(flat.type).startswith(("list", "fixed_size_list")):  # nested lists down to the values
         flat = flat.flatten()
     x = flat.to_numpy(zero_copy_only=False)
     return x.reshape(len(column), *shape) if shape != [1] else x
@@ -471,7 +468,7 @@ def _episode_arrays(root: Path, info: dict, ep: dict, av, pq) -> dict[str, Any]:
 def _foreign_attrs(task: str, obstacles: bool, ep: dict, arrays: dict) -> dict[str, Any]:
     from coa_hybrid.constants import CONTROL_DT
 
-    cams = sorted(k[: -len("_rgb")] for k in arrays["obs"] if k.endswith("_rgb"))
+    cams = cameras_of(arrays["obs"])
     return {"task": task, "variant": "default", "obstacles": obstacles, "seed": -1,
             "instruction": str(ep["tasks"][0]), "success": True, "label_camera": cams[0],
             "record_every": int(round(0.1 / CONTROL_DT)), "control_dt": CONTROL_DT}

@@ -27,6 +27,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from coa_hybrid.constants import cameras_of
 from coa_hybrid.errors import UserInputError
 
 SCHEMA_VERSION = 1
@@ -187,7 +188,7 @@ def dataset_info(path: Path) -> dict[str, Any]:
             np.zeros((0, 4), bool)
         meta = dict(f["meta"].attrs)
         first = f["data"][names[0]] if names else None
-        cameras = sorted(k[: -len("_rgb")] for k in first["obs"] if k.endswith("_rgb")) if first is not None else []
+        cameras = cameras_of(first["obs"]) if first is not None else []
         image = list(first["obs"][f"{cameras[0]}_rgb"].shape[1:3]) if cameras else []
         return {
             "path": str(path),

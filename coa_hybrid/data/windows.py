@@ -40,7 +40,7 @@ from coa_hybrid.affordances.overlay import draw_chain
 from coa_hybrid.affordances.tensors import chain_fields, chain_to_pixels
 from coa_hybrid.affordances.text import parse
 from coa_hybrid.affordances.types import AffordanceChain
-from coa_hybrid.constants import PREDICTED_CHAIN_SALT
+from coa_hybrid.constants import PREDICTED_CHAIN_SALT, cameras_of
 from coa_hybrid.data.store import demo_names, open_dataset
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.policy import action_space
@@ -251,7 +251,7 @@ class DemoWindows(Dataset):
                 raise UserInputError(f"{', '.join(map(str, self.paths))} hold no demos")
             groups = {k: files[k[0]]["data"][k[1]] for k in keys}
             first = groups[keys[0]]
-            have = {k[: -len("_rgb")] for k in first["obs"] if k.endswith("_rgb")}
+            have = set(cameras_of(first["obs"]))
             missing = [c for c in self.cameras if c not in have]
             if missing:
                 raise UserInputError(f"cameras {missing} not in the dataset; it has {sorted(have)}")

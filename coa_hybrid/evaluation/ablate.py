@@ -30,7 +30,7 @@ from coa_hybrid.sim.noise import DEPTH_NOISES
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.backends import check_backend, imap_unordered
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
-from coa_hybrid.evaluation.runner import check_episodes
+from coa_hybrid.evaluation.runner import check_episodes, release_worker
 from coa_hybrid.evaluation.summary import SEGMENT_FIELDS, write_summary
 from coa_hybrid.report import write_json, write_text
 
@@ -98,37 +98,25 @@ class AblateConfig:
 
 
 # ---- the workers ---------------------------------------------------------------------------------
-_CACHE: dict = {}
-
-
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
     row, mode, variant, world, seed, ckpt, task, obstacles, time_limit, decoding, depth_noise = job
     from coa_hybrid.policy.loading import load_policy
-    from coa_hybrid.sim.env import EnvConfig, Environment
-    from coa_hybrid.evaluation.runner import RunConfig, environment_info, git_sha, run_episode
-    from coa_hybrid.tasks import make_task
-    from robots.pinocchio_panda import load_pinocchio_panda
+    from coa_hybrid.evaluation.runner import RunConfig, run_episode, worker_context, worker_policy
 
-    if "env" not in _CACHE:
-        _CACHE["env"] = Environment(make_task(task, obstacles=obstacles), EnvConfig())
-        _CACHE["panda"] = load_pinocchio_panda()
-        _CACHE["sha"], _CACHE["info"] = git_sha(), environment_info()
-    policy = None
-    if ckpt is not None:
-        key = (ckpt, variant)
-        if key not in _CACHE:
-            lp = load_policy(Path(ckpt))
-            if variant == "noselect":
-                lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
-            _CACHE[key] = lp
-        policy = _CACHE[key]
+    def load():
+        lp = load_policy(Path(ckpt))
+        if variant == "noselect":
+            lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
+        return lp
+
+    ctx = worker_context(task, obstacles)
+    policy = None if ckpt is None else worker_policy(("ablate", ckpt, variant), load)
     cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit,
                     decoding=decoding if MODES[mode].policy else None,
                     world=world, depth_noise=depth_noise)
     t0 = time.perf_counter()
-    rep = run_episode(_CACHE["env"], seed, cfg, panda=_CACHE["panda"], sha=_CACHE["sha"], env_info=_CACHE["info"],
-                      policy=policy)
+    rep = run_episode(ctx["env"], seed, cfg, panda=ctx["panda"], sha=ctx["sha"], env_info=ctx["info"], policy=policy)
     rep["run"]["variant_ablation"] = variant
     return row, rep, time.perf_counter() - t0
 
@@ -137,6 +125,7 @@ def _run_jobs(cfg: AblateConfig, jobs: list[tuple], write) -> dict[int, float]:
     """Run the jobs on the config's backend; `write(row, report)` as each finishes. Each row's wall time [s]."""
     walls: dict[int, float] = {}
     bar = tqdm(total=len(jobs), desc=f"ablate {cfg.task}", unit="ep", disable=cfg.quiet, dynamic_ncols=True)
+    release_worker()  # nothing kept from an earlier command of this process
     try:
         for row, rep, wall in imap_unordered(_episode, jobs, backend=cfg.backend, workers=cfg.workers,
                                              address=cfg.address):
@@ -145,6 +134,7 @@ def _run_jobs(cfg: AblateConfig, jobs: list[tuple], write) -> dict[int, float]:
             bar.update(1)
     finally:
         bar.close()
+        release_worker()
     return walls
 
 

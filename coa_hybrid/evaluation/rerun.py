@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from coa_hybrid.affordances.overlay import ALT_COLOURS, COLOURS
+from coa_hybrid.constants import cameras_of
 from coa_hybrid.affordances.types import AffordanceChain
 from coa_hybrid.errors import UserInputError
 
@@ -283,7 +284,7 @@ def log_demo(path: Path, arrays: dict[str, Any], attrs: dict[str, Any], name: st
 
     rr = _rr()
     obs, aff = arrays["obs"], arrays["affordance"]
-    cams = sorted(k[: -len("_rgb")] for k in obs if k.endswith("_rgb"))
+    cams = cameras_of(obs)
     rec = open_recording(path, name, tuple(cams), rows=("robot",))
     label = str(attrs.get("label_camera", cams[0]))
     dt = float(attrs.get("control_dt", 0.02)) * int(attrs.get("record_every", EVERY))

@@ -367,38 +367,53 @@ def _rerun_observer(cfg: RunConfig, index: int, seed: int, made: list) -> Observ
     return lambda e: made.append(RerunRecorder(e, path, label=f"{cfg.task}-{cfg.mode}-seed{seed}")) or made[-1]
 
 
-#: what a process keeps between the episodes it runs: the environment, the Panda, the policy
+#: what a process keeps between the episodes it runs, whichever command sent them (`run`,
+#: `collect`, `ablate`; in this process or a worker): the environment of one task and obstacles
+#: setting, the Panda, the provenance, the policies loaded (by the caller's key)
 _WORKER: dict[str, Any] = {}
+
+
+def worker_context(task: str, obstacles: bool) -> dict[str, Any]:
+    """This process's `env` (for `task`, made anew when another task ran before), `panda`, `sha`, `info`."""
+    if _WORKER.get("key") != (task, obstacles):
+        if "env" in _WORKER:
+            _WORKER["env"].close()
+        _WORKER.update(key=(task, obstacles), env=Environment(make_task(task, obstacles=obstacles), EnvConfig()))
+    if "panda" not in _WORKER:
+        _WORKER.update(panda=load_pinocchio_panda(), sha=git_sha(), info=environment_info())
+    return _WORKER
+
+
+def worker_policy(key: tuple, load: Callable[[], LoadedPolicy | None]) -> LoadedPolicy | None:
+    """The policy this process loaded under `key`, loaded by `load()` the first time."""
+    policies = _WORKER.setdefault("policies", {})
+    if key not in policies:
+        policies[key] = load()
+    return policies[key]
+
+
+def release_worker() -> None:
+    """Forget what this process kept (each command starts and ends with it)."""
+    if "env" in _WORKER:
+        _WORKER["env"].close()
+    _WORKER.clear()
 
 
 def _episode_job(job: tuple[RunConfig, Path, int, int]) -> tuple[int, dict[str, Any], float]:
     """One episode of a run, in whichever process the backend chose: (index, report, wall seconds)."""
     cfg, out, i, seed = job
-    if _WORKER.get("key") != (cfg.task, cfg.obstacles):
-        if "env" in _WORKER:
-            _WORKER["env"].close()
-        _WORKER.update(key=(cfg.task, cfg.obstacles), env=Environment(make_task(cfg.task, obstacles=cfg.obstacles),
-                                                                      EnvConfig()),
-                       panda=load_pinocchio_panda(), sha=git_sha(), info=environment_info())
-    if _WORKER.get("policy_of") != (cfg.mode, cfg.checkpoint):
-        _WORKER.update(policy_of=(cfg.mode, cfg.checkpoint), policy=_load_run_policy(cfg))
-    policy = _WORKER["policy"]
+    ctx = worker_context(cfg.task, cfg.obstacles)
+    policy = worker_policy((cfg.mode, cfg.checkpoint), lambda: _load_run_policy(cfg))
     t0 = time.perf_counter()
     observers = [_video_observer(cfg, policy, out / f"episode_{i:04d}.mp4", seed)] if cfg.video else []
     recordings: list = []
     if cfg.rerun is not None:
         observers.append(_rerun_observer(cfg, i, seed, recordings))
-    rep = run_episode(_WORKER["env"], seed, cfg, panda=_WORKER["panda"], sha=_WORKER["sha"], env_info=_WORKER["info"],
+    rep = run_episode(ctx["env"], seed, cfg, panda=ctx["panda"], sha=ctx["sha"], env_info=ctx["info"],
                       observers=observers, policy=policy)
     for r in recordings:
         r.close(rep)
     return i, rep, time.perf_counter() - t0
-
-
-def _release() -> None:
-    if "env" in _WORKER:
-        _WORKER["env"].close()
-    _WORKER.clear()
 
 
 def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
@@ -409,10 +424,10 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
     by this process (`RunDirectory`); `cfg.resume` runs only the episodes it lacks. Interrupted
     (SIGINT, or SIGTERM as the command line maps it), the summary is written over the episodes
     finished, marked `interrupted`, before the interruption goes on."""
-    _release()
+    release_worker()
     # a missing checkpoint or a decoding it refuses: an error before anything runs (this process's
     # episodes then use this policy)
-    _WORKER.update(policy_of=(cfg.mode, cfg.checkpoint), policy=_load_run_policy(cfg))
+    worker_policy((cfg.mode, cfg.checkpoint), lambda: _load_run_policy(cfg))
     out = Path(cfg.out if cfg.out is not None else _default_out(cfg))
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     with RunDirectory(out, settings_json(cfg), resume=cfg.resume) as rd:
@@ -446,6 +461,6 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
             raise
         finally:
             bar.close()
-            _release()
+            release_worker()
         result = summary()
     return out, result

@@ -69,12 +69,13 @@ class Grasps:
         R = self.robot.data.xmat[self.robot.model.body(obj).id].reshape(3, 3)
         return float(np.arctan2(R[1, 0], R[0, 0]))
 
-    def closing_width(self, obj: str, grasp_xyz: np.ndarray, yaw: float) -> float:
-        """How wide obj is [m] along the direction the fingers close in at this TCP yaw (its shapes
-        in the simulator, projected)."""
+    @staticmethod
+    def closing_width(shapes, grasp_xyz: np.ndarray, yaw: float) -> float:
+        """How wide an object (its `shapes`, planners.shapes.Shape) is [m] along the direction the
+        fingers close in at this TCP yaw."""
         d = top_down_pose(grasp_xyz, yaw)[:3, 1]
         lo, hi = np.inf, -np.inf
-        for s in mirror_shapes(self.robot.model, self.robot.data, {obj}):
+        for s in shapes:
             R, c = s.T_world_shape[:3, :3], float(s.T_world_shape[:3, 3] @ d)
             local = R.T @ d
             if s.kind == "box":
@@ -113,7 +114,8 @@ class Grasps:
         nat = self.natural_yaw(grasp_xyz)
         if yaws is None:  # the face yaws whose closing width the open hand spans (all, if none does)
             yaws = face_yaws(self.object_yaw(obj), nat)
-            yaws = [y for y in yaws if self.closing_width(obj, grasp_xyz, y) <= FIT_WIDTH] or yaws
+            shapes = mirror_shapes(env.model, env.data, {obj})
+            yaws = [y for y in yaws if self.closing_width(shapes, grasp_xyz, y) <= FIT_WIDTH] or yaws
         stages = (
             lambda pose, _: solver.solve(pose.pre, env.q, self.cfg.transit_query()),
             lambda pose, q: solver.straight(pose.grasp, q, near, "the straight approach collides"),
