@@ -90,10 +90,18 @@ def _backend_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --backend ray: a running Ray cluster (e.g. auto, ray://HOST:10001); default: a local Ray")
 
 
+def _variant_argument(p, note: str = "") -> None:
+    from coa_hybrid.sim.variants import VARIANTS
+
+    p.add_argument("--variant", default="default", choices=VARIANTS,
+                   help=f"the scene's visual variant{note}: {', '.join(VARIANTS)} (docs/tasks.md)")
+
+
 def _add_run(sub, modes: tuple[str, ...], tasks: list[str]) -> None:
     r = sub.add_parser("run", help="roll out episodes of a task and write safety reports")
     r.add_argument("--task", required=True, choices=tasks, help="task name (see `coa-hybrid tasks`)")
     r.add_argument("--obstacles", action="store_true", help="add the task's obstacles (CleanTrash: a flower pot)")
+    _variant_argument(r)
     r.add_argument("--mode", default=None, choices=modes,
                    help="how movement is produced (default: verified with the bundled checkpoint, else planner)")
     r.add_argument("--episodes", type=_positive_int, default=1, help="number of rollouts (default 1)")
@@ -123,6 +131,7 @@ def _add_collect(sub, tasks: list[str]) -> None:
     c = sub.add_parser("collect", help="record planner-only demonstrations with affordance labels (HDF5)")
     c.add_argument("--task", required=True, choices=tasks)
     c.add_argument("--obstacles", action="store_true")
+    _variant_argument(c)
     c.add_argument("--episodes", type=_positive_int, required=True, help="demos to keep (failed episodes are rejected)")
     c.add_argument("--seed", type=_seed, default=0, help="first seed (a resumed file continues where it stopped)")
     c.add_argument("--out", type=Path, required=True, help="HDF5 file, e.g. data/cleantrash.h5 (resumed if it exists)")
@@ -176,6 +185,7 @@ def _add_dataset_and_show(sub, tasks: list[str]) -> None:
     src.add_argument("--task", choices=tasks, help="roll out this task live instead")
     s.add_argument("--demo", type=_seed, default=0, help="demo index in --data (default 0)")
     s.add_argument("--obstacles", action="store_true", help="with --task")
+    _variant_argument(s, " (with --task)")
     s.add_argument("--seed", type=_seed, default=0, help="with --task")
     s.add_argument("--out", type=Path, default=None, help="folder for step_XXXX.png (and overlay.mp4)")
     s.add_argument("--rerun", type=Path, default=None, metavar="FILE.rrd",
@@ -234,6 +244,7 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     a = sub.add_parser("ablate", help="every mode (and variant) on the same seeds: table, paired tests, plot")
     a.add_argument("--task", required=True, choices=tasks, help="task name (see `coa-hybrid tasks`)")
     a.add_argument("--obstacles", action="store_true")
+    _variant_argument(a, " (the policies' are --variants)")
     a.add_argument("--episodes", type=_positive_int, required=True)
     a.add_argument("--seed", type=_seed, default=0)
     a.add_argument("--out", type=Path, default=None, help="output directory (default runs/ablate-<task>-<time>)")

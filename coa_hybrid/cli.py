@@ -20,13 +20,14 @@ from coa_hybrid.errors import ConfigError, UserInputError
 def _cmd_run(args: argparse.Namespace) -> int:
     from coa_hybrid.evaluation.runner import RunConfig, default_mode, run
 
-    cfg = RunConfig(task=args.task, obstacles=args.obstacles, mode=args.mode or default_mode(), episodes=args.episodes,
+    cfg = RunConfig(task=args.task, obstacles=args.obstacles, variant=args.variant, mode=args.mode or default_mode(), episodes=args.episodes,
                     seed=args.seed, out=args.out, video=args.video, rerun=args.rerun, quiet=args.quiet, instruction=args.instruction,
                     checkpoint=args.checkpoint, time_limit=args.time_limit, decoding=_decoding(args), world=args.world,
                     depth_noise=args.depth_noise, resume=args.resume, workers=args.workers,
                     backend=args.backend, address=args.address)
     out, s = run(cfg)
-    print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}]: "
+    print(f"{s['task']} [{s['mode']}{', obstacles' if s['obstacles'] else ''}"
+          f"{', variant ' + s['variant'] if 'variant' in s else ''}]: "
           f"success {s['successes']}/{s['episodes']} ({s['success_rate']:.0%}), "
           f"collisions {s['collision_episodes']}, disturbed {s['disturbed_episodes']}, "
           f"limit violations {s['violation_episodes']}"
@@ -38,7 +39,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_ablate(args: argparse.Namespace) -> int:
     from coa_hybrid.evaluation.ablate import AblateConfig, ablate
 
-    cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, seed=args.seed, out=args.out,
+    cfg = AblateConfig(task=args.task, episodes=args.episodes, obstacles=args.obstacles, scene_variant=args.variant,
+                       seed=args.seed, out=args.out,
                        workers=args.workers, modes=args.modes, variants=args.variants, checkpoint=args.checkpoint,
                        checkpoint_dir=args.checkpoint_dir, quiet=args.quiet, time_limit=args.time_limit,
                        decoding=_decoding(args), worlds=args.worlds, depth_noise=args.depth_noise,
@@ -64,7 +66,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     dagger = DaggerConfig(miss_handover=args.miss_handover, approach_handover=args.approach_handover,
                           **_given(args, handover_max="handover_max", handover_min="handover_min",
                                    stop_margin="stop_margin"))
-    cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles,
+    cfg = CollectConfig(task=args.task, out=args.out, episodes=args.episodes, obstacles=args.obstacles, variant=args.variant,
                         seed=args.seed, quiet=args.quiet, expert=expert, policy=args.dagger, dagger=dagger,
                         decoding=_decoding(args), workers=args.workers, backend=args.backend, address=args.address)
     r = collect(cfg, command=" ".join(["coa-hybrid", *args.argv]))
@@ -107,7 +109,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
     if args.data is not None:
         arrays, attrs = read_demo(args.data, args.demo)
     else:
-        arrays, attrs = live_demo(args.task, args.obstacles, args.seed)
+        arrays, attrs = live_demo(args.task, args.obstacles, args.seed, args.variant)
     if args.out is not None:
         rgb, texts, camera = label_view(arrays, attrs)
         written = write_overlays(overlay_frames(rgb, texts, camera=camera), args.out, every=args.every,
@@ -182,9 +184,13 @@ def _cmd_recipe(args: argparse.Namespace) -> int:
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from coa_hybrid.tasks import TASKS
 
+    import numpy as np
+
     for name in sorted(TASKS):
-        cls = TASKS[name]
-        print(f"{name:12s} variants: {', '.join(cls.variants):20s} {cls.description}")
+        task = TASKS[name]()
+        forms = task.instructions(task.sample_layout(np.random.default_rng(0)))
+        print(f"{name}: {task.description}\n  variants: {', '.join(task.variants)}\n"
+              f"  plain instructions: {' | '.join(forms.plain)}\n  vague instructions: {' | '.join(forms.vague)}")
     return 0
 
 

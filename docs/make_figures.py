@@ -35,7 +35,8 @@ def main(seed: int = 2) -> None:
     imageio.imwrite(OUT / "cameras.png", np.hstack(views))
     env.close()
     affordance_figure(seed)
-    print(f"wrote {OUT / 'rollout.png'}, {OUT / 'cameras.png'} and {OUT / 'affordances.png'}")
+    tasks_figure(seed)
+    print(f"wrote {OUT / 'rollout.png'}, {OUT / 'cameras.png'}, {OUT / 'affordances.png'} and {OUT / 'tasks.png'}")
     if (BUNDLED_CHECKPOINT / "model.safetensors").exists():
         verified_figure(seed)
         learned_figure((1000, 1001, 1002, 1003))
@@ -187,6 +188,24 @@ def affordance_figure(seed: int) -> None:
         caption(big, kind if kind != "chain" else "the chain at step 0")
         panels.append(big)
     imageio.imwrite(OUT / "affordances.png", np.hstack(panels))
+
+
+def tasks_figure(seed: int) -> None:
+    """Every task (a row) in every scene variant (a column), the front camera at reset."""
+    from coa_hybrid.affordances.overlay import caption
+    from coa_hybrid.sim.variants import VARIANTS
+    from coa_hybrid.tasks import TASKS
+
+    rows = []
+    for name in sorted(TASKS):
+        row = []
+        for variant in VARIANTS:
+            env = Environment(make_task(name, obstacles=True, variant=variant))
+            env.reset(seed)
+            row.append(caption(env.render("front", width=320, height=240).rgb.copy(), f"{name}, {variant}"))
+            env.close()
+        rows.append(np.hstack(row))
+    imageio.imwrite(OUT / "tasks.png", np.vstack(rows))
 
 
 if __name__ == "__main__":

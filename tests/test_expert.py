@@ -122,3 +122,36 @@ def test_wrist_margin_keeps_joint_7_off_its_stops(env, panda):
     assert q7.min() >= L.q_min[6] + 0.6 and q7.max() <= L.q_max[6] - 0.6
     passed = [c for c in rep["checks"] if c["id"].startswith("ik[pregrasp[") and "passed over" in c["message"]]
     assert passed and all(c["status"] == "pass" for c in passed)
+
+
+def test_a_set_down_keeps_the_grasp_tilt_and_a_drop_opens_upright(panda):
+    """A loaf grasped 30 degrees tilted (the upright hand blocked) and set down upright would land
+    tilted into the plate: the set-down keeps the tilt; a drop into a bin opens upright."""
+    from coa_hybrid.agents.planner.grasps import Grasps
+    from coa_hybrid.tasks.base import PickPlace
+    from planners.ik import PoseSolution
+
+    asked = []
+
+    class Solver:  # records the poses asked for; the first is reachable
+        def __init__(self):
+            self.panda = panda
+
+        def solve(self, T, q, query):
+            asked.append(T)
+            return PoseSolution(np.zeros(7), "reachable", 0.0)
+
+        def check(self, *a):
+            pass
+
+    class Robot:
+        q = np.zeros(7)
+
+    grasps = Grasps(Robot(), SafetyReport(run={}), Solver(), ExpertConfig())
+    grasps.tilt = np.radians(30)
+    grasps.release_configuration(PickPlace("bread", (0.5, 0.2, 0.05), retreat=0.08))
+    grasps.release_configuration(PickPlace("trash_0", (0.5, 0.3, 0.25)))
+    set_down, drop = asked
+    assert np.degrees(np.arccos(-set_down[2, 2])) == pytest.approx(30)  # the fingers 30 deg off vertical
+    assert drop[2, 2] == pytest.approx(-1.0)
+    assert np.allclose(set_down[:3, 3], [0.5, 0.2, 0.05]) and np.allclose(drop[:3, 3], [0.5, 0.3, 0.25])

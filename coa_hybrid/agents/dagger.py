@@ -236,7 +236,7 @@ class DaggerAgent:
             return "self_motion"
         self.expert.sync_world()
         env = self.env
-        protected = set(env.task.protected(env.layout))  # the rest may be touched, as in the learned mode
+        protected = set(env.protected())  # the rest may be touched, as in the learned mode
         others = {s.name for s in mirror_shapes(env.model, env.data)} - protected
         watch = CollisionQuery(margin=self.hybrid.verifier.clearance, ignore=frozenset(others))
         if not self.filter.lookahead(env.commanded_q, self.policy.chunk_motion(acts), watch).ok:

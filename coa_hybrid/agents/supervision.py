@@ -280,7 +280,7 @@ class Supervisor:
     def left_behind(self, q: np.ndarray) -> frozenset[str]:
         """What the arm (or its held object) touches at q that a retreat straight up may leave
         unchecked: everything but the task's protected objects."""
-        protected = set(self.env.task.protected(self.env.layout))
+        protected = set(self.env.protected())
         return frozenset(b for _, b in self.world.check(q, CollisionQuery(margin=0.0), clearance=False).pairs
                          if b not in protected)
 

@@ -22,6 +22,7 @@ from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.backends import check_backend, imap_unordered
 from coa_hybrid.evaluation.runner import (RunConfig, environment_info, git_sha, release_worker, run_episode,
                                           worker_context, worker_policy)
+from coa_hybrid.sim.variants import check_variant
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.policy.loading import load_policy
 
@@ -44,6 +45,7 @@ class CollectConfig:
     out: Path
     episodes: int
     obstacles: bool = False
+    variant: str = "default"  # the scene variant (sim.variants.VARIANTS)
     seed: int = 0
     quiet: bool = False
     record: RecordConfig = RecordConfig()
@@ -57,6 +59,7 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         check_backend(self.backend, self.address, self.workers)
+        check_variant(self.variant)
         if self.decoding is not None and self.policy is None:
             raise ConfigError("--execute, --samples, --in-range and --track decode a policy: "
                               "they need --dagger CHECKPOINT")
@@ -120,9 +123,9 @@ def _attempt(job: tuple) -> tuple[int, dict | None, dict | None]:
     """One episode of a collection in whichever process the backend chose: (seed, the demo's arrays
     and attributes, or None twice when the episode is not kept)."""
     cfg, seed = job
-    ctx = worker_context(cfg.task, cfg.obstacles)
+    ctx = worker_context(cfg.task, cfg.obstacles, cfg.variant)
     env, policy = ctx["env"], _policy(cfg)
-    run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, quiet=True, expert=cfg.expert,
+    run_cfg = RunConfig(task=cfg.task, obstacles=cfg.obstacles, variant=cfg.variant, quiet=True, expert=cfg.expert,
                         mode=DAGGER if cfg.policy else "planner", dagger=cfg.dagger, decoding=cfg.decoding)
     recorders: list[DemoRecorder] = []
 
@@ -150,7 +153,7 @@ def _attempt(job: tuple) -> tuple[int, dict | None, dict | None]:
 def collect(cfg: CollectConfig, *, command: str = "") -> dict:
     """Run episodes until `cfg.episodes` demos are kept; resumes an existing file."""
     info, sha = environment_info(), git_sha()
-    f = open_for_collection(cfg.out, task=cfg.task, obstacles=cfg.obstacles, fingerprint={**info, "git_sha": sha},
+    f = open_for_collection(cfg.out, task=cfg.task, obstacles=cfg.obstacles, variant=cfg.variant, fingerprint={**info, "git_sha": sha},
                             command=command)
     t0 = time.perf_counter()
     try:

@@ -68,7 +68,7 @@ def write_overlays(frames: list[np.ndarray], out: Path, *, every: int = 10, vide
     return written
 
 
-def live_demo(task: str, obstacles: bool, seed: int) -> tuple[dict, dict]:
+def live_demo(task: str, obstacles: bool, seed: int, variant: str = "default") -> tuple[dict, dict]:
     """Roll out one planner-only episode and label it, as `collect` would: its arrays and attributes."""
     from coa_hybrid.data.recorder import LABEL_CAMERA, POLICY_CAMERAS, DemoRecorder
     from coa_hybrid.sim.env import Environment
@@ -76,11 +76,11 @@ def live_demo(task: str, obstacles: bool, seed: int) -> tuple[dict, dict]:
     from coa_hybrid.tasks import make_task
     from robots.pinocchio_panda import load_pinocchio_panda
 
-    env = Environment(make_task(task, obstacles=obstacles))
+    env = Environment(make_task(task, obstacles=obstacles, variant=variant))
     recs: list = []
-    run_episode(env, seed, RunConfig(task=task, obstacles=obstacles), panda=load_pinocchio_panda(), sha="live",
+    run_episode(env, seed, RunConfig(task=task, obstacles=obstacles, variant=variant), panda=load_pinocchio_panda(), sha="live",
                 env_info=environment_info(), observers=[lambda e: recs.append(DemoRecorder(e)) or recs[-1]])
-    attrs = {"task": task, "seed": seed, "label_camera": LABEL_CAMERA, "control_dt": env.config.control_dt,
+    attrs = {"task": task, "variant": variant, "seed": seed, "label_camera": LABEL_CAMERA, "control_dt": env.config.control_dt,
              "record_every": recs[0].cfg.record_every, **{f"{c}_K": env.camera(c).K for c in POLICY_CAMERAS}}
     env.close()
     return recs[0].arrays, attrs

@@ -44,8 +44,9 @@ def demo_names(f: h5py.File) -> list[str]:
 
 
 def open_for_collection(path: Path, *, task: str, obstacles: bool, fingerprint: dict[str, Any],
-                        command: str) -> h5py.File:
-    """Open (or create) a collection file; drop unfinished demos; refuse a file of another task."""
+                        command: str, variant: str = "default") -> h5py.File:
+    """Open (or create) a collection file; drop unfinished demos; refuse a file of another task
+    (or obstacles setting, or scene variant)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -54,13 +55,13 @@ def open_for_collection(path: Path, *, task: str, obstacles: bool, fingerprint: 
         raise UserInputError(f"cannot open {path} as an HDF5 dataset: {exc}") from None
     meta = f.require_group("meta")
     if "task" in meta.attrs:
-        have_task, have_obst = str(meta.attrs["task"]), bool(meta.attrs["obstacles"])
-        if have_task != task or have_obst != obstacles:
+        have = (str(meta.attrs["task"]), bool(meta.attrs["obstacles"]), str(meta.attrs.get("variant", "default")))
+        if have != (task, obstacles, variant):
             f.close()
-            raise UserInputError(f"{path} holds {have_task} (obstacles={have_obst}) demos; "
-                                 f"choose another --out to collect {task} (obstacles={obstacles})")
+            raise UserInputError(f"{path} holds {have[0]} (obstacles={have[1]}, variant {have[2]}) demos; "
+                                 f"choose another --out to collect {task} (obstacles={obstacles}, variant {variant})")
     else:
-        meta.attrs.update({"schema_version": SCHEMA_VERSION, "task": task, "obstacles": obstacles,
+        meta.attrs.update({"schema_version": SCHEMA_VERSION, "task": task, "obstacles": obstacles, "variant": variant,
                            "fingerprint": json.dumps(fingerprint, sort_keys=True), "command": command,
                            "next_seed": -1, "attempted": 0, "rejected": 0})
     data = f.require_group("data")
@@ -194,6 +195,7 @@ def dataset_info(path: Path) -> dict[str, Any]:
             "path": str(path),
             "task": meta.get("task"),
             "obstacles": bool(meta.get("obstacles")),
+            "variant": str(meta.get("variant", "default")),
             "demos": len(names),
             "steps": int(sum(lengths)),
             "mean_length": float(np.mean(lengths)) if lengths else 0.0,
@@ -215,7 +217,8 @@ def info_line(info: dict[str, Any]) -> str:
     cov = ", ".join(f"{k} {v:.0%}" for k, v in info["label_coverage"].items())
     expert = ", ".join(f"{k.replace('_', ' ')} {' / '.join('not recorded' if v is None else f'{v:g} {unit}' for v in vs)}"
                        for (k, vs), unit in zip(info["expert"].items(), ("m", "rad", "m", "rad")))
-    return (f"{info['path']}: {info['task']} (obstacles={info['obstacles']}), {info['demos']} demos, "
+    variant = "" if info["variant"] == "default" else f", variant {info['variant']}"
+    return (f"{info['path']}: {info['task']} (obstacles={info['obstacles']}{variant}), {info['demos']} demos, "
             f"{info['steps']} steps, mean length {info['mean_length']:.1f}, cameras {', '.join(info['cameras'])} "
             f"{'x'.join(map(str, info['image_hw']))}, {info['rejected']} of {info['attempted']} episodes rejected, "
             f"label coverage: {cov}, expert: {expert}, {info['file_mb']} MB")

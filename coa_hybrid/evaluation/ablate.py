@@ -27,6 +27,7 @@ from tqdm import tqdm
 from coa_hybrid.policy.decoding import Decoding
 from coa_hybrid.agents.modes import MODES, RUN_MODES, WORLDS
 from coa_hybrid.sim.noise import DEPTH_NOISES
+from coa_hybrid.sim.variants import check_variant
 from coa_hybrid.errors import ConfigError, UserInputError
 from coa_hybrid.evaluation.backends import check_backend, imap_unordered
 from coa_hybrid.evaluation.statistics import mcnemar_exact, movement_metrics, wilson_interval
@@ -45,6 +46,7 @@ class AblateConfig:
     seed: int = 0
     out: Path | None = None
     workers: int = 1
+    scene_variant: str = "default"  # the scene's (sim.variants.VARIANTS); `variants` are the policy's
     modes: tuple[str, ...] = ("planner", "learned", "verified")
     variants: tuple[str, ...] = ("coa",)
     checkpoint: Path | None = None  # the coa variant (default: the bundled checkpoint)
@@ -66,6 +68,7 @@ class AblateConfig:
         if self.depth_noise not in DEPTH_NOISES:
             raise ConfigError(f"unknown depth noise {self.depth_noise!r}; valid: {', '.join(DEPTH_NOISES)}")
         check_episodes(self.seed, self.episodes, self.time_limit)
+        check_variant(self.scene_variant)
         bad = [m for m in self.modes if m not in RUN_MODES]
         if bad or not self.modes:
             raise ConfigError(f"unknown modes {bad}; valid modes: {', '.join(RUN_MODES)}")
@@ -100,7 +103,7 @@ class AblateConfig:
 # ---- the workers ---------------------------------------------------------------------------------
 def _episode(job: tuple) -> tuple[int, dict, float]:
     """One episode in a worker process: (row index, report, wall seconds)."""
-    row, mode, variant, world, seed, ckpt, task, obstacles, time_limit, decoding, depth_noise = job
+    row, mode, variant, world, seed, ckpt, task, obstacles, scene, time_limit, decoding, depth_noise = job
     from coa_hybrid.policy.loading import load_policy
     from coa_hybrid.evaluation.runner import RunConfig, run_episode, worker_context, worker_policy
 
@@ -110,9 +113,9 @@ def _episode(job: tuple) -> tuple[int, dict, float]:
             lp.policy.cfg = replace(lp.policy.cfg, dynamic_selection=False)
         return lp
 
-    ctx = worker_context(task, obstacles)
+    ctx = worker_context(task, obstacles, scene)
     policy = None if ckpt is None else worker_policy(("ablate", ckpt, variant), load)
-    cfg = RunConfig(task=task, obstacles=obstacles, mode=mode, quiet=True, time_limit=time_limit,
+    cfg = RunConfig(task=task, obstacles=obstacles, variant=scene, mode=mode, quiet=True, time_limit=time_limit,
                     decoding=decoding if MODES[mode].policy else None,
                     world=world, depth_noise=depth_noise)
     t0 = time.perf_counter()
@@ -150,7 +153,7 @@ def _table_row(cfg: AblateConfig, key: tuple[str, str, str], reports: list[dict]
     """Write a row's summary; its line of the table."""
     mode, variant, world = key
     summary = write_summary(run_dir, reports, task=cfg.task, mode=mode, obstacles=cfg.obstacles,
-                            steps=sum(rep["execution"]["steps"] for rep in reports), wall=wall, env=info,
+                            variant=cfg.scene_variant, steps=sum(rep["execution"]["steps"] for rep in reports), wall=wall, env=info,
                             interrupted=interrupted)
     lo, hi = wilson_interval(summary["successes"], len(reports))
     row = {"mode": mode, "variant": variant, "world": world, "episodes": len(reports),
@@ -192,7 +195,7 @@ def ablate(cfg: AblateConfig) -> tuple[Path, dict[str, Any]]:
     with RunDirectory(out, settings_json(cfg), resume=cfg.resume, kind="ablation") as rd:
         results = {r: {seeds[i]: rep for i, rep in rd.finished(seeds, row_name(*key)).items()}
                    for r, key in enumerate(rows)}
-        jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.time_limit, cfg.decoding, cfg.depth_noise)
+        jobs = [(r, m, v, w, s, ckpts.get(v), cfg.task, cfg.obstacles, cfg.scene_variant, cfg.time_limit, cfg.decoding, cfg.depth_noise)
                 for r, (m, v, w) in enumerate(rows) for s in seeds if s not in results[r]]
 
         def write(r: int, rep: dict) -> None:
@@ -225,7 +228,8 @@ def _write_tables(cfg: AblateConfig, rows: list[tuple[str, str, str]], results: 
         reports = [results[r][s] for s in seeds]
         table.append(_table_row(cfg, key, reports, walls.get(r, 0.0), out / row_name(*key), info, interrupted))
         outcomes[key] = [bool(rep["outcome"]["success"]) for rep in reports]
-    doc = {"task": cfg.task, "obstacles": cfg.obstacles, "episodes": len(seeds), "seeds": seeds,
+    doc = {"task": cfg.task, "obstacles": cfg.obstacles, **({"variant": cfg.scene_variant} if cfg.scene_variant != "default" else {}),
+           "episodes": len(seeds), "seeds": seeds,
            "depth_noise": cfg.depth_noise, "rows": table,
            "paired": _paired(outcomes), "checkpoints": ckpts, "workers": cfg.workers, "backend": cfg.backend, "env": info}
     if interrupted:
@@ -252,7 +256,8 @@ def _segments(row: dict) -> str:
 
 
 def ablation_markdown(doc: dict) -> str:
-    lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles), "
+    lines = [f"# Ablation: {doc['task']} ({'with' if doc['obstacles'] else 'without'} obstacles"
+             f"{', variant ' + doc['variant'] if 'variant' in doc else ''}), "
              f"{doc['episodes']} episodes, seeds {doc['seeds'][0]}..{doc['seeds'][-1]}"
              + (" (interrupted: the seeds every row finished)" if doc.get("interrupted") else ""), "",
              "| mode | variant | world | success | 95% CI (Wilson) | disturbed | collisions | limit violations | "

@@ -34,6 +34,7 @@ from coa_hybrid.report import Check, FailureCategory, SafetyReport, Verdict, add
 from coa_hybrid.sim.env import EnvConfig, Environment
 from coa_hybrid.sim.monitor import FATAL_WARNINGS
 from coa_hybrid.sim.noise import DEPTH_NOISES
+from coa_hybrid.sim.variants import check_variant
 from coa_hybrid.tasks import make_task
 from planners.path import CHECK_RESOLUTION
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
@@ -68,6 +69,7 @@ class RunConfig:
 
     task: str
     obstacles: bool = False
+    variant: str = "default"  # the scene variant (sim.variants.VARIANTS)
     mode: str = "planner"
     episodes: int = 1
     seed: int = 0
@@ -91,6 +93,7 @@ class RunConfig:
     def __post_init__(self) -> None:
         check_backend(self.backend, self.address, self.workers)
         check_episodes(self.seed, self.episodes, self.time_limit)
+        check_variant(self.variant)
         if self.mode not in MODES:
             raise ConfigError(f"unknown mode {self.mode!r}; valid modes: {', '.join(m for m in MODES if MODES[m].public)}")
         if self.instruction is not None and not self.instruction.strip():
@@ -229,7 +232,7 @@ def _execution_checks(report: SafetyReport, env: Environment, task_name: str) ->
                      "servo commands MuJoCo would have clamped to the control range",
                      value=float(mon.clamped_controls), threshold=0.0, unit="substeps"))
     displacements = env.displacements()
-    for obj in env.task.protected(env.layout):
+    for obj in env.protected():
         d, thr = displacements[obj], env.task.disturb_threshold
         ok = obj not in disturbed
         report.add(Check(f"undisturbed[{obj}]", "post", "pass" if ok else "fail", "OK" if ok else "E_DISTURBED",
@@ -368,17 +371,18 @@ def _rerun_observer(cfg: RunConfig, index: int, seed: int, made: list) -> Observ
 
 
 #: what a process keeps between the episodes it runs, whichever command sent them (`run`,
-#: `collect`, `ablate`; in this process or a worker): the environment of one task and obstacles
+#: `collect`, `ablate`; in this process or a worker): the environment of one task, obstacles and variant
 #: setting, the Panda, the provenance, the policies loaded (by the caller's key)
 _WORKER: dict[str, Any] = {}
 
 
-def worker_context(task: str, obstacles: bool) -> dict[str, Any]:
+def worker_context(task: str, obstacles: bool, variant: str = "default") -> dict[str, Any]:
     """This process's `env` (for `task`, made anew when another task ran before), `panda`, `sha`, `info`."""
-    if _WORKER.get("key") != (task, obstacles):
+    key = (task, obstacles, variant)
+    if _WORKER.get("key") != key:
         if "env" in _WORKER:
             _WORKER["env"].close()
-        _WORKER.update(key=(task, obstacles), env=Environment(make_task(task, obstacles=obstacles), EnvConfig()))
+        _WORKER.update(key=key, env=Environment(make_task(task, obstacles=obstacles, variant=variant), EnvConfig()))
     if "panda" not in _WORKER:
         _WORKER.update(panda=load_pinocchio_panda(), sha=git_sha(), info=environment_info())
     return _WORKER
@@ -402,7 +406,7 @@ def release_worker() -> None:
 def _episode_job(job: tuple[RunConfig, Path, int, int]) -> tuple[int, dict[str, Any], float]:
     """One episode of a run, in whichever process the backend chose: (index, report, wall seconds)."""
     cfg, out, i, seed = job
-    ctx = worker_context(cfg.task, cfg.obstacles)
+    ctx = worker_context(cfg.task, cfg.obstacles, cfg.variant)
     policy = worker_policy((cfg.mode, cfg.checkpoint), lambda: _load_run_policy(cfg))
     t0 = time.perf_counter()
     observers = [_video_observer(cfg, policy, out / f"episode_{i:04d}.mp4", seed)] if cfg.video else []
@@ -440,7 +444,8 @@ def run(cfg: RunConfig) -> tuple[Path, dict[str, Any]]:
             done_reports = [reports[i] for i in sorted(reports)]
             timing = {"wall_time_s": round(wall, 3),
                       "simulated_time_s": round(sum(r["execution"]["duration_s"] for r in done_reports), 3)}
-            return write_summary(out, done_reports, task=cfg.task, mode=cfg.mode, obstacles=cfg.obstacles, steps=steps,
+            return write_summary(out, done_reports, task=cfg.task, mode=cfg.mode, obstacles=cfg.obstacles,
+                                 variant=cfg.variant, steps=steps,
                                  wall=wall, env=info, extra=timing, interrupted=interrupted)
 
         bar = tqdm(total=len(seeds), initial=len(done), desc=f"{cfg.task} {cfg.mode}", unit="ep",

@@ -28,7 +28,7 @@ def segment_counts(reports: list[dict[str, Any]]) -> dict[str, int]:
 
 
 def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles: bool, seeds: list[int],
-              mean_step_hz: float, env: dict[str, Any]) -> dict[str, Any]:
+              mean_step_hz: float, env: dict[str, Any], variant: str = "default") -> dict[str, Any]:
     """summary.json of a run, from its episode reports."""
     n = len(reports)
     succ = sum(bool(r["outcome"]["success"]) for r in reports)
@@ -36,6 +36,7 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
         "task": task,
         "mode": mode,
         "obstacles": obstacles,
+        **({"variant": variant} if variant != "default" else {}),
         "episodes": n,
         "successes": succ,
         "success_rate": succ / n if n else 0.0,
@@ -53,12 +54,12 @@ def summarize(reports: list[dict[str, Any]], *, task: str, mode: str, obstacles:
 
 
 def write_summary(folder: Path, reports: list[dict[str, Any]], *, task: str, mode: str, obstacles: bool,
-                  steps: int, wall: float, env: dict[str, Any], extra: dict[str, Any] | None = None,
+                  steps: int, wall: float, env: dict[str, Any], variant: str = "default", extra: dict[str, Any] | None = None,
                   interrupted: bool = False) -> dict[str, Any]:
     """`summarize` the reports (their seeds, `steps` control steps over `wall` seconds), add
     `extra`, mark it `interrupted` where not every episode finished; write summary.json and
     summary.md into `folder`; the summary."""
-    summary = summarize(reports, task=task, mode=mode, obstacles=obstacles,
+    summary = summarize(reports, task=task, mode=mode, obstacles=obstacles, variant=variant,
                         seeds=[r["run"]["seed"] for r in reports], mean_step_hz=steps / wall if wall > 0 else 0.0,
                         env=env)
     summary.update(extra or {})
@@ -90,7 +91,8 @@ def _mm(v: float | None) -> str:
 def summary_markdown(summary: dict[str, Any], reports: list[dict[str, Any]]) -> str:
     s = summary
     lines = [
-        f"# {s['task']} ({'with' if s['obstacles'] else 'without'} obstacles), mode `{s['mode']}`",
+        f"# {s['task']} ({'with' if s['obstacles'] else 'without'} obstacles"
+        f"{', variant ' + s['variant'] if 'variant' in s else ''}), mode `{s['mode']}`",
         "",
         "| metric | value |",
         "|---|---|",

@@ -22,6 +22,7 @@ from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYS
 from coa_hybrid.errors import CoaError, ConfigError, UnsafeCommandError, UserInputError
 from coa_hybrid.sim.monitor import ContactScene, ExecutionMonitor
 from coa_hybrid.sim.scene import build_base_spec, object_of_geom
+from coa_hybrid.sim.variants import apply_dressing, dressing_rng, sample_dressing
 from coa_hybrid.tasks.base import Task
 from robots.cameras import CAMERAS, PinholeCamera, intrinsics_matrix, mujoco_to_opencv
 from robots.description import TCP_FRAME
@@ -125,7 +126,14 @@ class Environment:
         self.instruction = self.task.instructions(self.layout).choose(rng)
         spec = build_base_spec(CAMERAS)
         spec.option.timestep = self.config.physics_dt
+        before = {b.name for b in spec.worldbody.bodies}
         self.task.build_scene(spec, self.layout)
+        moved = tuple(self.task.manipulands(self.layout))
+        regions = [self.task.placement_region(self.layout, o) for o in moved]
+        self.dressing = sample_dressing(self.task.variant, dressing_rng(self.seed), spec,
+                                        [b.name for b in spec.worldbody.bodies if b.name not in before], moved,
+                                        [(np.array(r.centre_xy), np.array(r.half_xy)) for r in regions])
+        apply_dressing(spec, self.dressing)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         m, d = self.model, self.data
@@ -149,7 +157,7 @@ class Environment:
             self.object_names.index(o) if o is not None else (SEG_ROBOT if self._robot_geom[g] else SEG_BACKGROUND)
             for g, o in enumerate(self._geom_object)], dtype=np.int32)
         self._contacts = ContactScene(self._robot_geom, self._geom_object, frozenset(self.task.manipulands(self.layout)),
-                                      frozenset(self.task.protected(self.layout)), m)
+                                      frozenset(self.protected()), m)
         d.qpos[self._arm_qpos] = HOME_Q
         d.qpos[self._finger_qpos] = FINGER_MAX
         d.ctrl[self._arm_act] = HOME_Q
@@ -243,6 +251,10 @@ class Environment:
 
     def object_position(self, obj: str) -> np.ndarray:
         return self.data.xpos[self.model.body(obj).id].copy()
+
+    def protected(self) -> tuple[str, ...]:
+        """The objects the robot must not disturb: the task's and the variant's distractors."""
+        return tuple(self.task.protected(self.layout)) + self.dressing.distractor_names
 
     def displacements(self) -> dict[str, float]:
         """Displacement [m] of each protected object since reset."""

@@ -4,7 +4,8 @@ A task is configured once (`obstacles`, `variant`), then for every episode:
 
 1. `sample_layout(rng)`: a frozen, seed-determined description of the scene (`try_layout`
    drawn until it holds);
-2. `build_scene(spec, layout)`: adds the task's objects to the MuJoCo spec;
+2. `build_scene(spec, layout)`: adds the task's objects to the MuJoCo spec; the variant's
+   dressing (`sim.variants`) comes after, from its own random stream;
 3. the environment compiles, settles and steps the scene;
 4. `success(...)`, `disturbed(...)` judge the episode; `pick_place_goals(...)` tells the
    planner-only expert what is left to do.
@@ -20,6 +21,7 @@ import mujoco
 import numpy as np
 
 from coa_hybrid.errors import UnknownTaskError, UserInputError
+from coa_hybrid.sim.variants import VARIANTS
 
 
 @dataclass(frozen=True)
@@ -59,7 +61,8 @@ class PlacementRegion:
 class Task(abc.ABC):
     name: ClassVar[str]
     description: ClassVar[str]
-    variants: ClassVar[tuple[str, ...]] = ("default",)
+    #: the scene variants it runs in (`sim.variants`: visual generalization)
+    variants: ClassVar[tuple[str, ...]] = VARIANTS
     #: Episode time limit [s] of simulated time.
     time_limit: ClassVar[float] = 60.0
 

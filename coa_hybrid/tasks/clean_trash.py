@@ -70,7 +70,6 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 class CleanTrash(Task):
     name = "CleanTrash"
     description = "trash into the bin; --obstacles adds a flower pot that must not be touched"
-    variants = ("default",)
     time_limit = 90.0
 
     def try_layout(self, rng: np.random.Generator) -> CleanTrashLayout | None:

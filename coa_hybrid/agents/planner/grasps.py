@@ -54,6 +54,9 @@ class Grasps:
         `object_yaw`, `direct`), or a `Cell` for the others."""
         self.robot, self.report, self.solver, self.cfg = robot, report, solver, config
         self._home_yaw = home_yaw(solver.panda)
+        #: the tilt [rad] of the grasp last planned: a set-down tilts the hand the same way, so that
+        #: what it holds lands as it stood when picked (a tilted grasp set down upright tips it over)
+        self.tilt = 0.0
 
     def natural_yaw(self, xyz: np.ndarray) -> float:
         """The TCP yaw of the home posture with the base turned towards xyz: joint 7 stays mid-range."""
@@ -98,6 +101,7 @@ class Grasps:
         return None if gap >= m else f"joint 7 {gap:.2f} rad from its stop (wrist margin {m:.2f})"
 
     def _report(self, obj: str, label: str, pose: GraspPose, plan: GraspPlan) -> GraspPlan:
+        self.tilt = pose.tilt
         for name, T, msg, q in (("pregrasp", pose.pre, f"{label}: reachable and collision-free", plan.q_pre),
                                 ("grasp", pose.grasp, "reachable, straight approach free", plan.q_grasp),
                                 ("lift", pose.lift, "reachable, straight lift free", plan.q_lift)):
@@ -159,6 +163,7 @@ class Grasps:
             return self._refuse_direct(obj, "; ".join(tried[:2]) +
                                        (f"; ... {len(tried)} tilts tried" if len(tried) > 2 else ""))
         q_grasp, q_lift = found.q
+        self.tilt = found.pose.tilt
         solver.check(f"grasp[{obj}]", found.pose.grasp, q_grasp, f"{found.pose.label}: straight from here, free", 0.0)
         solver.check(f"lift[{obj}]", found.pose.lift, q_lift, "reachable, straight lift free", 0.0)
         return GraspPlan(q0, q_grasp, q_lift)
@@ -177,20 +182,23 @@ class Grasps:
         return p
 
     def release_configuration(self, goal: PickPlace) -> np.ndarray:
-        """IK for the release pose of a goal (`release_point`)."""
-        return self.release_at(self.release_point(goal), goal.obj)
+        """IK for the release pose of a goal (`release_point`): a set-down (`retreat`) with the hand
+        tilted as it grasped, a drop upright."""
+        return self.release_at(self.release_point(goal), goal.obj, self.tilt if goal.retreat > 0 else 0.0)
 
-    def release_at(self, p: np.ndarray, obj: str) -> np.ndarray:
+    def release_at(self, p: np.ndarray, obj: str, tilt: float = 0.0) -> np.ndarray:
         """IK for the TCP opening at p (3,) [m]: the natural yaw, else the other three wrist yaws, else
-        the four halfway between (a hand setting an object down among others may need them)."""
+        the four halfway between (a hand setting an object down among others may need them); the hand
+        tilted by `tilt` [rad] about its closing axis."""
         nat = self.natural_yaw(p)
         sol = PoseSolution(None, "", float("nan"))
+        how = f", tilt {np.degrees(tilt):.0f} deg as grasped" if tilt else ""
         for k in RELEASE_TURNS:
-            T = top_down_pose(p, nat + k * np.pi / 2)
+            T = top_down_pose(p, nat + k * np.pi / 2, tilt)
             sol = self.solver.solve(T, self.robot.q, self.cfg.transit_query())
             if sol.q is not None:
                 self.solver.check(f"release[{obj}]", T, sol.q,
-                                  f"wrist yaw {90 * k:+.0f} deg from natural: {sol.reason}", 0.0)
+                                  f"wrist yaw {90 * k:+.0f} deg from natural{how}: {sol.reason}", 0.0)
                 return sol.q
-        self.solver.check(f"release[{obj}]", top_down_pose(p, nat), None, sol.reason, sol.error)
+        self.solver.check(f"release[{obj}]", top_down_pose(p, nat, tilt), None, sol.reason + how, sol.error)
         raise EpisodeAborted(FailureCategory.IK_FAILED)
