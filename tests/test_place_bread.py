@@ -7,23 +7,11 @@ import numpy as np
 import pytest
 
 from coa_hybrid.cli import main
+from tests.scenes import hold, put
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.tasks import TASKS, make_task
 from coa_hybrid.tasks.place_bread import (BREAD, FINGER_REACH, PLATE_RADIUS, PLATE_TOP, RIM, SPOT_CLEARANCE,
                                           best_spot, footprint_radius)
-
-
-def _place(env, body: str, xyz) -> None:
-    m, d = env.model, env.data
-    j = m.joint(f"{body}_free")
-    d.qpos[j.qposadr[0]:j.qposadr[0] + 3] = xyz
-    d.qpos[j.qposadr[0] + 3:j.qposadr[0] + 7] = [1, 0, 0, 0]
-    d.qvel[j.dofadr[0]:j.dofadr[0] + 6] = 0
-
-
-def _settle(env, steps: int = 150) -> None:
-    for _ in range(steps):
-        env.step(np.concatenate([env.commanded_q, [0.08]]))
 
 
 @pytest.mark.parametrize("seed", range(25))
@@ -59,19 +47,19 @@ def test_success_needs_the_bread_on_the_plate_and_off_the_fruit():
     env.reset(3)
     assert not env.success() and TASKS["PlaceBread"].name == "PlaceBread"
     lay, hz = env.layout, env.layout.bread_half[2]
-    _place(env, BREAD, [*lay.spot_xy, PLATE_TOP + hz + 0.002])
-    _settle(env)
+    put(env, BREAD, [*lay.spot_xy, PLATE_TOP + hz + 0.002])
+    hold(env, 150)
     assert env.success() and not env.disturbed()
     assert env.task.pick_place_goals(env.model, env.data, lay) == []
     fruit = lay.fruits[0]  # on the plate, but resting against a fruit
     d = np.array(fruit.xy) - np.array(lay.plate_xy)
     d /= np.linalg.norm(d)
-    _place(env, BREAD, [*(np.array(fruit.xy) - d * (fruit.radius + lay.bread_half[1] + 0.0005)), PLATE_TOP + hz])
+    put(env, BREAD, [*(np.array(fruit.xy) - d * (fruit.radius + lay.bread_half[1] + 0.0005)), PLATE_TOP + hz])
     env.step(np.concatenate([env.commanded_q, [0.08]]))
     assert env.task.touching_fruit(env.model, env.data, lay) == [fruit.name]
     assert not env.success()
-    _place(env, BREAD, [0.45, -0.2, hz + 0.002])  # back on the table
-    _settle(env)
+    put(env, BREAD, [0.45, -0.2, hz + 0.002])  # back on the table
+    hold(env, 150)
     assert not env.success()
     goals = env.task.pick_place_goals(env.model, env.data, lay)
     assert [g.obj for g in goals] == [BREAD] and goals[0].retreat > 0
@@ -82,7 +70,7 @@ def test_nudging_a_fruit_disturbs_it_and_the_fruit_rests_still():
     for seed in range(4):
         env.reset(seed)
         start = {f.name: env.object_position(f.name) for f in env.layout.fruits}
-        _settle(env, 100)
+        hold(env, 100)
         assert not env.monitor.warnings and not env.disturbed()
         for name, p0 in start.items():  # round fruit on a flat plate does not roll away
             assert np.linalg.norm(env.object_position(name) - p0) < 1e-3

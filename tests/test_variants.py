@@ -58,7 +58,7 @@ def test_distractors_stand_clear_of_the_task_and_are_protected(task):
         env.task.build_scene(spec, env.layout)
         moved = env.task.manipulands(env.layout)
         circles = [(c, r + (HAND_CLEARANCE - DISTRACTOR_CLEARANCE) * (n in moved))
-                   for n, (c, r) in zip(names, occupied_circles(spec, names))]
+                   for n, c, r in occupied_circles(spec, names)]
         regions = [env.task.placement_region(env.layout, o) for o in env.task.manipulands(env.layout)]
         for i, d in enumerate(ds):
             xy = np.array(d.xy)
@@ -67,7 +67,7 @@ def test_distractors_stand_clear_of_the_task_and_are_protected(task):
                 assert np.linalg.norm(xy - c) >= r + d.radius + DISTRACTOR_CLEARANCE - 1e-9
             for reg in regions:
                 gap = np.abs(xy - np.array(reg.centre_xy)) - np.array(reg.half_xy)
-                assert np.any(gap >= d.radius + DISTRACTOR_CLEARANCE - 1e-9)
+                assert np.any(gap >= d.radius + HAND_CLEARANCE - 1e-9)
         start = {d.name: env.object_position(d.name) for d in ds}
         for _ in range(100):
             env.step(np.concatenate([env.commanded_q, [0.08]]))

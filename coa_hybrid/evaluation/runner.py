@@ -240,6 +240,8 @@ def _execution_checks(report: SafetyReport, env: Environment, task_name: str) ->
                          margin=thr - d))
     report.add(Check("task_success", "post", "pass" if success else "fail", "OK" if success else "E_TASK_FAILED",
                      f"{task_name} success: {success}"))
+    for cid, done, what in env.task.outcome_checks(env.model, env.data, env.layout):
+        report.add(Check(cid, "post", "pass" if done else "fail", "OK" if done else "E_TASK_FAILED", what))
     return {"success": success, "disturbed": disturbed, "contacts": contacts, "fatal": fatal, "qd_ok": qd_ok,
             "displacements": displacements}
 

@@ -162,6 +162,7 @@ class Environment:
         d.qpos[self._finger_qpos] = FINGER_MAX
         d.ctrl[self._arm_act] = HOME_Q
         d.ctrl[self._grip_act] = FINGER_MAX
+        self.task.initial_state(m, d, self.layout)
         mujoco.mj_forward(m, d)
         self._target = HOME_Q.copy()
         self._gripper = GRIPPER_WIDTH_MAX
@@ -214,6 +215,7 @@ class Environment:
             d.ctrl[self._grip_act] = grip_from + grip_step * (k / n)
             mujoco.mj_step(m, d)
             self.monitor.watch(d, self._contacts)
+        self.task.after_step(m, d, self.layout)
         if gripper_closed(a[7]) and not gripper_closed(self._gripper):
             self.monitor.record_closing(self.t, d.site_xpos[self._tcp_site], self.object_position,
                                         self._contacts.allowed)

@@ -7,8 +7,9 @@ gives the same layout, instruction and objects in every variant.
 
 - `distractors`: two to four objects that have nothing to do with the task (blocks, cans, balls
   in random colours) stand on the free table, kept `DISTRACTOR_CLEARANCE` from every object of
-  the task and from where a moved object goes, `HAND_CLEARANCE` from what the robot grasps. They are real objects: the robot must not touch
-  or move them (they join the task's protected objects).
+  the task and `HAND_CLEARANCE` from what the robot grasps and from where it goes (the hand goes
+  there). They are real objects: the robot must not touch or move them (they join the task's
+  protected objects).
 - `lighting`: the lights take random colours, the key light a random direction.
 - `background`: the table and the floor get procedural textures in random colours, and walls
   and clutter stand beyond the robot's reach. These collide with nothing: the collision model
@@ -33,7 +34,8 @@ VARIANT_SALT = 0x5CE7E
 #: from the robot's base, DISTRACTOR_CLEARANCE [m] from a task object, a placement region and each other
 DISTRACTOR_REGION = ((0.28, 0.74), (-0.46, 0.46))
 DISTRACTOR_BASE_CLEARANCE, DISTRACTOR_CLEARANCE = 0.32, 0.04
-#: ... and this from an object the robot grasps: the hand is about 0.2 m across its closing fingers
+#: ... and this from an object the robot grasps and from where it goes: the hand is about 0.2 m across
+#: its closing fingers
 HAND_CLEARANCE = 0.11
 DISTRACTOR_KINDS = ("block", "can", "ball")
 #: background pieces stand at least this far from the robot's base [m] (the Panda reaches 0.855 m)
@@ -125,20 +127,25 @@ def _colour(rng: np.random.Generator, s: tuple[float, float], v: tuple[float, fl
     return (round(r, 4), round(g, 4), round(b, 4))
 
 
-def occupied_circles(spec: mujoco.MjSpec, bodies: list[str]) -> list[tuple[np.ndarray, float]]:
-    """The table circles (centre (2,), radius [m]) covering each of the named top-level bodies' geoms
-    (their bounding spheres, at the body's position; the body's rotation does not matter)."""
+def occupied_circles(spec: mujoco.MjSpec, bodies: list[str]) -> list[tuple[str, np.ndarray, float]]:
+    """The table circles (body name, centre (2,), radius [m]) covering each geom of the named
+    top-level bodies (its bounding circle at the body's position plus the geom's offset; the body's
+    rotation, when it has one, is covered by the offset's length)."""
     out = []
     for name in bodies:
         body = spec.body(name)
-        r = 0.0
+        turned = not np.allclose(body.quat, [1, 0, 0, 0])
         for g in body.geoms:
             s = np.asarray(g.size, float)
             bound = {mujoco.mjtGeom.mjGEOM_BOX: np.linalg.norm(s[:2]), mujoco.mjtGeom.mjGEOM_SPHERE: s[0],
                      mujoco.mjtGeom.mjGEOM_CYLINDER: s[0], mujoco.mjtGeom.mjGEOM_CAPSULE: s[0],
                      mujoco.mjtGeom.mjGEOM_ELLIPSOID: max(s[0], s[1])}.get(g.type, np.linalg.norm(s))
-            r = max(r, float(np.hypot(*np.asarray(g.pos, float)[:2]) + bound))
-        out.append((np.asarray(body.pos, float)[:2], r))
+            offset = np.asarray(g.pos, float)[:2]
+            centre = np.asarray(body.pos, float)[:2]
+            if turned:  # the offset turns with the body: a circle about the body's position covers it
+                out.append((name, centre, float(np.linalg.norm(offset) + bound)))
+            else:
+                out.append((name, centre + offset, float(bound)))
     return out
 
 
@@ -164,7 +171,7 @@ def _distractors(rng: np.random.Generator, keep_out: list[tuple[np.ndarray, floa
                 continue
             if any(np.linalg.norm(xy - c) < r + rc for c, rc in keep_out):
                 continue
-            if any(np.all(np.abs(xy - c) < h + r) for c, h in regions):
+            if any(np.all(np.abs(xy - c) < h + probe.radius + HAND_CLEARANCE) for c, h in regions):
                 continue
             break
         else:
@@ -209,7 +216,7 @@ def sample_dressing(variant: str, rng: np.random.Generator, spec: mujoco.MjSpec,
     check_variant(variant)
     if variant == "distractors":
         keep_out = [(c, r + (HAND_CLEARANCE - DISTRACTOR_CLEARANCE if name in manipulands else 0.0))
-                    for name, (c, r) in zip(task_bodies, occupied_circles(spec, task_bodies))]
+                    for name, c, r in occupied_circles(spec, task_bodies)]
         return Dressing(variant, distractors=_distractors(rng, keep_out, regions))
     if variant == "lighting":
         key_dir = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), -1.0)

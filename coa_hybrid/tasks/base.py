@@ -40,11 +40,38 @@ class Instructions:
 class PickPlace:
     """Move `obj` (a scene object) and release it with the TCP at `release_xyz` (3,) [m] (world);
     then, with `retreat` [m] > 0, rise straight up that far (a hand that set the object down is still
-    around it; a hand that dropped it into a bin is not)."""
+    around it; a hand that dropped it into a bin is not).
+
+    With a `sweep` (xy points (k, 2) [m], k >= 2) the object is drawn over the table instead: set
+    down on the first point, pressed `press` [m] into the table, its centre drawn through the rest,
+    released on the last (a sponge wiping); `release_xyz` is then the last point at the object's
+    resting height."""
 
     obj: str
     release_xyz: tuple[float, float, float]
     retreat: float = 0.0
+    sweep: tuple[tuple[float, float], ...] = ()
+    press: float = 0.0
+
+
+@dataclass(frozen=True)
+class Slide:
+    """Move `obj` (a drawer) by the hand along a line: the TCP from `start_xyz` to `end_xyz` (3,)
+    [m] (world), the fingers top-down at wrist `yaw` [rad] (or half a turn from it; the fingers close
+    along the TCP y axis). With `grip` the fingers close on it at the start (a pull), else they close
+    before the hand comes and press it (a push); then the hand opens and rises `retreat` [m]."""
+
+    obj: str
+    start_xyz: tuple[float, float, float]
+    end_xyz: tuple[float, float, float]
+    yaw: float
+    grip: bool
+    retreat: float = 0.0
+
+    @property
+    def release_xyz(self) -> tuple[float, float, float]:
+        """Where the hand lets go (what a `PickPlace` calls its release)."""
+        return self.end_xyz
 
 
 @dataclass(frozen=True)
@@ -118,8 +145,20 @@ class Task(abc.ABC):
     def success(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> bool:
         ...
 
+    def outcome_checks(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[tuple[str, bool, str]]:
+        """The parts of success the report checks one by one: (check id, done, what), e.g. each water spot."""
+        return []
+
+    def initial_state(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> None:
+        """Set what the layout says beyond the bodies' poses (a drawer that starts open), before the
+        scene settles."""
+
+    def after_step(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> None:
+        """Called after every control step: a task whose state is more than its bodies' (the water a
+        sponge wiped) updates it here, in the episode's model."""
+
     @abc.abstractmethod
-    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace]:
+    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace | Slide]:
         """What is left to do, in the order the expert should do it."""
 
 

@@ -77,3 +77,8 @@ class ExpertConfig:
         """On the vertical approach and lift: the target ignored, the table at the contact margin."""
         return CollisionQuery(margin=self.near_clearance, ignore=frozenset({target}),
                               margins=((TABLE, self.contact_margin),))
+
+    def sweep_query(self, held: str) -> CollisionQuery:
+        """Drawing `held` over the table (a sweep): it may touch the table, nothing else may."""
+        return CollisionQuery(margin=self.near_clearance, margins=((TABLE, self.contact_margin),),
+                              allowed=frozenset({(f"held:{held}", TABLE)}))

@@ -56,6 +56,8 @@ class PlannerExpert:
         self.target: str | None = None
         self.holding = False
         self.grasp_points: dict[str, np.ndarray] = {}
+        self.rest_z = 0.0  # the height [m] the object last grasped rested at
+        self.held_offset = np.zeros(3)  # the held object's centre in the TCP frame [m]
 
     # ---- what observers and the episode runner read --------------------------------------------
     @property
@@ -133,6 +135,7 @@ class PlannerExpert:
         grasped = width > GRASP_MIN_WIDTH
         if grasped:
             self.grasp_points[goal.obj] = np.vstack([env.tcp_pose()[:3, 3], env.finger_pad_positions()])
+            self.rest_z = float(env.object_position(goal.obj)[2])
         self.report.add(grasp_check(goal.obj, width))
         ex.straight(g.q_lift, f"lift[{goal.obj}]", near, gripper=0.0)
         if not grasped:
@@ -146,6 +149,8 @@ class PlannerExpert:
         self.sync_world()
         self.world.attach(mirror_shapes(self.env.model, self.env.data, {obj}), self.env.q)
         self.target, self.holding = obj, True
+        T = self.env.tcp_pose()
+        self.held_offset = T[:3, :3].T @ (self.env.object_position(obj) - T[:3, 3])  # the object's centre, TCP frame
 
     def detach(self) -> None:
         self.world.detach()
@@ -156,9 +161,17 @@ class PlannerExpert:
         env, cfg = self.env, self.cfg
         self.target = goal.obj
         self.preview_points = {"release": self.grasps.release_point(goal)}
-        q_rel = self.grasps.release_configuration(goal)
-        self.motions.travel(q_rel, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=cfg.near_query(goal.obj),
-                            gripper=0.0)
+        if goal.sweep:
+            query = cfg.sweep_query(goal.obj)
+            q_above, q_down, *q_sweep = self.grasps.sweep_configurations(goal, self.held_offset, self.rest_z, query)
+            self.motions.travel(q_above, f"transfer[{goal.obj}]", cfg.transit_query(),
+                                vertical=cfg.near_query(goal.obj), gripper=0.0)
+            self.executor.straight(q_down, f"set_down[{goal.obj}]", query, gripper=0.0)
+            self.motions.follow(np.array(q_sweep), f"sweep[{goal.obj}]", query, gripper=0.0)
+        else:
+            q_rel = self.grasps.release_configuration(goal)
+            self.motions.travel(q_rel, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=cfg.near_query(goal.obj),
+                                gripper=0.0)
         gap = float(np.linalg.norm(env.object_position(goal.obj) - env.tcp_pose()[:3, 3]))
         held_ok = gap < HOLD_TOLERANCE
         self.report.add(Check(

@@ -23,6 +23,8 @@ from robots.limits import FRANKA_LIMITS
 
 #: the wrist yaws a release tries, in quarter turns from the natural one
 RELEASE_TURNS = (0, 1, -1, 2, 0.5, -0.5, 1.5, -1.5)
+#: a sweep's poses lie this far apart [m]; its hand comes down onto the first from this high [m]
+SWEEP_STEP, SWEEP_LIFT = 0.01, 0.05
 #: the widest an object may be across the closing fingers for a grasp at that yaw [m] (the open
 #: hand less 5 mm a side)
 FIT_WIDTH = GRIPPER_WIDTH_MAX - 0.01
@@ -180,6 +182,43 @@ class Grasps:
         if self.cfg.travel_height > 0:
             p[2] = max(p[2], TABLE_TOP_Z + self.cfg.travel_height)
         return p
+
+    def sweep_configurations(self, goal: PickPlace, offset: np.ndarray, rest_z: float, query: CollisionQuery
+                             ) -> list[np.ndarray]:
+        """Configurations (k + 2, 7) for `goal.sweep`: above its first point, on it, then every
+        SWEEP_STEP [m] along it, the held object's centre (at `offset` (3,) in the TCP frame) on the
+        line at `rest_z - goal.press`; one wrist yaw the whole way (the natural one at the middle, else
+        the other three), the hand tilted as it grasped. Each pose's IK starts from the one before,
+        its straight joint line free under `query`."""
+        pts = np.asarray(goal.sweep, float)
+        steps = [pts[0]] + [a + (b - a) * t for a, b in zip(pts[:-1], pts[1:])
+                            for t in np.linspace(0, 1, max(2, int(np.ceil(np.linalg.norm(b - a) / SWEEP_STEP)) + 1))[1:]]
+        nat = self.natural_yaw(np.append(pts.mean(axis=0), rest_z))
+        reason = ""
+        for k in RELEASE_TURNS[:4]:
+            poses = []
+            for i, xy in enumerate(steps):
+                T = top_down_pose(np.zeros(3), nat + k * np.pi / 2, self.tilt)
+                T[:3, 3] = np.append(xy, rest_z - goal.press) - T[:3, :3] @ offset
+                poses.append(T)
+            above = poses[0].copy()
+            above[2, 3] += SWEEP_LIFT
+            sol = self.solver.solve(above, self.robot.q, self.cfg.transit_query())
+            qs = [sol.q]
+            for T in poses:
+                if qs[-1] is None:
+                    break
+                s = self.solver.straight(T, qs[-1], query, "the sweep collides")
+                qs.append(s.q)
+                sol = s if s.q is None else sol
+            if qs[-1] is not None:
+                self.solver.check(f"sweep[{goal.obj}]", poses[0], qs[1],
+                                  f"wrist yaw {90 * k:+.0f} deg from natural: {len(poses)} poses, every straight "
+                                  "step free", 0.0)
+                return qs
+            reason = sol.reason
+        self.solver.check(f"sweep[{goal.obj}]", poses[0], None, reason, sol.error)
+        raise EpisodeAborted(FailureCategory.IK_FAILED)
 
     def release_configuration(self, goal: PickPlace) -> np.ndarray:
         """IK for the release pose of a goal (`release_point`): a set-down (`retreat`) with the hand

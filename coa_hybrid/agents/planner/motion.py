@@ -132,6 +132,15 @@ class Motions:
                               limits=self.executor.limits)  # the executor checks what it runs itself
         self.executor.execute(traj, name, query, gripper)
 
+    def follow(self, path: np.ndarray, name: str, query: CollisionQuery, *, gripper: float) -> None:
+        """Time the joint path (N, 7) from the commanded state through every waypoint (TOPP-RA), re-check
+        it densely, execute it (a sweep: no planning, the path is the task's)."""
+        traj = self._time_path(np.vstack([self.robot.commanded_q, path]))
+        if traj is None:
+            self.report.add(Check(f"timing[{name}]", "plan", "fail", "E_PLAN_FAILED", "TOPP-RA found no timing"))
+            raise EpisodeAborted(FailureCategory.PLAN_FAILED)
+        self.executor.execute(traj, name, query, gripper)
+
     def travel(self, q_goal: np.ndarray, name: str, query: CollisionQuery, *, vertical: CollisionQuery,
                gripper: float = GRIPPER_WIDTH_MAX) -> None:
         """`move_to` q_goal; with `travel_height`, over the top where it can: straight up to that TCP
