@@ -6,9 +6,10 @@ A task is configured once (`obstacles`, `variant`), then for every episode:
    drawn until it holds);
 2. `build_scene(spec, layout)`: adds the task's objects to the MuJoCo spec; the variant's
    dressing (`sim.variants`) comes after, from its own random stream;
-3. the environment compiles, settles and steps the scene;
-4. `success(...)`, `disturbed(...)` judge the episode; `pick_place_goals(...)` tells the
-   planner-only expert what is left to do.
+3. the environment compiles, sets `initial_state(...)` (a drawer that starts open), settles and
+   steps the scene, calling `after_step(...)` after every control step (the water a sponge wiped);
+4. `success(...)`, `disturbed(...)` judge the episode, `outcome_checks(...)` report its parts;
+   `pick_place_goals(...)` tells the planner-only expert what is left to do (`PickPlace`, `Slide`).
 """
 
 from __future__ import annotations
@@ -56,17 +57,17 @@ class PickPlace:
 
 @dataclass(frozen=True)
 class Slide:
-    """Move `obj` (a drawer) by the hand along a line: the TCP from `start_xyz` to `end_xyz` (3,)
-    [m] (world), the fingers top-down at wrist `yaw` [rad] (or half a turn from it; the fingers close
-    along the TCP y axis). With `grip` the fingers close on it at the start (a pull), else they close
-    before the hand comes and press it (a push); then the hand opens and rises `retreat` [m]."""
+    """Move `obj` (a drawer) along a line by its handle: the fingers close on it with the TCP at
+    `start_xyz` (3,) [m] (world), top-down at wrist `yaw` [rad] (or half a turn from it; they close
+    along the TCP y axis), the TCP goes straight to `end_xyz` (a pull, or a push), the hand opens
+    and rises `retreat` [m]. `carries`: the objects that ride along (in the drawer)."""
 
     obj: str
     start_xyz: tuple[float, float, float]
     end_xyz: tuple[float, float, float]
     yaw: float
-    grip: bool
     retreat: float = 0.0
+    carries: tuple[str, ...] = ()
 
     @property
     def release_xyz(self) -> tuple[float, float, float]:

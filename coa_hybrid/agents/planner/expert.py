@@ -10,6 +10,7 @@ privileged reference the learned and verified modes are compared against.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,7 @@ from coa_hybrid.errors import EpisodeAborted, TimeUp
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE, mirror_shapes
-from coa_hybrid.tasks.base import PickPlace
+from coa_hybrid.tasks.base import PickPlace, Slide
 from planners.collision import CollisionWorld
 from robots.limits import HOME_Q
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
@@ -101,7 +102,9 @@ class PlannerExpert:
                 attempts[goal.obj] = attempts.get(goal.obj, 0) + 1
                 if attempts[goal.obj] > self.cfg.max_attempts:
                     raise EpisodeAborted(FailureCategory.PICK_FAILED)
-                if self.pick(goal):
+                if isinstance(goal, Slide):
+                    self.slide(goal)
+                elif self.pick(goal):
                     self.place(goal)
             self.target = None
             self.motions.move_to(HOME_Q, "return_home", self.cfg.transit_query())
@@ -184,7 +187,30 @@ class PlannerExpert:
         if goal.retreat > 0:
             self.retreat(goal)
 
-    def retreat(self, goal: PickPlace) -> None:
+    def slide(self, goal: Slide) -> None:
+        """Move a drawer by its handle along `goal`'s line: come down onto the handle, close on it,
+        draw the line (a pull towards the base, else a push), open, rise."""
+        cfg, ex = self.cfg, self.executor
+        self.sync_world()
+        self.target = goal.obj
+        start, end = np.array(goal.start_xyz), np.array(goal.end_xyz)
+        kind = "pull" if np.hypot(*end[:2]) < np.hypot(*start[:2]) else "push"
+        near = cfg.near_query(goal.obj)  # the hand may touch what it moves, nothing else; what rides along moves too
+        near = replace(near, ignore=near.ignore | set(goal.carries))
+        q_above, q_start, *q_line = self.grasps.line_configurations(
+            f"{kind}[{goal.obj}]", np.array([start, end]), near,
+            [(goal.yaw, "the task's wrist yaw"), (goal.yaw + np.pi, "the task's wrist yaw turned half round")])
+        self.motions.travel(q_above, f"transit_to_{kind}[{goal.obj}]", cfg.transit_query(), vertical=near)
+        ex.straight(q_start, f"approach[{goal.obj}]", near, gripper=GRIPPER_WIDTH_MAX)
+        ex.close(cfg.close_time)
+        self.grasp_points[goal.obj] = np.vstack([self.env.tcp_pose()[:3, 3], self.env.finger_pad_positions()])
+        self.report.add(grasp_check(goal.obj, self.env.observe().gripper_width))
+        self.motions.follow(np.array(q_line), f"{kind}[{goal.obj}]", near, gripper=0.0)
+        ex.hold(GRIPPER_WIDTH_MAX, cfg.release_time)
+        if goal.retreat > 0:
+            self.retreat(goal)
+
+    def retreat(self, goal: PickPlace | Slide) -> None:
         """Straight up by `goal.retreat` from the object just set down (it ignored, as on the lift)."""
         self.sync_world()
         T = self.env.tcp_pose()

@@ -185,21 +185,33 @@ class Grasps:
 
     def sweep_configurations(self, goal: PickPlace, offset: np.ndarray, rest_z: float, query: CollisionQuery
                              ) -> list[np.ndarray]:
-        """Configurations (k + 2, 7) for `goal.sweep`: above its first point, on it, then every
-        SWEEP_STEP [m] along it, the held object's centre (at `offset` (3,) in the TCP frame) on the
-        line at `rest_z - goal.press`; one wrist yaw the whole way (the natural one at the middle, else
-        the other three), the hand tilted as it grasped. Each pose's IK starts from the one before,
-        its straight joint line free under `query`."""
+        """`line_configurations` for `goal.sweep`: the held object's centre (at `offset` (3,) in the TCP
+        frame) on the line at `rest_z - goal.press`, the wrist at the natural yaw of the line's middle,
+        else the other three, the hand tilted as it grasped."""
         pts = np.asarray(goal.sweep, float)
+        points = np.column_stack([pts, np.full(len(pts), rest_z - goal.press)])
+        nat = self.natural_yaw(points.mean(axis=0))
+        return self.line_configurations(f"sweep[{goal.obj}]", points, query,
+                                        [(nat + k * np.pi / 2, f"wrist yaw {90 * k:+.0f} deg from natural")
+                                         for k in RELEASE_TURNS[:4]], offset=offset, tilt=self.tilt)
+
+    def line_configurations(self, name: str, points: np.ndarray, query: CollisionQuery,
+                            yaws: Sequence[tuple[float, str]], *, offset: np.ndarray = np.zeros(3), tilt: float = 0.0
+                            ) -> list[np.ndarray]:
+        """Configurations (k + 2, 7) that move the point at `offset` (3,) in the TCP frame (0: the TCP)
+        along the polyline `points` (n, 3) [m]: above its first point (SWEEP_LIFT), on it, then every
+        SWEEP_STEP along it; the hand top-down at one of `yaws` ((yaw [rad], words), the first that
+        works) the whole way, tilted `tilt`. Each pose's IK starts from the one before, its straight
+        joint line free under `query`; reported as `ik[name]`."""
+        pts = np.asarray(points, float)
         steps = [pts[0]] + [a + (b - a) * t for a, b in zip(pts[:-1], pts[1:])
                             for t in np.linspace(0, 1, max(2, int(np.ceil(np.linalg.norm(b - a) / SWEEP_STEP)) + 1))[1:]]
-        nat = self.natural_yaw(np.append(pts.mean(axis=0), rest_z))
-        reason = ""
-        for k in RELEASE_TURNS[:4]:
+        reason, sol = "", PoseSolution(None, "", float("nan"))
+        for yaw, words in yaws:
             poses = []
-            for i, xy in enumerate(steps):
-                T = top_down_pose(np.zeros(3), nat + k * np.pi / 2, self.tilt)
-                T[:3, 3] = np.append(xy, rest_z - goal.press) - T[:3, :3] @ offset
+            for p in steps:
+                T = top_down_pose(np.zeros(3), yaw, tilt)
+                T[:3, 3] = p - T[:3, :3] @ offset
                 poses.append(T)
             above = poses[0].copy()
             above[2, 3] += SWEEP_LIFT
@@ -208,16 +220,14 @@ class Grasps:
             for T in poses:
                 if qs[-1] is None:
                     break
-                s = self.solver.straight(T, qs[-1], query, "the sweep collides")
+                s = self.solver.straight(T, qs[-1], query, "the line collides")
                 qs.append(s.q)
                 sol = s if s.q is None else sol
             if qs[-1] is not None:
-                self.solver.check(f"sweep[{goal.obj}]", poses[0], qs[1],
-                                  f"wrist yaw {90 * k:+.0f} deg from natural: {len(poses)} poses, every straight "
-                                  "step free", 0.0)
+                self.solver.check(name, poses[0], qs[1], f"{words}: {len(poses)} poses, every straight step free", 0.0)
                 return qs
             reason = sol.reason
-        self.solver.check(f"sweep[{goal.obj}]", poses[0], None, reason, sol.error)
+        self.solver.check(name, poses[0], None, reason, sol.error)
         raise EpisodeAborted(FailureCategory.IK_FAILED)
 
     def release_configuration(self, goal: PickPlace) -> np.ndarray:
