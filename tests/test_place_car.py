@@ -11,8 +11,8 @@ from coa_hybrid.cli import main
 from tests.scenes import hold, put
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.tasks import Slide, make_task
-from coa_hybrid.tasks.place_car import (CAR, CLOSED, DRAWER, MUG, MUG_CLEARANCE, MUG_RADIUS, OPEN, UNIT, front_x,
-                                        tray_floor)
+from coa_hybrid.tasks.place_car import (CAR, CLOSED, DRAWER, MUG, MUG_CLEARANCE, MUG_RADIUS, OPEN, TRAY_FLOOR, UNIT,
+                                        front_x)
 
 
 def _open_to(env, opening: float) -> None:
@@ -62,7 +62,7 @@ def test_success_needs_the_car_in_the_closed_drawer_and_the_goals_follow_the_sta
     hold(env, 5)
     goals = env.task.pick_place_goals(env.model, env.data, lay)
     assert [g.obj for g in goals] == [CAR]  # open: place the car
-    inside = (front_x(lay) - OPEN / 2, lay.unit_xy[1], tray_floor(lay) + 0.03)
+    inside = (front_x(lay.unit_xy) - OPEN / 2, lay.unit_xy[1], TRAY_FLOOR + 0.03)
     put(env, CAR, inside)
     hold(env, 60)
     assert env.task.car_in_drawer(env.model, env.data, lay) and not env.success()  # still open

@@ -156,7 +156,7 @@ class Environment:
         self._seg_lut = np.array([SEG_BACKGROUND] + [
             self.object_names.index(o) if o is not None else (SEG_ROBOT if self._robot_geom[g] else SEG_BACKGROUND)
             for g, o in enumerate(self._geom_object)], dtype=np.int32)
-        self._contacts = ContactScene(self._robot_geom, self._geom_object, frozenset(self.task.manipulands(self.layout)),
+        self._contacts = ContactScene(self._robot_geom, self._geom_object, frozenset(moved),
                                       frozenset(self.protected()), m)
         d.qpos[self._arm_qpos] = HOME_Q
         d.qpos[self._finger_qpos] = FINGER_MAX

@@ -61,6 +61,11 @@ def build_base_spec(cameras: tuple[CameraSpec, ...] = CAMERAS) -> mujoco.MjSpec:
     return spec
 
 
+def yaw_quat(yaw: float) -> list[float]:
+    """The MuJoCo quaternion (w, x, y, z) of a turn by `yaw` [rad] about the world z axis."""
+    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
+
+
 def object_of_geom(model: mujoco.MjModel, g: int) -> str | None:
     """The scene object a world geom belongs to ("<obj>/<part>" naming), None for others."""
     name = model.geom(g).name

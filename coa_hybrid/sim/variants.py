@@ -19,13 +19,13 @@ gives the same layout, instruction and objects in every variant.
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
 
 from coa_hybrid.errors import ConfigError
-from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, world_geom
+from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, world_geom, yaw_quat
 
 VARIANTS = ("default", "distractors", "lighting", "background")
 #: the second entropy word of the dressing's random stream ([seed, VARIANT_SALT])
@@ -176,7 +176,7 @@ def _distractors(rng: np.random.Generator, keep_out: list[tuple[np.ndarray, floa
             break
         else:
             continue  # no room for this one: fewer distractors
-        d = Distractor(f"distractor_{i}", kind, (float(xy[0]), float(xy[1])), yaw, size, rgba)
+        d = replace(probe, name=f"distractor_{i}", xy=(float(xy[0]), float(xy[1])))
         keep_out = keep_out + [(xy, d.radius)]
         out.append(d)
     return tuple(out)
@@ -228,10 +228,6 @@ def sample_dressing(variant: str, rng: np.random.Generator, spec: mujoco.MjSpec,
     return Dressing(variant)
 
 
-def _yaw_quat(yaw: float) -> list[float]:
-    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
-
-
 def _material(spec: mujoco.MjSpec, name: str, tex: Texture) -> str:
     builtin = {"checker": mujoco.mjtBuiltin.mjBUILTIN_CHECKER, "gradient": mujoco.mjtBuiltin.mjBUILTIN_GRADIENT}
     spec.add_texture(name=name, type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=builtin[tex.builtin], rgb1=list(tex.rgb1),
@@ -248,7 +244,7 @@ def apply_dressing(spec: mujoco.MjSpec, dressing: Dressing) -> None:
     kinds = {"block": mujoco.mjtGeom.mjGEOM_BOX, "can": mujoco.mjtGeom.mjGEOM_CYLINDER,
              "ball": mujoco.mjtGeom.mjGEOM_SPHERE}
     for d in dressing.distractors:
-        body = wb.add_body(name=d.name, pos=[d.xy[0], d.xy[1], TABLE_TOP_Z + d.half_height], quat=_yaw_quat(d.yaw))
+        body = wb.add_body(name=d.name, pos=[d.xy[0], d.xy[1], TABLE_TOP_Z + d.half_height], quat=yaw_quat(d.yaw))
         body.add_freejoint(name=f"{d.name}_free")
         world_geom(body, d.name, d.kind, type=kinds[d.kind], size=list(d.size), rgba=list(d.rgba), density=400.0,
                    condim=6 if d.kind == "ball" else 4, friction=[1.0, 0.05, 0.02] if d.kind == "ball" else [1.0, 0.02, 0.001])
@@ -270,7 +266,7 @@ def apply_dressing(spec: mujoco.MjSpec, dressing: Dressing) -> None:
         floor.material, floor.rgba = _material(spec, "variant_floor", dressing.floor), [1, 1, 1, 1]
     for p in dressing.pieces:
         g = wb.add_geom(name=p.name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(p.half), pos=list(p.pos),
-                        quat=_yaw_quat(p.yaw), rgba=list(p.rgba))
+                        quat=yaw_quat(p.yaw), rgba=list(p.rgba))
         if p.texture is not None:
             g.material, g.rgba = _material(spec, f"variant_{p.name}", p.texture), [1, 1, 1, 1]
         g.contype, g.conaffinity = BACKGROUND_CONTYPE, 0

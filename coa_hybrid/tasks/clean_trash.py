@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom
+from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, object_position, register
 
 BIN = "bin"
@@ -54,10 +54,6 @@ class CleanTrashLayout:
     trash: tuple[TrashItem, ...]
     bin_xy: tuple[float, float]
     pot_xy: tuple[float, float] | None
-
-
-def _yaw_quat(yaw: float) -> list[float]:
-    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -127,13 +123,13 @@ class CleanTrash(Task):
             world_geom(bin_body, BIN, f"wall{k}", type=box, size=[sx, sy, h], pos=[px, py, h], rgba=grey)
         for item in layout.trash:
             body = wb.add_body(name=item.name, pos=[item.xy[0], item.xy[1], TABLE_TOP_Z + item.half[2]],
-                               quat=_yaw_quat(item.yaw))
+                               quat=yaw_quat(item.yaw))
             body.add_freejoint(name=f"{item.name}_free")
             kw = dict(rgba=list(item.rgba), density=250.0, friction=[1.0, 0.02, 0.001], condim=4)
             world_geom(body, item.name, "core", type=box, size=list(item.half), **kw)
             for k, (dx, dy, hb, twist) in enumerate(item.lumps):
                 world_geom(body, item.name, f"lump{k}", type=box, size=[hb, hb, 0.6 * hb],
-                           pos=[dx, dy, item.half[2]], quat=_yaw_quat(twist), **kw)
+                           pos=[dx, dy, item.half[2]], quat=yaw_quat(twist), **kw)
         if layout.pot_xy is not None:
             px, py = layout.pot_xy
             pot = wb.add_body(name=POT, pos=[px, py, TABLE_TOP_Z])

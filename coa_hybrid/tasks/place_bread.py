@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom
+from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, object_position, register
 
 BREAD, PLATE = "bread", "plate"
@@ -56,10 +56,6 @@ class PlaceBreadLayout:
     plate_xy: tuple[float, float]
     fruits: tuple[Fruit, ...]
     spot_xy: tuple[float, float]  # the empty spot the expert puts the bread on (the most room)
-
-
-def _yaw_quat(yaw: float) -> list[float]:
-    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
 def footprint_radius(half: tuple[float, float, float]) -> float:
@@ -122,10 +118,10 @@ class PlaceBread(Task):
             a = 2 * np.pi * k / 12
             world_geom(plate, PLATE, f"rim{k}", type=box, size=[0.004, 0.035, RIM / 2],
                        pos=[(PLATE_RADIUS - 0.004) * np.cos(a), (PLATE_RADIUS - 0.004) * np.sin(a),
-                            2 * PLATE_HALF_HEIGHT + RIM / 2], quat=_yaw_quat(a), rgba=white)
+                            2 * PLATE_HALF_HEIGHT + RIM / 2], quat=yaw_quat(a), rgba=white)
         bx, by = layout.bread_xy
         hx, hy, hz = layout.bread_half
-        body = wb.add_body(name=BREAD, pos=[bx, by, TABLE_TOP_Z + hz], quat=_yaw_quat(layout.bread_yaw))
+        body = wb.add_body(name=BREAD, pos=[bx, by, TABLE_TOP_Z + hz], quat=yaw_quat(layout.bread_yaw))
         body.add_freejoint(name=f"{BREAD}_free")
         crust = dict(rgba=[0.76, 0.52, 0.25, 1], density=300.0, friction=[1.0, 0.02, 0.001], condim=4)
         world_geom(body, BREAD, "loaf", type=box, size=[hx, hy, hz], **crust)

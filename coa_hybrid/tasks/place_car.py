@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom
+from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Slide, Task, object_position, register
 
 CAR, DRAWER, UNIT, MUG = "car", "drawer", "drawer_unit", "mug"
@@ -27,10 +27,14 @@ UNIT_HALF, WALL = (0.11, 0.125, 0.05), 0.005
 TRAY_HALF = (0.10, 0.11, 0.02)  # outer, its bottom on the cabinet's floor
 #: the drawer's front rises this far above its tray's walls
 FRONT_RISE = 0.02
+#: the top of the tray's bottom (on the cabinet's floor) [m]
+TRAY_FLOOR = TABLE_TOP_Z + 2 * WALL + 2 * WALL
 #: how far the drawer opens [m] (the slide's range), and how open counts as open / closed
 TRAVEL, OPEN, CLOSED = 0.17, 0.15, 0.006
 #: the tab on the drawer's front: how far it stands out, its half thickness (y), half height
 TAB_OUT, TAB_HALF_Y, TAB_HALF_Z = 0.08, 0.006, 0.012
+#: the tab's centre height (at the top of the drawer's front) [m]
+TAB_Z = TABLE_TOP_Z + 2 * WALL + 2 * TRAY_HALF[2] + FRONT_RISE - TAB_HALF_Z
 #: the hand closes on the tab (at the front's top) this far out from the front: its palm (a 5 cm
 #: capsule about the closing axis) stays clear of the cabinet's top; a push goes this far past closed
 GRIP_OUT, OVERSHOOT = 0.065, 0.004
@@ -54,22 +58,10 @@ class PlaceCarLayout:
     mug_xy: tuple[float, float] | None
 
 
-def _yaw_quat(yaw: float) -> list[float]:
-    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
-
-
-def front_x(layout: PlaceCarLayout) -> float:
-    """The closed drawer's front face (x) [m]; the open drawer's is this less its opening."""
-    return front_x_of(layout.unit_xy)
-
-
-def front_x_of(unit_xy: tuple[float, float]) -> float:
+def front_x(unit_xy: tuple[float, float]) -> float:
+    """The closed drawer's front face (x) [m] for the cabinet at `unit_xy`; the open drawer's is this
+    less its opening."""
     return unit_xy[0] - UNIT_HALF[0] + WALL
-
-
-def tray_floor(layout: PlaceCarLayout) -> float:
-    """The top of the tray's bottom [m]."""
-    return TABLE_TOP_Z + 2 * WALL + 2 * WALL
 
 
 @register
@@ -88,7 +80,7 @@ class PlaceCar(Task):
         mug = None
         if self.obstacles:  # between the car and the drawer's front, off the car's straight way there
             f = rng.uniform(0.35, 0.65)
-            front = np.array([front_x_of(unit) - OPEN - 0.02, unit[1] - 0.02])
+            front = np.array([front_x(unit) - OPEN - 0.02, unit[1] - 0.02])
             p = np.array(car) + f * (front - np.array(car)) + rng.uniform(-0.03, 0.03, 2)
             if np.hypot(*(p - np.array(car))) < MUG_RADIUS + MUG_CLEARANCE or p[1] > unit[1] - UNIT_HALF[1] - MUG_RADIUS - 0.10:
                 return None
@@ -121,7 +113,7 @@ class PlaceCar(Task):
         world_geom(drawer, DRAWER, "tab", type=box, size=[TAB_OUT / 2, TAB_HALF_Y, TAB_HALF_Z],
                    pos=[-tx - TAB_OUT / 2, 0, tz + FRONT_RISE - TAB_HALF_Z], rgba=[0.3, 0.3, 0.32, 1], density=500.0)
         cx, cy = layout.car_xy
-        car = wb.add_body(name=CAR, pos=[cx, cy, TABLE_TOP_Z + WHEEL + CAR_HALF[2]], quat=_yaw_quat(layout.car_yaw))
+        car = wb.add_body(name=CAR, pos=[cx, cy, TABLE_TOP_Z + WHEEL + CAR_HALF[2]], quat=yaw_quat(layout.car_yaw))
         car.add_freejoint(name=f"{CAR}_free")
         # the fingers close on the body's flat sides (the wheels sit under it): it must not pitch in the hand
         paint = dict(rgba=list(layout.car_rgba), density=400.0, friction=[1.0, 0.05, 0.001], condim=4)
@@ -160,12 +152,11 @@ class PlaceCar(Task):
 
     def placement_region(self, layout: PlaceCarLayout, obj: str) -> PlacementRegion:
         """The car: the open drawer's part out of the cabinet; the drawer: where its tab moves."""
-        fx, uy = front_x(layout), layout.unit_xy[1]
+        fx, uy = front_x(layout.unit_xy), layout.unit_xy[1]
         if obj == DRAWER:
-            return PlacementRegion(DRAWER, (fx - GRIP_OUT - OPEN / 2, uy), (OPEN / 2 + 0.01, TAB_HALF_Y),
-                                   TABLE_TOP_Z + 2 * WALL + 2 * TRAY_HALF[2] + FRONT_RISE - TAB_HALF_Z)
+            return PlacementRegion(DRAWER, (fx - GRIP_OUT - OPEN / 2, uy), (OPEN / 2 + 0.01, TAB_HALF_Y), TAB_Z)
         return PlacementRegion(DRAWER, (fx - OPEN / 2, uy), (OPEN / 2 - CAR_HALF[1] - 0.01, TRAY_HALF[1] - 0.05),
-                               tray_floor(layout) + WHEEL + CAR_HALF[2])
+                               TRAY_FLOOR + WHEEL + CAR_HALF[2])
 
     def car_in_drawer(self, model: mujoco.MjModel, data: mujoco.MjData, layout: PlaceCarLayout) -> bool:
         """The car's centre inside the tray, below its walls' top."""
@@ -183,17 +174,17 @@ class PlaceCar(Task):
         return [("car_in_drawer", inside, f"the car {'in' if inside else 'not in'} the drawer"),
                 ("drawer_closed", opening < CLOSED, f"the drawer {opening * 1000:.0f} mm open (closed: < {CLOSED * 1000:.0f} mm)")]
 
-    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout: PlaceCarLayout) -> list:
+    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout: PlaceCarLayout
+                         ) -> list[PickPlace | Slide]:
         inside, opening = self.car_in_drawer(model, data, layout), self.opening(model, data)
-        fx, uy = front_x(layout) - opening, layout.unit_xy[1]
-        top = TABLE_TOP_Z + 2 * WALL + 2 * TRAY_HALF[2] + FRONT_RISE  # the drawer front's top edge
-        z = top - TAB_HALF_Z
+        closed_x, uy, z = front_x(layout.unit_xy), layout.unit_xy[1], TAB_Z
+        fx = closed_x - opening
         if inside:
             if opening < CLOSED:
                 return []
-            return [Slide(DRAWER, (fx - GRIP_OUT, uy, z), (front_x(layout) - GRIP_OUT + OVERSHOOT, uy, z), 0.0, RETREAT,
+            return [Slide(DRAWER, (fx - GRIP_OUT, uy, z), (closed_x - GRIP_OUT + OVERSHOOT, uy, z), 0.0, RETREAT,
                           carries=(CAR,))]
-        pull = Slide(DRAWER, (fx - GRIP_OUT, uy, z), (front_x(layout) - OPEN - GRIP_OUT, uy, z), 0.0, RETREAT)
-        place = PickPlace(CAR, (front_x(layout) - OPEN / 2, uy, TABLE_TOP_Z + 2 * UNIT_HALF[2] + RELEASE_ABOVE))
+        pull = Slide(DRAWER, (fx - GRIP_OUT, uy, z), (closed_x - OPEN - GRIP_OUT, uy, z), 0.0, RETREAT)
+        place = PickPlace(CAR, (closed_x - OPEN / 2, uy, TABLE_TOP_Z + 2 * UNIT_HALF[2] + RELEASE_ABOVE))
         return ([pull] if opening < OPEN - 0.01 else []) + [place]
 

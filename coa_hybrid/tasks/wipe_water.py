@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, world_geom
+from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.sim.variants import BACKGROUND_CONTYPE
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, register
 
@@ -65,10 +65,6 @@ class WipeWaterLayout:
     strip: tuple[tuple[float, float], tuple[float, float]]  # the line's right and left ends (xy)
     spots: tuple[Spot, ...]
     standing: tuple[Standing, ...]
-
-
-def _yaw_quat(yaw: float) -> list[float]:
-    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
 def spot_geoms(model: mujoco.MjModel, layout: WipeWaterLayout) -> list[int]:
@@ -125,7 +121,7 @@ class WipeWater(Task):
                                pos=[s.xy[0], s.xy[1], SPOT_HALF_HEIGHT + 0.0003], rgba=[0.35, 0.6, 0.95, 0.75])
             g.contype, g.conaffinity = BACKGROUND_CONTYPE, 0
         hx, hy, hz = layout.sponge_half
-        body = wb.add_body(name=SPONGE, pos=[*layout.sponge_xy, TABLE_TOP_Z + hz], quat=_yaw_quat(layout.sponge_yaw))
+        body = wb.add_body(name=SPONGE, pos=[*layout.sponge_xy, TABLE_TOP_Z + hz], quat=yaw_quat(layout.sponge_yaw))
         body.add_freejoint(name=f"{SPONGE}_free")
         world_geom(body, SPONGE, "foam", type=box, size=[hx, hy, 0.75 * hz], pos=[0, 0, 0.25 * hz],
                    rgba=[0.95, 0.85, 0.25, 1], density=150.0, friction=[0.5, 0.01, 0.001], condim=4)

@@ -133,19 +133,25 @@ class PlannerExpert:
             g = self.grasps.configurations(goal.obj, grasp_xyz, near)
             self.motions.travel(g.q_pre, f"transit_to_pregrasp[{goal.obj}]", cfg.transit_query(), vertical=near)
         ex.straight(g.q_grasp, f"approach[{goal.obj}]", near, gripper=GRIPPER_WIDTH_MAX)
-        ex.close(cfg.close_time)
-        width = env.observe().gripper_width
-        grasped = width > GRASP_MIN_WIDTH
+        grasped = self.close_on(goal.obj) > GRASP_MIN_WIDTH
         if grasped:
-            self.grasp_points[goal.obj] = np.vstack([env.tcp_pose()[:3, 3], env.finger_pad_positions()])
             self.rest_z = float(env.object_position(goal.obj)[2])
-        self.report.add(grasp_check(goal.obj, width))
         ex.straight(g.q_lift, f"lift[{goal.obj}]", near, gripper=0.0)
         if not grasped:
             ex.hold(GRIPPER_WIDTH_MAX, cfg.release_time)
             return False
         self.attach(goal.obj)
         return True
+
+    def close_on(self, obj: str) -> float:
+        """Close the gripper on `obj`; where it closed on something, keep the grasp's points (the
+        TCP and both pads); report the grasp. The finger opening [m]."""
+        self.executor.close(self.cfg.close_time)
+        width = self.env.observe().gripper_width
+        if width > GRASP_MIN_WIDTH:
+            self.grasp_points[obj] = np.vstack([self.env.tcp_pose()[:3, 3], self.env.finger_pad_positions()])
+        self.report.add(grasp_check(obj, width))
+        return width
 
     def attach(self, obj: str) -> None:
         """The object is in the hand: the collision world carries it from now on."""
@@ -202,9 +208,7 @@ class PlannerExpert:
             [(goal.yaw, "the task's wrist yaw"), (goal.yaw + np.pi, "the task's wrist yaw turned half round")])
         self.motions.travel(q_above, f"transit_to_{kind}[{goal.obj}]", cfg.transit_query(), vertical=near)
         ex.straight(q_start, f"approach[{goal.obj}]", near, gripper=GRIPPER_WIDTH_MAX)
-        ex.close(cfg.close_time)
-        self.grasp_points[goal.obj] = np.vstack([self.env.tcp_pose()[:3, 3], self.env.finger_pad_positions()])
-        self.report.add(grasp_check(goal.obj, self.env.observe().gripper_width))
+        self.close_on(goal.obj)
         self.motions.follow(np.array(q_line), f"{kind}[{goal.obj}]", near, gripper=0.0)
         ex.hold(GRIPPER_WIDTH_MAX, cfg.release_time)
         if goal.retreat > 0:
