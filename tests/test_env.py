@@ -95,3 +95,24 @@ def test_unknown_camera_names_the_valid_ones(env):
     env.reset(0)
     with pytest.raises(UserInputError, match="front"):
         env.render("top")
+
+
+def test_displacements_come_in_the_order_of_the_protected_objects_in_every_process():
+    """The report's displacements are listed as `protected()` lists the objects, not in a set's
+    order (which changes with the interpreter's string hashing: reports would differ between runs)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = ("from coa_hybrid.sim.env import Environment; from coa_hybrid.tasks import make_task; import json; "
+            "e = Environment(make_task('WipeWater', obstacles=True)); e.reset(1000); "
+            "print(json.dumps([list(e.displacements()), list(e.protected())]))")
+    seen = []
+    for hash_seed in ("1", "2", "3"):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                             env={**os.environ, "PYTHONHASHSEED": hash_seed, "MUJOCO_GL": "egl"}).stdout
+        order, protected = json.loads(out)
+        assert order == protected and len(order) >= 2
+        seen.append(order)
+    assert seen[0] == seen[1] == seen[2]

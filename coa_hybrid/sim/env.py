@@ -169,7 +169,7 @@ class Environment:
         for _ in range(int(round(self.config.settle_time / self.config.physics_dt))):
             mujoco.mj_step(m, d)
         d.time = 0.0
-        self._baseline = {o: self.object_position(o) for o in self._contacts.protected}
+        self._baseline = {o: self.object_position(o) for o in self.protected()}  # in order: the report is byte-stable
         self.monitor = ExecutionMonitor()
         self.monitor.commanded.append(HOME_Q.copy())
         return self.observe()
