@@ -9,7 +9,8 @@ A task is configured once (`obstacles`, `variant`), then for every episode:
 3. the environment compiles, sets `initial_state(...)` (a drawer that starts open), settles and
    steps the scene, calling `after_step(...)` after every control step (the water a sponge wiped);
 4. `success(...)`, `disturbed(...)` judge the episode, `outcome_checks(...)` report its parts;
-   `pick_place_goals(...)` tells the planner-only expert what is left to do (`PickPlace`, `Slide`).
+   `pick_place_goals(...)` tells the planner-only expert what is left to do (`PickPlace`, `Slide`,
+   `Strike`).
 """
 
 from __future__ import annotations
@@ -46,13 +47,15 @@ class PickPlace:
     With a `sweep` (xy points (k, 2) [m], k >= 2) the object is drawn over the table instead: set
     down on the first point, pressed `press` [m] into the table, its centre drawn through the rest,
     released on the last (a sponge wiping); `release_xyz` is then the last point at the object's
-    resting height."""
+    resting height. With `along` (3,) [m] the TCP comes to `release_xyz` on the straight line from
+    there, the fingers closing along it (a cup's handle threaded onto a peg)."""
 
     obj: str
     release_xyz: tuple[float, float, float]
     retreat: float = 0.0
     sweep: tuple[tuple[float, float], ...] = ()
     press: float = 0.0
+    along: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,29 @@ class Slide:
     def release_xyz(self) -> tuple[float, float, float]:
         """Where the hand lets go (what a `PickPlace` calls its release)."""
         return self.end_xyz
+
+
+@dataclass(frozen=True)
+class Strike:
+    """Drive `target` (a nail) with the tool `obj` (a hammer), held by its handle: the flat end of
+    the tool's cylinder geom `face` ("<obj>/<part>") is brought to `start_xyz` (3,) [m] (world), its
+    face turned along the strike, and driven straight to `end_xyz` (past the target's head) and back,
+    at most `strikes` times, each strike's line asked of the task anew; then the tool is set down
+    with the TCP at `set_down` (3,) [m] and the hand rises `retreat` [m]."""
+
+    obj: str
+    target: str
+    face: str
+    start_xyz: tuple[float, float, float]
+    end_xyz: tuple[float, float, float]
+    set_down: tuple[float, float, float]
+    retreat: float = 0.0
+    strikes: int = 6
+
+    @property
+    def release_xyz(self) -> tuple[float, float, float]:
+        """Where the hand lets go (what a `PickPlace` calls its release)."""
+        return self.set_down
 
 
 @dataclass(frozen=True)
@@ -159,7 +185,7 @@ class Task(abc.ABC):
         sponge wiped) updates it here, in the episode's model."""
 
     @abc.abstractmethod
-    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace | Slide]:
+    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace | Slide | Strike]:
         """What is left to do, in the order the expert should do it."""
 
 

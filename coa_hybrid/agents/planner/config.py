@@ -78,7 +78,13 @@ class ExpertConfig:
         return CollisionQuery(margin=self.near_clearance, ignore=frozenset({target}),
                               margins=((TABLE, self.contact_margin),))
 
-    def sweep_query(self, held: str) -> CollisionQuery:
-        """Drawing `held` over the table (a sweep): it may touch the table, nothing else may."""
+    def close_query(self) -> CollisionQuery:
+        """Working close to an obstacle on purpose (a handle threaded onto a peg): every obstacle,
+        the held object's too, at the near clearance, the table at the contact margin."""
+        return CollisionQuery(margin=self.near_clearance, margins=((TABLE, self.contact_margin),))
+
+    def tool_query(self, held: str, touches: str = TABLE) -> CollisionQuery:
+        """Working with the held tool `held`: it may touch `touches` (the table it wipes, the nail it
+        strikes), nothing else may; the table at the contact margin."""
         return CollisionQuery(margin=self.near_clearance, margins=((TABLE, self.contact_margin),),
-                              allowed=frozenset({(f"held:{held}", TABLE)}))
+                              allowed=frozenset({(f"held:{held}", touches)}))

@@ -18,7 +18,7 @@ import numpy as np
 from coa_hybrid.agents.base import Actuator
 from coa_hybrid.agents.planner.config import HOLD_TOLERANCE, ExpertConfig
 from coa_hybrid.agents.planner.execution import Executor, grasp_check, PlanStats
-from coa_hybrid.agents.planner.grasps import GraspPlan, Grasps
+from coa_hybrid.agents.planner.grasps import GraspPlan, Grasps, Wrist
 from coa_hybrid.agents.planner.motion import Motions
 from coa_hybrid.agents.planner.solver import PoseSolver
 from coa_hybrid.constants import GRASP_MIN_WIDTH, GRIPPER_WIDTH_MAX
@@ -26,8 +26,9 @@ from coa_hybrid.errors import EpisodeAborted, TimeUp
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE, mirror_shapes
-from coa_hybrid.tasks.base import PickPlace, Slide
+from coa_hybrid.tasks.base import PickPlace, Slide, Strike
 from planners.collision import CollisionWorld
+from planners.poses import closing_yaw, top_down_pose, wrap
 from robots.limits import HOME_Q
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
 
@@ -104,6 +105,8 @@ class PlannerExpert:
                     raise EpisodeAborted(FailureCategory.PICK_FAILED)
                 if isinstance(goal, Slide):
                     self.slide(goal)
+                elif isinstance(goal, Strike):
+                    self.strike(goal)
                 elif self.pick(goal):
                     self.place(goal)
             self.target = None
@@ -171,12 +174,23 @@ class PlannerExpert:
         self.target = goal.obj
         self.preview_points = {"release": self.grasps.release_point(goal)}
         if goal.sweep:
-            query = cfg.sweep_query(goal.obj)
+            query = cfg.tool_query(goal.obj)
             q_above, q_down, *q_sweep = self.grasps.sweep_configurations(goal, self.held_offset, self.rest_z, query)
             self.motions.travel(q_above, f"transfer[{goal.obj}]", cfg.transit_query(),
                                 vertical=cfg.near_query(goal.obj), gripper=0.0)
             self.executor.straight(q_down, f"set_down[{goal.obj}]", query, gripper=0.0)
             self.motions.follow(np.array(q_sweep), f"sweep[{goal.obj}]", query, gripper=0.0)
+        elif goal.along is not None:  # the last stretch straight, the fingers closing along it
+            query = cfg.close_query()
+            way = np.array(goal.release_xyz) - np.array(goal.along)
+            yaw = closing_yaw(way[:2])
+            q_above, q_start, *q_line = self.grasps.line_configurations(
+                f"hang[{goal.obj}]", np.array([goal.along, goal.release_xyz]), query,
+                [Wrist(yaw, "the fingers closing along the line"), Wrist(yaw + np.pi, "the same, turned half round")],
+                tilt=self.grasps.tilt)
+            self.motions.travel(q_above, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=query, gripper=0.0)
+            self.executor.straight(q_start, f"align[{goal.obj}]", query, gripper=0.0)
+            self.motions.follow(np.array(q_line), f"hang[{goal.obj}]", query, gripper=0.0)
         else:
             q_rel = self.grasps.release_configuration(goal)
             self.motions.travel(q_rel, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=cfg.near_query(goal.obj),
@@ -205,7 +219,7 @@ class PlannerExpert:
         near = replace(near, ignore=near.ignore | set(goal.carries))
         q_above, q_start, *q_line = self.grasps.line_configurations(
             f"{kind}[{goal.obj}]", np.array([start, end]), near,
-            [(goal.yaw, "the task's wrist yaw"), (goal.yaw + np.pi, "the task's wrist yaw turned half round")])
+            [Wrist(goal.yaw, "the task's wrist yaw"), Wrist(goal.yaw + np.pi, "the task's wrist yaw turned half round")])
         self.motions.travel(q_above, f"transit_to_{kind}[{goal.obj}]", cfg.transit_query(), vertical=near)
         ex.straight(q_start, f"approach[{goal.obj}]", near, gripper=GRIPPER_WIDTH_MAX)
         self.close_on(goal.obj)
@@ -213,6 +227,61 @@ class PlannerExpert:
         ex.hold(GRIPPER_WIDTH_MAX, cfg.release_time)
         if goal.retreat > 0:
             self.retreat(goal)
+
+    def strike(self, goal: Strike) -> None:
+        """Take the tool up by its handle (where it is not in the hand), bring its face to the
+        strike's start, drive it along the line and back, until the task asks for no more strikes
+        or `goal.strikes` were struck; then set the tool down where the goal says."""
+        env, cfg, ex = self.env, self.cfg, self.executor
+        if not self.holding and not self.pick(PickPlace(goal.obj, goal.set_down, goal.retreat)):
+            return
+        query = cfg.tool_query(goal.obj, goal.target)  # the held tool may touch the nail, nothing else may
+        struck: Wrist | None = None
+        for k in range(goal.strikes):
+            self.detach()  # strikes turn the tool in the fingers a little: the world carries it as it is now
+            self.attach(goal.obj)
+            self.target = goal.target
+            start, end = np.array(goal.start_xyz), np.array(goal.end_xyz)
+            self.preview_points = {"strike": end}
+            wrists = self.strike_wrists(goal)
+            if struck is not None:  # the face that struck strikes again: the other is half a turn of the wrist away
+                wrists = [w for w in wrists if w.words == struck.words]
+            q_above, q_start, *q_line = self.grasps.line_configurations(
+                f"strike[{goal.target}]", np.array([start, end]), query, wrists, tilt=self.grasps.tilt,
+                from_here=struck is not None)
+            if struck is None:
+                self.motions.travel(q_above, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=query, gripper=0.0)
+            ex.straight(q_start, f"aim[{goal.target}]", query, gripper=0.0)
+            self.motions.follow(np.array(q_line), f"strike[{goal.target}]", query, gripper=0.0)
+            self.motions.follow(np.array(q_line[::-1][1:] + [q_start]), f"back_off[{goal.target}]", query, gripper=0.0)
+            struck = self.grasps.wrist
+            left = [g for g in env.task.pick_place_goals(env.model, env.data, env.layout) if isinstance(g, Strike)]
+            if not left:
+                break
+            goal = left[0]
+        self.target = goal.obj
+        self.place(PickPlace(goal.obj, goal.set_down, goal.retreat))
+
+    def strike_wrists(self, goal: Strike) -> list[Wrist]:
+        """The two wrist yaws that turn an end face of the held tool's cylinder `goal.face` along the
+        strike (its outward normal along the line), each with that face's centre in the TCP frame;
+        the one nearer the natural yaw first."""
+        m, d = self.env.model, self.env.data
+        g = m.geom(goal.face).id
+        T = self.env.tcp_pose()
+        R = T[:3, :3]
+        centre = R.T @ (d.geom_xpos[g] - T[:3, 3])
+        axis = R.T @ d.geom_xmat[g].reshape(3, 3)[:, 2]
+        half = float(m.geom_size[g][1])
+        way = np.array(goal.end_xyz) - np.array(goal.start_xyz)
+        R0 = top_down_pose(np.zeros(3), 0.0, self.grasps.tilt)[:3, :3]
+        nat = self.grasps.natural_yaw(np.array(goal.start_xyz))
+        wrists = []
+        for sign, words in ((1.0, "one end of the head"), (-1.0, "the other end of the head")):
+            v = R0 @ (sign * axis)
+            yaw = nat + wrap(np.arctan2(way[1], way[0]) - np.arctan2(v[1], v[0]) - nat)
+            wrists.append(Wrist(float(yaw), f"{words} striking", centre + half * sign * axis))
+        return sorted(wrists, key=lambda w: abs(w.yaw - nat))
 
     def retreat(self, goal: PickPlace | Slide) -> None:
         """Straight up by `goal.retreat` from the object just set down (it ignored, as on the lift)."""

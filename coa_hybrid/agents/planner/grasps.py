@@ -28,6 +28,19 @@ SWEEP_STEP, SWEEP_LIFT = 0.01, 0.05
 #: the widest an object may be across the closing fingers for a grasp at that yaw [m] (the open
 #: hand less 5 mm a side)
 FIT_WIDTH = GRIPPER_WIDTH_MAX - 0.01
+#: the parts of an object this far beyond the grasp point along the TCP x axis (the pads are 17.5 mm
+#: wide, and a little more) are not between the fingers [m]
+PAD_REACH = 0.012
+
+
+class Wrist(NamedTuple):
+    """One way to hold the hand along a line (`Grasps.line_configurations`): its yaw [rad], that
+    in words, and the point (3,) in the TCP frame that moves along the line (None: the TCP, or the
+    `offset` the line is given)."""
+
+    yaw: float
+    words: str
+    offset: np.ndarray | None = None
 
 
 class GraspPlan(NamedTuple):
@@ -59,6 +72,8 @@ class Grasps:
         #: the tilt [rad] of the grasp last planned: a set-down tilts the hand the same way, so that
         #: what it holds lands as it stood when picked (a tilted grasp set down upright tips it over)
         self.tilt = 0.0
+        #: the wrist the line last planned went with (`line_configurations`)
+        self.wrist: Wrist | None = None
 
     def natural_yaw(self, xyz: np.ndarray) -> float:
         """The TCP yaw of the home posture with the base turned towards xyz: joint 7 stays mid-range."""
@@ -77,20 +92,33 @@ class Grasps:
     @staticmethod
     def closing_width(shapes, grasp_xyz: np.ndarray, yaw: float) -> float:
         """How wide an object (its `shapes`, planners.shapes.Shape) is [m] along the direction the
-        fingers close in at this TCP yaw."""
-        d = top_down_pose(grasp_xyz, yaw)[:3, 1]
+        fingers close in at this TCP yaw, between the pads: only its parts within PAD_REACH of the
+        grasp point along the pads' width count (a hammer's handle, not its head)."""
+        T = top_down_pose(grasp_xyz, yaw)
+        d, across = T[:3, 1], T[:3, 0]
         lo, hi = np.inf, -np.inf
         for s in shapes:
-            R, c = s.T_world_shape[:3, :3], float(s.T_world_shape[:3, 3] @ d)
-            local = R.T @ d
-            if s.kind == "box":
-                e = float(np.abs(local) @ np.asarray(s.size))
-            elif s.kind == "ellipsoid":
-                e = float(np.sqrt(np.sum((local * np.asarray(s.size)) ** 2)))
-            else:  # sphere, cylinder, capsule: the radius across (upright ones)
-                e = float(s.size[0])
+            t = s.T_world_shape[:3, 3] - np.asarray(grasp_xyz, float)
+            if abs(float(t @ across)) - Grasps.half_extent(s, across) > PAD_REACH:
+                continue
+            c, e = float(s.T_world_shape[:3, 3] @ d), Grasps.half_extent(s, d)
             lo, hi = min(lo, c - e), max(hi, c + e)
-        return hi - lo
+        return hi - lo if hi > lo else 0.0
+
+    @staticmethod
+    def half_extent(s, d: np.ndarray) -> float:
+        """How far a shape (planners.shapes.Shape) reaches from its centre along the horizontal
+        direction d (3,) [m]."""
+        local = s.T_world_shape[:3, :3].T @ d
+        if s.kind == "box":
+            return float(np.abs(local) @ np.asarray(s.size))
+        if s.kind == "ellipsoid":
+            return float(np.sqrt(np.sum((local * np.asarray(s.size)) ** 2)))
+        if s.kind == "sphere":
+            return float(s.size[0])
+        # a cylinder or capsule: the radius across its axis, the half length along it
+        r, h = float(s.size[0]), float(s.size[1]) + (float(s.size[0]) if s.kind == "capsule" else 0.0)
+        return r * float(np.sqrt(max(0.0, 1.0 - local[2] ** 2))) + h * abs(float(local[2]))
 
     def wrist_near_stop(self, plan: GraspPlan) -> str | None:
         """Why `plan` breaks `wrist_margin` (joint 7 within it of a stop), or None."""
@@ -192,31 +220,34 @@ class Grasps:
         points = np.column_stack([pts, np.full(len(pts), rest_z - goal.press)])
         nat = self.natural_yaw(points.mean(axis=0))
         return self.line_configurations(f"sweep[{goal.obj}]", points, query,
-                                        [(nat + k * np.pi / 2, f"wrist yaw {90 * k:+.0f} deg from natural")
+                                        [Wrist(nat + k * np.pi / 2, f"wrist yaw {90 * k:+.0f} deg from natural")
                                          for k in RELEASE_TURNS[:4]], offset=offset, tilt=self.tilt)
 
     def line_configurations(self, name: str, points: np.ndarray, query: CollisionQuery,
-                            yaws: Sequence[tuple[float, str]], *, offset: np.ndarray = np.zeros(3), tilt: float = 0.0
-                            ) -> list[np.ndarray]:
-        """Configurations (k + 2, 7) that move the point at `offset` (3,) in the TCP frame (0: the TCP)
-        along the polyline `points` (n, 3) [m]: above its first point (SWEEP_LIFT), on it, then every
-        SWEEP_STEP along it; the hand top-down at one of `yaws` ((yaw [rad], words), the first that
-        works) the whole way, tilted `tilt`. Each pose's IK starts from the one before, its straight
-        joint line free under `query`; reported as `ik[name]`."""
+                            wrists: Sequence[Wrist], *, offset: np.ndarray = np.zeros(3), tilt: float = 0.0,
+                            from_here: bool = False) -> list[np.ndarray]:
+        """Configurations (k + 2, 7) that move the point at `offset` (3,) in the TCP frame (0: the TCP;
+        or the wrist's own) along the polyline `points` (n, 3) [m]: above its first point (SWEEP_LIFT;
+        `from_here`: where the arm is commanded instead), on it, then every SWEEP_STEP along it; the
+        hand top-down at one of `wrists` (the first that works) the whole way, tilted `tilt`. Each pose's IK starts from the one before, its straight
+        joint line free under `query`; reported as `ik[name]`, the wrist kept as `self.wrist`."""
         pts = np.asarray(points, float)
         steps = [pts[0]] + [a + (b - a) * t for a, b in zip(pts[:-1], pts[1:])
                             for t in np.linspace(0, 1, max(2, int(np.ceil(np.linalg.norm(b - a) / SWEEP_STEP)) + 1))[1:]]
         reason, sol = "", PoseSolution(None, "", float("nan"))
-        for yaw, words in yaws:
+        for yaw, words, own in wrists:
             poses = []
             for p in steps:
                 T = top_down_pose(np.zeros(3), yaw, tilt)
-                T[:3, 3] = p - T[:3, :3] @ offset
+                T[:3, 3] = p - T[:3, :3] @ (offset if own is None else own)
                 poses.append(T)
-            above = poses[0].copy()
-            above[2, 3] += SWEEP_LIFT
-            sol = self.solver.solve(above, self.robot.q, self.cfg.transit_query())
-            qs = [sol.q]
+            if from_here:
+                qs = [self.robot.commanded_q]
+            else:
+                above = poses[0].copy()
+                above[2, 3] += SWEEP_LIFT
+                sol = self.solver.solve(above, self.robot.q, self.cfg.transit_query())
+                qs = [sol.q]
             for T in poses:
                 if qs[-1] is None:
                     break
@@ -225,6 +256,7 @@ class Grasps:
                 sol = s if s.q is None else sol
             if qs[-1] is not None:
                 self.solver.check(name, poses[0], qs[1], f"{words}: {len(poses)} poses, every straight step free", 0.0)
+                self.wrist = Wrist(yaw, words, own)
                 return qs
             reason = sol.reason
         self.solver.check(name, poses[0], None, reason, sol.error)
