@@ -13,7 +13,7 @@ from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import mirror_shapes
 from coa_hybrid.tasks import make_task
 from coa_hybrid.tasks.hang_cup import (BOTTLE, BOTTLE_CLEAR, BOTTLE_RADIUS, CUP_SPACING, CUPS, HANDLE_HALF_Y, HANG_AT, HANG_FROM,
-                                       HOLE_DROP, RACK, peg_axis)
+                                       HOLE_DROP, PEG_OF, RACK, peg_axis)
 from tests.scenes import hold, put
 
 
@@ -56,17 +56,17 @@ def test_a_cup_on_a_peg_hangs_one_on_the_table_does_not():
     lay, task = env.layout, env.task
     goals = task.pick_place_goals(env.model, env.data, lay)
     assert [g.obj for g in goals] == list(CUPS)
-    for i, g in enumerate(goals):
-        root, u = peg_axis(lay, i)
+    for g in goals:
+        root, u = peg_axis(lay, PEG_OF[g.obj])
         start, end = np.array(g.along), np.array(g.release_xyz)
         assert np.allclose(start - end, (HANG_FROM - HANG_AT) * u)  # along the peg, towards the post
     assert not any(task.hanging(env.model, env.data, c) for c in CUPS)
     assert all(task.resting(env.model, env.data, c) for c in CUPS)
-    _hang(env, CUPS[0], 0)
+    _hang(env, CUPS[0], 1)
     hold(env, 100)  # it drops onto the peg and swings round under it
-    assert task.on_peg(env.model, env.data, CUPS[0]) == 0 and task.hanging(env.model, env.data, CUPS[0])
+    assert task.on_peg(env.model, env.data, CUPS[0]) == 1 and task.hanging(env.model, env.data, CUPS[0])
     assert [g.obj for g in task.pick_place_goals(env.model, env.data, lay)] == [CUPS[1]] and not env.success()
-    _hang(env, CUPS[1], 1)
+    _hang(env, CUPS[1], 0)
     hold(env, 100)
     assert env.success() and task.pick_place_goals(env.model, env.data, lay) == []
     assert [c[1] for c in task.outcome_checks(env.model, env.data, lay)] == [True, True]

@@ -10,7 +10,7 @@ A task is configured once (`obstacles`, `variant`), then for every episode:
    steps the scene, calling `after_step(...)` after every control step (the water a sponge wiped);
 4. `success(...)`, `disturbed(...)` judge the episode, `outcome_checks(...)` report its parts;
    `pick_place_goals(...)` tells the planner-only expert what is left to do (`PickPlace`, `Slide`,
-   `Strike`).
+   `Strike`, `Pour`).
 """
 
 from __future__ import annotations
@@ -102,6 +102,35 @@ class Strike:
 
 
 @dataclass(frozen=True)
+class Pour:
+    """Pour out of `obj` (a teapot, held by its handle) into `into` (a cup): the point `lip` (3,) of
+    obj's body frame (its rim on the far side from the handle) is brought to `over_xyz` (3,) [m]
+    (world; `lip_back` [m] short of it against the way the tea runs off the lip) raised by
+    `descent` [m], and obj turned about the fingers' closing axis, its lip side
+    down, to `tilt` [rad], the lip coming down onto `over_xyz` between the tilts `tilt_down` (2,)
+    [rad] (the vessel's bottom swings up and back first, clear of the target's rim) and staying
+    there; held `pause` [s], turned back, then obj is set down with the TCP at `set_down` (3,) [m]
+    and the hand rises `retreat` [m]."""
+
+    obj: str
+    into: str
+    lip: tuple[float, float, float]
+    over_xyz: tuple[float, float, float]
+    tilt: float
+    tilt_down: tuple[float, float]
+    descent: float
+    set_down: tuple[float, float, float]
+    retreat: float = 0.0
+    pause: float = 1.0
+    lip_back: float = 0.0
+
+    @property
+    def release_xyz(self) -> tuple[float, float, float]:
+        """Where the hand lets go (what a `PickPlace` calls its release)."""
+        return self.set_down
+
+
+@dataclass(frozen=True)
 class PlacementRegion:
     """Where a moved object may end up: a horizontal rectangle centred at `centre_xy` (2,) with
     half extents `half_xy` (2,) [m]; a placed object's centre sits at height `z` [m]."""
@@ -185,7 +214,7 @@ class Task(abc.ABC):
         sponge wiped) updates it here, in the episode's model."""
 
     @abc.abstractmethod
-    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace | Slide | Strike]:
+    def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout) -> list[PickPlace | Slide | Strike | Pour]:
         """What is left to do, in the order the expert should do it."""
 
 

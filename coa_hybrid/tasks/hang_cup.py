@@ -18,11 +18,18 @@ import numpy as np
 
 from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, register
+from coa_hybrid.tasks.parts import add_loop_handle
 
 RACK, BOTTLE = "rack", "bottle"
 CUPS = ("cup_0", "cup_1")
+#: each cup's peg: the first cup hung goes on the left one (1), away from the cups on the right,
+#: where a cup hanging on the right peg (0) would be in the way of the hand picking the second
+PEG_OF = {"cup_0": 1, "cup_1": 0}
 RACK_REGION, RACK_YAW = ((0.52, 0.60), (0.02, 0.12)), 0.3
 CUP_REGION, CUP_SPACING = ((0.36, 0.56), (-0.40, -0.14)), 0.15  # the cups' centres; apart at least
+#: a cup keeps this from under the right peg and its threading line, beyond its radius (the hand
+#: comes down onto its handle from above, and spans 25 cm) [m]
+CUP_TO_PEG = 0.14
 #: the rack: base half extents, the post's radius; the pegs' height range at the post, length
 #: from the post, radius, upward tilt [rad], the knob's radius
 BASE_HALF, POST_RADIUS = (0.07, 0.07, 0.008), 0.012
@@ -90,6 +97,10 @@ class HangCup(Task):
                 return None
             cups.append((float(xy[0]), float(xy[1]), yaw))
         layout = HangCupLayout(rack, float(rng.uniform(-RACK_YAW, RACK_YAW)), float(rng.uniform(*PEG_Z)), tuple(cups), None)
+        root, u = peg_axis(layout, 0)  # the right peg reaches out over the table towards the cups
+        line = [root[:2] + s * u[:2] for s in np.linspace(0.0, HANG_FROM, 4)]
+        if any(np.hypot(*(np.array(c[:2]) - q)) < CUP_RADIUS + CUP_TO_PEG for c in cups for q in line):
+            return None
         if not self.obstacles:
             return layout
         # on the way from the cups to the rack, clear of the cups' reach and of the right peg's threading line
@@ -129,14 +140,7 @@ class HangCup(Task):
             cup.add_freejoint(name=f"{name}_free")
             kw = dict(rgba=rgba, density=350.0, friction=[1.0, 0.05, 0.001], condim=4)
             world_geom(cup, name, "body", type=cyl, size=[CUP_RADIUS, CUP_HALF_HEIGHT, 0], pos=list(CUP_CENTRE), **kw)
-            bar_x = HOLE_WIDTH / 2 + BAR  # the outer bar's middle (x), from the grip
-            span = (HOLE_WIDTH + 2 * BAR + 0.008) / 2  # the top and bottom bars reach into the wall
-            for part, size, pos in (("handle_top", [span, HANDLE_HALF_Y, BAR], [bar_x + BAR - span, 0, 0]),
-                                    ("handle_bottom", [span, HANDLE_HALF_Y, BAR],
-                                     [bar_x + BAR - span, 0, -HOLE_HEIGHT - 2 * BAR]),
-                                    ("handle_outer", [BAR, HANDLE_HALF_Y, HOLE_HEIGHT / 2 + 2 * BAR],
-                                     [bar_x, 0, -HOLE_DROP])):
-                world_geom(cup, name, part, type=box, size=size, pos=pos, **kw)
+            add_loop_handle(cup, name, hole_width=HOLE_WIDTH, hole_height=HOLE_HEIGHT, bar=BAR, half_y=HANDLE_HALF_Y, **kw)
         if layout.bottle_xy is not None:
             b = wb.add_body(name=BOTTLE, pos=[*layout.bottle_xy, TABLE_TOP_Z + BOTTLE_HALF_HEIGHT])
             b.add_freejoint(name=f"{BOTTLE}_free")
@@ -163,7 +167,7 @@ class HangCup(Task):
 
     def placement_region(self, layout: HangCupLayout, obj: str) -> PlacementRegion:
         """Cup i: its peg, where the handle hangs."""
-        p = self.hang_point(layout, CUPS.index(obj))
+        p = self.hang_point(layout, PEG_OF[obj])
         return PlacementRegion(RACK, (float(p[0]), float(p[1])), (0.01, 0.01), float(p[2]))
 
     def on_peg(self, model: mujoco.MjModel, data: mujoco.MjData, cup: str) -> int | None:
@@ -208,7 +212,7 @@ class HangCup(Task):
         return out
 
     def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout: HangCupLayout) -> list[PickPlace]:
-        """Each cup not hanging yet onto its own peg (cup i on peg i), threaded along the peg towards the post."""
-        return [PickPlace(c, tuple(map(float, self.hang_point(layout, i))), retreat=RETREAT,
-                          along=tuple(map(float, self.hang_point(layout, i, HANG_FROM))))
-                for i, c in enumerate(CUPS) if not self.hanging(model, data, c)]
+        """Each cup not hanging yet onto its own peg (`PEG_OF`), threaded along the peg towards the post."""
+        return [PickPlace(c, tuple(map(float, self.hang_point(layout, PEG_OF[c]))), retreat=RETREAT,
+                          along=tuple(map(float, self.hang_point(layout, PEG_OF[c], HANG_FROM))))
+                for c in CUPS if not self.hanging(model, data, c)]

@@ -26,11 +26,21 @@ from coa_hybrid.errors import EpisodeAborted, TimeUp
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.sim.env import Environment
 from coa_hybrid.sim.scene import TABLE, mirror_shapes
-from coa_hybrid.tasks.base import PickPlace, Slide, Strike
+from coa_hybrid.tasks.base import PickPlace, Pour, Slide, Strike
 from planners.collision import CollisionWorld
 from planners.poses import closing_yaw, top_down_pose, wrap
 from robots.limits import HOME_Q
 from robots.pinocchio_panda import PinocchioPanda, load_pinocchio_panda
+
+
+#: a pour's poses lie this far apart in tilt [rad]
+POUR_STEP = 0.1
+#: the turn past the tilt where the tea starts to run goes at this share of the timing's speed
+POUR_SPEED = 0.25
+#: the wrist yaws a pour tries, turned from the one that puts the lip radially outwards [rad]:
+#: sideways first (a pour away from the robot turns the hand's fingers back towards the base past
+#: about 80 degrees of tilt, out of the Panda's reach; sideways it reaches past 105)
+POUR_TURNS = (np.pi / 2, -np.pi / 2, np.pi / 3, -np.pi / 3, 0.0)
 
 
 class PlannerExpert:
@@ -107,6 +117,8 @@ class PlannerExpert:
                     self.slide(goal)
                 elif isinstance(goal, Strike):
                     self.strike(goal)
+                elif isinstance(goal, Pour):
+                    self.pour(goal)
                 elif self.pick(goal):
                     self.place(goal)
             self.target = None
@@ -261,6 +273,59 @@ class PlannerExpert:
             goal = left[0]
         self.target = goal.obj
         self.place(PickPlace(goal.obj, goal.set_down, goal.retreat))
+
+    def pour(self, goal: Pour) -> None:
+        """Take the vessel up by its handle (where it is not in the hand), bring its lip above the
+        target raised by `goal.descent`, turn it about the fingers' closing axis, lip side down, the
+        lip coming down onto the pour point and staying there; hold, turn back, rise, set it down."""
+        cfg = self.cfg
+        if not self.holding and not self.pick(PickPlace(goal.obj, goal.set_down, goal.retreat)):
+            return
+        query = cfg.close_query()
+        self.preview_points = {"pour": np.array(goal.over_xyz)}
+        q_above, q_start, *q_turn = self.grasps.chain_configurations(f"pour[{goal.obj}]", self.pour_poses(goal), query)
+        self.motions.travel(q_above, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=query, gripper=0.0)
+        self.executor.straight(q_start, f"align[{goal.obj}]", query, gripper=0.0)
+        tip = int(np.ceil(goal.tilt_down[1] / POUR_STEP))  # the lip on the pour point: the tea starts to run
+        self.motions.follow(np.array(q_turn[:tip]), f"tip[{goal.obj}]", query, gripper=0.0)
+        self.motions.follow(np.array(q_turn[tip:]), f"pour[{goal.obj}]", query, gripper=0.0, speed=POUR_SPEED)
+        self.executor.hold(0.0, goal.pause)
+        self.motions.follow(np.array(q_turn[::-1][1:] + [q_start]), f"unpour[{goal.obj}]", query, gripper=0.0)
+        self.executor.straight(q_above, f"rise[{goal.obj}]", query, gripper=0.0)  # out of the cup's clearance
+        self.place(PickPlace(goal.obj, goal.set_down, goal.retreat))
+
+    def pour_poses(self, goal: Pour) -> list[tuple[Wrist, list[np.ndarray]]]:
+        """For each wrist yaw tried (POUR_TURNS from the one that turns the lip's side away from the
+        robot), the TCP poses of the turn, every POUR_STEP of tilt: the held vessel's lip (its point
+        in the TCP frame, from the simulator now) `goal.lip_back` before `goal.over_xyz` against the
+        way the tea runs off it, raised by
+        `goal.descent` at the start, coming down on it between the tilts `goal.tilt_down`."""
+        env = self.env
+        T0 = env.tcp_pose()
+        b = env.model.body(goal.obj).id
+        lip_world = env.data.xpos[b] + env.data.xmat[b].reshape(3, 3) @ np.array(goal.lip)
+        lip = T0[:3, :3].T @ (lip_world - T0[:3, 3])  # the lip in the TCP frame
+        tilt0 = self.grasps.tilt
+        flat = top_down_pose(np.zeros(3), 0.0, tilt0)[:3, :3] @ lip
+        over = np.array(goal.over_xyz)
+        away = np.arctan2(over[1], over[0]) - np.arctan2(flat[1], flat[0])  # the lip's side radially outwards
+        # the way of turning that takes the lip down
+        sign = 1.0 if (top_down_pose(np.zeros(3), 0.0, tilt0 + 0.2)[:3, :3] @ lip)[2] < flat[2] else -1.0
+        thetas = np.linspace(0.0, goal.tilt, max(2, int(np.ceil(goal.tilt / POUR_STEP)) + 1))
+        out = []
+        for turn in POUR_TURNS:
+            yaw = float(away + turn)
+            flow = top_down_pose(np.zeros(3), yaw, tilt0)[:3, :3] @ lip  # the way the tea runs off the lip
+            flow = np.array([flow[0], flow[1], 0.0]) / np.hypot(flow[0], flow[1])
+            poses = []
+            for th in thetas:
+                T = top_down_pose(np.zeros(3), yaw, tilt0 + sign * th)
+                down = np.clip((th - goal.tilt_down[0]) / (goal.tilt_down[1] - goal.tilt_down[0]), 0.0, 1.0)
+                p = over - goal.lip_back * flow + np.array([0.0, 0.0, goal.descent * (1.0 - down)])
+                T[:3, 3] = p - T[:3, :3] @ lip
+                poses.append(T)
+            out.append((Wrist(yaw, f"the lip turned {np.degrees(turn):+.0f} deg from away from the robot", lip), poses))
+        return out
 
     def strike_wrists(self, goal: Strike) -> list[Wrist]:
         """The two wrist yaws that turn an end face of the held tool's cylinder `goal.face` along the

@@ -29,8 +29,8 @@ SWEEP_STEP, SWEEP_LIFT = 0.01, 0.05
 #: hand less 5 mm a side)
 FIT_WIDTH = GRIPPER_WIDTH_MAX - 0.01
 #: the parts of an object this far beyond the grasp point along the TCP x axis (the pads are 17.5 mm
-#: wide, and a little more) are not between the fingers [m]
-PAD_REACH = 0.012
+#: wide, 1.25 mm more each side) are not between the fingers [m]
+PAD_REACH = 0.010
 
 
 class Wrist(NamedTuple):
@@ -227,20 +227,30 @@ class Grasps:
                             wrists: Sequence[Wrist], *, offset: np.ndarray = np.zeros(3), tilt: float = 0.0,
                             from_here: bool = False) -> list[np.ndarray]:
         """Configurations (k + 2, 7) that move the point at `offset` (3,) in the TCP frame (0: the TCP;
-        or the wrist's own) along the polyline `points` (n, 3) [m]: above its first point (SWEEP_LIFT;
-        `from_here`: where the arm is commanded instead), on it, then every SWEEP_STEP along it; the
-        hand top-down at one of `wrists` (the first that works) the whole way, tilted `tilt`. Each pose's IK starts from the one before, its straight
-        joint line free under `query`; reported as `ik[name]`, the wrist kept as `self.wrist`."""
+        or the wrist's own) along the polyline `points` (n, 3) [m], every SWEEP_STEP, the hand top-down
+        at one of `wrists` (the first that works) the whole way, tilted `tilt`: `chain_configurations`."""
         pts = np.asarray(points, float)
         steps = [pts[0]] + [a + (b - a) * t for a, b in zip(pts[:-1], pts[1:])
                             for t in np.linspace(0, 1, max(2, int(np.ceil(np.linalg.norm(b - a) / SWEEP_STEP)) + 1))[1:]]
-        reason, sol = "", PoseSolution(None, "", float("nan"))
-        for yaw, words, own in wrists:
+        candidates = []
+        for w in wrists:
             poses = []
             for p in steps:
-                T = top_down_pose(np.zeros(3), yaw, tilt)
-                T[:3, 3] = p - T[:3, :3] @ (offset if own is None else own)
+                T = top_down_pose(np.zeros(3), w.yaw, tilt)
+                T[:3, 3] = p - T[:3, :3] @ (offset if w.offset is None else w.offset)
                 poses.append(T)
+            candidates.append((w, poses))
+        return self.chain_configurations(name, candidates, query, from_here=from_here)
+
+    def chain_configurations(self, name: str, candidates: Sequence[tuple[Wrist, Sequence[np.ndarray]]],
+                             query: CollisionQuery, *, from_here: bool = False) -> list[np.ndarray]:
+        """Configurations (k + 2, 7) through the TCP poses (k of (4, 4)) of the first candidate
+        (wrist, poses) that works: above its first pose (SWEEP_LIFT up; `from_here`: where the arm is
+        commanded instead), then each pose, its IK started from the one before and its straight joint
+        line free under `query`. Reported as `ik[name]`; the wrist kept as `self.wrist`."""
+        reason, sol = "", PoseSolution(None, "", float("nan"))
+        poses: Sequence[np.ndarray] = [np.eye(4)]
+        for w, poses in candidates:
             if from_here:
                 qs = [self.robot.commanded_q]
             else:
@@ -251,12 +261,12 @@ class Grasps:
             for T in poses:
                 if qs[-1] is None:
                     break
-                s = self.solver.straight(T, qs[-1], query, "the line collides")
+                s = self.solver.straight(T, qs[-1], query, "a step collides")
                 qs.append(s.q)
                 sol = s if s.q is None else sol
             if qs[-1] is not None:
-                self.solver.check(name, poses[0], qs[1], f"{words}: {len(poses)} poses, every straight step free", 0.0)
-                self.wrist = Wrist(yaw, words, own)
+                self.solver.check(name, poses[0], qs[1], f"{w.words}: {len(poses)} poses, every straight step free", 0.0)
+                self.wrist = w
                 return qs
             reason = sol.reason
         self.solver.check(name, poses[0], None, reason, sol.error)

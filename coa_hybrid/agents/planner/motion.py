@@ -132,10 +132,11 @@ class Motions:
                               limits=self.executor.limits)  # the executor checks what it runs itself
         self.executor.execute(traj, name, query, gripper)
 
-    def follow(self, path: np.ndarray, name: str, query: CollisionQuery, *, gripper: float) -> None:
-        """Time the joint path (N, 7) from the commanded state through every waypoint (TOPP-RA), re-check
-        it densely, execute it (a sweep: no planning, the path is the task's)."""
-        traj = self._time_path(np.vstack([self.robot.commanded_q, path]))
+    def follow(self, path: np.ndarray, name: str, query: CollisionQuery, *, gripper: float, speed: float = 1.0) -> None:
+        """Time the joint path (N, 7) from the commanded state through every waypoint (TOPP-RA; the
+        velocity and acceleration limits scaled by `speed` in (0, 1]), re-check it densely, execute it
+        (a sweep: no planning, the path is the task's)."""
+        traj = self._time_path(np.vstack([self.robot.commanded_q, path]), speed)
         if traj is None:
             self.report.add(Check(f"timing[{name}]", "plan", "fail", "E_PLAN_FAILED", "TOPP-RA found no timing"))
             raise EpisodeAborted(FailureCategory.PLAN_FAILED)
@@ -193,10 +194,12 @@ class Motions:
                     return None, reason
         return (tops[0], tops[1]), ", ".join(["up"] * below[0] + ["across"] + ["down"] * below[1])
 
-    def _time_path(self, path: np.ndarray) -> JointTrajectory | None:
-        """TOPP-RA within the joint limits, slowed down (up to 4 times) until the TCP stays under
-        the configured Cartesian speed."""
+    def _time_path(self, path: np.ndarray, speed: float = 1.0) -> JointTrajectory | None:
+        """TOPP-RA within the joint limits (velocity and acceleration scaled by `speed`), slowed down
+        (up to 4 times) until the TCP stays under the configured Cartesian speed."""
         dt, limits = self.robot.control_dt, self.executor.limits
+        if speed != 1.0:
+            limits = limits.scaled(velocity=speed, acceleration=speed, jerk=1.0)
         v_cap = self.cfg.timing.cartesian_speed
         traj = None
         for _ in range(5):
