@@ -48,7 +48,9 @@ class PickPlace:
     down on the first point, pressed `press` [m] into the table, its centre drawn through the rest,
     released on the last (a sponge wiping); `release_xyz` is then the last point at the object's
     resting height. With `along` (3,) [m] the TCP comes to `release_xyz` on the straight line from
-    there, the fingers closing along it (a cup's handle threaded onto a peg)."""
+    there, the fingers closing along it (a cup's handle threaded onto a peg); with `point` (3,) [m]
+    (in obj's body frame: the middle of the handle's hole) that point of the held object travels the
+    line instead of the TCP, where it is in the hand."""
 
     obj: str
     release_xyz: tuple[float, float, float]
@@ -56,6 +58,7 @@ class PickPlace:
     sweep: tuple[tuple[float, float], ...] = ()
     press: float = 0.0
     along: tuple[float, float, float] | None = None
+    point: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)

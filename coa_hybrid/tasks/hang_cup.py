@@ -161,14 +161,14 @@ class HangCup(Task):
         return "cup"
 
     def hang_point(self, layout: HangCupLayout, i: int, at: float = HANG_AT) -> np.ndarray:
-        """(3,) where the TCP holds a cup whose handle's hole sits on peg i, `at` [m] along it."""
+        """(3,) the point `at` [m] along peg i's axis: where the middle of a hung cup's handle's hole goes."""
         root, u = peg_axis(layout, i)
-        return root + at * u + np.array([0.0, 0.0, HOLE_DROP])
+        return root + at * u
 
     def placement_region(self, layout: HangCupLayout, obj: str) -> PlacementRegion:
-        """Cup i: its peg, where the handle hangs."""
+        """Cup i: its peg, where the handle hangs (the TCP's height: the hole's middle under the grip)."""
         p = self.hang_point(layout, PEG_OF[obj])
-        return PlacementRegion(RACK, (float(p[0]), float(p[1])), (0.01, 0.01), float(p[2]))
+        return PlacementRegion(RACK, (float(p[0]), float(p[1])), (0.01, 0.01), float(p[2] + HOLE_DROP))
 
     def on_peg(self, model: mujoco.MjModel, data: mujoco.MjData, cup: str) -> int | None:
         """The peg that runs through the cup's handle (it crosses the handle's plane inside the
@@ -214,5 +214,6 @@ class HangCup(Task):
     def pick_place_goals(self, model: mujoco.MjModel, data: mujoco.MjData, layout: HangCupLayout) -> list[PickPlace]:
         """Each cup not hanging yet onto its own peg (`PEG_OF`), threaded along the peg towards the post."""
         return [PickPlace(c, tuple(map(float, self.hang_point(layout, PEG_OF[c]))), retreat=RETREAT,
-                          along=tuple(map(float, self.hang_point(layout, PEG_OF[c], HANG_FROM))))
+                          along=tuple(map(float, self.hang_point(layout, PEG_OF[c], HANG_FROM))),
+                          point=(0.0, 0.0, -HOLE_DROP))
                 for c in CUPS if not self.hanging(model, data, c)]

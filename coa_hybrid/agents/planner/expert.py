@@ -196,10 +196,15 @@ class PlannerExpert:
             query = cfg.close_query()
             way = np.array(goal.release_xyz) - np.array(goal.along)
             yaw = closing_yaw(way[:2])
+            offset = np.zeros(3)
+            if goal.point is not None:  # the object's point, where it is in the hand now
+                T, b = env.tcp_pose(), env.model.body(goal.obj).id
+                p = env.data.xpos[b] + env.data.xmat[b].reshape(3, 3) @ np.array(goal.point)
+                offset = T[:3, :3].T @ (p - T[:3, 3])
             q_above, q_start, *q_line = self.grasps.line_configurations(
                 f"hang[{goal.obj}]", np.array([goal.along, goal.release_xyz]), query,
                 [Wrist(yaw, "the fingers closing along the line"), Wrist(yaw + np.pi, "the same, turned half round")],
-                tilt=self.grasps.tilt)
+                offset=offset, tilt=self.grasps.tilt)
             self.motions.travel(q_above, f"transfer[{goal.obj}]", cfg.transit_query(), vertical=query, gripper=0.0)
             self.executor.straight(q_start, f"align[{goal.obj}]", query, gripper=0.0)
             self.motions.follow(np.array(q_line), f"hang[{goal.obj}]", query, gripper=0.0)
