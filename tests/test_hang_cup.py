@@ -91,4 +91,4 @@ def test_planner_episode_hangs_both_cups(tmp_path):
     ids = {c["id"] for c in rep["checks"]}
     for cup in CUPS:
         assert {f"grasp[{cup}]", f"ik[hang[{cup}]]", f"collision[hang[{cup}]]", f"hanging[{cup}]",
-                f"retreat[{cup}]"} <= ids
+                f"collision[retreat[{cup}]]"} <= ids

@@ -157,3 +157,24 @@ def test_grasp_label_projects_the_grasp_the_expert_made(demo):
     first = demo.steps[0]["target"]
     uv, _ = cam.project(demo.grasp_points[first])
     np.testing.assert_allclose(aff["grasp_points"][0], uv, atol=1e-3)
+
+
+def test_spatial_points_of_a_working_region_are_its_own_points():
+    """Where the object works rather than rests (a nail's head, a peg: `free=False`) the spatial
+    points are the region's, at its height, though the object placed there would overlap others."""
+    from coa_hybrid.sim.env import Environment
+    from coa_hybrid.tasks import make_task
+
+    env = Environment(make_task("NailHammer", obstacles=True))
+    env.reset(0)
+    shapes = mirror_shapes(env.model, env.data)
+    obj = [s for s in shapes if s.name == "hammer"]
+    others = [s for s in shapes if s.name != "hammer"]
+    region = env.task.placement_region(env.layout, "hammer")
+    assert not region.free
+    pts = spatial_points(region, obj, env.object_position("hammer"), others, LabelConfig(), np.random.default_rng(0))
+    assert 1 <= len(pts) <= LabelConfig().n_spatial and np.allclose(pts[:, 2], region.z)
+    cx, cy = region.centre_xy
+    assert np.all(np.abs(pts[:, 0] - cx) <= region.half_xy[0]) and np.all(np.abs(pts[:, 1] - cy) <= region.half_xy[1])
+    assert not np.any(free_placements(pts, obj, env.object_position("hammer"), others))  # the hammer would be in the block
+    env.close()

@@ -92,11 +92,12 @@ def kmeans_medoids(points: np.ndarray, k: int, *, iterations: int = 30, outlier_
 def spatial_points(region: PlacementRegion, object_shapes: list[Shape], reference: np.ndarray,
                    obstacles: list[Shape], cfg: LabelConfig, rng: np.random.Generator) -> np.ndarray:
     """Free placement points (k, 3) [m] in `region` for the object made of `object_shapes`
-    whose centre is `reference` (3,)."""
+    whose centre is `reference` (3,); for a region where the object works rather than rests
+    (`region.free` false: a nail's head, a peg) the region's points, unchecked."""
     cx, cy = region.centre_xy
     hx, hy = region.half_xy
     cand = np.column_stack([rng.uniform(cx - hx, cx + hx, cfg.spatial_samples),
                             rng.uniform(cy - hy, cy + hy, cfg.spatial_samples),
-                            np.full(cfg.spatial_samples, region.z + PLACEMENT_LIFT)])
-    free = cand[free_placements(cand, object_shapes, reference, obstacles)]
+                            np.full(cfg.spatial_samples, region.z + (PLACEMENT_LIFT if region.free else 0.0))])
+    free = cand[free_placements(cand, object_shapes, reference, obstacles)] if region.free else cand
     return kmeans_medoids(free, cfg.n_spatial, outlier_share=cfg.outlier_share)

@@ -136,12 +136,16 @@ class Pour:
 @dataclass(frozen=True)
 class PlacementRegion:
     """Where a moved object may end up: a horizontal rectangle centred at `centre_xy` (2,) with
-    half extents `half_xy` (2,) [m]; a placed object's centre sits at height `z` [m]."""
+    half extents `half_xy` (2,) [m]; a placed object's centre sits at height `z` [m]. `free`: the
+    object rests there, so its spatial points are where it fits among the others; false for where
+    it works instead (the nail's head a hammer strikes, the peg a cup hangs on, the cup a pot pours
+    into): the region's own points."""
 
     name: str
     centre_xy: tuple[float, float]
     half_xy: tuple[float, float]
     z: float
+    free: bool = True
 
 
 class Task(abc.ABC):

@@ -18,7 +18,7 @@ import numpy as np
 
 from coa_hybrid.sim.scene import TABLE, TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Task, register
-from coa_hybrid.tasks.parts import add_loop_handle
+from coa_hybrid.tasks.parts import add_loop_handle, add_standing_cylinder
 
 RACK, BOTTLE = "rack", "bottle"
 CUPS = ("cup_0", "cup_1")
@@ -142,10 +142,8 @@ class HangCup(Task):
             world_geom(cup, name, "body", type=cyl, size=[CUP_RADIUS, CUP_HALF_HEIGHT, 0], pos=list(CUP_CENTRE), **kw)
             add_loop_handle(cup, name, hole_width=HOLE_WIDTH, hole_height=HOLE_HEIGHT, bar=BAR, half_y=HANDLE_HALF_Y, **kw)
         if layout.bottle_xy is not None:
-            b = wb.add_body(name=BOTTLE, pos=[*layout.bottle_xy, TABLE_TOP_Z + BOTTLE_HALF_HEIGHT])
-            b.add_freejoint(name=f"{BOTTLE}_free")
-            world_geom(b, BOTTLE, "glass", type=cyl, size=[BOTTLE_RADIUS, BOTTLE_HALF_HEIGHT, 0],
-                       rgba=[0.25, 0.55, 0.35, 1], density=600.0)
+            add_standing_cylinder(spec, BOTTLE, layout.bottle_xy, radius=BOTTLE_RADIUS, half_height=BOTTLE_HALF_HEIGHT,
+                                  part="glass", rgba=[0.25, 0.55, 0.35, 1], density=600.0)
 
     def instructions(self, layout: HangCupLayout) -> Instructions:
         plain = ("hang the cups on the rack", "hang each cup on a peg of the mug rack by its handle")
@@ -168,7 +166,7 @@ class HangCup(Task):
     def placement_region(self, layout: HangCupLayout, obj: str) -> PlacementRegion:
         """Cup i: its peg, where the handle hangs (the TCP's height: the hole's middle under the grip)."""
         p = self.hang_point(layout, PEG_OF[obj])
-        return PlacementRegion(RACK, (float(p[0]), float(p[1])), (0.01, 0.01), float(p[2] + HOLE_DROP))
+        return PlacementRegion(RACK, (float(p[0]), float(p[1])), (0.01, 0.01), float(p[2] + HOLE_DROP), free=False)
 
     def on_peg(self, model: mujoco.MjModel, data: mujoco.MjData, cup: str) -> int | None:
         """The peg that runs through the cup's handle (it crosses the handle's plane inside the

@@ -19,6 +19,7 @@ import numpy as np
 
 from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PlacementRegion, Strike, Task, register
+from coa_hybrid.tasks.parts import add_standing_cylinder
 
 HAMMER, BLOCK, NAIL, CAN = "hammer", "block", "nail", "paint_can"
 HAMMER_REGION = ((0.38, 0.52), (-0.36, -0.22))  # the grip's xy
@@ -143,10 +144,8 @@ class NailHammer(Task):
                    pos=[HEAD_X, 0, HEAD_Z], rgba=[0.35, 0.35, 0.38, 1], density=HEAD_DENSITY, friction=[0.8, 0.02, 0.001],
                    solref=list(STRIKE_SOLREF))
         if layout.can_xy is not None:
-            can = wb.add_body(name=CAN, pos=[*layout.can_xy, TABLE_TOP_Z + CAN_HALF_HEIGHT])
-            can.add_freejoint(name=f"{CAN}_free")
-            world_geom(can, CAN, "body", type=cyl, size=[CAN_RADIUS, CAN_HALF_HEIGHT, 0], rgba=[0.85, 0.25, 0.20, 1],
-                       density=600.0)
+            add_standing_cylinder(spec, CAN, layout.can_xy, radius=CAN_RADIUS, half_height=CAN_HALF_HEIGHT,
+                                  rgba=[0.85, 0.25, 0.20, 1], density=600.0)
 
     def initial_state(self, model: mujoco.MjModel, data: mujoco.MjData, layout: NailHammerLayout) -> None:
         """A new episode: the hammer has not been dropped."""
@@ -178,7 +177,7 @@ class NailHammer(Task):
     def placement_region(self, layout: NailHammerLayout, obj: str) -> PlacementRegion:
         """The nail's head: where the hammer's face goes."""
         p = nail_face(layout)
-        return PlacementRegion(NAIL, (float(p[0]), float(p[1])), (NAIL_HEAD, NAIL_HEAD), float(p[2]))
+        return PlacementRegion(NAIL, (float(p[0]), float(p[1])), (NAIL_HEAD, NAIL_HEAD), float(p[2]), free=False)
 
     def success(self, model: mujoco.MjModel, data: mujoco.MjData, layout: NailHammerLayout) -> bool:
         return self.depth(model, data) >= DRIVEN and not self.dropped

@@ -1,12 +1,22 @@
-"""Parts the tasks build their objects from: a loop handle, a hollow vessel (of primitives, so
-that particles stay inside it)."""
+"""Parts the tasks build their objects from: a standing cylinder, a loop handle, a hollow vessel
+(of primitives, so that particles stay inside it)."""
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
 
-from coa_hybrid.sim.scene import world_geom
+from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom
+
+
+def add_standing_cylinder(spec: mujoco.MjSpec, obj: str, xy: tuple[float, float], *, radius: float,
+                          half_height: float, part: str = "body", **kw) -> mujoco.MjsBody:
+    """A free body `obj` standing on the table at `xy` (2,) [m]: one upright cylinder, geom
+    "<obj>/<part>" (a mug, a can, a bottle: the obstacles of `--obstacles`)."""
+    body = spec.worldbody.add_body(name=obj, pos=[xy[0], xy[1], TABLE_TOP_Z + half_height])
+    body.add_freejoint(name=f"{obj}_free")
+    world_geom(body, obj, part, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, half_height, 0], **kw)
+    return body
 
 
 def add_loop_handle(body: mujoco.MjsBody, obj: str, *, hole_width: float, hole_height: float, bar: float,

@@ -18,6 +18,7 @@ import numpy as np
 
 from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Slide, Task, object_position, register
+from coa_hybrid.tasks.parts import add_standing_cylinder
 
 CAR, DRAWER, UNIT, MUG = "car", "drawer", "drawer_unit", "mug"
 UNIT_REGION = ((0.60, 0.66), (0.16, 0.26))  # the cabinet's centre
@@ -126,10 +127,8 @@ class PlaceCar(Task):
                        pos=[dx * 0.65 * CAR_HALF[0], dy * (CAR_HALF[1] - 0.006), -CAR_HALF[2] + 0.001],
                        rgba=[0.1, 0.1, 0.1, 1], density=600.0, friction=[1.0, 0.02, 0.001])
         if layout.mug_xy is not None:
-            mug = wb.add_body(name=MUG, pos=[*layout.mug_xy, TABLE_TOP_Z + MUG_HALF_HEIGHT])
-            mug.add_freejoint(name=f"{MUG}_free")
-            world_geom(mug, MUG, "body", type=cyl, size=[MUG_RADIUS, MUG_HALF_HEIGHT, 0], rgba=[0.9, 0.9, 0.85, 1],
-                       density=500.0)
+            add_standing_cylinder(spec, MUG, layout.mug_xy, radius=MUG_RADIUS, half_height=MUG_HALF_HEIGHT,
+                                  rgba=[0.9, 0.9, 0.85, 1], density=500.0)
 
     def initial_state(self, model: mujoco.MjModel, data: mujoco.MjData, layout: PlaceCarLayout) -> None:
         """The drawer open at the start when the layout says so."""
@@ -154,7 +153,8 @@ class PlaceCar(Task):
         """The car: the open drawer's part out of the cabinet; the drawer: where its tab moves."""
         fx, uy = front_x(layout.unit_xy), layout.unit_xy[1]
         if obj == DRAWER:
-            return PlacementRegion(DRAWER, (fx - GRIP_OUT - OPEN / 2, uy), (OPEN / 2 + 0.01, TAB_HALF_Y), TAB_Z)
+            return PlacementRegion(DRAWER, (fx - GRIP_OUT - OPEN / 2, uy), (OPEN / 2 + 0.01, TAB_HALF_Y), TAB_Z,
+                                   free=False)
         return PlacementRegion(DRAWER, (fx - OPEN / 2, uy), (OPEN / 2 - CAR_HALF[1] - 0.01, TRAY_HALF[1] - 0.05),
                                TRAY_FLOOR + WHEEL + CAR_HALF[2])
 

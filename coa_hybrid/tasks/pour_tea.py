@@ -17,7 +17,7 @@ import numpy as np
 
 from coa_hybrid.sim.scene import TABLE_TOP_Z, world_geom, yaw_quat
 from coa_hybrid.tasks.base import Instructions, PickPlace, PlacementRegion, Pour, Task, register
-from coa_hybrid.tasks.parts import add_loop_handle, add_vessel
+from coa_hybrid.tasks.parts import add_loop_handle, add_standing_cylinder, add_vessel
 from robots.mujoco_panda import WORLD_CONTYPE
 
 POT, CUP, TRAY, TEA, JAR = "teapot", "cup", "tray", "tea", "sugar_jar"
@@ -113,7 +113,7 @@ class PourTea(Task):
     def build_scene(self, spec: mujoco.MjSpec, layout: PourTeaLayout) -> None:
         wb = spec.worldbody
         spec.option.noslip_iterations = 3  # the pot, held by its handle off its centre of mass, would creep round
-        box, cyl, sph = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_SPHERE
+        box, sph = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE
         tray = wb.add_body(name=TRAY, pos=[*layout.tray_xy, TABLE_TOP_Z + TRAY_HALF[2]])
         tray.add_freejoint(name=f"{TRAY}_free")
         world_geom(tray, TRAY, "board", type=box, size=list(TRAY_HALF), rgba=[0.30, 0.30, 0.34, 1], density=1200.0,
@@ -140,10 +140,8 @@ class PourTea(Task):
                            density=1000.0, condim=1, priority=1, solref=list(TEA_SOLREF))
             g.contype, g.conaffinity = TEA_CONTYPE, TEA_CONAFFINITY
         if layout.jar_xy is not None:
-            jar = wb.add_body(name=JAR, pos=[*layout.jar_xy, TABLE_TOP_Z + JAR_HALF_HEIGHT])
-            jar.add_freejoint(name=f"{JAR}_free")
-            world_geom(jar, JAR, "glass", type=cyl, size=[JAR_RADIUS, JAR_HALF_HEIGHT, 0], rgba=[0.80, 0.80, 0.95, 1],
-                       density=700.0)
+            add_standing_cylinder(spec, JAR, layout.jar_xy, radius=JAR_RADIUS, half_height=JAR_HALF_HEIGHT, part="glass",
+                                  rgba=[0.80, 0.80, 0.95, 1], density=700.0)
 
     def instructions(self, layout: PourTeaLayout) -> Instructions:
         plain = ("put the cup on the tray and pour the tea", "pour a cup of tea: the cup on the tray first",
@@ -162,7 +160,7 @@ class PourTea(Task):
             return PlacementRegion(TRAY, layout.tray_xy, (TRAY_HALF[0] - 0.04, TRAY_HALF[1] - 0.04),
                                    TABLE_TOP_Z + 2 * TRAY_HALF[2] + CUP_HALF_HEIGHT)
         return PlacementRegion(CUP, layout.tray_xy, (0.01, 0.01),
-                               TABLE_TOP_Z + 2 * TRAY_HALF[2] + 2 * CUP_HALF_HEIGHT + LIP_ABOVE)
+                               TABLE_TOP_Z + 2 * TRAY_HALF[2] + 2 * CUP_HALF_HEIGHT + LIP_ABOVE, free=False)
 
     def tea_positions(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         return np.array([data.xpos[model.body(f"{TEA}_{i}").id] for i in range(TEA_COUNT)])
