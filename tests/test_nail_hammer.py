@@ -124,5 +124,5 @@ def test_planner_episode_drives_the_nail(tmp_path):
     assert all(c["status"] != "fail" for c in rep["checks"])
     ids = [c["id"] for c in rep["checks"]]
     assert {"grasp[hammer]", "ik[strike[nail]]", "collision[strike[nail]]", "nail_driven", "hammer_not_dropped",
-            "undisturbed[block]", "undisturbed[paint_can]", "release[hammer]"} <= set(ids)
+            "undisturbed[block]", "undisturbed[paint_can]", "ik[release[hammer]]"} <= set(ids)
     assert ids.count("collision[strike[nail]]") >= 3  # a strike drives it some millimetres, not all the way

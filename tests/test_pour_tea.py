@@ -89,4 +89,4 @@ def test_planner_episode_pours_the_tea(tmp_path):
     assert all(c["status"] != "fail" for c in rep["checks"])
     ids = {c["id"] for c in rep["checks"]}
     assert {"grasp[cup]", "grasp[teapot]", "ik[pour[teapot]]", "collision[pour[teapot]]", "collision[unpour[teapot]]",
-            "cup_on_tray", "cup_upright", "tea_in_cup", "release[teapot]"} <= ids
+            "cup_on_tray", "cup_upright", "tea_in_cup", "ik[release[teapot]]"} <= ids

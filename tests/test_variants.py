@@ -53,9 +53,10 @@ def test_distractors_stand_clear_of_the_task_and_are_protected(task):
         ds = env.dressing.distractors
         assert 1 <= len(ds) <= 4 and set(env.dressing.distractor_names) <= set(env.protected())
         assert set(env.task.protected(env.layout)) <= set(env.protected())
-        names = [n for n in env.object_names if not n.startswith("distractor_") and n != "table"]
         spec = mujoco.MjSpec()  # the task's objects alone, for their table circles
         env.task.build_scene(spec, env.layout)
+        # the task's objects that are bodies (PourTea's tea is 50 bodies, in the pot)
+        names = [n for n in env.object_names if not n.startswith("distractor_") and n != "table" and spec.body(n)]
         moved = env.task.manipulands(env.layout)
         circles = [(c, r + (HAND_CLEARANCE - DISTRACTOR_CLEARANCE) * (n in moved))
                    for n, c, r in occupied_circles(spec, names)]
