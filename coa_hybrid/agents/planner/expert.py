@@ -164,8 +164,15 @@ class PlannerExpert(Skills):
         self.sync_world()
         self.world.attach(mirror_shapes(self.env.model, self.env.data, {obj}), self.env.q)
         self.target, self.holding = obj, True
-        T = self.env.tcp_pose()
-        self.held_offset = T[:3, :3].T @ (self.env.object_position(obj) - T[:3, 3])  # the object's centre, TCP frame
+        self.held_offset = self.in_hand(obj)  # the object's centre, TCP frame
+
+    def in_hand(self, obj: str, point: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+        """(3,) the point `point` of `obj`'s body frame (its origin by default) in the TCP frame, where
+        the simulator has them now [m]."""
+        m, d = self.env.model, self.env.data
+        T, b = self.env.tcp_pose(), m.body(obj).id
+        p = d.xpos[b] + d.xmat[b].reshape(3, 3) @ np.asarray(point, float)
+        return T[:3, :3].T @ (p - T[:3, 3])
 
     def detach(self) -> None:
         self.world.detach()
@@ -187,11 +194,8 @@ class PlannerExpert(Skills):
             query = cfg.close_query()
             way = np.array(goal.release_xyz) - np.array(goal.along)
             yaw = closing_yaw(way[:2])
-            offset = np.zeros(3)
-            if goal.point is not None:  # the object's point, where it is in the hand now
-                T, b = env.tcp_pose(), env.model.body(goal.obj).id
-                p = env.data.xpos[b] + env.data.xmat[b].reshape(3, 3) @ np.array(goal.point)
-                offset = T[:3, :3].T @ (p - T[:3, 3])
+            # the object's point, where it is in the hand now; else the TCP
+            offset = np.zeros(3) if goal.point is None else self.in_hand(goal.obj, goal.point)
             q_above, q_start, *q_line = self.grasps.line_configurations(
                 f"hang[{goal.obj}]", np.array([goal.along, goal.release_xyz]), query,
                 [Wrist(yaw, "the fingers closing along the line"), Wrist(yaw + np.pi, "the same, turned half round")],

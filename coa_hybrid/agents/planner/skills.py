@@ -26,7 +26,7 @@ POUR_TURNS = (np.pi / 2, -np.pi / 2, np.pi / 3, -np.pi / 3, 0.0)
 
 class Skills:
     """Slide, strike and pour, for `PlannerExpert` (which has the `env`, `cfg`, `executor`,
-    `motions`, `grasps`, `panda` and the pick, place and retreat these build on)."""
+    `motions`, `grasps`, `panda`, `in_hand` and the pick, place and retreat these build on)."""
 
     def slide(self, goal: Slide) -> None:
         """Move a drawer by its handle along `goal`'s line: come down onto the handle, close on it,
@@ -129,11 +129,7 @@ class Skills:
         in the TCP frame, from the simulator now) `goal.lip_back` before `goal.over_xyz` against the
         way the tea runs off it, raised by
         `goal.descent` at the start, coming down on it between the tilts `goal.tilt_down`."""
-        env = self.env
-        T0 = env.tcp_pose()
-        b = env.model.body(goal.obj).id
-        lip_world = env.data.xpos[b] + env.data.xmat[b].reshape(3, 3) @ np.array(goal.lip)
-        lip = T0[:3, :3].T @ (lip_world - T0[:3, 3])  # the lip in the TCP frame
+        lip = self.in_hand(goal.obj, goal.lip)  # the lip in the TCP frame
         tilt0 = self.grasps.tilt
         flat = top_down_pose(np.zeros(3), 0.0, tilt0)[:3, :3] @ lip
         over = np.array(goal.over_xyz)
