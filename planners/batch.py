@@ -18,6 +18,7 @@ pairs that this does not clear are tried sphere by sphere.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import coal
@@ -143,6 +144,39 @@ def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_
                                  - s_radius[start[b] + j] - pair_margin[m])
                 d = min(d, di)
         out[first_pair + m] = d
+
+
+@numba.njit(cache=True)
+def _first_open(qs, first, args, lever, units):  # pragma: no cover - compiled
+    """The index of the first state from `first` on of the path qs (N, 7) (its states joined by
+    straight joint motions) that the certificates leave open, -1 when none; units (X,) its open
+    units. Walked in order: a certified state's slacks, less each unit's motion summed along the
+    path since, decide the states after it while all stay positive."""
+    scratch = _scratch(args[0], args[2], args[6], args[9])
+    n_units = lever.shape[0]
+    out, budget = np.empty(n_units), np.full(n_units, -1.0)
+    for i in range(first, qs.shape[0]):
+        if i > first:
+            covered = True
+            for u in range(n_units):
+                moved = 0.0
+                for j in range(qs.shape[1]):
+                    moved += abs(qs[i, j] - qs[i - 1, j]) * lever[u, j]
+                budget[u] -= moved
+                if budget[u] <= 0:
+                    covered = False
+            if covered:
+                continue
+        _slack_state(qs[i], *args, scratch, out)
+        certified = True
+        for u in range(n_units):
+            units[u] = out[u] <= 0
+            if units[u]:
+                certified = False
+        if not certified:
+            return i
+        budget[:] = out
+    return -1
 
 
 @numba.njit(cache=True)
@@ -316,6 +350,24 @@ class BatchModel:
             n_obstacle = len(self.covers.joint)
             out[:, :n_obstacle] = np.minimum(out[:, :n_obstacle], self._tree_slack(qs, self._query(active, margin)[0]))
         return out, lever
+
+    def first_refused(self, qs: np.ndarray, active: np.ndarray, margin: np.ndarray,
+                      refuses: Callable[[np.ndarray, np.ndarray], bool]) -> int:
+        """The index of the first configuration of the path qs (N, 7) that is not free, -1 when none,
+        walked by the compiled `_first_open`: certificates decide the states their slacks cover,
+        `refuses(q, open units)` (coal) the rest. Primitives only (`first_invalid` bounds octrees)."""
+        qs = np.ascontiguousarray(np.atleast_2d(np.asarray(qs, float)))
+        args, lever = self.kernel_args(active, margin)
+        if not len(lever):
+            return -1
+        lever, units, i = np.ascontiguousarray(lever), np.empty(len(lever), np.bool_), 0
+        # back in Python for coal (a callback from compiled code, numba's objmode, turns a signal
+        # handled inside its glue, Ctrl-C, into a TypeError): the walk goes on after a free state
+        while (i := int(_first_open(qs, i, args, lever, units))) >= 0:
+            if refuses(qs[i], units):
+                return i
+            i += 1
+        return -1
 
     def kernel_args(self, active: np.ndarray, margin: np.ndarray) -> tuple[tuple, np.ndarray]:
         """The compiled `_slack_state`'s model and query arrays (after q, before its scratch), and the

@@ -277,17 +277,17 @@ class CollisionWorld:
         """The index of the first configuration of the path qs (N, 7) (its states joined by straight
         joint motions) that `is_valid` refuses, -1 when none: the same verdicts, batched. A
         certificate (`BatchModel.slack`) covers the path's states around it as far as the joints'
-        motion along the path stays under its slack, so in free space a few states decide: every
-        `PATH_STRIDE`-th first, then those none of these covers; coal decides the uncertified."""
+        motion along the path stays under its slack, so in free space a few states decide; coal
+        decides the uncertified. Among primitives the path is walked in order in the compiled
+        `BatchModel.first_refused`; with an octree every `PATH_STRIDE`-th state first, then those
+        none of these covers."""
         qs = np.atleast_2d(np.asarray(qs, float))
         n = len(qs)
         if n <= FEW_STATES and self._clouds:  # the octrees' bounds are not compiled: coal alone is faster
             return next((i for i, q in enumerate(qs) if not self.coal_valid(q, query)), -1)
         batch, arrays = self._batch_model(query)
-        if n <= FEW_STATES:  # every state certified, coal asked about the open ones in turn
-            open_ = batch.slack(qs, *arrays)[0] <= 0
-            refuses = self.refuser(query)
-            return next((i for i in range(n) if open_[i].any() and refuses(qs[i], open_[i])), -1)
+        if not batch.obstacles.trees:  # primitives: compiled, in order
+            return batch.first_refused(qs, *arrays, self.refuser(query))
         sample = np.unique(np.r_[np.arange(0, n, PATH_STRIDE), n - 1])
         slack, lever = batch.slack(qs[sample], *arrays)
         ok = (slack > 0).all(axis=1)

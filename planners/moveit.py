@@ -27,7 +27,7 @@ from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import COMPILED, PlannerConfig
 from planners.path import CHECK_RESOLUTION, PathCheck, check_path
-from planners.rrt import plan_in_world
+from planners.rrt import edges_free, plan_in_world
 from planners.shapes import Shape
 from planners.timing import (JointTrajectory, LimitCheck, TimingConfig, check_limits, jerk_limited_segment,
                              on_the_path, parameterize_path)
@@ -281,7 +281,7 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
             return ProblemPlan(status, None, None, "", 0.0, time.perf_counter() - t0, None, None,
                                world.check(end, query, clearance=False).pairs)
     line = np.stack([request.start, request.goal])
-    if check_path(world, line, query, clearance_every=0).ok:
+    if edges_free(world, query, line):
         path, how = line, "straight joint line"
         plan_s = time.perf_counter() - t0
         traj = jerk_limited_segment(request.start, request.goal, dt=dt, limits=limits)

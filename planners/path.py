@@ -21,12 +21,14 @@ def densify(path: np.ndarray, resolution: float) -> np.ndarray:
         raise ValueError(f"path must have shape (k, n) with k >= 1, got {path.shape}")
     if resolution <= 0:
         raise ValueError(f"resolution must be > 0 [rad], got {resolution}")
-    out = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
-        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / resolution)))
-        t = np.arange(1, n + 1)[:, None] / n
-        out.append(a + t * (b - a))
-    return np.vstack(out)
+    if len(path) == 1:
+        return path.copy()
+    a, d = path[:-1], np.diff(path, axis=0)
+    n = np.maximum(1, np.ceil(np.max(np.abs(d), axis=1) / resolution)).astype(int)  # states each segment adds
+    seg = np.repeat(np.arange(len(n)), n)
+    k = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n) + 1  # 1..n within each segment
+    t = (k / n[seg])[:, None]
+    return np.vstack([path[:1], a[seg] + t * d[seg]])
 
 
 def resample_polyline(points: np.ndarray, m: int) -> np.ndarray:

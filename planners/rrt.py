@@ -7,23 +7,29 @@ here and compiled, which checks its states in the compiled kernel of `planners.b
 
 - A state whose every unit (a moving geometry against the obstacles, a self pair) clears its
   margin by the spheres' lower bound is free, and so is every state of a straight joint motion
-  from it that moves each unit less than its slack (the lever arms): a motion is checked at
-  `resolution` [rad] a joint, like OMPL's discrete motion validator, but a certificate decides
-  the run of states it covers in one step.
+  near it that moves each unit less than its slack (the lever arms), on either side: a motion is
+  checked at `resolution` [rad] a joint, like OMPL's discrete motion validator, its end state
+  first, then in bisection order (a collision is met early), a certificate deciding the run of
+  states around it in one step.
 - A state the certificate leaves open is asked of coal (`CollisionWorld.refuser`, about the open
   units' pairs only), from inside the compiled loop: the verdicts are coal's, state for state,
   as `is_valid` gives them.
 
-The search is OMPL's RRT-Connect (range 0.2 of the joint box's diagonal, one step towards a
-uniform sample, then the other tree greedily towards the new state, the trees swapped); the path
-is then shortened (the first state joined to the furthest it sees, and so on; then random
-shortcuts between points on the path). Seeded: the same seed, world and query give the same path.
+The search is OMPL's RRT-Connect (range `RANGE` of the joint box's diagonal, one step towards a
+uniform sample, then the other tree greedily towards the new state, the trees swapped), started
+again from nothing with the next seed after `RESTART_CHECKS` checks; the path is then shortened
+(the first state joined to the furthest it sees, and so on; then `SHORTCUTS` random shortcuts
+between points on the path). Seeded: the same seed, world and query give the same path.
 The dense re-check and the timing are the caller's (`planners.moveit.plan_problem`). Octrees are
 not in the compiled bounds: a world with a point cloud plans with OMPL.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import signal
+import threading
 import time
 
 import numba
@@ -33,23 +39,75 @@ from planners.batch import _scratch, _slack_state
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import COMPILED, PlannerConfig, PlanResult, plan_joint_path, planning_ends
+from planners.path import CHECK_RESOLUTION, check_path
 from robots.limits import FRANKA_LIMITS, JointLimits
 
+#: The longest step a tree takes, a fraction of the joint box's diagonal (OMPL's default is 0.2; a
+#: shorter step threads narrow passages: MBM's bookshelves take 10-100x fewer checks at 0.05)
+RANGE = 0.05
 #: The random shortcuts tried on a solution (after the greedy pass)
-SHORTCUTS = 64
+SHORTCUTS = 24
+#: The state checks one search may take before it starts again from nothing with the next seed (the
+#: checks RRT-Connect needs on one problem vary over seeds by 10-100x: a new search is likelier to end
+#: soon than one that has run long; MBM's bookshelves)
+RESTART_CHECKS = 200_000
+#: The seed of attempt a: seed + RESTART_SEED * a
+RESTART_SEED = 1_000_003
 
 _TRAPPED, _ADVANCED, _REACHED = 0, 1, 2
 
-#: Coal's verdict on the states a certificate leaves open (`CollisionWorld.refuser`), while a plan runs
+#: Coal's verdict on the states a certificate leaves open, `refuses(q (7,), open units (X,) bool)`
+#: (`CollisionWorld.refuser`), while a compiled search or check runs (`_calling_coal`)
 _EXACT: list = [None]
+#: The signal (SIGINT, SIGTERM) received while compiled code ran, None when none
+_RECEIVED: list = [None]
 
 
-def _refused(q: np.ndarray, units: np.ndarray) -> bool:
+class _Interrupted(BaseException):
+    """Raised by a callback of compiled code (`_exact`, `_now`) once a signal was received: it
+    leaves the compiled call cleanly, and `_calling_coal` hands the signal on."""
+
+
+def _exact(q: np.ndarray, units: np.ndarray) -> bool:
+    if _RECEIVED[0] is not None:
+        raise _Interrupted
     return _EXACT[0](q, units)
 
 
 def _now() -> float:
+    if _RECEIVED[0] is not None:
+        raise _Interrupted
     return time.perf_counter()
+
+
+@contextlib.contextmanager
+def _calling_coal(refuses):
+    """Compiled code that calls back into Python (numba's objmode: coal's verdicts, the clock)
+    runs inside this: `refuses` as the callback, and SIGINT / SIGTERM held by a handler that only
+    records them (an exception a signal handler raises inside objmode's glue comes out as a
+    TypeError: Ctrl-C would not interrupt but crash). The next callback leaves the compiled call;
+    then the signal's own handler runs (KeyboardInterrupt for SIGINT)."""
+    main = threading.current_thread() is threading.main_thread()
+    held = [n for n in (signal.SIGINT, signal.SIGTERM) if main and signal.getsignal(n) != signal.SIG_IGN]
+    handlers = {n: signal.signal(n, lambda num, frame: _RECEIVED.__setitem__(0, num)) for n in held}
+    before, _EXACT[0], _RECEIVED[0] = _EXACT[0], refuses, None
+    cut = False
+    try:
+        yield
+    except _Interrupted:
+        cut = True
+    finally:
+        _EXACT[0], received, _RECEIVED[0] = before, _RECEIVED[0], None
+        for n, h in handlers.items():
+            signal.signal(n, h)
+    if received is not None:
+        handler = handlers[received]
+        if callable(handler):
+            handler(received, None)
+        elif handler == signal.SIG_DFL:
+            os.kill(os.getpid(), received)
+    if cut:  # the handler let it go on, but the compiled call was left half way
+        raise KeyboardInterrupt
 
 
 @numba.njit(cache=True)
@@ -62,7 +120,9 @@ def _work(args, lever):  # pragma: no cover - compiled
 @numba.njit(cache=True)
 def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no cover - compiled
     """Whether the states a + (b - a) * k / n, k = 1..n (n: b - a cut at `resolution` a joint) are
-    free; a certified state decides the states after it that its slack covers."""
+    free. The end state first (a motion towards a sample most often fails there), then the rest
+    in bisection order (the middle of each run still open, breadth first: a collision is met
+    early); a certified state decides the states on both sides of it that its slack covers."""
     scratch, out, q, step = work
     far = 0.0
     for j in range(a.shape[0]):
@@ -72,32 +132,55 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
         step[u] = 0.0
         for j in range(a.shape[0]):
             step[u] += abs(b[j] - a[j]) / n * lever[u, j]
-    k = 1
-    while k <= n:
+    # the runs of states still open, first in first out (at most n of them at once: they are disjoint)
+    run_lo, run_hi = np.empty(n + 1, np.int64), np.empty(n + 1, np.int64)
+    head, size = 0, 1
+    run_lo[0], run_hi[0] = n, n
+    while size:
+        lo, hi = run_lo[head], run_hi[head]
+        head, size = (head + 1) % (n + 1), size - 1
+        k = (lo + hi + 1) // 2
         for j in range(a.shape[0]):
             q[j] = a[j] + (b[j] - a[j]) * (k / n)
         counter[0] += 1
         _slack_state(q, *args, scratch, out)
-        skip, certified = n - k, True
+        cover, certified = n, True
         for u in range(out.shape[0]):
             if out[u] <= 0:
                 certified = False
                 break
             if step[u] > 0:
-                c = int(out[u] / step[u])  # the states k + 1..k + c move this unit less than its slack
+                c = int(out[u] / step[u])  # the states k - c..k + c move this unit less than its slack
                 if c * step[u] >= out[u]:
                     c -= 1
-                skip = min(skip, c)
-        if certified:
-            k += skip + 1
-            continue
-        units = out <= 0
-        with numba.objmode(bad="boolean"):
-            bad = _refused(q, units)
-        if bad:
-            return False
-        k += 1
+                cover = min(cover, c)
+        if not certified:
+            units = out <= 0
+            with numba.objmode(bad="boolean"):
+                bad = _exact(q, units)
+            if bad:
+                return False
+            cover = 0
+        if lo == n:  # the end state (the first run): then the states before it that it does not cover
+            lo = 1
+        if k - cover - 1 >= lo:
+            run_lo[(head + size) % (n + 1)], run_hi[(head + size) % (n + 1)] = lo, k - cover - 1
+            size += 1
+        if k + cover + 1 <= hi:
+            run_lo[(head + size) % (n + 1)], run_hi[(head + size) % (n + 1)] = k + cover + 1, hi
+            size += 1
     return True
+
+
+@numba.njit(cache=True)
+def _edges_free(path, resolution, args, lever):  # pragma: no cover - compiled
+    """Which edges path[k] -> path[k + 1] of the path (k, 7) are free at `resolution`
+    (`_motion_free`): (free (k - 1,), checks)."""
+    work, counter = _work(args, lever), np.zeros(1, np.int64)
+    free = np.empty(path.shape[0] - 1, np.bool_)
+    for k in range(path.shape[0] - 1):
+        free[k] = _motion_free(path[k], path[k + 1], resolution, args, lever, work, counter)
+    return free, counter[0]
 
 
 @numba.njit(cache=True)
@@ -222,36 +305,81 @@ def _shorten(path, tries, resolution, seed, args, lever):  # pragma: no cover - 
     return out, counter[0]
 
 
+def edges_free(world: CollisionWorld, query: CollisionQuery, path: np.ndarray,
+               resolution: float = CHECK_RESOLUTION) -> bool:
+    """Whether every state of the path (k, 7) cut at `resolution` a joint is free: each edge checked
+    compiled, in bisection order (`_motion_free`; the verdicts coal's), so a blocked edge is found
+    after a few states. `check_path` names the first invalid state; this only says whether there
+    is one. Among primitives (a world with an octree: `check_path`)."""
+    path = np.ascontiguousarray(np.atleast_2d(np.asarray(path, float)))
+    batch, arrays = world._batch_model(query)
+    if batch.obstacles.trees:
+        return bool(check_path(world, path, query, resolution=resolution, clearance_every=0).ok)
+    if not world.is_valid(path[0], query):
+        return False
+    args, lever = batch.kernel_args(*arrays)
+    if not len(lever) or len(path) < 2:
+        return True
+    with _calling_coal(world.refuser(query)):
+        return bool(_edges_free(path, resolution, args, lever)[0].all())
+
+
 def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarray, goal: np.ndarray, *,
                   config: PlannerConfig = PlannerConfig(), seed: int = 0, limits: JointLimits = FRANKA_LIMITS
                   ) -> PlanResult:
     """A collision-free joint path from start (7,) to goal (7,) in `world` under `query`, with
     config.planner: `COMPILED` here, an OMPL planner through `plan_joint_path` with the world's
-    batched motion checks. The same statuses and checks budget either way."""
+    batched motion checks. The same statuses and checks budget either way. `COMPILED` searches at
+    config.resolution, then checks the path's edges, and shortens it, at the dense re-check's
+    resolution (`CHECK_RESOLUTION` where finer): an edge that grazes an obstacle between the states
+    the search checked is planned again at that resolution, so the path passes the re-check."""
     if config.planner != COMPILED:
         return plan_joint_path(start, goal, lambda q: world.is_valid(q, query), config=config, seed=seed,
                                limits=limits, motion_valid=lambda a, b, n: world.motion_valid(a, b, n, query))
     t0 = time.perf_counter()
-    start, goal, lo, hi, refused = planning_ends(start, goal, lambda q: world.is_valid(q, query), config, limits)
-    if refused:
-        return PlanResult(None, refused, time.perf_counter() - t0, 1 if refused == "invalid_start" else 2)
+    start, goal, lo, hi, bad_end = planning_ends(start, goal, lambda q: world.is_valid(q, query), config, limits)
+    if bad_end:
+        return PlanResult(None, bad_end, time.perf_counter() - t0, 1 if bad_end == "invalid_start" else 2)
     batch, arrays = world._batch_model(query)
     if batch.obstacles.trees:
         raise ConfigError(f"{COMPILED} plans among primitives; a world with an octree plans with an OMPL planner")
     args, lever = batch.kernel_args(*arrays)
     if not len(lever):  # nothing under check
         return PlanResult(np.stack([start, goal]), "exact", time.perf_counter() - t0, 2)
-    _EXACT[0] = world.refuser(query)
-    try:
-        path, checks = _rrt_connect(start, goal, lo, hi, 0.2 * float(np.linalg.norm(hi - lo)), config.resolution,
-                                    config.max_checks, t0 + config.timeout, int(seed) % (2**31), args, lever)
+    max_range, fine = RANGE * float(np.linalg.norm(hi - lo)), min(config.resolution, CHECK_RESOLUTION)
+    # compiled (once a process, a no-op after) before the deadline is set: the search's time is its own
+    _rrt_connect(start, goal, lo, hi, max_range, fine, 0, 0.0, 0, args, lever)
+    deadline, checks = time.perf_counter() + config.timeout, 0
+
+    def connect(a: np.ndarray, b: np.ndarray, resolution: float, seed: int) -> np.ndarray:
+        """RRT-Connect from a to b, started again with the next seed every RESTART_CHECKS checks."""
+        nonlocal checks
+        path, attempt = np.empty((0, 7)), 0
+        while not len(path) and checks < config.max_checks and time.perf_counter() < deadline:
+            path, more = _rrt_connect(a, b, lo, hi, max_range, resolution,
+                                      min(RESTART_CHECKS, config.max_checks - checks), deadline,
+                                      (seed + RESTART_SEED * attempt) % (2**31), args, lever)
+            checks, attempt = checks + int(more), attempt + 1
+        return path
+
+    with _calling_coal(world.refuser(query)):
+        path = connect(start, goal, config.resolution, int(seed))
+        if len(path) and fine < config.resolution:  # each edge at the re-check's resolution; one that grazes
+            free, more = _edges_free(path, fine, args, lever)  # between the states the search checked is
+            checks += int(more)  # planned again there
+            pieces = [path[:1]]
+            for k in range(len(path) - 1):
+                piece = path[k: k + 2] if free[k] else connect(path[k], path[k + 1], fine, int(seed) + k + 1)
+                if not len(piece):
+                    path = piece
+                    break
+                pieces.append(piece[1:])
+            else:
+                path = np.vstack(pieces)
         if not len(path):
             return PlanResult(None, "no_solution", time.perf_counter() - t0, int(checks) + 2)
         if config.simplify != "none":
-            path, more = _shorten(np.ascontiguousarray(path), SHORTCUTS, config.resolution, int(seed) % (2**31),
-                                  args, lever)
+            path, more = _shorten(np.ascontiguousarray(path), SHORTCUTS, fine, int(seed) % (2**31), args, lever)
             checks += more
-    finally:
-        _EXACT[0] = None
     path[0], path[-1] = start, goal
     return PlanResult(path, "exact", time.perf_counter() - t0, int(checks) + 2)

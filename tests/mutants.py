@@ -139,13 +139,14 @@ def _batch_certificate() -> None:
 
     # every configuration certified free with room to spare (what certified and first_invalid read)
     BatchModel.slack = lambda self, qs, active, margin: (np.ones((len(np.atleast_2d(qs)), 1)), np.zeros((1, 7)))
+    BatchModel.first_refused = lambda self, qs, active, margin, refuses: -1
 
 
 def _compiled_exact() -> None:
-    import planners.rrt as rrt
+    from planners.collision import CollisionWorld
 
-    # the compiled planner's states the certificates leave open: never refused (coal not asked)
-    rrt._refused = lambda q, units: False
+    # the states the certificates leave open: never refused (coal not asked)
+    CollisionWorld.refuser = lambda self, query=None: (lambda q, units: False)
 
 
 def _truth_judgement() -> None:

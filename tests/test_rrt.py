@@ -1,6 +1,8 @@
 """The compiled RRT-Connect (`planners.rrt`): coal's verdicts on every motion, paths the dense
 re-check accepts, seeded, and the statuses and errors of `plan_in_world`."""
 
+import signal
+
 import coal
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ import planners.rrt as rrt
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import COMPILED, PlannerConfig, plan_joint_path
-from planners.path import check_path
+from planners.path import check_path, densify
 from planners.shapes import Shape, box_shape
 from robots.limits import FRANKA_LIMITS, HOME_Q
 
@@ -128,3 +130,85 @@ def test_the_compiled_planner_is_named_and_asks_for_a_world(panda):
         q = HOME_Q.copy()
         q[0] += 0.5
         rrt.plan_in_world(world, CollisionQuery(), HOME_Q, q, config=CONFIG)
+
+
+def test_a_search_out_of_its_checks_starts_again_with_the_next_seed(panda, pose_q, monkeypatch):
+    """With too few checks for one search to reach the goal, the searches after it (each from
+    nothing, the next seed) share the budget: a path within it, the same path on a second call."""
+    world = _wall(panda)
+    a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
+    whole = rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=3)
+    assert whole.ok
+    monkeypatch.setattr(rrt, "RESTART_CHECKS", 40)
+    assert not rrt.plan_in_world(world, CollisionQuery(), a, b, config=PlannerConfig(COMPILED, max_checks=40),
+                                 seed=3).ok
+    many = [rrt.plan_in_world(world, CollisionQuery(), a, b, config=PlannerConfig(COMPILED, max_checks=40_000),
+                              seed=3) for _ in range(2)]
+    assert many[0].ok and many[0].states_checked <= 40_000 + 2
+    np.testing.assert_array_equal(many[0].path, many[1].path)
+    assert check_path(world, many[0].path).ok
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31), st.sampled_from(["capsule", "mesh"]))
+def test_the_first_invalid_state_of_a_path_is_the_first_coal_refuses(panda, mesh_panda, seed, geometry):
+    """The compiled walk along a path (certificates carried from state to state, coal on the open
+    ones) names the state coal refuses first, through clutter, at either margin."""
+    rng = np.random.default_rng(seed)
+    world = _clutter(panda if geometry == "capsule" else mesh_panda, rng)
+    query = CollisionQuery(margin=float(rng.choice([0.0, 0.01])), self_collision=bool(rng.integers(2)))
+    ends = [rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)]
+    for _ in range(3):
+        ends.append(np.clip(ends[-1] + rng.normal(scale=0.4, size=7), FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max))
+    path = densify(np.array(ends), 0.02)
+    truth = next((i for i, q in enumerate(path) if not world.coal_valid(q, query)), -1)
+    assert world.first_invalid(path, query) == truth
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 2**31), st.sampled_from(["capsule", "mesh"]))
+def test_a_path_is_free_edge_by_edge_exactly_when_the_dense_recheck_accepts_it(panda, mesh_panda, seed, geometry):
+    rng = np.random.default_rng(seed)
+    world = _clutter(panda if geometry == "capsule" else mesh_panda, rng)
+    query = CollisionQuery(margin=float(rng.choice([0.0, 0.01])), self_collision=bool(rng.integers(2)))
+    path = [rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)]
+    for _ in range(int(rng.integers(1, 4))):
+        path.append(np.clip(path[-1] + rng.normal(scale=0.3, size=7), FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max))
+    path = np.array(path)
+    assert rrt.edges_free(world, query, path) == check_path(world, path, query, clearance_every=0).ok
+
+
+def test_ctrl_c_during_a_compiled_plan_interrupts_it(panda, pose_q, monkeypatch):
+    """SIGINT while the compiled planner runs: its handler only records it (an exception a handler
+    raised inside numba's objmode glue would come out as a TypeError, not a KeyboardInterrupt), the
+    plan is left at the next callback with a KeyboardInterrupt, and the handlers are as before."""
+    world = _wall(panda)
+    a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
+    exact, calls, raised = world.refuser, [], []
+
+    def refuser(query=CollisionQuery()):
+        refuses = exact(query)
+
+        def counting(q, units):
+            calls.append(len(calls))
+            if len(calls) == 3:  # the signal arrives: Python runs its handler where it is
+                try:
+                    signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+                except KeyboardInterrupt:
+                    raised.append(True)
+                    raise
+            return refuses(q, units)
+        return counting
+
+    monkeypatch.setattr(world, "refuser", refuser)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # Python's own, whatever the process had
+    try:
+        handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+        with pytest.raises(KeyboardInterrupt):
+            rrt.plan_in_world(world, CollisionQuery(), a, b, config=PlannerConfig(COMPILED, max_checks=10**8),
+                              seed=3)
+        assert not raised and len(calls) == 3  # not raised inside the compiled call; no coal call after it
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=3).ok  # and it plans again
