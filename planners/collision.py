@@ -28,7 +28,7 @@ CONTACT_MARGIN = 0.002
 BASE_LINKS = ("panda_link0", "panda_link1")
 #: `first_invalid` certifies every this many states of a path first ...
 PATH_STRIDE = 8
-#: ... and certifies every state of paths of at most this many
+#: ... and asks coal alone about a path of at most this many states among octrees
 FEW_STATES = 8
 #: Links a held object may touch (it is between the fingers).
 GRIPPER_LINKS = ("panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
