@@ -170,7 +170,7 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "truth_judgement": ("the evaluator's judgement of the verifier's acceptances", _truth_judgement),
     "batch_certificate": ("the batched checks' sphere bounds (every configuration certified free)",
                           _batch_certificate),
-    "compiled_exact": ("the compiled planner's coal verdicts (an uncertified state taken as free)", _compiled_exact),
+    "compiled_exact": ("the compiled checks' coal verdicts (an uncertified state taken as free)", _compiled_exact),
 }
 
 
