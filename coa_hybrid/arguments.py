@@ -274,6 +274,10 @@ def _add_ablate_checkpoint_tasks(sub, modes: tuple[str, ...], tasks: list[str]) 
     rc.add_argument("--out", type=Path, default=None, help="its folder (default recipes/<config name>)")
     rc.add_argument("--dry-run", action="store_true", help="print each step's state and command; run nothing")
     rc.add_argument("--quiet", action="store_true", help="no progress bars inside the steps")
+    rc.add_argument("--workers", type=_int_at_least(1, f"an integer in 1..{MAX_WORKERS} (this machine's cores)",
+                                                    MAX_WORKERS), default=None,
+                    help="episodes at once in every collection and evaluation step whose table does not set "
+                         "workers (not part of the steps' keys: the outputs are the same)")
     pl = sub.add_parser("plan", help="plan one MoveIt problem (planning scene + motion-plan request YAML)")
     pl.add_argument("--scene", type=Path, required=True, help="a MoveIt planning-scene YAML")
     pl.add_argument("--request", type=Path, required=True, help="a MoveIt motion-plan request YAML (joint goal)")

@@ -177,7 +177,7 @@ def _cmd_recipe(args: argparse.Namespace) -> int:
     from coa_hybrid.evaluation.runner import environment_info, git_sha
 
     recipe.run(args.config, out=args.out, execute=main, parse=build_parser().parse_args, dry_run=args.dry_run,
-               quiet=args.quiet, code=git_sha(), environment=environment_info())
+               quiet=args.quiet, code=git_sha(), environment=environment_info(), workers=args.workers)
     return 0
 
 

@@ -164,9 +164,10 @@ def _started(step: Step) -> bool:
 
 
 def plan(cfg: dict[str, Any], path: Path, root: Path, code: str, parse: Callable[[list[str]], Any] | None = None,
-         quiet: bool = False) -> list[Step]:
+         quiet: bool = False, workers: int | None = None) -> list[Step]:
     """Every step with its key, output, state and command line (each checked by `parse`, the CLI's
-    parser, before anything runs)."""
+    parser, before anything runs). `workers`: episodes at once in the collection and evaluation
+    steps whose sections do not say (how a step runs, not what it makes: not in the keys)."""
     head = cfg["recipe"]
     task = ["--task", head["task"]] + (["--obstacles"] if head.get("obstacles", False) else [])
     steps = _steps(cfg, path)
@@ -180,6 +181,8 @@ def plan(cfg: dict[str, Any], path: Path, root: Path, code: str, parse: Callable
         s.state = "done" if _marker(root, s).is_file() and s.out.exists() else "partial" if _started(s) else "pending"
         where = f"{path} [{s.id}]"
         flags = _flags(s.section, REFERENCES[s.kind], where) + (["--quiet"] if quiet else [])
+        if workers is not None and s.kind != "train" and "workers" not in s.section:
+            flags += ["--workers", str(workers)]
         if s.kind == "dataset":
             obstacles = s.section.get("obstacles", head.get("obstacles", False))
             s.argv = ["collect", "--task", head["task"], *(["--obstacles"] if obstacles else []), "--out", str(s.out),
@@ -229,12 +232,13 @@ def _units(step: Step) -> tuple[float, str]:
 
 
 def run(path: Path, *, out: Path | None, execute: Callable[[list[str]], int], parse=None, dry_run: bool = False,
-        quiet: bool = False, code: str = "unknown", environment: dict | None = None) -> dict[str, Any]:
+        quiet: bool = False, code: str = "unknown", environment: dict | None = None, workers: int | None = None
+        ) -> dict[str, Any]:
     """Run (or with `dry_run` only show) the recipe's steps in order; returns recipe.json's content."""
     path = Path(path)
     cfg = load(path)
     root = Path(out) if out is not None else Path("recipes") / path.stem
-    steps = plan(cfg, path, root, code, parse, quiet)
+    steps = plan(cfg, path, root, code, parse, quiet, workers)
     rate = dict(ESTIMATES)
     total_est = sum(_units(s)[0] * rate[_units(s)[1]] for s in steps if s.state != "done")
     print(f"recipe {path} -> {root}: {len(steps)} steps, {sum(s.state == 'done' for s in steps)} done, "

@@ -120,3 +120,14 @@ def test_a_train_step_on_several_processes_is_a_torchrun_job(tmp_path):
     bad = recipe.load(_write(tmp_path, BASE.replace("steps = 5", "steps = 5\nnproc = 0")))
     with pytest.raises(recipe.UserInputError, match="nproc"):
         recipe.plan(bad, tmp_path / "r.toml", tmp_path, "sha1")
+
+
+def test_workers_run_collection_and_evaluation_without_changing_the_keys(tmp_path):
+    text = BASE + "[dataset.e]\nepisodes = 2\nworkers = 1\n[evaluate]\nepisodes = 2\n"
+    cfg = recipe.load(_write(tmp_path, text))
+    plain = recipe.plan(cfg, tmp_path / "r.toml", tmp_path, "sha1")
+    two = recipe.plan(cfg, tmp_path / "r.toml", tmp_path, "sha1", parse=build_parser().parse_args, workers=2)
+    assert [s.key for s in two] == [s.key for s in plain]  # how a step runs is not what it makes
+    flags = {s.id: s.argv[s.argv.index("--workers") + 1] if "--workers" in s.argv else None for s in two}
+    assert flags == {"dataset.d": "2", "dataset.e": "1", "train.a": None, "train.b": None, "evaluate": "2"}
+    assert "--workers" not in " ".join(a for s in plain for a in s.argv if s.id != "dataset.e")
