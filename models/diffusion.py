@@ -8,6 +8,8 @@ import math
 import torch
 from torch import nn
 
+from models import unet_compiled
+
 
 def cosine_alphas_cumprod(steps: int) -> torch.Tensor:
     """alpha_bar_t, t = 0..steps-1 (Nichol & Dhariwal's cosine schedule)."""
@@ -104,19 +106,26 @@ class DiffusionHead(nn.Module):
         return nn.functional.mse_loss(self.net(noisy, t, cond), noise)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None, steps: int | None = None
-               ) -> torch.Tensor:
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None, steps: int | None = None,
+               compiled: bool = True) -> torch.Tensor:
         """DDIM (eta = 0) from noise in `steps` steps (default `inference_steps`): (B, C) -> (B, H, A)
-        in [-1, 1]."""
+        in [-1, 1]. `compiled`: the U-Net by `models.unet_compiled` (the same function to float32
+        rounding, about 3x faster), else by its torch modules."""
         steps = self.inference_steps if steps is None else steps
         if not 1 <= steps <= self.steps:
             raise ValueError(f"DDIM steps must be in 1..{self.steps}, got {steps}")
         b = cond.shape[0]
         x = torch.randn((b, self.horizon, self.action_dim), generator=generator)
         ts = torch.linspace(self.steps - 1, 0, steps).round().long()
+        if compiled:
+            packed = unet_compiled.pack(self.net)
+            by_cond, by_step = unet_compiled.film_terms(self.net, cond, ts)
         for i, t in enumerate(ts):
             ab = self.alphas_cumprod[t]
-            eps = self.net(x, t.repeat(b), cond)
+            if compiled:
+                eps = torch.from_numpy(unet_compiled.forward(packed, x.numpy(), by_cond, by_step, i))
+            else:
+                eps = self.net(x, t.repeat(b), cond)
             x0 = ((x - (1 - ab).sqrt() * eps) / ab.sqrt()).clamp(-1.0, 1.0)
             ab_prev = self.alphas_cumprod[ts[i + 1]] if i + 1 < len(ts) else torch.tensor(1.0)
             x = ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps

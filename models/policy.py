@@ -28,8 +28,9 @@ caller passes `draw(chain) -> (B, 3, S, S)`.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 from torch import nn
@@ -95,6 +96,19 @@ def unordered_pads(grasp: torch.Tensor) -> torch.Tensor:
     d = grasp[:, 2] - grasp[:, 1]
     swap = ((d[:, 0] < 0) | ((d[:, 0] == 0) & (d[:, 1] < 0))).view(-1, 1, 1)
     return torch.where(swap, grasp[:, [0, 2, 1]], grasp)
+
+
+@contextmanager
+def standard_attention() -> Iterator[None]:
+    """torch's attention without its fused inference path ("fast path"): on CPU that path's masked
+    softmax takes 2 ms a layer over the backbone's 274 tokens, the standard path's 0.1 ms (the
+    same function; 1e-6 apart)."""
+    before = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        yield
+    finally:
+        torch.backends.mha.set_fastpath_enabled(before)
 
 
 def _mlp(d_in: int, d_out: int, d_hidden: int) -> nn.Sequential:
@@ -291,6 +305,7 @@ class CoAPolicy(nn.Module):
         return torch.cat([(0.5 * (chain.box[:, :2] + chain.box[:, 2:])).unsqueeze(1), chain.grasp], 1)
 
     @torch.no_grad()
+    @standard_attention()
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
                 generator: torch.Generator | None = None,
                 refine: Callable[[ChainTensors], ChainTensors] | None = None,
