@@ -7,7 +7,9 @@ A policy step is one decision: render the policy's cameras, predict the chain an
 chunk (DDIM), draw the chain for the visual branch. Decoded as the checkpoint keeps it
 (`coa-hybrid checkpoint`); where that is not the default, the default decoding (one chunk a
 decision) is measured too, with selection on, for the cost of the samples, and the bundle's
-former decoding (16 samples, 10 DDIM steps) for the ratio against it. Aim: 50 ms a decision.
+former decoding (16 samples, 10 DDIM steps) for the ratio against it; and the kept decoding on
+torch's own modules (`CoAPolicy.compiled_inference = False`: the U-Net's torch modules, torch's
+fused attention path), the decision as it ran until 2026-12-24. Aim: 50 ms a decision.
 """
 
 from __future__ import annotations
@@ -67,10 +69,12 @@ def main() -> None:
           f"parameters, {lp.policy.cfg.inference_steps} DDIM steps, torch threads {torch.get_num_threads()}")
     decoding = lp.decoding or Decoding()
 
-    def rate(on: bool, dec: Decoding) -> float:
+    def rate(on: bool, dec: Decoding, compiled: bool = True) -> float:
         env.reset(0)
+        policy = with_selection(lp, on)
+        policy.policy.compiled_inference = compiled
         # tracking follows the selection: without selection there is nothing to let go of, so it is off
-        agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), with_selection(lp, on),
+        agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), policy,
                             instruction="clean the table", label="trash", time_limit=90.0,
                             decoding=dec if on else dataclasses.replace(dec, track=0))
         agent.decide()  # warm-up
@@ -89,6 +93,10 @@ def main() -> None:
               f"({1e3 / rates[on]:.1f} ms a decision{'; aim <= 50 ms, 20 Hz' if on else ''})")
     print(f"on/off ratio: {rates[True] / rates[False]:.2f}x (the paper: 6 Hz vs 1 Hz on an RTX 3090, "
           "from decoding fewer autoregressive tokens)")
+    torch_only = rate(True, decoding, compiled=False)
+    print(f"the same on torch's modules (no compiled U-Net, fused attention; the decision until 2026-12-24): "
+          f"{torch_only:6.1f} policy steps/s ({1e3 / torch_only:.1f} ms); compiled/torch time "
+          f"{torch_only / rates[True]:.2f}")
     if decoding != Decoding():
         one = rate(True, Decoding())
         print(f"one chunk a decision, selection on: {one:6.1f} policy steps/s; the kept decoding runs at "

@@ -28,7 +28,7 @@ caller passes `draw(chain) -> (B, 3, S, S)`.
 
 from __future__ import annotations
 
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
@@ -116,6 +116,10 @@ def _mlp(d_in: int, d_out: int, d_hidden: int) -> nn.Sequential:
 
 
 class CoAPolicy(nn.Module):
+    #: `predict` on the compiled U-Net and torch's standard attention path; False: torch's modules
+    #: and its fused attention path (the reference `benchmarks/bench_policy.py` times it against)
+    compiled_inference = True
+
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.cfg = cfg
@@ -305,7 +309,6 @@ class CoAPolicy(nn.Module):
         return torch.cat([(0.5 * (chain.box[:, :2] + chain.box[:, 2:])).unsqueeze(1), chain.grasp], 1)
 
     @torch.no_grad()
-    @standard_attention()
     def predict(self, batch: dict, draw: Callable[[ChainTensors], torch.Tensor] | None = None,
                 generator: torch.Generator | None = None,
                 refine: Callable[[ChainTensors], ChainTensors] | None = None,
@@ -318,20 +321,23 @@ class CoAPolicy(nn.Module):
         verified chain); `draw(chain)` renders it onto the current frame for the visual branch;
         `head_state(chain)` gives the robot's state features for head_condition "chain"; `track`
         (see `predict_chain`) keeps the object and grasp near where they were; `steps`: DDIM steps
-        (default the config's `inference_steps`)."""
-        context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
-        chain = self.predict_chain(context, track) if self.cfg.uses_affordances else None
-        if chain is not None and refine is not None:
-            chain = refine(chain)
-        overlay = None
-        if self.cfg.uses_visual:
-            if draw is None:
-                raise ValueError(f"variant {self.cfg.variant!r} needs draw(chain) for its visual branch")
-            overlay = draw(chain)
-        state = None
-        if self.cfg.head_condition == "chain":
-            if head_state is None:
-                raise ValueError("head_condition 'chain' needs head_state(chain) for the action head")
-            state = head_state(chain)
-        cond = self.condition(context, chain, overlay, state)
-        return self.head.sample(cond.repeat_interleave(samples, dim=0), generator, steps), chain
+        (default the config's `inference_steps`). With `compiled_inference` (the default) the head's
+        U-Net is the compiled one and attention takes torch's standard path (the faster here)."""
+        with standard_attention() if self.compiled_inference else nullcontext():
+            context = self.encode(batch["rgb"], batch["proprio"], batch["words"], batch["words_pad"])
+            chain = self.predict_chain(context, track) if self.cfg.uses_affordances else None
+            if chain is not None and refine is not None:
+                chain = refine(chain)
+            overlay = None
+            if self.cfg.uses_visual:
+                if draw is None:
+                    raise ValueError(f"variant {self.cfg.variant!r} needs draw(chain) for its visual branch")
+                overlay = draw(chain)
+            state = None
+            if self.cfg.head_condition == "chain":
+                if head_state is None:
+                    raise ValueError("head_condition 'chain' needs head_state(chain) for the action head")
+                state = head_state(chain)
+            cond = self.condition(context, chain, overlay, state)
+            return self.head.sample(cond.repeat_interleave(samples, dim=0), generator, steps,
+                                    compiled=self.compiled_inference), chain

@@ -94,6 +94,12 @@ def test_the_policy_predicts_the_same_without_torchs_fused_attention_and_restore
     assert torch.allclose(fused.vector, plain.vector, atol=1e-5)
     a2, c2 = policy.predict(batch, generator=torch.Generator().manual_seed(1), **kw)
     assert torch.equal(a1, a2) and torch.equal(c1.box, c2.box)
+    policy.compiled_inference = False  # the torch reference: its U-Net modules, its fused attention
+    a3, c3 = policy.predict(batch, generator=torch.Generator().manual_seed(1), samples=4, **kw)
+    policy.compiled_inference = True
+    a4, c4 = policy.predict(batch, generator=torch.Generator().manual_seed(1), samples=4, **kw)
+    assert a3.shape == (4, cfg.horizon, cfg.action_dim) and float((a3 - a4).abs().max()) < 1e-3
+    assert torch.allclose(c3.box, c4.box, atol=1e-5) and torch.equal(c3.select, c4.select)
     with pytest.raises(RuntimeError, match="inside"):
         with standard_attention():
             raise RuntimeError("inside")
