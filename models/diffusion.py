@@ -119,7 +119,8 @@ class DiffusionHead(nn.Module):
         ts = torch.linspace(self.steps - 1, 0, steps).round().long()
         if compiled:
             packed = unet_compiled.pack(self.net)
-            by_cond, by_step = unet_compiled.film_terms(self.net, cond, ts)
+            by_cond, by_step = unet_compiled.film_terms(self.net, cond,
+                                                        self.net.t_mlp(timestep_embedding(ts, self.net.t_dim)))
         for i, t in enumerate(ts):
             ab = self.alphas_cumprod[t]
             if compiled:

@@ -49,16 +49,22 @@ _E0, _E1, _E2, _E3, _E4, _E5, _E6, _E7 = (_F(c) for c in (1.0, 1.0, 1 / 2, 1 / 6
 # Mish(x) = x tanh(softplus(x)) = x a / (a + 2), a = e^x (e^x + 2); beyond 20 it is x to float32's
 # last bit (torch's softplus threshold), below -80 it is 0 to 1e-33
 _LO, _HI, _HALF, _TWO = _F(-80.0), _F(20.0), _F(0.5), _F(2.0)
+#: the compiler may reorder sums and fuse multiply-adds (vectorized loops), but not assume the
+#: numbers finite: a NaN in the weights or the condition comes out as NaN, as from torch (the
+#: checkpoint check counts those predictions), and a division never raises (numpy's error model)
+_FAST = {"reassoc", "contract", "nsz", "arcp"}
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _mish(f: np.ndarray) -> None:
     """Mish in place on a flat float32 array."""
     n = f.size
     bits = np.empty(n, np.int32)
     poly = np.empty(n, np.float32)
     for i in range(n):
-        x = min(max(f[i], _LO), _HI)
+        x = f[i]
+        x = x if x < _HI else _HI  # a NaN clamps to _HI here; f[i] itself carries it to the output
+        x = x if x > _LO else _LO
         k = np.floor(x * _LOG2E + _HALF)
         r = (x - k * _LN2_HI) - k * _LN2_LO
         poly[i] = _E0 + r * (_E1 + r * (_E2 + r * (_E3 + r * (_E4 + r * (_E5 + r * (_E6 + r * _E7))))))
@@ -70,7 +76,7 @@ def _mish(f: np.ndarray) -> None:
         f[i] = f[i] * (a / (a + _TWO))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _conv3(h: np.ndarray, length: int, w: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Conv1d, kernel 3, padding 1, on rows (B * L, C_in) -> (B * L, C_out); w (3 C_in, C_out)."""
     n, c = h.shape
@@ -85,7 +91,7 @@ def _conv3(h: np.ndarray, length: int, w: np.ndarray, b: np.ndarray) -> np.ndarr
     return u @ w + b
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=_FAST, error_model="numpy")
 def _norm_mish(h: np.ndarray, length: int, groups: int, gamma: np.ndarray, beta: np.ndarray, eps: float,
                film_c: np.ndarray, film_t: np.ndarray) -> None:
     """In place: GroupNorm(groups) over each sample's (L, C / groups) block, Mish, and with a FiLM
@@ -121,7 +127,7 @@ def _norm_mish(h: np.ndarray, length: int, groups: int, gamma: np.ndarray, beta:
             h[r, j] = h[r, j] * (_F(1.0) + fc[j] + film_t[j]) + (fc[c + j] + film_t[c + j])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _forward(x: np.ndarray, length: int, mats, vecs, film_c: np.ndarray, film_t: np.ndarray, n_down: int,
              groups: int, eps: float, out_w: np.ndarray, out_b: np.ndarray) -> np.ndarray:
     """The U-Net on rows x (B * L, A) with block k's weights mats[3k: 3k + 3] (conv1, conv2, skip
@@ -202,17 +208,17 @@ def pack(net) -> Packed:
     return _PACKED[net]
 
 
-def film_terms(net, cond: torch.Tensor, ts: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """Each block's FiLM Linear(Mish([cond, t_mlp(t)])) split into the condition's part with the
-    bias, (B, F), and the timestep's, (steps, F) for the DDIM steps `ts`; block k's 2 C_k columns
-    come after those of the blocks before it."""
-    from models.diffusion import timestep_embedding
-
+def film_terms(net, cond: torch.Tensor, t_features: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Each block's FiLM Linear(Mish([cond, t_features])) split into the condition's part with the
+    bias, (B, F), and the timestep's, (steps, F) for the timestep features (steps, t_dim) of the
+    DDIM steps (the net's `t_mlp` of their embedding); block k's 2 C_k columns come after those of
+    the blocks before it."""
     c = nn.functional.mish(cond)
-    t = nn.functional.mish(net.t_mlp(timestep_embedding(ts, net.t_dim)))
+    t = nn.functional.mish(t_features)
     n = cond.shape[1]
     lins = [blk.film[1] for blk in _blocks(net)]
-    by_cond = nn.functional.linear(c, torch.cat([lin.weight[:, :n] for lin in lins]), torch.cat([lin.bias for lin in lins]))
+    by_cond = nn.functional.linear(c, torch.cat([lin.weight[:, :n] for lin in lins]),
+                                   torch.cat([lin.bias for lin in lins]))
     by_step = t @ torch.cat([lin.weight[:, n:] for lin in lins]).T
     return _vector(by_cond), _vector(by_step)
 

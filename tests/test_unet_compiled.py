@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from models import unet_compiled
-from models.diffusion import ConditionalUnet1D, DiffusionHead
+from models.diffusion import ConditionalUnet1D, DiffusionHead, timestep_embedding
 from models.policy import CoAPolicy, standard_attention
 from models.config import PolicyConfig
 from tests.test_models import SMALL, _batch, HEAD_STATE_DIM
@@ -31,7 +31,7 @@ def test_the_compiled_unet_computes_the_torch_modules_function(channels, batch, 
     g = torch.Generator().manual_seed(1)
     x, cond = torch.randn(batch, horizon, 8, generator=g) * 2, torch.randn(batch, 24, generator=g)
     ts = torch.tensor([99, 50, 0])
-    by_cond, by_step = unet_compiled.film_terms(net, cond, ts)
+    by_cond, by_step = unet_compiled.film_terms(net, cond, net.t_mlp(timestep_embedding(ts, net.t_dim)))
     packed = unet_compiled.pack(net)
     with torch.no_grad():
         for i, t in enumerate(ts):
@@ -39,6 +39,23 @@ def test_the_compiled_unet_computes_the_torch_modules_function(channels, batch, 
             got = unet_compiled.forward(packed, x.numpy(), by_cond, by_step, i)
             assert got.shape == want.shape
             np.testing.assert_allclose(got, want.numpy(), rtol=1e-4, atol=2e-4 * float(want.abs().max()))
+
+
+def test_a_nan_in_the_weights_or_the_condition_comes_out_as_nan_not_as_a_number():
+    """As from torch: the checkpoint check counts non-finite predictions, so none may turn finite."""
+    head = DiffusionHead(8, 8, 24, steps=100, inference_steps=10, channels=(32, 64))
+    _randomized(head.net, 4)
+    cond = torch.randn(3, 24)
+    bad = cond.clone()
+    bad[1, 5] = float("nan")
+    out = head.sample(bad, torch.Generator().manual_seed(0))
+    assert torch.isnan(out[1]).all() and torch.isfinite(out[[0, 2]]).all()
+    with torch.no_grad():
+        head.net.mid.conv1[0].weight[0, 0, 0] = float("nan")
+    assert torch.isnan(head.sample(cond, torch.Generator().manual_seed(0))).all()
+    x = np.full(7, np.nan, np.float32)
+    unet_compiled._mish(x)
+    assert np.isnan(x).all()
 
 
 @settings(max_examples=60, deadline=None)
