@@ -69,6 +69,9 @@ def test_the_compiled_mish_is_torchs_to_float32_rounding(xs):
 
 
 def test_sampling_with_the_compiled_unet_matches_the_modules_and_follows_weight_changes():
+    """The same samples to rounding: DDIM's first step divides the noise estimate by sqrt(alpha_bar)
+    (about 60 at t = 99), so 1e-6 apart in one call is up to a few 1e-3 apart after ten."""
+    torch.manual_seed(0)
     head = DiffusionHead(8, 8, 24, steps=100, inference_steps=10, channels=(32, 64))
     _randomized(head.net, 2)
     cond = torch.randn(1, 24).repeat_interleave(16, 0)
@@ -77,7 +80,7 @@ def test_sampling_with_the_compiled_unet_matches_the_modules_and_follows_weight_
         return [head.sample(cond, torch.Generator().manual_seed(5), compiled=c) for c in (True, False)]
 
     fast, ref = both()
-    assert fast.shape == (16, 8, 8) and float((fast - ref).abs().max()) < 1e-3
+    assert fast.shape == (16, 8, 8) and float((fast - ref).abs().max()) < 1e-2
     # an optimizer step changes the weights in place: the compiled path reads them again
     opt = torch.optim.SGD(head.parameters(), lr=0.05)
     head.train()
@@ -85,10 +88,10 @@ def test_sampling_with_the_compiled_unet_matches_the_modules_and_follows_weight_
     opt.step()
     head.eval()
     fast2, ref2 = both()
-    assert float((ref2 - ref).abs().max()) > 1e-2 and float((fast2 - ref2).abs().max()) < 1e-3
+    assert float((ref2 - ref).abs().max()) > 0.1 and float((fast2 - ref2).abs().max()) < 1e-2
     head.load_state_dict(_randomized(DiffusionHead(8, 8, 24, 100, 10, (32, 64)), 3).state_dict())
     fast3, ref3 = both()
-    assert float((fast3 - ref3).abs().max()) < 1e-3 and float((ref3 - ref2).abs().max()) > 1e-2
+    assert float((fast3 - ref3).abs().max()) < 1e-2 and float((ref3 - ref2).abs().max()) > 0.1
 
 
 def test_the_policy_predicts_the_same_without_torchs_fused_attention_and_restores_it():
