@@ -36,8 +36,9 @@ from models.policy import CoAPolicy
 from models.tokenizer import Tokenizer
 
 
-#: the bundled checkpoint's decoding before the 20 Hz one (docs/experiments.md, 2026-12-18), for the ratio
-FORMER = Decoding(samples=16, in_range=True)
+#: the bundled checkpoint's decoding until 2026-12-24 (16 samples in range, 10 DDIM steps), for the ratio;
+#: a distilled head run at 10 steps takes the time its teacher took
+FORMER = Decoding(samples=16, in_range=True, ddim_steps=10)
 
 
 def fresh_policy() -> LoadedPolicy:
@@ -103,7 +104,7 @@ def main() -> None:
               f"{rates[True] / one:.2f}x that rate")
     if decoding != FORMER:
         former = rate(True, FORMER)
-        print(f"the bundle's decoding until 2026-12-18 (16 samples in range, the checkpoint's own DDIM steps), "
+        print(f"the bundle's decoding until 2026-12-24 (16 samples in range, 10 DDIM steps), "
               f"selection on: {former:6.1f} policy steps/s ({1e3 / former:.1f} ms); the kept decoding runs at "
               f"{rates[True] / former:.2f}x that rate")
     env.close()

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 
 from coa_hybrid.data.lerobot import FORMATS
-from coa_hybrid.constants import MAX_SEED, MAX_WORKERS, TRAIN_STAGES, WINDOW_DRAWS, WORLDS
+from coa_hybrid.constants import DEFAULT_DISTILL_STEPS, MAX_SEED, MAX_WORKERS, TRAIN_STAGES, WINDOW_DRAWS, WORLDS
 from coa_hybrid.evaluation.backends import BACKENDS
 from coa_hybrid.policy.decoding import MAX_SAMPLES
 from coa_hybrid.sim.noise import DEPTH_NOISES
@@ -214,9 +214,10 @@ def _add_train(sub) -> None:
     t.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     t.add_argument("--stage", default="full", choices=TRAIN_STAGES,
                    help="full: from scratch; head: a new action head on the chain; select: fine-tune dynamic "
-                        "selection; chain: fine-tune the backbone and chain head")
+                        "selection; chain: fine-tune the backbone and chain head; distill: the head's DDIM in fewer "
+                        "steps")
     t.add_argument("--init-from", type=Path, default=None,
-                   help="with --stage head, select or chain: the trained checkpoint to start from")
+                   help="with --stage head, select, chain or distill: the trained checkpoint to start from")
     t.add_argument("--symmetric-grasp", action="store_true",
                    help="with --stage head: the head reads the finger pads in image order, not as labelled")
     t.add_argument("--head-features", type=int, default=None, choices=sorted(HEAD_STATE_DIMS),
@@ -231,6 +232,18 @@ def _add_train(sub) -> None:
                    help="with --stage select: the selection predicts one of 16 patterns, not four bits")
     t.add_argument("--draws", default="balanced", choices=WINDOW_DRAWS,
                    help="with --stage select or chain: balanced (rare states more often, the default) or uniform")
+    t.add_argument("--distill-steps", type=_positive_int, default=DEFAULT_DISTILL_STEPS, metavar="K",
+                   help=f"with --stage distill: the DDIM steps the distilled head samples in (default "
+                        f"{DEFAULT_DISTILL_STEPS})")
+    t.add_argument("--teacher-steps", type=_positive_int, default=None, metavar="K",
+                   help="with --stage distill: the init's DDIM steps it learns from (default: the init's decoding's)")
+    t.add_argument("--rollouts", type=_positive_int, default=0, metavar="N",
+                   help="with --stage distill: learn on the init's own conditions in N learned-mode episodes of the "
+                        "data's task, not the demos' chains")
+    t.add_argument("--rollout-workers", type=_positive_int, default=1, metavar="N",
+                   help="with --stage distill --rollouts: episodes at once (default 1)")
+    t.add_argument("--rollout-time", type=float, default=None, metavar="S",
+                   help="with --stage distill --rollouts: each episode's simulated seconds (default: the task's)")
     t.add_argument("--ddp", action="store_true",
                    help="train across the processes of a torchrun job (gloo): each a share of every batch")
     t.add_argument("--quiet", action="store_true")

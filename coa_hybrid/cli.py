@@ -124,7 +124,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from coa_hybrid.training.config import HeadOptions, SelectOptions, TrainConfig, WindowOptions
+    from coa_hybrid.training.config import DistillOptions, HeadOptions, SelectOptions, TrainConfig, WindowOptions
     from coa_hybrid.training.stages import train
 
     r = train(TrainConfig(
@@ -134,7 +134,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
         head=HeadOptions(symmetric_grasp=args.symmetric_grasp, predicted_chain=args.predicted_chain,
                          head_features=args.head_features, action_space=args.action_space),
         select=SelectOptions(select_fingers=args.select_fingers, select_patterns=args.select_patterns),
-        windows=WindowOptions(draws=args.draws), ddp=args.ddp))
+        windows=WindowOptions(draws=args.draws),
+        distill=DistillOptions(distill_steps=args.distill_steps, teacher_steps=args.teacher_steps,
+                               rollouts=args.rollouts, rollout_workers=args.rollout_workers,
+                               rollout_time=args.rollout_time), ddp=args.ddp))
     if r["rank"]:
         return 0  # one line for the job, from its first process
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"

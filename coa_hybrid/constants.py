@@ -63,8 +63,10 @@ MAX_SEED = 2**32 - 1
 MAX_WORKERS = os.cpu_count() or 1
 
 #: `coa-hybrid train --stage`: the whole policy, a new action head, the selection alone, the
-#: backbone and chain head (see coa_hybrid.training.stages).
-TRAIN_STAGES = ("full", "head", "select", "chain")
+#: backbone and chain head, the head distilled to fewer DDIM steps (see coa_hybrid.training.stages).
+TRAIN_STAGES = ("full", "head", "select", "chain", "distill")
+#: the DDIM steps a head distilled by `train --stage distill` samples in, by default
+DEFAULT_DISTILL_STEPS = 3
 #: how the select and chain stages draw their training windows: "balanced", a window's weight
 #: 1/sqrt(the size of its selection-and-fingers group), so that rare states are seen; "uniform",
 #: every window alike (the labels' own frequencies). Both leave out windows whose label

@@ -111,11 +111,19 @@ class DiffusionHead(nn.Module):
         """DDIM (eta = 0) from noise in `steps` steps (default `inference_steps`): (B, C) -> (B, H, A)
         in [-1, 1]. `compiled`: the U-Net by `models.unet_compiled` (the same function to float32
         rounding, about 3x faster), else by its torch modules."""
+        x = torch.randn((cond.shape[0], self.horizon, self.action_dim), generator=generator)
+        return self.denoise(x, cond, steps, compiled)
+
+    def denoise(self, x: torch.Tensor, cond: torch.Tensor, steps: int | None = None,
+                compiled: bool = False) -> torch.Tensor:
+        """DDIM (eta = 0) from the noise x (B, H, A) under cond (B, C) in `steps` steps (default
+        `inference_steps`): the chunks (B, H, A) in [-1, 1], the noise's deterministic image. On the
+        torch modules (not `compiled`) it is differentiable: `train --stage distill` trains a head's
+        few steps to give what a teacher's many give from the same noise."""
         steps = self.inference_steps if steps is None else steps
         if not 1 <= steps <= self.steps:
             raise ValueError(f"DDIM steps must be in 1..{self.steps}, got {steps}")
         b = cond.shape[0]
-        x = torch.randn((b, self.horizon, self.action_dim), generator=generator)
         ts = torch.linspace(self.steps - 1, 0, steps).round().long()
         if compiled:
             packed = unet_compiled.pack(self.net)

@@ -1,11 +1,13 @@
 """The training objectives of the CoA policy: the whole model, the chain alone, the action head
-alone, and dynamic selection alone (each returns its terms and "total")."""
+alone, dynamic selection alone, and the head's few-step distillation (each returns its terms and
+"total")."""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
+from models.diffusion import DiffusionHead
 from models.policy import LOCATE_WEIGHT, ChainTensors, CoAPolicy, pattern_index
 
 
@@ -76,17 +78,44 @@ def chain_loss(policy: CoAPolicy, batch: dict) -> dict[str, torch.Tensor]:
     return out
 
 
+def _head_condition(policy: CoAPolicy, batch: dict) -> torch.Tensor:
+    """The head's condition (B, C) from the batch's ground-truth chain, its overlay and `head_state`
+    (head_condition "chain": the backbone is not run)."""
+    if policy.cfg.head_condition != "chain":
+        raise ValueError("the head stages train a head that does not see the scene (head_condition 'chain')")
+    chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
+                         batch["movement"], batch["spatial_valid"].bool())
+    return policy.condition(None, chain, batch.get("overlay"), batch["head_state"])
+
+
 def head_loss(policy: CoAPolicy, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """The diffusion loss alone, for head_condition "chain": the head conditioned on the
     ground-truth chain, its overlay and `head_state`, without running the backbone (which
     the head does not see)."""
-    if policy.cfg.head_condition != "chain":
-        raise ValueError("head_loss trains a head that does not see the scene (head_condition 'chain')")
-    chain = ChainTensors(batch["select_mask"].bool(), batch["box"], batch["grasp"], batch["spatial"],
-                         batch["movement"], batch["spatial_valid"].bool())
-    cond = policy.condition(None, chain, batch.get("overlay"), batch["head_state"])
-    diffusion = policy.head.loss(batch["actions"], cond, generator, batch.get("rows"))
+    diffusion = policy.head.loss(batch["actions"], _head_condition(policy, batch), generator, batch.get("rows"))
     return {"diffusion": diffusion, "total": diffusion}
+
+
+def distill_loss(policy: CoAPolicy, batch: dict, generator: torch.Generator | None = None, *,
+                 teacher: DiffusionHead, teacher_steps: int) -> dict[str, torch.Tensor]:
+    """Distillation of a head's DDIM (`train --stage distill`): from the same noise and condition,
+    the mean squared distance between the chunks the policy's head gives in its own
+    `inference_steps` and those `teacher` gives in `teacher_steps`. The condition is the batch's
+    "cond" (B, C) where it has one (recorded in closed loop), else the head's from the batch's
+    chain (its encoders stay as they are: only the U-Net learns); the noise is drawn as
+    `head.loss` draws it (a batch's share of `rows` under DDP)."""
+    with torch.no_grad():
+        cond = batch["cond"] if "cond" in batch else _head_condition(policy, batch)
+    head = policy.head
+    b = cond.shape[0]
+    start, stop, total = batch.get("rows") or (0, b, b)
+    if stop - start != b:
+        raise ValueError(f"rows {start}..{stop} do not match the {b} conditions")
+    noise = torch.randn((total, head.horizon, head.action_dim), generator=generator)[start:stop]
+    with torch.no_grad():
+        target = teacher.denoise(noise, cond, teacher_steps, compiled=True)
+    distill = nn.functional.mse_loss(head.denoise(noise, cond), target)
+    return {"distill": distill, "total": distill}
 
 
 def select_loss(policy: CoAPolicy, batch: dict) -> dict[str, torch.Tensor]:

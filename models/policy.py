@@ -119,6 +119,9 @@ class CoAPolicy(nn.Module):
     #: `predict` on the compiled U-Net and torch's standard attention path; False: torch's modules
     #: and its fused attention path (the reference `benchmarks/bench_policy.py` times it against)
     compiled_inference = True
+    #: a list: `predict` appends each head condition (B, C) to it (the conditions a policy meets in
+    #: closed loop, which `train --stage distill --rollouts` trains a student on); None: nothing kept
+    recorded_conditions: list | None = None
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -339,5 +342,7 @@ class CoAPolicy(nn.Module):
                     raise ValueError("head_condition 'chain' needs head_state(chain) for the action head")
                 state = head_state(chain)
             cond = self.condition(context, chain, overlay, state)
+            if self.recorded_conditions is not None:
+                self.recorded_conditions.append(cond.detach().clone())
             return self.head.sample(cond.repeat_interleave(samples, dim=0), generator, steps,
                                     compiled=self.compiled_inference), chain

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from coa_hybrid.constants import TRAIN_STAGES, WINDOW_DRAWS
+from coa_hybrid.constants import DEFAULT_DISTILL_STEPS, TRAIN_STAGES, WINDOW_DRAWS
 from coa_hybrid.errors import ConfigError
 from models.config import ACTION_SPACES, HEAD_STATE_DIMS, VARIANTS
 
@@ -55,8 +55,34 @@ class WindowOptions:
             raise ConfigError(f"unknown draws {self.draws!r}; valid: {', '.join(WINDOW_DRAWS)}")
 
 
+@dataclass(frozen=True)
+class DistillOptions:
+    """`--stage distill`: distill_steps, the DDIM steps the distilled head samples in (it becomes the
+    checkpoint's `inference_steps`); teacher_steps, those of the init it learns from (None: the
+    init's decoding's `ddim_steps`, else its own `inference_steps`); rollouts: the conditions come from
+    the init's own learned-mode decisions on this many episodes of the data's task
+    (`training.rollouts`, `rollout_workers` at once, `rollout_time` [s] each, None: the task's)
+    instead of the demos' chains (0)."""
+
+    distill_steps: int = DEFAULT_DISTILL_STEPS
+    teacher_steps: int | None = None
+    rollouts: int = 0
+    rollout_workers: int = 1
+    rollout_time: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.distill_steps < 1 or (self.teacher_steps is not None and self.teacher_steps < 1):
+            raise ConfigError(f"--distill-steps and --teacher-steps must be >= 1 DDIM step, got {self.distill_steps} and "
+                              f"{self.teacher_steps}")
+        if self.rollout_time is not None and not self.rollout_time > 0:
+            raise ConfigError(f"--rollout-time must be > 0 s, got {self.rollout_time}")
+        if self.rollouts < 0 or self.rollout_workers < 1:
+            raise ConfigError(f"--rollouts must be >= 0 episodes and --rollout-workers >= 1, got {self.rollouts} and "
+                              f"{self.rollout_workers}")
+
+
 #: each stage-only option group, the stages it is for
-STAGE_OPTIONS = {"head": ("head",), "select": ("select",), "windows": ("select", "chain")}
+STAGE_OPTIONS = {"head": ("head",), "select": ("select",), "windows": ("select", "chain"), "distill": ("distill",)}
 
 
 @dataclass(frozen=True)
@@ -89,6 +115,7 @@ class TrainConfig:
     head: HeadOptions = HeadOptions()
     select: SelectOptions = SelectOptions()
     windows: WindowOptions = WindowOptions()
+    distill: DistillOptions = DistillOptions()
     ddp: bool = False  # one process of a torchrun job: a share of every batch, gradients averaged
 
     def __post_init__(self) -> None:
@@ -102,7 +129,8 @@ class TrainConfig:
             raise ConfigError(f"--stage {self.stage} needs --init-from CHECKPOINT (a policy trained with "
                               "`coa-hybrid train`)")
         if self.stage == "full" and self.init_from is not None:
-            raise ConfigError("--init-from is for --stage head, select or chain; --stage full trains from scratch")
+            raise ConfigError("--init-from is for --stage head, select, chain or distill; --stage full trains from "
+                              "scratch")
         for group, stages in STAGE_OPTIONS.items():
             options = getattr(self, group)
             given = [f.name for f in fields(options) if getattr(options, f.name) != f.default]

@@ -2,12 +2,14 @@
 "head" trains a new action head on the chain (the robot's state, the chain and its drawing, the
 chain lifted to 3D) with the backbone and chain head frozen, or fine-tunes a head-stage
 checkpoint's head; "select" fine-tunes dynamic selection alone; "chain" the backbone and chain
-head with the action head kept. The optimisation loop is `models.optimization.fit`."""
+head with the action head kept; "distill" trains a head's U-Net to give in a few DDIM steps what the
+init's head gives in many. The optimisation loop is `models.optimization.fit`."""
 
 from __future__ import annotations
 
 import copy
 import json
+from functools import partial
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from coa_hybrid.errors import UserInputError
 from coa_hybrid.training.config import DEFAULT_HEAD_FEATURES, TrainConfig
 from coa_hybrid.tasks import TASKS
 from coa_hybrid.data.windows import DemoWindows, HeadSamples, Normalizer
+from coa_hybrid.policy.decoding import Decoding, load_decoding, save_decoding
 from models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_sha256
 from models import losses
 from models.optimization import LoopConfig, TrainingRun, fit, world
@@ -80,6 +83,7 @@ class StageRun:
     extra: dict
     train_demos: int
     val_demos: int
+    decoding: Decoding | None = None  # kept beside the weights (DECODING_FILE), when the stage sets one
 
 
 def _resume(out: Path) -> tuple[CoAPolicy, CoAPolicy, dict, dict]:
@@ -285,6 +289,87 @@ def _window_stage(cfg: TrainConfig) -> StageRun:
     return StageRun(run, extra, len(train_idx), len(val_idx))
 
 
+def _distill_stage(cfg: TrainConfig) -> StageRun:
+    """A head that samples in `cfg.distill.distill_steps` DDIM steps what the init's head samples in its
+    teacher steps, from the same noise and condition (`losses.distill_loss`): the init's policy
+    with only the U-Net learning, from the init's weights; the conditions are the head stage's
+    (the demos' chains, drawings and lifted states, the init's normalization), or with
+    `rollouts` the init's own in closed loop on the data's task (`training.rollouts`). The
+    checkpoint keeps the init's decoding with the student's own steps."""
+    st = _start(cfg)
+    state = st.state
+    if st.resumed:
+        policy, step0, log = st.base, int(state.get("step", 0)), state.get("log", [])
+        source = Path(state["init_from"])
+        try:
+            teacher_policy, _, _ = load_checkpoint(source)
+        except CheckpointError as exc:
+            raise UserInputError(f"--resume needs the teacher {source}: {exc}") from None
+        if weights_sha256(source) != st.init_sha256:
+            raise UserInputError(f"{source} changed since {cfg.out} began distilling it (weights sha256 "
+                                 f"{str(st.init_sha256)[:12]}); distill it again into another --out")
+        teacher_steps = int(state["teacher_steps"])
+    else:
+        if st.base.cfg.head_condition != "chain":
+            raise UserInputError(f"{st.source}'s action head reads the backbone's scene features; --stage distill "
+                                 "distils a head on the chain (a --stage head checkpoint)")
+        source, teacher_policy, step0, log = st.source, st.base, 0, []
+        kept = load_decoding(source)
+        teacher_steps = cfg.distill.teacher_steps or (kept.ddim_steps if kept else 0) or st.base.cfg.inference_steps
+        policy = CoAPolicy(replace(st.base.cfg, inference_steps=cfg.distill.distill_steps))
+        policy.load_state_dict(st.base.state_dict())
+    if teacher_steps > teacher_policy.head.steps or policy.cfg.inference_steps >= teacher_steps:
+        raise UserInputError(f"--distill-steps {policy.cfg.inference_steps} must be fewer than the teacher's "
+                             f"{teacher_steps} DDIM steps (at most {teacher_policy.head.steps})")
+    teacher = teacher_policy.head.eval().requires_grad_(False)
+    for name, p in policy.named_parameters():  # the U-Net alone: the condition stays the teacher's
+        p.requires_grad_(name.startswith("head.net."))
+    probe = DemoWindows(cfg.data, horizon=policy.cfg.horizon, cameras=tuple(state["cameras"]), overlay=False)
+    _check_same_recording(probe, state, source)
+    extra = {k: state[k] for k in ("normalizer", "cameras", "label_camera", "image_wh", "record_every")}
+    extra.update(stage="distill", init_from=str(source), init_sha256=st.init_sha256, teacher_steps=teacher_steps)
+    for key in ("head_warm_start", "predicted_chain_steps"):  # what a head-stage checkpoint records of its head
+        if key in state:
+            extra[key] = state[key]
+    if cfg.distill.rollouts:  # the teacher's own closed-loop conditions, the last episodes validating
+        import h5py
+
+        from coa_hybrid.training.rollouts import ROLLOUT_SEED, rollout_conditions
+
+        with h5py.File(cfg.data[0], "r") as f:
+            meta = f["meta"].attrs
+            task, obstacles, variant = str(meta["task"]), bool(meta["obstacles"]), str(meta.get("variant", "default"))
+        episodes = rollout_conditions(source, task, obstacles, variant, cfg.distill.rollouts,
+                                      cfg.distill.rollout_workers, cfg.quiet, cfg.distill.rollout_time)
+        n_val = max(1, int(round(cfg.val_fraction * len(episodes)))) if len(episodes) > 1 and cfg.val_fraction else 0
+        conds = {"train": np.concatenate(episodes[:len(episodes) - n_val]),
+                 "val": np.concatenate(episodes[len(episodes) - n_val:]) if n_val else np.zeros((0, 0), np.float32)}
+        extra["rollouts"] = {"task": task, "obstacles": obstacles, "variant": variant, "episodes": len(episodes),
+                             "first_seed": ROLLOUT_SEED, "decisions": int(sum(len(e) for e in episodes))}
+        sizes, demos = (len(conds["train"]), len(conds["val"])), (len(episodes) - n_val, n_val)
+
+        def batch(part: str, idx: np.ndarray) -> dict:
+            return {"cond": torch.from_numpy(conds[part][idx])}
+    else:  # the head stage's conditions: the demos' chains, drawings and lifted states
+        train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
+        samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
+                              stats_demos=train_idx, keep_action_range=True, quiet=cfg.quiet,
+                              overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
+                              cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features,
+                              action_space=policy.cfg.action_space)
+        is_val = np.isin(samples.demo_index, val_idx)
+        rows = {"train": np.flatnonzero(~is_val), "val": np.flatnonzero(is_val)}
+        sizes, demos = (len(rows["train"]), len(rows["val"])), (len(train_idx), len(val_idx))
+
+        def batch(part: str, idx: np.ndarray) -> dict:
+            return samples.batch(rows[part][idx])
+    decoding = replace(load_decoding(source) or Decoding(), ddim_steps=0)  # the student's own steps
+    run = TrainingRun(policy, st.ema, st.optim, step0, log, sizes[0], sizes[1], partial(batch, "train"),
+                      partial(batch, "val") if sizes[1] else None,
+                      partial(losses.distill_loss, teacher=teacher, teacher_steps=teacher_steps))
+    return StageRun(run, extra, demos[0], demos[1], decoding)
+
+
 def _join_processes() -> int:
     """Join the torchrun job this process belongs to (gloo on the CPU); its rank."""
     import os
@@ -316,7 +401,7 @@ def _train(cfg: TrainConfig, rank: int) -> dict:
         raise UserInputError(f"{out} already holds a checkpoint; pass --resume to continue it, or another --out")
     if cfg.resume and not (out / "config.json").is_file():
         raise UserInputError(f"--resume: there is no checkpoint to resume in {out}; train without --resume to start one")
-    stage = {"full": _full_stage, "head": _head_stage}.get(cfg.stage, _window_stage)(cfg)
+    stage = {"full": _full_stage, "head": _head_stage, "distill": _distill_stage}.get(cfg.stage, _window_stage)(cfg)
     run = stage.run
     loop = LoopConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup=cfg.warmup,
                       ema_decay=cfg.ema_decay, val_every=cfg.val_every, val_batches=cfg.val_batches, seed=cfg.seed,
@@ -326,6 +411,8 @@ def _train(cfg: TrainConfig, rank: int) -> dict:
         save_checkpoint(out, ema, optimizer=opt, train_model=policy, extra={
             "step": step, "log": log, "train_config": json.loads(json.dumps(asdict(cfg), default=str)),
             **stage.extra, "data": [str(p) for p in cfg.data], "processes": world()[1]})
+        if stage.decoding is not None:
+            save_decoding(out, stage.decoding)
 
     last, wall = fit(run, loop, save)
     if run.step0 >= cfg.steps:
