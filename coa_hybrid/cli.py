@@ -142,7 +142,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         return 0  # one line for the job, from its first process
     val = f"{r['val_total']:.4f}" if r["val_total"] is not None else "n/a"
     print(f"{r['out']}: {r['steps']} steps, train loss {r['train']['total']:.4f}, validation loss {val} "
-          f"({r['train_demos']} train / {r['val_demos']} validation demos), {r['wall_time_s']} s")
+          f"({r['train_demos']} train / {r['val_demos']} validation {r['unit']}), {r['wall_time_s']} s")
     return 0
 
 

@@ -131,7 +131,7 @@ def test_the_distill_stage_trains_the_unet_alone_to_the_teachers_steps(data, ck,
     assert "--distill-steps is for --stage distill" in capsys.readouterr().err
 
 
-def test_the_distill_stage_can_learn_on_the_teachers_own_closed_loop_conditions(data, ck, tmp_path):
+def test_the_distill_stage_can_learn_on_the_teachers_own_closed_loop_conditions(data, ck, tmp_path, capsys):
     """`--rollouts N`: the conditions are the init's head inputs in N learned-mode episodes (seeded:
     the same whichever process ran them), the first of them the condition of the first decision."""
     from coa_hybrid.agents.learned import PolicyAgent
@@ -163,9 +163,11 @@ def test_the_distill_stage_can_learn_on_the_teachers_own_closed_loop_conditions(
     assert np.array_equal(lp.policy.recorded_conditions[0].numpy()[0], one[0][0])
     # the stage learns on them (the last episode validating)
     out = tmp_path / "distilled"
+    capsys.readouterr()
     assert main(["train", "--stage", "distill", "--init-from", str(head_ck), "--data", str(data), "--out", str(out),
                  "--rollouts", "2", "--rollout-time", "2", "--steps", "3", "--batch-size", "4",
                  "--quiet"]) == 0
+    assert "(1 train / 1 validation episodes)" in capsys.readouterr().out
     state = load_checkpoint(out)[1]
     assert state["rollouts"] == {"task": "CleanTrash", "obstacles": True, "variant": "default", "episodes": 2,
                                  "first_seed": ROLLOUT_SEED, "decisions": len(one[0]) + len(one[1])}

@@ -84,6 +84,7 @@ class StageRun:
     train_demos: int
     val_demos: int
     decoding: Decoding | None = None  # kept beside the weights (DECODING_FILE), when the stage sets one
+    unit: str = "demos"  # what train_demos and val_demos count ("episodes": a distillation's rollouts)
 
 
 def _resume(out: Path) -> tuple[CoAPolicy, CoAPolicy, dict, dict]:
@@ -367,7 +368,7 @@ def _distill_stage(cfg: TrainConfig) -> StageRun:
     run = TrainingRun(policy, st.ema, st.optim, step0, log, sizes[0], sizes[1], partial(batch, "train"),
                       partial(batch, "val") if sizes[1] else None,
                       partial(losses.distill_loss, teacher=teacher, teacher_steps=teacher_steps))
-    return StageRun(run, extra, demos[0], demos[1], decoding)
+    return StageRun(run, extra, demos[0], demos[1], decoding, "episodes" if cfg.distill.rollouts else "demos")
 
 
 def _join_processes() -> int:
@@ -419,5 +420,5 @@ def _train(cfg: TrainConfig, rank: int) -> dict:
         raise UserInputError(f"{out} is already trained to step {run.step0} >= --steps {cfg.steps}")
     log = run.log
     return {"out": str(out), "steps": cfg.steps, "train": last, "val_total": log[-1]["val_total"] if log else None,
-            "wall_time_s": round(wall, 1), "train_demos": stage.train_demos, "val_demos": stage.val_demos,
+            "wall_time_s": round(wall, 1), "train_demos": stage.train_demos, "val_demos": stage.val_demos, "unit": stage.unit,
             "rank": rank}
