@@ -175,6 +175,24 @@ def _check_same_recording(probe: DemoWindows, state: dict, source: Path) -> None
                              f"{probe.record_every} steps) differ from what {source} was trained on")
 
 
+def _head_samples(cfg: TrainConfig, probe: DemoWindows, policy: CoAPolicy, state: dict, keep_action_range: bool,
+                  chain_policy: CoAPolicy | None = None, predicted_fraction: float = 0.0
+                  ) -> tuple[HeadSamples, tuple[np.ndarray, np.ndarray], tuple[list[int], list[int]]]:
+    """The head samples of `cfg.data` for `policy`'s head (the init's normalization in `state`; the
+    action range the data's unless `keep_action_range`; `chain_policy`'s predicted chain at
+    `predicted_fraction` of the steps), the sample rows of the training and validation demos, and
+    those demos (`probe`'s split)."""
+    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
+    samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
+                          stats_demos=train_idx, keep_action_range=keep_action_range, quiet=cfg.quiet,
+                          overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
+                          chain_policy=chain_policy, predicted_fraction=predicted_fraction,
+                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features,
+                          action_space=policy.cfg.action_space)
+    is_val = np.isin(samples.demo_index, val_idx)
+    return samples, (np.flatnonzero(~is_val), np.flatnonzero(is_val)), (train_idx, val_idx)
+
+
 def _head_stage(cfg: TrainConfig) -> StageRun:
     st = _start(cfg)
     base, ema, state, optim, init_sha256, resumed, source = (st.base, st.ema, st.state, st.optim, st.init_sha256,
@@ -205,15 +223,9 @@ def _head_stage(cfg: TrainConfig) -> StageRun:
         p.requires_grad_(policy.is_head_parameter(name))
     probe = DemoWindows(cfg.data, horizon=policy.cfg.horizon, cameras=tuple(state["cameras"]), overlay=False)
     _check_same_recording(probe, state, source)
-    train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
-    samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
-                          stats_demos=train_idx, keep_action_range=warm or resumed, quiet=cfg.quiet,
-                          overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
-                          chain_policy=base if cfg.head.predicted_chain else None, predicted_fraction=cfg.head.predicted_chain,
-                          cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features,
-                          action_space=policy.cfg.action_space)
-    is_val = np.isin(samples.demo_index, val_idx)
-    tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    samples, (tr, va), (train_idx, val_idx) = _head_samples(cfg, probe, policy, state, warm or resumed,
+                                                            base if cfg.head.predicted_chain else None,
+                                                            cfg.head.predicted_chain)
     extra = {k: state[k] for k in ("cameras", "label_camera", "image_wh", "record_every")}
     extra.update(normalizer=samples.normalizer.to_json(), stage="head",
                  init_from=str(state["init_from"] if resumed else cfg.init_from),
@@ -299,9 +311,10 @@ def _distill_stage(cfg: TrainConfig) -> StageRun:
     checkpoint keeps the init's decoding with the student's own steps."""
     st = _start(cfg)
     state = st.state
+    source = Path(state["init_from"]) if st.resumed else st.source  # the teacher
+    kept = load_decoding(source)
     if st.resumed:
         policy, step0, log = st.base, int(state.get("step", 0)), state.get("log", [])
-        source = Path(state["init_from"])
         try:
             teacher_policy, _, _ = load_checkpoint(source)
         except CheckpointError as exc:
@@ -314,8 +327,7 @@ def _distill_stage(cfg: TrainConfig) -> StageRun:
         if st.base.cfg.head_condition != "chain":
             raise UserInputError(f"{st.source}'s action head reads the backbone's scene features; --stage distill "
                                  "distils a head on the chain (a --stage head checkpoint)")
-        source, teacher_policy, step0, log = st.source, st.base, 0, []
-        kept = load_decoding(source)
+        teacher_policy, step0, log = st.base, 0, []
         teacher_steps = cfg.distill.teacher_steps or (kept.ddim_steps if kept else 0) or st.base.cfg.inference_steps
         policy = CoAPolicy(replace(st.base.cfg, inference_steps=cfg.distill.distill_steps))
         policy.load_state_dict(st.base.state_dict())
@@ -352,19 +364,13 @@ def _distill_stage(cfg: TrainConfig) -> StageRun:
         def batch(part: str, idx: np.ndarray) -> dict:
             return {"cond": torch.from_numpy(conds[part][idx])}
     else:  # the head stage's conditions: the demos' chains, drawings and lifted states
-        train_idx, val_idx = _split(probe.demos_per_file, cfg.val_fraction)
-        samples = HeadSamples(cfg.data, Normalizer.from_json(state["normalizer"]), horizon=policy.cfg.horizon,
-                              stats_demos=train_idx, keep_action_range=True, quiet=cfg.quiet,
-                              overlay_size=policy.cfg.image_size if policy.cfg.uses_visual else None,
-                              cameras=tuple(state["cameras"]), seed=cfg.seed, head_features=policy.cfg.head_features,
-                              action_space=policy.cfg.action_space)
-        is_val = np.isin(samples.demo_index, val_idx)
-        rows = {"train": np.flatnonzero(~is_val), "val": np.flatnonzero(is_val)}
-        sizes, demos = (len(rows["train"]), len(rows["val"])), (len(train_idx), len(val_idx))
+        samples, (tr, va), (train_idx, val_idx) = _head_samples(cfg, probe, policy, state, True)
+        rows = {"train": tr, "val": va}
+        sizes, demos = (len(tr), len(va)), (len(train_idx), len(val_idx))
 
         def batch(part: str, idx: np.ndarray) -> dict:
             return samples.batch(rows[part][idx])
-    decoding = replace(load_decoding(source) or Decoding(), ddim_steps=0)  # the student's own steps
+    decoding = replace(kept or Decoding(), ddim_steps=0)  # the student's own steps
     run = TrainingRun(policy, st.ema, st.optim, step0, log, sizes[0], sizes[1], partial(batch, "train"),
                       partial(batch, "val") if sizes[1] else None,
                       partial(losses.distill_loss, teacher=teacher, teacher_steps=teacher_steps))
