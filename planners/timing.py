@@ -1,6 +1,6 @@
 """Time parameterization within the Franka limits, and the limit check of a trajectory.
 
-- `parameterize_path`: TOPP-RA (velocity + acceleration limits) along a cubic spline
+- `parameterize_path`: TOPP-RA (velocity + acceleration limits, `planners.topp`) along a cubic spline
   through a densified joint path; time-optimal for the scaled limits.
 - `jerk_limited_segment`: Ruckig start-to-goal along the straight joint-space line
   that was collision-checked (the path parameter is timed, so it cannot stray).
@@ -11,21 +11,17 @@
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import numpy as np
 import ruckig
-import toppra
-import toppra.algorithm as ta_algo
-import toppra.constraint as ta_constraint
+from scipy.interpolate import CubicSpline
 
+from planners import topp
 from planners.errors import ConfigError
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.path import PathCheck, check_path, densify
 from robots.limits import FRANKA_LIMITS, JOINT_NAMES, JointLimits
-
-logging.getLogger("toppra").setLevel(logging.WARNING)
 
 LIMIT_KINDS = ("q", "qd", "qdd", "qddd")
 LIMIT_UNITS = {"q": "rad", "qd": "rad/s", "qdd": "rad/s^2", "qddd": "rad/s^3"}
@@ -67,30 +63,27 @@ class TimingConfig:
 def parameterize_path(
     path: np.ndarray, *, dt: float, limits: JointLimits, waypoint_spacing: float = 0.05
 ) -> JointTrajectory | None:
-    """TOPP-RA along a natural cubic spline through `path` (k, 7) densified to `waypoint_spacing`
-    [rad]; starts and ends at rest. None when TOPP-RA finds no parameterization."""
+    """TOPP-RA (`planners.topp`, compiled) along a natural cubic spline through `path` (k, 7)
+    densified to `waypoint_spacing` [rad], on a grid of max(200, 3 k') points; starts and ends at
+    rest. None when TOPP-RA finds no parameterization."""
     path = np.asarray(path, float)
-    if len(path) < 2 or np.max(np.abs(path[-1] - path[0])) < 1e-9 and len(path) == 2:
+    dense = densify(path, waypoint_spacing) if len(path) > 1 else path
+    dense = dense[np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])]
+    if len(dense) < 2:  # no motion: the start, held
         return JointTrajectory(path[:1].copy(), dt, "toppra")
-    dense = densify(path, waypoint_spacing)
-    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    dense = dense[keep]
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-    spline = toppra.SplineInterpolator(s, dense, bc_type="natural")
-    vlim = np.column_stack([-limits.qd_max, limits.qd_max])
-    alim = np.column_stack([-limits.qdd_max, limits.qdd_max])
+    spline = CubicSpline(s, dense, bc_type="natural")
+    d1 = spline.derivative()
     grid = np.linspace(0.0, s[-1], max(200, 3 * len(dense)))
-    instance = ta_algo.TOPPRA(
-        [ta_constraint.JointVelocityConstraint(vlim), ta_constraint.JointAccelerationConstraint(alim)],
-        spline, gridpoints=grid, parametrizer="ParametrizeConstAccel",
-    )
-    traj = instance.compute_trajectory(0.0, 0.0)
-    if traj is None:
+    sd = topp.time_optimal(d1(grid), d1.derivative()(grid), grid, limits.qd_max, limits.qdd_max)
+    if sd is None:
         return None
-    n = int(np.ceil(traj.duration / dt))
-    t = np.minimum(np.arange(n + 1) * dt, traj.duration)
-    q = np.asarray(traj(t))
+    ts = topp.grid_times(grid, sd)
+    if not np.isfinite(ts[-1]):
+        return None
+    n = int(np.ceil(ts[-1] / dt))
+    t = np.minimum(np.arange(n + 1) * dt, ts[-1])
+    q = spline(topp.path_positions(grid, sd, ts, t))
     q[0], q[-1] = path[0], path[-1]
     return JointTrajectory(q, dt, "toppra")
 

@@ -3,6 +3,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from planners import topp
+from planners.path import densify
 from planners.timing import TimingConfig, check_limits, jerk_limited_segment, parameterize_path
 from robots.limits import FRANKA_LIMITS, HOME_Q, JOINT_NAMES
 
@@ -68,6 +70,69 @@ def test_toppra_respects_the_scaled_limits(rng):
     # TOPP-RA enforces the bounds at its grid points; between them the samples may exceed slightly
     assert chk.fractions["qd"] <= 1.02 and chk.fractions["qdd"] <= 1.25
     assert check_limits(traj.q, DT).ok  # and well inside the real Franka limits
+
+
+def _toppra_package(path: np.ndarray, lim) -> np.ndarray | None:
+    """The toppra package's TOPPRA on parameterize_path's spline and grid: the reference."""
+    import toppra
+    import toppra.algorithm as ta_algo
+    import toppra.constraint as ta_constraint
+
+    dense = densify(path, 0.05)
+    dense = dense[np.concatenate([[True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9])]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    spline = toppra.SplineInterpolator(s, dense, bc_type="natural")
+    grid = np.linspace(0.0, s[-1], max(200, 3 * len(dense)))
+    instance = ta_algo.TOPPRA(
+        [ta_constraint.JointVelocityConstraint(np.column_stack([-lim.qd_max, lim.qd_max])),
+         ta_constraint.JointAccelerationConstraint(np.column_stack([-lim.qdd_max, lim.qdd_max]))],
+        spline, gridpoints=grid, parametrizer="ParametrizeConstAccel")
+    traj = instance.compute_trajectory(0.0, 0.0)
+    if traj is None:
+        return None
+    t = np.minimum(np.arange(int(np.ceil(traj.duration / DT)) + 1) * DT, traj.duration)
+    q = np.asarray(traj(t))
+    q[0], q[-1] = path[0], path[-1]
+    return q
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_compiled_toppra_gives_the_toppra_packages_trajectory(seed):
+    """planners.topp solves TOPP-RA's stage LPs by eliminating u, the package by Seidel's
+    algorithm: the same trajectories to rounding, on paths of 2-11 waypoints with some joints still."""
+    rng = np.random.default_rng(seed)
+    moving = rng.uniform(size=7) < rng.uniform(0.2, 1.0)
+    moving[rng.integers(7)] = True
+    path = HOME_Q + np.cumsum(rng.uniform(-0.5, 0.5, (rng.integers(2, 12), 7)) * moving, axis=0)
+    lim = TimingConfig(velocity_scale=rng.uniform(0.2, 1.0), acceleration_scale=rng.uniform(0.1, 1.0)).limits()
+    ours, theirs = parameterize_path(path, dt=DT, limits=lim), _toppra_package(path, lim)
+    assert ours is not None and theirs is not None
+    assert ours.q.shape == theirs.shape
+    assert np.abs(ours.q - theirs).max() < 1e-6
+
+
+@pytest.mark.parametrize("distance", [0.05, 0.3, 1.5])
+def test_toppra_one_joint_is_the_bang_bang_profile(distance):
+    """A straight move of one joint: accelerate at the limit, cruise at the limit speed (if it is
+    reached), brake at the limit; the time-optimal duration 2 sqrt(D / a) or D / v + v / a."""
+    lim = TimingConfig().limits()
+    j = 2
+    v, a = lim.qd_max[j], lim.qdd_max[j]
+    grid = np.linspace(0.0, distance, 400)
+    d1 = np.zeros((len(grid), 7))
+    d1[:, j] = 1.0
+    sd = topp.time_optimal(d1, np.zeros_like(d1), grid, lim.qd_max, lim.qdd_max)
+    expected = 2.0 * np.sqrt(distance / a) if distance < v * v / a else distance / v + v / a
+    assert topp.grid_times(grid, sd)[-1] == pytest.approx(expected, rel=5e-3)
+    assert sd.max() <= v * (1 + 1e-9) and sd[0] == 0.0 and sd[-1] == 0.0
+    accel = np.diff(sd ** 2) / (2 * np.diff(grid))
+    assert np.abs(accel).max() <= a * (1 + 1e-9)
+
+
+def test_toppra_holds_a_path_without_motion():
+    traj = parameterize_path(np.tile(HOME_Q, (3, 1)), dt=DT, limits=TimingConfig().limits())
+    assert traj.q.shape == (1, 7) and np.array_equal(traj.q[0], HOME_Q)
 
 
 @settings(max_examples=25, deadline=None)

@@ -147,7 +147,7 @@ def environment_info() -> dict[str, Any]:
     import importlib.metadata as md
 
     versions = {}
-    for pkg in ("mujoco", "pin", "ompl", "toppra", "ruckig", "qpsolvers", "numpy", "torch"):
+    for pkg in ("mujoco", "pin", "ompl", "ruckig", "qpsolvers", "numba", "numpy", "torch"):
         try:
             versions[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
