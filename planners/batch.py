@@ -77,13 +77,13 @@ def _points(T: np.ndarray, local: np.ndarray, first: int, n: int, out: np.ndarra
 
 @numba.njit(cache=True)
 def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, s_centre, s_radius,
-                  kind, R, t, size, need, pair_a, pair_b, pair_margin, out):  # pragma: no cover - compiled
+                  kind, R, t, size, need, pair_a, pair_b, pair_margin, unit_pair, out):  # pragma: no cover - compiled
     """`BatchModel.slack`'s primitives and self pairs, state by state: out (N, G + M) (the G
     columns only when `need` has obstacles)."""
     scratch = _scratch(placements, joint, count, kind)
     for n in range(qs.shape[0]):
         _slack_state(qs[n], placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R,
-                     t, size, need, pair_a, pair_b, pair_margin, scratch, out[n])
+                     t, size, need, pair_a, pair_b, pair_margin, unit_pair, scratch, out[n])
 
 
 @numba.njit(cache=True)
@@ -95,8 +95,9 @@ def _scratch(placements, joint, count, kind):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R, t, size,
-                 need, pair_a, pair_b, pair_margin, scratch, out):  # pragma: no cover - compiled
-    """One configuration q (7,)'s slack of each unit into out (G + M,) (`_slack_kernel`)."""
+                 need, pair_a, pair_b, pair_margin, unit_pair, scratch, out):  # pragma: no cover - compiled
+    """One configuration q (7,)'s slack of each unit into out (G + M,) (`_slack_kernel`; unit_pair
+    is `_open_pairs`')."""
     T, world, pa, pb, close = scratch
     n_geoms, n_obst = joint.shape[0], kind.shape[0]
     first_pair = n_geoms if n_obst > 0 else 0  # the obstacle columns, one a geometry, when there are obstacles
@@ -147,11 +148,53 @@ def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_
 
 
 @numba.njit(cache=True)
-def _first_open(qs, first, args, lever, units):  # pragma: no cover - compiled
-    """The index of the first state from `first` on of the path qs (N, 7) (its states joined by
-    straight joint motions) that the certificates leave open, -1 when none; units (X,) its open
-    units. Walked in order: a certified state's slacks, less each unit's motion summed along the
-    path since, decide the states after it while all stay positive."""
+def _open_pairs(q, slack, placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R, t,
+                size, need, pair_a, pair_b, pair_margin, unit_pair, scratch, pairs):  # pragma: no cover - compiled
+    """The world's pairs coal is to decide at q, whose units' slacks (X,) `_slack_state` gave: of
+    a moving geometry's unit that is open, its pairs with the obstacles its spheres do not clear
+    (the others cannot collide either), and each open self pair's. Into pairs (their world pair
+    indices, unit_pair (X, K): unit u's pair with obstacle k, a self pair's at [u, 0]); their count."""
+    T, world, pa, pb, close = scratch
+    n_geoms, n_obst = joint.shape[0], kind.shape[0]
+    first_pair = n_geoms if n_obst > 0 else 0
+    joint_poses(q, placements, parents, T)
+    n = 0
+    for u in range(slack.shape[0]):
+        if slack[u] > 0:
+            continue
+        if u >= first_pair:
+            pairs[n] = unit_pair[u, 0]
+            n += 1
+            continue
+        Tj = T[joint[u]]
+        cx = Tj[0, 0] * centre[u, 0] + Tj[0, 1] * centre[u, 1] + Tj[0, 2] * centre[u, 2] + Tj[0, 3]
+        cy = Tj[1, 0] * centre[u, 0] + Tj[1, 1] * centre[u, 1] + Tj[1, 2] * centre[u, 2] + Tj[1, 3]
+        cz = Tj[2, 0] * centre[u, 0] + Tj[2, 1] * centre[u, 1] + Tj[2, 2] * centre[u, 2] + Tj[2, 3]
+        spheres = False
+        for k in range(n_obst):
+            if kind[k] < 0 or need[u, k] == -np.inf or unit_pair[u, k] < 0:
+                continue
+            if _bound(k, kind, R, t, size, cx, cy, cz) - radius[u] - need[u, k] > 0:
+                continue
+            if not spheres:
+                _points(Tj, s_centre, start[u], count[u], pa)
+                spheres = True
+            for i in range(count[u]):
+                if _bound(k, kind, R, t, size, pa[i, 0], pa[i, 1], pa[i, 2]) - s_radius[start[u] + i] \
+                        - need[u, k] <= 0:
+                    pairs[n] = unit_pair[u, k]
+                    n += 1
+                    break
+    return n
+
+
+@numba.njit(cache=True)
+def _first_open(qs, first, args, lever, pairs):  # pragma: no cover - compiled
+    """The first state from `first` on of the path qs (N, 7) (its states joined by straight joint
+    motions) that the certificates leave open, and the count of its pairs for coal (`_open_pairs`,
+    into pairs): (index, count), index -1 when none. Walked in order: a certified state's slacks,
+    less each unit's motion summed along the path since, decide the states after it while all
+    stay positive."""
     scratch = _scratch(args[0], args[2], args[6], args[9])
     n_units = lever.shape[0]
     out, budget = np.empty(n_units), np.full(n_units, -1.0)
@@ -170,13 +213,12 @@ def _first_open(qs, first, args, lever, units):  # pragma: no cover - compiled
         _slack_state(qs[i], *args, scratch, out)
         certified = True
         for u in range(n_units):
-            units[u] = out[u] <= 0
-            if units[u]:
+            if out[u] <= 0:
                 certified = False
         if not certified:
-            return i
+            return i, _open_pairs(qs[i], out, *args, scratch, pairs)
         budget[:] = out
-    return -1
+    return -1, 0
 
 
 @numba.njit(cache=True)
@@ -355,28 +397,35 @@ class BatchModel:
                       refuses: Callable[[np.ndarray, np.ndarray], bool]) -> int:
         """The index of the first configuration of the path qs (N, 7) that is not free, -1 when none,
         walked by the compiled `_first_open`: certificates decide the states their slacks cover,
-        `refuses(q, open units)` (coal) the rest. Primitives only (`first_invalid` bounds octrees)."""
+        `refuses(q, pairs)` (coal, on the pairs the bounds leave open) the rest. Primitives only
+        (`first_invalid` bounds octrees)."""
         qs = np.ascontiguousarray(np.atleast_2d(np.asarray(qs, float)))
         args, lever = self.kernel_args(active, margin)
         if not len(lever):
             return -1
-        lever, units, i = np.ascontiguousarray(lever), np.empty(len(lever), np.bool_), 0
+        lever, pairs, i = np.ascontiguousarray(lever), self.pair_buffer(active, margin), 0
         # back in Python for coal (a callback from compiled code, numba's objmode, turns a signal
         # handled inside its glue, Ctrl-C, into a TypeError): the walk goes on after a free state
-        while (i := int(_first_open(qs, i, args, lever, units))) >= 0:
-            if refuses(qs[i], units):
-                return i
+        while True:
+            i, n = _first_open(qs, i, args, lever, pairs)
+            if i < 0:
+                return -1
+            if refuses(qs[i], pairs[:n]):
+                return int(i)
             i += 1
-        return -1
 
     def kernel_args(self, active: np.ndarray, margin: np.ndarray) -> tuple[tuple, np.ndarray]:
         """The compiled `_slack_state`'s model and query arrays (after q, before its scratch), and the
         units' lever arms (X, 7); octrees are not in them (`slack` bounds those after the kernel)."""
         cv, obstacles = self.covers, self.obstacles
-        need, pair_a, pair_b, pair_margin, lever = self._query(active, margin)[:5]
+        need, pair_a, pair_b, pair_margin, lever, _, _, unit_pair = self._query(active, margin)
         return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, cv.sphere_start,
                 cv.sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
-                obstacles.size, need, pair_a, pair_b, pair_margin), lever
+                obstacles.size, need, pair_a, pair_b, pair_margin, unit_pair), lever
+
+    def pair_buffer(self, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """An int array with room for every pair `_open_pairs` may name under the query."""
+        return np.empty(self._query(active, margin)[7].size, np.int64)
 
     def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
         """The kernel's arrays for a query's pairs (kept with the model): need (G, K) [m] (the
@@ -397,8 +446,12 @@ class BatchModel:
                 by = op[np.argsort(op[:, 1], kind="stable")]
                 units = np.split(by[:, 0], np.searchsorted(by[:, 1], np.arange(1, len(self.covers.joint)))) + units
             first = np.array([u[0] if len(u) else -1 for u in units], int)
+            unit_pair = np.full((len(units), max(self.obstacles.n, 1)), -1, np.int64)
+            n_obstacle_units = len(self.covers.joint) if self.obstacles.n else 0
+            unit_pair[op[:, 1], op[:, 2]] = op[:, 0]
+            unit_pair[n_obstacle_units + np.arange(len(mp)), 0] = mp[:, 0]
             self._query_arrays[key] = (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
-                                       np.vstack(levers), units, first)
+                                       np.vstack(levers), units, first, unit_pair)
         return self._query_arrays[key]
 
     def unit_pairs(self, active: np.ndarray, margin: np.ndarray) -> list[np.ndarray]:

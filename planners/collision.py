@@ -307,27 +307,27 @@ class CollisionWorld:
         the certificate left open at each; coal is asked about their pairs only (the rest cannot
         collide), so the verdict is coal's for the whole configuration."""
         refuses = self.refuser(query)
+        batch, arrays = self._batch_model(query)
+        unit_pairs = batch.unit_pairs(*arrays)
         for k, units in zip(ks, open_):
-            if refuses(qs[k], units):
+            if refuses(qs[k], np.concatenate([unit_pairs[u] for u in np.flatnonzero(units)] + [[]]).astype(int)):
                 return int(k)
             covered[k] = True
         return len(qs)
 
     def refuser(self, query: CollisionQuery = CollisionQuery()) -> Callable[[np.ndarray, np.ndarray], bool]:
-        """`refuses(q, units)`: coal's verdict on q (7,) where the certificate (`BatchModel.slack`)
-        left the units `units` (X,) bool open, True when one of their pairs collides (the others
-        cannot); the query's arrays resolved once (kept until the world changes), for many calls."""
+        """`refuses(q, pairs)`: coal's verdict on q (7,) where the certificate (`BatchModel.slack`)
+        left the world's pairs `pairs` (indices) open, True when one of them collides (the others
+        cannot); for many calls (the query applied once, until the world changes)."""
         if query in self._refusers:
             return self._refusers[query]
-        batch, arrays = self._batch_model(query)
-        pairs = batch.unit_pairs(*arrays)
         model, data, gm, gd = self.panda.model, self._data, self.geom_model, self._gd_check
 
-        def refuses(q: np.ndarray, units: np.ndarray) -> bool:
+        def refuses(q: np.ndarray, pairs: np.ndarray) -> bool:
             if self._applied[id(gd)] is not query:
                 self._apply(gd, query, with_self=True)
             pin.updateGeometryPlacements(model, data, gm, gd, q)
-            return any(pin.computeCollision(gm, gd, int(p)) for u in np.flatnonzero(units) for p in pairs[u])
+            return any(pin.computeCollision(gm, gd, int(p)) for p in pairs)
 
         self._refusers[query] = refuses
         return refuses

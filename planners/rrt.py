@@ -11,8 +11,8 @@ here and compiled, which checks its states in the compiled kernel of `planners.b
   checked at `resolution` [rad] a joint, like OMPL's discrete motion validator, its end state
   first, then in bisection order (a collision is met early), a certificate deciding the run of
   states around it in one step.
-- A state the certificate leaves open is asked of coal (`CollisionWorld.refuser`, about the open
-  units' pairs only), from inside the compiled loop: the verdicts are coal's, state for state,
+- A state the certificate leaves open is asked of coal (`CollisionWorld.refuser`, about the pairs
+  its spheres do not clear only, `planners.batch._open_pairs`), from inside the compiled loop: the verdicts are coal's, state for state,
   as `is_valid` gives them.
 
 The search is OMPL's RRT-Connect (range `RANGE` of the joint box's diagonal, one step towards a
@@ -35,7 +35,7 @@ import time
 import numba
 import numpy as np
 
-from planners.batch import _scratch, _slack_state
+from planners.batch import _open_pairs, _scratch, _slack_state
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.ompl_planner import COMPILED, PlannerConfig, PlanResult, plan_joint_path, planning_ends
@@ -46,7 +46,7 @@ from robots.limits import FRANKA_LIMITS, JointLimits
 #: shorter step threads narrow passages: MBM's bookshelves take 10-100x fewer checks at 0.05)
 RANGE = 0.05
 #: The random shortcuts tried on a solution (after the greedy pass)
-SHORTCUTS = 24
+SHORTCUTS = 8
 #: The state checks one search may take before it starts again from nothing with the next seed (the
 #: checks RRT-Connect needs on one problem vary over seeds by 10-100x: a new search is likelier to end
 #: soon than one that has run long; MBM's bookshelves)
@@ -56,7 +56,7 @@ RESTART_SEED = 1_000_003
 
 _TRAPPED, _ADVANCED, _REACHED = 0, 1, 2
 
-#: Coal's verdict on the states a certificate leaves open, `refuses(q (7,), open units (X,) bool)`
+#: Coal's verdict on the states a certificate leaves open, `refuses(q (7,), open pairs (P,) int)`
 #: (`CollisionWorld.refuser`), while a compiled search or check runs (`_calling_coal`)
 _EXACT: list = [None]
 #: The signal (SIGINT, SIGTERM) received while compiled code ran, None when none
@@ -68,10 +68,10 @@ class _Interrupted(BaseException):
     leaves the compiled call cleanly, and `_calling_coal` hands the signal on."""
 
 
-def _exact(q: np.ndarray, units: np.ndarray) -> bool:
+def _exact(q: np.ndarray, pairs: np.ndarray) -> bool:
     if _RECEIVED[0] is not None:
         raise _Interrupted
-    return _EXACT[0](q, units)
+    return _EXACT[0](q, pairs)
 
 
 def _now() -> float:
@@ -112,9 +112,10 @@ def _calling_coal(refuses):
 
 @numba.njit(cache=True)
 def _work(args, lever):  # pragma: no cover - compiled
-    """`_motion_free`'s work arrays: the kernel's scratch, a state's slacks, a state, each unit's motion a step."""
+    """`_motion_free`'s work arrays: the kernel's scratch, a state's slacks, a state, each unit's
+    motion a step, the pairs left to coal (`_open_pairs`; args[-1]: the units' pairs)."""
     return (_scratch(args[0], args[2], args[6], args[9]), np.empty(lever.shape[0]), np.empty(7),
-            np.empty(lever.shape[0]))
+            np.empty(lever.shape[0]), np.empty(args[-1].size, np.int64))
 
 
 @numba.njit(cache=True)
@@ -123,7 +124,7 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
     free. The end state first (a motion towards a sample most often fails there), then the rest
     in bisection order (the middle of each run still open, breadth first: a collision is met
     early); a certified state decides the states on both sides of it that its slack covers."""
-    scratch, out, q, step = work
+    scratch, out, q, step, pairs = work
     far = 0.0
     for j in range(a.shape[0]):
         far = max(far, abs(b[j] - a[j]))
@@ -155,9 +156,9 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
                     c -= 1
                 cover = min(cover, c)
         if not certified:
-            units = out <= 0
+            open_pairs = pairs[:_open_pairs(q, out, *args, scratch, pairs)]
             with numba.objmode(bad="boolean"):
-                bad = _exact(q, units)
+                bad = _exact(q, open_pairs)
             if bad:
                 return False
             cover = 0

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import ruckig
-from scipy.interpolate import CubicSpline
 
 from planners import topp
 from planners.errors import ConfigError
@@ -72,10 +71,9 @@ def parameterize_path(
     if len(dense) < 2:  # no motion: the start, held
         return JointTrajectory(path[:1].copy(), dt, "toppra")
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-    spline = CubicSpline(s, dense, bc_type="natural")
-    d1 = spline.derivative()
+    spline = topp.NaturalSpline(s, dense)
     grid = np.linspace(0.0, s[-1], max(200, 3 * len(dense)))
-    sd = topp.time_optimal(d1(grid), d1.derivative()(grid), grid, limits.qd_max, limits.qdd_max)
+    sd = topp.time_optimal(spline(grid, 1), spline(grid, 2), grid, limits.qd_max, limits.qdd_max)
     if sd is None:
         return None
     ts = topp.grid_times(grid, sd)

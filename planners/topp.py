@@ -125,6 +125,75 @@ def _solve(d1, d2, deltas, xmax, amax):
     return xs
 
 
+@numba.njit(cache=True)
+def _natural_coefficients(x, y):  # pragma: no cover - compiled
+    """The natural cubic spline through (x (n+1,), y (n+1, d)): c (n, 4, d), on [x_i, x_i+1]
+    y = c0 + c1 t + c2 t^2 + c3 t^3 with t = x - x_i (second derivatives 0 at both ends; the
+    knots' second derivatives by the tridiagonal system, Thomas' algorithm)."""
+    n, d = x.shape[0] - 1, y.shape[1]
+    h = np.empty(n)
+    for i in range(n):
+        h[i] = x[i + 1] - x[i]
+    m = np.zeros((n + 1, d))  # second derivatives at the knots
+    if n > 1:
+        diag, rhs = np.empty(n + 1), np.empty((n + 1, d))
+        for i in range(1, n):
+            diag[i] = 2.0 * (h[i - 1] + h[i])
+            for k in range(d):
+                rhs[i, k] = 6.0 * ((y[i + 1, k] - y[i, k]) / h[i] - (y[i, k] - y[i - 1, k]) / h[i - 1])
+        for i in range(2, n):  # forward elimination (sub- and super-diagonals h[i - 1], h[i])
+            w = h[i - 1] / diag[i - 1]
+            diag[i] -= w * h[i - 1]
+            for k in range(d):
+                rhs[i, k] -= w * rhs[i - 1, k]
+        for i in range(n - 1, 0, -1):
+            for k in range(d):
+                m[i, k] = (rhs[i, k] - (h[i] * m[i + 1, k] if i < n - 1 else 0.0)) / diag[i]
+    c = np.empty((n, 4, d))
+    for i in range(n):
+        for k in range(d):
+            c[i, 0, k] = y[i, k]
+            c[i, 1, k] = (y[i + 1, k] - y[i, k]) / h[i] - h[i] * (2.0 * m[i, k] + m[i + 1, k]) / 6.0
+            c[i, 2, k] = 0.5 * m[i, k]
+            c[i, 3, k] = (m[i + 1, k] - m[i, k]) / (6.0 * h[i])
+    return c
+
+
+@numba.njit(cache=True)
+def _evaluate(x, c, at, order):  # pragma: no cover - compiled
+    """The spline (`_natural_coefficients`) or its derivative `order` (0-2) at the points `at`;
+    beyond the ends its end pieces extended."""
+    n, d = c.shape[0], c.shape[2]
+    out = np.empty((at.shape[0], d))
+    for p in range(at.shape[0]):
+        i = min(max(np.searchsorted(x, at[p], side="right") - 1, 0), n - 1)
+        t = at[p] - x[i]
+        for k in range(d):
+            c0, c1, c2, c3 = c[i, 0, k], c[i, 1, k], c[i, 2, k], c[i, 3, k]
+            if order == 0:
+                out[p, k] = c0 + t * (c1 + t * (c2 + t * c3))
+            elif order == 1:
+                out[p, k] = c1 + t * (2.0 * c2 + 3.0 * t * c3)
+            else:
+                out[p, k] = 2.0 * c2 + 6.0 * t * c3
+    return out
+
+
+class NaturalSpline:
+    """The natural cubic spline through the points y (n+1, d) at the increasing x (n+1,), compiled:
+    `spline(at, order=0)` its values (order 0) or first or second derivatives at the points `at`
+    (m,) -> (m, d) (scipy's `CubicSpline(x, y, bc_type="natural")` to rounding)."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray):
+        self.x = np.ascontiguousarray(x, float)
+        self.c = _natural_coefficients(self.x, np.ascontiguousarray(y, float))
+
+    def __call__(self, at: np.ndarray, order: int = 0) -> np.ndarray:
+        if order not in (0, 1, 2):
+            raise ValueError(f"order must be 0, 1 or 2, got {order}")
+        return _evaluate(self.x, self.c, np.ascontiguousarray(at, float), order)
+
+
 def speed_bounds(d1: np.ndarray, qd_max: np.ndarray) -> np.ndarray:
     """The largest squared path speed at each grid point: min_j (qd_max_j / |q'_j|)^2, at most MAX_SD^2."""
     with np.errstate(divide="ignore"):

@@ -146,7 +146,7 @@ def _compiled_exact() -> None:
     from planners.collision import CollisionWorld
 
     # the states the certificates leave open: never refused (coal not asked)
-    CollisionWorld.refuser = lambda self, query=None: (lambda q, units: False)
+    CollisionWorld.refuser = lambda self, query=None: (lambda q, pairs: False)
 
 
 def _truth_judgement() -> None:

@@ -189,7 +189,7 @@ def test_ctrl_c_during_a_compiled_plan_interrupts_it(panda, pose_q, monkeypatch)
     def refuser(query=CollisionQuery()):
         refuses = exact(query)
 
-        def counting(q, units):
+        def counting(q, pairs):
             calls.append(len(calls))
             if len(calls) == 3:  # the signal arrives: Python runs its handler where it is
                 try:
@@ -197,7 +197,7 @@ def test_ctrl_c_during_a_compiled_plan_interrupts_it(panda, pose_q, monkeypatch)
                 except KeyboardInterrupt:
                     raised.append(True)
                     raise
-            return refuses(q, units)
+            return refuses(q, pairs)
         return counting
 
     monkeypatch.setattr(world, "refuser", refuser)

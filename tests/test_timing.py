@@ -112,6 +112,24 @@ def test_compiled_toppra_gives_the_toppra_packages_trajectory(seed):
     assert np.abs(ours.q - theirs).max() < 1e-6
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(2, 60))
+def test_natural_spline_is_scipys(seed, n):
+    """planners.topp.NaturalSpline: scipy's natural CubicSpline, its values and two derivatives,
+    inside and just beyond the knots."""
+    from scipy.interpolate import CubicSpline
+
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([[0.0], np.cumsum(rng.uniform(0.005, 0.2, n - 1))])
+    y = rng.normal(size=(n, 7))
+    ours, theirs = topp.NaturalSpline(x, y), CubicSpline(x, y, bc_type="natural")
+    at = np.concatenate([rng.uniform(-0.05, x[-1] + 0.05, 200), x])
+    for order in (0, 1, 2):
+        np.testing.assert_allclose(ours(at, order), theirs(at, order), rtol=1e-8, atol=1e-8)
+    with pytest.raises(ValueError, match="order must be 0, 1 or 2"):
+        ours(at, 3)
+
+
 @pytest.mark.parametrize("distance", [0.05, 0.3, 1.5])
 def test_toppra_one_joint_is_the_bang_bang_profile(distance):
     """A straight move of one joint: accelerate at the limit, cruise at the limit speed (if it is
