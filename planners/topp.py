@@ -57,27 +57,25 @@ def _x_range(n, A, B, C, lo, hi):
     gives (a_l b_k - a_k b_l) x <= a_l c_k - a_k c_l."""
     for k in range(n):
         if A[k] == 0.0:
-            d, e = B[k], C[k]
-            if d > 0.0:
-                hi = min(hi, e / d)
-            elif d < 0.0:
-                lo = max(lo, e / d)
-            elif e < 0.0:
-                return 1.0, 0.0
+            lo, hi = _narrow(B[k], C[k], lo, hi)
             continue
         if A[k] > 0.0:
             continue
         for m in range(n):
-            if A[m] <= 0.0:
-                continue
-            d = A[m] * B[k] - A[k] * B[m]
-            e = A[m] * C[k] - A[k] * C[m]
-            if d > 0.0:
-                hi = min(hi, e / d)
-            elif d < 0.0:
-                lo = max(lo, e / d)
-            elif e < 0.0:
-                return 1.0, 0.0
+            if A[m] > 0.0:
+                lo, hi = _narrow(A[m] * B[k] - A[k] * B[m], A[m] * C[k] - A[k] * C[m], lo, hi)
+    return lo, hi
+
+
+@numba.njit(cache=True, inline="always")
+def _narrow(d, e, lo, hi):  # pragma: no cover - compiled
+    """[lo, hi] cut by d x <= e (an empty range, (1, 0), when d = 0 and e < 0: no x)."""
+    if d > 0.0:
+        return lo, min(hi, e / d)
+    if d < 0.0:
+        return max(lo, e / d), hi
+    if e < 0.0:
+        return 1.0, 0.0
     return lo, hi
 
 
