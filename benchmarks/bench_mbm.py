@@ -2,7 +2,7 @@
 through mplib on the same problems in the same run.
 
     python benchmarks/bench_mbm.py DIR... [--limit N] [--without-mplib] [--geometry mesh|capsule]
-        [--planner BatchRRTConnect|RRTConnect]
+        [--planner BatchRRTConnect|RRTConnect] [--plot FILE.png]
 
 Each DIR holds `sceneNNNN.yaml` / `requestNNNN.yaml` pairs (one family). A problem is valid when
 its start and goal are collision-free in the project's model of the Panda (by default its link
@@ -16,7 +16,8 @@ alone, search and shortcuts as VAMP's figure counts, is printed beside it); cost
 path length of the planned path (L2). mplib runs `plan_qpos` on the valid problems, interleaved, on
 the same geometry (`benchmarks/bench_peers.py`: the same URDF's meshes or capsules); both
 trajectories are re-checked by the project's exact checker. VAMP's published figure is printed
-beside them as the reference it is.
+beside them as the reference it is. `--plot` draws each planner's times, problem by problem in
+ascending order (the solved ones; a log scale), with VAMP's published median.
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ def main() -> None:
     ap.add_argument("--geometry", choices=("mesh", "capsule"), default="mesh", help="the Panda's collision model")
     ap.add_argument("--planner", choices=(COMPILED, "RRTConnect"), default=COMPILED,
                     help="the project's planner: RRT-Connect compiled on the batched checks, or OMPL's")
+    ap.add_argument("--plot", type=Path, default=None, help="a PNG of the solved problems' times, sorted")
     args = ap.parse_args()
     peer = None
     tmp = tempfile.TemporaryDirectory()
@@ -149,7 +151,36 @@ def main() -> None:
         print(f"project/mplib: {ratio:.2f} (median of per-problem ratios)")
         peer.close()
     print(VAMP)
+    if args.plot is not None:
+        plot_times(args.plot, {"project": (total["t"], total["ok"]), "mplib": (total["mt"], total["mok"])}, valid_all,
+                   " + ".join(d.name for d in args.dirs))
+        print(f"plot: {args.plot}")
     tmp.cleanup()
+
+
+def plot_times(path: Path, runs: dict[str, tuple[list[float], list[bool]]], valid: int, families: str) -> None:
+    """Each planner's solved problems' times [ms], sorted (a planner that did not run is left out),
+    on a log scale, with VAMP's published median."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=120)
+    for label, (times, ok) in runs.items():
+        t = np.sort(1e3 * np.asarray(times)[np.asarray(ok, bool)]) if times else np.array([])
+        if len(t):
+            ax.plot(np.arange(1, len(t) + 1), t, label=f"{label}: {len(t)}/{valid} solved, median {np.median(t):.1f} ms")
+    ax.axhline(0.099, color="grey", linestyle="--", label="VAMP's published median (another CPU)")
+    ax.set_yscale("log")
+    ax.set_xlabel("problems solved, fastest first")
+    ax.set_ylabel("plan + time + re-check [ms]")
+    ax.set_title(f"MotionBenchMaker: {families}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

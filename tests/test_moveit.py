@@ -269,3 +269,29 @@ def test_the_link_meshes_are_the_default_model_and_the_capsules_a_choice(scene_f
     assert main(["plan", "--scene", str(scene_file), "--request", str(request), "--geometry", "spheres"]) == 2
     err = capsys.readouterr().err
     assert "spheres" in err and "mesh" in err and "capsule" in err and "Traceback" not in err
+
+
+def test_bench_mbm_runs_a_family_lists_the_invalid_and_plots(scene_file, tmp_path, pose_q):
+    """benchmarks/bench_mbm.py on a folder of two problems (around the wall; a goal inside it): one
+    solved, one listed as invalid (not planned), the summary line and the plot of the times."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    family = tmp_path / "wall_family"
+    family.mkdir()
+    a, b = pose_q([0.40, -0.32, 0.25]), pose_q([0.40, 0.32, 0.25])
+    for n, goal in ((1, b), (2, pose_q([0.45, 0.0, 0.40]))):
+        (family / f"scene{n:04d}.yaml").write_text(SCENE)
+        _request(family, a.round(6), goal.round(6), f"request{n:04d}.yaml")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "bench_mbm.py"), str(family), "--without-mplib",
+                          "--plot", str(tmp_path / "times.png")], capture_output=True, text=True, timeout=300,
+                         cwd=root)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    summary = next(line for line in lines if line.startswith("mbm:"))
+    assert summary.startswith("mbm: solved 1/1 valid of 2,") and "0 solutions the exact re-check rejects" in summary
+    assert any("invalid in the project's model (1): scene0002 (goal:" in line for line in lines)
+    png = (tmp_path / "times.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
