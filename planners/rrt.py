@@ -12,8 +12,8 @@ here and compiled, which checks its states in the compiled kernel of `planners.b
   first, then in bisection order (a collision is met early), a certificate deciding the run of
   states around it in one step.
 - A state the certificate leaves open is asked of coal (`CollisionWorld.refuser`, about the pairs
-  its spheres do not clear only, `planners.batch._open_pairs`), from inside the compiled loop: the verdicts are coal's, state for state,
-  as `is_valid` gives them.
+  its spheres do not clear only, `planners.batch._open_pairs`), from inside the compiled loop: the
+  verdicts are coal's, state for state, as `is_valid` gives them.
 
 The search is OMPL's RRT-Connect (range `RANGE` of the joint box's diagonal, one step towards a
 uniform sample, then the other tree greedily towards the new state, the trees swapped), started
