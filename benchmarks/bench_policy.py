@@ -39,6 +39,8 @@ from models.tokenizer import Tokenizer
 #: the bundled checkpoint's decoding until 2026-12-24 (16 samples in range, 10 DDIM steps), for the ratio;
 #: a distilled head run at 10 steps takes the time its teacher took
 FORMER = Decoding(samples=16, in_range=True, ddim_steps=10)
+#: decisions made before each measurement starts
+WARM_UP = 3
 
 
 def fresh_policy() -> LoadedPolicy:
@@ -78,7 +80,8 @@ def main() -> None:
         agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), policy,
                             instruction="clean the table", label="trash", time_limit=90.0,
                             decoding=dec if on else dataclasses.replace(dec, track=0))
-        agent.decide()  # warm-up
+        for _ in range(WARM_UP):  # the first decisions of a fresh agent and cell pay one-off costs
+            agent.decide()
         t = time.perf_counter()
         for _ in range(args.steps):
             agent.decide()
@@ -102,7 +105,7 @@ def main() -> None:
         one = rate(True, Decoding())
         print(f"one chunk a decision, selection on: {one:6.1f} policy steps/s; the kept decoding runs at "
               f"{rates[True] / one:.2f}x that rate")
-    if decoding != FORMER:
+    if dataclasses.replace(decoding, ddim_steps=steps) != FORMER:  # 0 steps: the checkpoint's own
         former = rate(True, FORMER)
         print(f"the bundle's decoding until 2026-12-24 (16 samples in range, 10 DDIM steps), "
               f"selection on: {former:6.1f} policy steps/s ({1e3 / former:.1f} ms); the kept decoding runs at "
