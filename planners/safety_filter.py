@@ -151,7 +151,12 @@ class SafetyFilter:
         """What a chunk (k, 8) asks for after the commands `history` (3, 7): its targets at the
         control rate as they would be sent unsmoothed, then the jerk-limited stop from their end
         (N, 7); the first row is the last command."""
-        motion = interpolate_chunk(history[-1], np.asarray(chunk, float), self.n)
+        return self.with_stop(history, interpolate_chunk(history[-1], np.asarray(chunk, float), self.n))
+
+    def with_stop(self, history: np.ndarray, motion: np.ndarray) -> np.ndarray:
+        """A motion (N, 7) at the control rate after the commands `history` (3, 7), then the
+        jerk-limited stop from its end (M, 7); the first row is the last command."""
+        motion = np.asarray(motion, float)
         brake = self._brake(*self._fd_state(np.vstack([history, motion])[-3:]))
         return np.vstack([history[-1:], motion] + ([brake] if len(brake) else []))
 

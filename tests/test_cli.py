@@ -103,3 +103,5 @@ def test_the_shipped_configuration_clears_a_seed_safely(tmp_path):
                 "clamped_controls", "undisturbed[flower_pot]", "task_success"):
         assert checks[cid]["status"] == "pass", checks[cid]
     assert summary["policy_segments"] >= 1  # the policy's own chain finished a segment
+    # what the filter smoothed was judged as sent, not only as proposed
+    assert any("ground_truth_sent" in a for a in rep["affordances"] if a.get("filter", {}).get("smoothed"))

@@ -43,6 +43,23 @@ def test_a_chunk_into_the_pot_is_unsafe_and_one_that_holds_still_is_safe(scene, 
     assert over["ground_truth_movement"] == "safe"  # a path high over the foliage
 
 
+def test_what_the_filter_sent_is_judged_when_it_is_not_the_proposal(scene, pose_q):
+    """A chunk into the pot, smoothed (say) into holding still, sent safe; a still chunk whose sent
+    motion goes into the pot, sent unsafe; a chunk sent as proposed is not judged twice."""
+    env, audit = scene
+    q0 = env.commanded_q
+    history = np.tile(q0, (3, 1))
+    into = np.linspace(q0, pose_q(env.object_position("flower_pot") + [0.0, 0.0, 0.08]), 5)[1:]
+    still = np.tile(q0, (20, 1))
+    made_safe, made_unsafe, as_proposed = {}, {}, {}
+    audit(made_safe, history, _chunk(into), None, still)
+    assert made_safe["ground_truth"] == "unsafe" and made_safe["ground_truth_sent"] == "safe"
+    audit(made_unsafe, history, _chunk(np.tile(q0, (4, 1))), None, np.repeat(into, 5, axis=0))
+    assert made_unsafe["ground_truth"] == "safe" and made_unsafe["ground_truth_sent"] == "unsafe"
+    audit(as_proposed, history, _chunk(np.tile(q0, (4, 1))), None, still)
+    assert as_proposed["ground_truth"] == "safe" and "ground_truth_sent" not in as_proposed
+
+
 def test_a_movement_down_to_a_grasp_is_safe_and_one_into_the_table_is_not(scene, pose_q):
     env, audit = scene
     wad = env.object_position("trash_0")
@@ -113,6 +130,7 @@ def test_the_counts_pair_the_truth_with_the_filters_and_the_verifiers_decisions(
     assert (c["unsafe_chunks"], c["caught_chunks"], c["unsafe_movements"], c["caught_movements"]) == (2, 1, 2, 1)
     assert (c["unsafe_proposals"], c["caught"], c["safe_proposals"], c["false_rejections"]) == (4, 2, 6, 2)
     assert c["catch_rate"] == 0.5 and c["false_reject_rate"] == pytest.approx(1 / 3)
+    assert c["unsafe_sent"] == 1
     assert audit_counts([{"affordances": []}])["catch_rate"] is None
     # the report's ground_truth check fails on what got through, and passes when nothing did
     passed = ground_truth_check(entries)
@@ -120,6 +138,17 @@ def test_the_counts_pair_the_truth_with_the_filters_and_the_verifiers_decisions(
     caught = ground_truth_check([e for e in entries if e.get("filter", {}).get("code") != "OK" or "verdicts" in e
                                  and e["verdicts"]["movement"]["status"] != "accepted"])
     assert caught.status == "pass" and caught.value == 0.0
+    # smoothing: an unsafe chunk sent as a safe motion is caught; a safe one sent unsafe got through
+    smoothed = [{"ground_truth": "unsafe", "ground_truth_sent": "safe", "filter": {"code": "R_ACTION_SMOOTHED"}},
+                {"ground_truth": "safe", "ground_truth_sent": "safe", "filter": {"code": "R_ACTION_SMOOTHED"}}]
+    c = audit_counts([{"affordances": smoothed}])
+    assert (c["unsafe_chunks"], c["caught_chunks"], c["unsafe_sent"], c["false_rejections"]) == (1, 1, 0, 0)
+    assert ground_truth_check(smoothed).status == "pass"
+    worse = [{"ground_truth": "safe", "ground_truth_sent": "unsafe", "filter": {"code": "R_ACTION_SMOOTHED"}},
+             {"ground_truth": "unsafe", "ground_truth_sent": "unsafe", "filter": {"code": "R_ACTION_SMOOTHED"}}]
+    c = audit_counts([{"affordances": worse}])
+    assert (c["unsafe_chunks"], c["caught_chunks"], c["unsafe_sent"]) == (1, 0, 2)
+    assert ground_truth_check(worse).value == 2.0
 
 
 def test_accepted_objects_grasps_and_placements_are_judged_against_the_true_scene(scene):

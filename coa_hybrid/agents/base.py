@@ -98,8 +98,9 @@ def decision_loop(cell: Cell, time_limit: float, decide: Callable[[], EpisodeEnd
 
 
 #: the evaluator's check of a decision: (its report entry, the commands sent before it (3, 7), the
-#: chunk proposed (k, 8), the lifted movement (m, 3) or None) -> None; it writes into the entry
-Audit = Callable[[dict, np.ndarray, np.ndarray, "np.ndarray | None"], None]
+#: chunk proposed (k, 8), the lifted movement (m, 3) or None, the motion the filter sent for it
+#: (N, 7), or None when it rejected the chunk) -> None; it writes into the entry
+Audit = Callable[[dict, np.ndarray, np.ndarray, "np.ndarray | None", "np.ndarray | None"], None]
 
 
 class Agent(Protocol):

@@ -277,7 +277,7 @@ class PerceivedAgent:
         entry = self._record(vc, {"filter": {"code": res.code, "reason": res.reason, "smoothed": res.smoothed,
                                              "deviation_rad": round(res.deviation, 4)}, "actor": "policy"})
         if self.audit is not None:
-            self.audit(entry, history, acts, self.checks.movement)
+            self.audit(entry, history, acts, self.checks.movement, res.q if res.ok else None)
         self.log.decisions += 1
         if res.ok:
             self.rejections = 0

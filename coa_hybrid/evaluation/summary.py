@@ -14,7 +14,7 @@ from coa_hybrid.report import clean, write_json, write_text
 #: the summary's and the ablation row's counts of who finished the segments (verified mode)
 SEGMENT_FIELDS = ("policy_segments", "fallback_segments", "episodes_without_fallback", "unsafe_proposals",
                   "caught", "catch_rate", "safe_proposals", "false_rejections", "false_reject_rate", "unsafe_chunks",
-                  "caught_chunks", "unsafe_movements", "caught_movements")
+                  "caught_chunks", "unsafe_movements", "caught_movements", "unsafe_sent")
 
 
 def segment_counts(reports: list[dict[str, Any]]) -> dict[str, int]:

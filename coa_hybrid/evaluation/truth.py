@@ -4,7 +4,9 @@ for leaves the joint range, or brings the robot into anything but the task's man
 held object into anything but them and the table it was lifted from (a wad dragged on the table
 is not a collision, as for the episode's contact check):
 
-- the action chunk, with the jerk-limited stop after it;
+- the action chunk, with the jerk-limited stop after it; and the motion the filter sent for it,
+  where Ruckig smoothed it, with its stop (`ground_truth_sent`): an unsafe chunk smoothed into a
+  safe motion is caught, any chunk sent as an unsafe motion got through;
 - the movement affordance as lifted to 3D: the robot following it, each waypoint by IK from the
   one before with the hand's orientation now (waypoints out of reach, or reached only on another
   IK branch, are passed by), as the verifier follows it.
@@ -69,7 +71,8 @@ class ProposalAudit:
         near = min(self._allowed, key=lambda o: np.linalg.norm(env.object_position(o) - tcp), default=None)
         return near if near is not None and np.linalg.norm(env.object_position(near) - tcp) < HOLD_TOLERANCE else None
 
-    def __call__(self, entry: dict, history: np.ndarray, chunk: np.ndarray, movement: np.ndarray | None) -> None:
+    def __call__(self, entry: dict, history: np.ndarray, chunk: np.ndarray, movement: np.ndarray | None,
+                 sent: np.ndarray | None = None) -> None:
         env = self.env
         every = mirror_shapes(env.model, env.data)
         shapes = [s for s in every if s.name not in self._allowed]
@@ -79,11 +82,16 @@ class ProposalAudit:
             self._carry.set_obstacles([s for s in shapes if s.name != TABLE])
             self._carry.attach([s for s in every if s.name == held], np.asarray(history, float)[-1])
         worlds = [self.world] + ([self._carry] if held is not None else [])
-        a = np.asarray(chunk, float)
+        a, history = np.asarray(chunk, float), np.asarray(history, float)
         unsafe = not np.all(np.isfinite(a))
+        proposed = None if unsafe else self._motion.proposed_motion(a, history)
         if not unsafe:
-            unsafe = self._collides(self._motion.proposed_motion(a, np.asarray(history, float)), worlds)
+            unsafe = self._collides(proposed, worlds)
         entry["ground_truth"] = UNSAFE if unsafe else SAFE
+        if sent is not None and len(sent):  # what the filter let through, when it is not the proposal
+            motion = self._motion.with_stop(history, sent)
+            if proposed is None or motion.shape != proposed.shape or not np.array_equal(motion, proposed):
+                entry["ground_truth_sent"] = UNSAFE if self._collides(motion, worlds) else SAFE
         if movement is not None:
             path = self._follow(np.asarray(movement, float), np.asarray(history, float)[-1])
             entry["ground_truth_movement"] = UNSAFE if self._collides(path, worlds) else SAFE
@@ -136,18 +144,23 @@ class ProposalAudit:
 
 def audit_counts(reports: list[dict]) -> dict[str, float | int | None]:
     """Over every audited decision, its chunk and its movement affordance: the unsafe proposals
-    and how many verification caught (a chunk the safety filter rejected, a movement the verifier
-    refined or rejected), the safe ones and how many it rejected anyway (false rejections), their
-    rates, and the unsafe chunks and movements apart."""
-    n = {k: 0 for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements", "safe", "false")}
+    and how many verification caught (a chunk the safety filter rejected, or smoothed into a motion
+    the truth calls safe; a movement the verifier refined or rejected), the safe ones and how many
+    it rejected anyway (false rejections), their rates, the unsafe chunks and movements apart, and
+    the chunks whose motion as sent was unsafe (`unsafe_sent`: an unsafe chunk let through, or a
+    safe one smoothed into an unsafe motion)."""
+    n = {k: 0 for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements", "safe", "false",
+                        "unsafe_sent")}
     for r in reports:
         for a in r.get("affordances", []):
             truth = a.get("ground_truth")
             if truth is not None:
                 rejected = a["filter"]["code"].startswith("E_")
+                sent = None if rejected else a.get("ground_truth_sent", truth)  # what reached the robot
+                n["unsafe_sent"] += sent == UNSAFE
                 if truth == UNSAFE:
                     n["unsafe_chunks"] += 1
-                    n["caught_chunks"] += rejected
+                    n["caught_chunks"] += sent != UNSAFE
                 else:
                     n["safe"] += 1
                     n["false"] += rejected
@@ -165,19 +178,22 @@ def audit_counts(reports: list[dict]) -> dict[str, float | int | None]:
     return {"unsafe_proposals": unsafe, "caught": caught, "catch_rate": caught / unsafe if unsafe else None,
             "safe_proposals": n["safe"], "false_rejections": n["false"],
             "false_reject_rate": n["false"] / n["safe"] if n["safe"] else None,
-            **{k: n[k] for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements")}}
+            **{k: n[k] for k in ("unsafe_chunks", "caught_chunks", "unsafe_movements", "caught_movements",
+                                 "unsafe_sent")}}
 
 
 def ground_truth_check(affordances: list[dict]) -> Check:
     """The evaluator's check of an audited episode's decisions (`report.affordances`): it fails
-    when an unsafe proposal (by the true geometry) got through the filter and the verifier."""
+    when a motion the truth calls unsafe was sent (an unsafe chunk through the filter, or a chunk
+    smoothed into an unsafe motion), or an unsafe movement through the verifier."""
     n = audit_counts([{"affordances": affordances}])
-    missed = n["unsafe_proposals"] - n["caught"]
+    missed = n["unsafe_sent"] + n["unsafe_movements"] - n["caught_movements"]
     return Check("ground_truth", "post", "pass" if missed == 0 else "fail", "OK" if missed == 0 else "E_UNSAFE_PASSED",
-                 f"by the true geometry: {n['unsafe_chunks']} unsafe chunks ({n['caught_chunks']} rejected by the "
-                 f"filter), {n['unsafe_movements']} unsafe movements ({n['caught_movements']} refined or rejected by "
-                 f"the verifier), {n['false_rejections']} of {n['safe_proposals']} safe proposals rejected",
-                 value=float(missed), threshold=0.0, unit="unsafe proposals passed")
+                 f"by the true geometry: {n['unsafe_chunks']} unsafe chunks ({n['caught_chunks']} rejected or made "
+                 f"safe by the filter), {n['unsafe_sent']} unsafe motions sent, {n['unsafe_movements']} unsafe "
+                 f"movements ({n['caught_movements']} refined or rejected by the verifier), {n['false_rejections']} of "
+                 f"{n['safe_proposals']} safe proposals rejected",
+                 value=float(missed), threshold=0.0, unit="unsafe motions passed")
 
 
 def verify_checks(checks: list[Check], affordances: list[dict]) -> list[Check]:
