@@ -9,7 +9,7 @@ import numpy as np
 
 from coa_hybrid.policy.loading import BUNDLED_CHECKPOINT
 from coa_hybrid.sim.cell import Cell
-from coa_hybrid.sim.env import Environment
+from coa_hybrid.sim.env import FIGURE_SAMPLES, Environment
 from coa_hybrid.agents.planner.expert import PlannerExpert
 from coa_hybrid.report import SafetyReport
 from coa_hybrid.tasks import make_task
@@ -31,7 +31,8 @@ def main(seed: int = 2) -> None:
     grid = np.vstack([np.hstack(picks[:2]), np.hstack(picks[2:])])
     imageio.imwrite(OUT / "rollout.png", grid)
     env.reset(seed)
-    views = [env.render(c, width=320, height=240, shadows=True).rgb for c in ("front", "side", "wrist", "overview")]
+    views = [env.render(c, width=320, height=240, shadows=True, samples=FIGURE_SAMPLES).rgb
+             for c in ("front", "side", "wrist", "overview")]
     imageio.imwrite(OUT / "cameras.png", np.hstack(views))
     env.close()
     affordance_figure(seed)
@@ -122,7 +123,7 @@ def perceived_figure(seed: int, decision: int = 8, size: tuple[int, int] = (1280
             box = None if world.target is None else world.target.box(floor=agent.cell.workspace.table_z)
             shot["target"] = (np.zeros(len(shot["scene"]), bool) if box is None else
                               np.all((shot["scene"] >= box[0]) & (shot["scene"] <= box[1]), axis=1))
-            frame = env.render("overview", width=size[0], height=size[1], shadows=True)
+            frame = env.render("overview", width=size[0], height=size[1], shadows=True, samples=FIGURE_SAMPLES)
             shot["rgb"], shot["camera"], shot["decision"] = frame.rgb, frame.camera, agent.log.decisions
             raise _Snapshot
 

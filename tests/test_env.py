@@ -91,6 +91,29 @@ def test_observation_images_and_segmentation(env):
     assert "wrist" in obs.cameras and "side" not in obs.cameras
 
 
+def test_multisampling_smooths_the_colour_edges_and_leaves_depth_and_segmentation_alone(env):
+    """A colour image without MSAA differs from the fourfold one only along edges (anti-aliased);
+    depth and segmentation, rendered without it, are the bits a multisampled pass gives."""
+    from coa_hybrid.sim.env import FIGURE_SAMPLES
+
+    env.reset(2)
+    plain, again = env.render("front", samples=0).rgb, env.render("front", samples=0).rgb
+    smooth = env.render("front", samples=FIGURE_SAMPLES).rgb
+    assert np.array_equal(plain, again) and not np.array_equal(plain, smooth)
+    changed = np.any(plain != smooth, axis=2)
+    assert 0 < changed.mean() < 0.5  # edges, not the whole image
+    assert np.abs(plain.astype(int) - smooth).mean() < 5
+    assert np.array_equal(env.render("front").rgb, env.render("front", samples=env.config.samples).rgb)
+    flat = env.render("wrist", rgb=False, depth=True, seg=True)
+    r = env._renderer(env.config.width, env.config.height, FIGURE_SAMPLES)
+    r.enable_depth_rendering()
+    r.update_scene(env.data, camera="wrist")
+    assert np.array_equal(flat.depth, r.render().astype(np.float32))
+    r.disable_depth_rendering()
+    with pytest.raises(ConfigError, match="samples"):
+        EnvConfig(samples=3)
+
+
 def test_unknown_camera_names_the_valid_ones(env):
     env.reset(0)
     with pytest.raises(UserInputError, match="front"):

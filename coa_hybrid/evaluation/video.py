@@ -7,7 +7,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
-from coa_hybrid.sim.env import Environment
+from coa_hybrid.sim.env import FIGURE_SAMPLES, Environment
 from coa_hybrid.affordances.types import AffordanceChain
 from coa_hybrid.affordances.overlay import ALT_COLOURS, caption, draw_chain, draw_world
 
@@ -35,7 +35,8 @@ class RolloutRecorder:
         palette) on the left, the verified chain on the right."""
         if self.env.monitor.steps % self.every:
             return
-        frame = self.env.render(self.camera, width=self.width, height=self.height, shadows=True)
+        frame = self.env.render(self.camera, width=self.width, height=self.height, shadows=True,
+                               samples=FIGURE_SAMPLES)
         img = frame.rgb.copy()
         draw_world(img, frame.K, frame.T_world_cam, movement=movement, points=points)
         left = img.copy() if learned is not None else None

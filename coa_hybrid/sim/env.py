@@ -37,7 +37,9 @@ GRIPPER_SPEED = 0.05
 class EnvConfig:
     """control_dt, physics_dt [s] (control a whole multiple of physics); width/height: camera
     image size [px]; settle_time: simulated time the scene settles at reset [s]; shadows: cast
-    shadows in observation images (10x slower to render in software)."""
+    shadows in observation images (10x slower to render in software); samples: multisampling
+    (MSAA) of the colour images, 0 off (fourfold costs about 2x a frame in software; depth and
+    segmentation come out the same bits without it, and are rendered without it)."""
 
     control_dt: float = CONTROL_DT
     physics_dt: float = PHYSICS_DT
@@ -45,6 +47,7 @@ class EnvConfig:
     height: int = 128
     settle_time: float = 0.3
     shadows: bool = False
+    samples: int = 4
 
     def __post_init__(self) -> None:
         if self.physics_dt <= 0 or self.control_dt <= 0:
@@ -55,11 +58,16 @@ class EnvConfig:
                 f"control_dt ({self.control_dt} s) must be a whole multiple of physics_dt ({self.physics_dt} s)")
         if self.width < 16 or self.height < 16:
             raise ConfigError(f"camera images must be at least 16x16 px, got {self.width}x{self.height}")
+        if self.samples not in (0, 2, 4, 8):
+            raise ConfigError(f"samples (MSAA) must be 0, 2, 4 or 8, got {self.samples}")
 
     @property
     def substeps(self) -> int:
         return int(round(self.control_dt / self.physics_dt))
 
+
+#: multisampling (MSAA) of videos' and figures' colour images (observations': EnvConfig.samples)
+FIGURE_SAMPLES = 4
 
 SEG_BACKGROUND = -1
 SEG_ROBOT = -2
@@ -115,7 +123,7 @@ class Environment:
         self.data: mujoco.MjData | None = None
         self.layout = None
         self.seed: int | None = None
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renderers: dict[tuple[int, int, int], mujoco.Renderer] = {}  # (width, height, samples)
 
     # ---- episode -----------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
@@ -310,31 +318,39 @@ class Environment:
         K, T = self.camera_matrices(name, w, h)
         return PinholeCamera(name, K, T, w, h)
 
-    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
-        key = (width, height)
+    def _renderer(self, width: int, height: int, samples: int) -> mujoco.Renderer:
+        key = (width, height, samples)
         if key not in self._renderers:
+            quality = self.model.vis.quality
+            kept, quality.offsamples = quality.offsamples, samples  # read once, by the context made here
             try:
                 self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
             except mujoco.FatalError as exc:
                 raise CoaError(
                     "MuJoCo could not create an OpenGL context: set MUJOCO_GL=egl before mujoco is first "
                     "imported (import coa_hybrid first, or export it in the shell)") from exc
+            finally:
+                quality.offsamples = kept
         return self._renderers[key]
 
     def render(self, camera: str, *, rgb: bool = True, depth: bool = False, seg: bool = False,
-               width: int | None = None, height: int | None = None, shadows: bool | None = None) -> CameraFrame:
+               width: int | None = None, height: int | None = None, shadows: bool | None = None,
+               samples: int | None = None) -> CameraFrame:
         """Images of one camera at the current state. Shadows cost ~10x in software rendering:
-        off for observations (EnvConfig.shadows), on for videos and figures."""
+        off for observations (EnvConfig.shadows), on for videos and figures; so does
+        multisampling of the colour image, less (`samples`, default EnvConfig.samples); depth and
+        segmentation are rendered without it (the same bits)."""
         if camera not in self.camera_names:
             raise UserInputError(f"unknown camera {camera!r}; valid cameras: {', '.join(self.camera_names)}")
         w, h = width or self.config.width, height or self.config.height
-        r = self._renderer(w, h)
         self.model.light_castshadow[:] = self._light_shadows & (self.config.shadows if shadows is None else shadows)
         K, T = self.camera_matrices(camera, w, h)
         out = {}
         if rgb:
+            r = self._renderer(w, h, self.config.samples if samples is None else samples)
             r.update_scene(self.data, camera=camera)
             out["rgb"] = r.render().copy()
+        r = self._renderer(w, h, 0)
         if depth:
             r.enable_depth_rendering()
             r.update_scene(self.data, camera=camera)
