@@ -105,7 +105,7 @@ def test_multisampling_smooths_the_colour_edges_and_leaves_depth_and_segmentatio
     assert np.abs(plain.astype(int) - smooth).mean() < 5
     assert np.array_equal(env.render("front").rgb, env.render("front", samples=env.config.samples).rgb)
     flat = env.render("wrist", rgb=False, depth=True, seg=True)
-    r = env._renderer(env.config.width, env.config.height, FIGURE_SAMPLES)
+    r = env._renderers.get(env.model, env.config.width, env.config.height, FIGURE_SAMPLES)
     r.enable_depth_rendering()
     r.update_scene(env.data, camera="wrist")
     assert np.array_equal(flat.depth, r.render().astype(np.float32))

@@ -69,6 +69,34 @@ class EnvConfig:
 #: multisampling (MSAA) of videos' and figures' colour images (observations': EnvConfig.samples)
 FIGURE_SAMPLES = 4
 
+class Renderers:
+    """Offscreen renderers of one model, an OpenGL context per image size and multisampling
+    (`close()` before the model changes)."""
+
+    def __init__(self) -> None:
+        self._made: dict[tuple[int, int, int], mujoco.Renderer] = {}
+
+    def get(self, model: mujoco.MjModel, width: int, height: int, samples: int) -> mujoco.Renderer:
+        key = (width, height, samples)
+        if key not in self._made:
+            quality = model.vis.quality
+            kept, quality.offsamples = quality.offsamples, samples  # read once, by the context made here
+            try:
+                self._made[key] = mujoco.Renderer(model, height=height, width=width)
+            except mujoco.FatalError as exc:
+                raise CoaError(
+                    "MuJoCo could not create an OpenGL context: set MUJOCO_GL=egl before mujoco is first "
+                    "imported (import coa_hybrid first, or export it in the shell)") from exc
+            finally:
+                quality.offsamples = kept
+        return self._made[key]
+
+    def close(self) -> None:
+        for r in self._made.values():
+            r.close()
+        self._made.clear()
+
+
 SEG_BACKGROUND = -1
 SEG_ROBOT = -2
 
@@ -123,7 +151,7 @@ class Environment:
         self.data: mujoco.MjData | None = None
         self.layout = None
         self.seed: int | None = None
-        self._renderers: dict[tuple[int, int, int], mujoco.Renderer] = {}  # (width, height, samples)
+        self._renderers = Renderers()
 
     # ---- episode -----------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
@@ -183,9 +211,7 @@ class Environment:
         return self.observe()
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        self._renderers.close()
 
     # ---- stepping ----------------------------------------------------------------------------
     def validate_action(self, action: np.ndarray) -> np.ndarray:
@@ -318,21 +344,6 @@ class Environment:
         K, T = self.camera_matrices(name, w, h)
         return PinholeCamera(name, K, T, w, h)
 
-    def _renderer(self, width: int, height: int, samples: int) -> mujoco.Renderer:
-        key = (width, height, samples)
-        if key not in self._renderers:
-            quality = self.model.vis.quality
-            kept, quality.offsamples = quality.offsamples, samples  # read once, by the context made here
-            try:
-                self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
-            except mujoco.FatalError as exc:
-                raise CoaError(
-                    "MuJoCo could not create an OpenGL context: set MUJOCO_GL=egl before mujoco is first "
-                    "imported (import coa_hybrid first, or export it in the shell)") from exc
-            finally:
-                quality.offsamples = kept
-        return self._renderers[key]
-
     def render(self, camera: str, *, rgb: bool = True, depth: bool = False, seg: bool = False,
                width: int | None = None, height: int | None = None, shadows: bool | None = None,
                samples: int | None = None) -> CameraFrame:
@@ -347,10 +358,10 @@ class Environment:
         K, T = self.camera_matrices(camera, w, h)
         out = {}
         if rgb:
-            r = self._renderer(w, h, self.config.samples if samples is None else samples)
+            r = self._renderers.get(self.model, w, h, self.config.samples if samples is None else samples)
             r.update_scene(self.data, camera=camera)
             out["rgb"] = r.render().copy()
-        r = self._renderer(w, h, 0)
+        r = self._renderers.get(self.model, w, h, 0)
         if depth:
             r.enable_depth_rendering()
             r.update_scene(self.data, camera=camera)
