@@ -238,7 +238,7 @@ class VoxelMap:
 
     def add(self, points: np.ndarray) -> None:
         keys = np.vstack([self._keys, self.keys_of(points)])
-        _, first = np.unique(_packed(keys), return_index=True)
+        _, first = np.unique(packed_keys(keys), return_index=True)
         self._keys = keys[first]
 
     def drop(self, mask: np.ndarray) -> None:
@@ -298,7 +298,7 @@ class PerceivedScene:
         kept = ~cfg.table_claims(pts[:, 2], z)
         pts, z = pts[kept], z[kept]
         if per_voxel:
-            _, first = np.unique(_packed(self.voxels.keys_of(pts)), return_index=True)
+            _, first = np.unique(packed_keys(self.voxels.keys_of(pts)), return_index=True)
             first = np.sort(first)
             pts, z = pts[first], z[first]
         extra = 3.0 * cfg.sigma(z)
@@ -329,7 +329,7 @@ class PerceivedScene:
 KEY_BITS = 21
 
 
-def _packed(keys: np.ndarray) -> np.ndarray:
+def packed_keys(keys: np.ndarray) -> np.ndarray:
     """(N,) int64 codes of voxel keys (N, 3), one per voxel, sorted as the keys (x, then y, z)."""
     k = np.asarray(keys, np.int64) + (1 << (KEY_BITS - 1))
     return (k[:, 0] << (2 * KEY_BITS)) | (k[:, 1] << KEY_BITS) | k[:, 2]

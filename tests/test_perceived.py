@@ -229,3 +229,79 @@ def test_a_rejected_chunk_sends_only_the_braking_stop(panda, bundled, monkeypatc
         assert len(sent) == len(stop_q) and all(np.array_equal(a, b) for a, b in zip(sent, stop_q))
         braked += len(stop_q) > 0
     assert braked >= 2  # rejections while moving, each answered by a real stop
+
+
+def test_riding_takes_what_moved_with_the_hand_and_not_what_stood_still():
+    """`riding` on hand-made points: a blob carried rigidly by the hand (moved and turned) rides;
+    a wall the hand slid along does not (it was there before), nor points seen for the first time
+    where the hand's frame had nothing."""
+    from scipy.spatial.transform import Rotation
+
+    from coa_hybrid.agents.world import riding, snapshot
+
+    res = 0.01
+    rng = np.random.default_rng(0)
+    T0 = np.eye(4)
+    T0[:3, 3] = [0.5, 0.0, 0.4]
+    T1 = np.eye(4)
+    T1[:3, :3] = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
+    T1[:3, 3] = [0.45, 0.06, 0.47]
+    blob_local = rng.uniform(-0.015, 0.015, (40, 3)) + [0.0, 0.045, 0.0]  # off the hand's centre
+    blob0, blob1 = blob_local + T0[:3, 3], blob_local @ T1[:3, :3].T + T1[:3, 3]
+    wall = np.stack(np.meshgrid(0.56, np.arange(-0.1, 0.1, res), np.arange(0.3, 0.6, res)), -1).reshape(-1, 3)
+    before = snapshot(T0, np.vstack([blob0, wall]), np.vstack([blob0, wall]), res)
+    assert riding(before, blob1, T1, res).all()
+    T_slid = T0.copy()
+    T_slid[:3, 3] += [0.0, 0.0, 0.05]  # straight up along the wall
+    assert not riding(before, wall, T_slid, res).any()
+    fresh = rng.uniform(-0.03, 0.03, (40, 3)) + T1[:3, 3] + [0.0, -0.05, 0.0]  # the other side of the hand
+    assert not riding(before, fresh, T1, res).any()
+    assert riding(before, np.empty((0, 3)), T1, res).shape == (0,)
+
+
+def test_a_held_object_the_box_missed_joins_it_as_the_hand_carries_it(panda, pose_q):
+    """A hand that closed with no target holds the default 4 cm box; a wad carried 4.5 cm off its
+    centre (as a wad gripped by its edge) rides with it as the hand rises: after 3 cm of motion the
+    box grows to hold it and its points leave the scene, while a wad standing beside the hand's
+    way stays in the scene."""
+    import mujoco
+
+    from coa_hybrid.agents.world import PerceivedWorld
+    from planners.perception import PerceptionConfig
+
+    env = Environment(make_task("CleanTrash", obstacles=True), EnvConfig())
+    env.reset(2)  # two wads
+    try:
+        cell = Cell(env, env.success)
+        world = PerceivedWorld(cell, panda, PerceptionConfig())
+        carried, still = env.task.manipulands(env.layout)[:2]
+        m = env.model
+
+        def place(name, xyz):
+            adr = m.jnt_qposadr[m.body(name).jntadr[0]]
+            env.data.qpos[adr: adr + 3] = xyz
+
+        base = env.object_position(carried) + [0.0, 0.0, 0.25]
+        q = env.commanded_q
+        for k in range(7):
+            q = pose_q(base + [0.0, 0.0, 0.01 * k], q)
+            env.data.qpos[env._arm_qpos] = q
+            env.data.qpos[env._finger_qpos] = 0.01
+            mujoco.mj_forward(m, env.data)
+            T = env.tcp_pose()
+            place(carried, T[:3, :3] @ [0.0, 0.045, 0.0] + T[:3, 3])
+            place(still, base - T[:3, :3] @ [0.0, 0.075, 0.0] + [0.0, 0.0, 0.03])  # the other side
+            mujoco.mj_forward(m, env.data)
+            world.perceive()
+            if k == 0:
+                world.attach()
+                assert world.held.size == (0.02, 0.02, 0.02)
+        lo, hi = world.held_box()
+        wad, other = env.object_position(carried), env.object_position(still)
+        assert np.all((wad >= lo) & (wad <= hi)), (wad, lo, hi)
+        pts = world.scene.occupied
+        assert np.sum(np.linalg.norm(pts - wad, axis=1) < 0.03) == 0  # the carried wad left the scene
+        assert np.sum(np.linalg.norm(pts - other, axis=1) < 0.03) >= 4  # the standing one did not
+        assert not np.all((other >= lo) & (other <= hi))
+    finally:
+        env.close()

@@ -9,12 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import label
 
 from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import CameraFrame
 from coa_hybrid.sim.scene import TABLE
 from planners.collision import CollisionWorld
-from planners.perception import PerceivedScene, PerceptionConfig
+from planners.perception import PerceivedScene, PerceptionConfig, packed_keys
 from planners.shapes import Shape, box_shape
 from robots.cameras import PinholeCamera
 from robots.pinocchio_panda import PinocchioPanda
@@ -36,6 +37,71 @@ RELEASE_GRACE = 0.6
 OBJECT_REACH = 0.12
 #: the fewest points of a cluster that count as an object in a box
 MIN_CLUSTER_POINTS = 4
+#: points that ride with the hand are the held object's (a part of it the box missed: the views saw
+#: little of it when it was grasped): a connected blob within RIDE_REACH [m] of the held object's box,
+#: compared once the hand has moved RIDE_MOTION [m] (more than an object is across), that the hand's
+#: frame had (RIDE_SHARE of its voxels, to a voxel) and the world had not (at most STILL_SHARE)
+RIDE_REACH, RIDE_MOTION, RIDE_SHARE, STILL_SHARE = 0.05, 0.05, 0.7, 0.3
+#: the 26 neighbours of a voxel and itself
+_AROUND = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """Where points were, for `riding`: T_hand (4, 4) the hand's frame then, hand_keys the packed
+    voxels (sorted) of the points near the held object in that frame, world_keys the packed voxels
+    (sorted) of the whole map."""
+
+    T_hand: np.ndarray
+    hand_keys: np.ndarray
+    world_keys: np.ndarray
+
+
+def _hand_keys(points: np.ndarray, T_hand: np.ndarray, resolution: float) -> np.ndarray:
+    """(N, 3) int64: the voxel of each world point (N, 3) [m] in the hand's frame T_hand (4, 4)."""
+    local = (np.asarray(points, float) - T_hand[:3, 3]) @ T_hand[:3, :3]
+    return np.floor(local / resolution).astype(np.int64)
+
+
+def _world_keys(points: np.ndarray, resolution: float) -> np.ndarray:
+    return np.floor(np.asarray(points, float).reshape(-1, 3) / resolution).astype(np.int64)
+
+
+def _had(keys: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether a voxel next to (or at) each key (N, 3) is among the packed `known`."""
+    out = np.zeros(len(keys), bool)
+    for d in _AROUND:
+        out |= np.isin(packed_keys(keys + d), known)
+    return out
+
+
+def snapshot(T_hand: np.ndarray, near: np.ndarray, occupied: np.ndarray, resolution: float) -> Snapshot:
+    """The points near the held object (N, 3) in the hand's frame T_hand, and the map's (M, 3) [m]."""
+    return Snapshot(np.array(T_hand, float), np.unique(packed_keys(_hand_keys(near, T_hand, resolution))),
+                    np.unique(packed_keys(_world_keys(occupied, resolution))))
+
+
+def riding(before: Snapshot, points: np.ndarray, T_hand: np.ndarray, resolution: float) -> np.ndarray:
+    """(N,) bool: the points (N, 3) [m] of the blobs (26-connected voxels) that rode with the hand
+    since `before`: of a blob's voxels, RIDE_SHARE or more had a point of then next to them in the
+    hand's frame now (T_hand (4, 4)), and at most STILL_SHARE in the world. A blob that stood still
+    was there before (a wall the hand slid along too); one the views see for the first time, the
+    hand's frame did not have (the hand moved further than an object is across)."""
+    out = np.zeros(len(points), bool)
+    if not len(points):
+        return out
+    here = _world_keys(points, resolution)
+    lo = here.min(axis=0) - 1
+    grid = np.zeros(tuple(here.max(axis=0) - lo + 2), bool)
+    grid[tuple((here - lo).T)] = True
+    labels = label(grid, structure=np.ones((3, 3, 3), bool))[0][tuple((here - lo).T)]
+    carried = _had(_hand_keys(points, T_hand, resolution), before.hand_keys)
+    still = _had(here, before.world_keys)
+    for blob in np.unique(labels):
+        members = labels == blob
+        if carried[members].mean() >= RIDE_SHARE and still[members].mean() <= STILL_SHARE:
+            out |= members
+    return out
 
 
 @dataclass(frozen=True)
@@ -79,6 +145,7 @@ class PerceivedWorld:
         self.world.set_obstacles([cell.workspace.table])
         self.target: Cluster | None = None
         self.held: Shape | None = None  # the held object's box
+        self._ride: Snapshot | None = None  # where the points near it were, for `riding`
         self._released: tuple[np.ndarray, float] | None = None  # the box it fell out of, and until when
         self.frames: dict[str, CameraFrame] = {}  # the depth views of the last perceive()
 
@@ -98,7 +165,38 @@ class PerceivedWorld:
         held = self.held_box()
         self.frames = {name: self.cell.render(name, rgb=False, depth=True) for name in self.cameras}
         self.scene.integrate([(f.camera, f.depth) for f in self.frames.values()], q, fingers, held=held)
+        if self.held is not None:
+            self._take_riders()
         self._update()
+
+    def _take_riders(self) -> None:
+        """Once the hand has moved RIDE_MOTION since the last snapshot: the points that rode with it
+        (`riding`) and are not part of something larger than an object join the held object's box
+        (grown in its own frame to hold them) and leave the scene."""
+        res, pts = self.cfg.resolution, self.scene.occupied
+        T = self.world.held_pose(self.cell.q)
+        lo, hi = self.held_box()
+        near = np.all((pts >= lo - RIDE_REACH) & (pts <= hi + RIDE_REACH), axis=1)
+        before = self._ride
+        if before is not None and np.linalg.norm(T[:3, 3] - before.T_hand[:3, 3]) < RIDE_MOTION:
+            return
+        ride = np.flatnonzero(near)[riding(before, pts[near], T, res)] if before is not None else np.zeros(0, int)
+        if len(ride) >= MIN_CLUSTER_POINTS and self.scene.voxels.component(pts[ride], OBJECT_REACH) is not None:
+            local = (pts[ride] - T[:3, 3]) @ T[:3, :3]
+            half = np.asarray(self.held.size)
+            a, b = np.minimum(-half, local.min(axis=0) - res / 2), np.maximum(half, local.max(axis=0) + res / 2)
+            if np.all(b - a <= OBJECT_REACH):
+                pose = T.copy()
+                pose[:3, 3] = T[:3, :3] @ (0.5 * (a + b)) + T[:3, 3]
+                self.held = Shape(TARGET, "box", tuple(0.5 * (b - a)), pose)
+                self.world.attach([self.held], self.cell.q)
+                gone = np.zeros(len(pts), bool)
+                gone[ride] = True
+                self.scene.voxels.drop(gone)
+                pts = self.scene.occupied
+                lo, hi = self.held_box()
+                near = np.all((pts >= lo - RIDE_REACH) & (pts <= hi + RIDE_REACH), axis=1)
+        self._ride = snapshot(T, pts[near], pts, res)
 
     def _update(self) -> None:
         pts = self.scene.occupied
@@ -148,6 +246,7 @@ class PerceivedWorld:
             self.scene.voxels.drop(np.all((self.scene.occupied >= box[0]) & (self.scene.occupied <= box[1]), axis=1))
         self.held = box_shape(TARGET, tcp, half)
         self.world.attach([self.held], self.cell.q)
+        self._ride = None
         self.target = None
         self._update()
 
@@ -155,7 +254,7 @@ class PerceivedWorld:
         """The hand let go: the object falls out of its box (still the robot's for RELEASE_GRACE)."""
         self._released = (self.held_box(), self.cell.t + RELEASE_GRACE) if self.held is not None else None
         self.world.detach()
-        self.held = None
+        self.held, self._ride = None, None
         self._update()
 
 
