@@ -155,6 +155,14 @@ def _truth_judgement() -> None:
     _everywhere(truth.verify_checks, lambda checks, affordances: list(checks))
 
 
+def _truth_sent() -> None:
+    from coa_hybrid.evaluation.truth import ProposalAudit
+
+    # the chunk judged as proposed only, whatever the filter sent for it
+    _wrap(ProposalAudit, "__call__", lambda orig: lambda self, entry, history, chunk, movement, sent=None:
+          orig(self, entry, history, chunk, movement, None))
+
+
 #: mechanism -> (what turning it off means, the patch)
 MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "filter_rejection": ("the safety filter sends every finite chunk it would reject", _filter_rejection),
@@ -168,6 +176,7 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "verify_movement": ("the verifier's movement check (a rejected movement accepted)", _verify_movement),
     "self_filter": ("the perceived world's self filter (the robot's own points kept)", _self_filter),
     "truth_judgement": ("the evaluator's judgement of the verifier's acceptances", _truth_judgement),
+    "truth_sent": ("the evaluator's judgement of what the filter sent (a smoothed chunk)", _truth_sent),
     "batch_certificate": ("the batched checks' sphere bounds (every configuration certified free)",
                           _batch_certificate),
     "compiled_exact": ("the compiled checks' coal verdicts (an uncertified state taken as free)", _compiled_exact),
