@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import coal
 import numba
@@ -28,13 +29,21 @@ import pinocchio as pin
 from scipy.spatial import cKDTree
 
 from planners.covers import cover
+from planners.jit_cache import drop_stale
 from planners.kinematics import chain_arrays, joint_poses
+
+#: kinematics' kernels are compiled into this module's: its cache goes when they change
+drop_stale(__file__, [Path(__file__).with_name("kinematics.py")])
 
 #: What a certificate clears beyond the margin [m], for coal's own tolerance
 TOLERANCE = 1e-6
 #: How far an octree's nearest voxel is looked for [m]: a point with none as near is bounded by this
 #: (far more than a state's certificate needs; the k-d tree stops early)
 TREE_REACH = 0.25
+#: A moving geometry is not bounded state by state against a primitive obstacle it clears by this
+#: much [m] in every configuration (the joints' range of reach about a fixed point): that clearance,
+#: the least over such obstacles, caps its slack instead (`BatchModel._query`)
+CULL_SLACK = 0.05
 
 
 def _transform(M: pin.SE3, points: np.ndarray) -> np.ndarray:
@@ -107,7 +116,7 @@ def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_
         for i in range(3):
             world[g, i] = Tj[i, 0] * centre[g, 0] + Tj[i, 1] * centre[g, 1] + Tj[i, 2] * centre[g, 2] + Tj[i, 3]
     for g in range(first_pair):
-        best, near = np.inf, 0
+        best, near = need[g, n_obst], 0  # the cap: what the obstacles left out of the loop leave it
         for k in range(n_obst):
             if kind[k] >= 0 and need[g, k] > -np.inf:
                 d = _bound(k, kind, R, t, size, world[g, 0], world[g, 1], world[g, 2]) \
@@ -428,15 +437,18 @@ class BatchModel:
         return np.empty(self._query(active, margin)[7].size, np.int64)
 
     def _query(self, active: np.ndarray, margin: np.ndarray) -> tuple:
-        """The kernel's arrays for a query's pairs (kept with the model): need (G, K) [m] (the
-        margin a moving geometry keeps from each obstacle, -inf where unchecked), the self pairs
-        under check (a, b, margin), the units' lever arms (X, 7), each unit's pairs (the world's
-        pair indices) and each unit's first pair (X,) (-1: none)."""
+        """The kernel's arrays for a query's pairs (kept with the model): need (G, K + 1) [m] (the
+        margin a moving geometry keeps from each obstacle, -inf where unchecked or where it clears
+        the obstacle by CULL_SLACK in every configuration; the last column caps its slack: the
+        least such clearance, inf when none), the self pairs under check (a, b, margin), the
+        units' lever arms (X, 7), each unit's pairs (the world's pair indices) and each unit's
+        first pair (X,) (-1: none)."""
         key = (active.tobytes(), margin.tobytes())
         if key not in self._query_arrays:
-            need = np.full((len(self.covers.joint), self.obstacles.n), -np.inf)
+            need = np.full((len(self.covers.joint), self.obstacles.n + 1), -np.inf)
             op = self.obstacle_pairs[active[self.obstacle_pairs[:, 0]]]
             need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
+            need[:, -1] = self._cull(need[:, :-1])
             mp = self.moving_pairs[active[self.moving_pairs[:, 0]]]
             # a self pair's two geometries move apart at most by both their lever arms
             lever = self.covers.lever.T
@@ -453,6 +465,23 @@ class BatchModel:
             self._query_arrays[key] = (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
                                        np.vstack(levers), units, first, unit_pair)
         return self._query_arrays[key]
+
+    def _cull(self, need: np.ndarray) -> np.ndarray:
+        """Leave out (need -inf, in place) each moving geometry's primitive obstacles that it clears
+        by CULL_SLACK beyond its margin in every configuration, and return each geometry's least
+        such clearance (G,) (inf where none is left out). A geometry's points lie within its
+        radius of its bounding centre, and that within `lever[0]` of the first joint's origin (fixed
+        in the world; a geometry on the base is where it is), so an obstacle's distance bound from
+        that point less both is a bound in every configuration."""
+        cv, obstacles = self.covers, self.obstacles
+        base = self.placements[0] @ self.placements[1]
+        fixed = np.where((cv.joint == 0)[:, None], cv.centre @ self.placements[0][:3, :3].T + self.placements[0][:3, 3],
+                         base[:3, 3])
+        reach = np.where(cv.joint == 0, 0.0, cv.lever[0])
+        clear = obstacles.lower_bound(fixed) - (reach + cv.radius)[:, None] - need  # inf where unchecked
+        out = (obstacles.kind >= 0)[None, :] & np.isfinite(need) & (clear > CULL_SLACK)
+        need[out] = -np.inf
+        return np.where(out, clear, np.inf).min(axis=1, initial=np.inf)
 
     def unit_pairs(self, active: np.ndarray, margin: np.ndarray) -> list[np.ndarray]:
         """The world's pairs (indices) under check in each unit (X) of `slack`'s columns."""

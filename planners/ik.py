@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import warnings
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import NamedTuple
 
 import daqp
@@ -22,10 +23,14 @@ import pinocchio as pin
 import qpsolvers
 import scipy.sparse
 
+from planners.jit_cache import drop_stale
 from planners.kinematics import chain_arrays, joint_poses
 from robots.description import TCP_FRAME
 from robots.limits import FRANKA_LIMITS, PLANNING_INSET, JointLimits
 from robots.pinocchio_panda import PinocchioPanda
+
+#: kinematics' kernels are compiled into this module's: its cache goes when they change
+drop_stale(__file__, [Path(__file__).with_name("kinematics.py")])
 
 #: "compiled": the whole iteration in numba (`_ik_kernel`, the box QP by an exact active-set
 #: method); "daqp", "osqp": Pinocchio's kinematics and the QP through that solver (the references)

@@ -31,6 +31,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -38,9 +39,13 @@ import numpy as np
 from planners.batch import _open_pairs, _scratch, _slack_state
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
+from planners.jit_cache import drop_stale
 from planners.ompl_planner import COMPILED, PlannerConfig, PlanResult, plan_joint_path, planning_ends
 from planners.path import CHECK_RESOLUTION, check_path
 from robots.limits import FRANKA_LIMITS, JointLimits
+
+#: batch's and kinematics' kernels are compiled into this module's: its cache goes when they change
+drop_stale(__file__, [Path(__file__).with_name(n) for n in ("batch.py", "kinematics.py")])
 
 #: The longest step a tree takes, a fraction of the joint box's diagonal (OMPL's default is 0.2; a
 #: shorter step threads narrow passages: MBM's bookshelves take 10-100x fewer checks at 0.05)

@@ -259,3 +259,29 @@ def test_the_planner_finds_the_same_paths_with_batched_motion_checks_and_pulls_t
         assert path_length(batched.path) < path_length(raw.path)  # pulled tight, never longer
     with pytest.raises(ConfigError, match="simplify must be one of rope, max, none"):
         PlannerConfig(simplify="shortcut")
+
+
+def test_obstacles_out_of_a_geometrys_reach_cap_its_slack_instead(mesh_panda, monkeypatch, rng):
+    """An obstacle that a geometry clears by CULL_SLACK in every configuration (the joints' reach
+    about the first joint's origin) is left out of its state-by-state bounds, and that clearance
+    caps its slack: never above the slack bounded against every obstacle, never changing whether a
+    configuration is certified."""
+    import planners.batch as batch
+
+    world = CollisionWorld(mesh_panda, support=None)
+    world.set_obstacles([box_shape("near", [0.5, 0.0, 0.3], [0.05, 0.05, 0.05]),
+                         box_shape("far", [3.0, 0.0, 0.3], [0.1, 0.1, 0.1])])
+    query = CollisionQuery()
+    model, arrays = world._batch_model(query)
+    need = model._query(*arrays)[0]
+    assert np.all(np.isinf(need[:, 1])) and np.all(np.isfinite(need[:, 2]))  # "far" out for all, each capped
+    assert np.isfinite(need[:, 0]).sum() > 0  # "near" bounded state by state for the arm's reach
+    qs = rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max, (400, 7))
+    capped = model.slack(qs, *arrays)[0]
+    monkeypatch.setattr(batch, "CULL_SLACK", np.inf)
+    world._batch = None
+    full_model, full_arrays = world._batch_model(query)
+    full = full_model.slack(qs, *full_arrays)[0]
+    assert np.all(np.isfinite(full_model._query(*full_arrays)[0][:, :2]).sum(axis=0) > 0)
+    assert np.all(capped <= full + 1e-12) and np.array_equal(capped > 0, full > 0)
+    assert (capped < full).any()  # the cap does bind somewhere

@@ -212,3 +212,25 @@ def test_ctrl_c_during_a_compiled_plan_interrupts_it(panda, pose_q, monkeypatch)
     finally:
         signal.signal(signal.SIGINT, previous)
     assert rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=3).ok  # and it plans again
+
+
+def test_a_changed_dependency_drops_a_modules_numba_cache(tmp_path):
+    """numba keys a cache on the function's own file: `drop_stale` removes a module's cache files
+    once a module compiled into it changes, and keeps them while it does not."""
+    from planners.jit_cache import drop_stale
+
+    module, dep = tmp_path / "search.py", tmp_path / "checks.py"
+    module.write_text("x = 1\n")
+    dep.write_text("y = 1\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    files = [cache / "search.plan-10.py311.nbi", cache / "search.plan-10.py311.1.nbc"]
+    other = cache / "checks.other-3.py311.nbi"  # another module's: not touched
+    for f in files + [other]:
+        f.write_text("compiled")
+    assert drop_stale(module, [dep]) and not any(f.exists() for f in files) and other.exists()
+    for f in files:
+        f.write_text("compiled again")
+    assert not drop_stale(module, [dep]) and all(f.exists() for f in files)
+    dep.write_text("y = 2\n")
+    assert drop_stale(module, [dep]) and not any(f.exists() for f in files)
