@@ -19,7 +19,6 @@ pairs that this does not clear are tried sphere by sphere.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import coal
@@ -28,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
-from planners.covers import cover
+from planners.covers import MovingCovers
 from planners.jit_cache import drop_stale
 from planners.kinematics import chain_arrays, joint_poses
 
@@ -277,60 +276,6 @@ class Obstacles:
             out[:, k] = np.inf if tree is None else \
                 np.minimum(tree.query(flat, distance_upper_bound=TREE_REACH)[0], TREE_REACH) - half_diagonal
         return out.reshape(np.shape(points)[:-1] + (self.n,))
-
-
-@dataclass(frozen=True)
-class MovingCovers:
-    """The moving geometries (the arm's and a held object's) as spheres: joint (G,), bounding
-    sphere centre (G, 3) in the joint's frame and radius (G,); each sphere's geometry (S,),
-    centre (S, 3) in its joint's frame and radius (S,); where each geometry's spheres start (G,)
-    (they are contiguous) and how many (G,); the lever arms (7, G) (`BatchModel.slack`). They
-    change only with what the arm holds, so a world keeps them while its obstacles change."""
-
-    joint: np.ndarray
-    centre: np.ndarray
-    radius: np.ndarray
-    owner: np.ndarray
-    sphere_centre: np.ndarray
-    sphere_radius: np.ndarray
-    sphere_start: np.ndarray
-    sphere_count: np.ndarray
-    lever: np.ndarray
-
-    @staticmethod
-    def of(model: pin.Model, geom_model: pin.GeometryModel, moving: list[int]) -> "MovingCovers":
-        """The covers of geom_model's geometries `moving` (indices) on the chain of `model`."""
-        placements, parents = chain_arrays(model)
-        objs = list(geom_model.geometryObjects)
-        joint, centre, radius, owner, s_centre, s_radius = [], [], [], [], [], []
-        for i, gid in enumerate(moving):
-            o = objs[gid]
-            c, r = cover(o.geometry)
-            c = _transform(o.placement, c)
-            mid = 0.5 * (c.min(0) + c.max(0))
-            joint.append(o.parentJoint)
-            centre.append(mid)
-            radius.append(float(np.max(np.linalg.norm(c - mid, axis=1) + r)))
-            owner.extend([i] * len(r))
-            s_centre.append(c)
-            s_radius.append(r)
-        owner_arr, sphere_centre = np.array(owner, int), np.vstack(s_centre)
-        spheres_of = [np.flatnonzero(owner_arr == i) for i in range(len(moving))]
-        # lever[j - 1, g]: the most any sphere centre of g can be from joint j's origin (a bound along
-        # the chain: the joints' offsets after j, then the centre's offset in its own joint's frame)
-        offset = [float(np.linalg.norm(placements[j][:3, 3])) for j in range(model.njoints)]
-        lever = np.zeros((model.njoints - 1, len(moving)))
-        for g in range(len(moving)):
-            reach = max(float(np.max(np.linalg.norm(sphere_centre[spheres_of[g]], axis=1))),
-                        float(np.linalg.norm(centre[g])))
-            j = int(joint[g])
-            while j > 0:
-                lever[j - 1, g] = reach
-                reach += offset[j]
-                j = int(parents[j])
-        return MovingCovers(np.array(joint, int), np.array(centre), np.array(radius), owner_arr, sphere_centre,
-                            np.concatenate(s_radius), np.array([s[0] for s in spheres_of]),
-                            np.array([len(s) for s in spheres_of]), lever)
 
 
 class BatchModel:

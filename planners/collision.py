@@ -16,7 +16,8 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from planners.batch import BatchModel, MovingCovers
+from planners.batch import BatchModel
+from planners.covers import MovingCovers
 from planners.shapes import Shape
 from robots.pinocchio_panda import PinocchioPanda
 
