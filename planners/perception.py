@@ -234,7 +234,7 @@ class VoxelMap:
 
     def keys_of(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) int64: the voxel of each point (N, 3) [m]."""
-        return np.floor(np.asarray(points, float).reshape(-1, 3) / self.cfg.resolution).astype(np.int64)
+        return voxel_keys(points, self.cfg.resolution)
 
     def add(self, points: np.ndarray) -> None:
         keys = np.vstack([self._keys, self.keys_of(points)])
@@ -327,6 +327,11 @@ class PerceivedScene:
 
 #: voxel keys are packed into one int64 each, KEY_BITS bits a coordinate (offset to be positive)
 KEY_BITS = 21
+
+
+def voxel_keys(points: np.ndarray, resolution: float) -> np.ndarray:
+    """(N, 3) int64: the voxel (of `resolution` [m]) of each point (N, 3) [m]."""
+    return np.floor(np.asarray(points, float).reshape(-1, 3) / resolution).astype(np.int64)
 
 
 def packed_keys(keys: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from coa_hybrid.sim.cell import Cell
 from coa_hybrid.sim.env import CameraFrame
 from coa_hybrid.sim.scene import TABLE
 from planners.collision import CollisionWorld
-from planners.perception import PerceivedScene, PerceptionConfig, packed_keys
+from planners.perception import PerceivedScene, PerceptionConfig, packed_keys, voxel_keys
 from planners.shapes import Shape, box_shape
 from robots.cameras import PinholeCamera
 from robots.pinocchio_panda import PinocchioPanda
@@ -59,12 +59,7 @@ class Snapshot:
 
 def _hand_keys(points: np.ndarray, T_hand: np.ndarray, resolution: float) -> np.ndarray:
     """(N, 3) int64: the voxel of each world point (N, 3) [m] in the hand's frame T_hand (4, 4)."""
-    local = (np.asarray(points, float) - T_hand[:3, 3]) @ T_hand[:3, :3]
-    return np.floor(local / resolution).astype(np.int64)
-
-
-def _world_keys(points: np.ndarray, resolution: float) -> np.ndarray:
-    return np.floor(np.asarray(points, float).reshape(-1, 3) / resolution).astype(np.int64)
+    return voxel_keys((np.asarray(points, float) - T_hand[:3, 3]) @ T_hand[:3, :3], resolution)
 
 
 def _had(keys: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -78,7 +73,7 @@ def _had(keys: np.ndarray, known: np.ndarray) -> np.ndarray:
 def snapshot(T_hand: np.ndarray, near: np.ndarray, occupied: np.ndarray, resolution: float) -> Snapshot:
     """The points near the held object (N, 3) in the hand's frame T_hand, and the map's (M, 3) [m]."""
     return Snapshot(np.array(T_hand, float), np.unique(packed_keys(_hand_keys(near, T_hand, resolution))),
-                    np.unique(packed_keys(_world_keys(occupied, resolution))))
+                    np.unique(packed_keys(voxel_keys(occupied, resolution))))
 
 
 def riding(before: Snapshot, points: np.ndarray, T_hand: np.ndarray, resolution: float) -> np.ndarray:
@@ -90,7 +85,7 @@ def riding(before: Snapshot, points: np.ndarray, T_hand: np.ndarray, resolution:
     out = np.zeros(len(points), bool)
     if not len(points):
         return out
-    here = _world_keys(points, resolution)
+    here = voxel_keys(points, resolution)
     lo = here.min(axis=0) - 1
     grid = np.zeros(tuple(here.max(axis=0) - lo + 2), bool)
     grid[tuple((here - lo).T)] = True
@@ -173,13 +168,12 @@ class PerceivedWorld:
         """Once the hand has moved RIDE_MOTION since the last snapshot: the points that rode with it
         (`riding`) and are not part of something larger than an object join the held object's box
         (grown in its own frame to hold them) and leave the scene."""
-        res, pts = self.cfg.resolution, self.scene.occupied
         T = self.world.held_pose(self.cell.q)
-        lo, hi = self.held_box()
-        near = np.all((pts >= lo - RIDE_REACH) & (pts <= hi + RIDE_REACH), axis=1)
         before = self._ride
         if before is not None and np.linalg.norm(T[:3, 3] - before.T_hand[:3, 3]) < RIDE_MOTION:
             return
+        res, pts = self.cfg.resolution, self.scene.occupied
+        near = self._near_held(pts)
         ride = np.flatnonzero(near)[riding(before, pts[near], T, res)] if before is not None else np.zeros(0, int)
         if len(ride) >= MIN_CLUSTER_POINTS and self.scene.voxels.component(pts[ride], OBJECT_REACH) is not None:
             local = (pts[ride] - T[:3, 3]) @ T[:3, :3]
@@ -194,9 +188,13 @@ class PerceivedWorld:
                 gone[ride] = True
                 self.scene.voxels.drop(gone)
                 pts = self.scene.occupied
-                lo, hi = self.held_box()
-                near = np.all((pts >= lo - RIDE_REACH) & (pts <= hi + RIDE_REACH), axis=1)
+                near = self._near_held(pts)
         self._ride = snapshot(T, pts[near], pts, res)
+
+    def _near_held(self, pts: np.ndarray) -> np.ndarray:
+        """(N,) bool: the points (N, 3) [m] within RIDE_REACH of the held object's box."""
+        lo, hi = self.held_box()
+        return np.all((pts >= lo - RIDE_REACH) & (pts <= hi + RIDE_REACH), axis=1)
 
     def _update(self) -> None:
         pts = self.scene.occupied
