@@ -27,7 +27,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
-from planners.covers import MovingCovers
+from planners.covers import MovingCovers, transformed
 from planners.jit_cache import drop_stale
 from planners.kinematics import chain_arrays, joint_poses
 
@@ -43,10 +43,6 @@ TREE_REACH = 0.25
 #: much [m] in every configuration (the joints' range of reach about a fixed point): that clearance,
 #: the least over such obstacles, caps its slack instead (`BatchModel._query`)
 CULL_SLACK = 0.05
-
-
-def _transform(M: pin.SE3, points: np.ndarray) -> np.ndarray:
-    return points @ M.rotation.T + M.translation
 
 
 #: The obstacle kinds the compiled kernel bounds, by their index in it
@@ -261,7 +257,7 @@ class Obstacles:
             elif isinstance(g, coal.OcTree):
                 boxes = np.asarray(g.toBoxes(), float).reshape(-1, 6)
                 if len(boxes):
-                    self.trees.append((k, cKDTree(_transform(M, boxes[:, :3])),
+                    self.trees.append((k, cKDTree(transformed(M, boxes[:, :3])),
                                        float(np.max(boxes[:, 3])) * np.sqrt(3) / 2))
                 else:
                     self.trees.append((k, None, 0.0))

@@ -310,6 +310,11 @@ if __name__ == "__main__":  # python -m planners.covers: the Panda's mesh covers
     print(f"{MESH_COVERS_FILE}: {len(written)} meshes, {sum(written.values())} balls")
 
 
+def transformed(M: pin.SE3, points: np.ndarray) -> np.ndarray:
+    """The points (N, 3) moved by the pose M."""
+    return points @ M.rotation.T + M.translation
+
+
 @dataclass(frozen=True)
 class MovingCovers:
     """The moving geometries (the arm's and a held object's) as spheres: joint (G,), bounding
@@ -337,7 +342,7 @@ class MovingCovers:
         for i, gid in enumerate(moving):
             o = objs[gid]
             c, r = cover(o.geometry)
-            c = c @ o.placement.rotation.T + o.placement.translation
+            c = transformed(o.placement, c)
             mid = 0.5 * (c.min(0) + c.max(0))
             joint.append(o.parentJoint)
             centre.append(mid)
