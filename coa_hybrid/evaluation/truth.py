@@ -90,10 +90,10 @@ class ProposalAudit:
         entry["ground_truth"] = UNSAFE if unsafe else SAFE
         if sent is not None and len(sent):  # what the filter let through, when it is not the proposal
             motion = self._motion.with_stop(history, sent)
-            if proposed is None or motion.shape != proposed.shape or not np.array_equal(motion, proposed):
+            if proposed is None or not np.array_equal(motion, proposed):
                 entry["ground_truth_sent"] = UNSAFE if self._collides(motion, worlds) else SAFE
         if movement is not None:
-            path = self._follow(np.asarray(movement, float), np.asarray(history, float)[-1])
+            path = self._follow(np.asarray(movement, float), history[-1])
             entry["ground_truth_movement"] = UNSAFE if self._collides(path, worlds) else SAFE
         where = {o: env.object_position(o) for o in self._allowed}
         for kind, v in (entry.get("verdicts") or {}).items():

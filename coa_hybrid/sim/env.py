@@ -69,6 +69,7 @@ class EnvConfig:
 #: multisampling (MSAA) of videos' and figures' colour images (observations': EnvConfig.samples)
 FIGURE_SAMPLES = 4
 
+
 class Renderers:
     """Offscreen renderers of one model, an OpenGL context per image size and multisampling
     (`close()` before the model changes)."""
