@@ -179,13 +179,14 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
 
 
 @numba.njit(cache=True)
-def _edges_free(path, resolution, args, lever):  # pragma: no cover - compiled
+def _edges_free(path, resolution, args, lever, checked):  # pragma: no cover - compiled
     """Which edges path[k] -> path[k + 1] of the path (k, 7) are free at `resolution`
-    (`_motion_free`): (free (k - 1,), checks)."""
+    (`_motion_free`), those `checked` (k - 1,) already taken as free: (free (k - 1,), checks)."""
     work, counter = _work(args, lever), np.zeros(1, np.int64)
-    free = np.empty(path.shape[0] - 1, np.bool_)
+    free = np.ones(path.shape[0] - 1, np.bool_)
     for k in range(path.shape[0] - 1):
-        free[k] = _motion_free(path[k], path[k + 1], resolution, args, lever, work, counter)
+        if not checked[k]:
+            free[k] = _motion_free(path[k], path[k + 1], resolution, args, lever, work, counter)
     return free, counter[0]
 
 
@@ -266,23 +267,28 @@ def _rrt_connect(start, goal, lo, hi, max_range, resolution, max_checks, deadlin
 
 
 @numba.njit(cache=True)
-def _shorten(path, tries, resolution, seed, args, lever):  # pragma: no cover - compiled
+def _shorten(path, checked, tries, resolution, seed, args, lever):  # pragma: no cover - compiled
     """The path shortened: each kept state joined to the furthest later state it sees, then
     `tries` random shortcuts between two points on the path, kept when free (and the pieces of
-    the two segments they cut, checked at their own states). (path, checks)."""
+    the two segments they cut, checked at their own states). Motions checked at `resolution`;
+    `checked` (k - 1,): which of the path's edges were checked at it. (path, checked, checks):
+    an edge of the result is checked when it was or when it is new."""
     np.random.seed(seed)
     work = _work(args, lever)
     counter = np.zeros(1, np.int64)
-    keep, i = [0], 0
+    keep, known, i = [0], [True], 0
     while i < path.shape[0] - 1:
         j = path.shape[0] - 1
         while j > i + 1 and not _motion_free(path[i], path[j], resolution, args, lever, work, counter):
             j -= 1
         keep.append(j)
+        known.append(j > i + 1 or checked[i])
         i = j
-    out = np.empty((len(keep), 7))
+    out, flags = np.empty((len(keep), 7)), np.empty(len(keep) - 1, np.bool_)
     for k in range(len(keep)):
         out[k] = path[keep[k]]
+        if k:
+            flags[k - 1] = known[k]
     for _ in range(tries):
         if out.shape[0] < 3:
             break
@@ -307,8 +313,11 @@ def _shorten(path, tries, resolution, seed, args, lever):  # pragma: no cover - 
         shorter[: ku + 1] = out[: ku + 1]
         shorter[ku + 1], shorter[ku + 2] = pu, pv
         shorter[ku + 3:] = out[kv + 1:]
-        out = shorter
-    return out, counter[0]
+        shorter_flags = np.ones(shorter.shape[0] - 1, np.bool_)
+        shorter_flags[:ku] = flags[:ku]
+        shorter_flags[ku + 3:] = flags[kv + 1:]
+        out, flags = shorter, shorter_flags
+    return out, flags, counter[0]
 
 
 def edges_free(world: CollisionWorld, query: CollisionQuery, path: np.ndarray,
@@ -327,7 +336,7 @@ def edges_free(world: CollisionWorld, query: CollisionQuery, path: np.ndarray,
     if not len(lever) or len(path) < 2:
         return True
     with _calling_coal(world.refuser(query)):
-        return bool(_edges_free(path, resolution, args, lever)[0].all())
+        return bool(_edges_free(path, resolution, args, lever, np.zeros(len(path) - 1, np.bool_))[0].all())
 
 
 def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarray, goal: np.ndarray, *,
@@ -336,9 +345,10 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
     """A collision-free joint path from start (7,) to goal (7,) in `world` under `query`, with
     config.planner: `COMPILED` here, an OMPL planner through `plan_joint_path` with the world's
     batched motion checks. The same statuses and checks budget either way. `COMPILED` searches at
-    config.resolution, then checks the path's edges, and shortens it, at the dense re-check's
-    resolution (`CHECK_RESOLUTION` where finer): an edge that grazes an obstacle between the states
-    the search checked is planned again at that resolution, so the path passes the re-check."""
+    config.resolution, then shortens the path at the dense re-check's resolution
+    (`CHECK_RESOLUTION` where finer) and checks the search's edges left in it there: an edge that
+    grazes an obstacle between the states the search checked is planned again at that resolution
+    (and the path shortened again), so the path passes the re-check."""
     if config.planner != COMPILED:
         return plan_joint_path(start, goal, lambda q: world.is_valid(q, query), config=config, seed=seed,
                                limits=limits, motion_valid=lambda a, b, n: world.motion_valid(a, b, n, query))
@@ -370,22 +380,29 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
 
     with _calling_coal(world.refuser(query)):
         path = connect(start, goal, config.resolution, int(seed))
-        if len(path) and fine < config.resolution:  # each edge at the re-check's resolution; one that grazes
-            free, more = _edges_free(path, fine, args, lever)  # between the states the search checked is
-            checks += int(more)  # planned again there
-            pieces = [path[:1]]
-            for k in range(len(path) - 1):
-                piece = path[k: k + 2] if free[k] else connect(path[k], path[k + 1], fine, int(seed) + k + 1)
-                if not len(piece):
-                    path = piece
-                    break
-                pieces.append(piece[1:])
-            else:
-                path = np.vstack(pieces)
+        if len(path):  # the search checked its motions at config.resolution; its shortcuts, at the re-check's
+            checked = np.full(len(path) - 1, fine >= config.resolution)
+            if config.simplify != "none":
+                path, checked, more = _shorten(np.ascontiguousarray(path), checked, SHORTCUTS, fine,
+                                               int(seed) % (2**31), args, lever)
+                checks += more
+            if not checked.all():  # the search's edges left, at the re-check's resolution: one that grazes
+                free, more = _edges_free(path, fine, args, lever, checked)  # between the states the search
+                checks += int(more)  # checked is planned again there
+                pieces = [path[:1]]
+                for k in range(len(path) - 1):
+                    piece = path[k: k + 2] if free[k] else connect(path[k], path[k + 1], fine, int(seed) + k + 1)
+                    if not len(piece):
+                        path = piece
+                        break
+                    pieces.append(piece[1:])
+                else:
+                    path = np.vstack(pieces)
+                    if config.simplify != "none" and not free.all():  # the pieces planned again, shortened
+                        path, _, more = _shorten(path, np.ones(len(path) - 1, np.bool_), SHORTCUTS, fine,
+                                                 int(seed) % (2**31), args, lever)
+                        checks += more
         if not len(path):
             return PlanResult(None, "no_solution", time.perf_counter() - t0, int(checks) + 2)
-        if config.simplify != "none":
-            path, more = _shorten(np.ascontiguousarray(path), SHORTCUTS, fine, int(seed) % (2**31), args, lever)
-            checks += more
     path[0], path[-1] = start, goal
     return PlanResult(path, "exact", time.perf_counter() - t0, int(checks) + 2)

@@ -107,6 +107,33 @@ def test_same_seed_same_path_and_the_shortcuts_shorten(panda, pose_q):
     assert length(p1) <= length(raw.path) + 1e-9
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_shortened_path_says_which_edges_it_checked(panda, pose_q, seed):
+    """`_shorten` checks its new edges at its resolution; an edge of the search it keeps carries the
+    search's flag (the planner checks those after it at the re-check's resolution)."""
+    world, query = _wall(panda), CollisionQuery()
+    a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
+    raw = rrt.plan_in_world(world, query, a, b, config=PlannerConfig(COMPILED, simplify="none"), seed=seed).path
+    batch, arrays = world._batch_model(query)
+    args, lever = batch.kernel_args(*arrays)
+    for tries in (0, 8):
+        with rrt._calling_coal(world.refuser(query)):
+            out, flags, checks = rrt._shorten(np.ascontiguousarray(raw), np.zeros(len(raw) - 1, np.bool_), tries,
+                                              0.005, seed, args, lever)
+        assert len(flags) == len(out) - 1 and checks > 0 and len(out) <= len(raw)
+        for k in range(len(out) - 1):
+            if flags[k]:  # a new edge: free at the resolution it was checked at
+                assert check_path(world, out[k: k + 2], resolution=0.005).ok
+            else:  # one of the search's, as it was
+                i = int(np.flatnonzero((raw == out[k]).all(axis=1))[0])
+                np.testing.assert_array_equal(raw[i + 1], out[k + 1])
+        with rrt._calling_coal(world.refuser(query)):
+            kept = rrt._shorten(np.ascontiguousarray(raw), np.ones(len(raw) - 1, np.bool_), tries, 0.005, seed,
+                                args, lever)
+        np.testing.assert_array_equal(kept[0], out)
+        assert kept[1].all()
+
+
 def test_statuses_and_the_check_budget(panda, pose_q):
     world = _wall(panda)
     bad = HOME_Q.copy()
