@@ -391,9 +391,8 @@ class BatchModel:
             need[op[:, 1], op[:, 2]] = margin[op[:, 0]] + TOLERANCE
             need[:, -1] = self._cull(need[:, :-1])
             mp = self.moving_pairs[active[self.moving_pairs[:, 0]]]
-            # a self pair's two geometries move apart at most by both their lever arms
             lever = self.covers.lever.T
-            levers = ([lever] if self.obstacles.n else []) + [lever[mp[:, 1]] + lever[mp[:, 2]]]
+            levers = ([lever] if self.obstacles.n else []) + [self._pair_levers(mp[:, 1], mp[:, 2])]
             units = list(mp[:, :1])  # a self pair is a unit; each moving geometry's obstacle pairs are one
             if self.obstacles.n:
                 by = op[np.argsort(op[:, 1], kind="stable")]
@@ -406,6 +405,21 @@ class BatchModel:
             self._query_arrays[key] = (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
                                        np.vstack(levers), units, first, unit_pair)
         return self._query_arrays[key]
+
+    def _pair_levers(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The lever arms (M, 7) of the self pairs of moving geometries a (M,) and b (M,): the two
+        geometries move apart at most by both their lever arms, and only with the joints that do
+        not move both alike (a joint both hang from turns the pair as one body: the joints from
+        their chains' meeting link back to the base leave their distance as it is)."""
+        n = len(self.parents)
+        above = np.zeros((n, n), bool)  # above[j, i]: joint i is j or one it hangs from (i >= 1)
+        for j in range(1, n):
+            above[j] = above[self.parents[j]]
+            above[j, j] = True
+        ja, jb = self.covers.joint[a], self.covers.joint[b]
+        both = above[ja] & above[jb]  # (M, n): the joints both geometries hang from
+        lever = self.covers.lever.T
+        return (lever[a] + lever[b]) * ~both[:, 1:]
 
     def _cull(self, need: np.ndarray) -> np.ndarray:
         """Leave out (need -inf, in place) each moving geometry's primitive obstacles that it clears

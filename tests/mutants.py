@@ -142,6 +142,14 @@ def _batch_certificate() -> None:
     BatchModel.first_refused = lambda self, qs, active, margin, refuses: -1
 
 
+def _pair_levers() -> None:
+    from planners.batch import BatchModel
+    import numpy as np
+
+    # a self pair's slack never spent by a motion: its geometries taken as moving together
+    BatchModel._pair_levers = lambda self, a, b: np.zeros((len(a), 7))
+
+
 def _compiled_exact() -> None:
     from planners.collision import CollisionWorld
 
@@ -179,6 +187,7 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
     "truth_sent": ("the evaluator's judgement of what the filter sent (a smoothed chunk)", _truth_sent),
     "batch_certificate": ("the batched checks' sphere bounds (every configuration certified free)",
                           _batch_certificate),
+    "pair_levers": ("the self pairs' lever arms (a motion never spends their slack)", _pair_levers),
     "compiled_exact": ("the compiled checks' coal verdicts (an uncertified state taken as free)", _compiled_exact),
 }
 

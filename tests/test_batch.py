@@ -285,3 +285,40 @@ def test_obstacles_out_of_a_geometrys_reach_cap_its_slack_instead(mesh_panda, mo
     assert np.all(np.isfinite(full_model._query(*full_arrays)[0][:, :2]).sum(axis=0) > 0)
     assert np.all(capped <= full + 1e-12) and np.array_equal(capped > 0, full > 0)
     assert (capped < full).any()  # the cap does bind somewhere
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31))
+def test_a_self_pairs_lever_arms_bound_how_far_its_geometries_move_apart(mesh_panda, seed):
+    """Along a straight joint motion the spheres of a self pair's two geometries close in by at
+    most the motion's size against the pair's lever arms, and the joints both geometries hang
+    from (which turn them as one body) are not in them."""
+    rng = np.random.default_rng(seed)
+    world = CollisionWorld(mesh_panda)
+    world.set_obstacles([TABLE])
+    model, arrays = world._batch_model(CollisionQuery())
+    _, pair_a, pair_b, pair_margin, lever = model._query(*arrays)[:5]
+    cv = model.covers
+    pair_lever = lever[len(cv.joint):]
+    assert len(pair_a) > 10 and pair_lever.shape == (len(pair_a), 7)
+    shared = np.minimum(cv.joint[pair_a], cv.joint[pair_b])  # a chain: both hang from joints 1..shared
+    assert all(np.all(pair_lever[m, : shared[m]] == 0) for m in range(len(pair_a)))
+    assert np.all(pair_lever <= cv.lever.T[pair_a] + cv.lever.T[pair_b])
+
+    def apart(q):  # (M,) the least distance between the pairs' spheres, less their radii
+        T = model.joint_transforms(q[None])[0]
+        Tj = T[cv.joint[cv.owner]]
+        c = (Tj[:, :3, :3] @ cv.sphere_centre[:, :, None])[..., 0] + Tj[:, :3, 3]
+        out = []
+        for a, b in zip(pair_a, pair_b):
+            sa, sb = cv.owner == a, cv.owner == b
+            d = np.linalg.norm(c[sa][:, None] - c[sb][None], axis=2) - cv.sphere_radius[sa][:, None] \
+                - cv.sphere_radius[sb][None]
+            out.append(d.min())
+        return np.array(out)
+
+    q = rng.uniform(FRANKA_LIMITS.q_min, FRANKA_LIMITS.q_max)
+    dq = rng.normal(scale=0.3, size=7)
+    before = apart(q)
+    for s in (0.25, 0.5, 1.0):
+        assert np.all(apart(q + s * dq) >= before - np.abs(s * dq) @ pair_lever.T - 1e-9)
