@@ -59,6 +59,26 @@ def with_selection(lp: LoadedPolicy, on: bool) -> LoadedPolicy:
     return dataclasses.replace(lp, policy=p)
 
 
+def frames_ahead(env: Environment, lp: LoadedPolicy, decoding: Decoding, steps: int) -> tuple[float, float]:
+    """Median decision times [ms] with `PolicyAgent.render_ahead` on and off, in alternating blocks
+    of episodes from the same start, each chunk sent (the views change as in an episode)."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for block in range(2 * max(1, steps // 10)):
+        for ahead in ((True, False) if block % 2 else (False, True)):
+            PolicyAgent.render_ahead = ahead
+            env.reset(0)
+            agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), lp, instruction="clean the table",
+                                label="trash", time_limit=90.0, decoding=decoding)
+            for i in range(WARM_UP + 10):
+                t = time.perf_counter()
+                acts = agent.decide().actions
+                if i >= WARM_UP:
+                    times[ahead].append(time.perf_counter() - t)
+                agent.send_chunk(acts)
+    PolicyAgent.render_ahead = True
+    return 1e3 * float(np.median(times[True])), 1e3 * float(np.median(times[False]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, default=None)
@@ -97,6 +117,10 @@ def main() -> None:
               f"({1e3 / rates[on]:.1f} ms a decision{'; aim <= 50 ms, 20 Hz' if on else ''})")
     print(f"on/off ratio: {rates[True] / rates[False]:.2f}x (the paper: 6 Hz vs 1 Hz on an RTX 3090, "
           "from decoding fewer autoregressive tokens)")
+    ahead, one_by_one = frames_ahead(env, lp, decoding, args.steps)
+    print(f"the cameras' frames rasterized side by side and the depth while the policy computes: {ahead:.1f} ms "
+          f"a decision; one after the other (the decision until 2026-12-24): {one_by_one:.1f} ms; ahead/one by one "
+          f"time {ahead / one_by_one:.2f} (medians, interleaved, the arm moving)")
     torch_only = rate(True, decoding, compiled=False)
     print(f"the same on torch's modules (no compiled U-Net, fused attention; the decision until 2026-12-24): "
           f"{torch_only:6.1f} policy steps/s ({1e3 / torch_only:.1f} ms); compiled/torch time "

@@ -99,3 +99,38 @@ def test_an_allowed_chunk_is_chosen_whenever_there_is_one(cands, allowed, with_p
     if allowed.any():  # and it is the one the same rule picks among the allowed alone
         idx = np.flatnonzero(allowed)
         assert k == idx[choose_chunk(cands[idx], cands[0, :2].copy() if with_plan else None)]
+
+
+def test_the_bundle_decides_the_same_with_its_frames_rendered_ahead_or_one_by_one(monkeypatch):
+    """`PolicyAgent.render_ahead` (the cameras rasterized side by side, the label camera's depth
+    while the policy computes) changes when the frames are read, not what they are: the same
+    chunks and chains decision by decision, the depth sensor's noise drawn in the same order."""
+    from pathlib import Path
+
+    from coa_hybrid.agents.learned import PolicyAgent
+    from coa_hybrid.policy.loading import load_policy
+    from coa_hybrid.report import SafetyReport
+    from coa_hybrid.sim.cell import Cell
+    from coa_hybrid.sim.env import Environment
+    from coa_hybrid.sim.noise import DepthNoise
+    from coa_hybrid.tasks import make_task
+
+    lp = load_policy(Path(__file__).resolve().parents[1] / "checkpoints" / "coa_cleantrash")
+    assert lp.policy.cfg.head_condition == "chain"  # its head reads the depth
+    env = Environment(make_task("CleanTrash", obstacles=True))
+    runs = {}
+    for ahead in (True, False):
+        monkeypatch.setattr(PolicyAgent, "render_ahead", ahead)
+        env.reset(5)
+        agent = PolicyAgent(Cell(env, env.success, noise=DepthNoise(5)), SafetyReport(run={}), lp,
+                            instruction="clean the table", label="trash", time_limit=90.0,
+                            decoding=lp.decoding or Decoding())
+        runs[ahead] = []
+        for _ in range(4):
+            d = agent.decide()
+            runs[ahead].append((d.actions, repr(d.chain)))
+            agent.send_chunk(d.actions)
+    env.close()
+    for (a, chain_a), (b, chain_b) in zip(runs[True], runs[False]):
+        np.testing.assert_array_equal(a, b)
+        assert chain_a == chain_b

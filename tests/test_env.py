@@ -139,3 +139,28 @@ def test_displacements_come_in_the_order_of_the_protected_objects_in_every_proce
         assert order == protected and len(order) >= 2
         seen.append(order)
     assert seen[0] == seen[1] == seen[2]
+
+
+def test_frames_in_flight_are_the_rendered_frames(env):
+    """`render_later` draws now and reads when asked: every camera's colour and depth in flight at
+    once give `render`'s images of the state they were drawn at, bit for bit, and a frame past
+    the streams there are (STREAMS) reads the longest in flight first, which keeps its pixels."""
+    from coa_hybrid.sim.rendering import STREAMS
+
+    env.reset(3)
+    cameras = env.camera_names
+    assert len(cameras) == STREAMS  # the next frame finds every stream busy
+    now = {c: env.render(c, rgb=True, depth=True) for c in cameras}
+    later = {c: env.render_later(c, rgb=True, depth=True) for c in cameras}
+    env.step(np.concatenate([env.q + 0.05, [0.0]]))  # the arm moves: the frames in flight are of before
+    again = env.render_later("front", rgb=True, depth=True)
+    for c, frame in later.items():
+        got = frame.result()
+        assert np.array_equal(got.rgb, now[c].rgb) and np.array_equal(got.depth, now[c].depth)
+        np.testing.assert_array_equal(got.T_world_cam, now[c].T_world_cam)
+    moved = again.result()
+    assert not np.array_equal(moved.rgb, now["front"].rgb)
+    assert np.array_equal(moved.depth, env.render("front", rgb=False, depth=True).depth)
+    assert later["front"].result() is later["front"].result()  # read once
+    with pytest.raises(UserInputError, match="valid cameras"):
+        env.render_later("nowhere")

@@ -32,6 +32,7 @@ from coa_hybrid.policy.features import chain_anchor, head_state_features
 from coa_hybrid.policy.loading import LoadedPolicy
 from coa_hybrid.report import Check, FailureCategory, SafetyReport
 from coa_hybrid.sim.cell import Cell
+from coa_hybrid.sim.rendering import Later
 from models.policy import ChainTensors
 from planners.path import interpolate_chunk
 from robots.limits import FRANKA_LIMITS
@@ -50,12 +51,12 @@ class Decision(NamedTuple):
 @dataclass
 class _Decision:
     """One decision's inputs and what the policy's callbacks saw: the label camera's frame and
-    depth (None: rendered when a head needs it), the joints q (7,), the chain as predicted
+    depth (a frame in flight, `Cell.render_later`'s, until a head reads it; None: rendered then), the joints q (7,), the chain as predicted
     (before `refine`), and the TCP action space's anchor (2,)."""
 
     frame: np.ndarray
     q: np.ndarray
-    depth: np.ndarray | None
+    depth: np.ndarray | Later | None
     refine: Callable[[AffordanceChain], AffordanceChain] | None
     predicted: list[AffordanceChain] = field(default_factory=list)
     anchor: np.ndarray | None = None
@@ -63,6 +64,11 @@ class _Decision:
 
 class PolicyAgent:
     """A policy deciding in closed loop; as the learned mode's agent, `run` sends its chunks as they are."""
+
+    #: the cameras' frames of a decision rasterized side by side, and the label camera's depth while
+    #: the policy computes (`Cell.render_later`); False: one after the other, each when read (the
+    #: same images; `benchmarks/bench_policy.py` measures both)
+    render_ahead: bool = True
 
     def __init__(self, cell: Cell, report: SafetyReport, loaded: LoadedPolicy, *, instruction: str, label: str,
                  time_limit: float, decoding: Decoding = Decoding(), actuator: Actuator | None = None,
@@ -99,7 +105,11 @@ class PolicyAgent:
         self.intervention_total = 0
 
     def _observe(self) -> np.ndarray:
-        frames = [self.cell.render(c, rgb=True).rgb for c in self.lp.cameras]
+        if self.render_ahead:
+            later = [self.cell.render_later(c, rgb=True) for c in self.lp.cameras]
+            frames = [f.result().rgb for f in later]
+        else:
+            frames = [self.cell.render(c, rgb=True).rgb for c in self.lp.cameras]
         self.history.append((np.stack(frames), self.cell.proprio().astype(np.float32)))
         while len(self.history) < self.history.maxlen:
             self.history.appendleft(self.history[0])
@@ -132,6 +142,8 @@ class PolicyAgent:
         """The robot's state and the chain lifted by the label camera's depth (a head that does not
         see the scene); for TCP actions, also the chain's anchor."""
         cam = self.lp.label_camera
+        if isinstance(d.depth, Later):
+            d.depth = d.depth.result().depth
         depth = d.depth if d.depth is not None else self.cell.render(cam, rgb=False, depth=True).depth
         pixels = self._pixels(chain)
         f = head_state_features(self.history[-1][1], self.lp.normalizer, pixels, self.cell.camera(cam), depth,
@@ -175,6 +187,8 @@ class PolicyAgent:
         """One decision; `refine` replaces the predicted chain before it conditions the head, and
         `depth` (H, W) [m] is the label camera's depth now, if the caller has rendered it already."""
         frame = self._observe()
+        if depth is None and self.render_ahead and self.lp.policy.cfg.head_condition == "chain":
+            depth = self.cell.render_later(self.lp.label_camera, rgb=False, depth=True)
         batch = self._batch()
         d = _Decision(frame, self.history[-1][1][:7].astype(float), depth, refine)
         actions, chain = self.lp.policy.predict(batch, draw=partial(self._draw, d), generator=self.generator,

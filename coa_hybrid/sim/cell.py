@@ -12,6 +12,7 @@ from typing import Callable
 import numpy as np
 
 from coa_hybrid.sim.env import CameraFrame, Environment, Observation
+from coa_hybrid.sim.rendering import Later
 from coa_hybrid.sim.noise import AXIAL, DepthNoise
 from coa_hybrid.sim.scene import TABLE, TABLE_CENTER_XY, TABLE_HALF, TABLE_TOP_Z
 from planners.shapes import Shape, box_shape
@@ -67,7 +68,13 @@ class Cell:
 
     def render(self, camera: str, *, rgb: bool = True, depth: bool = False) -> CameraFrame:
         """One camera's images now, with its calibration (no segmentation: no real camera has it)."""
-        return self._sensed(self._env.render(camera, rgb=rgb, depth=depth))
+        return self.render_later(camera, rgb=rgb, depth=depth).result()
+
+    def render_later(self, camera: str, *, rgb: bool = True, depth: bool = False) -> Later:
+        """`render`'s images of now, taken now and delivered when asked for (`result()`; the depth
+        sensor's noise added then): the camera works while the caller does."""
+        later = self._env.render_later(camera, rgb=rgb, depth=depth)
+        return Later(lambda: self._sensed(later.result()))
 
     def _sensed(self, frame: CameraFrame) -> CameraFrame:
         if self._noise is None or frame.depth is None:

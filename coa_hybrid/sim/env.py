@@ -13,14 +13,15 @@ task's manipulands, protected-object contacts and displacement, MuJoCo warnings.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
 
 from coa_hybrid.constants import ACTION_DIM, CONTROL_DT, GRIPPER_WIDTH_MAX, PHYSICS_DT, PROPRIO_DIM, gripper_closed
-from coa_hybrid.errors import CoaError, ConfigError, UnsafeCommandError, UserInputError
+from coa_hybrid.errors import ConfigError, UnsafeCommandError, UserInputError
 from coa_hybrid.sim.monitor import ContactScene, ExecutionMonitor
+from coa_hybrid.sim.rendering import Later, Renderers
 from coa_hybrid.sim.scene import build_base_spec, object_of_geom
 from coa_hybrid.sim.variants import apply_dressing, dressing_rng, sample_dressing
 from coa_hybrid.tasks.base import Task
@@ -68,34 +69,6 @@ class EnvConfig:
 
 #: multisampling (MSAA) of videos' and figures' colour images (observations': EnvConfig.samples)
 FIGURE_SAMPLES = 4
-
-
-class Renderers:
-    """Offscreen renderers of one model, an OpenGL context per image size and multisampling
-    (`close()` before the model changes)."""
-
-    def __init__(self) -> None:
-        self._made: dict[tuple[int, int, int], mujoco.Renderer] = {}
-
-    def get(self, model: mujoco.MjModel, width: int, height: int, samples: int) -> mujoco.Renderer:
-        key = (width, height, samples)
-        if key not in self._made:
-            quality = model.vis.quality
-            kept, quality.offsamples = quality.offsamples, samples  # read once, by the context made here
-            try:
-                self._made[key] = mujoco.Renderer(model, height=height, width=width)
-            except mujoco.FatalError as exc:
-                raise CoaError(
-                    "MuJoCo could not create an OpenGL context: set MUJOCO_GL=egl before mujoco is first "
-                    "imported (import coa_hybrid first, or export it in the shell)") from exc
-            finally:
-                quality.offsamples = kept
-        return self._made[key]
-
-    def close(self) -> None:
-        for r in self._made.values():
-            r.close()
-        self._made.clear()
 
 
 SEG_BACKGROUND = -1
@@ -352,30 +325,36 @@ class Environment:
         off for observations (EnvConfig.shadows), on for videos and figures; so does
         multisampling of the colour image, less (`samples`, default EnvConfig.samples); depth and
         segmentation are rendered without it (the same bits)."""
+        later = self.render_later(camera, rgb=rgb, depth=depth, width=width, height=height, shadows=shadows,
+                                  samples=samples)
+        if not seg:
+            return later.result()
+        w, h = width or self.config.width, height or self.config.height
+        r = self._renderers.get(self.model, w, h, 0)
+        r.enable_segmentation_rendering()
+        r.update_scene(self.data, camera=camera)
+        ids = r.render()
+        r.disable_segmentation_rendering()
+        geom_id = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
+        return replace(later.result(), seg=self._seg_lut[geom_id + 1])
+
+    def render_later(self, camera: str, *, rgb: bool = True, depth: bool = False, width: int | None = None,
+                     height: int | None = None, shadows: bool | None = None, samples: int | None = None) -> Later:
+        """`render`'s colour and depth of the current state drawn now and read when asked for
+        (`result()`: the CameraFrame): the software rasterizer works on them meanwhile
+        (`coa_hybrid.sim.rendering`). The same images as `render`'s."""
         if camera not in self.camera_names:
             raise UserInputError(f"unknown camera {camera!r}; valid cameras: {', '.join(self.camera_names)}")
         w, h = width or self.config.width, height or self.config.height
         self.model.light_castshadow[:] = self._light_shadows & (self.config.shadows if shadows is None else shadows)
         K, T = self.camera_matrices(camera, w, h)
-        out = {}
-        if rgb:
-            r = self._renderers.get(self.model, w, h, self.config.samples if samples is None else samples)
-            r.update_scene(self.data, camera=camera)
-            out["rgb"] = r.render().copy()
-        r = self._renderers.get(self.model, w, h, 0)
-        if depth:
-            r.enable_depth_rendering()
-            r.update_scene(self.data, camera=camera)
-            out["depth"] = r.render().astype(np.float32)
-            r.disable_depth_rendering()
-        if seg:
-            r.enable_segmentation_rendering()
-            r.update_scene(self.data, camera=camera)
-            ids = r.render()
-            r.disable_segmentation_rendering()
-            geom_id = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
-            out["seg"] = self._seg_lut[geom_id + 1]
-        return CameraFrame(K, T, **out, name=camera, width=w, height=h)
+        m, d = self.model, self.data
+        colour = self._renderers.draw(m, d, camera, w, h, self.config.samples if samples is None else samples,
+                                      False) if rgb else None
+        far = self._renderers.draw(m, d, camera, w, h, 0, True) if depth else None
+        return Later(lambda: CameraFrame(K, T, rgb=None if colour is None else colour.pixels(),
+                                         depth=None if far is None else far.pixels(), name=camera, width=w,
+                                         height=h))
 
     def observe(self, cameras: tuple[str, ...] = (), *, rgb: bool = True, depth: bool = False,
                 seg: bool = False) -> Observation:
