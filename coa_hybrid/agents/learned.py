@@ -51,8 +51,9 @@ class Decision(NamedTuple):
 @dataclass
 class _Decision:
     """One decision's inputs and what the policy's callbacks saw: the label camera's frame and
-    depth (a frame in flight, `Cell.render_later`'s, until a head reads it; None: rendered then), the joints q (7,), the chain as predicted
-    (before `refine`), and the TCP action space's anchor (2,)."""
+    depth (a frame in flight, `Cell.render_later`'s, until a head reads it; None: rendered then),
+    the joints q (7,), the chain as predicted (before `refine`), and the TCP action space's anchor
+    (2,)."""
 
     frame: np.ndarray
     q: np.ndarray
