@@ -63,19 +63,22 @@ def frames_ahead(env: Environment, lp: LoadedPolicy, decoding: Decoding, steps: 
     """Median decision times [ms] with `PolicyAgent.render_ahead` on and off, in alternating blocks
     of episodes from the same start, each chunk sent (the views change as in an episode)."""
     times: dict[bool, list[float]] = {True: [], False: []}
-    for block in range(2 * max(1, steps // 10)):
-        for ahead in ((True, False) if block % 2 else (False, True)):
-            PolicyAgent.render_ahead = ahead
-            env.reset(0)
-            agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), lp, instruction="clean the table",
-                                label="trash", time_limit=90.0, decoding=decoding)
-            for i in range(WARM_UP + 10):
-                t = time.perf_counter()
-                acts = agent.decide().actions
-                if i >= WARM_UP:
-                    times[ahead].append(time.perf_counter() - t)
-                agent.send_chunk(acts)
-    PolicyAgent.render_ahead = True
+    kept = PolicyAgent.render_ahead
+    try:
+        for block in range(2 * max(1, steps // 10)):
+            for ahead in ((True, False) if block % 2 else (False, True)):
+                PolicyAgent.render_ahead = ahead
+                env.reset(0)
+                agent = PolicyAgent(Cell(env, env.success), SafetyReport(run={}), lp, instruction="clean the table",
+                                    label="trash", time_limit=90.0, decoding=decoding)
+                for i in range(WARM_UP + 10):
+                    t = time.perf_counter()
+                    acts = agent.decide().actions
+                    if i >= WARM_UP:
+                        times[ahead].append(time.perf_counter() - t)
+                    agent.send_chunk(acts)
+    finally:
+        PolicyAgent.render_ahead = kept
     return 1e3 * float(np.median(times[True])), 1e3 * float(np.median(times[False]))
 
 

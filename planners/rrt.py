@@ -378,14 +378,20 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
             checks, attempt = checks + int(more), attempt + 1
         return path
 
+    def shorten(path: np.ndarray, checked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_shorten` at the re-check's resolution: the path and which of its edges are checked there."""
+        nonlocal checks
+        path, checked, more = _shorten(np.ascontiguousarray(path), checked, SHORTCUTS, fine, int(seed) % (2**31),
+                                       args, lever)
+        checks += more
+        return path, checked
+
     with _calling_coal(world.refuser(query)):
         path = connect(start, goal, config.resolution, int(seed))
         if len(path):  # the search checked its motions at config.resolution; its shortcuts, at the re-check's
             checked = np.full(len(path) - 1, fine >= config.resolution)
             if config.simplify != "none":
-                path, checked, more = _shorten(np.ascontiguousarray(path), checked, SHORTCUTS, fine,
-                                               int(seed) % (2**31), args, lever)
-                checks += more
+                path, checked = shorten(path, checked)
             if not checked.all():  # the search's edges left, at the re-check's resolution: one that grazes
                 free, more = _edges_free(path, fine, args, lever, checked)  # between the states the search
                 checks += int(more)  # checked is planned again there
@@ -399,9 +405,7 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
                 else:
                     path = np.vstack(pieces)
                     if config.simplify != "none" and not free.all():  # the pieces planned again, shortened
-                        path, _, more = _shorten(path, np.ones(len(path) - 1, np.bool_), SHORTCUTS, fine,
-                                                 int(seed) % (2**31), args, lever)
-                        checks += more
+                        path = shorten(path, np.ones(len(path) - 1, np.bool_))[0]
         if not len(path):
             return PlanResult(None, "no_solution", time.perf_counter() - t0, int(checks) + 2)
     path[0], path[-1] = start, goal

@@ -102,9 +102,9 @@ class Renderers:
         free = [r for r in made if id(r) not in self._in_flight]
         if free:
             return free[0]
-        if len(made) >= STREAMS:
-            oldest = next(p for i, p in self._in_flight.items() if any(id(r) == i for r in made))
-            oldest.pixels()
+        if len(made) >= STREAMS:  # every one busy: the longest in flight read (dicts keep the order drawn)
+            ours = {id(r) for r in made}
+            next(p for i, p in self._in_flight.items() if i in ours).pixels()
             return self.get(model, width, height, samples)
         quality = model.vis.quality
         kept, quality.offsamples = quality.offsamples, samples  # read once, by the context made here
