@@ -3,15 +3,17 @@
 `CollisionWorld.first_invalid(path, query)` asks this module first. Every robot geometry (capsules,
 the fingers' boxes, link meshes) and every held shape is covered by spheres
 (`planners.covers.cover`): each point of the geometry lies in one of them, so a sphere centre's
-distance to an obstacle, less its radius, is a lower bound of the geometry's distance to it. A configuration whose every checked
-pair clears its margin by that bound is free for certain (`BatchModel.certified`), and stays so
+distance to an obstacle, less its radius, is a lower bound of the geometry's distance to it. A
+configuration whose every checked pair clears its margin by that bound is free for certain (`BatchModel.certified`), and stays so
 while the joints move its points less than that slack (`BatchModel.slack`: lever arms along the
 chain); the rest are asked of coal one by one (the pairs left open), so the verdicts are coal's,
 state for state, and a planner that checks with either gets the same paths.
 
-Lower bounds to obstacles: exact point distances to boxes, spheres, cylinders and capsules, to an
-ellipsoid's bounding sphere, and to an octree the nearest occupied voxel's centre less the
-largest voxel's half diagonal. Self pairs (the SRDF's) and a held object against the arm: sphere
+The covers' spheres also prove collisions: a ball about a sphere's centre inside its geometry
+(`MovingCovers.sphere_inner`) that reaches into an obstacle refuses the configuration without coal
+(`_collides`, `BatchModel.collides`), where coal would refuse it too.
+
+Lower bounds to obstacles: `planners.bounds`. Self pairs (the SRDF's) and a held object against the arm: sphere
 against sphere. Each pair is first tried with the two geometries' bounding spheres; only the
 pairs that this does not clear are tried sphere by sphere.
 """
@@ -21,62 +23,30 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-import coal
 import numba
 import numpy as np
 import pinocchio as pin
-from scipy.spatial import cKDTree
 
-from planners.covers import MovingCovers, transformed
+from planners.bounds import Obstacles, _bound, _points
+from planners.covers import MovingCovers
 from planners.jit_cache import drop_stale
 from planners.kinematics import chain_arrays, joint_poses
 
-#: kinematics' kernels are compiled into this module's: its cache goes when they change
-drop_stale(__file__, [Path(__file__).with_name("kinematics.py")])
+#: bounds' and kinematics' kernels are compiled into this module's: its cache goes when they change
+drop_stale(__file__, [Path(__file__).with_name(n) for n in ("bounds.py", "kinematics.py")])
 
 #: What a certificate clears beyond the margin [m], for coal's own tolerance
 TOLERANCE = 1e-6
-#: How far an octree's nearest voxel is looked for [m]: a point with none as near is bounded by this
-#: (far more than a state's certificate needs; the k-d tree stops early)
-TREE_REACH = 0.25
 #: A moving geometry is not bounded state by state against a primitive obstacle it clears by this
 #: much [m] in every configuration (the joints' range of reach about a fixed point): that clearance,
 #: the least over such obstacles, caps its slack instead (`BatchModel._query`)
 CULL_SLACK = 0.05
 
 
-#: The obstacle kinds the compiled kernel bounds, by their index in it
-KINDS = ("box", "point", "cylinder", "capsule")
+#: How deep [m] a ball inside a moving geometry must reach into an obstacle for the compiled checks
+#: to refuse the configuration without coal (`_collides`): coal's verdict for certain, past its tolerance
+INNER_DEPTH = 1e-4
 
-
-@numba.njit(cache=True, inline="always")
-def _bound(k: int, kind: np.ndarray, R: np.ndarray, t: np.ndarray, size: np.ndarray, x: float, y: float, z: float
-           ) -> float:  # pragma: no cover - compiled
-    """A lower bound of the distance from the world point (x, y, z) to obstacle k (`Obstacles`)."""
-    px, py, pz = x - t[k, 0], y - t[k, 1], z - t[k, 2]
-    lx = R[k, 0, 0] * px + R[k, 0, 1] * py + R[k, 0, 2] * pz
-    ly = R[k, 1, 0] * px + R[k, 1, 1] * py + R[k, 1, 2] * pz
-    lz = R[k, 2, 0] * px + R[k, 2, 1] * py + R[k, 2, 2] * pz
-    if kind[k] == 0:
-        dx, dy, dz = max(abs(lx) - size[k, 0], 0.0), max(abs(ly) - size[k, 1], 0.0), max(abs(lz) - size[k, 2], 0.0)
-        return np.sqrt(dx * dx + dy * dy + dz * dz)
-    if kind[k] == 1:
-        return np.sqrt(lx * lx + ly * ly + lz * lz) - size[k, 0]
-    radial = np.sqrt(lx * lx + ly * ly)
-    axial = max(abs(lz) - size[k, 1], 0.0)
-    if kind[k] == 2:
-        d = max(radial - size[k, 0], 0.0)
-        return np.sqrt(d * d + axial * axial)
-    return np.sqrt(radial * radial + axial * axial) - size[k, 0]
-
-
-@numba.njit(cache=True)
-def _points(T: np.ndarray, local: np.ndarray, first: int, n: int, out: np.ndarray) -> None:
-    """out[:n] = the points local[first:first + n] moved by T (4, 4)."""
-    for i in range(n):
-        p = local[first + i]
-        for r in range(3):
-            out[i, r] = T[r, 0] * p[0] + T[r, 1] * p[1] + T[r, 2] * p[2] + T[r, 3]
 
 
 @numba.njit(cache=True)
@@ -193,12 +163,51 @@ def _open_pairs(q, slack, placements, parents, joint, centre, radius, start, cou
 
 
 @numba.njit(cache=True)
-def _first_open(qs, first, args, lever, pairs):  # pragma: no cover - compiled
+def _collides(args, proof, scratch):  # pragma: no cover - compiled
+    """Whether the configuration `_slack_state` has just bounded (its joint poses and geometry
+    centres in scratch) collides for certain: a ball inside a moving geometry (proof = (each
+    sphere's inner radius (S,), prove (G, K): the pairs this may decide)) reaches INNER_DEPTH into
+    an obstacle whose distance `_bound` gives exactly. A solid geometry then meets the obstacle;
+    so does a closed mesh, its triangles, when the obstacle (convex, wider than the mesh's
+    bounding sphere: `BatchModel.proof_args`) also has points outside it: the segment from the
+    ball to such a point crosses the mesh inside the obstacle. Coal would refuse it too."""
+    joint, radius, start, count, s_centre = args[2], args[4], args[5], args[6], args[7]
+    kind, R, t, size = args[9], args[10], args[11], args[12]
+    s_inner, prove = proof
+    T, world, pa = scratch[0], scratch[1], scratch[2]
+    for g in range(prove.shape[0]):
+        moved = False
+        for k in range(prove.shape[1]):
+            # a ball's centre lies within the bounding radius less its inner radius of the bounding centre
+            if not prove[g, k] or _bound(k, kind, R, t, size, world[g, 0], world[g, 1], world[g, 2]) - radius[g] \
+                    >= -INNER_DEPTH:
+                continue
+            if not moved:
+                _points(T[joint[g]], s_centre, start[g], count[g], pa)
+                moved = True
+            for i in range(count[g]):
+                r = s_inner[start[g] + i]
+                if r > INNER_DEPTH and _bound(k, kind, R, t, size, pa[i, 0], pa[i, 1], pa[i, 2]) - r < -INNER_DEPTH:
+                    return True
+    return False
+
+
+@numba.njit(cache=True)
+def _collides_kernel(qs, args, proof, slack, out):  # pragma: no cover - compiled
+    """`BatchModel.collides`: out (N,) set where `_collides` proves the state qs[n] collides."""
+    scratch = _scratch(args[0], args[2], args[6], args[9])
+    for n in range(qs.shape[0]):
+        _slack_state(qs[n], *args, scratch, slack)
+        out[n] = _collides(args, proof, scratch)
+
+
+@numba.njit(cache=True)
+def _first_open(qs, first, args, lever, proof, pairs):  # pragma: no cover - compiled
     """The first state from `first` on of the path qs (N, 7) (its states joined by straight joint
     motions) that the certificates leave open, and the count of its pairs for coal (`_open_pairs`,
-    into pairs): (index, count), index -1 when none. Walked in order: a certified state's slacks,
-    less each unit's motion summed along the path since, decide the states after it while all
-    stay positive."""
+    into pairs), -1 where it collides for certain (`_collides`): (index, count), index -1 when
+    none. Walked in order: a certified state's slacks, less each unit's motion summed along the
+    path since, decide the states after it while all stay positive."""
     scratch = _scratch(args[0], args[2], args[6], args[9])
     n_units = lever.shape[0]
     out, budget = np.empty(n_units), np.full(n_units, -1.0)
@@ -220,58 +229,11 @@ def _first_open(qs, first, args, lever, pairs):  # pragma: no cover - compiled
             if out[u] <= 0:
                 certified = False
         if not certified:
+            if _collides(args, proof, scratch):
+                return i, -1
             return i, _open_pairs(qs[i], out, *args, scratch, pairs)
         budget[:] = out
     return -1, 0
-
-
-@numba.njit(cache=True)
-def _bounds_kernel(points, kind, R, t, size, out):  # pragma: no cover - compiled
-    for p in range(points.shape[0]):
-        for k in range(kind.shape[0]):
-            if kind[k] >= 0:
-                out[p, k] = _bound(k, kind, R, t, size, points[p, 0], points[p, 1], points[p, 2])
-
-
-class Obstacles:
-    """Static obstacles (coal geometries posed in the world) and lower bounds of a point's distance
-    to each: `lower_bound(points (..., 3))` -> (..., K) [m] (0 inside). Primitives are bounded by
-    the compiled `_bound` (kind, world -> local rotation R, origin t, size as arrays), octrees
-    by a k-d tree of their voxels' centres."""
-
-    def __init__(self, geometries: list[tuple[coal.CollisionGeometry, pin.SE3]]):
-        self.n = len(geometries)
-        self.kind = np.full(self.n, -1, np.int64)  # -1: an octree (self.trees)
-        self.R, self.t, self.size = np.zeros((self.n, 3, 3)), np.zeros((self.n, 3)), np.zeros((self.n, 3))
-        self.trees: list[tuple[int, cKDTree | None, float]] = []
-        for k, (g, M) in enumerate(geometries):
-            self.R[k], self.t[k] = M.rotation.T, M.translation  # world -> local: local = R @ (p - t)
-            if isinstance(g, coal.Box):
-                self.kind[k], self.size[k] = KINDS.index("box"), g.halfSide
-            elif isinstance(g, (coal.Sphere, coal.Ellipsoid)):
-                self.kind[k] = KINDS.index("point")
-                self.size[k, 0] = g.radius if isinstance(g, coal.Sphere) else float(np.max(g.radii))
-            elif isinstance(g, (coal.Cylinder, coal.Capsule)):
-                self.kind[k] = KINDS.index("cylinder" if isinstance(g, coal.Cylinder) else "capsule")
-                self.size[k, :2] = g.radius, g.halfLength
-            elif isinstance(g, coal.OcTree):
-                boxes = np.asarray(g.toBoxes(), float).reshape(-1, 6)
-                if len(boxes):
-                    self.trees.append((k, cKDTree(transformed(M, boxes[:, :3])),
-                                       float(np.max(boxes[:, 3])) * np.sqrt(3) / 2))
-                else:
-                    self.trees.append((k, None, 0.0))
-            else:
-                raise TypeError(f"no distance bound for an obstacle of type {type(g).__name__}")
-
-    def lower_bound(self, points: np.ndarray) -> np.ndarray:
-        flat = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3))
-        out = np.empty((len(flat), self.n))
-        _bounds_kernel(flat, self.kind, self.R, self.t, self.size, out)
-        for k, tree, half_diagonal in self.trees:  # nothing nearer than TREE_REACH: TREE_REACH bounds it
-            out[:, k] = np.inf if tree is None else \
-                np.minimum(tree.query(flat, distance_upper_bound=TREE_REACH)[0], TREE_REACH) - half_diagonal
-        return out.reshape(np.shape(points)[:-1] + (self.n,))
 
 
 class BatchModel:
@@ -285,6 +247,7 @@ class BatchModel:
         self.placements, self._parents = chain_arrays(model)
         self.parents = [int(p) for p in self._parents]
         self._query_arrays: dict[tuple[bytes, bytes], tuple] = {}  # each query's kernel arrays, by its pairs
+        self._proofs: dict[tuple[bytes, bytes], tuple] = {}  # and its `proof_args`
         objs = list(geom_model.geometryObjects)
         self.covers = covers if covers is not None else MovingCovers.of(model, geom_model, moving)
         self.obstacles = Obstacles([(objs[gid].geometry, objs[gid].placement) for gid in static])
@@ -323,6 +286,16 @@ class BatchModel:
         over the world's pairs) clears its margin (P,) [m] by the spheres' lower bound."""
         return (self.slack(qs, active, margin)[0] > 0).all(axis=1)
 
+    def collides(self, qs: np.ndarray, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
+        """(N,) True where configuration qs[n] collides for certain (`_collides`: a ball inside a
+        moving geometry reaches into an obstacle); False says nothing. Primitive obstacles."""
+        qs = np.ascontiguousarray(np.atleast_2d(np.asarray(qs, float)))
+        args, lever = self.kernel_args(active, margin)
+        out = np.zeros(len(qs), np.bool_)
+        if len(lever):
+            _collides_kernel(qs, args, self.proof_args(active, margin), np.empty(len(lever)), out)
+        return out
+
     def slack(self, qs: np.ndarray, active: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """How far each configuration qs (N, 7) is certified free: slack (N, X) [m] of X units (each
         moving geometry against the obstacles, each self pair under check), the bound less the
@@ -354,13 +327,14 @@ class BatchModel:
         if not len(lever):
             return -1
         lever, pairs, i = np.ascontiguousarray(lever), self.pair_buffer(active, margin), 0
+        proof = self.proof_args(active, margin)
         # back in Python for coal (a callback from compiled code, numba's objmode, turns a signal
         # handled inside its glue, Ctrl-C, into a TypeError): the walk goes on after a free state
         while True:
-            i, n = _first_open(qs, i, args, lever, pairs)
+            i, n = _first_open(qs, i, args, lever, proof, pairs)
             if i < 0:
                 return -1
-            if refuses(qs[i], pairs[:n]):
+            if n < 0 or refuses(qs[i], pairs[:n]):
                 return int(i)
             i += 1
 
@@ -372,6 +346,19 @@ class BatchModel:
         return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, cv.sphere_start,
                 cv.sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
                 obstacles.size, need, pair_a, pair_b, pair_margin, unit_pair), lever
+
+    def proof_args(self, active: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The compiled `_collides`' arrays under a query: each sphere's inner radius (S,) and which
+        pairs of a moving geometry and an obstacle it may decide (G, K): those checked, against an
+        obstacle bounded exactly, and for a mesh one wider than the mesh's bounding sphere (that
+        cannot lie inside it, where coal, which sees a mesh's triangles, finds nothing)."""
+        key = (active.tobytes(), margin.tobytes())
+        if key not in self._proofs:
+            cv, obstacles = self.covers, self.obstacles
+            need = self._query(active, margin)[0][:, :-1]
+            wide = cv.solid[:, None] | (obstacles.diameter[None, :] > 2 * cv.radius[:, None])
+            self._proofs[key] = (cv.sphere_inner, np.isfinite(need) & obstacles.exact[None, :] & wide)
+        return self._proofs[key]
 
     def pair_buffer(self, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
         """An int array with room for every pair `_open_pairs` may name under the query."""

@@ -46,6 +46,8 @@ SPLIT_PATCH = 0.02
 #: (`python -m planners.covers` writes them again)
 MESH_COVERS_FILE = Path(__file__).parent / "data" / "mesh_covers.npz"
 _MESH_COVERS: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+#: `inner_radii` of a mesh's points, by the mesh's key and the points
+_MESH_INNER: dict[tuple[str, bytes], np.ndarray] = {}
 
 
 def mesh_key(vertices: np.ndarray, triangles: np.ndarray) -> str:
@@ -112,6 +114,42 @@ def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
         return tuple(a.copy() for a in _MESH_COVERS[key])
     raise TypeError(f"no sphere cover for {type(geometry).__name__}; covered: Sphere, Capsule, Cylinder, Box, "
                     "Ellipsoid, a mesh (BVHModel)")
+
+
+def inner_radii(geometry: coal.CollisionGeometry, centres: np.ndarray) -> np.ndarray:
+    """(k,): for each point of centres (k, 3) in the geometry's frame, the radius of a ball about it
+    that lies inside the solid `geometry` (0 where the point is not inside, or where the geometry
+    has no inside: a mesh that is not closed). What the batched checks prove collisions with
+    (`planners.batch`): an obstacle that reaches into such a ball meets the geometry."""
+    c = np.asarray(centres, float).reshape(-1, 3)
+    if isinstance(geometry, coal.Sphere):
+        r = geometry.radius - np.linalg.norm(c, axis=1)
+    elif isinstance(geometry, coal.Capsule):
+        axis = np.column_stack([np.zeros((len(c), 2)), np.clip(c[:, 2], -geometry.halfLength, geometry.halfLength)])
+        r = geometry.radius - np.linalg.norm(c - axis, axis=1)
+    elif isinstance(geometry, coal.Cylinder):
+        r = np.minimum(geometry.radius - np.hypot(c[:, 0], c[:, 1]), geometry.halfLength - np.abs(c[:, 2]))
+    elif isinstance(geometry, coal.Box):
+        r = (np.asarray(geometry.halfSide, float) - np.abs(c)).min(axis=1)
+    elif isinstance(geometry, coal.Ellipsoid):  # the ball of its least radius about its centre is inside it
+        r = float(np.min(geometry.radii)) - np.linalg.norm(c, axis=1)
+    elif isinstance(geometry, coal.BVHModelBase):
+        vertices, triangles = _mesh_arrays(geometry)
+        key = (mesh_key(vertices, triangles), c.tobytes())
+        if key not in _MESH_INNER:
+            _MESH_INNER[key] = _depths(np.ascontiguousarray(c), np.ascontiguousarray(vertices[triangles])) \
+                if _closed(triangles) and len(c) else np.zeros(len(c))
+        r = _MESH_INNER[key].copy()
+    else:
+        raise TypeError(f"no inside known for {type(geometry).__name__}; known: Sphere, Capsule, Cylinder, Box, "
+                        "Ellipsoid, a mesh (BVHModel)")
+    return np.maximum(r, 0.0)
+
+
+def _closed(triangles: np.ndarray) -> bool:
+    """Whether a triangle mesh is closed (watertight): each of its edges is shared by two triangles."""
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    return len(edges) > 0 and bool(np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2))
 
 
 def _patches(vertices: np.ndarray, triangles: np.ndarray, edge: float) -> np.ndarray:
@@ -320,8 +358,10 @@ class MovingCovers:
     """The moving geometries (the arm's and a held object's) as spheres: joint (G,), bounding
     sphere centre (G, 3) in the joint's frame and radius (G,); each sphere's geometry (S,),
     centre (S, 3) in its joint's frame and radius (S,); where each geometry's spheres start (G,)
-    (they are contiguous) and how many (G,); the lever arms (7, G) (`BatchModel.slack`). They
-    change only with what the arm holds, so a world keeps them while its obstacles change."""
+    (they are contiguous) and how many (G,); the lever arms (7, G) (`BatchModel.slack`); each
+    sphere's inner radius (S,) (`inner_radii`: the ball about its centre inside the geometry) and
+    whether each geometry is a solid primitive (G,) (a mesh is its triangles). They change only
+    with what the arm holds, so a world keeps them while its obstacles change."""
 
     joint: np.ndarray
     centre: np.ndarray
@@ -332,16 +372,19 @@ class MovingCovers:
     sphere_start: np.ndarray
     sphere_count: np.ndarray
     lever: np.ndarray
+    sphere_inner: np.ndarray
+    solid: np.ndarray
 
     @staticmethod
     def of(model: pin.Model, geom_model: pin.GeometryModel, moving: list[int]) -> "MovingCovers":
         """The covers of geom_model's geometries `moving` (indices) on the chain of `model`."""
         placements, parents = chain_arrays(model)
         objs = list(geom_model.geometryObjects)
-        joint, centre, radius, owner, s_centre, s_radius = [], [], [], [], [], []
+        joint, centre, radius, owner, s_centre, s_radius, s_inner = [], [], [], [], [], [], []
         for i, gid in enumerate(moving):
             o = objs[gid]
             c, r = cover(o.geometry)
+            s_inner.append(inner_radii(o.geometry, c))
             c = transformed(o.placement, c)
             mid = 0.5 * (c.min(0) + c.max(0))
             joint.append(o.parentJoint)
@@ -366,4 +409,5 @@ class MovingCovers:
                 j = int(parents[j])
         return MovingCovers(np.array(joint, int), np.array(centre), np.array(radius), owner_arr, sphere_centre,
                             np.concatenate(s_radius), np.array([s[0] for s in spheres_of]),
-                            np.array([len(s) for s in spheres_of]), lever)
+                            np.array([len(s) for s in spheres_of]), lever, np.concatenate(s_inner),
+                            np.array([not isinstance(objs[gid].geometry, coal.BVHModelBase) for gid in moving]))

@@ -36,7 +36,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from planners.batch import _open_pairs, _scratch, _slack_state
+from planners.batch import _collides, _open_pairs, _scratch, _slack_state
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.jit_cache import drop_stale
@@ -44,8 +44,8 @@ from planners.ompl_planner import COMPILED, PlannerConfig, PlanResult, plan_join
 from planners.path import CHECK_RESOLUTION, check_path
 from robots.limits import FRANKA_LIMITS, JointLimits
 
-#: batch's and kinematics' kernels are compiled into this module's: its cache goes when they change
-drop_stale(__file__, [Path(__file__).with_name(n) for n in ("batch.py", "kinematics.py")])
+#: batch's, bounds' and kinematics' kernels are compiled into this module's: its cache goes when they change
+drop_stale(__file__, [Path(__file__).with_name(n) for n in ("batch.py", "bounds.py", "kinematics.py")])
 
 #: The longest step a tree takes, a fraction of the joint box's diagonal (OMPL's default is 0.2; a
 #: shorter step threads narrow passages: MBM's bookshelves take 10-100x fewer checks at 0.05)
@@ -116,11 +116,12 @@ def _calling_coal(refuses):
 
 
 @numba.njit(cache=True)
-def _work(args, lever):  # pragma: no cover - compiled
+def _work(args, lever, proof):  # pragma: no cover - compiled
     """`_motion_free`'s work arrays: the kernel's scratch, a state's slacks, a state, each unit's
-    motion a step, the pairs left to coal (`_open_pairs`; args[-1]: the units' pairs)."""
+    motion a step, the pairs left to coal (`_open_pairs`; args[-1]: the units' pairs), and the
+    arrays that prove a collision (`BatchModel.proof_args`)."""
     return (_scratch(args[0], args[2], args[6], args[9]), np.empty(lever.shape[0]), np.empty(7),
-            np.empty(lever.shape[0]), np.empty(args[-1].size, np.int64))
+            np.empty(lever.shape[0]), np.empty(args[-1].size, np.int64), proof)
 
 
 @numba.njit(cache=True)
@@ -128,8 +129,9 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
     """Whether the states a + (b - a) * k / n, k = 1..n (n: b - a cut at `resolution` a joint) are
     free. The end state first (a motion towards a sample most often fails there), then the rest
     in bisection order (the middle of each run still open, breadth first: a collision is met
-    early); a certified state decides the states on both sides of it that its slack covers."""
-    scratch, out, q, step, pairs = work
+    early); a certified state decides the states on both sides of it that its slack covers; an
+    uncertified one is refused when it collides for certain (`_collides`), else asked of coal."""
+    scratch, out, q, step, pairs, proof = work
     far = 0.0
     for j in range(a.shape[0]):
         far = max(far, abs(b[j] - a[j]))
@@ -161,6 +163,8 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
                     c -= 1
                 cover = min(cover, c)
         if not certified:
+            if _collides(args, proof, scratch):
+                return False
             open_pairs = pairs[:_open_pairs(q, out, *args, scratch, pairs)]
             with numba.objmode(bad="boolean"):
                 bad = _exact(q, open_pairs)
@@ -179,10 +183,10 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
 
 
 @numba.njit(cache=True)
-def _edges_free(path, resolution, args, lever, checked):  # pragma: no cover - compiled
+def _edges_free(path, resolution, args, lever, proof, checked):  # pragma: no cover - compiled
     """Which edges path[k] -> path[k + 1] of the path (k, 7) are free at `resolution`
     (`_motion_free`), those `checked` (k - 1,) already taken as free: (free (k - 1,), checks)."""
-    work, counter = _work(args, lever), np.zeros(1, np.int64)
+    work, counter = _work(args, lever, proof), np.zeros(1, np.int64)
     free = np.ones(path.shape[0] - 1, np.bool_)
     for k in range(path.shape[0] - 1):
         if not checked[k]:
@@ -227,11 +231,11 @@ def _chain(nodes, parent, size, t):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
-def _rrt_connect(start, goal, lo, hi, max_range, resolution, max_checks, deadline, seed, args, lever
+def _rrt_connect(start, goal, lo, hi, max_range, resolution, max_checks, deadline, seed, args, lever, proof
                  ):  # pragma: no cover - compiled
     """RRT-Connect from start to goal in the box [lo, hi]: (path (k, 7) or (0, 7), checks)."""
     np.random.seed(seed)
-    work = _work(args, lever)
+    work = _work(args, lever, proof)
     counter = np.zeros(1, np.int64)
     cap = 1024
     nodes, parent, size = np.empty((2, cap, 7)), np.zeros((2, cap), np.int64), np.ones(2, np.int64)
@@ -267,14 +271,14 @@ def _rrt_connect(start, goal, lo, hi, max_range, resolution, max_checks, deadlin
 
 
 @numba.njit(cache=True)
-def _shorten(path, checked, tries, resolution, seed, args, lever):  # pragma: no cover - compiled
+def _shorten(path, checked, tries, resolution, seed, args, lever, proof):  # pragma: no cover - compiled
     """The path shortened: each kept state joined to the furthest later state it sees, then
     `tries` random shortcuts between two points on the path, kept when free (and the pieces of
     the two segments they cut, checked at their own states). Motions checked at `resolution`;
     `checked` (k - 1,): which of the path's edges were checked at it. (path, checked, checks):
     an edge of the result is checked when it was or when it is new."""
     np.random.seed(seed)
-    work = _work(args, lever)
+    work = _work(args, lever, proof)
     counter = np.zeros(1, np.int64)
     keep, known, i = [0], [True], 0
     while i < path.shape[0] - 1:
@@ -336,7 +340,8 @@ def edges_free(world: CollisionWorld, query: CollisionQuery, path: np.ndarray,
     if not len(lever) or len(path) < 2:
         return True
     with _calling_coal(world.refuser(query)):
-        return bool(_edges_free(path, resolution, args, lever, np.zeros(len(path) - 1, np.bool_))[0].all())
+        return bool(_edges_free(path, resolution, args, lever, batch.proof_args(*arrays),
+                                np.zeros(len(path) - 1, np.bool_))[0].all())
 
 
 def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarray, goal: np.ndarray, *,
@@ -360,11 +365,12 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
     if batch.obstacles.trees:
         raise ConfigError(f"{COMPILED} plans among primitives; a world with an octree plans with an OMPL planner")
     args, lever = batch.kernel_args(*arrays)
+    proof = batch.proof_args(*arrays)
     if not len(lever):  # nothing under check
         return PlanResult(np.stack([start, goal]), "exact", time.perf_counter() - t0, 2)
     max_range, fine = RANGE * float(np.linalg.norm(hi - lo)), min(config.resolution, CHECK_RESOLUTION)
     # compiled (once a process, a no-op after) before the deadline is set: the search's time is its own
-    _rrt_connect(start, goal, lo, hi, max_range, fine, 0, 0.0, 0, args, lever)
+    _rrt_connect(start, goal, lo, hi, max_range, fine, 0, 0.0, 0, args, lever, proof)
     deadline, checks = time.perf_counter() + config.timeout, 0
 
     def connect(a: np.ndarray, b: np.ndarray, resolution: float, seed: int) -> np.ndarray:
@@ -374,7 +380,7 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
         while not len(path) and checks < config.max_checks and time.perf_counter() < deadline:
             path, more = _rrt_connect(a, b, lo, hi, max_range, resolution,
                                       min(RESTART_CHECKS, config.max_checks - checks), deadline,
-                                      (seed + RESTART_SEED * attempt) % (2**31), args, lever)
+                                      (seed + RESTART_SEED * attempt) % (2**31), args, lever, proof)
             checks, attempt = checks + int(more), attempt + 1
         return path
 
@@ -382,7 +388,7 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
         """`_shorten` at the re-check's resolution: the path and which of its edges are checked there."""
         nonlocal checks
         path, checked, more = _shorten(np.ascontiguousarray(path), checked, SHORTCUTS, fine, int(seed) % (2**31),
-                                       args, lever)
+                                       args, lever, proof)
         checks += more
         return path, checked
 
@@ -393,7 +399,7 @@ def plan_in_world(world: CollisionWorld, query: CollisionQuery, start: np.ndarra
             if config.simplify != "none":
                 path, checked = shorten(path, checked)
             if not checked.all():  # the search's edges left, at the re-check's resolution: one that grazes
-                free, more = _edges_free(path, fine, args, lever, checked)  # between the states the search
+                free, more = _edges_free(path, fine, args, lever, proof, checked)  # between the states the search
                 checks += int(more)  # checked is planned again there
                 pieces = [path[:1]]
                 for k in range(len(path) - 1):

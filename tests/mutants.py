@@ -150,6 +150,14 @@ def _pair_levers() -> None:
     BatchModel._pair_levers = lambda self, a, b: np.zeros((len(a), 7))
 
 
+def _collision_proof() -> None:
+    from planners.batch import BatchModel
+
+    # a collision "proven" by the cover's spheres, which reach past the geometry, not by the balls inside it
+    proof_args = BatchModel.proof_args
+    BatchModel.proof_args = lambda self, active, margin: (self.covers.sphere_radius, proof_args(self, active, margin)[1])
+
+
 def _compiled_exact() -> None:
     from planners.collision import CollisionWorld
 
@@ -189,6 +197,8 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
                           _batch_certificate),
     "pair_levers": ("the self pairs' lever arms (a motion never spends their slack)", _pair_levers),
     "compiled_exact": ("the compiled checks' coal verdicts (an uncertified state taken as free)", _compiled_exact),
+    "collision_proof": ("the balls inside the geometries that prove a collision (the cover's spheres instead)",
+                        _collision_proof),
 }
 
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import planners.covers as covers
-from planners.batch import Obstacles
+from planners.bounds import Obstacles
 from planners.covers import MESH_SPHERES, cover, mesh_cover, mesh_key
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
@@ -119,6 +119,88 @@ def test_depth_is_the_distance_to_the_surface_inside_a_closed_mesh_and_minus_one
     for tri in (corners[faces], corners[faces[:, ::-1]]):
         depth = covers._depths(points, np.ascontiguousarray(tri))
         np.testing.assert_allclose(depth, [0.1, 0.05, -1.0, -1.0], atol=1e-12)
+
+
+def _inside_by_parity(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, rng) -> np.ndarray:
+    """(N,) whether each point is inside the closed mesh: a ray in a random direction crosses its
+    triangles an odd number of times (Moller-Trumbore, every triangle at once)."""
+    tri = vertices[triangles]
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    h = np.cross(d, e2)
+    a = np.einsum("ij,ij->i", e1, h)
+    out = []
+    for p in points:
+        s = p - tri[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.einsum("ij,ij->i", s, h) / a
+            qv = np.cross(s, e1)
+            v = (qv @ d) / a
+            t = np.einsum("ij,ij->i", e2, qv) / a
+        out.append(np.count_nonzero((u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)) % 2 == 1)
+    return np.array(out)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.sampled_from(range(len(GEOMETRIES) + 3)), st.integers(0, 2**31))
+def test_a_spheres_inner_ball_lies_inside_its_geometry(mesh_panda, which, seed):
+    """`inner_radii`: the ball about each cover sphere's centre lies inside the solid (primitives:
+    random points of it inside by coal; the Panda's closed link meshes: no triangle in it, its
+    centre inside by ray parity); an open mesh has none."""
+    rng = np.random.default_rng(seed)
+    meshes = [o.geometry for o in mesh_panda.geom_model.geometryObjects if isinstance(o.geometry, coal.BVHModelBase)]
+    g = GEOMETRIES[which] if which < len(GEOMETRIES) else meshes[rng.integers(len(meshes))]
+    centres, radii = cover(g)
+    inner = covers.inner_radii(g, centres)
+    assert inner.shape == radii.shape and np.all(inner >= 0) and np.all(inner <= radii + 1e-12)
+    assert np.count_nonzero(inner) >= 0.5 * len(inner)  # most spheres of a cover have one
+    req, res = coal.CollisionRequest(), coal.CollisionResult()
+    if isinstance(g, coal.BVHModelBase):
+        vertices, triangles = _mesh(g)
+        assert np.all(_inside_by_parity(centres[inner > 0], vertices, triangles, rng))
+        dreq, dres = coal.DistanceRequest(), coal.DistanceResult()
+        for c, r in zip(centres[inner > 0], inner[inner > 0]):
+            dres.clear()
+            assert coal.distance(coal.Sphere(r), coal.Transform3s(np.eye(3), c), g, coal.Transform3s(), dreq,
+                                 dres) >= -1e-9
+        open_mesh = coal.BVHModelOBBRSS()
+        open_mesh.beginModel(len(triangles) - 1, len(vertices))
+        open_mesh.addVertices(vertices)
+        open_mesh.addTriangles(triangles[1:])
+        open_mesh.endModel()
+        assert not np.any(covers.inner_radii(open_mesh, centres))
+        return
+    for c, r in zip(centres, inner):
+        if r == 0:
+            continue
+        for p in c + rng.normal(size=(5, 3)) / np.sqrt(3) * r * rng.uniform(0, 0.999, (5, 1)) ** (1 / 3):
+            if np.linalg.norm(p - c) < r:
+                res.clear()
+                assert coal.collide(g, coal.Transform3s(), coal.Sphere(1e-9), coal.Transform3s(np.eye(3), p), req, res)
+
+
+@pytest.mark.parametrize("geometry", ["capsule", "mesh"])
+def test_a_collision_proven_by_inner_balls_is_one_coal_finds(panda, mesh_panda, pose_q, geometry):
+    """`BatchModel.collides` (what the compiled checks refuse without coal) holds only where coal
+    finds a collision, a held object included, and decides most of the configurations that collide
+    with an obstacle."""
+    rng = np.random.default_rng(3)
+    world = CollisionWorld(panda if geometry == "capsule" else mesh_panda)
+    world.set_obstacles(_scene(rng))
+    q_grasp = pose_q([0.5, 0.0, 0.3])
+    qs = np.vstack([HOME_Q + rng.normal(scale=0.6, size=(300, 7)), q_grasp + rng.normal(scale=0.3, size=(200, 7))])
+    for held in (False, True):
+        if held:
+            world.attach([Shape("cup", "box", (0.02, 0.02, 0.10), panda.fk(q_grasp).homogeneous)], q_grasp)
+        for query in (CollisionQuery(), CollisionQuery(margin=0.0, self_collision=False)):
+            batch, arrays = world._batch_model(query)
+            proven = batch.collides(qs, *arrays)
+            exact = np.array([world.coal_valid(q, query) for q in qs])
+            assert not np.any(proven & exact), "a collision proven where coal finds none"
+            if not query.self_collision:
+                assert proven.sum() >= 0.6 * (~exact).sum() > 0
+    world.detach()
 
 
 def test_the_shipped_covers_are_mesh_covers_that_hug_the_links(mesh_panda):

@@ -46,7 +46,7 @@ def _clutter(panda, rng):
 def _motion(world, query, a, b, resolution):
     batch, arrays = world._batch_model(query)
     args, lever = batch.kernel_args(*arrays)
-    work = rrt._work(args, lever)
+    work = rrt._work(args, lever, batch.proof_args(*arrays))
     counter = np.zeros(1, np.int64)
     rrt._EXACT[0] = world.refuser(query)
     try:
@@ -96,6 +96,40 @@ def test_compiled_paths_pass_the_dense_recheck(panda, mesh_panda, pose_q, seed, 
         assert check_path(world, res.path, resolution=resolution).ok
 
 
+@pytest.mark.parametrize("geometry", ["capsule", "mesh"])
+def test_collisions_proven_without_coal_leave_the_paths_as_they_were(panda, mesh_panda, pose_q, monkeypatch,
+                                                                    geometry):
+    """The compiled checks refuse a state whose inner balls reach into an obstacle without asking
+    coal (`BatchModel.proof_args`): the same paths and the same states evaluated as with coal
+    deciding every open state, in fewer calls to coal."""
+    from planners.batch import BatchModel
+
+    world = _wall(panda if geometry == "capsule" else mesh_panda)
+    a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
+    calls = [0]
+    refuser = CollisionWorld.refuser
+
+    def counted(self, query=CollisionQuery()):
+        inner = refuser(self, query)
+        return lambda q, pairs: calls.__setitem__(0, calls[0] + 1) or inner(q, pairs)
+
+    monkeypatch.setattr(CollisionWorld, "refuser", counted)
+    runs = []
+    for proofs in (True, False):
+        if not proofs:
+            proof_args = BatchModel.proof_args
+            monkeypatch.setattr(BatchModel, "proof_args",
+                                lambda self, *arrays: (proof_args(self, *arrays)[0],
+                                                       np.zeros_like(proof_args(self, *arrays)[1])))
+        calls[0] = 0
+        res = [rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=seed) for seed in range(3)]
+        runs.append(([r.path for r in res], [r.states_checked for r in res], calls[0]))
+    (with_proofs, checks, coal_calls), (without, checks_without, coal_calls_without) = runs
+    for p, q in zip(with_proofs, without):
+        np.testing.assert_array_equal(p, q)
+    assert checks == checks_without and coal_calls < 0.8 * coal_calls_without
+
+
 def test_same_seed_same_path_and_the_shortcuts_shorten(panda, pose_q):
     world = _wall(panda)
     a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
@@ -119,7 +153,7 @@ def test_the_shortened_path_says_which_edges_it_checked(panda, pose_q, seed):
     for tries in (0, 8):
         with rrt._calling_coal(world.refuser(query)):
             out, flags, checks = rrt._shorten(np.ascontiguousarray(raw), np.zeros(len(raw) - 1, np.bool_), tries,
-                                              0.005, seed, args, lever)
+                                              0.005, seed, args, lever, batch.proof_args(*arrays))
         assert len(flags) == len(out) - 1 and checks > 0 and len(out) <= len(raw)
         for k in range(len(out) - 1):
             if flags[k]:  # a new edge: free at the resolution it was checked at
@@ -129,7 +163,7 @@ def test_the_shortened_path_says_which_edges_it_checked(panda, pose_q, seed):
                 np.testing.assert_array_equal(raw[i + 1], out[k + 1])
         with rrt._calling_coal(world.refuser(query)):
             kept = rrt._shorten(np.ascontiguousarray(raw), np.ones(len(raw) - 1, np.bool_), tries, 0.005, seed,
-                                args, lever)
+                                args, lever, batch.proof_args(*arrays))
         np.testing.assert_array_equal(kept[0], out)
         assert kept[1].all()
 
