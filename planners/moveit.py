@@ -300,8 +300,8 @@ def plan_problem(world: CollisionWorld, query: CollisionQuery, request: MotionRe
                                    None, ())
             path, how = res.path, f"{cfg.planner}: {len(res.path)} waypoints at {cfg.resolution} rad"
             spline = parameterize_path(path, dt=dt, limits=limits)
-            if not check_limits(spline.q, dt).ok:  # a spline past a stop the path touches: the straight segments
-                spline = None
+            if spline is not None and not check_limits(spline.q, dt).ok:  # a spline past a stop the path
+                spline = None  # touches (or none found): the straight segments
             traj, recheck = on_the_path(world, path, query, spline, dt=dt, limits=limits, clearance_every=every)
             if recheck is None:  # the straight segments, not checked yet
                 recheck = check_path(world, traj.q, query, clearance_every=every)

@@ -211,8 +211,9 @@ def test_a_trajectory_the_recheck_refuses_is_planned_again_at_its_resolution(sce
 
 
 def test_a_spline_past_a_joints_stop_gives_way_to_the_straight_segments(scene_file, tmp_path, pose_q, monkeypatch):
-    """The path may touch a stop (MoveIt's goals lie at them); TOPP-RA's spline can overshoot it:
-    then the trajectory is the exact straight segments of the checked path, within the limits."""
+    """The path may touch a stop (MoveIt's goals lie at them); TOPP-RA's spline can overshoot it
+    (or TOPP-RA finds none): then the trajectory is the exact straight segments of the checked
+    path, within the limits."""
     import planners.moveit as moveit
 
     a = pose_q([0.40, -0.32, 0.25])
@@ -230,6 +231,9 @@ def test_a_spline_past_a_joints_stop_gives_way_to_the_straight_segments(scene_fi
     monkeypatch.setattr(moveit, "parameterize_path", past_the_stop)
     res = plan_problem(world, query, req, seed=1)
     assert res.ok and res.limits.ok and res.trajectory.method == "ruckig"
+    monkeypatch.setattr(moveit, "parameterize_path", lambda path, **kw: None)  # TOPP-RA finds no timing
+    res = plan_problem(world, query, req, seed=1)
+    assert res.ok and res.limits.ok and res.recheck.ok and res.trajectory.method == "ruckig"
 
 
 def test_the_planner_is_a_choice_and_in_the_report(scene_file, tmp_path, pose_q):
