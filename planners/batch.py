@@ -27,7 +27,7 @@ import numba
 import numpy as np
 import pinocchio as pin
 
-from planners.bounds import Obstacles, _bound, _points
+from planners.bounds import Obstacles, _bound, _hull_gap, _points
 from planners.covers import MovingCovers
 from planners.jit_cache import drop_stale
 from planners.kinematics import chain_arrays, joint_poses
@@ -50,14 +50,16 @@ INNER_DEPTH = 1e-4
 
 
 @numba.njit(cache=True)
-def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, s_centre, s_radius,
-                  kind, R, t, size, need, pair_a, pair_b, pair_margin, unit_pair, out):  # pragma: no cover - compiled
+def _slack_kernel(qs, placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R, t, size,
+                  need, pair_a, pair_b, pair_margin, unit_pair, hull_vertex, hull_start, hull_count,
+                  out):  # pragma: no cover - compiled
     """`BatchModel.slack`'s primitives and self pairs, state by state: out (N, G + M) (the G
     columns only when `need` has obstacles)."""
     scratch = _scratch(placements, joint, count, kind)
     for n in range(qs.shape[0]):
         _slack_state(qs[n], placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R,
-                     t, size, need, pair_a, pair_b, pair_margin, unit_pair, scratch, out[n])
+                     t, size, need, pair_a, pair_b, pair_margin, unit_pair, hull_vertex, hull_start, hull_count,
+                     scratch, out[n])
 
 
 @numba.njit(cache=True)
@@ -69,9 +71,10 @@ def _scratch(placements, joint, count, kind):  # pragma: no cover - compiled
 
 @numba.njit(cache=True)
 def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R, t, size,
-                 need, pair_a, pair_b, pair_margin, unit_pair, scratch, out):  # pragma: no cover - compiled
+                 need, pair_a, pair_b, pair_margin, unit_pair, hull_vertex, hull_start, hull_count, scratch,
+                 out):  # pragma: no cover - compiled
     """One configuration q (7,)'s slack of each unit into out (G + M,) (`_slack_kernel`; unit_pair
-    is `_open_pairs`')."""
+    is `_open_pairs'`; the meshes' hulls are its, not this)."""
     T, world, pa, pb, close = scratch
     n_geoms, n_obst = joint.shape[0], kind.shape[0]
     first_pair = n_geoms if n_obst > 0 else 0  # the obstacle columns, one a geometry, when there are obstacles
@@ -123,10 +126,12 @@ def _slack_state(q, placements, parents, joint, centre, radius, start, count, s_
 
 @numba.njit(cache=True)
 def _open_pairs(q, slack, placements, parents, joint, centre, radius, start, count, s_centre, s_radius, kind, R, t,
-                size, need, pair_a, pair_b, pair_margin, unit_pair, scratch, pairs):  # pragma: no cover - compiled
+                size, need, pair_a, pair_b, pair_margin, unit_pair, hull_vertex, hull_start, hull_count, scratch,
+                pairs):  # pragma: no cover - compiled
     """The world's pairs coal is to decide at q, whose units' slacks (X,) `_slack_state` gave: of
-    a moving geometry's unit that is open, its pairs with the obstacles its spheres do not clear
-    (the others cannot collide either), and each open self pair's. Into pairs (their world pair
+    a moving geometry's unit that is open, its pairs with the obstacles neither its spheres nor,
+    for a mesh, its vertices' convex hull clear (`_hull_gap`, GJK: the mesh lies in the hull; the
+    others cannot collide either), and each open self pair's. Into pairs (their world pair
     indices, unit_pair (X, K): unit u's pair with obstacle k, a self pair's at [u, 0]); their count."""
     T, world, pa, pb, close = scratch
     n_geoms, n_obst = joint.shape[0], kind.shape[0]
@@ -156,8 +161,10 @@ def _open_pairs(q, slack, placements, parents, joint, centre, radius, start, cou
             for i in range(count[u]):
                 if _bound(k, kind, R, t, size, pa[i, 0], pa[i, 1], pa[i, 2]) - s_radius[start[u] + i] \
                         - need[u, k] <= 0:
-                    pairs[n] = unit_pair[u, k]
-                    n += 1
+                    if hull_count[u] == 0 or _hull_gap(Tj, hull_vertex, hull_start[u], hull_count[u], k, kind, R, t,
+                                                       size) - need[u, k] <= 0:
+                        pairs[n] = unit_pair[u, k]
+                        n += 1
                     break
     return n
 
@@ -205,8 +212,8 @@ def _collides_kernel(qs, args, proof, slack, out):  # pragma: no cover - compile
 def _first_open(qs, first, args, lever, proof, pairs):  # pragma: no cover - compiled
     """The first state from `first` on of the path qs (N, 7) (its states joined by straight joint
     motions) that the certificates leave open, and the count of its pairs for coal (`_open_pairs`,
-    into pairs), -1 where it collides for certain (`_collides`): (index, count), index -1 when
-    none. Walked in order: a certified state's slacks, less each unit's motion summed along the
+    into pairs; a state whose open pairs the hulls clear is free), -1 where it collides for certain
+    (`_collides`): (index, count), index -1 when none. Walked in order: a certified state's slacks, less each unit's motion summed along the
     path since, decide the states after it while all stay positive."""
     scratch = _scratch(args[0], args[2], args[6], args[9])
     n_units = lever.shape[0]
@@ -231,7 +238,11 @@ def _first_open(qs, first, args, lever, proof, pairs):  # pragma: no cover - com
         if not certified:
             if _collides(args, proof, scratch):
                 return i, -1
-            return i, _open_pairs(qs[i], out, *args, scratch, pairs)
+            n_open = _open_pairs(qs[i], out, *args, scratch, pairs)
+            if n_open:
+                return i, n_open
+            budget[:] = -1.0  # free (the hulls clear what the spheres did not), without a certificate
+            continue
         budget[:] = out
     return -1, 0
 
@@ -345,7 +356,8 @@ class BatchModel:
         need, pair_a, pair_b, pair_margin, lever, _, _, unit_pair = self._query(active, margin)
         return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, cv.sphere_start,
                 cv.sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
-                obstacles.size, need, pair_a, pair_b, pair_margin, unit_pair), lever
+                obstacles.size, need, pair_a, pair_b, pair_margin, unit_pair, cv.hull_vertex, cv.hull_start,
+                cv.hull_count), lever
 
     def proof_args(self, active: np.ndarray, margin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The compiled `_collides`' arrays under a query: each sphere's inner radius (S,) and which

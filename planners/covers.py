@@ -360,8 +360,10 @@ class MovingCovers:
     centre (S, 3) in its joint's frame and radius (S,); where each geometry's spheres start (G,)
     (they are contiguous) and how many (G,); the lever arms (7, G) (`BatchModel.slack`); each
     sphere's inner radius (S,) (`inner_radii`: the ball about its centre inside the geometry) and
-    whether each geometry is a solid primitive (G,) (a mesh is its triangles). They change only
-    with what the arm holds, so a world keeps them while its obstacles change."""
+    whether each geometry is a solid primitive (G,) (a mesh is its triangles); a mesh's vertices
+    (V, 3) in its joint's frame, where each geometry's start (G,) and how many (G,) (0: not a
+    mesh), whose convex hull holds it (`planners.bounds._hull_gap`). They change only with what
+    the arm holds, so a world keeps them while its obstacles change."""
 
     joint: np.ndarray
     centre: np.ndarray
@@ -374,17 +376,22 @@ class MovingCovers:
     lever: np.ndarray
     sphere_inner: np.ndarray
     solid: np.ndarray
+    hull_vertex: np.ndarray
+    hull_start: np.ndarray
+    hull_count: np.ndarray
 
     @staticmethod
     def of(model: pin.Model, geom_model: pin.GeometryModel, moving: list[int]) -> "MovingCovers":
         """The covers of geom_model's geometries `moving` (indices) on the chain of `model`."""
         placements, parents = chain_arrays(model)
         objs = list(geom_model.geometryObjects)
-        joint, centre, radius, owner, s_centre, s_radius, s_inner = [], [], [], [], [], [], []
+        joint, centre, radius, owner, s_centre, s_radius, s_inner, hulls = [], [], [], [], [], [], [], []
         for i, gid in enumerate(moving):
             o = objs[gid]
             c, r = cover(o.geometry)
             s_inner.append(inner_radii(o.geometry, c))
+            mesh = isinstance(o.geometry, coal.BVHModelBase)
+            hulls.append(transformed(o.placement, _mesh_arrays(o.geometry)[0]) if mesh else np.zeros((0, 3)))
             c = transformed(o.placement, c)
             mid = 0.5 * (c.min(0) + c.max(0))
             joint.append(o.parentJoint)
@@ -410,4 +417,7 @@ class MovingCovers:
         return MovingCovers(np.array(joint, int), np.array(centre), np.array(radius), owner_arr, sphere_centre,
                             np.concatenate(s_radius), np.array([s[0] for s in spheres_of]),
                             np.array([len(s) for s in spheres_of]), lever, np.concatenate(s_inner),
-                            np.array([not isinstance(objs[gid].geometry, coal.BVHModelBase) for gid in moving]))
+                            np.array([not isinstance(objs[gid].geometry, coal.BVHModelBase) for gid in moving]),
+                            np.ascontiguousarray(np.vstack([np.zeros((0, 3))] + hulls)),
+                            np.cumsum([0] + [len(h) for h in hulls])[:-1].astype(np.int64),
+                            np.array([len(h) for h in hulls], np.int64))

@@ -118,10 +118,10 @@ def _calling_coal(refuses):
 @numba.njit(cache=True)
 def _work(args, lever, proof):  # pragma: no cover - compiled
     """`_motion_free`'s work arrays: the kernel's scratch, a state's slacks, a state, each unit's
-    motion a step, the pairs left to coal (`_open_pairs`; args[-1]: the units' pairs), and the
+    motion a step, the pairs left to coal (`_open_pairs`; args[17]: the units' pairs), and the
     arrays that prove a collision (`BatchModel.proof_args`)."""
     return (_scratch(args[0], args[2], args[6], args[9]), np.empty(lever.shape[0]), np.empty(7),
-            np.empty(lever.shape[0]), np.empty(args[-1].size, np.int64), proof)
+            np.empty(lever.shape[0]), np.empty(args[17].size, np.int64), proof)
 
 
 @numba.njit(cache=True)
@@ -166,10 +166,11 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
             if _collides(args, proof, scratch):
                 return False
             open_pairs = pairs[:_open_pairs(q, out, *args, scratch, pairs)]
-            with numba.objmode(bad="boolean"):
-                bad = _exact(q, open_pairs)
-            if bad:
-                return False
+            if len(open_pairs):  # none: the meshes' hulls clear what their spheres did not
+                with numba.objmode(bad="boolean"):
+                    bad = _exact(q, open_pairs)
+                if bad:
+                    return False
             cover = 0
         if lo == n:  # the end state (the first run): then the states before it that it does not cover
             lo = 1

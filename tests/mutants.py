@@ -158,6 +158,16 @@ def _collision_proof() -> None:
     BatchModel.proof_args = lambda self, active, margin: (self.covers.sphere_radius, proof_args(self, active, margin)[1])
 
 
+def _mesh_hulls() -> None:
+    import dataclasses
+
+    from planners.covers import MovingCovers
+
+    # the meshes' hulls drawn in to half their size: they no longer hold the meshes
+    of = MovingCovers.of
+    MovingCovers.of = staticmethod(lambda *a: (lambda c: dataclasses.replace(c, hull_vertex=0.5 * c.hull_vertex))(of(*a)))
+
+
 def _compiled_exact() -> None:
     from planners.collision import CollisionWorld
 
@@ -197,6 +207,7 @@ MUTANTS: dict[str, tuple[str, Callable[[], None]]] = {
                           _batch_certificate),
     "pair_levers": ("the self pairs' lever arms (a motion never spends their slack)", _pair_levers),
     "compiled_exact": ("the compiled checks' coal verdicts (an uncertified state taken as free)", _compiled_exact),
+    "mesh_hulls": ("the meshes' hulls that clear what their spheres leave open (drawn in to half)", _mesh_hulls),
     "collision_proof": ("the balls inside the geometries that prove a collision (the cover's spheres instead)",
                         _collision_proof),
 }

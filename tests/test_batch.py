@@ -203,6 +203,67 @@ def test_a_collision_proven_by_inner_balls_is_one_coal_finds(panda, mesh_panda, 
     world.detach()
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31))
+def test_a_hulls_distance_bound_is_coals_distance_from_below(mesh_panda, seed):
+    """`bounds._hull_gap` (GJK between a link mesh's vertices' hull and an obstacle) never exceeds
+    coal's distance from the (convex) link mesh to the obstacle, and meets it within 0.1 mm."""
+    from planners.bounds import _hull_gap
+
+    rng = np.random.default_rng(seed)
+    meshes = [o.geometry for o in mesh_panda.geom_model.geometryObjects if isinstance(o.geometry, coal.BVHModelBase)]
+    g = meshes[rng.integers(len(meshes))]
+    vertices = np.ascontiguousarray(_mesh(g)[0])
+    shapes = _scene(rng)
+    obstacles = Obstacles([(s.coal_geometry(), pin.SE3(s.T_world_shape)) for s in shapes])
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    for _ in range(12):
+        T = _pose(rng)
+        T[:3, 3] = [rng.uniform(0.2, 0.7), rng.uniform(-0.4, 0.4), rng.uniform(0.0, 0.6)]
+        for k, shape in enumerate(shapes):
+            if shape.kind == "ellipsoid":  # bounded by its bounding sphere: below coal's distance, not near it
+                continue
+            res.clear()
+            d = coal.distance(g, coal.Transform3s(T[:3, :3], T[:3, 3]), shape.coal_geometry(),
+                              coal.Transform3s(shape.T_world_shape[:3, :3], shape.T_world_shape[:3, 3]), req, res)
+            lb = _hull_gap(T, vertices, 0, len(vertices), k, obstacles.kind, obstacles.R, obstacles.t, obstacles.size)
+            assert lb <= max(d, 0.0) + 1e-9
+            if d > 1e-3:
+                assert lb >= d - 1e-4
+
+
+def test_the_meshes_hulls_free_what_their_spheres_leave_open_without_coal(mesh_panda, pose_q, monkeypatch):
+    """The link meshes' hulls (GJK, in `_open_pairs`) clear most of the pairs the spheres leave
+    open at free states near obstacles: the same verdicts as coal's, far fewer calls to coal."""
+    from planners.batch import BatchModel
+
+    rng = np.random.default_rng(5)
+    world = CollisionWorld(mesh_panda)
+    world.set_obstacles([s for s in _scene(rng) if s.kind != "ellipsoid"])  # bounded by its bounding sphere
+    query = CollisionQuery(margin=0.0, self_collision=False)
+    qs = pose_q([0.5, 0.0, 0.3]) + rng.normal(scale=0.3, size=(1500, 7))
+    qs = qs[[0.001 < world.clearance(q, query)[0] < 0.015 for q in qs]]  # free, within the covers' bulge
+    exact = [world.coal_valid(q, query) for q in qs]
+    calls, refuser, kernel_args = [0], CollisionWorld.refuser, BatchModel.kernel_args
+
+    def counted(self, query=CollisionQuery()):
+        inner = refuser(self, query)
+        return lambda q, pairs: calls.__setitem__(0, calls[0] + 1) or inner(q, pairs)
+
+    monkeypatch.setattr(CollisionWorld, "refuser", counted)
+    runs = []
+    for hulls in (True, False):
+        if not hulls:
+            monkeypatch.setattr(BatchModel, "kernel_args", lambda self, *arrays: (
+                (*kernel_args(self, *arrays)[0][:-1], np.zeros_like(kernel_args(self, *arrays)[0][-1])),
+                kernel_args(self, *arrays)[1]))
+        calls[0] = 0
+        runs.append(([world.is_valid(q, query) for q in qs], calls[0]))
+    (with_hulls, calls_with), (without, calls_without) = runs
+    assert with_hulls == exact == without and len(qs) > 20
+    assert calls_with < 0.3 * calls_without
+
+
 def test_the_shipped_covers_are_mesh_covers_that_hug_the_links(mesh_panda):
     """Every link mesh's cover ships (planners/data/mesh_covers.npz), as `mesh_cover` makes it (two
     links computed again); each ball is centred inside its link and reaches at most 1 cm past it

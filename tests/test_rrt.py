@@ -97,37 +97,41 @@ def test_compiled_paths_pass_the_dense_recheck(panda, mesh_panda, pose_q, seed, 
 
 
 @pytest.mark.parametrize("geometry", ["capsule", "mesh"])
-def test_collisions_proven_without_coal_leave_the_paths_as_they_were(panda, mesh_panda, pose_q, monkeypatch,
-                                                                    geometry):
-    """The compiled checks refuse a state whose inner balls reach into an obstacle without asking
-    coal (`BatchModel.proof_args`): the same paths and the same states evaluated as with coal
-    deciding every open state, in fewer calls to coal."""
+def test_what_the_compiled_checks_decide_without_coal_leaves_the_paths_as_they_were(panda, mesh_panda, pose_q,
+                                                                                   monkeypatch, geometry):
+    """The compiled checks refuse a state whose inner balls reach into an obstacle
+    (`BatchModel.proof_args`), and free one whose open pairs the meshes' hulls clear, without
+    asking coal: the same paths and the same states evaluated as with coal deciding every open
+    state, in fewer calls to coal."""
     from planners.batch import BatchModel
 
     world = _wall(panda if geometry == "capsule" else mesh_panda)
     a, b = pose_q([0.5, -0.25, 0.15]), pose_q([0.5, 0.25, 0.15])
     calls = [0]
-    refuser = CollisionWorld.refuser
+    refuser, proof_args, kernel_args = CollisionWorld.refuser, BatchModel.proof_args, BatchModel.kernel_args
 
     def counted(self, query=CollisionQuery()):
         inner = refuser(self, query)
         return lambda q, pairs: calls.__setitem__(0, calls[0] + 1) or inner(q, pairs)
 
-    monkeypatch.setattr(CollisionWorld, "refuser", counted)
-    runs = []
-    for proofs in (True, False):
-        if not proofs:
-            proof_args = BatchModel.proof_args
-            monkeypatch.setattr(BatchModel, "proof_args",
-                                lambda self, *arrays: (proof_args(self, *arrays)[0],
-                                                       np.zeros_like(proof_args(self, *arrays)[1])))
+    def plan():
         calls[0] = 0
         res = [rrt.plan_in_world(world, CollisionQuery(), a, b, config=CONFIG, seed=seed) for seed in range(3)]
-        runs.append(([r.path for r in res], [r.states_checked for r in res], calls[0]))
-    (with_proofs, checks, coal_calls), (without, checks_without, coal_calls_without) = runs
-    for p, q in zip(with_proofs, without):
-        np.testing.assert_array_equal(p, q)
-    assert checks == checks_without and coal_calls < 0.8 * coal_calls_without
+        return [r.path for r in res], [r.states_checked for r in res], calls[0]
+
+    monkeypatch.setattr(CollisionWorld, "refuser", counted)
+    paths, checks, coal_calls = plan()
+    monkeypatch.setattr(BatchModel, "proof_args", lambda self, *arrays: (
+        proof_args(self, *arrays)[0], np.zeros_like(proof_args(self, *arrays)[1])))
+    for label, without in (("proofs", plan()), ("hulls", None)):
+        if without is None:  # and the hulls off too
+            monkeypatch.setattr(BatchModel, "kernel_args", lambda self, *arrays: (
+                (*kernel_args(self, *arrays)[0][:-1], np.zeros_like(kernel_args(self, *arrays)[0][-1])),
+                kernel_args(self, *arrays)[1]))
+            without = plan()
+        for p, q in zip(paths, without[0]):
+            np.testing.assert_array_equal(p, q)
+        assert checks == without[1] and coal_calls < 0.8 * without[2], label
 
 
 def test_same_seed_same_path_and_the_shortcuts_shorten(panda, pose_q):
