@@ -11,7 +11,9 @@ state for state, and a planner that checks with either gets the same paths.
 
 The covers' spheres also prove collisions: a ball about a sphere's centre inside its geometry
 (`MovingCovers.sphere_inner`) that reaches into an obstacle refuses the configuration without coal
-(`_collides`, `BatchModel.collides`), where coal would refuse it too.
+(`_collides`, `BatchModel.collides`), where coal would refuse it too; and a link mesh's pair its
+spheres leave open is cleared, before coal, by the convex hull of its vertices where that keeps
+its margin (`_open_pairs`, GJK).
 
 Lower bounds to obstacles: `planners.bounds`. Self pairs (the SRDF's) and a held object against the arm: sphere
 against sphere. Each pair is first tried with the two geometries' bounding spheres; only the

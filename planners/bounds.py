@@ -1,7 +1,8 @@
 """Lower bounds of a point's distance to each static obstacle (`Obstacles`), compiled (numba) for
 the batched checks (`planners.batch`): exact distances to boxes, spheres, cylinders and capsules,
 an ellipsoid's bounding sphere's, and to an octree the nearest occupied voxel's centre less the
-largest voxel's half diagonal."""
+largest voxel's half diagonal; and from a convex hull of points (a link mesh's vertices) to a
+primitive, by GJK (`_hull_gap`)."""
 
 from __future__ import annotations
 
