@@ -202,6 +202,16 @@ def _collides(args, proof, scratch):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def _left_to_coal(q, slack, args, proof, scratch, pairs):  # pragma: no cover - compiled
+    """At a configuration q the certificates left open (its slacks (X,) and poses in scratch, from
+    `_slack_state`): -1 when it collides for certain (`_collides`), else the count of the pairs
+    coal is to decide, into pairs (`_open_pairs`; 0: the meshes' hulls clear them all, free)."""
+    if _collides(args, proof, scratch):
+        return -1
+    return _open_pairs(q, slack, *args, scratch, pairs)
+
+
+@numba.njit(cache=True)
 def _collides_kernel(qs, args, proof, slack, out):  # pragma: no cover - compiled
     """`BatchModel.collides`: out (N,) set where `_collides` proves the state qs[n] collides."""
     scratch = _scratch(args[0], args[2], args[6], args[9])
@@ -238,9 +248,7 @@ def _first_open(qs, first, args, lever, proof, pairs):  # pragma: no cover - com
             if out[u] <= 0:
                 certified = False
         if not certified:
-            if _collides(args, proof, scratch):
-                return i, -1
-            n_open = _open_pairs(qs[i], out, *args, scratch, pairs)
+            n_open = _left_to_coal(qs[i], out, args, proof, scratch, pairs)
             if n_open:
                 return i, n_open
             budget[:] = -1.0  # free (the hulls clear what the spheres did not), without a certificate
@@ -260,7 +268,6 @@ class BatchModel:
         self.placements, self._parents = chain_arrays(model)
         self.parents = [int(p) for p in self._parents]
         self._query_arrays: dict[tuple[bytes, bytes], tuple] = {}  # each query's kernel arrays, by its pairs
-        self._proofs: dict[tuple[bytes, bytes], tuple] = {}  # and its `proof_args`
         objs = list(geom_model.geometryObjects)
         self.covers = covers if covers is not None else MovingCovers.of(model, geom_model, moving)
         self.obstacles = Obstacles([(objs[gid].geometry, objs[gid].placement) for gid in static])
@@ -355,7 +362,7 @@ class BatchModel:
         """The compiled `_slack_state`'s model and query arrays (after q, before its scratch), and the
         units' lever arms (X, 7); octrees are not in them (`slack` bounds those after the kernel)."""
         cv, obstacles = self.covers, self.obstacles
-        need, pair_a, pair_b, pair_margin, lever, _, _, unit_pair = self._query(active, margin)
+        need, pair_a, pair_b, pair_margin, lever, _, _, unit_pair = self._query(active, margin)[:8]
         return (self.placements, self._parents, cv.joint, cv.centre, cv.radius, cv.sphere_start,
                 cv.sphere_count, cv.sphere_centre, cv.sphere_radius, obstacles.kind, obstacles.R, obstacles.t,
                 obstacles.size, need, pair_a, pair_b, pair_margin, unit_pair, cv.hull_vertex, cv.hull_start,
@@ -366,13 +373,7 @@ class BatchModel:
         pairs of a moving geometry and an obstacle it may decide (G, K): those checked, against an
         obstacle bounded exactly, and for a mesh one wider than the mesh's bounding sphere (that
         cannot lie inside it, where coal, which sees a mesh's triangles, finds nothing)."""
-        key = (active.tobytes(), margin.tobytes())
-        if key not in self._proofs:
-            cv, obstacles = self.covers, self.obstacles
-            need = self._query(active, margin)[0][:, :-1]
-            wide = cv.solid[:, None] | (obstacles.diameter[None, :] > 2 * cv.radius[:, None])
-            self._proofs[key] = (cv.sphere_inner, np.isfinite(need) & obstacles.exact[None, :] & wide)
-        return self._proofs[key]
+        return self.covers.sphere_inner, self._query(active, margin)[8]
 
     def pair_buffer(self, active: np.ndarray, margin: np.ndarray) -> np.ndarray:
         """An int array with room for every pair `_open_pairs` may name under the query."""
@@ -383,8 +384,8 @@ class BatchModel:
         margin a moving geometry keeps from each obstacle, -inf where unchecked or where it clears
         the obstacle by CULL_SLACK in every configuration; the last column caps its slack: the
         least such clearance, inf when none), the self pairs under check (a, b, margin), the
-        units' lever arms (X, 7), each unit's pairs (the world's pair indices) and each unit's
-        first pair (X,) (-1: none)."""
+        units' lever arms (X, 7), each unit's pairs (the world's pair indices), each unit's first
+        pair (X,) (-1: none) and the obstacle pairs `_collides` may decide (G, K) (`proof_args`)."""
         key = (active.tobytes(), margin.tobytes())
         if key not in self._query_arrays:
             need = np.full((len(self.covers.joint), self.obstacles.n + 1), -np.inf)
@@ -403,8 +404,11 @@ class BatchModel:
             n_obstacle_units = len(self.covers.joint) if self.obstacles.n else 0
             unit_pair[op[:, 1], op[:, 2]] = op[:, 0]
             unit_pair[n_obstacle_units + np.arange(len(mp)), 0] = mp[:, 0]
+            # checked, bounded exactly, and for a mesh wider than its bounding sphere (`proof_args`)
+            wide = self.covers.solid[:, None] | (self.obstacles.diameter[None, :] > 2 * self.covers.radius[:, None])
+            prove = np.isfinite(need[:, :-1]) & self.obstacles.exact[None, :] & wide
             self._query_arrays[key] = (need, mp[:, 1].copy(), mp[:, 2].copy(), margin[mp[:, 0]] + TOLERANCE,
-                                       np.vstack(levers), units, first, unit_pair)
+                                       np.vstack(levers), units, first, unit_pair, prove)
         return self._query_arrays[key]
 
     def _pair_levers(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -116,11 +116,13 @@ def cover(geometry: coal.CollisionGeometry) -> tuple[np.ndarray, np.ndarray]:
                     "Ellipsoid, a mesh (BVHModel)")
 
 
-def inner_radii(geometry: coal.CollisionGeometry, centres: np.ndarray) -> np.ndarray:
+def inner_radii(geometry: coal.CollisionGeometry, centres: np.ndarray,
+                mesh: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(k,): for each point of centres (k, 3) in the geometry's frame, the radius of a ball about it
     that lies inside the solid `geometry` (0 where the point is not inside, or where the geometry
     has no inside: a mesh that is not closed). What the batched checks prove collisions with
-    (`planners.batch`): an obstacle that reaches into such a ball meets the geometry."""
+    (`planners.batch`): an obstacle that reaches into such a ball meets the geometry. `mesh`: a
+    mesh geometry's (vertices, triangles), where the caller has read them already."""
     c = np.asarray(centres, float).reshape(-1, 3)
     if isinstance(geometry, coal.Sphere):
         r = geometry.radius - np.linalg.norm(c, axis=1)
@@ -134,7 +136,7 @@ def inner_radii(geometry: coal.CollisionGeometry, centres: np.ndarray) -> np.nda
     elif isinstance(geometry, coal.Ellipsoid):  # the ball of its least radius about its centre is inside it
         r = float(np.min(geometry.radii)) - np.linalg.norm(c, axis=1)
     elif isinstance(geometry, coal.BVHModelBase):
-        vertices, triangles = _mesh_arrays(geometry)
+        vertices, triangles = mesh if mesh is not None else _mesh_arrays(geometry)
         key = (mesh_key(vertices, triangles), c.tobytes())
         if key not in _MESH_INNER:
             _MESH_INNER[key] = _depths(np.ascontiguousarray(c), np.ascontiguousarray(vertices[triangles])) \
@@ -389,9 +391,9 @@ class MovingCovers:
         for i, gid in enumerate(moving):
             o = objs[gid]
             c, r = cover(o.geometry)
-            s_inner.append(inner_radii(o.geometry, c))
-            mesh = isinstance(o.geometry, coal.BVHModelBase)
-            hulls.append(transformed(o.placement, _mesh_arrays(o.geometry)[0]) if mesh else np.zeros((0, 3)))
+            mesh = _mesh_arrays(o.geometry) if isinstance(o.geometry, coal.BVHModelBase) else None
+            s_inner.append(inner_radii(o.geometry, c, mesh))
+            hulls.append(transformed(o.placement, mesh[0]) if mesh is not None else np.zeros((0, 3)))
             c = transformed(o.placement, c)
             mid = 0.5 * (c.min(0) + c.max(0))
             joint.append(o.parentJoint)

@@ -36,7 +36,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from planners.batch import _collides, _open_pairs, _scratch, _slack_state
+from planners.batch import _left_to_coal, _scratch, _slack_state
 from planners.collision import CollisionQuery, CollisionWorld
 from planners.errors import ConfigError
 from planners.jit_cache import drop_stale
@@ -130,7 +130,8 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
     free. The end state first (a motion towards a sample most often fails there), then the rest
     in bisection order (the middle of each run still open, breadth first: a collision is met
     early); a certified state decides the states on both sides of it that its slack covers; an
-    uncertified one is refused when it collides for certain (`_collides`), else asked of coal."""
+    uncertified one is refused when it collides for certain, else coal decides the pairs left
+    open (`_left_to_coal`)."""
     scratch, out, q, step, pairs, proof = work
     far = 0.0
     for j in range(a.shape[0]):
@@ -163,10 +164,11 @@ def _motion_free(a, b, resolution, args, lever, work, counter):  # pragma: no co
                     c -= 1
                 cover = min(cover, c)
         if not certified:
-            if _collides(args, proof, scratch):
+            n_open = _left_to_coal(q, out, args, proof, scratch, pairs)
+            if n_open < 0:
                 return False
-            open_pairs = pairs[:_open_pairs(q, out, *args, scratch, pairs)]
-            if len(open_pairs):  # none: the meshes' hulls clear what their spheres did not
+            if n_open:  # none: the meshes' hulls clear what their spheres did not
+                open_pairs = pairs[:n_open]
                 with numba.objmode(bad="boolean"):
                     bad = _exact(q, open_pairs)
                 if bad:
